@@ -1,0 +1,89 @@
+"""Reference trajectories (rfac_gym.trajectories): analytic derivatives, reachability, user callables."""
+
+import numpy as np
+import pytest
+
+from rfac_gym import ArmModel, ArmParams, CircleTrajectory, FourierTrajectory, SumTrajectory
+from rfac_gym.trajectories import DEFAULT_FOURIER, evaluate_trajectory, make_trajectory
+
+
+def numeric_derivative(f, t, eps=1e-6):
+    return (f(t + eps) - f(t - eps)) / (2 * eps)
+
+
+@pytest.mark.parametrize("traj", [
+    CircleTrajectory(),
+    CircleTrajectory(ArmParams(l1=0.3, l2=0.25), omega=-6.0, phase=1.0, elbow=-1),
+    FourierTrajectory(**DEFAULT_FOURIER),
+    make_trajectory("circle+fourier"),
+])
+def test_derivatives_are_consistent(traj):
+    t = np.linspace(0.0, 3.0, 37)
+    q, qd, qdd = traj(t)
+    assert q.shape == qd.shape == qdd.shape == (37, 2)
+    assert np.allclose(numeric_derivative(lambda s: traj(s)[0], t), qd, atol=1e-6)
+    assert np.allclose(numeric_derivative(lambda s: traj(s)[1], t), qdd, atol=1e-5)
+
+
+def test_circle_is_the_papers_circle_in_cartesian_space():
+    traj = CircleTrajectory()
+    assert traj.period == pytest.approx(2 * np.pi / 4.0)
+    t = np.linspace(0, traj.period, 50)
+    x = ArmModel().forward_kinematics(traj(t)[0])
+    assert np.allclose(np.hypot(x[:, 0] - 0.24, x[:, 1] - 0.24), 0.15)
+    assert np.allclose(x, traj.cartesian(t)[0])
+    # the end-effector velocity has the circle's speed r * omega
+    v = np.einsum("tij,tj->ti", ArmModel().jacobian(traj(t)[0]), traj(t)[1])
+    assert np.allclose(np.linalg.norm(v, axis=1), 0.15 * 4.0)
+
+
+def test_unreachable_circle_is_rejected_with_the_workspace():
+    with pytest.raises(ValueError, match="workspace"):
+        CircleTrajectory(center=(0.4, 0.0), radius=0.15)
+    with pytest.raises(ValueError, match="radius"):
+        CircleTrajectory(radius=-0.1)
+    with pytest.raises(ValueError, match="omega"):
+        CircleTrajectory(omega=0.0)
+
+
+def test_fourier_is_periodic_and_validates():
+    f = FourierTrajectory(**DEFAULT_FOURIER)
+    for a, b in zip(f(0.3), f(0.3 + f.period)):
+        assert np.allclose(a, b)
+    assert np.allclose(f(0.0)[0], np.array(DEFAULT_FOURIER["q0"]) + np.sum(DEFAULT_FOURIER["b"], axis=1))
+    with pytest.raises(ValueError, match="shape"):
+        FourierTrajectory(np.zeros((2, 3)), np.zeros((2, 4)), 1.0)
+    with pytest.raises(ValueError, match="omega_f"):
+        FourierTrajectory(np.zeros((2, 3)), np.zeros((2, 3)), -1.0)
+    rnd = FourierTrajectory.random(np.random.default_rng(0), amplitude=0.4)
+    q = rnd(np.linspace(0, rnd.period, 500))[0]
+    assert np.all(np.abs(q - rnd.q0) <= 0.4 + 1e-12)
+    again = FourierTrajectory.random(np.random.default_rng(0), amplitude=0.4)
+    assert np.array_equal(rnd.a, again.a)
+
+
+def test_user_callables_scalar_only_and_bad_outputs():
+    def scalar_only(t):
+        t = float(t)
+        return np.array([np.sin(t), 0.0]), np.array([np.cos(t), 0.0]), np.array([-np.sin(t), 0.0])
+
+    q, qd, qdd = evaluate_trajectory(scalar_only, np.linspace(0, 1, 5))
+    assert q.shape == (5, 2) and np.allclose(qd[:, 0], np.cos(np.linspace(0, 1, 5)))
+    with pytest.raises(ValueError, match="shape"):
+        evaluate_trajectory(lambda t: (np.zeros(3), np.zeros(3), np.zeros(3)), np.linspace(0, 1, 3))
+    with pytest.raises(ValueError, match="non-finite"):
+        evaluate_trajectory(lambda t: (np.full(2, np.nan),) * 3, np.linspace(0, 1, 3))
+    assert make_trajectory(scalar_only) is scalar_only
+
+
+def test_sum_and_make_trajectory_specs():
+    c = CircleTrajectory()
+    f = FourierTrajectory(**DEFAULT_FOURIER)
+    s = SumTrajectory(c, f)
+    t = np.linspace(0, 1, 4)
+    assert np.allclose(s(t)[2], c(t)[2] + f(t)[2])
+    assert isinstance(make_trajectory({"type": "circle", "omega": 8.0}), CircleTrajectory)
+    with pytest.raises(ValueError, match="valid"):
+        make_trajectory("square")
+    with pytest.raises(ValueError, match="speed.*valid"):
+        make_trajectory({"type": "circle", "speed": 1.0})
