@@ -1,0 +1,607 @@
+"""The evaluation harness: run any policy on any scenario for a set of seeds and score it.
+
+A *policy* is anything with Stable-Baselines3's ``predict`` signature (:class:`PolicyPredictor`): a controller
+of :mod:`policies`, an SB3 agent, or a hybrid agent. :func:`evaluate` also accepts controller names (built per
+scenario with ``policies.make(name, env, model=<the scenario's nominal model>)``), names with keywords
+(``"rfac:order=2:a=60"``, ``"ctc:model=true"``), paths to saved agents (``*.zip``, through the loader hook
+:func:`register_agent_loader`) and factories ``env -> policy``.
+
+Per control step the harness records the true state, the reference, the applied torque and current, the
+saturation flags, the env's true ``phi = tau - qdd`` (paper eq. 19), the policy's estimate ``phi_hat`` and
+model term (when it has them: ``policy.phi_hat`` / ``policy.model_term`` read after each ``predict``) and the
+wall time of ``predict``; :func:`eval.metrics.episode_metrics` turns that into metrics.
+
+With an output folder every finished episode is written at once, atomically (``episodes/<policy>.s<seed>
+.npz`` then ``.json``), so an interrupted or crashed run loses nothing already computed, and ``resume=True``
+skips the episodes already on disk (after checking they were computed for the same scenario).
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import contextlib
+import datetime as _dt
+import hashlib
+import json
+import math
+import os
+import re
+import signal
+import sys
+import time
+import traceback
+import warnings
+from pathlib import Path
+from typing import Any, Callable, Iterable, Mapping, Protocol, Sequence, runtime_checkable
+
+import numpy as np
+
+from .metrics import episode_metrics
+from .results import EpisodeResult, PolicyResult, Results, Trace, atomic_write_text, clean_json
+from .scenarios import Scenario, load_scenario
+
+__all__ = [
+    "PolicyPredictor",
+    "evaluate",
+    "run_episode",
+    "resolve_policy",
+    "parse_policy_spec",
+    "policy_names",
+    "register_agent_loader",
+    "episode_paths",
+    "EpisodeError",
+    "takes_model",
+    "check_policy_specs",
+]
+
+
+@runtime_checkable
+class PolicyPredictor(Protocol):
+    """Anything with SB3's ``predict`` (``stable_baselines3.common.type_aliases.PolicyPredictor``)."""
+
+    def predict(self, observation: Any, state: Any = None, episode_start: Any = None,
+                deterministic: bool = False) -> tuple[Any, Any]: ...
+
+
+class EpisodeError(RuntimeError):
+    """An episode failed; ``.policy``, ``.seed`` and ``.details`` (the traceback text) say which and why."""
+
+    def __init__(self, policy: str, seed: int, details: str) -> None:
+        super().__init__(f"episode {policy!r} seed {seed} failed:\n{details}")
+        self.policy, self.seed, self.details = policy, seed, details
+
+
+# -- policies ----------------------------------------------------------------------------------------
+AgentLoader = Callable[..., PolicyPredictor]
+_AGENT_LOADERS: dict[str, AgentLoader] = {}
+
+
+def register_agent_loader(suffix: str, loader: AgentLoader) -> None:
+    """Register ``loader(path, env, **kwargs) -> policy`` for saved agents whose file name ends in ``suffix``.
+
+    Without a registered loader, ``*.zip`` paths go to ``policies.load_agent(path, env, **kwargs)`` (or
+    ``policies.hybrid.load_agent``), the residual-RL agents' loader, which never unpickles the file.
+    """
+    if not suffix.startswith("."):
+        raise ValueError(f"suffix must start with '.', got {suffix!r}")
+    _AGENT_LOADERS[suffix.lower()] = loader
+
+
+def _agent_loader(path: str) -> AgentLoader:
+    suffix = Path(path).suffix.lower()
+    if suffix in _AGENT_LOADERS:
+        return _AGENT_LOADERS[suffix]
+    if suffix == ".zip":
+        import importlib
+
+        for module in ("policies", "policies.hybrid"):  # the residual-RL work's safe (no-unpickling) loader
+            try:
+                loader = getattr(importlib.import_module(module), "load_agent", None)
+            except ImportError:
+                loader = None
+            if loader is not None:
+                return loader
+        raise ValueError(f"cannot load saved agent {path!r}: this installation has no agent loader "
+                         f"(policies.load_agent is missing); valid controller names: {', '.join(policy_names())}")
+    raise ValueError(f"no loader for agent file {path!r} (known suffixes: "
+                     f"{', '.join(sorted({'.zip', *_AGENT_LOADERS}))}); valid controller names: "
+                     f"{', '.join(policy_names())}")
+
+
+def policy_names() -> tuple[str, ...]:
+    """The controller names of :mod:`policies` (``policies.NAMES``)."""
+    import policies
+
+    return tuple(policies.NAMES)
+
+
+def _parse_value(raw: str) -> Any:
+    import tomllib
+
+    try:
+        return tomllib.loads(f"v = {raw}")["v"]
+    except tomllib.TOMLDecodeError:
+        return raw
+
+
+def parse_policy_spec(spec: str) -> tuple[str, dict[str, Any]]:
+    """Split ``"name:key=value:key=value"`` into ``(name, {key: value})``; values are read as TOML values
+    (``2`` -> int, ``0.5`` -> float, ``true`` -> bool), anything else stays a string (``model=true`` is the
+    string ``"true"`` for the ``model`` keyword, which ``policies.make`` reads as the oracle)."""
+    if not isinstance(spec, str) or not spec.strip():
+        raise ValueError(f"a policy must be a non-empty name or path, got {spec!r}")
+    parts = spec.strip().split(":")
+    name, kwargs = parts[0], {}
+    for part in parts[1:]:
+        if "=" not in part:
+            raise ValueError(f"policy {spec!r}: {part!r} must look like key=value (e.g. rfac:order=2)")
+        k, v = part.split("=", 1)
+        k = k.strip()
+        if not k.isidentifier():
+            raise ValueError(f"policy {spec!r}: {k!r} is not a keyword name")
+        kwargs[k] = v.strip() if k == "model" else _parse_value(v.strip())
+    return name, kwargs
+
+
+def _is_agent_path(name: str) -> bool:
+    return Path(name).suffix.lower() in {".zip", *_AGENT_LOADERS} or "/" in name or os.sep in name
+
+
+def takes_model(name: str) -> bool:
+    """Whether controller ``name`` accepts ``model=`` (model-based)."""
+    import policies
+
+    mb = getattr(policies, "MODEL_BASED", None)
+    if mb is not None:
+        return name in mb
+    cls = getattr(policies, "CONTROLLERS", {}).get(name) if hasattr(policies, "CONTROLLERS") else None
+    if cls is not None:
+        import inspect
+
+        return "model" in inspect.signature(cls.__init__).parameters
+    return False
+
+
+def check_policy_specs(specs: Sequence[Any]) -> None:
+    """Raise ``ValueError`` (listing the valid names) for an unknown controller name or missing agent file."""
+    names = None
+    for spec in specs:
+        if not isinstance(spec, str):
+            continue
+        name, _ = parse_policy_spec(spec)
+        if _is_agent_path(name):
+            if not Path(name).is_file():
+                raise ValueError(f"saved agent {name!r} does not exist")
+            _agent_loader(name)
+            continue
+        names = names or policy_names()
+        if name not in names:
+            import difflib
+
+            close = difflib.get_close_matches(name, names, n=1)
+            hint = f" (did you mean {close[0]!r}?)" if close else ""
+            raise ValueError(f"unknown policy {name!r}{hint}; valid controller names: {', '.join(names)} "
+                             f"(or a path to a saved agent, *.zip)")
+
+
+def resolve_policy(spec: Any, env: Any, scenario: Scenario | None = None) -> PolicyPredictor:
+    """Turn a policy spec into an object with ``predict``, built for ``env``.
+
+    * an object with ``predict``: returned unchanged;
+    * a callable without ``predict``: a factory, called as ``spec(env)``;
+    * ``"name"`` / ``"name:key=value:..."``: ``policies.make(name, env, **kwargs)``, with
+      ``model=scenario.nominal_model()`` added for model-based controllers unless ``model`` is given;
+    * a path to a saved agent (``*.zip``): the registered loader (see :func:`register_agent_loader`).
+
+    Raises:
+        ValueError: an unknown name (the message lists the valid ones) or an agent file with no loader.
+    """
+    if hasattr(spec, "predict"):
+        return spec
+    if callable(spec):
+        policy = spec(env)
+        if not hasattr(policy, "predict"):
+            raise TypeError(f"policy factory {spec!r} returned {type(policy).__name__}, which has no predict()")
+        return policy
+    if not isinstance(spec, str):
+        raise TypeError(f"a policy must be a name, a path, an object with predict() or a factory; got "
+                        f"{type(spec).__name__}")
+    name, kwargs = parse_policy_spec(spec)
+    if _is_agent_path(name):
+        if not Path(name).is_file():
+            raise ValueError(f"saved agent {name!r} does not exist")
+        return _agent_loader(name)(name, env, **kwargs)
+    check_policy_specs([spec])
+    import policies
+
+    if scenario is not None and "model" not in kwargs and takes_model(name):
+        kwargs["model"] = scenario.nominal_model()
+    return policies.make(name, env, **kwargs)
+
+
+# -- one episode -------------------------------------------------------------------------------------
+def _estimate(policy: Any, attr: str) -> Any:
+    v = getattr(policy, attr, None)
+    if v is None:
+        return None
+    a = np.asarray(v, dtype=np.float64).reshape(-1)
+    return a[:2] if a.size >= 2 else None
+
+
+def run_episode(policy: Any, scenario: Any = "paper", seed: int = 0, label: str | None = None,
+                keep_trace: bool = True) -> EpisodeResult:
+    """Run one episode of ``policy`` on ``scenario`` with env seed ``seed`` and compute its metrics.
+
+    Args:
+        policy: anything :func:`resolve_policy` accepts.
+        scenario: a :class:`Scenario` or anything :func:`eval.scenarios.load_scenario` accepts.
+        seed: passed to ``env.reset(seed=seed)`` (sensor noise and initial noise are drawn from it).
+        label: the policy's name in the results (default: the spec string or the class name).
+        keep_trace: keep the recorded arrays in the result (needed for figures).
+    """
+    scen = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
+    label = label or _label(policy)
+    start = time.perf_counter()
+    env = scen.make_env()
+    try:
+        pol = resolve_policy(policy, env, scen)
+        u = env.unwrapped
+        obs, info0 = env.reset(seed=int(seed))
+        if hasattr(pol, "reset") and callable(pol.reset):
+            try:
+                pol.reset()
+            except TypeError:
+                pass
+        n = int(getattr(u, "n_steps", round(u.duration / u.dt)))
+        nan2 = np.full((n, 2), np.nan)
+        rec = {k: (np.full(n, np.nan) if k in ("t", "ee_error", "reward", "compute_s") else
+                   (np.zeros((n, 2), dtype=bool) if k == "saturated" else nan2.copy()))
+               for k in ("t", "q", "qd", "ee", "ee_d", "ee_error", "q_error", "action", "tau", "current",
+                         "saturated", "phi", "phi_hat", "model_term", "model_term_ref", "tau_cmd",
+                         "tau_disturbance", "reward", "compute_s")}
+        t_a, q_a, qd_a, ee_a, eed_a = rec["t"], rec["q"], rec["qd"], rec["ee"], rec["ee_d"]
+        eee_a, qe_a, act_a, tau_a, cur_a = rec["ee_error"], rec["q_error"], rec["action"], rec["tau"], rec["current"]
+        sat_a, phi_a, phih_a, mt_a, tc_a = rec["saturated"], rec["phi"], rec["phi_hat"], rec["model_term"], rec["tau_cmd"]
+        dist_a, rew_a, cs_a = rec["tau_disturbance"], rec["reward"], rec["compute_s"]
+        mtr_a = rec["model_term_ref"]
+        # the "real" model term of Fig. 4-7 a, c: the law's term with the TRUE model (scoring only; the
+        # controller never sees it). Laws whose model term estimates phi return None.
+        ref_fn = getattr(pol, "reference_model_term", None)
+        true_model = u.model
+        state = None
+        first = np.array([True])
+        later = np.array([False])
+        perf = time.perf_counter
+        step = env.step
+        predict = pol.predict
+        diverged = False
+        k = 0
+        for k in range(n):
+            t0 = perf()
+            action, state = predict(obs, state=state, episode_start=first if k == 0 else later,
+                                    deterministic=True)
+            cs_a[k] = perf() - t0
+            # read after every predict (an attribute may appear only after the first call)
+            v = getattr(pol, "phi_hat", None)
+            if v is not None:
+                phih_a[k] = np.reshape(v, -1)[:2]
+            v = getattr(pol, "model_term", None)
+            if v is not None:
+                mt_a[k] = np.reshape(v, -1)[:2]
+            v = getattr(pol, "tau_cmd", None)
+            if v is not None:
+                tc_a[k] = np.reshape(v, -1)[:2]
+            if ref_fn is not None:
+                v = ref_fn(true_model)
+                if v is None:
+                    ref_fn = None
+                else:
+                    mtr_a[k] = np.reshape(v, -1)[:2]
+            act_a[k] = np.reshape(action, -1)[:2]
+            obs, reward, terminated, truncated, info = step(action)
+            t_a[k] = info["t"]
+            q_a[k] = info["q"]
+            qd_a[k] = info["qd"]
+            ee_a[k] = info["ee"]
+            eed_a[k] = info["ee_d"]
+            eee_a[k] = info["ee_error"]
+            qe_a[k] = info["q_error"]
+            tau_a[k] = info["tau"]
+            cur_a[k] = info["current"]
+            sat_a[k] = info["saturated"]
+            phi_a[k] = info["phi"]
+            dist_a[k] = info["tau_disturbance"]
+            rew_a[k] = reward
+            if terminated or truncated:
+                diverged = bool(info.get("diverged", False))
+                break
+        steps = k + 1
+        data = {key: arr[:steps] for key, arr in rec.items()}
+        from rfac_gym.trajectories import evaluate_trajectory
+
+        q_d, qd_d, _ = evaluate_trajectory(u.trajectory, data["t"])
+        data["q_d"], data["qd_d"] = q_d, qd_d
+        transient = scen.transient
+        if transient >= scen.duration:
+            warnings.warn(
+                f"scenario {scen.name!r}: the after-transient window is empty (transient {transient:.4g} s >= "
+                f"duration {scen.duration:.4g} s); after-transient metrics are NaN. Set [metrics] transient.",
+                RuntimeWarning, stacklevel=2)
+        final = scen.period if scen.period is not None else 1.0
+        metrics = episode_metrics(data["t"], data["ee_error"], data["q_error"], data["phi"], data["phi_hat"],
+                                  data["current"], data["saturated"], data["compute_s"], transient=transient,
+                                  final_window=final, diverged=diverged, model_term=data["model_term"],
+                                  model_term_ref=data["model_term_ref"])
+        meta = {"i_max": u.i_max, "tau_max": u.tau_max, "dt": u.dt, "period": u.period, "q0": info0["q"],
+                "ee0": info0["ee"], "ee_d0": info0["ee_d"], "diverged": diverged, "transient": transient,
+                "policy": label, "seed": int(seed), "scenario": scen.name,
+                "has_phi_hat": bool(np.any(np.isfinite(data["phi_hat"])))}
+        trace = Trace(data=data, meta=meta) if keep_trace else None
+    finally:
+        env.close()
+    return EpisodeResult(policy=label, seed=int(seed), metrics=metrics, steps=steps,
+                         wall_s=time.perf_counter() - start, trace=trace)
+
+
+def _label(policy: Any) -> str:
+    if isinstance(policy, str):
+        return policy.strip()
+    name = getattr(policy, "name", None)
+    if isinstance(name, str) and name:
+        return name
+    return getattr(policy, "__name__", type(policy).__name__)
+
+
+# -- files ------------------------------------------------------------------------------------------
+def _slug(label: str) -> str:
+    s = re.sub(r"[^A-Za-z0-9._=-]+", "_", label).strip("._")[:60] or "policy"
+    return f"{s}-{hashlib.sha1(label.encode()).hexdigest()[:6]}"
+
+
+def episode_paths(folder: str | os.PathLike[str], policy: str, seed: int) -> tuple[Path, Path]:
+    """``(metrics JSON, trace NPZ)`` paths of one episode inside a run folder."""
+    stem = f"{_slug(policy)}.s{int(seed)}"
+    folder = Path(folder) / "episodes"
+    return folder / f"{stem}.json", folder / f"{stem}.npz"
+
+
+def _save_episode(folder: Path, ep: EpisodeResult, digest: str) -> None:
+    jpath, npath = episode_paths(folder, ep.policy, ep.seed)
+    if ep.trace is not None:
+        ep.trace.save(npath)  # the trace first: the JSON's presence means "finished"
+        ep.trace_path = str(npath)
+    rec = {"policy": ep.policy, "seed": ep.seed, "scenario_digest": digest, "status": "ok",
+           "steps": ep.steps, "wall_s": ep.wall_s, "metrics": ep.metrics,
+           "trace": npath.name if ep.trace is not None else None,
+           "finished": _dt.datetime.now().isoformat(timespec="seconds")}
+    atomic_write_text(jpath, json.dumps(clean_json(rec), indent=1) + "\n")
+
+
+def _load_episode(folder: Path, policy: str, seed: int, digest: str) -> EpisodeResult | None:
+    jpath, npath = episode_paths(folder, policy, seed)
+    if not jpath.is_file():
+        return None
+    try:
+        rec = json.loads(jpath.read_text(encoding="utf-8"))
+    except (OSError, json.JSONDecodeError):
+        return None  # unreadable (cannot happen with atomic writes, but never trust a file): recompute
+    if rec.get("scenario_digest") != digest:
+        raise ValueError(f"{jpath} was computed for a different scenario (digest {rec.get('scenario_digest')} "
+                         f"!= {digest}); use another --out folder or drop the changed options")
+    if rec.get("status") != "ok" or rec.get("policy") != policy:
+        return None
+    metrics = {k: (math.nan if v is None else ([math.nan if x is None else x for x in v]
+                                               if isinstance(v, list) else v))
+               for k, v in rec["metrics"].items()}
+    return EpisodeResult(policy=policy, seed=int(seed), metrics=metrics, steps=int(rec.get("steps", 0)),
+                         wall_s=float(rec.get("wall_s") or math.nan),
+                         trace_path=str(npath) if npath.is_file() else None)
+
+
+def _task(policy: Any, scenario: Scenario, seed: int, folder: str | None, digest: str,
+          keep_trace: bool) -> tuple[str, int, EpisodeResult | None, str | None]:
+    """Run one episode and save it (in a worker process or in-process). Never raises for episode errors."""
+    label = _label(policy)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            ep = run_episode(policy, scenario, seed, label=label, keep_trace=keep_trace or folder is not None)
+        if folder is not None:
+            _save_episode(Path(folder), ep, digest)
+            if not keep_trace:
+                ep.trace = None
+        return label, seed, ep, None
+    except KeyboardInterrupt:
+        raise
+    except Exception:  # noqa: BLE001 - one crashed episode must not lose the others
+        details = traceback.format_exc()
+        if folder is not None:
+            jpath, _ = episode_paths(folder, label, seed)
+            with contextlib.suppress(OSError):
+                atomic_write_text(jpath.parent / (jpath.name[:-5] + ".error.txt"), details)
+        return label, seed, None, details
+
+
+def _worker_init() -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent handles Ctrl-C and stops the pool
+    os.environ.setdefault("MPLBACKEND", "Agg")
+
+
+def _seeds(seeds: int | Iterable[int]) -> list[int]:
+    if isinstance(seeds, (int, np.integer)) and not isinstance(seeds, bool):
+        if seeds < 1:
+            raise ValueError(f"seeds must be >= 1 (a count) or a list of seeds, got {seeds}")
+        return list(range(int(seeds)))
+    out = [int(s) for s in seeds]
+    if not out:
+        raise ValueError("seeds must not be empty")
+    if len(set(out)) != len(out):
+        raise ValueError(f"seeds must be distinct, got {out}")
+    return out
+
+
+def evaluate(
+    policy: Any | Sequence[Any],
+    scenario: Any = "paper",
+    seeds: int | Iterable[int] = 1,
+    *,
+    jobs: int = 1,
+    out: str | os.PathLike[str] | None = None,
+    resume: bool = False,
+    overrides: Sequence[str] | Mapping[str, Any] | None = None,
+    progress: bool = False,
+    on_policy_done: Callable[[PolicyResult], None] | None = None,
+    keep_traces: bool = True,
+    stream: Any = None,
+) -> Results:
+    """Evaluate one policy or a list of policies on a scenario over seeds.
+
+    Args:
+        policy: a policy or a list of them (see :func:`resolve_policy`: names, ``name:key=value``, agent paths,
+            objects with ``predict``, factories).
+        scenario: a shipped name, a TOML/JSON path, a dict or a :class:`Scenario`.
+        seeds: a number ``N`` (seeds ``0 .. N-1``) or an explicit list.
+        jobs: parallel episodes across processes (``concurrent.futures.ProcessPoolExecutor``); policies that
+            are objects rather than names always run in this process.
+        out: folder to write every episode into as it finishes (atomically) and the run's ``scenario.json`` /
+            ``run.json``; None keeps everything in memory.
+        resume: skip the episodes already in ``out`` (they must have been computed for the same scenario).
+        overrides: dotted scenario overrides (``["env.duration=0.5"]``).
+        progress: show a tqdm progress bar over episodes.
+        on_policy_done: called with each :class:`PolicyResult` as soon as all its seeds are finished.
+        keep_traces: keep per-step arrays in memory (they are on disk anyway when ``out`` is set).
+        stream: file for the progress bar (default standard error).
+
+    Returns:
+        :class:`Results`. Failed episodes are listed in ``PolicyResult.failed_seeds`` (their traceback in
+        ``results.info["errors"]`` and in ``episodes/*.error.txt``).
+
+    Raises:
+        ValueError: bad scenario, unknown policy name, ``resume`` without ``out``, a folder holding a
+            different scenario's results.
+        KeyboardInterrupt: after writing what was finished (partial ``results.json``) and stopping workers.
+    """
+    scen = scenario if isinstance(scenario, Scenario) and not overrides else load_scenario(scenario, overrides)
+    specs = list(policy) if isinstance(policy, (list, tuple)) else [policy]
+    if not specs:
+        raise ValueError("no policies to evaluate")
+    labels = [_label(p) for p in specs]
+    if len(set(labels)) != len(labels):
+        raise ValueError(f"policy labels must be distinct, got {labels}")
+    check_policy_specs(specs)
+    seed_list = _seeds(seeds)
+    if not isinstance(jobs, int) or jobs < 1:
+        raise ValueError(f"jobs must be an integer >= 1, got {jobs!r}")
+    if resume and out is None:
+        raise ValueError("resume needs an output folder (out=...)")
+    digest = scen.digest()
+    folder = Path(out) if out is not None else None
+    if folder is not None:
+        folder.mkdir(parents=True, exist_ok=True)
+        run_path = folder / "run.json"
+        if run_path.is_file():
+            old = json.loads(run_path.read_text(encoding="utf-8"))
+            if old.get("scenario_digest") != digest:
+                raise ValueError(f"{folder} holds results of a different scenario ({old.get('scenario')!r}, digest "
+                                 f"{old.get('scenario_digest')}); use another output folder")
+            old_policies = [p for p in old.get("policies", []) if p not in labels]
+            old_seeds = [s for s in old.get("seeds", []) if s not in seed_list]
+        else:
+            old_policies, old_seeds = [], []
+        scen.to_json(folder / "scenario.json")
+        atomic_write_text(run_path, json.dumps(clean_json({
+            "scenario": scen.name, "scenario_digest": digest, "policies": old_policies + labels,
+            "seeds": sorted(set(old_seeds + seed_list)),
+            "started": _dt.datetime.now().isoformat(timespec="seconds"),
+            "argv": sys.argv}), indent=2) + "\n")
+
+    done: dict[tuple[str, int], EpisodeResult] = {}
+    failed: dict[tuple[str, int], str] = {}
+    todo: list[tuple[Any, str, int]] = []
+    for spec, label in zip(specs, labels):
+        for s in seed_list:
+            ep = _load_episode(folder, label, s, digest) if (resume and folder is not None) else None
+            if ep is not None:
+                done[(label, s)] = ep
+            else:
+                todo.append((spec, label, s))
+
+    reported: set[str] = set()
+
+    def policy_result(label: str) -> PolicyResult:
+        eps = [done[(label, s)] for s in seed_list if (label, s) in done]
+        return PolicyResult(label, eps, [s for s in seed_list if (label, s) in failed])
+
+    def maybe_report(label: str) -> None:
+        if label in reported:
+            return
+        if all((label, s) in done or (label, s) in failed for s in seed_list):
+            reported.add(label)
+            if on_policy_done is not None:
+                on_policy_done(policy_result(label))
+
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=len(specs) * len(seed_list), initial=len(done), unit="episode", desc=scen.name,
+                   file=stream or sys.stderr, dynamic_ncols=True)
+    write = (bar.write if bar is not None else (lambda s: None))
+
+    def record(label: str, s: int, ep: EpisodeResult | None, err: str | None) -> None:
+        if ep is not None:
+            done[(label, s)] = ep
+        else:
+            failed[(label, s)] = err or "unknown error"
+            write(f"episode {label} seed {s} FAILED: {(err or '').strip().splitlines()[-1]}")
+        if bar is not None:
+            bar.update(1)
+            bar.set_postfix_str(f"{label} s{s}", refresh=False)
+        maybe_report(label)
+
+    for label in labels:  # policies finished entirely by resume
+        maybe_report(label)
+
+    remote = [t for t in todo if isinstance(t[0], str)]
+    local = [t for t in todo if not isinstance(t[0], str)]
+    interrupted = False
+    try:
+        if jobs > 1 and len(remote) > 1:
+            pool = cf.ProcessPoolExecutor(max_workers=min(jobs, len(remote)), initializer=_worker_init)
+            try:
+                # with a folder the worker saves the trace and the parent reloads it lazily (no pickling)
+                futs = [pool.submit(_task, spec, scen, s, str(folder) if folder else None, digest,
+                                    keep_traces and folder is None) for spec, _, s in remote]
+                for fut in cf.as_completed(futs):
+                    record(*fut.result())
+                pool.shutdown(wait=True)
+            except BaseException:
+                procs = list((getattr(pool, "_processes", None) or {}).values())
+                for p in procs:  # stop the running episodes now (finished ones are already on disk)
+                    with contextlib.suppress(Exception):
+                        p.terminate()
+                pool.shutdown(wait=False, cancel_futures=True)
+                for p in procs:
+                    with contextlib.suppress(Exception):
+                        p.join(timeout=5)
+                raise
+            local_run = local
+        else:
+            local_run = remote + local
+        for spec, label, s in local_run:
+            record(*_task(spec, scen, s, str(folder) if folder else None, digest, keep_traces))
+    except KeyboardInterrupt:
+        interrupted = True
+        raise
+    finally:
+        if bar is not None:
+            bar.close()
+        results = Results(scenario=scen.resolved(), policies=[policy_result(lb) for lb in labels],
+                          seeds=seed_list, out_dir=str(folder) if folder else None,
+                          info={"scenario_digest": digest, "interrupted": interrupted,
+                                "errors": {f"{k[0]} seed {k[1]}": v for k, v in failed.items()}})
+        if folder is not None and (interrupted or sys.exc_info()[0] is not None):
+            with contextlib.suppress(Exception):  # save what was finished; never mask the original error
+                results.to_json(folder / "results.json")
+                results.to_markdown(folder / "results.md")
+    return results

@@ -1,0 +1,294 @@
+"""Tracking, model-mismatch, actuation and cost metrics of one episode, and their aggregation over seeds.
+
+Everything here is a pure function of recorded arrays, so it can be checked on synthetic data with known
+answers. The recorded arrays of one episode (see :class:`eval.harness.Trace`) are aligned per control step
+``k``: ``t[k]`` is the time *after* step ``k`` [s], the errors are those of the state reached by step ``k``,
+and ``tau``/``current``/``saturated``/``phi`` are what happened during step ``k``. ``phi_hat[k]`` is the
+controller's estimate output by the ``predict`` call of step ``k``, compared with the env's true
+``phi = tau - qdd`` of the same step (paper eq. 19-20: ``phi_tilde = phi_hat - phi``).
+
+Metric keys (units in the name; "after the transient" = samples with ``t > transient``):
+
+======================  =======  ===============================================================
+key                     shape    meaning
+======================  =======  ===============================================================
+ee_rms_mm               scalar   RMS Cartesian end-effector error after the transient [mm]
+ee_max_mm               scalar   max Cartesian error after the transient [mm]
+ee_rms_mm_total         scalar   RMS Cartesian error over the whole episode [mm]
+ee_max_mm_total         scalar   max Cartesian error over the whole episode [mm]
+q_rms_rad               (2,)     RMS joint error ``q - q_d`` after the transient [rad]
+q_max_rad               (2,)     max ``|q - q_d|`` after the transient [rad]
+q_rms_rad_total         (2,)     RMS joint error over the whole episode [rad]
+q_max_rad_total         (2,)     max joint error over the whole episode [rad]
+phi_tilde_rms           (2,)     RMS of ``phi_hat - phi`` after the transient [N m] (NaN: no estimate)
+phi_tilde_rel           (2,)     ``phi_tilde_rms / RMS(phi)`` after the transient [-]
+phi_tilde_rms_final     (2,)     RMS of ``phi_hat - phi`` over the final trajectory period [N m]
+model_tilde_rms         (2,)     RMS of the law's own model-term mismatch after the transient [N m]:
+                                 ``model_term - model_term_ref`` (``Y p_tilde``, ``W^T Z`` error, ...; the
+                                 quantity of the paper's Fig. 8), or ``phi_hat - phi`` for laws whose model
+                                 term has no true counterpart (NaN: no model term)
+current_peak_a          (2,)     peak ``|i|`` over the whole episode [A]
+current_rms_a           (2,)     RMS current over the whole episode [A]
+saturation_fraction     scalar   fraction of steps with at least one saturated motor [-]
+compute_us              scalar   mean wall time of one ``predict`` call [us]
+diverged                scalar   1.0 if the simulation diverged (episode cut short), else 0.0
+======================  =======  ===============================================================
+
+Over seeds (:func:`aggregate`): the mean, a 95 % confidence interval of the mean (Student t, ``n - 1``
+degrees of freedom; ``None`` for a single seed) and the worst case (the maximum: every metric here is
+"smaller is better").
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+__all__ = [
+    "METRICS",
+    "METRIC_UNITS",
+    "episode_metrics",
+    "aggregate",
+    "rms",
+    "t_quantile",
+    "mean_interval",
+    "resolve_transient",
+]
+
+#: Metric key -> (shape, unit, one-line description). The single source of truth for the metric names.
+METRICS: dict[str, tuple[tuple[int, ...], str, str]] = {
+    "ee_rms_mm": ((), "mm", "RMS Cartesian error after the transient"),
+    "ee_max_mm": ((), "mm", "max Cartesian error after the transient"),
+    "ee_rms_mm_total": ((), "mm", "RMS Cartesian error over the whole episode"),
+    "ee_max_mm_total": ((), "mm", "max Cartesian error over the whole episode"),
+    "q_rms_rad": ((2,), "rad", "RMS joint error after the transient"),
+    "q_max_rad": ((2,), "rad", "max joint error after the transient"),
+    "q_rms_rad_total": ((2,), "rad", "RMS joint error over the whole episode"),
+    "q_max_rad_total": ((2,), "rad", "max joint error over the whole episode"),
+    "phi_tilde_rms": ((2,), "N m", "RMS of phi_hat - phi after the transient"),
+    "phi_tilde_rel": ((2,), "-", "RMS(phi_hat - phi) / RMS(phi) after the transient"),
+    "phi_tilde_rms_final": ((2,), "N m", "RMS of phi_hat - phi over the final trajectory period"),
+    "model_tilde_rms": ((2,), "N m", "RMS of the law's own model-term mismatch after the transient (Fig. 8)"),
+    "current_peak_a": ((2,), "A", "peak |current| over the whole episode"),
+    "current_rms_a": ((2,), "A", "RMS current over the whole episode"),
+    "saturation_fraction": ((), "-", "fraction of steps with a saturated motor"),
+    "compute_us": ((), "us", "mean wall time of one predict call"),
+    "diverged": ((), "-", "1 if the simulation diverged, else 0"),
+}
+
+#: Metric key -> unit string, for labels and table headers.
+METRIC_UNITS: dict[str, str] = {k: v[1] for k, v in METRICS.items()}
+
+
+def rms(x: ArrayLike, axis: int | None = 0) -> NDArray[np.float64] | float:
+    """Root mean square along ``axis``; NaN for an empty selection (no warning)."""
+    a = np.asarray(x, dtype=np.float64)
+    if a.size == 0 or (axis is not None and a.shape[axis] == 0):
+        shape = () if axis is None else a.shape[:axis] + a.shape[axis + 1:]
+        out = np.full(shape, np.nan)
+        return float(out) if out.ndim == 0 else out
+    out = np.sqrt(np.mean(np.square(a), axis=axis))
+    return float(out) if np.ndim(out) == 0 else out
+
+
+def _max_abs(x: NDArray[np.float64]) -> NDArray[np.float64] | float:
+    if x.shape[0] == 0:
+        out = np.full(x.shape[1:], np.nan)
+    else:
+        out = np.max(np.abs(x), axis=0)
+    return float(out) if np.ndim(out) == 0 else out
+
+
+def resolve_transient(transient: float | str | None, period: float | None, duration: float) -> float:
+    """The start [s] of the after-transient window.
+
+    Args:
+        transient: seconds, or ``"period"`` (one period of the reference; 1 s when it has none), or None
+            (= ``"period"``).
+        period: the reference trajectory's period [s] or None.
+        duration: episode length [s] (only used for the warning when the window would be empty).
+    """
+    if transient is None or transient == "period":
+        value = float(period) if period is not None else 1.0
+    elif isinstance(transient, str):
+        raise ValueError(f"transient must be a number of seconds or 'period', got {transient!r}")
+    else:
+        value = float(transient)
+        if not math.isfinite(value) or value < 0:
+            raise ValueError(f"transient must be a finite number of seconds >= 0, got {transient!r}")
+    if value >= duration:
+        warnings.warn(
+            f"the after-transient window is empty: transient {value:.4g} s >= episode duration "
+            f"{duration:.4g} s, so after-transient metrics are NaN (set [metrics] transient in the scenario)",
+            RuntimeWarning, stacklevel=2,
+        )
+    return value
+
+
+def episode_metrics(
+    t: ArrayLike,
+    ee_error: ArrayLike,
+    q_error: ArrayLike,
+    phi: ArrayLike,
+    phi_hat: ArrayLike,
+    current: ArrayLike,
+    saturated: ArrayLike,
+    compute_s: ArrayLike,
+    transient: float = 0.0,
+    final_window: float | None = None,
+    diverged: bool = False,
+    model_term: ArrayLike | None = None,
+    model_term_ref: ArrayLike | None = None,
+) -> dict[str, Any]:
+    """Metrics of one episode (see the module docstring for the keys and units).
+
+    Args:
+        t: time after each control step [s], shape ``(T,)``.
+        ee_error: Cartesian end-effector error norm [m], ``(T,)``.
+        q_error: joint error ``q - q_d`` [rad], ``(T, 2)``.
+        phi: the env's true ``phi = tau - qdd`` [N m], ``(T, 2)`` (paper eq. 19).
+        phi_hat: the controller's estimate [N m], ``(T, 2)``; all-NaN when the law has no model estimate,
+            which makes the phi-tilde metrics NaN.
+        current: applied motor current [A], ``(T, 2)``.
+        saturated: per-joint saturation flags, ``(T, 2)`` bool.
+        compute_s: wall time of each ``predict`` call [s], ``(T,)``.
+        transient: start of the after-transient window [s] (samples with ``t > transient``).
+        final_window: length [s] of the final window for ``phi_tilde_rms_final`` (default: the last
+            ``max(t) - transient`` seconds, i.e. the whole after-transient window).
+        diverged: whether the simulation diverged.
+        model_term: the law's estimated model term [N m], ``(T, 2)`` (NaN/None: none).
+        model_term_ref: the same term evaluated with the true model [N m], ``(T, 2)``; where it is NaN (laws
+            whose model term has no true counterpart, e.g. it estimates ``phi`` itself) the mismatch is
+            ``phi_hat - phi``.
+
+    Returns:
+        dict metric key -> float (scalars) or list of 2 floats (per joint); NaN where undefined.
+    """
+    t = np.asarray(t, dtype=np.float64).reshape(-1)
+    n = t.shape[0]
+    ee = np.asarray(ee_error, dtype=np.float64).reshape(-1)
+    qe = np.asarray(q_error, dtype=np.float64).reshape(n, 2)
+    ph = np.asarray(phi, dtype=np.float64).reshape(n, 2)
+    phh = np.asarray(phi_hat, dtype=np.float64).reshape(n, 2)
+    cur = np.asarray(current, dtype=np.float64).reshape(n, 2)
+    sat = np.asarray(saturated, dtype=bool).reshape(n, 2)
+    cs = np.asarray(compute_s, dtype=np.float64).reshape(-1)
+    if ee.shape[0] != n or cs.shape[0] != n:
+        raise ValueError(f"all arrays must have {n} samples; got ee_error {ee.shape}, compute_s {cs.shape}")
+
+    w = t > transient
+    tilde = phh - ph  # (T, 2); NaN where the controller has no estimate
+    t_end = float(t[-1]) if n else 0.0
+    fw = (t_end - transient) if final_window is None else float(final_window)
+    wf = t > t_end - fw
+
+    def tilde_rms(mask: NDArray[np.bool_], values: NDArray[np.float64] | None = None) -> list[float]:
+        sel = (tilde if values is None else values)[mask]
+        out = []
+        for j in range(2):
+            col = sel[:, j]
+            if col.size == 0 or np.all(np.isnan(col)):
+                out.append(math.nan)
+            else:
+                # a law either always reports an estimate or never; a partial NaN is a real gap in the data
+                out.append(float(np.sqrt(np.nanmean(col**2))))
+        return out
+
+    phi_rms = rms(ph[w]) if np.any(w) else np.full(2, np.nan)
+    tr = tilde_rms(w)
+    if model_term is None:
+        model_rms = [math.nan, math.nan]
+    else:
+        mt = np.asarray(model_term, dtype=np.float64).reshape(n, 2)
+        ref = (np.full((n, 2), np.nan) if model_term_ref is None
+               else np.asarray(model_term_ref, dtype=np.float64).reshape(n, 2))
+        # where the law's term has no true counterpart its phi estimate is what it claims to know
+        model_rms = tilde_rms(w, np.where(np.isnan(ref), tilde, mt - ref))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        rel = [float(a / b) if b > 0 else math.nan for a, b in zip(tr, np.atleast_1d(phi_rms))]
+
+    def vec(x: Any) -> list[float]:
+        return [float(v) for v in np.atleast_1d(x)]
+
+    return {
+        "ee_rms_mm": 1e3 * rms(ee[w]),
+        "ee_max_mm": 1e3 * _max_abs(ee[w]),
+        "ee_rms_mm_total": 1e3 * rms(ee),
+        "ee_max_mm_total": 1e3 * _max_abs(ee),
+        "q_rms_rad": vec(rms(qe[w])),
+        "q_max_rad": vec(_max_abs(qe[w])),
+        "q_rms_rad_total": vec(rms(qe)),
+        "q_max_rad_total": vec(_max_abs(qe)),
+        "phi_tilde_rms": tr,
+        "phi_tilde_rel": rel,
+        "phi_tilde_rms_final": tilde_rms(wf),
+        "model_tilde_rms": model_rms,
+        "current_peak_a": vec(_max_abs(cur)),
+        "current_rms_a": vec(rms(cur)),
+        "saturation_fraction": float(np.mean(np.any(sat, axis=1))) if n else math.nan,
+        "compute_us": float(1e6 * np.mean(cs)) if n else math.nan,
+        "diverged": 1.0 if diverged else 0.0,
+    }
+
+
+_T975 = {1: 12.706204736, 2: 4.302652730, 3: 3.182446305, 4: 2.776445105, 5: 2.570581836,
+         6: 2.446911851, 7: 2.364624252, 8: 2.306004135, 9: 2.262157163, 10: 2.228138852}
+
+
+def t_quantile(df: int, q: float = 0.975) -> float:
+    """Quantile ``q`` of Student's t distribution with ``df`` degrees of freedom."""
+    if df < 1:
+        raise ValueError(f"df must be >= 1, got {df}")
+    if q == 0.975 and df in _T975:
+        return _T975[df]
+    from scipy.special import stdtrit  # lazy: scipy.special imports fast, scipy.stats does not
+
+    return float(stdtrit(df, q))
+
+
+def mean_interval(values: Sequence[float] | NDArray[np.float64], level: float = 0.95
+                  ) -> tuple[float, tuple[float, float] | None, float]:
+    """Mean, two-sided ``level`` confidence interval of the mean (Student t) and worst case (max).
+
+    NaN samples are ignored; if all are NaN every output is NaN (interval None). With fewer than two
+    finite samples the interval is None.
+    """
+    a = np.asarray(values, dtype=np.float64).reshape(-1)
+    a = a[~np.isnan(a)]
+    if a.size == 0:
+        return math.nan, None, math.nan
+    m = float(np.mean(a))
+    worst = float(np.max(a))
+    if a.size < 2:
+        return m, None, worst
+    half = t_quantile(a.size - 1, 0.5 + level / 2) * float(np.std(a, ddof=1)) / math.sqrt(a.size)
+    return m, (m - half, m + half), worst
+
+
+def aggregate(per_seed: Sequence[Mapping[str, Any]], level: float = 0.95) -> dict[str, dict[str, Any]]:
+    """Combine per-seed metric dicts into ``{"mean": {...}, "interval95": {...}, "worst": {...}}``.
+
+    Per-joint metrics are aggregated joint by joint; ``interval95[key]`` is ``[low, high]`` (a list per
+    joint for per-joint metrics) or None for fewer than two seeds.
+    """
+    if not per_seed:
+        raise ValueError("aggregate needs at least one episode's metrics")
+    keys = list(per_seed[0].keys())
+    mean: dict[str, Any] = {}
+    interval: dict[str, Any] = {}
+    worst: dict[str, Any] = {}
+    for key in keys:
+        vals = np.array([np.asarray(m[key], dtype=np.float64) for m in per_seed])  # (n,) or (n, 2)
+        if vals.ndim == 1:
+            mu, ci, wc = mean_interval(vals, level)
+            mean[key], interval[key], worst[key] = mu, (list(ci) if ci else None), wc
+        else:
+            cols = [mean_interval(vals[:, j], level) for j in range(vals.shape[1])]
+            mean[key] = [c[0] for c in cols]
+            interval[key] = None if any(c[1] is None for c in cols) else [list(c[1]) for c in cols]
+            worst[key] = [c[2] for c in cols]
+    return {"mean": mean, "interval95": interval, "worst": worst}

@@ -1,0 +1,442 @@
+"""Scenarios as data: every keyword of the environment, the controllers' nominal model and the metric window.
+
+A scenario is a TOML file (read with the standard library's :mod:`tomllib`), a JSON file or a dict with the
+sections below. Unknown keys anywhere raise ``ValueError`` naming the key and listing the valid ones.
+
+.. code-block:: toml
+
+    name = "my-scenario"
+    description = "what this tests"
+    base = "paper"              # optional: start from a named scenario (or a file) and override it
+
+    [env]                       # any keyword of rfac_gym.RFACArm2Env (except render_mode)
+    omega = 6.0                 # rad/s
+    duration = 5.0              # s
+    qd_noise_std = 0.02         # rad/s
+    disturbance = { constant = [0.3, 0.2], amplitude = [0.5, 0.3], frequency = 1.0 }   # N m, Hz
+
+    [env.arm]                   # fields of rfac_gym.ArmParams for the TRUE arm (the rest: defaults)
+    coulomb1 = 0.3              # N m
+    payload = 0.2               # kg
+
+    [nominal]                   # the model handed to model-based controllers as policies.make(..., model=)
+    source = "arm"              # "arm" (default), "true" (oracle) or a path to identified coefficients (JSON)
+    relative_error = { m2 = 0.2, rotor_inertia2 = 0.2 }   # nominal field = true field * (1 + error)
+    arm = { viscous1 = 0.0 }    # absolute overrides, applied after relative_error
+
+    [metrics]
+    transient = "period"        # start of the after-transient window: seconds, or "period" (one circle)
+
+With ``source = "arm"`` the nominal arm starts from the true arm *without* the effects outside the paper's
+model (``coulomb1 = coulomb2 = payload = 0``: the designer does not know them), then applies
+``relative_error`` and ``arm``. The named scenarios shipped in ``eval/scenarios/*.toml`` are listed by
+:func:`list_scenarios`.
+
+:meth:`Scenario.resolved` is the fully expanded scenario (every env keyword with its value, the full true and
+nominal arms): the harness saves it next to every result, and it loads again with :func:`load_scenario`.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import difflib
+import hashlib
+import inspect
+import json
+import math
+import os
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Mapping
+
+from rfac_gym.model import ArmParams
+
+__all__ = [
+    "Scenario",
+    "load_scenario",
+    "list_scenarios",
+    "scenario_names",
+    "env_keywords",
+    "parse_override",
+    "TOP_LEVEL_KEYS",
+    "NOMINAL_KEYS",
+    "METRICS_KEYS",
+]
+
+TOP_LEVEL_KEYS: tuple[str, ...] = ("name", "description", "base", "env", "nominal", "metrics")
+#: Keys written by :meth:`Scenario.resolved` for information only; ignored (recomputed) on load.
+_INFO_KEYS = ("origin", "period_s")
+NOMINAL_KEYS: tuple[str, ...] = ("source", "relative_error", "arm")
+METRICS_KEYS: tuple[str, ...] = ("transient",)
+#: Env keywords a scenario may not set (rendering is not part of an experiment).
+_EXCLUDED_ENV_KEYS = ("render_mode",)
+#: ArmParams fields outside the paper's model, which the default nominal model does not know.
+_UNMODELED_FIELDS = ("coulomb1", "coulomb2", "payload")
+_ARM_FIELDS = tuple(f.name for f in dataclasses.fields(ArmParams))
+
+
+def env_keywords() -> dict[str, Any]:
+    """Keyword -> default of :class:`rfac_gym.RFACArm2Env` that a scenario may set (read from its signature)."""
+    from rfac_gym.env import RFACArm2Env
+
+    sig = inspect.signature(RFACArm2Env.__init__)
+    return {n: p.default for n, p in sig.parameters.items()
+            if n != "self" and n not in _EXCLUDED_ENV_KEYS and p.kind is not p.VAR_KEYWORD}
+
+
+def _scenario_dir() -> Path:
+    # next to this module (package data "scenarios/*.toml"); a plain path works for regular, editable and
+    # namespace-style installs alike, where importlib.resources.files does not
+    return Path(__file__).resolve().parent / "scenarios"
+
+
+def scenario_names() -> list[str]:
+    """Names of the scenarios shipped with the package (``eval/scenarios/*.toml``)."""
+    return sorted(p.name[:-5] for p in _scenario_dir().iterdir() if p.name.endswith(".toml"))
+
+
+def list_scenarios() -> dict[str, str]:
+    """Name -> description of the shipped scenarios."""
+    out = {}
+    for name in scenario_names():
+        data = tomllib.loads(_scenario_dir().joinpath(f"{name}.toml").read_text(encoding="utf-8"))
+        out[name] = str(data.get("description", ""))
+    return out
+
+
+def _unknown(keys: Any, valid: Any, where: str, origin: str) -> None:
+    valid = list(valid)
+    for key in keys:
+        if key not in valid:
+            close = difflib.get_close_matches(str(key), valid, n=1)
+            hint = f" (did you mean {close[0]!r}?)" if close else ""
+            raise ValueError(f"scenario {origin}: unknown key {key!r} in {where}{hint}; valid keys: "
+                             f"{', '.join(valid)}")
+
+
+def _jsonable(value: Any) -> Any:
+    """Plain JSON/TOML-friendly copy (tuples -> lists, ArmParams -> dict, numpy -> python)."""
+    if isinstance(value, ArmParams):
+        return value.to_dict()
+    if isinstance(value, Mapping):
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(v) for v in value]
+    if hasattr(value, "tolist") and not callable(value):
+        return value.tolist()
+    if hasattr(value, "item") and hasattr(value, "dtype"):
+        return value.item()
+    if callable(value):
+        return f"<callable {getattr(value, '__qualname__', type(value).__name__)}>"
+    return value
+
+
+def _deep_merge(base: Mapping[str, Any], over: Mapping[str, Any]) -> dict[str, Any]:
+    out = copy.deepcopy(dict(base))
+    for k, v in over.items():
+        if isinstance(v, Mapping) and isinstance(out.get(k), Mapping) and k not in ("disturbance", "trajectory"):
+            out[k] = _deep_merge(out[k], v)
+        else:
+            out[k] = copy.deepcopy(v) if not callable(v) else v
+    return out
+
+
+def parse_override(text: str) -> tuple[list[str], Any]:
+    """Parse a command-line override ``"env.omega=6"`` into ``(["env", "omega"], 6.0)``.
+
+    The value is read as a TOML value (numbers, booleans, strings in quotes, ``[1, 2]`` lists,
+    ``{a = 1}`` tables); anything that is not valid TOML is taken as a plain string.
+    """
+    if "=" not in text:
+        raise ValueError(f"override {text!r} must look like SECTION.KEY=VALUE, e.g. env.duration=0.5")
+    key, raw = text.split("=", 1)
+    path = [p for p in key.strip().split(".") if p]
+    if not path:
+        raise ValueError(f"override {text!r} has an empty key")
+    try:
+        value = tomllib.loads(f"v = {raw.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw.strip()
+    return path, value
+
+
+def _set_path(data: dict[str, Any], path: list[str], value: Any) -> None:
+    node = data
+    for p in path[:-1]:
+        nxt = node.get(p)
+        if nxt is None:
+            nxt = node[p] = {}
+        if not isinstance(nxt, dict):
+            raise ValueError(f"cannot set {'.'.join(path)}: {p!r} is not a table")
+        node = nxt
+    node[path[-1]] = value
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A validated scenario. Build with :func:`load_scenario`.
+
+    Attributes:
+        name: short name (file stem for files).
+        description: one or two sentences.
+        env: env keywords as given (only those the scenario sets).
+        nominal: the ``[nominal]`` section as given.
+        metrics: the ``[metrics]`` section as given.
+        origin: where it came from (``builtin:paper``, a file path or ``<dict>``).
+        period: period of the reference trajectory [s] (None if it has none), read from the built env.
+    """
+
+    name: str
+    description: str = ""
+    env: Mapping[str, Any] = field(default_factory=dict)
+    nominal: Mapping[str, Any] = field(default_factory=dict)
+    metrics: Mapping[str, Any] = field(default_factory=dict)
+    origin: str = "<dict>"
+    period: float | None = None
+
+    # -- what the harness needs ------------------------------------------------------------------
+    def env_kwargs(self) -> dict[str, Any]:
+        """Keywords for ``gymnasium.make("RFAC-Arm2-v0", **kwargs)`` (``arm`` as :class:`ArmParams`)."""
+        kw = copy.deepcopy({k: v for k, v in self.env.items() if not callable(v)})
+        kw.update({k: v for k, v in self.env.items() if callable(v)})
+        kw["arm"] = self.true_arm()
+        for k, v in list(kw.items()):  # TOML has no tuples; the env accepts lists everywhere
+            if isinstance(v, list) and all(isinstance(x, (int, float)) for x in v):
+                kw[k] = tuple(v)
+        return kw
+
+    def make_env(self, **overrides: Any) -> Any:
+        """A fresh environment for this scenario (``gymnasium.make``; the passive env checker disabled)."""
+        import gymnasium
+
+        import rfac_gym  # noqa: F401  (registers the env id)
+
+        return gymnasium.make("RFAC-Arm2-v0", disable_env_checker=True,
+                              **{**self.env_kwargs(), **overrides})
+
+    def true_arm(self) -> ArmParams:
+        """The simulated arm: ``ArmParams`` defaults updated by ``[env.arm]``."""
+        return ArmParams.from_dict(dict(self.env.get("arm", {}) or {}))
+
+    def nominal_model(self) -> ArmParams | str:
+        """What model-based controllers receive as ``model=``: an ``ArmParams``, ``"true"`` or a file path."""
+        source = self.nominal.get("source", "arm")
+        if source != "arm":
+            return str(source)
+        true = self.true_arm().to_dict()
+        base = {**true, **{f: 0.0 for f in _UNMODELED_FIELDS}}
+        for f, e in dict(self.nominal.get("relative_error", {})).items():
+            base[f] = base[f] * (1.0 + float(e))
+        base.update(dict(self.nominal.get("arm", {})))
+        return ArmParams.from_dict(base)
+
+    @property
+    def transient(self) -> float:
+        """Start of the after-transient window [s] (``"period"`` -> one reference period, 1 s if none)."""
+        value = self.metrics.get("transient", "period")
+        if value == "period":
+            return float(self.period) if self.period is not None else 1.0
+        return float(value)
+
+    @property
+    def duration(self) -> float:
+        """Episode length [s]."""
+        return float(self.env.get("duration", env_keywords()["duration"]))
+
+    # -- serialisation -----------------------------------------------------------------------------
+    def resolved(self) -> dict[str, Any]:
+        """The fully expanded scenario as plain JSON-able data (loads again with :func:`load_scenario`)."""
+        env = {**env_keywords(), **dict(self.env)}
+        env["arm"] = self.true_arm().to_dict()
+        nominal_model = self.nominal_model()
+        nominal: dict[str, Any] = {"source": self.nominal.get("source", "arm")}
+        if isinstance(nominal_model, ArmParams):
+            nominal["relative_error"] = dict(self.nominal.get("relative_error", {}))
+            nominal["arm"] = nominal_model.to_dict()  # full nominal arm (absolute): reloading gives the same
+        return {
+            "name": self.name,
+            "description": self.description,
+            "env": _jsonable({k: v for k, v in env.items() if v is not None}),
+            "nominal": _jsonable(nominal),
+            "metrics": {"transient": self.metrics.get("transient", "period"), "transient_s": self.transient},
+            "period_s": self.period,
+            "origin": self.origin,
+        }
+
+    def digest(self) -> str:
+        """Short hash of what determines the results (env, nominal model, metric window)."""
+        r = self.resolved()
+        payload = json.dumps({k: r[k] for k in ("env", "nominal", "metrics")}, sort_keys=True)
+        return hashlib.sha256(payload.encode()).hexdigest()[:16]
+
+    def to_json(self, path: str | os.PathLike[str] | None = None) -> str:
+        """The resolved scenario as JSON text; written atomically to ``path`` if given."""
+        text = json.dumps(self.resolved(), indent=2, allow_nan=False) + "\n"
+        if path is not None:
+            from .results import atomic_write_text
+
+            atomic_write_text(Path(path), text)
+        return text
+
+    def with_overrides(self, overrides: Mapping[str, Any] | list[str]) -> "Scenario":
+        """A copy with dotted-key overrides (``{"env.duration": 0.5}`` or ``["env.duration=0.5"]``)."""
+        return load_scenario(self, overrides=overrides)
+
+
+def _raw_from(spec: Any) -> tuple[dict[str, Any], str, Path | None]:
+    """Raw dict, origin label and directory (for relative paths) of a scenario spec."""
+    if isinstance(spec, Scenario):
+        raw = {"name": spec.name, "description": spec.description, "env": dict(spec.env),
+               "nominal": copy.deepcopy(dict(spec.nominal)), "metrics": dict(spec.metrics)}
+        return raw, spec.origin, None
+    if isinstance(spec, Mapping):
+        return _deep_merge({}, spec), "<dict>", None
+    if isinstance(spec, (str, os.PathLike)):
+        text = os.fspath(spec)
+        path = Path(text)
+        looks_like_file = path.suffix.lower() in (".toml", ".json") or os.sep in text or "/" in text
+        if not looks_like_file:
+            names = scenario_names()
+            if text not in names:
+                close = difflib.get_close_matches(text, names, n=1)
+                hint = f" (did you mean {close[0]!r}?)" if close else ""
+                raise ValueError(f"unknown scenario {text!r}{hint}; valid names: {', '.join(names)} "
+                                 f"(or a path to a .toml/.json file)")
+            raw = tomllib.loads(_scenario_dir().joinpath(f"{text}.toml").read_text(encoding="utf-8"))
+            return raw, f"builtin:{text}", None
+        if not path.is_file():
+            raise ValueError(f"scenario file {text!r} does not exist")
+        try:
+            if path.suffix.lower() == ".json":
+                raw = json.loads(path.read_text(encoding="utf-8"))
+            else:
+                raw = tomllib.loads(path.read_text(encoding="utf-8"))
+        except (tomllib.TOMLDecodeError, json.JSONDecodeError) as exc:
+            raise ValueError(f"scenario file {text!r} is not valid {path.suffix[1:].upper()}: {exc}") from exc
+        if not isinstance(raw, dict):
+            raise ValueError(f"scenario file {text!r} must hold a table/object at the top level")
+        raw.setdefault("name", path.stem)
+        return raw, str(path), path.parent
+    raise TypeError(f"a scenario must be a name, a path, a dict or a Scenario; got {type(spec).__name__}")
+
+
+def load_scenario(spec: Any = "paper", overrides: Mapping[str, Any] | list[str] | None = None,
+                  _depth: int = 0) -> Scenario:
+    """Load and validate a scenario.
+
+    Args:
+        spec: a shipped name (see :func:`scenario_names`), a path to a ``.toml``/``.json`` file, a dict with the
+            sections described in the module docstring, or a :class:`Scenario`.
+        overrides: dotted keys to set after loading, as a dict (``{"env.duration": 0.5}``) or a list of
+            ``"KEY=VALUE"`` strings (values read as TOML, see :func:`parse_override`).
+
+    Raises:
+        ValueError: unknown name or key (the message names it and lists the valid ones), a bad value (the
+            environment's own message, prefixed with the scenario), a missing or malformed file.
+        TypeError: ``spec`` of the wrong type.
+    """
+    if _depth > 8:
+        raise ValueError("scenario 'base' chain is too deep (a cycle?)")
+    raw, origin, folder = _raw_from(spec)
+    label = repr(origin)
+    if "base" in raw and raw["base"] is not None:
+        base_spec = raw["base"]
+        if folder is not None and isinstance(base_spec, str) and base_spec.endswith((".toml", ".json")):
+            base_spec = str((folder / base_spec))
+        base = load_scenario(base_spec, _depth=_depth + 1)
+        base_raw, _, _ = _raw_from(base)
+        raw = _deep_merge(base_raw, {k: v for k, v in raw.items() if k != "base"})
+        if "description" not in {k for k in raw if k != "base"}:
+            raw["description"] = base.description
+    raw.pop("base", None)
+    for key in _INFO_KEYS:
+        raw.pop(key, None)
+    if isinstance(raw.get("metrics"), dict):
+        raw["metrics"] = {k: v for k, v in raw["metrics"].items() if k != "transient_s"}
+    if overrides:
+        items = overrides.items() if isinstance(overrides, Mapping) else [
+            (".".join(p), v) for p, v in map(parse_override, overrides)]
+        for key, value in items:
+            path = key.split(".") if isinstance(key, str) else list(key)
+            _set_path(raw, path, value)
+
+    valid_env = env_keywords()
+    env_names = list(valid_env)
+    for key in raw:
+        if key not in TOP_LEVEL_KEYS and key in env_names:
+            raise ValueError(f"scenario {label}: {key!r} is an env keyword; put it under [env] "
+                             f"(top-level keys: {', '.join(TOP_LEVEL_KEYS)})")
+    _unknown(raw, TOP_LEVEL_KEYS, "the top level", label)
+    for section in ("env", "nominal", "metrics"):
+        if not isinstance(raw.get(section, {}), Mapping):
+            raise ValueError(f"scenario {label}: [{section}] must be a table, got {raw[section]!r}")
+    env = dict(raw.get("env", {}))
+    nominal = dict(raw.get("nominal", {}))
+    metrics = dict(raw.get("metrics", {}))
+    _unknown(env, env_names, "[env]", label)
+    _unknown(nominal, NOMINAL_KEYS, "[nominal]", label)
+    _unknown(metrics, METRICS_KEYS, "[metrics]", label)
+
+    arm = env.get("arm", {}) or {}
+    if isinstance(arm, ArmParams):
+        arm = arm.to_dict()
+    if not isinstance(arm, Mapping):
+        raise ValueError(f"scenario {label}: [env.arm] must be a table of ArmParams fields, got {arm!r}")
+    _unknown(arm, _ARM_FIELDS, "[env.arm]", label)
+    env["arm"] = dict(arm)
+
+    source = nominal.get("source", "arm")
+    if not isinstance(source, str) or not source:
+        raise ValueError(f"scenario {label}: [nominal] source must be 'arm', 'true' or a file path; got {source!r}")
+    if source not in ("arm", "true"):
+        p = Path(source)
+        if not p.is_absolute() and folder is not None:
+            p = folder / p
+        if not p.is_file():
+            raise ValueError(f"scenario {label}: [nominal] source {source!r} is neither 'arm', 'true' nor an "
+                             f"existing file of identified coefficients")
+        nominal["source"] = str(p)
+    rel = nominal.get("relative_error", {}) or {}
+    if not isinstance(rel, Mapping):
+        raise ValueError(f"scenario {label}: [nominal] relative_error must be a table field -> fraction")
+    _unknown(rel, _ARM_FIELDS, "[nominal.relative_error]", label)
+    for f, e in rel.items():
+        if isinstance(e, bool) or not isinstance(e, (int, float)) or not math.isfinite(e) or e <= -1.0:
+            raise ValueError(f"scenario {label}: [nominal.relative_error] {f} must be a finite fraction > -1 "
+                             f"(nominal = true * (1 + error)), got {e!r}")
+    nominal_arm = nominal.get("arm", {}) or {}
+    if not isinstance(nominal_arm, Mapping):
+        raise ValueError(f"scenario {label}: [nominal.arm] must be a table of ArmParams fields")
+    _unknown(nominal_arm, _ARM_FIELDS, "[nominal.arm]", label)
+    if source in ("true",) and (rel or nominal_arm):
+        raise ValueError(f"scenario {label}: [nominal] relative_error/arm only apply to source = 'arm'")
+    transient = metrics.get("transient", "period")
+    if transient != "period" and (isinstance(transient, bool) or not isinstance(transient, (int, float))
+                                  or not math.isfinite(transient) or transient < 0):
+        raise ValueError(f"scenario {label}: [metrics] transient must be 'period' or seconds >= 0, "
+                         f"got {transient!r}")
+    name = raw.get("name", "unnamed")
+    if not isinstance(name, str) or not name:
+        raise ValueError(f"scenario {label}: name must be a non-empty string, got {name!r}")
+
+    scen = Scenario(name=name, description=str(raw.get("description", "")), env=env, nominal=nominal,
+                    metrics=metrics, origin=origin)
+    # Validate every value by building what the harness will build (cheap: ~20 ms).
+    try:
+        true_arm = scen.true_arm()
+    except ValueError as exc:
+        raise ValueError(f"scenario {label}: [env.arm]: {exc}") from exc
+    try:
+        scen.nominal_model()
+    except ValueError as exc:
+        raise ValueError(f"scenario {label}: [nominal]: {exc}") from exc
+    try:
+        env_obj = scen.make_env()
+    except (ValueError, TypeError) as exc:
+        raise ValueError(f"scenario {label}: [env]: {exc}") from exc
+    period = env_obj.unwrapped.period
+    env_obj.close()
+    del true_arm
+    return dataclasses.replace(scen, period=period)

@@ -1,0 +1,71 @@
+"""The paper's controllers and their peers as Stable-Baselines3-compatible deterministic policies.
+
+``policies.make(name, env, **kwargs)`` builds one by name; ``policies.NAMES`` lists the names. Every controller
+has SB3's ``predict(observation, state=None, episode_start=None, deterministic=True) -> (action, state)`` and
+works with ``stable_baselines3.common.evaluation.evaluate_policy``, DummyVecEnv and SubprocVecEnv.
+
+==========  ==============================================================  ==========================================
+name        law                                                             class
+==========  ==============================================================  ==========================================
+pd          PD on the joint error                                           :class:`policies.classic.PD`
+ctc         computed torque with a nominal model (eqs. 3-6)                 :class:`policies.classic.CTC`
+regressor   regressor-based adaptive (eqs. 8-13)                            :class:`policies.lyapunov.RegressorAdaptive`
+slotine-li  Slotine-Li adaptive (eqs. 14-16)                                :class:`policies.lyapunov.SlotineLi`
+fat         function approximation (eq. 17; eq. 18 as variant="kai")        :class:`policies.lyapunov.FAT`
+rfac        regressor-free adaptive (eqs. 19-23), the paper's proposal      :class:`policies.rfac.RFAC`
+tdc         time-delay control (Youcef-Toumi & Ito 1990)                    :class:`policies.peers.TDC`
+adrc        linear ADRC with an extended state observer (Gao 2003)          :class:`policies.peers.ADRC`
+==========  ==============================================================  ==========================================
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from .base import Controller, NominalModel, resolve_model
+from .classic import CTC, PD
+from .lyapunov import FAT, RegressorAdaptive, SlotineLi
+from .peers import ADRC, TDC
+from .rfac import RFAC
+
+__all__ = [
+    "make", "NAMES", "CONTROLLERS", "Controller", "NominalModel", "resolve_model",
+    "PD", "CTC", "RegressorAdaptive", "SlotineLi", "FAT", "RFAC", "TDC", "ADRC",
+]
+
+#: name -> class
+CONTROLLERS: dict[str, type[Controller]] = {
+    cls.name: cls for cls in (PD, CTC, RegressorAdaptive, SlotineLi, FAT, RFAC, TDC, ADRC)
+}
+
+#: Valid controller names for :func:`make` (and the CLI).
+NAMES: tuple[str, ...] = tuple(CONTROLLERS)
+
+
+def make(name: str, env: Any, **kwargs: Any) -> Controller:
+    """Build the controller ``name`` for ``env`` (a gymnasium Env or an SB3 VecEnv).
+
+    Args:
+        name: one of :data:`NAMES`.
+        env: the environment the controller will drive (only dt, tau_max, observation_layout, period are read,
+            and the true model for ``model="true"``).
+        **kwargs: the controller's gains and options (see its class); unknown keywords raise ``TypeError``.
+
+    Raises:
+        ValueError: unknown name (the message lists the valid ones) or a bad gain value.
+        TypeError: ``name`` is not a string or an unknown keyword.
+    """
+    if not isinstance(name, str):
+        raise TypeError(f"controller name must be a string, one of {list(NAMES)}; got {name!r}")
+    cls = CONTROLLERS.get(name)
+    if cls is None:
+        raise ValueError(f"unknown controller {name!r}; valid names: {', '.join(NAMES)}")
+    try:
+        return cls(env, **kwargs)
+    except TypeError as exc:
+        if "unexpected keyword" in str(exc):
+            import inspect
+
+            valid = [p for p in inspect.signature(cls.__init__).parameters if p not in ("self", "env")]
+            raise TypeError(f"{name}: {exc}; valid keywords: {valid}") from None
+        raise

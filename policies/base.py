@@ -1,0 +1,627 @@
+"""The one base class of every controller, and what controllers share.
+
+A :class:`Controller` is a deterministic policy with Stable-Baselines3's ``predict`` signature, so a
+controller and a trained agent are interchangeable in ``evaluate_policy``, VecEnvs and the benchmark.
+
+What a controller reads from the environment
+--------------------------------------------
+Only what a real controller would know (``env.unwrapped.<attr>``, or ``VecEnv.get_attr``):
+
+============================  ==========================================================================
+``dt``                        control step [s]; every discrete update law is built for it.
+``tau_max``                   joint torque per unit action [N m] (``n_r k_t i_max``); the controller
+                              computes a torque ``tau`` and emits the normalised current
+                              ``action = clip(tau / tau_max, -1, 1)``.
+``observation_layout``        dict name -> slice of the observation vector (``q``, ``qd``, ``q_d``,
+                              ``qd_d``, ``qdd_d``, ``t``, ``phase``).
+``period``                    trajectory period [s] (only the FAT Fourier basis uses it).
+============================  ==========================================================================
+
+A model-based controller gets its *nominal* model from the user (``model=``, see :func:`resolve_model`);
+``env.unwrapped.model`` (the true arm) is read only for ``model="true"``, the oracle.
+
+Conventions
+-----------
+Error ``e = q - q_d`` [rad], ``e' = qd - qd_d`` [rad/s] (the only sign convention under which the paper's
+update laws are consistent). ``phi = tau - qdd`` [N m] (paper eq. 19, NOTES sec. 1). Plant
+``M qdd + N + F qd + tau_a = tau``.
+
+Per-env state and resets
+------------------------
+``predict`` accepts one observation ``(obs_dim,)`` or a batch ``(n_envs, obs_dim)``. The controller keeps
+independent adaptive state per env (row ``k`` of every state array belongs to env ``k``); env ``k``'s state
+is re-initialised where ``episode_start[k]`` is true, on the first call, and whenever the batch size
+changes. The state is initialised from the first observation of the episode (for example the integrator
+chain of ``rfac`` starts at zero mismatch-integral for the measured initial error).
+
+Anti-windup
+-----------
+Every law with internal states keeps them bounded while the current saturates; each law's docstring
+states which mechanism it uses. The helpers here return the saturated torque and the *saturation deficit*
+``delta = tau_applied - tau_cmd`` [N m] (back-calculation) and the per-env saturation flag (conditional
+integration).
+
+After every ``predict`` these attributes hold arrays shaped like the returned action ((2,) for a single
+observation, (n_envs, 2) for a batch):
+
+* ``phi_hat``: the law's estimate of ``phi = tau - qdd`` during the step the action is applied [N m],
+  comparable with ``info["phi"]`` of that step; NaN for laws without a model (``pd``). For model-based laws
+  it is ``tau - qdd_pred`` where ``qdd_pred`` is the acceleration the law's current model predicts for
+  the applied torque, so ``phi_hat - phi = qdd - qdd_pred`` for every law.
+* ``model_term``: the estimated model term the paper plots in Figs. 4-7 a/c (``Y p_hat``,
+  ``Y(q, qd, v, vd) p_hat``, ``W^T Z``, ``phi_hat``; see each law) [N m];
+* ``tau_cmd``: the torque command before saturation [N m].
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from dataclasses import dataclass
+from typing import Any, ClassVar, Mapping, Sequence
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from rfac_gym.model import COEFFICIENTS, ArmModel, ArmParams, COULOMB_SMOOTHING
+
+__all__ = [
+    "Controller",
+    "EnvSpec",
+    "NominalModel",
+    "read_env",
+    "resolve_model",
+    "gain_vector",
+    "positive_scalar",
+    "guarded_inverse",
+    "FiniteDifference",
+    "REQUIRED_LAYOUT",
+]
+
+#: Observation entries every controller needs.
+REQUIRED_LAYOUT: tuple[str, ...] = ("q", "qd", "q_d", "qd_d", "qdd_d")
+
+_F64 = np.float64
+
+
+# ---------------------------------------------------------------------------------------------------------
+# reading the environment
+# ---------------------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class EnvSpec:
+    """What a controller knows about the environment.
+
+    Attributes:
+        dt: control step [s].
+        tau_max: joint torque per unit action [N m], shape (2,), or (num_envs, 2) for a VecEnv whose envs
+            have different motor constants.
+        observation_layout: dict name -> slice.
+        obs_dim: length of one observation.
+        period: trajectory period [s] or None.
+        num_envs: number of envs of a VecEnv, None for a single env.
+    """
+
+    dt: float
+    tau_max: NDArray[np.float64]
+    observation_layout: Mapping[str, slice]
+    obs_dim: int
+    period: float | None
+    num_envs: int | None
+
+
+def _is_vec_env(env: Any) -> bool:
+    return hasattr(env, "get_attr") and hasattr(env, "num_envs") and hasattr(env, "step_async")
+
+
+def _get(env: Any, name: str, vec: bool, required: bool = True) -> list[Any]:
+    """Attribute ``name`` of every env (VecEnv) or of ``env.unwrapped`` (one-element list)."""
+    try:
+        if vec:
+            return list(env.get_attr(name))
+        base = getattr(env, "unwrapped", env)
+        return [getattr(base, name)]
+    except AttributeError:
+        if not required:
+            return [None]
+        raise TypeError(
+            f"the environment has no attribute {name!r}; a controller needs env.unwrapped.dt, tau_max, "
+            f"observation_layout (and period for 'fat'), as provided by RFAC-Arm2-v0"
+        ) from None
+
+
+def read_env(env: Any) -> EnvSpec:
+    """Read dt, tau_max, observation_layout, period from a gymnasium Env (wrapped or not) or an SB3 VecEnv.
+
+    Raises:
+        TypeError: if an attribute is missing.
+        ValueError: if a value is invalid, or the envs of a VecEnv disagree on dt or the layout.
+    """
+    vec = _is_vec_env(env)
+    dts = _get(env, "dt", vec)
+    taus = _get(env, "tau_max", vec)
+    layouts = _get(env, "observation_layout", vec)
+    periods = _get(env, "period", vec, required=False)
+    dt = float(dts[0])
+    if not (math.isfinite(dt) and dt > 0):
+        raise ValueError(f"env dt must be a finite positive step [s], got {dts[0]!r}")
+    if any(float(d) != dt for d in dts):
+        raise ValueError(f"all envs of a VecEnv must share the control step dt; got {sorted(set(dts))}")
+    layout = dict(layouts[0])
+    if any(dict(lay) != layout for lay in layouts):
+        raise ValueError("all envs of a VecEnv must share the same observation_layout")
+    missing = [k for k in REQUIRED_LAYOUT if k not in layout]
+    if missing:
+        raise ValueError(f"observation_layout lacks {missing}; it must define {list(REQUIRED_LAYOUT)}")
+    for k in REQUIRED_LAYOUT:
+        sl = layout[k]
+        if not isinstance(sl, slice) or len(range(*sl.indices(10**6))) != 2:
+            raise ValueError(f"observation_layout[{k!r}] must be a slice of length 2, got {sl!r}")
+    tau = np.array([np.asarray(t, dtype=_F64).reshape(-1) for t in taus])
+    if tau.shape[1:] != (2,) or not np.all(np.isfinite(tau)) or np.any(tau <= 0):
+        raise ValueError(f"env tau_max must be two positive torques [N m] per env, got {taus!r}")
+    tau_max = tau[0] if np.all(tau == tau[0]) else tau
+    space = getattr(env, "observation_space", None)
+    shape = getattr(space, "shape", None)
+    if shape is not None and len(shape) == 1:
+        obs_dim = int(shape[0])
+    else:
+        obs_dim = max(sl.indices(10**6)[1] for sl in layout.values())
+    p = periods[0]
+    period = None if p is None else float(p)
+    if period is not None and not (math.isfinite(period) and period > 0):
+        period = None
+    return EnvSpec(dt, tau_max, layout, obs_dim, period, int(env.num_envs) if vec else None)
+
+
+def _columns(layout: Mapping[str, slice], names: Sequence[str]) -> slice | NDArray[np.intp]:
+    """Columns of ``names`` concatenated: a slice when contiguous (cheap view), else an index array."""
+    idx = np.concatenate([np.arange(*layout[n].indices(10**6)) for n in names]).astype(np.intp)
+    if np.all(np.diff(idx) == 1):
+        return slice(int(idx[0]), int(idx[-1]) + 1)
+    return idx
+
+
+# ---------------------------------------------------------------------------------------------------------
+# nominal models
+# ---------------------------------------------------------------------------------------------------------
+class NominalModel:
+    """A controller's nominal model: the paper's 12 lumped coefficients (Section V) plus Coulomb levels.
+
+    ``M = [[m11 + m11p c2, m12 + m12p c2], [m21 + m21p c2, m22]]``,
+    ``N = [-n11 s2 qd2^2 - n12 s2 qd1 qd2, n21 s2 qd1^2]``, ``F = diag(f11, f22)`` (N m, kg m^2, N m s/rad),
+    plus ``coulomb * tanh(qd / COULOMB_SMOOTHING)`` when Coulomb levels are known (an ``ArmParams`` with
+    Coulomb friction). Identified coefficients need not be physically consistent (``m12 != m21`` is
+    allowed). The formulas are the same as :meth:`rfac_gym.model.ArmModel.regressor` (tests check it);
+    they are written out here flat for speed.
+
+    Args:
+        coefficients: 12 values in the order of :data:`rfac_gym.COEFFICIENTS`.
+        coulomb: Coulomb friction levels [N m] (default zero).
+        source: a label (for ``repr``).
+    """
+
+    def __init__(self, coefficients: ArrayLike, coulomb: ArrayLike = (0.0, 0.0), source: str = "") -> None:
+        c = np.asarray(coefficients, dtype=_F64).reshape(-1)
+        if c.shape != (12,) or not np.all(np.isfinite(c)):
+            raise ValueError(f"a nominal model needs 12 finite coefficients {COEFFICIENTS}, got {coefficients!r}")
+        fc = np.asarray(coulomb, dtype=_F64).reshape(-1)
+        if fc.shape != (2,) or not np.all(np.isfinite(fc)) or np.any(fc < 0):
+            raise ValueError(f"coulomb must be two non-negative levels [N m], got {coulomb!r}")
+        self.coefficients = c
+        self.coulomb = fc
+        self.source = source
+
+    def __repr__(self) -> str:
+        return f"NominalModel({dict(zip(COEFFICIENTS, np.round(self.coefficients, 6)))}, source={self.source!r})"
+
+    @classmethod
+    def from_arm_model(cls, model: ArmModel, source: str = "ArmModel") -> "NominalModel":
+        p = model.params
+        return cls(model.coefficients(), (p.coulomb1, p.coulomb2), source)
+
+    @classmethod
+    def from_mapping(cls, data: Mapping[str, Any], source: str = "mapping") -> "NominalModel":
+        """From ``{"coefficients": {NAME: value}}`` (other top-level keys ignored) or ``{NAME: value}``.
+
+        Raises:
+            ValueError: on unknown or missing coefficient names, or non-numeric / non-finite values.
+        """
+        if not isinstance(data, Mapping):
+            raise ValueError(f"{source}: expected a JSON object, got {type(data).__name__}")
+        coeffs = data["coefficients"] if "coefficients" in data else data
+        if not isinstance(coeffs, Mapping):
+            raise ValueError(f"{source}: 'coefficients' must be an object {{NAME: value}}")
+        unknown = sorted(set(coeffs) - set(COEFFICIENTS))
+        missing = [n for n in COEFFICIENTS if n not in coeffs]
+        if unknown or missing:
+            raise ValueError(
+                f"{source}: bad coefficient names (unknown: {unknown}, missing: {missing}); "
+                f"a coefficient file must give exactly {list(COEFFICIENTS)}"
+            )
+        vals = []
+        for n in COEFFICIENTS:
+            v = coeffs[n]
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(float(v)):
+                raise ValueError(f"{source}: coefficient {n!r} must be a finite number, got {v!r}")
+            vals.append(float(v))
+        return cls(vals, source=source)
+
+    @classmethod
+    def from_json(cls, path: str | os.PathLike[str]) -> "NominalModel":
+        """Load identified coefficients from a JSON file (see :meth:`from_mapping`)."""
+        path = os.fspath(path)
+        try:
+            with open(path, encoding="utf-8") as fh:
+                data = json.load(fh)
+        except FileNotFoundError:
+            raise ValueError(f"coefficient file {path!r} does not exist") from None
+        except json.JSONDecodeError as exc:
+            raise ValueError(f"coefficient file {path!r} is not valid JSON: {exc}") from None
+        return cls.from_mapping(data, source=path)
+
+    # -- fast batched evaluation (q, qd, a of shape (n, 2)) ----------------------------------------------
+    def torque(self, q: NDArray, qd: NDArray, a: NDArray, cs: tuple[NDArray, NDArray] | None = None) -> NDArray:
+        """``M(q) a + N(q, qd) + F qd (+ Coulomb)`` [N m], shape (n, 2); ``cs = (cos q2, sin q2)`` optional."""
+        c, s = cs if cs is not None else (np.cos(q[:, 1]), np.sin(q[:, 1]))
+        p = self.coefficients
+        a1, a2, w1, w2 = a[:, 0], a[:, 1], qd[:, 0], qd[:, 1]
+        out = np.empty_like(a)
+        out[:, 0] = (p[0] + p[1] * c) * a1 + (p[2] + p[3] * c) * a2 - s * (p[4] * w2 * w2 + p[5] * w1 * w2) + p[6] * w1
+        out[:, 1] = (p[7] + p[8] * c) * a1 + p[9] * a2 + p[10] * s * w1 * w1 + p[11] * w2
+        if self.coulomb[0] or self.coulomb[1]:
+            out += self.coulomb * np.tanh(qd / COULOMB_SMOOTHING)
+        return out
+
+    def bias(self, q: NDArray, qd: NDArray, cs: tuple[NDArray, NDArray] | None = None) -> NDArray:
+        """``N(q, qd) + F qd (+ Coulomb)`` [N m], shape (n, 2)."""
+        return self.torque(q, qd, np.zeros_like(qd), cs)
+
+    def mass_elements(self, c: NDArray) -> tuple[NDArray, NDArray, NDArray, NDArray]:
+        """``(M11, M12, M21, M22)`` for ``c = cos q2`` [kg m^2]."""
+        p = self.coefficients
+        return p[0] + p[1] * c, p[2] + p[3] * c, p[7] + p[8] * c, np.full_like(c, p[9])
+
+
+def resolve_model(model: Any, env: Any, name: str, required: bool = False) -> NominalModel | None:
+    """Turn the user's ``model=`` into a :class:`NominalModel`.
+
+    Args:
+        model: ``None`` (no model), an ``ArmModel``, an ``ArmParams`` (or a dict of its fields), a path to a
+            JSON coefficient file (``{"coefficients": {NAME: value}}`` or ``{NAME: value}`` with every name of
+            ``rfac_gym.COEFFICIENTS``), a :class:`NominalModel`, or ``"true"`` for the oracle (the env's true
+            model, ``env.unwrapped.model``).
+        env: the environment (only read for ``"true"``).
+        name: controller name (for messages).
+        required: raise if ``model`` is None.
+
+    Raises:
+        ValueError: bad file, bad coefficient names/values, or a missing required model.
+        TypeError: an unsupported type.
+    """
+    if model is None:
+        if required:
+            raise ValueError(
+                f"{name} needs a nominal model: model= an ArmModel, an ArmParams, a path to a JSON file of "
+                f"identified coefficients, or 'true' for the oracle (the env's true model)"
+            )
+        return None
+    if isinstance(model, NominalModel):
+        return model
+    if isinstance(model, ArmModel):
+        return NominalModel.from_arm_model(model)
+    if isinstance(model, ArmParams):
+        return NominalModel.from_arm_model(ArmModel(model), source="ArmParams")
+    if isinstance(model, str) and model == "true":
+        true = _get(env, "model", _is_vec_env(env))
+        if not isinstance(true[0], ArmModel):
+            raise TypeError(f"env.unwrapped.model must be an ArmModel for model='true', got {type(true[0]).__name__}")
+        if any(t.params != true[0].params for t in true):
+            raise ValueError("model='true' needs all envs of the VecEnv to share one true arm")
+        return NominalModel.from_arm_model(true[0], source="true")
+    if isinstance(model, (str, os.PathLike)):
+        return NominalModel.from_json(model)
+    if isinstance(model, Mapping):
+        keys = set(model)
+        if keys and keys <= set(ArmParams.__dataclass_fields__):
+            return NominalModel.from_arm_model(ArmModel(ArmParams.from_dict(model)), source="ArmParams dict")
+        return NominalModel.from_mapping(model)
+    raise TypeError(
+        f"model must be None, an ArmModel, an ArmParams, a path to a JSON coefficient file or 'true'; "
+        f"got {type(model).__name__}"
+    )
+
+
+# ---------------------------------------------------------------------------------------------------------
+# small helpers
+# ---------------------------------------------------------------------------------------------------------
+def gain_vector(name: str, value: Any, positive: bool = True, allow_zero: bool = False) -> NDArray[np.float64]:
+    """A per-joint gain: a scalar or two numbers -> array (2,). Raises ValueError naming the bad value."""
+    try:
+        arr = np.asarray(value, dtype=_F64).reshape(-1)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a number or two numbers (one per joint), got {value!r}") from None
+    if arr.size == 1:
+        arr = np.repeat(arr, 2)
+    if arr.shape != (2,) or not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} must be a finite number or two finite numbers (one per joint), got {value!r}")
+    if positive and (np.any(arr < 0) or (not allow_zero and np.any(arr == 0))):
+        bound = ">= 0" if allow_zero else "> 0"
+        raise ValueError(f"{name} must be {bound}, got {value!r}")
+    return arr
+
+
+def positive_scalar(name: str, value: Any, allow_zero: bool = False) -> float:
+    """A finite positive float; raises ValueError naming the bad value."""
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a number, got {value!r}") from None
+    if not math.isfinite(v) or v < 0 or (v == 0 and not allow_zero):
+        raise ValueError(f"{name} must be a finite number {'>= 0' if allow_zero else '> 0'}, got {value!r}")
+    return v
+
+
+def guarded_inverse(m11: NDArray, m12: NDArray, m21: NDArray, m22: NDArray,
+                    m_min: float) -> tuple[NDArray, NDArray, NDArray]:
+    """Inverse of an estimated 2x2 inertia matrix, guarded against singularity.
+
+    The estimate is symmetrised, ``S = (M + M^T)/2``, and shifted by ``max(0, m_min - lambda_min(S)) I`` so that
+    its smallest eigenvalue is at least ``m_min`` [kg m^2]; the closed-form inverse of the result is returned as
+    ``(i11, i12, i22)`` (symmetric). Exact (no shift) whenever the estimate is symmetric with
+    ``lambda_min >= m_min``.
+    """
+    b = 0.5 * (m12 + m21)
+    half_tr = 0.5 * (m11 + m22)
+    lam_min = half_tr - np.sqrt((0.5 * (m11 - m22)) ** 2 + b * b)
+    shift = np.maximum(m_min - lam_min, 0.0)
+    a = m11 + shift
+    d = m22 + shift
+    det = a * d - b * b
+    inv_det = 1.0 / det
+    return d * inv_det, -b * inv_det, a * inv_det
+
+
+# ---------------------------------------------------------------------------------------------------------
+# the base class
+# ---------------------------------------------------------------------------------------------------------
+class Controller:
+    """Base class of every controller: SB3 ``predict``, per-env state, resets, saturation, outputs.
+
+    Subclasses implement :meth:`_allocate` (state arrays for ``n`` envs), :meth:`_start` (initialise the
+    state of the envs flagged in a boolean mask from their first observation) and :meth:`_act` (one control
+    step for the whole batch; returns the action and sets ``_phi_hat``, ``_model_term``, ``_tau_cmd``).
+
+    Args:
+        env: a gymnasium Env (wrapped or not) or an SB3 VecEnv; only ``dt``, ``tau_max``,
+            ``observation_layout`` and ``period`` are read (and ``model`` for ``model="true"``).
+    """
+
+    #: name used by :func:`policies.make`.
+    name: ClassVar[str] = "controller"
+
+    def __init__(self, env: Any) -> None:
+        spec = read_env(env)
+        self.spec = spec
+        self.dt: float = spec.dt
+        self.observation_layout = spec.observation_layout
+        self.period = spec.period
+        self.obs_dim = spec.obs_dim
+        self.tau_max = np.array(spec.tau_max)
+        self._inv_tau_max = 1.0 / self.tau_max
+        #: one tau_max for every env: linear laws fold 1/tau_max into their gain matrix (fast path)
+        self._uniform_tau = self.tau_max.ndim == 1
+        lay = spec.observation_layout
+        # [q, qd] and [q_d, qd_d] as (n, 4) blocks: e = x - r gives [e1, e2, e1', e2'] in one subtraction.
+        self._cx = _columns(lay, ("q", "qd"))
+        self._cr = _columns(lay, ("q_d", "qd_d"))
+        self._cq = lay["q"]
+        self._cqd = lay["qd"]
+        self._cqdes = lay["q_d"]
+        self._cqd_des = lay["qd_d"]
+        self._cqdd_des = lay["qdd_d"]
+        self._ct = lay.get("t")
+        self._n = 0
+        self._single = False
+        self._fresh = np.zeros(0, dtype=bool)
+        self._any_fresh = False
+        nan = np.full((0, 2), np.nan)
+        self._phi_hat: NDArray = nan
+        self._model_term: NDArray = nan
+        self._tau_cmd: NDArray = nan
+
+    # -- public API -------------------------------------------------------------------------------
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}(name={self.name!r}, dt={self.dt}, n_envs={self._n})"
+
+    @property
+    def n_envs(self) -> int:
+        """Number of envs the current state is allocated for (0 before the first predict)."""
+        return self._n
+
+    def _view(self, arr: NDArray) -> NDArray:
+        """A copy of a per-env output array, squeezed to (2,) after a single-observation predict (internal buffers
+        are reused between steps, so outputs are always copied on access)."""
+        return (arr[0] if self._single and arr.shape[0] == 1 else arr).copy()
+
+    @property
+    def phi_hat(self) -> NDArray:
+        """Estimate of ``phi = tau - qdd`` for the step just commanded [N m] (NaN: the law has no model)."""
+        return self._view(self._phi_hat)
+
+    @property
+    def model_term(self) -> NDArray:
+        """The estimated model term the paper plots (Figs. 4-7 a/c) [N m]."""
+        return self._view(self._model_term)
+
+    @property
+    def tau_cmd(self) -> NDArray:
+        """Torque command before saturation [N m]."""
+        return self._view(self._tau_cmd)
+
+    def param_estimate(self) -> dict[str, NDArray] | None:
+        """Current parameter estimates (name -> array with a leading env axis), or None."""
+        return None
+
+    def reference_model_term(self, model: ArmModel) -> NDArray | None:
+        """``model_term`` re-evaluated with ``model``'s coefficients at the signals of the last predict.
+
+        With the true model this is the "real" curve of the paper's Figs. 4-7 a/c, and
+        ``model_term - reference_model_term(true)`` the mismatch of Fig. 8. None for laws whose model term
+        estimates ``phi`` itself (compare those with ``info["phi"]``).
+        """
+        return None
+
+    def reset(self, n_envs: int | None = None) -> None:
+        """Forget all state; the next predict starts a fresh episode in every env."""
+        n = self._n if n_envs is None else int(n_envs)
+        if n < 0:
+            raise ValueError(f"n_envs must be >= 0, got {n_envs!r}")
+        tm = self.spec.tau_max
+        if tm.ndim == 2 and n not in (0, tm.shape[0]):
+            raise ValueError(
+                f"this controller was built for a VecEnv of {tm.shape[0]} envs with different motor constants "
+                f"(tau_max per env); it cannot control a batch of {n}"
+            )
+        self._n = n
+        self._fresh = np.ones(n, dtype=bool)
+        self._any_fresh = n > 0
+        self._allocate(n)
+
+    def predict(self, observation: ArrayLike, state: Any = None, episode_start: ArrayLike | None = None,
+                deterministic: bool = True) -> tuple[NDArray[np.float32], Any]:
+        """One control step (Stable-Baselines3 signature).
+
+        Args:
+            observation: ``(obs_dim,)`` or ``(n_envs, obs_dim)``, laid out as ``observation_layout``.
+            state: passed through unchanged (controllers keep their state internally, per env).
+            episode_start: bool per env; where true, that env's state is re-initialised from this observation.
+            deterministic: ignored (controllers are deterministic).
+
+        Returns:
+            ``(action, state)``: normalised currents in [-1, 1], float32, shape (2,) or (n_envs, 2).
+
+        Raises:
+            ValueError: wrong observation shape, non-finite observation values, bad ``episode_start``.
+        """
+        obs = np.array(observation, dtype=_F64)  # always a private copy: laws keep views of it
+        if obs.ndim == 1:
+            single = True
+            obs = obs.reshape(1, -1)
+        elif obs.ndim == 2:
+            single = False
+        else:
+            raise ValueError(
+                f"observation must have shape ({self.obs_dim},) or (n_envs, {self.obs_dim}); got {obs.shape}"
+            )
+        if obs.shape[1] != self.obs_dim or obs.shape[0] == 0:
+            raise ValueError(
+                f"observation must have shape ({self.obs_dim},) or (n_envs, {self.obs_dim}); got {obs.shape}"
+            )
+        if not math.isfinite(np.add.reduce(obs, axis=None)):
+            bad = np.argwhere(~np.isfinite(obs))
+            if bad.size:  # (the sum can also overflow on absurd but finite values; those pass here)
+                names = {i: k for k, sl in self.observation_layout.items() for i in range(*sl.indices(self.obs_dim))}
+                r, c = bad[0]
+                raise ValueError(
+                    f"observation contains non-finite values ({len(bad)} entries, first: env {r}, index {c} "
+                    f"{names.get(int(c), '?')!r} = {obs[r, c]})"
+                )
+        n = obs.shape[0]
+        if n != self._n:
+            self.reset(n)
+        if episode_start is not None:
+            es = np.asarray(episode_start)
+            if es.dtype != bool:
+                if not np.issubdtype(es.dtype, np.number):
+                    raise ValueError(f"episode_start must be booleans, got {episode_start!r}")
+                es = es != 0
+            if es.shape == () or es.shape == (n,):
+                if es.any():
+                    self._fresh |= es
+                    self._any_fresh = True
+            else:
+                raise ValueError(f"episode_start must have shape ({n},) for a batch of {n}, got {es.shape}")
+        if self._any_fresh:
+            self._start(obs, self._fresh)
+        action = self._act(obs)
+        if self._any_fresh:
+            self._fresh[:] = False
+            self._any_fresh = False
+        self._single = single
+        return (action[0] if single else action), state
+
+    # -- helpers for subclasses -----------------------------------------------------------------
+    def _error(self, obs: NDArray, out: NDArray | None = None) -> NDArray:
+        """``[e1, e2, e1', e2'] = [q, qd] - [q_d, qd_d]``, shape (n, 4)."""
+        return np.subtract(obs[:, self._cx], obs[:, self._cr], out=out)
+
+    @staticmethod
+    def _clip_inplace(u: NDArray) -> NDArray[np.float32]:
+        """Clip a normalised command to [-1, 1] in place; returns it as a float32 action."""
+        np.maximum(u, -1.0, out=u)
+        np.minimum(u, 1.0, out=u)
+        return u.astype(np.float32)
+
+    def _action(self, tau: NDArray) -> NDArray[np.float32]:
+        """Normalised action ``clip(tau / tau_max, -1, 1)`` (float32)."""
+        u = tau * self._inv_tau_max
+        np.maximum(u, -1.0, out=u)
+        np.minimum(u, 1.0, out=u)
+        return u.astype(np.float32)
+
+    def _saturate(self, tau: NDArray) -> tuple[NDArray[np.float32], NDArray, NDArray]:
+        """Action (float32), the applied torque ``clip(tau, -tau_max, tau_max)`` and the saturation deficit
+        ``delta = tau_applied - tau`` [N m], exactly zero where the current does not saturate."""
+        applied = np.maximum(tau, -self.tau_max)
+        np.minimum(applied, self.tau_max, out=applied)
+        return (applied * self._inv_tau_max).astype(np.float32), applied, applied - tau
+
+    # -- to implement -----------------------------------------------------------------------------
+    def _allocate(self, n: int) -> None:
+        """Allocate state arrays for ``n`` envs (values are set by :meth:`_start`)."""
+
+    def _start(self, obs: NDArray, mask: NDArray[np.bool_]) -> None:
+        """Initialise the state of the envs where ``mask`` is true from their observation ``obs[mask]``."""
+
+    def _act(self, obs: NDArray) -> NDArray[np.float32]:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+
+class FiniteDifference:
+    """Joint acceleration estimate ``(qd_k - qd_{k-1}) / dt`` [rad/s^2], optionally low-pass filtered.
+
+    This is the acceleration during the previous control step (the step of the previous action). The
+    first-order filter ``y_k = y_{k-1} + beta (x_k - y_{k-1})``, ``beta = 1 - exp(-2 pi f_c dt)``, has cutoff
+    ``f_c`` [Hz] (None: no filter). At an episode start the estimate is zero (the controller's ``_fresh``
+    mask tells which envs have no valid estimate in this step).
+    """
+
+    def __init__(self, dt: float, cutoff_hz: float | None) -> None:
+        self.dt = dt
+        self.inv_dt = 1.0 / dt
+        if cutoff_hz is None:
+            self.beta = 1.0
+        else:
+            fc = positive_scalar("accel_cutoff", cutoff_hz)
+            self.beta = 1.0 - math.exp(-2.0 * math.pi * fc * dt)
+        self.prev = np.zeros((0, 2))
+        self.value = np.zeros((0, 2))
+
+    def allocate(self, n: int) -> None:
+        self.prev = np.zeros((n, 2))
+        self.value = np.zeros((n, 2))
+
+    def start(self, qd: NDArray, mask: NDArray[np.bool_]) -> None:
+        self.prev[mask] = qd[mask]
+        self.value[mask] = 0.0
+
+    def update(self, qd: NDArray) -> NDArray:
+        """Feed ``qd`` of this step; returns the (filtered) acceleration estimate, shape (n, 2)."""
+        raw = (qd - self.prev) * self.inv_dt
+        if self.beta == 1.0:
+            self.value = raw
+        else:
+            self.value += self.beta * (raw - self.value)
+        self.prev[...] = qd
+        return self.value

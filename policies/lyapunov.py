@@ -1,0 +1,479 @@
+"""Lyapunov-based adaptive controllers of the paper's Section II-B: regressor-based (eqs. 8-13), Slotine-Li
+(eqs. 14-16) and function-approximation (FAT, eq. 17 of Huang et al., eq. 18 of Kai et al.).
+
+All use ``e = q - q_d`` (the paper's update laws are consistent only with this sign).
+
+Anti-windup (all three): *conditional integration*. In an env where the current of either joint saturates,
+the parameter update of that step is skipped (the parameters couple the joints, so both are frozen). While
+the arm receives less torque than commanded the Lyapunov argument does not hold and the update would only
+integrate the deficit; outside saturation the Lyapunov function bounds the estimates.
+
+Regressors. The 12 lumped coefficients of the paper's Section V (``rfac_gym.COEFFICIENTS``); row 1 of the
+regressor uses columns 0-6, row 2 columns 7-11 (as :meth:`rfac_gym.model.ArmModel.regressor`). The
+Christoffel-form regressor of Slotine-Li, ``Y(q, qd, v, vd) p = M vd + C(q, qd) v + F v`` with
+``C = h s2 [[-qd2, -(qd1 + qd2)], [qd1, 0]]``, splits the ``n12`` term symmetrically:
+row 1 ``[vd1, c2 vd1, vd2, c2 vd2, -s2 qd2 v2, -s2 (qd1 v2 + qd2 v1) / 2, v1]``, row 2
+``[vd1, c2 vd1, vd2, s2 qd1 v1, v2]``; with ``v = qd, vd = qdd`` it is the regressor of eq. 8.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+import scipy.linalg
+from numpy.typing import NDArray
+
+from rfac_gym.model import COEFFICIENTS, ArmModel
+
+from .base import (Controller, FiniteDifference, NominalModel, gain_vector, guarded_inverse, positive_scalar,
+                   resolve_model)
+
+__all__ = ["RegressorAdaptive", "SlotineLi", "FAT", "PAPER_P1", "regressor_features"]
+
+#: The paper's P1 for the regressor-based law (Section V-A), state order ``[e1, e2, e1', e2']``. It is *not* a
+#: solution of ``A^T P1 + P1 A = -Q`` with ``Q > 0`` for Kp = 100, Kv = 10 (``A^T P1 + P1 A`` is indefinite);
+#: only ``B^T P1`` enters the update law, where it weights ``0.008 e1 + 0.01 e1'`` and ``0.0025 e2 + 0.01 e2'``.
+PAPER_P1 = np.array([[6.05, 0.0, 0.008, 0.0],
+                     [0.0, 2.13, 0.0, 0.0025],
+                     [0.008, 0.0, 0.01, 0.0],
+                     [0.0, 0.0025, 0.0, 0.01]])
+
+_ROW = np.array([0] * 7 + [1] * 5)  # which torque row each coefficient belongs to
+_SPLIT = [0, 7]
+
+
+def regressor_features(c: NDArray, s: NDArray, qd: NDArray, v: NDArray, vd: NDArray) -> NDArray:
+    """Christoffel-form regressor ``Y(q, qd, v, vd)`` packed as (n, 12): row 1 in columns 0-6, row 2 in 7-11.
+
+    ``c, s = cos q2, sin q2``. ``Y(q, qd, qd, qdd)`` is the lumped regressor of eq. 8.
+    """
+    n = qd.shape[0]
+    F = np.empty((n, 12))
+    w1, w2 = qd[:, 0], qd[:, 1]
+    v1, v2 = v[:, 0], v[:, 1]
+    a1, a2 = vd[:, 0], vd[:, 1]
+    F[:, 0] = a1
+    F[:, 1] = c * a1
+    F[:, 2] = a2
+    F[:, 3] = c * a2
+    F[:, 4] = -s * w2 * v2
+    F[:, 5] = -0.5 * s * (w1 * v2 + w2 * v1)
+    F[:, 6] = v1
+    F[:, 7] = a1
+    F[:, 8] = F[:, 1]
+    F[:, 9] = a2
+    F[:, 10] = s * w1 * v1
+    F[:, 11] = v2
+    return F
+
+
+def _apply(F: NDArray, p: NDArray) -> NDArray:
+    """``Y p`` for packed features ``F`` (n, 12) and per-env parameters ``p`` (n, 12) -> (n, 2)."""
+    return np.add.reduceat(F * p, _SPLIT, axis=1)
+
+
+def _mass(p: NDArray, c: NDArray) -> tuple[NDArray, NDArray, NDArray, NDArray]:
+    return p[:, 0] + p[:, 1] * c, p[:, 2] + p[:, 3] * c, p[:, 7] + p[:, 8] * c, p[:, 9]
+
+
+def _solve_guarded(inv: tuple[NDArray, NDArray, NDArray], r: NDArray) -> NDArray:
+    i11, i12, i22 = inv
+    out = np.empty_like(r)
+    out[:, 0] = i11 * r[:, 0] + i12 * r[:, 1]
+    out[:, 1] = i12 * r[:, 0] + i22 * r[:, 1]
+    return out
+
+
+def _gamma(name: str, p2: Any, size: int) -> NDArray:
+    """Adaptation gain ``P2^-1`` from ``P2``: a positive scalar or ``size`` positive diagonal entries."""
+    arr = np.asarray(p2, dtype=np.float64).reshape(-1)
+    if arr.size == 1:
+        arr = np.repeat(arr, size)
+    if arr.shape != (size,) or not np.all(np.isfinite(arr)) or np.any(arr <= 0):
+        raise ValueError(f"{name} must be a positive number or {size} positive numbers (diagonal), got {p2!r}")
+    return 1.0 / arr
+
+
+def _initial_parameters(model: NominalModel | None) -> NDArray:
+    return np.zeros(12) if model is None else model.coefficients.copy()
+
+
+class _ParametricAdaptive(Controller):
+    """Shared state of the two regressor laws: ``p_hat`` per env (n, 12)."""
+
+    def _allocate(self, n: int) -> None:
+        self._p = np.zeros((n, 12))
+
+    def _start(self, obs: NDArray, mask: NDArray[np.bool_]) -> None:
+        self._p[mask] = self._p0
+
+    def param_estimate(self) -> dict[str, NDArray] | None:
+        if self._n == 0:
+            return None
+        p = self._p[0] if self._single else self._p
+        return {k: p[..., i].copy() for i, k in enumerate(COEFFICIENTS)}
+
+    #: skip the update in the first step of an episode (the regressor law has no acceleration estimate yet)
+    _freeze_fresh = False
+
+    def _update(self, grad: NDArray, delta: NDArray) -> None:
+        """``p_hat -= dt P2^-1 grad`` except in envs that saturate (conditional integration)."""
+        step = grad * self._dt_gamma
+        frozen = np.any(delta != 0.0, axis=1)
+        if self._any_fresh and self._freeze_fresh:
+            frozen |= self._fresh
+        if frozen.any():
+            step[frozen] = 0.0
+        self._p -= step
+
+
+class RegressorAdaptive(_ParametricAdaptive):
+    """Regressor-based adaptive computed torque, paper eqs. 8-13.
+
+    ``tau = Y(q, qd, a_ref) p_hat = M_hat a_ref + N_hat + F_hat qd`` with ``a_ref = qdd_d - Kv e' - Kp e`` (eq. 6),
+    ``x = [e; e']`` and the update (eq. 13) ``p_hat' = -P2^-1 (M_hat^-1 Y(q, qd, qdd))^T B^T P1 x``, which follows
+    from the error equation ``e'' + Kv e' + Kp e = M_hat^-1 Y(q, qd, qdd) p_tilde`` (eq. 9 with ``p_tilde = p_hat - p``;
+    the paper's minus sign there is a typo, eq. 13 is consistent with ``e = q - q_d``).
+
+    Needs: the joint acceleration ``qdd`` (backward difference of the measured ``qd``, optionally low-pass
+    filtered; it is the acceleration of the previous step) and ``M_hat^-1``. The inverse is *guarded*: ``M_hat`` is
+    symmetrised and shifted by ``max(0, m_min - lambda_min) I`` so that its smallest eigenvalue is at least
+    ``m_min`` (:func:`policies.base.guarded_inverse`); the torque itself uses ``Y p_hat`` unchanged.
+
+    Args:
+        env: the environment.
+        model: initial estimate ``p_hat(0)`` (required: ``ArmModel``, ``ArmParams``, JSON coefficient file, ``"true"``).
+            The law cannot start from ``p_hat = 0``: then ``tau = Y p_hat = 0``, the arm stays at rest,
+            ``Y(q, qd, qdd) = 0`` and the update (13) never moves.
+        kp, kv: PD gains [1/s^2], [1/s] (default 100, 10: the paper's PD values).
+        p1: ``"paper"`` (default, :data:`PAPER_P1`), ``"lyapunov"`` (solution of ``A^T P1 + P1 A = -I``) or a 4x4
+            array (state order ``[e1, e2, e1', e2']``).
+        p2: ``P2`` (scalar or 12 diagonal entries). Default 100, *not* the paper's ``P2 = I``: the adaptation gain
+            scales with ``M_hat^-1``, and on this arm (``lambda_min(M) = 0.08`` kg m^2) ``P2 = I`` makes the law diverge
+            on the paper's circle (measured: at t = 5.9 s with the current limits, 0.4 s without); 100 tracks
+            (4.2 mm RMS from a 30 %-off nominal model).
+        m_min: eigenvalue floor of ``M_hat`` for the inverse [kg m^2] (default 0.02).
+        accel_cutoff: low-pass cutoff of the acceleration estimate [Hz] (None: raw backward difference).
+
+    Outputs: ``model_term = Y(q, qd, qdd) p_hat`` with the measured ``qdd`` (Figs. 4 a/c);
+    ``phi_hat = tau_applied - qdd_pred``, ``qdd_pred = M_hat^-1 (tau_applied - N_hat - F_hat qd)``.
+    """
+
+    name = "regressor"
+    _freeze_fresh = True
+
+    def __init__(self, env: Any, *, model: Any = None, kp: Any = 100.0, kv: Any = 10.0, p1: Any = "paper",
+                 p2: Any = 100.0, m_min: float = 0.02, accel_cutoff: float | None = None) -> None:
+        super().__init__(env)
+        self.model = resolve_model(model, env, self.name, required=True)
+        self._p0 = _initial_parameters(self.model)
+        self.kp = gain_vector("kp", kp)
+        self.kv = gain_vector("kv", kv)
+        if isinstance(p1, str):
+            if p1 == "paper":
+                P1 = PAPER_P1.copy()
+            elif p1 == "lyapunov":
+                A = np.block([[np.zeros((2, 2)), np.eye(2)], [-np.diag(self.kp), -np.diag(self.kv)]])
+                P1 = scipy.linalg.solve_continuous_lyapunov(A.T, -np.eye(4))
+            else:
+                raise ValueError(f"p1 must be 'paper', 'lyapunov' or a 4x4 array, got {p1!r}")
+        else:
+            P1 = np.asarray(p1, dtype=np.float64)
+            if P1.shape != (4, 4) or not np.all(np.isfinite(P1)) or not np.allclose(P1, P1.T) or \
+                    np.min(np.linalg.eigvalsh(P1)) <= 0:
+                raise ValueError(f"p1 must be a symmetric positive definite 4x4 array, got {p1!r}")
+        self.P1 = P1
+        self._BtP1T = P1[2:4, :].T.copy()  # x @ this = (B^T P1 x)^T, shape (4, 2)
+        self.gamma = _gamma("p2", p2, 12)
+        self._dt_gamma = self.dt * self.gamma
+        self.m_min = positive_scalar("m_min", m_min)
+        self._fd = FiniteDifference(self.dt, accel_cutoff)
+        self._K = np.zeros((4, 2))
+        self._K[[0, 1], [0, 1]] = -self.kp
+        self._K[[2, 3], [0, 1]] = -self.kv
+
+    def _allocate(self, n: int) -> None:
+        super()._allocate(n)
+        self._fd.allocate(n)
+
+    def _start(self, obs: NDArray, mask: NDArray[np.bool_]) -> None:
+        super()._start(obs, mask)
+        self._fd.start(obs[:, self._cqd], mask)
+
+    def _act(self, obs: NDArray) -> NDArray[np.float32]:
+        q, qd = obs[:, self._cq], obs[:, self._cqd]
+        E = self._error(obs)
+        a_ref = E @ self._K
+        a_ref += obs[:, self._cqdd_des]
+        c, s = np.cos(q[:, 1]), np.sin(q[:, 1])
+        p = self._p
+        F_ref = regressor_features(c, s, qd, qd, a_ref)
+        tau = _apply(F_ref, p)
+        action, applied, delta = self._saturate(tau)
+        qdd = self._fd.update(qd)
+        F = regressor_features(c, s, qd, qd, qdd)
+        m11, m12, m21, m22 = _mass(p, c)
+        inv = guarded_inverse(m11, m12, m21, m22, self.m_min)
+        # phi_hat from the model's acceleration prediction for the applied torque
+        bias = tau.copy()
+        bias[:, 0] -= m11 * a_ref[:, 0] + m12 * a_ref[:, 1]
+        bias[:, 1] -= m21 * a_ref[:, 0] + m22 * a_ref[:, 1]
+        self._phi_hat = applied - _solve_guarded(inv, applied - bias)
+        self._model_term = _apply(F, p)
+        self._tau_cmd = tau
+        # eq. 13: p_hat' = -P2^-1 Y^T M_hat^-T B^T P1 x
+        w = _solve_guarded(inv, E @ self._BtP1T)
+        self._update(F * w[:, _ROW], delta)
+        self._last = (c, s, qd, qdd if self._fd.beta == 1.0 else qdd.copy())  # obs is a private copy
+        return action
+
+    def reference_model_term(self, model: ArmModel) -> NDArray | None:
+        if self._n == 0:
+            return None
+        c, s, qd, qdd = self._last
+        F = regressor_features(c, s, qd, qd, qdd)
+        return self._view(_apply(F, np.broadcast_to(model.coefficients(), F.shape)))
+
+
+class SlotineLi(_ParametricAdaptive):
+    """Slotine-Li adaptive control, paper eqs. 14-16, with the Christoffel-form regressor.
+
+    ``s = e' + Lambda e``, ``v = qd_d - Lambda e``, ``vd = qdd_d - Lambda e'``;
+    ``tau = Y(q, qd, v, vd) p_hat - K_D s``, so that (eq. 15) ``M s' + (C + F + K_D) s = Y(q, qd, v, vd) p_tilde`` with
+    ``p_tilde = p_hat - p``; with ``V = s^T M s / 2 + p_tilde^T P2 p_tilde / 2`` and the skew symmetry of
+    ``M' - 2 C`` (Christoffel form) the update (eq. 16) ``p_hat' = -P2^-1 Y^T(q, qd, v, vd) s`` gives
+    ``V' = -s^T (F + K_D) s``. Needs neither the acceleration nor ``M_hat^-1``.
+
+    Sampling limit: the velocity loop has gain ``K_D + M_hat Lambda``; a zero-order hold at ``dt`` is stable only if the
+    eigenvalues of ``M^-1 K_D dt`` stay below about 2. With the paper's ``K_D = diag(200, 150)`` on the default arm at
+    1 kHz the largest is 2.06 (``lambda_min(M) = 0.08 kg m^2``; the paper's arm has a much larger ``m22`` relative to
+    ``m12``): the loop limit-cycles against the current limit (bounded, but the current keeps saturating); ``kd=(100,
+    75)`` (ratio 1.03) does not. The paper's values remain the default.
+
+    Args:
+        env: the environment.
+        model: initial estimate ``p_hat(0)`` (None: zero).
+        lam: ``Lambda`` per joint [1/s] (default 10, the paper's ``Lambda = 10 I``).
+        kd: ``K_D`` per joint [N m s/rad] (default (200, 150), the paper's).
+        p2: ``P2`` (scalar or 12 diagonal entries; default 1, the paper's ``P2 = I``).
+        m_min: eigenvalue floor of ``M_hat`` when inverting it for ``phi_hat`` only [kg m^2].
+
+    Outputs: ``model_term = Y(q, qd, v, vd) p_hat`` (Fig. 5 a/c); ``phi_hat = tau_applied - qdd_pred`` with
+    ``qdd_pred = M_hat^-1 (tau_applied - C_hat qd - F_hat qd)``.
+    """
+
+    name = "slotine-li"
+
+    def __init__(self, env: Any, *, model: Any = None, lam: Any = 10.0, kd: Any = (200.0, 150.0),
+                 p2: Any = 1.0, m_min: float = 0.02) -> None:
+        super().__init__(env)
+        self.model = resolve_model(model, env, self.name)
+        self._p0 = _initial_parameters(self.model)
+        self.lam = gain_vector("lam", lam)
+        self.kd = gain_vector("kd", kd)
+        self.gamma = _gamma("p2", p2, 12)
+        self._dt_gamma = self.dt * self.gamma
+        self.m_min = positive_scalar("m_min", m_min)
+        # [e, e'] @ _S = s ; @ _L = Lambda e ; @ _Ld = Lambda e'
+        self._S = np.zeros((4, 2))
+        self._S[[0, 1], [0, 1]] = self.lam
+        self._S[[2, 3], [0, 1]] = 1.0
+
+    def _act(self, obs: NDArray) -> NDArray[np.float32]:
+        q, qd = obs[:, self._cq], obs[:, self._cqd]
+        E = self._error(obs)
+        s_err = E @ self._S
+        v = obs[:, self._cqd_des] - self.lam * E[:, 0:2]
+        vd = obs[:, self._cqdd_des] - self.lam * E[:, 2:4]
+        c, s = np.cos(q[:, 1]), np.sin(q[:, 1])
+        p = self._p
+        F = regressor_features(c, s, qd, v, vd)
+        model_term = _apply(F, p)
+        tau = model_term - self.kd * s_err
+        action, applied, delta = self._saturate(tau)
+        # phi_hat: qdd_pred = M_hat^-1 (tau_applied - N_hat - F_hat qd), N_hat = C_hat qd
+        w1, w2 = qd[:, 0], qd[:, 1]
+        bias = np.empty_like(tau)
+        bias[:, 0] = -s * (p[:, 4] * w2 * w2 + p[:, 5] * w1 * w2) + p[:, 6] * w1
+        bias[:, 1] = p[:, 10] * s * w1 * w1 + p[:, 11] * w2
+        inv = guarded_inverse(*_mass(p, c), self.m_min)
+        self._phi_hat = applied - _solve_guarded(inv, applied - bias)
+        self._model_term = model_term
+        self._tau_cmd = tau
+        self._update(F * s_err[:, _ROW], delta)  # eq. 16
+        self._last = F
+        return action
+
+    def reference_model_term(self, model: ArmModel) -> NDArray | None:
+        if self._n == 0:
+            return None
+        F = self._last
+        return self._view(_apply(F, np.broadcast_to(model.coefficients(), F.shape)))
+
+
+FAT_VARIANTS: tuple[str, ...] = ("huang", "kai")
+
+
+class FAT(Controller):
+    """Function-approximation-technique adaptive control (regressor-free, Lyapunov-based).
+
+    Basis: a Fourier series in time tied to the trajectory period ``P``:
+    ``z(t) = [1, cos(w t), sin(w t), ..., cos(H w t), sin(H w t)]``, ``w = 2 pi / P``, size ``2 H + 1``
+    (``harmonics = H``). Along a periodic reference every model term is a periodic function of time, so a finite
+    Fourier series approximates it (the approximation error is ignored in the proofs, as in the paper).
+
+    ``variant="huang"`` (default; Huang et al., paper eq. 17): ``M_hat = W_M^T Z``, ``F_hat = W_F^T Z`` (diagonal),
+    ``N_hat = W_N^T Z``; with the Slotine-Li signals ``s = e' + Lambda e``, ``v = qd_d - Lambda e``,
+    ``vd = qdd_d - Lambda e'``: ``tau = M_hat vd + F_hat v + N_hat - K_D s`` and (eq. 17)
+    ``W_M' = -Q_M^-1 Z vd s^T``, ``W_F' = -Q_F^-1 Z v s^T``, ``W_N' = -Q_N^-1 Z s^T`` (element-wise:
+    ``w_Mij' = -gamma_m z s_i vd_j``, ``w_Fi' = -gamma_f z s_i v_i``, ``w_Ni' = -gamma_n z s_i``).
+
+    ``variant="kai"`` (Kai et al., paper eq. 18): ``psi = W^T Z`` replaces the whole model term; with the torque of
+    eq. 19, ``tau = psi_hat + qdd_d - Kv e' - Kp e``, the error is ``x' = A x + B (psi_hat - phi)`` and
+    ``W' = -Q^-1 Z x^T P B`` with ``P`` solving ``A^T P + P A = -I``.
+
+    The paper takes the FAT gains "from [9]" without listing them; the defaults here are ours (huang: tracks the
+    paper's circle well on the default arm; kai: the best of a scan, it still does not beat PD within 10 s because
+    the gradient learns the large periodic ``phi`` slowly and the transient pushes the weights far off).
+
+    Args:
+        env: the environment (reads ``period`` unless given).
+        variant: ``"huang"`` or ``"kai"``.
+        harmonics: H >= 0, the basis has ``2 H + 1`` functions (default 5).
+        period: basis period [s] (default: the env's trajectory period; required if the env has none).
+        lam, kd: ``Lambda`` [1/s] and ``K_D`` [N m s/rad] (huang; default 10 and (100, 75): half the paper's Slotine-Li
+            ``K_D``, which exceeds the 1 kHz sampled-loop limit on this arm, see :class:`SlotineLi`).
+        gamma_m, gamma_f, gamma_n: ``Q_M^-1, Q_F^-1, Q_N^-1`` (huang).
+        kp, kv: PD gains of eq. 19 (kai; default 100, 10).
+        gamma: ``Q^-1`` (kai).
+        m_min: eigenvalue floor of ``M_hat`` when inverting it for ``phi_hat`` (huang) [kg m^2].
+
+    Outputs: ``model_term = M_hat vd + F_hat v + N_hat`` (huang, Fig. 6 a/c) or ``psi_hat`` (kai);
+    ``phi_hat = tau_applied - M_hat^-1 (tau_applied - N_hat - F_hat qd)`` (huang) or ``psi_hat`` (kai).
+    ``param_estimate()`` gives the weights.
+    """
+
+    name = "fat"
+
+    def __init__(self, env: Any, *, variant: str = "huang", harmonics: int = 5, period: float | None = None,
+                 lam: Any = 10.0, kd: Any = (100.0, 75.0), gamma_m: float = 5.0, gamma_f: float = 5.0,
+                 gamma_n: float = 100.0, kp: Any = 100.0, kv: Any = 10.0, gamma: float = 200.0,
+                 m_min: float = 0.02) -> None:
+        super().__init__(env)
+        if variant not in FAT_VARIANTS:
+            raise ValueError(f"variant must be one of {FAT_VARIANTS}, got {variant!r}")
+        self.variant = variant
+        if isinstance(harmonics, bool) or not isinstance(harmonics, (int, np.integer)) or harmonics < 0:
+            raise ValueError(f"harmonics must be an integer >= 0, got {harmonics!r}")
+        self.harmonics = int(harmonics)
+        self.n_basis = 2 * self.harmonics + 1
+        if period is None:
+            period = self.period
+            if period is None:
+                raise ValueError("fat needs the trajectory period for its Fourier basis: the env has none, "
+                                 "pass period=")
+        self.basis_period = positive_scalar("period", period)
+        if self._ct is None:
+            raise ValueError("fat needs the time 't' in the observation_layout")
+        self._omega = 2.0 * math.pi / self.basis_period
+        self._k = np.arange(1, self.harmonics + 1, dtype=np.float64)
+        self.lam = gain_vector("lam", lam)
+        self.kd = gain_vector("kd", kd)
+        self.kp = gain_vector("kp", kp)
+        self.kv = gain_vector("kv", kv)
+        self.gamma_m = positive_scalar("gamma_m", gamma_m)
+        self.gamma_f = positive_scalar("gamma_f", gamma_f)
+        self.gamma_n = positive_scalar("gamma_n", gamma_n)
+        self.gamma = positive_scalar("gamma", gamma)
+        self.m_min = positive_scalar("m_min", m_min)
+        if variant == "huang":
+            self._rows = 8  # M11, M12, M21, M22, F1, F2, N1, N2
+            self._dt_g = self.dt * np.array([self.gamma_m] * 4 + [self.gamma_f] * 2 + [self.gamma_n] * 2)
+            self._S = np.zeros((4, 2))
+            self._S[[0, 1], [0, 1]] = self.lam
+            self._S[[2, 3], [0, 1]] = 1.0
+        else:
+            self._rows = 2
+            self._dt_g = self.dt * np.full(2, self.gamma)
+            A = np.block([[np.zeros((2, 2)), np.eye(2)], [-np.diag(self.kp), -np.diag(self.kv)]])
+            self.P = scipy.linalg.solve_continuous_lyapunov(A.T, -np.eye(4))
+            self._PB = self.P[:, 2:4].copy()  # x @ PB = x^T P B
+            self._K = np.zeros((4, 2))
+            self._K[[0, 1], [0, 1]] = -self.kp
+            self._K[[2, 3], [0, 1]] = -self.kv
+
+    def basis(self, t: NDArray) -> NDArray:
+        """``z(t)`` of shape (n, 2 H + 1) for times ``t`` (n,) [s]."""
+        ang = (self._omega * t)[:, None] * self._k
+        z = np.empty((t.shape[0], self.n_basis))
+        z[:, 0] = 1.0
+        z[:, 1::2] = np.cos(ang)
+        z[:, 2::2] = np.sin(ang)
+        return z
+
+    def _allocate(self, n: int) -> None:
+        self._W = np.zeros((n, self._rows, self.n_basis))
+
+    def _start(self, obs: NDArray, mask: NDArray[np.bool_]) -> None:
+        self._W[mask] = 0.0
+
+    def param_estimate(self) -> dict[str, NDArray] | None:
+        if self._n == 0:
+            return None
+        W = self._W[0:1] if self._single else self._W
+        if self.variant == "huang":
+            out = {"W_M": W[:, 0:4].reshape(W.shape[0], 2, 2, -1).copy(), "W_F": W[:, 4:6].copy(),
+                   "W_N": W[:, 6:8].copy()}
+        else:
+            out = {"W": W.copy()}
+        return {k: (v[0] if self._single else v) for k, v in out.items()}
+
+    def _act(self, obs: NDArray) -> NDArray[np.float32]:
+        t = obs[:, self._ct][:, 0]
+        z = self.basis(t)
+        W = self._W
+        est = np.matmul(W, z[:, :, None])[:, :, 0]  # (n, rows)
+        E = self._error(obs)
+        if self.variant == "huang":
+            s_err = E @ self._S
+            v = obs[:, self._cqd_des] - self.lam * E[:, 0:2]
+            vd = obs[:, self._cqdd_des] - self.lam * E[:, 2:4]
+            m11, m12, m21, m22 = est[:, 0], est[:, 1], est[:, 2], est[:, 3]
+            f = est[:, 4:6]
+            nn = est[:, 6:8]
+            mt = f * v + nn
+            mt[:, 0] += m11 * vd[:, 0] + m12 * vd[:, 1]
+            mt[:, 1] += m21 * vd[:, 0] + m22 * vd[:, 1]
+            tau = mt - self.kd * s_err
+            action, applied, delta = self._saturate(tau)
+            inv = guarded_inverse(m11, m12, m21, m22, self.m_min)
+            self._phi_hat = applied - _solve_guarded(inv, applied - nn - f * obs[:, self._cqd])
+            self._model_term = mt
+            g = np.empty((E.shape[0], 8))
+            g[:, 0:2] = s_err[:, 0:1] * vd
+            g[:, 2:4] = s_err[:, 1:2] * vd
+            g[:, 4:6] = s_err * v
+            g[:, 6:8] = s_err
+            self._last = (obs[:, self._cq], obs[:, self._cqd], v, vd)
+        else:
+            tau = est + obs[:, self._cqdd_des] + E @ self._K
+            action, applied, delta = self._saturate(tau)
+            self._phi_hat = self._model_term = est
+            g = E @ self._PB  # x^T P B
+        self._tau_cmd = tau
+        step = (g * self._dt_g)[:, :, None] * z[:, None, :]
+        frozen = np.any(delta != 0.0, axis=1)
+        if frozen.any():
+            step[frozen] = 0.0
+        W -= step
+        return action
+
+    def reference_model_term(self, model: ArmModel) -> NDArray | None:
+        if self._n == 0 or self.variant != "huang":
+            return None
+        q, qd, v, vd = self._last
+        M = model.mass_matrix(q)
+        out = np.einsum("nij,nj->ni", M, vd) + model.nonlinear(q, qd) + model.viscous(v)
+        return self._view(out)

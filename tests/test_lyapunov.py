@@ -1,0 +1,183 @@
+"""Lyapunov-based adaptive laws: regressors, hand-computed update steps, guards, FAT basis, sampling limit."""
+
+from __future__ import annotations
+
+import gymnasium
+import numpy as np
+import pytest
+
+import rfac_gym
+from policies import make
+from policies.base import guarded_inverse
+from policies.lyapunov import PAPER_P1, regressor_features
+
+LAYOUT = rfac_gym.OBSERVATION_LAYOUT
+MODEL = rfac_gym.ArmModel()
+P_TRUE = MODEL.coefficients()
+
+
+def _env(**kw):
+    return gymnasium.make("RFAC-Arm2-v0", **kw)
+
+
+def _obs(q, qd, q_d, qd_d, qdd_d, t=0.0):
+    o = np.zeros(13)
+    for k, v in (("q", q), ("qd", qd), ("q_d", q_d), ("qd_d", qd_d), ("qdd_d", qdd_d)):
+        o[LAYOUT[k]] = v
+    o[LAYOUT["t"]] = t
+    return o
+
+
+def _unpack(F):
+    """Packed features (n, 12) -> regressor (n, 2, 12)."""
+    Y = np.zeros(F.shape[:1] + (2, 12))
+    Y[:, 0, :7] = F[:, :7]
+    Y[:, 1, 7:] = F[:, 7:]
+    return Y
+
+
+def _christoffel(q, qd, eps=1e-6):
+    """C(q, qd) from the Christoffel symbols of MODEL's inertia matrix (finite differences)."""
+    dM = np.zeros((2, 2, 2))  # dM[i, j, k] = d M_ij / d q_k
+    for k in range(2):
+        dq = np.zeros(2)
+        dq[k] = eps
+        dM[:, :, k] = (MODEL.mass_matrix(q + dq) - MODEL.mass_matrix(q - dq)) / (2 * eps)
+    C = np.zeros((2, 2))
+    for i in range(2):
+        for j in range(2):
+            C[i, j] = sum(0.5 * (dM[i, j, k] + dM[i, k, j] - dM[j, k, i]) * qd[k] for k in range(2))
+    return C, np.einsum("ijk,k->ij", dM, qd)
+
+
+def test_regressor_features_match_the_model_regressor():
+    rng = np.random.default_rng(0)
+    q, qd, qdd = (rng.normal(size=(9, 2)) for _ in range(3))
+    F = regressor_features(np.cos(q[:, 1]), np.sin(q[:, 1]), qd, qd, qdd)
+    np.testing.assert_allclose(_unpack(F), MODEL.regressor(q, qd, qdd), atol=1e-14)
+
+
+def test_slotine_li_regressor_is_the_christoffel_form():
+    rng = np.random.default_rng(1)
+    for _ in range(5):
+        q, qd, v, vd = (rng.normal(size=2) for _ in range(4))
+        C, Mdot = _christoffel(q, qd)
+        F = regressor_features(np.cos(q[None, 1]), np.sin(q[None, 1]), qd[None], v[None], vd[None])
+        expected = MODEL.mass_matrix(q) @ vd + C @ v + MODEL.viscous(v)
+        np.testing.assert_allclose(_unpack(F)[0] @ P_TRUE, expected, atol=1e-8)
+        S = Mdot - 2 * C
+        np.testing.assert_allclose(S, -S.T, atol=1e-8)  # the property the Slotine-Li proof needs
+
+
+def test_guarded_inverse():
+    a, b, d = np.array([0.5]), np.array([0.2]), np.array([0.3])
+    i11, i12, i22 = guarded_inverse(a, b, b, d, 0.01)
+    np.testing.assert_allclose([[i11[0], i12[0]], [i12[0], i22[0]]], np.linalg.inv([[0.5, 0.2], [0.2, 0.3]]))
+    z = np.zeros(1)
+    i11, i12, i22 = guarded_inverse(z, z, z, z, 0.02)  # singular estimate -> (m_min I)^-1
+    np.testing.assert_allclose([i11[0], i12[0], i22[0]], [50.0, 0.0, 50.0])
+    i11, i12, i22 = guarded_inverse(np.array([1.0]), np.array([3.0]), np.array([1.0]), np.array([1.0]), 0.1)
+    S = np.array([[1.0, 2.0], [2.0, 1.0]]) + (0.1 - (-1.0)) * np.eye(2)  # symmetrised, indefinite -> lambda_min 0.1
+    np.testing.assert_allclose([[i11[0], i12[0]], [i12[0], i22[0]]], np.linalg.inv(S))
+
+
+def test_regressor_update_hand_step():
+    """Eq. 13, one step: p_hat+ = p_hat - dt P2^-1 Y(q, qd, qdd)^T M_hat^-1 B^T P1 x (independent computation)."""
+    env = _env()
+    c = make("regressor", env, model="true", p2=2.0)
+    q_d, qd_d, qdd_d = np.array([0.1, 1.2]), np.array([0.5, -0.4]), np.array([2.0, -3.0])
+    q0, qd0 = q_d + [0.002, -0.001], qd_d + [0.01, 0.02]
+    c.predict(_obs(q0, qd0, q_d, qd_d, qdd_d))
+    np.testing.assert_allclose(c.param_estimate()["m11"], P_TRUE[0])  # first step: no acceleration yet, no update
+    qd1 = qd0 + [0.003, -0.002]
+    q1 = q0 + 0.001 * qd0
+    c.predict(_obs(q1, qd1, q_d, qd_d, qdd_d, t=0.001))
+    qdd = (qd1 - qd0) / 0.001
+    x = np.concatenate([q1 - q_d, qd1 - qd_d])
+    w = np.linalg.solve(MODEL.mass_matrix(q1), PAPER_P1[2:4] @ x)
+    expected = P_TRUE - 0.001 / 2.0 * MODEL.regressor(q1, qd1, qdd).T @ w
+    got = np.array([c.param_estimate()[k] for k in rfac_gym.COEFFICIENTS])
+    np.testing.assert_allclose(got, expected, rtol=1e-10, atol=1e-14)
+    assert np.abs(c.tau_cmd).max() < 7.5  # unsaturated
+    # torque = Y(q, qd, a_ref) p_hat (eq. 6) with the p_hat before this update
+    a_ref = qdd_d - 10 * (qd1 - qd_d) - 100 * (q1 - q_d)
+    np.testing.assert_allclose(c.tau_cmd, MODEL.inverse_dynamics(q1, qd1, a_ref), rtol=1e-10)
+
+
+def test_slotine_li_update_hand_step_and_conditional_integration():
+    env = _env()
+    c = make("slotine-li", env, model="true")
+    q_d, qd_d, qdd_d = np.array([0.1, 1.2]), np.array([0.5, -0.4]), np.array([2.0, -3.0])
+    q, qd = q_d + [0.002, -0.001], qd_d + [0.01, 0.02]
+    c.predict(_obs(q, qd, q_d, qd_d, qdd_d))
+    e, de = q - q_d, qd - qd_d
+    s = de + 10 * e
+    v, vd = qd_d - 10 * e, qdd_d - 10 * de
+    Y = _unpack(regressor_features(np.cos(q[None, 1]), np.sin(q[None, 1]), qd[None], v[None], vd[None]))[0]
+    np.testing.assert_allclose(c.tau_cmd, Y @ P_TRUE - np.array([200.0, 150.0]) * s, rtol=1e-12)
+    np.testing.assert_allclose(c.model_term, Y @ P_TRUE, rtol=1e-12)
+    got = np.array([c.param_estimate()[k] for k in rfac_gym.COEFFICIENTS])
+    np.testing.assert_allclose(got, P_TRUE - 0.001 * Y.T @ s, rtol=1e-12, atol=1e-15)  # eq. 16, P2 = I
+    np.testing.assert_allclose(c.reference_model_term(MODEL), c.model_term)
+    # saturated step: conditional integration leaves p_hat unchanged
+    before = got
+    c.predict(_obs(q + 0.5, qd, q_d, qd_d, qdd_d))
+    assert np.any(np.abs(c.tau_cmd) > c.tau_max)
+    np.testing.assert_array_equal([c.param_estimate()[k] for k in rfac_gym.COEFFICIENTS], before)
+
+
+def test_regressor_cannot_start_without_a_model():
+    with pytest.raises(ValueError, match="nominal model"):
+        make("regressor", _env())
+
+
+def test_paper_slotine_li_gains_exceed_the_sampling_limit_on_this_arm():
+    """Largest eigenvalue of M^-1 K_D dt over the circle: 2.06 for the paper's K_D (zero-order-hold limit ~2; the
+    closed-loop consequence is checked in test_policies), 1.03 for K_D = (100, 75)."""
+    traj = rfac_gym.CircleTrajectory(MODEL)
+    q = traj(np.linspace(0, traj.period, 50))[0]
+    M = MODEL.mass_matrix(q)
+
+    def ratio(kd):
+        return max(np.linalg.eigvals(np.linalg.solve(Mi, np.diag(kd))).real.max() for Mi in M) * 0.001
+
+    assert 2.0 < ratio((200.0, 150.0)) < 2.2
+    assert ratio((100.0, 75.0)) < 1.1
+
+
+def test_fat_basis_and_hand_steps():
+    env = _env()
+    c = make("fat", env, harmonics=2, gamma_m=3.0, gamma_f=4.0, gamma_n=5.0)
+    assert c.n_basis == 5 and np.isclose(c.basis_period, env.unwrapped.period)
+    t = np.array([0.3])
+    w = 2 * np.pi / env.unwrapped.period
+    np.testing.assert_allclose(c.basis(t)[0], [1, np.cos(w * 0.3), np.sin(w * 0.3), np.cos(2 * w * 0.3),
+                                              np.sin(2 * w * 0.3)])
+    q_d, qd_d, qdd_d = np.array([0.1, 1.2]), np.array([0.5, -0.4]), np.array([2.0, -3.0])
+    q, qd = q_d + [0.002, -0.001], qd_d + [0.01, 0.02]
+    c.predict(_obs(q, qd, q_d, qd_d, qdd_d, t=0.3))
+    e, de = q - q_d, qd - qd_d
+    s = de + 10 * e
+    v, vd = qd_d - 10 * e, qdd_d - 10 * de
+    np.testing.assert_allclose(c.tau_cmd, -np.array([100.0, 75.0]) * s)  # W = 0 at the start
+    z = c.basis(t)[0]
+    W = c.param_estimate()
+    # eq. 17 element-wise: w_Mij' = -gamma_m z s_i vd_j, w_Fi' = -gamma_f z s_i v_i, w_Ni' = -gamma_n z s_i
+    np.testing.assert_allclose(W["W_M"], -0.001 * 3.0 * np.einsum("i,j,b->ijb", s, vd, z), rtol=1e-12)
+    np.testing.assert_allclose(W["W_F"], -0.001 * 4.0 * np.einsum("i,b->ib", s * v, z), rtol=1e-12)
+    np.testing.assert_allclose(W["W_N"], -0.001 * 5.0 * np.einsum("i,b->ib", s, z), rtol=1e-12)
+    # Kai et al. (eq. 18): W' = -gamma Z x^T P B with A^T P + P A = -I
+    k = make("fat", env, variant="kai", harmonics=1, gamma=7.0)
+    k.predict(_obs(q, qd, q_d, qd_d, qdd_d, t=0.3))
+    A = np.block([[np.zeros((2, 2)), np.eye(2)], [-100 * np.eye(2), -10 * np.eye(2)]])
+    np.testing.assert_allclose(A.T @ k.P + k.P @ A, -np.eye(4), atol=1e-12)
+    x = np.concatenate([e, de])
+    np.testing.assert_allclose(k.param_estimate()["W"], -0.001 * 7.0 * np.outer(x @ k.P[:, 2:4], k.basis(t)[0]))
+    np.testing.assert_allclose(k.tau_cmd, qdd_d - 10 * de - 100 * e)
+
+
+def test_fat_needs_a_period():
+    with pytest.raises(ValueError, match="period"):
+        make("fat", _env(trajectory=lambda t: (np.zeros(2), np.zeros(2), np.zeros(2))))
+    c = make("fat", _env(trajectory=lambda t: (np.zeros(2), np.zeros(2), np.zeros(2))), period=2.0)
+    assert c.basis_period == 2.0

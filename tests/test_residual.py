@@ -1,0 +1,241 @@
+"""Tests of policies.residual: the residual wrapper and the composition of base controller and residual."""
+
+from __future__ import annotations
+
+import inspect
+import re
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import policies
+import rfac_gym  # noqa: F401
+from policies.residual import FEATURE_SIZES, FEATURES, ResidualComposer, ResidualEnv, rate_to_decimation
+
+
+def raw_env(**kw):
+    kw = {"duration": 0.2, **kw}
+    return gym.make("RFAC-Arm2-v0", disable_env_checker=True, **kw)
+
+
+def test_spaces_and_decimation():
+    env = ResidualEnv(raw_env(), "rfac", rate=100.0)
+    assert env.action_space == gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
+    obs, _ = env.reset(seed=0)
+    dim = sum(FEATURE_SIZES[f] for f in ("error", "state", "reference", "phase", "offset"))
+    assert env.observation_space.shape == (dim,) and obs.shape == (dim,) and obs.dtype == np.float32
+    assert env.observation_space.contains(obs)
+    obs, reward, terminated, truncated, info = env.step(np.zeros(2, np.float32))
+    assert info["control_steps"] == 10 and info["t"] == pytest.approx(0.010)
+    assert isinstance(reward, float) and reward < 0 and terminated is False and truncated is False
+    steps = 1
+    while not truncated:
+        obs, reward, terminated, truncated, info = env.step(np.zeros(2))
+        steps += 1
+    assert steps == 20 and info["t"] == pytest.approx(0.2)
+    ep = info["residual_episode"]
+    assert ep["steps"] == 200 and ep["residual_rms"] == 0.0 and ep["ee_rms_mm_total"] > 0
+    # the env's period (1.57 s) is longer than this episode: no after-transient samples
+    assert np.isnan(ep["ee_rms_mm"])
+
+
+def test_feature_dims_and_bounds():
+    for feats in (["error"], ["phase", "time"], list(FEATURES)):
+        env = ResidualEnv(raw_env(), "rfac", features=feats, rate=1000.0)
+        obs, _ = env.reset(seed=0)
+        assert obs.shape == (sum(FEATURE_SIZES[f] for f in feats),)
+        for _ in range(5):
+            obs, *_ = env.step(np.ones(2))
+            assert env.observation_space.contains(obs)
+
+
+def test_gymnasium_and_sb3_check_env():
+    from gymnasium.utils.env_checker import check_env
+    from stable_baselines3.common.env_checker import check_env as sb3_check_env
+
+    check_env(ResidualEnv(raw_env(duration=0.05), "rfac"), skip_render_check=True)
+    sb3_check_env(ResidualEnv(raw_env(duration=0.05), "rfac", rate=50.0), warn=True)
+    sb3_check_env(ResidualEnv(raw_env(duration=0.05), None, units="current", scale=1.0), warn=True)
+
+
+def _base_trajectory(name, kw, steps):
+    env = raw_env(**kw)
+    ctrl = policies.make(name, env, **({"model": "true"} if name == "ctc" else {}))
+    obs, _ = env.reset(seed=3)
+    qs = []
+    for k in range(steps):
+        a, _ = ctrl.predict(obs, episode_start=np.array([k == 0]))
+        obs, *_, info = env.step(a)
+        qs.append(info["q"])
+    return np.array(qs)
+
+
+@pytest.mark.parametrize("injection", ["reference", "output"])
+@pytest.mark.parametrize("name", ["rfac", "ctc", "pd"])
+def test_zero_residual_equals_base(name, injection):
+    kw = {"duration": 0.3}
+    ref = _base_trajectory(name, kw, 300)
+    env = ResidualEnv(raw_env(**kw), name, base_kwargs={"model": "true"} if name == "ctc" else None,
+                      injection=injection, rate=200.0)
+    env.reset(seed=3)
+    qs = []
+    truncated = False
+    while not truncated:
+        _, _, _, truncated, info = env.step(np.zeros(2))
+        qs.append(info["q"])
+    # the last q of each held block equals the base's q at that control step, bit for bit
+    np.testing.assert_array_equal(np.array(qs), ref[4::5])
+
+
+def _run_constant(injection, action, duration=3.0):
+    """Base rfac on the paper's circle (started on the reference), constant residual; returns the mean joint error
+    and the mean phi_hat - phi over the last second."""
+    env = ResidualEnv(raw_env(duration=duration, initial_q="reference"), "rfac", scale=1.0, injection=injection,
+                      rate=100.0)
+    env.reset(seed=0)
+    qe, pt = [], []
+    truncated = False
+    while not truncated:
+        _, _, _, truncated, info = env.step(np.asarray(action, float))
+        qe.append(info["q_error"])
+        pt.append(env.composer.phi_hat[0] - info["phi"])  # the base's estimate during the last held step
+    qe, pt = np.array(qe)[-100:], np.array(pt)[-100:]
+    return qe.mean(axis=0), pt.mean(axis=0)
+
+
+def test_constant_residual_reference_injection_is_not_cancelled():
+    """The injection test: with the reference injection a constant residual r [N m] moves the arm to
+    q_d + r / Kp in steady state (Kp = 100) and leaves rfac's estimate of phi untouched; added to the output
+    instead, the adaptation absorbs it (phi_hat -> phi - r) and the tracking error does not change."""
+    r = np.array([0.5, -0.3])
+    e0, p0 = _run_constant("reference", [0.0, 0.0])
+    e1, p1 = _run_constant("reference", r)
+    np.testing.assert_allclose(e1 - e0, r / 100.0, rtol=0.03)
+    np.testing.assert_allclose(p1, p0, atol=0.01)
+    e2, p2 = _run_constant("output", r)
+    np.testing.assert_allclose(e2 - e0, 0.0, atol=0.03 * np.abs(r).max() / 100.0)
+    np.testing.assert_allclose(p2 - p0, -r, rtol=0.05)
+
+
+def test_reference_injection_adds_exactly_r_to_rfac_law():
+    """With the same phi_hat, the reference injection adds exactly r to rfac's law (eq. 19):
+    tau_cmd - phi_hat = qdd_d - Kv e' - Kp e + r, with e the error to the true (unshifted) reference."""
+    env = raw_env(duration=0.1)
+    comp = ResidualComposer(env, policies.make("rfac", env), scale=1.0)
+    obs, _ = env.reset(seed=0)
+    comp.reset(1)
+    r = np.array([0.7, -0.4])
+    comp.set_residual(r[None])
+    for k in range(50):
+        a = comp.control(obs[None].astype(float), np.array([k == 0]))
+        o = obs.astype(np.float64)
+        e, ed = o[0:2] - o[4:6], o[2:4] - o[6:8]
+        law = comp.base.tau_cmd - comp.base.phi_hat
+        np.testing.assert_allclose(law.reshape(2), o[8:10] - 10.0 * ed - 100.0 * e + r, atol=1e-9)
+        obs, *_ = env.step(a[0])
+    assert np.all(comp.delta != 0.0) and np.all(comp.delta_d != 0.0)
+
+
+def test_output_without_base_is_the_raw_action():
+    env = ResidualEnv(raw_env(duration=0.01), None, units="current", scale=1.0, rate=1000.0)
+    env.reset(seed=0)
+    _, _, _, _, info = env.step(np.array([0.25, -0.5]))
+    np.testing.assert_allclose(info["current"], np.array([0.25, -0.5]) * env.unwrapped.i_max)
+    env = ResidualEnv(raw_env(duration=0.01), None, units="torque", scale=2.0, rate=1000.0)
+    env.reset(seed=0)
+    _, _, _, _, info = env.step(np.array([0.5, -0.5]))
+    np.testing.assert_allclose(info["tau"], [1.0, -1.0])
+
+
+def test_reward_modes_and_penalties():
+    actions = [np.array([0.5, -0.5]), np.array([0.5, -0.5]), np.array([-0.5, 0.25])]
+
+    def rewards(**kw):
+        env = ResidualEnv(raw_env(duration=0.05), "rfac", **kw)
+        env.reset(seed=0)
+        out = []
+        for a in actions:
+            _, r, _, _, info = env.step(a)
+            out.append(r)
+        return np.array(out), info
+
+    plain, info = rewards()
+    # log reward of the last held step block: -mean log(1 + e / 1 mm) < 0; linear is its first-order version
+    assert np.all(plain < 0)
+    lin, _ = rewards(reward="linear")
+    assert np.all(lin <= plain + 1e-12)
+    env_r, _ = rewards(reward="env")
+    assert np.all(env_r < 0) and not np.allclose(env_r, plain)
+    smooth, _ = rewards(smoothness_penalty=0.2)
+    steps = [actions[0], actions[1] - actions[0], actions[2] - actions[1]]
+    np.testing.assert_allclose(plain - smooth, [0.2 * np.sum(d ** 2) for d in steps], rtol=1e-12)
+    mag, _ = rewards(residual_penalty=0.1)
+    np.testing.assert_allclose(plain - mag, [0.1 * np.sum(a ** 2) for a in actions], rtol=1e-12)
+
+
+def test_seeded_reset_is_deterministic():
+    def run(seed):
+        env = ResidualEnv(raw_env(duration=0.05, qd_noise_std=0.05), "rfac")
+        obs, _ = env.reset(seed=seed)
+        out = [obs]
+        for k in range(5):
+            obs, *_ = env.step(np.array([0.3, -0.2]) * k / 5)
+            out.append(obs)
+        return np.array(out)
+
+    np.testing.assert_array_equal(run(1), run(1))
+    assert not np.array_equal(run(1), run(2))
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    ({"rate": 300.0}, "must divide"),
+    ({"rate": 0.0}, "positive"),
+    ({"rate": True}, "number"),
+    ({"scale": 0.0}, "scale"),
+    ({"scale": [1.0, -1.0]}, "scale"),
+    ({"units": "amps"}, "units"),
+    ({"injection": "input"}, "injection"),
+    ({"features": ["error", "bogus"]}, "features"),
+    ({"features": "error"}, "features"),
+    ({"features": ["offset"], "injection": "output"}, "offset"),
+    ({"reward": "exp"}, "reward"),
+    ({"reward_scale": 0.0}, "reward_scale"),
+    ({"residual_penalty": -1.0}, "residual_penalty"),
+    ({"smoothness_penalty": float("nan")}, "smoothness_penalty"),
+    ({"transient": -1.0}, "transient"),
+])
+def test_bad_keywords_raise(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        ResidualEnv(raw_env(), "rfac", **kwargs)
+
+
+def test_bad_base_and_actions():
+    with pytest.raises(ValueError, match="needs a base"):
+        ResidualEnv(raw_env(), None, injection="reference")
+    with pytest.raises(ValueError, match="unknown controller"):
+        ResidualEnv(raw_env(), "nope")
+    with pytest.raises(TypeError):
+        ResidualEnv(raw_env(), 3.0)
+    with pytest.raises(TypeError):
+        ResidualEnv(raw_env(), "rfac", bogus=1)
+    env = ResidualEnv(raw_env(), "rfac")
+    with pytest.raises(RuntimeError, match="reset"):
+        env.step(np.zeros(2))
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="finite"):
+        env.step(np.array([np.nan, 0.0]))
+    with pytest.raises(ValueError, match="2 entries"):
+        env.step(np.zeros(3))
+    assert rate_to_decimation(1000.0, 0.001) == 1 and rate_to_decimation(50, 0.001) == 20
+
+
+def test_every_keyword_is_documented():
+    doc = ResidualEnv.__doc__
+    for name in inspect.signature(ResidualEnv.__init__).parameters:
+        if name != "self":
+            assert re.search(rf"``{name}``", doc), f"ResidualEnv keyword {name!r} is not documented"
+    cdoc = ResidualComposer.__doc__
+    for name in inspect.signature(ResidualComposer.__init__).parameters:
+        if name != "self":
+            assert name in cdoc, f"ResidualComposer keyword {name!r} is not documented"

@@ -1,0 +1,233 @@
+"""The regressor-free adaptive controller: design (poles, Lyapunov gain), realisations, stability, anti-windup."""
+
+from __future__ import annotations
+
+import gymnasium
+import numpy as np
+import pytest
+import scipy.linalg
+
+import rfac_gym
+from policies import make
+from policies.rfac import closed_loop_matrix, lyapunov_design, paper_closed_loop, pole_coefficients
+
+LAYOUT = rfac_gym.OBSERVATION_LAYOUT
+
+
+def _env(**kw):
+    return gymnasium.make("RFAC-Arm2-v0", **kw)
+
+
+def _obs(e, d, qdd_d, q_d=(0.3, 1.0), qd_d=(0.2, -0.1), t=0.0):
+    o = np.zeros(13)
+    o[LAYOUT["q_d"]] = q_d
+    o[LAYOUT["qd_d"]] = qd_d
+    o[LAYOUT["q"]] = np.asarray(q_d) + e
+    o[LAYOUT["qd"]] = np.asarray(qd_d) + d
+    o[LAYOUT["qdd_d"]] = qdd_d
+    o[LAYOUT["t"]] = t
+    return o
+
+
+def test_pole_coefficients():
+    np.testing.assert_allclose(pole_coefficients(1, 80.0), [80.0])
+    np.testing.assert_allclose(pole_coefficients(2, 50.0), [2500.0, 100.0])  # (s + 50)^2
+    np.testing.assert_allclose(pole_coefficients(3, [1.0, 2.0, 3.0]), [6.0, 11.0, 6.0])
+    for bad in ((0, 1.0), (2, -1.0), (2, [1.0, 2.0, 3.0]), (1.5, 2.0)):
+        with pytest.raises(ValueError):
+            pole_coefficients(*bad)
+
+
+def test_defaults_follow_the_paper():
+    env = _env()
+    c1 = make("rfac", env)
+    assert c1.order == 1 and np.allclose(c1.acoef, [80.0])  # a = 80 (paper's experiment)
+    c2 = make("rfac", env, order=2)
+    assert np.allclose(np.roots(np.r_[1.0, c2.acoef[::-1]]), -50.0, atol=1e-4)  # 5 x |PD pole| = 5 sqrt(100)
+    assert np.allclose(c1.kp, 100.0) and np.allclose(c1.kv, 10.0)
+
+
+def test_lyapunov_gain_m1_by_hand():
+    """m = 1, Kp = 100, Kv = 10, a = 80, Q1 = Q2 = I (worked by hand).
+
+    A^T P1 + P1 A = -I gives p12 = 1/(2 Kp) = 0.005, p22 = (1 + 2 p12)/(2 Kv) = 0.0505; P2 = 1/(2 a) = 1/160;
+    K = -P2^-1 B^T P1 = -160 [0.005, 0.0505] = [-0.8, -8.08].
+    """
+    d = lyapunov_design(100.0, 10.0, [80.0])
+    np.testing.assert_allclose(d.P1[0, 1], 0.005)
+    np.testing.assert_allclose(d.P1[1, 1], 0.0505)
+    np.testing.assert_allclose(d.P2, [[1 / 160]])
+    np.testing.assert_allclose(d.K, [-0.8, -8.08])
+    np.testing.assert_allclose(d.residual, 0.0, atol=1e-14)  # exact cancellation: Theorem 1 holds for m = 1
+    np.testing.assert_allclose(d.A.T @ d.P1 + d.P1 @ d.A, -np.eye(2), atol=1e-12)
+
+
+def test_paper_identity_p_matrices_are_not_lyapunov_solutions():
+    """NOTES sec. 1: with P1 = I, A^T P1 + P1 A is indefinite for these A (the proof's P1 = P2 = I is loose)."""
+    A = np.array([[0.0, 1.0], [-100.0, -10.0]])
+    assert np.max(np.linalg.eigvalsh(A.T + A)) > 0
+
+
+@pytest.mark.parametrize("m", [1, 2, 3, 4])
+def test_lyapunov_function_certifies_the_idealised_loop(m):
+    d = lyapunov_design(100.0, 10.0, pole_coefficients(m, 50.0 if m > 1 else 80.0))
+    for P, Q, X in ((d.P1, d.Q1, d.A), (d.P2, d.Q2, d.H)):
+        np.testing.assert_allclose(X.T @ P + P @ X, -Q, atol=1e-6 * np.abs(Q).max())
+        assert np.min(np.linalg.eigvalsh(P)) > 0
+    assert np.min(np.linalg.eigvalsh(d.vdot_matrix())) > 0  # V' < 0
+    Acl = paper_closed_loop(d)
+    P = scipy.linalg.block_diag(d.P1, d.P2)
+    assert np.max(np.linalg.eigvalsh(Acl.T @ P + P @ Acl)) < 0  # same statement, directly
+    assert np.max(np.linalg.eigvals(Acl).real) < 0
+    if m > 1:
+        assert np.abs(d.residual).max() > 0  # exact cancellation impossible for m >= 2
+
+
+def _spectral_radius_on_circle(ctrl, n=13):
+    model = rfac_gym.ArmModel()
+    traj = rfac_gym.CircleTrajectory(model)
+    g_tau, g_state = ctrl.feedback_matrices()
+    q, qd, qdd = traj(np.linspace(0, traj.period, n, endpoint=False))
+    return max(np.max(np.abs(np.linalg.eigvals(closed_loop_matrix(g_tau, g_state, model, *x, ctrl.dt))))
+               for x in zip(q, qd, qdd))
+
+
+@pytest.mark.parametrize("kw", [{}, {"order": 2}, {"order": 3}, {"realisation": "acceleration"},
+                                {"order": 2, "realisation": "acceleration"}, {"f_gain": "zero"}])
+def test_linearised_sampled_closed_loop_is_stable_on_the_circle(kw):
+    rho = _spectral_radius_on_circle(make("rfac", _env(), **kw))
+    assert rho < 1.0
+    assert rho > 0.99  # the slowest modes are the PD poles -5 +- 8.7j: exp(-5 dt) = 0.995
+
+
+def test_bandwidth_vs_inertia_limit():
+    """(a_{m-1} + Kv) dt < 2 lambda_min(M) (NOTES sec. 1): m = 2 with a double pole at -80 violates it on this arm
+    (lambda_min = 0.080 kg m^2: 170 * 0.001 > 0.16) and its sampled loop is unstable; a = 70 (150) is stable."""
+    env = _env()
+    assert _spectral_radius_on_circle(make("rfac", env, order=2, a=80.0)) > 1.05
+    assert _spectral_radius_on_circle(make("rfac", env, order=2, a=70.0)) < 1.0
+    # and in the simulation: the a = 80 loop keeps hitting the current limit long after the transient
+    env = _env(duration=1.5)
+    c = make("rfac", env, order=2, a=80.0)
+    obs, _ = env.reset(seed=0)
+    sat_late = 0
+    for k in range(1500):
+        a, _ = c.predict(obs)
+        obs, _, _, trunc, info = env.step(a)
+        sat_late += bool(info["saturated"].any()) and k > 400  # the transient saturation ends at 0.17 s
+        if trunc:
+            break
+    assert sat_late > 20 or info["diverged"]
+
+
+def test_hand_computed_steps_m1():
+    """Two steps of the m = 1 integrator realisation with K = [[-1, -2], [-3, -4]] (numbers worked by hand).
+
+    Step 0 (e = (0.1, -0.2), e' = (0.5, 0.3), qdd_d = (1, 2)): r = a0 (e' + Kv e) - K2 e = (120.2, -136.8), phi_hat = 0,
+    tau = (-14, 19) saturates to (-10, 7.5): deficits (4, -11.5).
+    Step 1 (e = (0.09, -0.19), e' = (0.4, 0.35)): r += dt (-a0 (Kp e - delta) + K1 e) = (119.7199, -136.1194);
+    phi_hat = -a0 (e' + Kv e) + K2 e + r = (15.5399, -11.3594); tau = (3.5399, 6.1406).
+    """
+    env = _env()
+    c = make("rfac", env, f_gain=[[-1.0, -2.0], [-3.0, -4.0]])
+    a, _ = c.predict(_obs([0.1, -0.2], [0.5, 0.3], [1.0, 2.0]))
+    np.testing.assert_allclose(c.phi_hat, [0.0, 0.0], atol=1e-12)
+    np.testing.assert_allclose(c.tau_cmd, [-14.0, 19.0], atol=1e-12)
+    np.testing.assert_allclose(a, [-1.0, 1.0])
+    np.testing.assert_allclose(c.state_vector()[0], [119.7199, -136.1194], atol=1e-9)
+    a, _ = c.predict(_obs([0.09, -0.19], [0.4, 0.35], [1.0, 2.0]))
+    np.testing.assert_allclose(c.phi_hat, [15.5399, -11.3594], atol=1e-9)
+    np.testing.assert_allclose(c.tau_cmd, [3.5399, 6.1406], atol=1e-9)
+    np.testing.assert_allclose(a, [0.35399, 6.1406 / 7.5], atol=1e-6)
+    # without anti-windup the deficit is not fed back
+    c = make("rfac", env, f_gain=[[-1.0, -2.0], [-3.0, -4.0]], anti_windup=False)
+    c.predict(_obs([0.1, -0.2], [0.5, 0.3], [1.0, 2.0]))
+    np.testing.assert_allclose(c.state_vector()[0], [120.2 - 0.001 * 800.1, -136.8 + 0.001 * 1600.6], atol=1e-9)
+
+
+@pytest.mark.parametrize("order", [1, 2, 3])
+@pytest.mark.parametrize("realisation", ["integrator", "acceleration"])
+def test_realisations_solve_the_update_law(order, realisation):
+    """For a smooth error e(t) (no saturation), phi_hat(t) = -sum_i a_i I^{m-i}[X] + I^m[f] with X = e'' + Kv e' + Kp e
+    (eq. 22 integrated m times from the start), up to the O(dt) discretisation error (anti-windup off: the linear
+    law)."""
+    c = make("rfac", _env(), order=order, a=30.0, realisation=realisation, accel_cutoff=None, anti_windup=False)
+    dt, T = c.dt, 0.6
+    t = np.arange(int(round(T / dt)) + 1) * dt
+    w = np.array([7.0, 11.0])
+    e = 0.01 * np.sin(w * t[:, None] + 0.3)
+    d = 0.01 * w * np.cos(w * t[:, None] + 0.3)
+    dd = -0.01 * w**2 * np.sin(w * t[:, None] + 0.3)
+    X = dd + c.kv * d + c.kp * e
+    f = c.f_gain[:, 0] * e + c.f_gain[:, 1] * d
+    # reference by fine numerical integration (cumulative trapezoid)
+    def integ(y):
+        return np.concatenate([np.zeros((1, 2)), np.cumsum(0.5 * (y[1:] + y[:-1]) * dt, axis=0)])
+    ref = np.zeros_like(e)
+    for i in range(order):  # -a_i I^{m-i}[X]
+        y = X
+        for _ in range(order - i):
+            y = integ(y)
+        ref -= c.acoef[i] * y
+    y = f
+    for _ in range(order):
+        y = integ(y)
+    ref += y
+    got = []
+    for k in range(len(t)):
+        c.predict(_obs(e[k], d[k], np.zeros(2), t=t[k]))
+        got.append(c.phi_hat)
+    got = np.array(got)
+    scale = np.abs(ref).max()
+    assert scale > 1e-3
+    assert np.abs(got - ref).max() < 0.05 * scale
+
+
+def test_vectorised_law_equals_readable_scalar_law():
+    """The matrices used by predict are the readable per-joint laws (including the saturation deficit)."""
+    rng = np.random.default_rng(3)
+    for kw in ({"order": 1}, {"order": 3}, {"order": 2, "realisation": "acceleration"}):
+        c = make("rfac", _env(), **kw)
+        xi = None
+        for k in range(40):
+            e, d, qdd = rng.normal(0, 0.1, 2), rng.normal(0, 0.5, 2), rng.normal(0, 20, 2)
+            c.predict(_obs(e, d, qdd))
+            if xi is None:
+                xi = [c._init(c._laws[j], e[j], d[j]) for j in range(2)]
+            tau = c.tau_cmd
+            delta = np.clip(tau, -c.tau_max, c.tau_max) - tau
+            for j in range(2):
+                u, xi[j] = c.scalar_step(j, xi[j], e[j], d[j], delta[j])
+                assert abs(u - c.phi_hat[j]) < 1e-9 * max(1.0, abs(u)), (kw, k, j)
+                np.testing.assert_allclose(tau[j], u + qdd[j] - c.kv[j] * d[j] - c.kp[j] * e[j], rtol=1e-9, atol=1e-9)
+            np.testing.assert_allclose(c.state_vector()[0], np.concatenate(xi), rtol=1e-9, atol=1e-9)
+
+
+def test_anti_windup_keeps_the_estimate_bounded_and_tracking():
+    """Back-calculation: during the saturated transient phi_hat keeps estimating phi (bounded); without it the
+    estimator integrates the deficit and the loop never recovers (measured on 10 s: 508 mm RMS, current saturated
+    99 % of the time)."""
+    res = {}
+    for aw in (True, False):
+        env = _env(duration=2.0)
+        c = make("rfac", env, anti_windup=aw)
+        obs, _ = env.reset(seed=0)
+        rec = {"ee": [], "phi_hat": [], "phi": [], "sat": []}
+        for _ in range(2000):
+            a, _ = c.predict(obs)
+            obs, _, _, trunc, info = env.step(a)
+            rec["ee"].append(info["ee_error"])
+            rec["phi_hat"].append(c.phi_hat)
+            rec["phi"].append(info["phi"])
+            rec["sat"].append(info["saturated"].any())
+            if trunc:
+                break
+        res[aw] = {k: np.array(v) for k, v in rec.items()}
+    r = res[True]
+    assert r["sat"][:100].any() and not r["sat"][500:].any()
+    assert np.abs(r["phi_hat"]).max() < 1.5 * np.abs(r["phi"]).max()  # bounded by the physics while saturated
+    assert np.abs(r["phi_hat"] - r["phi"])[50:].max() < 0.3 * np.abs(r["phi"]).max()  # and tracks it
+    assert r["ee"][1000:].max() < 5e-3
+    r = res[False]
+    assert np.abs(r["phi_hat"]).max() > 10 * np.abs(r["phi"][:200]).max()  # winds up
+    assert r["ee"][1000:].max() > 0.05 and r["sat"][1000:].mean() > 0.5

@@ -1,0 +1,181 @@
+"""Scenario loader: shipped scenarios, every env keyword, clear errors for bad files, resolution round trip."""
+
+from __future__ import annotations
+
+import inspect
+import json
+import math
+
+import numpy as np
+import pytest
+
+from eval.scenarios import (Scenario, env_keywords, list_scenarios, load_scenario, parse_override,
+                            scenario_names)
+from rfac_gym import ArmParams, RFACArm2Env
+
+
+def test_shipped_scenarios_exist_and_load():
+    assert {"paper", "paper-noisy", "unmodeled", "fast"} <= set(scenario_names())
+    descriptions = list_scenarios()
+    for name in scenario_names():
+        s = load_scenario(name)
+        assert isinstance(s, Scenario) and s.name == name
+        assert descriptions[name], f"{name} has no description"
+        assert s.period is not None and s.transient == pytest.approx(s.period)
+
+
+def test_paper_scenario_is_the_papers_setting():
+    s = load_scenario("paper")
+    env = s.make_env()
+    u = env.unwrapped
+    assert u.arm == ArmParams()  # default arm
+    assert u.dt == 0.001 and u.duration == 10.0
+    assert u.period == pytest.approx(2 * math.pi / 4.0)  # omega = 4 rad/s
+    np.testing.assert_allclose(u.trajectory.center, [0.24, 0.24])
+    assert u.trajectory.radius == 0.15
+    _, info = env.reset(seed=0)
+    np.testing.assert_allclose(info["ee"], [0.5, 0.0], atol=1e-9)  # starts at (0.5, 0) m (Fig. 9)
+    env.close()
+
+
+def test_variant_scenarios_set_what_they_claim():
+    noisy = load_scenario("paper-noisy")
+    assert noisy.env["encoder_resolution"] > 0 and noisy.env["qd_noise_std"] > 0
+    assert noisy.env["omega"] == 4.0  # inherited from paper
+    unm = load_scenario("unmodeled")
+    arm = unm.true_arm()
+    assert arm.coulomb1 > 0 and arm.coulomb2 > 0 and arm.payload > 0
+    assert unm.env["disturbance"]["amplitude"]
+    nominal = unm.nominal_model()
+    assert nominal.coulomb1 == nominal.coulomb2 == nominal.payload == 0.0  # unmodelled effects unknown
+    fast = load_scenario("fast")
+    assert fast.env["omega"] == 8.0 and fast.period == pytest.approx(2 * math.pi / 8)
+
+
+def test_env_keywords_are_the_env_signature():
+    params = inspect.signature(RFACArm2Env.__init__).parameters
+    assert set(env_keywords()) == set(params) - {"self", "render_mode"}
+
+
+def test_every_env_keyword_can_be_set():
+    defaults = env_keywords()
+    raw = {"name": "all-keys", "env": {k: v for k, v in defaults.items() if v is not None},
+           "metrics": {"transient": 0.1}}
+    raw["env"].update(duration=0.5, omega=5.0, q_noise_std=1e-4, qd_noise_std=1e-3, encoder_resolution=1e-5,
+                      disturbance={"constant": [0.1, 0.0]}, initial_q=[0.0, 0.1], initial_noise=0.01,
+                      arm={"payload": 0.1, "coulomb1": 0.05})
+    s = load_scenario(raw)
+    u = s.make_env().unwrapped
+    assert u.duration == 0.5 and u.period == pytest.approx(2 * math.pi / 5)
+    assert u.q_noise_std == 1e-4 and u.encoder_resolution == 1e-5
+    assert u.arm.payload == 0.1 and u.arm.coulomb1 == 0.05
+    assert s.transient == 0.1
+
+
+@pytest.mark.parametrize("body, bad_key", [
+    ("[env]\nomga = 4.0\n", "omga"),
+    ("[env.arm]\nmass2 = 1.0\n", "mass2"),
+    ("[nominal]\nrelative_eror = { m2 = 0.1 }\n", "relative_eror"),
+    ("[nominal.relative_error]\nmasss = 0.1\n", "masss"),
+    ("[metrics]\ntransent = 1.0\n", "transent"),
+    ("colour = 'red'\n", "colour"),
+])
+def test_bad_key_in_file_names_the_key_and_lists_valid_ones(tmp_path, body, bad_key):
+    f = tmp_path / "bad.toml"
+    f.write_text('name = "bad"\n' + body)
+    with pytest.raises(ValueError) as exc:
+        load_scenario(str(f))
+    msg = str(exc.value)
+    assert repr(bad_key) in msg and "valid keys" in msg
+    assert "bad.toml" in msg
+
+
+def test_unknown_env_key_suggests_the_close_one(tmp_path):
+    with pytest.raises(ValueError, match=r"did you mean 'omega'.*valid keys: .*duration"):
+        load_scenario({"env": {"omga": 4.0}})
+
+
+def test_env_keyword_at_top_level_is_explained():
+    with pytest.raises(ValueError, match=r"'omega' is an env keyword; put it under \[env\]"):
+        load_scenario({"omega": 4.0})
+
+
+@pytest.mark.parametrize("raw, match", [
+    ({"env": {"duration": -1.0}}, "duration"),
+    ({"env": {"omega": 0.0}}, "omega"),
+    ({"env": {"circle_radius": 0.4}}, "circle"),
+    ({"env": {"arm": {"m2": -1.0}}}, "m2"),
+    ({"nominal": {"relative_error": {"m2": -1.5}}}, "m2"),
+    ({"nominal": {"source": "no/such/file.json"}}, "source"),
+    ({"metrics": {"transient": "later"}}, "transient"),
+    ({"env": "fast"}, r"\[env\] must be a table"),
+])
+def test_bad_values_raise_clear_errors(raw, match):
+    with pytest.raises(ValueError, match=match):
+        load_scenario(raw)
+
+
+def test_unknown_name_lists_valid_names_and_missing_file():
+    with pytest.raises(ValueError, match=r"unknown scenario 'papr' \(did you mean 'paper'\?\); valid names: .*fast"):
+        load_scenario("papr")
+    with pytest.raises(ValueError, match="does not exist"):
+        load_scenario("nowhere/scenario.toml")
+    with pytest.raises(TypeError):
+        load_scenario(42)
+
+
+def test_malformed_toml_is_a_value_error(tmp_path):
+    f = tmp_path / "broken.toml"
+    f.write_text("[env\nomega = 4\n")
+    with pytest.raises(ValueError, match="not valid TOML"):
+        load_scenario(f)
+
+
+def test_file_with_base_and_overrides(tmp_path):
+    f = tmp_path / "mine.toml"
+    f.write_text('base = "paper"\n[env]\nomega = 6.0\nduration = 2.0\n')
+    s = load_scenario(f)
+    assert s.name == "mine" and s.env["omega"] == 6.0 and s.env["circle_radius"] == 0.15
+    assert s.nominal["relative_error"]["m2"] == 0.2  # inherited
+    s2 = load_scenario(f, overrides=["env.duration=0.5", "metrics.transient=0.2", "env.arm.payload=0.1"])
+    assert s2.duration == 0.5 and s2.transient == 0.2 and s2.true_arm().payload == 0.1
+    s3 = s.with_overrides({"env.omega": 3.0})
+    assert s3.period == pytest.approx(2 * math.pi / 3.0)
+
+
+def test_parse_override():
+    assert parse_override("env.omega=6") == (["env", "omega"], 6)
+    assert parse_override("env.start_xy=[0.4, 0.1]") == (["env", "start_xy"], [0.4, 0.1])
+    assert parse_override("nominal.source=true") == (["nominal", "source"], True)
+    assert parse_override("nominal.source=ident.json") == (["nominal", "source"], "ident.json")
+    with pytest.raises(ValueError, match="KEY=VALUE"):
+        parse_override("env.omega")
+
+
+def test_nominal_model_relative_error_and_sources():
+    s = load_scenario({"env": {"arm": {"payload": 0.3, "coulomb1": 0.2}},
+                       "nominal": {"relative_error": {"m2": 0.5, "viscous1": -0.5}, "arm": {"l1": 0.26}}})
+    true, nom = s.true_arm(), s.nominal_model()
+    assert nom.m2 == pytest.approx(1.5 * true.m2)
+    assert nom.viscous1 == pytest.approx(0.5 * true.viscous1)
+    assert nom.l1 == 0.26 and nom.m1 == true.m1
+    assert nom.payload == 0.0 and nom.coulomb1 == 0.0
+    assert load_scenario({"nominal": {"source": "true"}}).nominal_model() == "true"
+    with pytest.raises(ValueError, match="only apply"):
+        load_scenario({"nominal": {"source": "true", "relative_error": {"m2": 0.1}}})
+
+
+def test_resolved_scenario_is_complete_and_round_trips(tmp_path):
+    s = load_scenario("unmodeled")
+    r = s.resolved()
+    assert set(env_keywords()) - {"initial_q", "disturbance"} <= set(r["env"])  # None-valued keys omitted
+    assert r["env"]["arm"] == s.true_arm().to_dict()
+    assert r["nominal"]["arm"] == s.nominal_model().to_dict()
+    assert r["metrics"]["transient_s"] == pytest.approx(s.period)
+    path = tmp_path / "scenario.json"
+    s.to_json(path)
+    again = load_scenario(str(path))
+    assert again.digest() == s.digest()
+    assert again.nominal_model() == s.nominal_model() and again.true_arm() == s.true_arm()
+    assert json.loads(path.read_text())["name"] == "unmodeled"
+    assert load_scenario("paper").digest() != s.digest()
