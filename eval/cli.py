@@ -69,7 +69,8 @@ def _compare_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--policies", nargs="+", metavar="POLICY", default=None,
                    help="controller names (comma or space separated; 'all' = every controller), with optional "
                         "keywords as NAME:KEY=VALUE (e.g. rfac:order=2, ctc:model=true for the oracle), or paths "
-                        "to saved agents (*.zip). Default: all controllers")
+                        "to saved agents (*.zip). Default: all controllers plus the oracle ctc:model=true and "
+                        "rfac:order=2")
     p.add_argument("--scenario", default="paper", metavar="NAME|FILE",
                    help="a shipped scenario name (see 'rfac-bench list scenarios') or a .toml/.json file "
                         "(default: paper)")
@@ -91,10 +92,15 @@ def _compare_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress bar or per-policy lines")
 
 
+#: Added to every controller name in the default comparison: the oracle (computed torque with the true model,
+#: the reference the others are measured against) and the paper's higher-order law (m = 2).
+DEFAULT_EXTRA_POLICIES: tuple[str, ...] = ("ctc:model=true", "rfac:order=2")
+
+
 def _default_policies() -> list[str]:
     from .harness import policy_names
 
-    return list(policy_names())
+    return list(policy_names()) + list(DEFAULT_EXTRA_POLICIES)
 
 
 def _find_resume_dir(scenario: Any) -> Path:

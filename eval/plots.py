@@ -225,7 +225,7 @@ def plot_paths(traces: Sequence[tuple[str, Any]], scenario_name: str = "", path:
     ncols = min(4, n)
     nrows = math.ceil(n / ncols)
     fig = _figure((3.6 * ncols + 0.4, 3.6 * nrows + 0.6), left=0.07, right=0.98, bottom=0.1 / nrows,
-                  top=1 - 0.35 / (3.6 * nrows + 0.6), wspace=0.35, hspace=0.4)
+                  top=1 - 0.75 / (3.6 * nrows + 0.6), wspace=0.35, hspace=0.45)
     axs = np.atleast_1d(fig.subplots(nrows, ncols, squeeze=False)).reshape(-1)
     for i, (label, tr) in enumerate(traces):
         ax = axs[i]
@@ -247,7 +247,7 @@ def plot_paths(traces: Sequence[tuple[str, Any]], scenario_name: str = "", path:
             ax.legend(loc="lower left", fontsize=7)
     for ax in axs[len(traces):]:
         ax.set_visible(False)
-    fig.suptitle("Fig. 9: end-effector path against the desired circle" +
+    fig.suptitle("Fig. 9: end-effector path against the desired circle" +  # placed above the panel titles
                  (f" on '{scenario_name}'" if scenario_name else ""), fontsize=12)
     if path is not None:
         _save(fig, path, dpi)

@@ -460,7 +460,8 @@ class Controller:
         return self._view(self._tau_cmd)
 
     def param_estimate(self) -> dict[str, NDArray] | None:
-        """Current parameter estimates (name -> array with a leading env axis), or None."""
+        """Current parameter estimates (name -> array with a leading env axis, dropped after a single-observation
+        predict), or None for laws without parameters."""
         return None
 
     def reference_model_term(self, model: ArmModel) -> NDArray | None:

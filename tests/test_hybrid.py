@@ -276,3 +276,21 @@ def test_bad_arguments():
         build_model("sac", renv, bogus=1)
     with pytest.raises(ValueError, match="unknown algorithm"):
         build_model("dqn", renv)
+
+
+def test_compare_cli_accepts_an_agent_path(tmp_path, monkeypatch):
+    """`rfac-bench compare --policies rfac,path/to/agent.zip`: the harness sends *.zip paths to
+    policies.load_agent (set here in case the package does not export it yet)."""
+    from eval.cli import main
+
+    model, renv = trained("sac")
+    path = save_agent(model, tmp_path / "agent.zip",
+                      agent_config(model, {**renv.settings(), "base_kwargs": {}}, renv.composer.feature_dim))
+    monkeypatch.setattr(policies, "load_agent", load_agent, raising=False)
+    out = tmp_path / "cmp"
+    code = main(["compare", "--policies", f"rfac,{path}", "--scenario", "unmodeled", "--set", "env.duration=0.3",
+                 "--set", "metrics.transient=0.1", "--out", str(out), "--no-plots", "--quiet"])
+    assert code == 0
+    results = json.loads((out / "results.json").read_text())
+    text = json.dumps(results)
+    assert "rfac" in text and str(path) in text

@@ -372,7 +372,7 @@ def test_evaluate_policy_subproc_vec_env():
 
     venv = SubprocVecEnv([make_monitored_env] * 2, start_method="fork")
     try:
-        for name in ("rfac", "ctc", "fat"):
+        for name in NAMES:
             c = make(name, venv, **NEEDS.get(name, {}))  # reads dt, tau_max, layout, period (and model) via get_attr
             rewards, lengths = evaluate_policy(c, venv, n_eval_episodes=4, return_episode_rewards=True)
             assert len(rewards) == 4 and all(np.isfinite(rewards)) and all(n == 50 for n in lengths)
