@@ -54,6 +54,9 @@ from pathlib import Path
 from typing import Any, Mapping, Sequence
 
 import numpy as np
+
+from rfac_gym.io import atomic_write_text as _atomic_write_text
+from rfac_gym.io import to_jsonable
 from numpy.typing import ArrayLike, NDArray
 from scipy import signal
 
@@ -552,24 +555,6 @@ def relative_error(estimate_: ArrayLike, true: ArrayLike) -> NDArray[np.float64]
 # Parameter files (plain JSON)
 # =====================================================================================================
 _FILE_KEYS = ("coefficients", "method", "arm", "base_parameters", "source")
-
-
-def _atomic_write_text(path: str | os.PathLike[str], text: str) -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=str(path.parent))
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            fh.write(text)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
 
 
 def coefficients_dict(values: ArrayLike | Mapping[str, float]) -> dict[str, float]:
@@ -1075,22 +1060,7 @@ def _json_float(v: float) -> float | None:
     return v if math.isfinite(v) else None
 
 
-def _jsonable(value: Any) -> Any:
-    if isinstance(value, dict):
-        return {str(k): _jsonable(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_jsonable(v) for v in value]
-    if isinstance(value, np.ndarray):
-        return _jsonable(value.tolist())
-    if isinstance(value, (np.floating, float)):
-        return _json_float(float(value))
-    if isinstance(value, (np.integer,)):
-        return int(value)
-    if isinstance(value, (np.bool_,)):
-        return bool(value)
-    if isinstance(value, ArmParams):
-        return value.to_dict()
-    return value
+_jsonable = to_jsonable
 
 
 def _row_conditions(Y: NDArray[np.float64]) -> list[float]:

@@ -29,12 +29,13 @@ import io
 import json
 import math
 import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
 import numpy as np
+
+from rfac_gym.io import atomic_write_bytes, atomic_write_text, to_jsonable
 from numpy.typing import NDArray
 
 from .metrics import METRIC_UNITS, METRICS, aggregate
@@ -52,8 +53,6 @@ __all__ = [
 ]
 
 SCHEMA = "rfac-bench/1"
-_UMASK = os.umask(0)
-os.umask(_UMASK)
 
 #: Per-step arrays of a trace: name -> (shape per step, unit, meaning). Row ``k`` is control step ``k``.
 TRACE_FIELDS: dict[str, tuple[tuple[int, ...], str, str]] = {
@@ -82,47 +81,8 @@ TRACE_FIELDS: dict[str, tuple[tuple[int, ...], str, str]] = {
 }
 
 
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` atomically (temporary file in the same folder, then ``os.replace``)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        os.chmod(tmp, 0o666 & ~_UMASK)  # mkstemp creates 0600; give the file the usual permissions
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
-
-
-def atomic_write_text(path: Path, text: str) -> None:
-    """Atomic text write (UTF-8), see :func:`atomic_write_bytes`."""
-    atomic_write_bytes(Path(path), text.encode("utf-8"))
-
-
-def clean_json(value: Any) -> Any:
-    """Plain JSON data: NaN/inf -> None, numpy -> python, tuples -> lists."""
-    if isinstance(value, Mapping):
-        return {str(k): clean_json(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [clean_json(v) for v in value]
-    if isinstance(value, np.ndarray):
-        return clean_json(value.tolist())
-    if isinstance(value, (np.floating, float)):
-        v = float(value)
-        return v if math.isfinite(v) else None
-    if isinstance(value, np.integer):
-        return int(value)
-    if isinstance(value, np.bool_):
-        return bool(value)
-    return value
+#: Plain-JSON conversion (NaN/inf -> None, numpy -> Python), shared with the other layers.
+clean_json = to_jsonable
 
 
 def _nan_from_json(value: Any) -> Any:

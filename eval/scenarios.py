@@ -51,6 +51,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
 
+from rfac_gym.io import to_jsonable
 from rfac_gym.model import ArmParams
 
 __all__ = [
@@ -116,21 +117,7 @@ def _unknown(keys: Any, valid: Any, where: str, origin: str) -> None:
                              f"{', '.join(valid)}")
 
 
-def _jsonable(value: Any) -> Any:
-    """Plain JSON/TOML-friendly copy (tuples -> lists, ArmParams -> dict, numpy -> python)."""
-    if isinstance(value, ArmParams):
-        return value.to_dict()
-    if isinstance(value, Mapping):
-        return {str(k): _jsonable(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_jsonable(v) for v in value]
-    if hasattr(value, "tolist") and not callable(value):
-        return value.tolist()
-    if hasattr(value, "item") and hasattr(value, "dtype"):
-        return value.item()
-    if callable(value):
-        return f"<callable {getattr(value, '__qualname__', type(value).__name__)}>"
-    return value
+_jsonable = to_jsonable
 
 
 def _deep_merge(base: Mapping[str, Any], over: Mapping[str, Any]) -> dict[str, Any]:
