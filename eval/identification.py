@@ -54,12 +54,11 @@ from pathlib import Path
 from typing import Any, Mapping, Sequence
 
 import numpy as np
-
-from rfac_gym.io import atomic_write_text as _atomic_write_text
-from rfac_gym.io import to_jsonable
 from numpy.typing import ArrayLike, NDArray
 from scipy import signal
 
+from rfac_gym.io import COEFFICIENT_FILE_KEYS, coefficients_dict, load_coefficients, save_coefficients, to_jsonable
+from rfac_gym.io import atomic_write_text as _atomic_write_text
 from rfac_gym.model import COEFFICIENT_FORMULAS, COEFFICIENTS, BASE_PARAMETERS, ArmModel, ArmParams
 
 __all__ = [
@@ -554,90 +553,11 @@ def relative_error(estimate_: ArrayLike, true: ArrayLike) -> NDArray[np.float64]
 # =====================================================================================================
 # Parameter files (plain JSON)
 # =====================================================================================================
-_FILE_KEYS = ("coefficients", "method", "arm", "base_parameters", "source")
-
-
-def coefficients_dict(values: ArrayLike | Mapping[str, float]) -> dict[str, float]:
-    """The 12 coefficients as ``{NAME: float}`` in the order of ``rfac_gym.COEFFICIENTS``."""
-    if isinstance(values, Mapping):
-        return _validate_coefficients(values, "coefficients")
-    v = np.asarray(values, dtype=np.float64)
-    if v.shape != (12,):
-        raise ValueError(f"expected 12 coefficients in the order {list(COEFFICIENTS)}, got shape {v.shape}")
-    return _validate_coefficients(dict(zip(COEFFICIENTS, v.tolist())), "coefficients")
-
-
-def _validate_coefficients(data: Any, where: str) -> dict[str, float]:
-    if not isinstance(data, Mapping):
-        raise ValueError(f"{where} must be an object {{NAME: value}} with NAME in {list(COEFFICIENTS)}, "
-                         f"got {type(data).__name__}")
-    unknown = [k for k in data if k not in COEFFICIENTS]
-    if unknown:
-        raise ValueError(f"{where}: unknown coefficient name(s) {unknown}; valid names: {list(COEFFICIENTS)}")
-    missing = [k for k in COEFFICIENTS if k not in data]
-    if missing:
-        raise ValueError(f"{where}: missing coefficient(s) {missing}; all of {list(COEFFICIENTS)} are required")
-    out: dict[str, float] = {}
-    for k in COEFFICIENTS:
-        v = data[k]
-        if isinstance(v, bool) or not isinstance(v, (int, float, np.floating, np.integer)) \
-                or not math.isfinite(float(v)):
-            raise ValueError(f"{where}: coefficient {k!r} must be a finite number, got {v!r}")
-        out[k] = float(v)
-    return out
-
-
-def save_parameters(path: str | os.PathLike[str], coefficients: ArrayLike | Mapping[str, float],
-                    method: str | None = None, arm: ArmParams | Mapping[str, float] | None = None,
-                    **extra: Any) -> Path:
-    """Write identified coefficients as plain JSON (atomically: temp file then ``os.replace``).
-
-    Format: ``{"coefficients": {NAME: value, ...}, "method": METHOD, "arm": {ArmParams fields}}`` with
-    ``method`` and ``arm`` optional (``arm`` records the arm the data came from, for reference only).
-    Extra keys allowed: ``base_parameters`` ({NAME: value} in ``rfac_gym.BASE_PARAMETERS``), ``source``.
-    """
-    unknown = sorted(set(extra) - set(_FILE_KEYS))
-    if unknown:
-        raise ValueError(f"unknown parameter-file key(s) {unknown}; valid: {list(_FILE_KEYS)}")
-    doc: dict[str, Any] = {"coefficients": coefficients_dict(coefficients)}
-    if method is not None:
-        doc["method"] = str(method)
-    if arm is not None:
-        doc["arm"] = (arm if isinstance(arm, ArmParams) else ArmParams.from_dict(arm)).to_dict()
-    doc.update(extra)
-    path = Path(path)
-    _atomic_write_text(path, json.dumps(doc, indent=2, sort_keys=False) + "\n")
-    return path
-
-
-def load_parameters(path: str | os.PathLike[str]) -> dict[str, float]:
-    """Read a parameter file written by :func:`save_parameters` (or by hand) and validate it.
-
-    Returns:
-        ``{NAME: value}`` for all 12 names of ``rfac_gym.COEFFICIENTS`` (in that order).
-
-    Raises:
-        ValueError: the file is not valid JSON, has no ``"coefficients"`` object, has an unknown top-level
-            key, or a coefficient is missing, unknown or not a finite number (the message names it).
-        FileNotFoundError: the file does not exist.
-    """
-    path = Path(path)
-    text = path.read_text(encoding="utf-8")
-    try:
-        doc = json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise ValueError(f"{path}: not valid JSON ({exc})") from exc
-    if not isinstance(doc, dict):
-        raise ValueError(f"{path}: expected a JSON object with key 'coefficients', got {type(doc).__name__}")
-    unknown = sorted(set(doc) - set(_FILE_KEYS))
-    if unknown:
-        raise ValueError(f"{path}: unknown key(s) {unknown}; valid keys: {list(_FILE_KEYS)}")
-    if "coefficients" not in doc:
-        raise ValueError(f"{path}: missing key 'coefficients' (an object {{NAME: value}} with NAME in "
-                         f"{list(COEFFICIENTS)})")
-    if "arm" in doc:
-        ArmParams.from_dict(doc["arm"])  # validates field names and values
-    return _validate_coefficients(doc["coefficients"], f"{path}: 'coefficients'")
+_FILE_KEYS = COEFFICIENT_FILE_KEYS
+_validate_coefficients = coefficients_dict
+#: The coefficient file lives in :mod:`rfac_gym.io` (one format for ``identify`` and ``policies.make(model=FILE)``).
+save_parameters = save_coefficients
+load_parameters = load_coefficients
 
 
 # =====================================================================================================

@@ -55,7 +55,6 @@ observation, (n_envs, 2) for a batch):
 
 from __future__ import annotations
 
-import json
 import math
 import os
 from dataclasses import dataclass
@@ -64,6 +63,7 @@ from typing import Any, ClassVar, Mapping, Sequence
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from rfac_gym.io import load_coefficients, read_coefficients
 from rfac_gym.model import COEFFICIENTS, ArmModel, ArmParams, COULOMB_SMOOTHING
 
 __all__ = [
@@ -222,43 +222,19 @@ class NominalModel:
 
     @classmethod
     def from_mapping(cls, data: Mapping[str, Any], source: str = "mapping") -> "NominalModel":
-        """From ``{"coefficients": {NAME: value}}`` (other top-level keys ignored) or ``{NAME: value}``.
+        """From ``{"coefficients": {NAME: value}, ...}`` or ``{NAME: value}`` (:func:`rfac_gym.io.read_coefficients`).
 
         Raises:
             ValueError: on unknown or missing coefficient names, or non-numeric / non-finite values.
         """
-        if not isinstance(data, Mapping):
-            raise ValueError(f"{source}: expected a JSON object, got {type(data).__name__}")
-        coeffs = data["coefficients"] if "coefficients" in data else data
-        if not isinstance(coeffs, Mapping):
-            raise ValueError(f"{source}: 'coefficients' must be an object {{NAME: value}}")
-        unknown = sorted(set(coeffs) - set(COEFFICIENTS))
-        missing = [n for n in COEFFICIENTS if n not in coeffs]
-        if unknown or missing:
-            raise ValueError(
-                f"{source}: bad coefficient names (unknown: {unknown}, missing: {missing}); "
-                f"a coefficient file must give exactly {list(COEFFICIENTS)}"
-            )
-        vals = []
-        for n in COEFFICIENTS:
-            v = coeffs[n]
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(float(v)):
-                raise ValueError(f"{source}: coefficient {n!r} must be a finite number, got {v!r}")
-            vals.append(float(v))
-        return cls(vals, source=source)
+        coeffs = read_coefficients(data, source)
+        return cls([coeffs[n] for n in COEFFICIENTS], source=source)
 
     @classmethod
     def from_json(cls, path: str | os.PathLike[str]) -> "NominalModel":
         """Load identified coefficients from a JSON file (see :meth:`from_mapping`)."""
-        path = os.fspath(path)
-        try:
-            with open(path, encoding="utf-8") as fh:
-                data = json.load(fh)
-        except FileNotFoundError:
-            raise ValueError(f"coefficient file {path!r} does not exist") from None
-        except json.JSONDecodeError as exc:
-            raise ValueError(f"coefficient file {path!r} is not valid JSON: {exc}") from None
-        return cls.from_mapping(data, source=path)
+        coeffs = load_coefficients(path)
+        return cls([coeffs[n] for n in COEFFICIENTS], source=os.fspath(path))
 
     # -- fast batched evaluation (q, qd, a of shape (n, 2)) ----------------------------------------------
     def torque(self, q: NDArray, qd: NDArray, a: NDArray, cs: tuple[NDArray, NDArray] | None = None) -> NDArray:

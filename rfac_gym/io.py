@@ -1,4 +1,4 @@
-"""Small file helpers shared by every layer: atomic writes and plain-JSON conversion.
+"""Small file helpers shared by every layer: atomic writes, plain-JSON conversion and the coefficient file.
 
 Results and trained models must survive an interrupted run, so every file the project writes goes through
 :func:`atomic_write_bytes` (a temporary file in the same folder, fsync, then ``os.replace``): a reader sees
@@ -14,8 +14,12 @@ from pathlib import Path
 from typing import Any, Mapping
 
 import numpy as np
+from numpy.typing import ArrayLike
 
-__all__ = ["atomic_write_bytes", "atomic_write_text", "to_jsonable"]
+from .model import COEFFICIENTS, ArmParams
+
+__all__ = ["atomic_write_bytes", "atomic_write_text", "to_jsonable", "COEFFICIENT_FILE_KEYS",
+           "coefficients_dict", "read_coefficients", "load_coefficients", "save_coefficients"]
 
 _UMASK = os.umask(0)
 os.umask(_UMASK)
@@ -49,8 +53,6 @@ def atomic_write_text(path: str | os.PathLike[str], text: str) -> None:
 def to_jsonable(value: Any) -> Any:
     """Plain JSON data: ``ArmParams`` -> dict, numpy -> Python, tuples -> lists, NaN/inf -> None, callables ->
     ``"<callable name>"`` (a description, since code is never serialised)."""
-    from .model import ArmParams
-
     if isinstance(value, ArmParams):
         return value.to_dict()
     if isinstance(value, Mapping):
@@ -69,3 +71,102 @@ def to_jsonable(value: Any) -> Any:
     if callable(value):
         return f"<callable {getattr(value, '__qualname__', type(value).__name__)}>"
     return value
+
+
+# -- the coefficient file ---------------------------------------------------------------------------------
+#: Top-level keys of a coefficient file: ``{"coefficients": {NAME: value}}`` is required; ``method``, ``arm``
+#: (the ArmParams the data came from, for reference), ``base_parameters``, ``source`` and ``meta`` are optional.
+COEFFICIENT_FILE_KEYS: tuple[str, ...] = ("coefficients", "method", "arm", "base_parameters", "source", "meta")
+
+
+def coefficients_dict(values: ArrayLike | Mapping[str, Any], where: str = "coefficients") -> dict[str, float]:
+    """The 12 lumped coefficients as ``{NAME: float}`` in the order of :data:`rfac_gym.COEFFICIENTS`.
+
+    Accepts a mapping (every name exactly once) or a sequence of 12 numbers in that order.
+
+    Raises:
+        ValueError: naming the unknown, missing or non-finite coefficient.
+    """
+    if not isinstance(values, Mapping):
+        v = np.asarray(values, dtype=np.float64)
+        if v.shape != (12,):
+            raise ValueError(f"expected 12 coefficients in the order {list(COEFFICIENTS)}, got shape {v.shape}")
+        values = dict(zip(COEFFICIENTS, v.tolist()))
+    unknown = [k for k in values if k not in COEFFICIENTS]
+    if unknown:
+        raise ValueError(f"{where}: unknown coefficient name(s) {unknown}; valid names: {list(COEFFICIENTS)}")
+    missing = [k for k in COEFFICIENTS if k not in values]
+    if missing:
+        raise ValueError(f"{where}: missing coefficient(s) {missing}; all of {list(COEFFICIENTS)} are required")
+    out: dict[str, float] = {}
+    for k in COEFFICIENTS:
+        v = values[k]
+        if isinstance(v, bool) or not isinstance(v, (int, float, np.floating, np.integer)) \
+                or not math.isfinite(float(v)):
+            raise ValueError(f"{where}: coefficient {k!r} must be a finite number, got {v!r}")
+        out[k] = float(v)
+    return out
+
+
+def read_coefficients(doc: Any, where: str = "coefficient file") -> dict[str, float]:
+    """Validate a parsed coefficient document: ``{"coefficients": {NAME: value}, ...}`` or flat ``{NAME: value}``.
+
+    Raises:
+        ValueError: not an object, an unknown top-level key, a missing ``coefficients``, an invalid ``arm``, or
+            a bad coefficient (the message names it).
+    """
+    if not isinstance(doc, Mapping):
+        raise ValueError(f"{where}: expected a JSON object with key 'coefficients', got {type(doc).__name__}")
+    if "coefficients" not in doc and set(doc) & set(COEFFICIENTS):
+        return coefficients_dict(doc, where)  # the flat form
+    unknown = sorted(set(doc) - set(COEFFICIENT_FILE_KEYS))
+    if unknown:
+        raise ValueError(f"{where}: unknown key(s) {unknown}; valid keys: {list(COEFFICIENT_FILE_KEYS)}")
+    if "coefficients" not in doc:
+        raise ValueError(f"{where}: missing key 'coefficients' (an object {{NAME: value}} with NAME in "
+                         f"{list(COEFFICIENTS)})")
+    if "arm" in doc:
+        ArmParams.from_dict(doc["arm"])  # validates field names and values
+    if not isinstance(doc["coefficients"], Mapping):
+        raise ValueError(f"{where}: 'coefficients' must be an object {{NAME: value}} with NAME in "
+                         f"{list(COEFFICIENTS)}")
+    return coefficients_dict(doc["coefficients"], f"{where}: 'coefficients'")
+
+
+def load_coefficients(path: str | os.PathLike[str]) -> dict[str, float]:
+    """Read and validate a coefficient file (plain JSON, never a pickle); see :func:`read_coefficients`."""
+    import json
+
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ValueError(f"coefficient file {str(path)!r} does not exist") from None
+    try:
+        doc = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{path}: not valid JSON ({exc})") from None
+    return read_coefficients(doc, str(path))
+
+
+def save_coefficients(path: str | os.PathLike[str], coefficients: ArrayLike | Mapping[str, Any],
+                      method: str | None = None, arm: ArmParams | Mapping[str, Any] | None = None,
+                      **extra: Any) -> Path:
+    """Write a coefficient file atomically: ``{"coefficients": {...}, "method": ..., "arm": {...}, ...}``.
+
+    ``extra`` may hold ``base_parameters``, ``source`` and ``meta``; any other key raises ``ValueError``.
+    """
+    import json
+
+    unknown = sorted(set(extra) - set(COEFFICIENT_FILE_KEYS))
+    if unknown:
+        raise ValueError(f"unknown parameter-file key(s) {unknown}; valid: {list(COEFFICIENT_FILE_KEYS)}")
+    doc: dict[str, Any] = {"coefficients": coefficients_dict(coefficients)}
+    if method is not None:
+        doc["method"] = str(method)
+    if arm is not None:
+        doc["arm"] = (arm if isinstance(arm, ArmParams) else ArmParams.from_dict(arm)).to_dict()
+    doc.update(to_jsonable(extra))
+    path = Path(path)
+    atomic_write_text(path, json.dumps(doc, indent=2) + "\n")
+    return path

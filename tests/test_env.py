@@ -194,3 +194,14 @@ def test_true_model_and_motor_constants_are_exposed():
     assert env.model.params.payload == 0.2
     assert np.allclose(env.tau_max, env.arm.torque_per_amp * env.arm.i_max)
     assert rfac_gym.ENV_ID == "RFAC-Arm2-v0"
+
+
+def test_every_keyword_is_documented_and_unknown_keywords_raise():
+    import inspect
+
+    doc = RFACArm2Env.__doc__
+    for name in inspect.signature(RFACArm2Env.__init__).parameters:
+        if name != "self":
+            assert f"``{name}``" in doc, f"keyword {name!r} is not documented in RFACArm2Env's docstring"
+    with pytest.raises(TypeError, match="omgea"):
+        gym.make("RFAC-Arm2-v0", omgea=4.0)
