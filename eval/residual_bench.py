@@ -168,7 +168,7 @@ def _clean(v: Any) -> Any:
 
 
 class _factory:
-    """A picklable-free factory with a label (the harness calls it with the episode's env)."""
+    """A named factory ``env -> agent`` (the harness calls it with the env of each episode)."""
 
     def __init__(self, loader: Any, path: str, name: str) -> None:
         self.loader, self.path, self.__name__ = loader, path, name
