@@ -31,7 +31,6 @@ untrained hybrid *is* its base controller (deterministic action ``tanh(0) = 0`` 
 from __future__ import annotations
 
 import json
-import math
 import os
 import zipfile
 from pathlib import Path
@@ -40,6 +39,8 @@ from typing import Any, Mapping, Sequence
 import gymnasium as gym
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+
+from rfac_gym.io import to_jsonable
 
 from .residual import ResidualComposer, make_base, rate_to_decimation
 
@@ -348,25 +349,11 @@ class HybridAgent:
 
 # -- files -------------------------------------------------------------------------------------------
 def _jsonable(value: Any) -> Any:
-    from rfac_gym.model import ArmParams
-
-    if isinstance(value, ArmParams):
-        return value.to_dict()
-    if isinstance(value, Mapping):
-        return {str(k): _jsonable(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_jsonable(v) for v in value]
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    if isinstance(value, (np.floating, np.integer, np.bool_)):
-        return value.item()
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    if isinstance(value, (str, int, float, bool, type(None))):
-        return value
-    if isinstance(value, os.PathLike):
-        return os.fspath(value)
-    raise ValueError(f"{value!r} ({type(value).__name__}) cannot be stored in an agent file")
+    """Plain JSON for agent files (:func:`rfac_gym.io.to_jsonable`, strict): a callable or object raises."""
+    try:
+        return to_jsonable(value, strict=True)
+    except ValueError as exc:
+        raise ValueError(str(exc).replace("as plain JSON", "in an agent file")) from None
 
 
 def _load_kwargs(model: Any) -> dict[str, Any]:

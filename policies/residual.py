@@ -24,9 +24,10 @@ Two injection points are offered:
         delta'' + Kv delta' + Kp delta = r          (Kp, Kv = the base controller's own gains)
 
     and the base sees ``q_d + delta``, ``qd_d + delta'``, ``qdd_d + delta''``. For the RFAC law this adds
-    *exactly* ``r`` to the torque command, ``delta'' + Kv delta' + Kp delta = r``, and the estimator, which only
-    ever sees a consistent reference, computes ``X_base = X - r = phi_hat - phi``: it is *told* the residual it
-    applied and keeps estimating ``phi`` instead of cancelling ``r``. The tracking error then obeys
+    *exactly* ``r`` to its reference term: ``tau - phi_hat = qdd_d - Kv e' - Kp e + r`` with ``e`` the error to the
+    true reference (because ``delta'' + Kv delta' + Kp delta = r``), and the estimator, which only ever sees a
+    consistent reference, computes ``X_base = X - r = phi_hat - phi``: it is *told* the residual it applied and
+    keeps estimating ``phi`` instead of cancelling ``r``. The tracking error then obeys
     ``e'' + Kv e' + Kp e = phi_tilde + r`` (unit-inertia idealisation of eq. 20): a residual ``r = -phi_tilde``
     removes the error left by the estimator's lag. A constant ``r`` moves the arm to ``q_d + r / Kp`` in steady
     state (``tests/test_residual.py`` checks both statements). For ``ctc`` the added torque is ``M_hat r``

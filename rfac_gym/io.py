@@ -50,24 +50,34 @@ def atomic_write_text(path: str | os.PathLike[str], text: str) -> None:
     atomic_write_bytes(path, text.encode("utf-8"))
 
 
-def to_jsonable(value: Any) -> Any:
-    """Plain JSON data: ``ArmParams`` -> dict, numpy -> Python, tuples -> lists, NaN/inf -> None, callables ->
-    ``"<callable name>"`` (a description, since code is never serialised)."""
+def to_jsonable(value: Any, strict: bool = False) -> Any:
+    """Plain JSON data: ``ArmParams`` -> dict, numpy -> Python, tuples -> lists, paths -> str, NaN/inf -> None.
+
+    With ``strict=False`` a callable becomes the description ``"<callable name>"`` (code is never serialised)
+    and other objects pass through; with ``strict=True`` (files that must be loaded back exactly, such as agent
+    configurations) anything that is not plain data raises ``ValueError`` naming it.
+    """
     if isinstance(value, ArmParams):
         return value.to_dict()
     if isinstance(value, Mapping):
-        return {str(k): to_jsonable(v) for k, v in value.items()}
+        return {str(k): to_jsonable(v, strict) for k, v in value.items()}
     if isinstance(value, (list, tuple)):
-        return [to_jsonable(v) for v in value]
+        return [to_jsonable(v, strict) for v in value]
     if isinstance(value, np.ndarray):
-        return to_jsonable(value.tolist())
-    if isinstance(value, np.bool_):
+        return to_jsonable(value.tolist(), strict)
+    if isinstance(value, (bool, np.bool_)):
         return bool(value)
-    if isinstance(value, np.integer):
+    if isinstance(value, (int, np.integer)):
         return int(value)
     if isinstance(value, (np.floating, float)):
         v = float(value)
         return v if math.isfinite(v) else None
+    if value is None or isinstance(value, str):
+        return value
+    if isinstance(value, os.PathLike):
+        return os.fspath(value)
+    if strict:
+        raise ValueError(f"{value!r} ({type(value).__name__}) cannot be stored as plain JSON")
     if callable(value):
         return f"<callable {getattr(value, '__qualname__', type(value).__name__)}>"
     return value
