@@ -224,7 +224,7 @@ def plot_paths(traces: Sequence[tuple[str, Any]], scenario_name: str = "", path:
     n = max(1, len(traces))
     ncols = min(4, n)
     nrows = math.ceil(n / ncols)
-    fig = _figure((3.6 * ncols + 0.4, 3.6 * nrows + 0.6), left=0.07, right=0.98, bottom=0.1 / nrows,
+    fig = _figure((3.6 * ncols + 0.4, 3.6 * nrows + 0.6), left=0.07, right=0.98, bottom=0.5 / (3.6 * nrows + 0.6),
                   top=1 - 0.75 / (3.6 * nrows + 0.6), wspace=0.35, hspace=0.45)
     axs = np.atleast_1d(fig.subplots(nrows, ncols, squeeze=False)).reshape(-1)
     for i, (label, tr) in enumerate(traces):
