@@ -8,20 +8,32 @@ scenario::
     print(res.format_table()); res.plot()
 
 Modules: :mod:`eval.metrics` (metric definitions), :mod:`eval.scenarios` (scenarios as TOML/dict data),
-:mod:`eval.harness` (episodes, policies, parallel runs, resume), :mod:`eval.results` (result objects and
-files), :mod:`eval.plots` (the paper's figures), :mod:`eval.cli` (``rfac-bench``), :mod:`eval.perf`
-(``rfac-bench perf``).
+:mod:`eval.harness` (episodes, policies, parallel runs), :mod:`eval.runs` (the run folder's layout and
+resume), :mod:`eval.results` (result objects and files), :mod:`eval.plots` (the paper's figures),
+:mod:`eval.cli` (``rfac-bench``), :mod:`eval.perf` (``rfac-bench perf``).
 """
 
-from .harness import (PolicyPredictor, evaluate, parse_policy_spec, register_agent_loader, resolve_policy,
-                      run_episode)
+from .harness import PolicyPredictor, evaluate, parse_policy_spec, register_agent_loader, resolve_policy, run_episode
 from .metrics import METRICS, aggregate, episode_metrics
 from .results import EpisodeResult, PolicyResult, Results, Trace
 from .scenarios import Scenario, list_scenarios, load_scenario, scenario_names
 
 __all__ = [
-    "evaluate", "run_episode", "resolve_policy", "parse_policy_spec", "register_agent_loader", "PolicyPredictor",
-    "load_scenario", "list_scenarios", "scenario_names", "Scenario",
-    "Results", "PolicyResult", "EpisodeResult", "Trace",
-    "METRICS", "episode_metrics", "aggregate",
+    "evaluate",
+    "run_episode",
+    "resolve_policy",
+    "parse_policy_spec",
+    "register_agent_loader",
+    "PolicyPredictor",
+    "load_scenario",
+    "list_scenarios",
+    "scenario_names",
+    "Scenario",
+    "Results",
+    "PolicyResult",
+    "EpisodeResult",
+    "Trace",
+    "METRICS",
+    "episode_metrics",
+    "aggregate",
 ]

@@ -19,9 +19,10 @@ import os
 import sys
 import time
 import traceback
+from collections.abc import Sequence
 from pathlib import Path
 from types import SimpleNamespace
-from typing import Any, Sequence
+from typing import Any
 
 __all__ = ["main", "SUBCOMMANDS", "build_parser", "UsageError", "DEFAULT_RUNS_DIR"]
 
@@ -33,6 +34,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "perf": ("eval.perf", "measure env steps/s, controller cost per step and compare wall time"),
     "identify": ("eval.identification", "identify the arm's model coefficients (paper Sec. IV)"),
     "train": ("eval.training", "train a residual RL agent on top of a controller"),
+    "report": ("eval.cli:REPORT", "rewrite the generated tables of the docs from run folders"),
 }
 
 #: Parent folder of the run folders that ``compare`` names when ``--out`` is not given.
@@ -66,29 +68,49 @@ def _split_list(values: Sequence[str] | None) -> list[str]:
 
 # -- compare ---------------------------------------------------------------------------------------
 def _compare_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--policies", nargs="+", metavar="POLICY", default=None,
-                   help="controller names (comma or space separated; 'all' = every controller), with optional "
-                        "keywords as NAME:KEY=VALUE (e.g. rfac:order=2, ctc:model=true for the oracle), or paths "
-                        "to saved agents (*.zip). Default: all controllers plus the oracle ctc:model=true and "
-                        "rfac:order=2")
-    p.add_argument("--scenario", default="paper", metavar="NAME|FILE",
-                   help="a shipped scenario name (see 'rfac-bench list scenarios') or a .toml/.json file "
-                        "(default: paper)")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="override a scenario value, e.g. --set env.duration=2 --set metrics.transient=0.5 "
-                        "(repeatable; values are TOML)")
+    p.add_argument(
+        "--policies",
+        nargs="+",
+        metavar="POLICY",
+        default=None,
+        help="controller names (comma or space separated; 'all' = every controller), with optional "
+        "keywords as NAME:KEY=VALUE (e.g. rfac:order=2, ctc:model=true for the oracle), or paths "
+        "to saved agents (*.zip). Default: all controllers plus the oracle ctc:model=true and "
+        "rfac:order=2",
+    )
+    p.add_argument(
+        "--scenario",
+        default="paper",
+        metavar="NAME|FILE",
+        help="a shipped scenario name (see 'rfac-bench list scenarios') or a .toml/.json file (default: paper)",
+    )
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a scenario value, e.g. --set env.duration=2 --set metrics.transient=0.5 "
+        "(repeatable; values are TOML)",
+    )
     p.add_argument("--seeds", type=int, default=1, metavar="N", help="number of seeds per policy (default: 1)")
     p.add_argument("--first-seed", type=int, default=0, metavar="S", help="first seed (default: 0)")
-    p.add_argument("--jobs", type=int, default=1, metavar="N",
-                   help="parallel episodes across processes (default: 1)")
-    p.add_argument("--out", default=None, metavar="DIR",
-                   help=f"output folder (default: {DEFAULT_RUNS_DIR}/<scenario>-<date>-<time>)")
-    p.add_argument("--resume", action="store_true",
-                   help="skip episodes already saved in the output folder (without --out: the newest run of "
-                        "the same scenario)")
+    p.add_argument("--jobs", type=int, default=1, metavar="N", help="parallel episodes across processes (default: 1)")
+    p.add_argument(
+        "--out",
+        default=None,
+        metavar="DIR",
+        help=f"output folder (default: {DEFAULT_RUNS_DIR}/<scenario>-<date>-<time>)",
+    )
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help="skip episodes already saved in the output folder (without --out: the newest run of the same scenario)",
+    )
     p.add_argument("--no-plots", action="store_true", help="do not draw figures")
-    p.add_argument("--json", default=None, metavar="FILE",
-                   help="also write the results JSON to FILE ('-' for standard output)")
+    p.add_argument(
+        "--json", default=None, metavar="FILE", help="also write the results JSON to FILE ('-' for standard output)"
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bar or per-policy lines")
 
 
@@ -104,24 +126,29 @@ def _default_policies() -> list[str]:
 
 
 def _find_resume_dir(scenario: Any) -> Path:
+    from .runs import run_file
+
     root = Path(DEFAULT_RUNS_DIR)
     digest = scenario.digest()
-    candidates = sorted(root.glob(f"{scenario.name}-*"), key=lambda p: p.stat().st_mtime, reverse=True) \
-        if root.is_dir() else []
+    candidates = (
+        sorted(root.glob(f"{scenario.name}-*"), key=lambda p: p.stat().st_mtime, reverse=True) if root.is_dir() else []
+    )
     for c in candidates:
         try:
-            if json.loads((c / "run.json").read_text(encoding="utf-8")).get("scenario_digest") == digest:
+            if json.loads(run_file(c).read_text(encoding="utf-8")).get("scenario_digest") == digest:
                 return c
         except (OSError, ValueError):
             continue
-    raise UsageError(f"--resume: no earlier run of scenario {scenario.name!r} with the same settings under "
-                     f"{root}/; pass --out DIR")
+    raise UsageError(
+        f"--resume: no earlier run of scenario {scenario.name!r} with the same settings under {root}/; pass --out DIR"
+    )
 
 
 def run_compare(args: argparse.Namespace) -> int:
     """``rfac-bench compare``: evaluate, print the table, save JSON/CSV/Markdown/figures."""
     from .harness import check_policy_specs, evaluate
     from .results import summary_line
+    from .runs import figures_dir
     from .scenarios import load_scenario
 
     try:
@@ -133,7 +160,7 @@ def run_compare(args: argparse.Namespace) -> int:
         specs = _split_list(args.policies) or ["all"]
         if "all" in specs:
             i = specs.index("all")
-            specs[i:i + 1] = [n for n in _default_policies() if n not in specs]
+            specs[i : i + 1] = [n for n in _default_policies() if n not in specs]
         if len(set(specs)) != len(specs):
             raise UsageError(f"--policies lists a policy twice: {specs}")
         check_policy_specs(specs)
@@ -159,8 +186,10 @@ def run_compare(args: argparse.Namespace) -> int:
     def say(text: str = "") -> None:
         print(text, file=human, flush=True)
 
-    say(f"rfac-bench compare: scenario '{scenario.name}' ({scenario.origin}), {len(specs)} policies x "
-          f"{len(seeds)} seed(s), {scenario.duration:g} s episodes; output folder {out}")
+    say(
+        f"rfac-bench compare: scenario '{scenario.name}' ({scenario.origin}), {len(specs)} policies x "
+        f"{len(seeds)} seed(s), {scenario.duration:g} s episodes; output folder {out}"
+    )
 
     def done(pr: Any) -> None:
         if args.quiet:
@@ -171,11 +200,15 @@ def run_compare(args: argparse.Namespace) -> int:
 
     t0 = time.perf_counter()
     try:
-        results = evaluate(specs, scenario, seeds, jobs=args.jobs, out=out, resume=args.resume,
-                           progress=progress, on_policy_done=done)
+        results = evaluate(
+            specs, scenario, seeds, jobs=args.jobs, out=out, resume=args.resume, progress=progress, on_policy_done=done
+        )
     except KeyboardInterrupt:
-        print(f"\ninterrupted: finished episodes are saved in {out}/episodes; rerun the same command with "
-              f"--resume{'' if args.out else ' (or --out ' + str(out) + ' --resume)'} to continue", file=sys.stderr)
+        print(
+            f"\ninterrupted: finished episodes are saved in {out}/episodes; rerun the same command with "
+            f"--resume{'' if args.out else ' (or --out ' + str(out) + ' --resume)'} to continue",
+            file=sys.stderr,
+        )
         return 130
     except ValueError as exc:
         raise UsageError(str(exc)) from exc
@@ -185,10 +218,10 @@ def run_compare(args: argparse.Namespace) -> int:
     t1 = time.perf_counter()
     figures: list[str] = []
     if not args.no_plots:
-        figures = results.plot(out / "figures", jobs=args.jobs)
+        figures = results.plot(figures_dir(out), jobs=args.jobs)
     total = time.perf_counter() - t0
     results.info.update({"wall_s_figures": time.perf_counter() - t1, "wall_s_total": total})
-    results.to_json(out / "results.json")
+    results.to_json(paths["json"])
     say()
     say(results.format_table())
     say()
@@ -198,14 +231,20 @@ def run_compare(args: argparse.Namespace) -> int:
         else:
             results.to_json(args.json)
             paths["json_copy"] = args.json
-    say(f"wrote {paths['json']}, {paths['csv']}, {paths['summary_csv']}, {paths['markdown']}, "
-          f"{paths['scenario']}" + (f" and {len(figures)} figures in {out / 'figures'}" if figures else ""))
-    say(f"wall time {total:.1f} s (episodes {wall:.1f} s"
-          + (f", figures {results.info['wall_s_figures']:.1f} s)" if figures else ")"))
+    say(
+        f"wrote {paths['json']}, {paths['csv']}, {paths['summary_csv']}, {paths['markdown']}, "
+        f"{paths['scenario']}" + (f" and {len(figures)} figures in {figures_dir(out)}" if figures else "")
+    )
+    say(
+        f"wall time {total:.1f} s (episodes {wall:.1f} s"
+        + (f", figures {results.info['wall_s_figures']:.1f} s)" if figures else ")")
+    )
     failed = sum(len(p.failed_seeds) for p in results.policies)
     if failed:
-        print(f"{failed} episode(s) FAILED (tracebacks in {out}/episodes/*.error.txt); rerun with --resume to "
-              f"retry them", file=sys.stderr)
+        print(
+            f"{failed} episode(s) FAILED (tracebacks in {out}/episodes/*.error.txt); rerun with --resume to retry them",
+            file=sys.stderr,
+        )
         return 1
     return 0
 
@@ -215,8 +254,13 @@ COMPARE = SimpleNamespace(add_arguments=_compare_arguments, run=run_compare)
 
 # -- list ------------------------------------------------------------------------------------------
 def _list_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("what", nargs="?", default="all", choices=("all", "policies", "scenarios", "metrics"),
-                   help="what to list (default: all)")
+    p.add_argument(
+        "what",
+        nargs="?",
+        default="all",
+        choices=("all", "policies", "scenarios", "metrics"),
+        help="what to list (default: all)",
+    )
 
 
 def _policy_descriptions() -> dict[str, str]:
@@ -229,7 +273,7 @@ def _policy_descriptions() -> dict[str, str]:
         if callable(describe):
             try:
                 text = str(describe(name))
-            except Exception:  # noqa: BLE001 - a missing description must not break listing
+            except Exception:
                 text = ""
         if not text:
             cls = getattr(policies, "CONTROLLERS", {}).get(name) if hasattr(policies, "CONTROLLERS") else None
@@ -246,8 +290,10 @@ def run_list(args: argparse.Namespace) -> int:
     from .scenarios import list_scenarios
 
     if args.what in ("all", "policies"):
-        print("policies (controllers; also NAME:KEY=VALUE and saved agents *.zip; [model] = gets the scenario's "
-              "nominal model unless model= is given):")
+        print(
+            "policies (controllers; also NAME:KEY=VALUE and saved agents *.zip; [model] = gets the scenario's "
+            "nominal model unless model= is given):"
+        )
         for name, text in _policy_descriptions().items():
             print(f"  {name:<12} {'[model] ' if takes_model(name) else ''}{text}")
     if args.what in ("all", "scenarios"):
@@ -264,6 +310,48 @@ def run_list(args: argparse.Namespace) -> int:
 LIST = SimpleNamespace(add_arguments=_list_arguments, run=run_list)
 
 
+# -- report ----------------------------------------------------------------------------------------
+def _report_arguments(p: argparse.ArgumentParser) -> None:
+    p.description = (
+        "Rewrite the blocks <!-- report:RUN/TABLE --> ... <!-- /report:RUN/TABLE --> of the docs "
+        "from run folders (eval.report); text outside the blocks is never changed."
+    )
+    p.add_argument(
+        "runs",
+        nargs="+",
+        metavar="RUN_DIR",
+        help="a folder written by 'rfac-bench compare --out', 'rfac-bench identify --out', "
+        "'rfac-bench perf --json' or 'python -m eval.residual_bench --out' (or its results file); "
+        "NAME=RUN_DIR names it (default: the scenario for compare, identify-<arm> for identify, "
+        "perf, residual-<scenario>)",
+    )
+    p.add_argument(
+        "--docs",
+        default="docs",
+        metavar="PATH",
+        help="a folder of pages (its *.md files and the README.md beside it) or one Markdown page (default: docs)",
+    )
+    p.add_argument(
+        "--check", action="store_true", help="write nothing; exit 1 if a block differs from what the runs give"
+    )
+
+
+def run_report(args: argparse.Namespace) -> int:
+    """``rfac-bench report``: re-render the docs' generated tables (:func:`eval.report.update_docs`)."""
+    from .report import ReportError, update_docs
+
+    try:
+        summary = update_docs(args.runs, args.docs, check=args.check)
+    except ReportError as exc:
+        raise UsageError(str(exc)) from exc
+    for line in summary.lines(check=args.check):
+        print(line)
+    return 1 if args.check and summary.changed else 0
+
+
+REPORT = SimpleNamespace(add_arguments=_report_arguments, run=run_report)
+
+
 # -- main ------------------------------------------------------------------------------------------
 def _command_in(argv: Sequence[str]) -> str | None:
     for a in argv:
@@ -277,7 +365,8 @@ def build_parser(argv: Sequence[str] = ()) -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="rfac-bench",
         description="Benchmark of the paper's adaptive controllers (and any SB3 policy) on the RFAC-Arm2-v0 arm.",
-        epilog="'rfac-bench compare' with no options runs every controller on the paper's scenario.")
+        epilog="'rfac-bench compare' with no options runs every controller on the paper's scenario.",
+    )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     wanted = _command_in(argv)
     for name, (provider, help_text) in SUBCOMMANDS.items():
@@ -311,7 +400,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"\nrfac-bench {args.command}: interrupted", file=sys.stderr)
         return 130
-    except Exception:  # noqa: BLE001
+    except Exception:
         traceback.print_exc()
         return 1
 

@@ -13,31 +13,29 @@ wall time of ``predict``; :func:`eval.metrics.episode_metrics` turns that into m
 
 With an output folder every finished episode is written at once, atomically (``episodes/<policy>.s<seed>
 .npz`` then ``.json``), so an interrupted or crashed run loses nothing already computed, and ``resume=True``
-skips the episodes already on disk (after checking they were computed for the same scenario).
+skips the episodes already on disk (after checking they were computed for the same scenario). The folder's
+layout and the resume check live in :mod:`eval.runs`.
 """
 
 from __future__ import annotations
 
 import concurrent.futures as cf
 import contextlib
-import datetime as _dt
-import hashlib
-import json
-import math
 import os
-import re
 import signal
 import sys
 import time
 import traceback
 import warnings
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from pathlib import Path
-from typing import Any, Callable, Iterable, Mapping, Protocol, Sequence, runtime_checkable
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
+from . import runs
 from .metrics import episode_metrics
-from .results import EpisodeResult, PolicyResult, Results, Trace, atomic_write_text, clean_json
+from .results import EpisodeResult, PolicyResult, Results, Trace
 from .scenarios import Scenario, load_scenario
 
 __all__ = [
@@ -48,7 +46,6 @@ __all__ = [
     "parse_policy_spec",
     "policy_names",
     "register_agent_loader",
-    "episode_paths",
     "EpisodeError",
     "takes_model",
     "check_policy_specs",
@@ -59,8 +56,9 @@ __all__ = [
 class PolicyPredictor(Protocol):
     """Anything with SB3's ``predict`` (``stable_baselines3.common.type_aliases.PolicyPredictor``)."""
 
-    def predict(self, observation: Any, state: Any = None, episode_start: Any = None,
-                deterministic: bool = False) -> tuple[Any, Any]: ...
+    def predict(
+        self, observation: Any, state: Any = None, episode_start: Any = None, deterministic: bool = False
+    ) -> tuple[Any, Any]: ...
 
 
 class EpisodeError(RuntimeError):
@@ -101,11 +99,15 @@ def _agent_loader(path: str) -> AgentLoader:
                 loader = None
             if loader is not None:
                 return loader
-        raise ValueError(f"cannot load saved agent {path!r}: this installation has no agent loader "
-                         f"(policies.load_agent is missing); valid controller names: {', '.join(policy_names())}")
-    raise ValueError(f"no loader for agent file {path!r} (known suffixes: "
-                     f"{', '.join(sorted({'.zip', *_AGENT_LOADERS}))}); valid controller names: "
-                     f"{', '.join(policy_names())}")
+        raise ValueError(
+            f"cannot load saved agent {path!r}: this installation has no agent loader "
+            f"(policies.load_agent is missing); valid controller names: {', '.join(policy_names())}"
+        )
+    raise ValueError(
+        f"no loader for agent file {path!r} (known suffixes: "
+        f"{', '.join(sorted({'.zip', *_AGENT_LOADERS}))}); valid controller names: "
+        f"{', '.join(policy_names())}"
+    )
 
 
 def policy_names() -> tuple[str, ...]:
@@ -180,8 +182,10 @@ def check_policy_specs(specs: Sequence[Any]) -> None:
 
             close = difflib.get_close_matches(name, names, n=1)
             hint = f" (did you mean {close[0]!r}?)" if close else ""
-            raise ValueError(f"unknown policy {name!r}{hint}; valid controller names: {', '.join(names)} "
-                             f"(or a path to a saved agent, *.zip)")
+            raise ValueError(
+                f"unknown policy {name!r}{hint}; valid controller names: {', '.join(names)} "
+                f"(or a path to a saved agent, *.zip)"
+            )
 
 
 def resolve_policy(spec: Any, env: Any, scenario: Scenario | None = None) -> PolicyPredictor:
@@ -204,8 +208,9 @@ def resolve_policy(spec: Any, env: Any, scenario: Scenario | None = None) -> Pol
             raise TypeError(f"policy factory {spec!r} returned {type(policy).__name__}, which has no predict()")
         return policy
     if not isinstance(spec, str):
-        raise TypeError(f"a policy must be a name, a path, an object with predict() or a factory; got "
-                        f"{type(spec).__name__}")
+        raise TypeError(
+            f"a policy must be a name, a path, an object with predict() or a factory; got {type(spec).__name__}"
+        )
     name, kwargs = parse_policy_spec(spec)
     if _is_agent_path(name):
         if not Path(name).is_file():
@@ -228,8 +233,9 @@ def _estimate(policy: Any, attr: str) -> Any:
     return a[:2] if a.size >= 2 else None
 
 
-def run_episode(policy: Any, scenario: Any = "paper", seed: int = 0, label: str | None = None,
-                keep_trace: bool = True) -> EpisodeResult:
+def run_episode(
+    policy: Any, scenario: Any = "paper", seed: int = 0, label: str | None = None, keep_trace: bool = True
+) -> EpisodeResult:
     """Run one episode of ``policy`` on ``scenario`` with env seed ``seed`` and compute its metrics.
 
     Args:
@@ -254,14 +260,43 @@ def run_episode(policy: Any, scenario: Any = "paper", seed: int = 0, label: str 
                 pass
         n = int(getattr(u, "n_steps", round(u.duration / u.dt)))
         nan2 = np.full((n, 2), np.nan)
-        rec = {k: (np.full(n, np.nan) if k in ("t", "ee_error", "reward", "compute_s") else
-                   (np.zeros((n, 2), dtype=bool) if k == "saturated" else nan2.copy()))
-               for k in ("t", "q", "qd", "ee", "ee_d", "ee_error", "q_error", "action", "tau", "current",
-                         "saturated", "phi", "phi_hat", "model_term", "model_term_ref", "tau_cmd",
-                         "tau_disturbance", "reward", "compute_s")}
+        rec = {
+            k: (
+                np.full(n, np.nan)
+                if k in ("t", "ee_error", "reward", "compute_s")
+                else (np.zeros((n, 2), dtype=bool) if k == "saturated" else nan2.copy())
+            )
+            for k in (
+                "t",
+                "q",
+                "qd",
+                "ee",
+                "ee_d",
+                "ee_error",
+                "q_error",
+                "action",
+                "tau",
+                "current",
+                "saturated",
+                "phi",
+                "phi_hat",
+                "model_term",
+                "model_term_ref",
+                "tau_cmd",
+                "tau_disturbance",
+                "reward",
+                "compute_s",
+            )
+        }
         t_a, q_a, qd_a, ee_a, eed_a = rec["t"], rec["q"], rec["qd"], rec["ee"], rec["ee_d"]
         eee_a, qe_a, act_a, tau_a, cur_a = rec["ee_error"], rec["q_error"], rec["action"], rec["tau"], rec["current"]
-        sat_a, phi_a, phih_a, mt_a, tc_a = rec["saturated"], rec["phi"], rec["phi_hat"], rec["model_term"], rec["tau_cmd"]
+        sat_a, phi_a, phih_a, mt_a, tc_a = (
+            rec["saturated"],
+            rec["phi"],
+            rec["phi_hat"],
+            rec["model_term"],
+            rec["tau_cmd"],
+        )
         dist_a, rew_a, cs_a = rec["tau_disturbance"], rec["reward"], rec["compute_s"]
         mtr_a = rec["model_term_ref"]
         # the "real" model term of Fig. 4-7 a, c: the law's term with the TRUE model (scoring only; the
@@ -278,8 +313,7 @@ def run_episode(policy: Any, scenario: Any = "paper", seed: int = 0, label: str 
         k = 0
         for k in range(n):
             t0 = perf()
-            action, state = predict(obs, state=state, episode_start=first if k == 0 else later,
-                                    deterministic=True)
+            action, state = predict(obs, state=state, episode_start=first if k == 0 else later, deterministic=True)
             cs_a[k] = perf() - t0
             # read after every predict (an attribute may appear only after the first call)
             v = getattr(pol, "phi_hat", None)
@@ -326,21 +360,46 @@ def run_episode(policy: Any, scenario: Any = "paper", seed: int = 0, label: str 
             warnings.warn(
                 f"scenario {scen.name!r}: the after-transient window is empty (transient {transient:.4g} s >= "
                 f"duration {scen.duration:.4g} s); after-transient metrics are NaN. Set [metrics] transient.",
-                RuntimeWarning, stacklevel=2)
+                RuntimeWarning,
+                stacklevel=2,
+            )
         final = scen.period if scen.period is not None else 1.0
-        metrics = episode_metrics(data["t"], data["ee_error"], data["q_error"], data["phi"], data["phi_hat"],
-                                  data["current"], data["saturated"], data["compute_s"], transient=transient,
-                                  final_window=final, diverged=diverged, model_term=data["model_term"],
-                                  model_term_ref=data["model_term_ref"])
-        meta = {"i_max": u.i_max, "tau_max": u.tau_max, "dt": u.dt, "period": u.period, "q0": info0["q"],
-                "ee0": info0["ee"], "ee_d0": info0["ee_d"], "diverged": diverged, "transient": transient,
-                "policy": label, "seed": int(seed), "scenario": scen.name,
-                "has_phi_hat": bool(np.any(np.isfinite(data["phi_hat"])))}
+        metrics = episode_metrics(
+            data["t"],
+            data["ee_error"],
+            data["q_error"],
+            data["phi"],
+            data["phi_hat"],
+            data["current"],
+            data["saturated"],
+            data["compute_s"],
+            transient=transient,
+            final_window=final,
+            diverged=diverged,
+            model_term=data["model_term"],
+            model_term_ref=data["model_term_ref"],
+        )
+        meta = {
+            "i_max": u.i_max,
+            "tau_max": u.tau_max,
+            "dt": u.dt,
+            "period": u.period,
+            "q0": info0["q"],
+            "ee0": info0["ee"],
+            "ee_d0": info0["ee_d"],
+            "diverged": diverged,
+            "transient": transient,
+            "policy": label,
+            "seed": int(seed),
+            "scenario": scen.name,
+            "has_phi_hat": bool(np.any(np.isfinite(data["phi_hat"]))),
+        }
         trace = Trace(data=data, meta=meta) if keep_trace else None
     finally:
         env.close()
-    return EpisodeResult(policy=label, seed=int(seed), metrics=metrics, steps=steps,
-                         wall_s=time.perf_counter() - start, trace=trace)
+    return EpisodeResult(
+        policy=label, seed=int(seed), metrics=metrics, steps=steps, wall_s=time.perf_counter() - start, trace=trace
+    )
 
 
 def _label(policy: Any) -> str:
@@ -352,54 +411,36 @@ def _label(policy: Any) -> str:
     return getattr(policy, "__name__", type(policy).__name__)
 
 
-# -- files ------------------------------------------------------------------------------------------
-def _slug(label: str) -> str:
-    s = re.sub(r"[^A-Za-z0-9._=-]+", "_", label).strip("._")[:60] or "policy"
-    return f"{s}-{hashlib.sha1(label.encode()).hexdigest()[:6]}"
-
-
-def episode_paths(folder: str | os.PathLike[str], policy: str, seed: int) -> tuple[Path, Path]:
-    """``(metrics JSON, trace NPZ)`` paths of one episode inside a run folder."""
-    stem = f"{_slug(policy)}.s{int(seed)}"
-    folder = Path(folder) / "episodes"
-    return folder / f"{stem}.json", folder / f"{stem}.npz"
-
-
+# -- files (layout and resume: eval.runs) -------------------------------------------------------------
 def _save_episode(folder: Path, ep: EpisodeResult, digest: str) -> None:
-    jpath, npath = episode_paths(folder, ep.policy, ep.seed)
-    if ep.trace is not None:
-        ep.trace.save(npath)  # the trace first: the JSON's presence means "finished"
-        ep.trace_path = str(npath)
-    rec = {"policy": ep.policy, "seed": ep.seed, "scenario_digest": digest, "status": "ok",
-           "steps": ep.steps, "wall_s": ep.wall_s, "metrics": ep.metrics,
-           "trace": npath.name if ep.trace is not None else None,
-           "finished": _dt.datetime.now().isoformat(timespec="seconds")}
-    atomic_write_text(jpath, json.dumps(clean_json(rec), indent=1) + "\n")
+    trace_path = runs.save_episode(
+        folder,
+        ep.policy,
+        ep.seed,
+        digest,
+        metrics=ep.metrics,
+        steps=ep.steps,
+        wall_s=ep.wall_s,
+        trace_npz=ep.trace.to_npz_bytes() if ep.trace is not None else None,
+    )
+    if trace_path is not None:
+        ep.trace_path = str(trace_path)
 
 
-def _load_episode(folder: Path, policy: str, seed: int, digest: str) -> EpisodeResult | None:
-    jpath, npath = episode_paths(folder, policy, seed)
-    if not jpath.is_file():
-        return None
-    try:
-        rec = json.loads(jpath.read_text(encoding="utf-8"))
-    except (OSError, json.JSONDecodeError):
-        return None  # unreadable (cannot happen with atomic writes, but never trust a file): recompute
-    if rec.get("scenario_digest") != digest:
-        raise ValueError(f"{jpath} was computed for a different scenario (digest {rec.get('scenario_digest')} "
-                         f"!= {digest}); use another --out folder or drop the changed options")
-    if rec.get("status") != "ok" or rec.get("policy") != policy:
-        return None
-    metrics = {k: (math.nan if v is None else ([math.nan if x is None else x for x in v]
-                                               if isinstance(v, list) else v))
-               for k, v in rec["metrics"].items()}
-    return EpisodeResult(policy=policy, seed=int(seed), metrics=metrics, steps=int(rec.get("steps", 0)),
-                         wall_s=float(rec.get("wall_s") or math.nan),
-                         trace_path=str(npath) if npath.is_file() else None)
+def _episode_from_record(rec: Mapping[str, Any]) -> EpisodeResult:
+    return EpisodeResult(
+        policy=rec["policy"],
+        seed=rec["seed"],
+        metrics=rec["metrics"],
+        steps=rec["steps"],
+        wall_s=rec["wall_s"],
+        trace_path=rec["trace_path"],
+    )
 
 
-def _task(policy: Any, scenario: Scenario, seed: int, folder: str | None, digest: str,
-          keep_trace: bool) -> tuple[str, int, EpisodeResult | None, str | None]:
+def _task(
+    policy: Any, scenario: Scenario, seed: int, folder: str | None, digest: str, keep_trace: bool
+) -> tuple[str, int, EpisodeResult | None, str | None]:
     """Run one episode and save it (in a worker process or in-process). Never raises for episode errors."""
     label = _label(policy)
     try:
@@ -413,12 +454,11 @@ def _task(policy: Any, scenario: Scenario, seed: int, folder: str | None, digest
         return label, seed, ep, None
     except KeyboardInterrupt:
         raise
-    except Exception:  # noqa: BLE001 - one crashed episode must not lose the others
+    except Exception:
         details = traceback.format_exc()
         if folder is not None:
-            jpath, _ = episode_paths(folder, label, seed)
             with contextlib.suppress(OSError):
-                atomic_write_text(jpath.parent / (jpath.name[:-5] + ".error.txt"), details)
+                runs.save_error(folder, label, seed, details)
         return label, seed, None, details
 
 
@@ -428,7 +468,9 @@ def _worker_init() -> None:
 
 
 def _seeds(seeds: int | Iterable[int]) -> list[int]:
-    if isinstance(seeds, (int, np.integer)) and not isinstance(seeds, bool):
+    if isinstance(seeds, bool):
+        raise TypeError(f"seeds must be a count or a list of seeds, got {seeds!r}")
+    if isinstance(seeds, (int, np.integer)):
         if seeds < 1:
             raise ValueError(f"seeds must be >= 1 (a count) or a list of seeds, got {seeds}")
         return list(range(int(seeds)))
@@ -497,34 +539,23 @@ def evaluate(
     digest = scen.digest()
     folder = Path(out) if out is not None else None
     if folder is not None:
-        folder.mkdir(parents=True, exist_ok=True)
-        run_path = folder / "run.json"
-        if run_path.is_file():
-            old = json.loads(run_path.read_text(encoding="utf-8"))
-            if old.get("scenario_digest") != digest:
-                raise ValueError(f"{folder} holds results of a different scenario ({old.get('scenario')!r}, digest "
-                                 f"{old.get('scenario_digest')}); use another output folder")
-            old_policies = [p for p in old.get("policies", []) if p not in labels]
-            old_seeds = [s for s in old.get("seeds", []) if s not in seed_list]
-        else:
-            old_policies, old_seeds = [], []
-        scen.to_json(folder / "scenario.json")
-        atomic_write_text(run_path, json.dumps(clean_json({
-            "scenario": scen.name, "scenario_digest": digest, "policies": old_policies + labels,
-            "seeds": sorted(set(old_seeds + seed_list)),
-            "started": _dt.datetime.now().isoformat(timespec="seconds"),
-            "argv": sys.argv}), indent=2) + "\n")
+        runs.start_run(
+            folder,
+            scenario=scen.name,
+            digest=digest,
+            policies=labels,
+            seeds=seed_list,
+            scenario_json=scen.to_json(),
+            argv=sys.argv,
+        )
 
     done: dict[tuple[str, int], EpisodeResult] = {}
+    if resume and folder is not None:
+        done = {
+            k: _episode_from_record(rec) for k, rec in runs.finished_episodes(folder, labels, seed_list, digest).items()
+        }
     failed: dict[tuple[str, int], str] = {}
-    todo: list[tuple[Any, str, int]] = []
-    for spec, label in zip(specs, labels):
-        for s in seed_list:
-            ep = _load_episode(folder, label, s, digest) if (resume and folder is not None) else None
-            if ep is not None:
-                done[(label, s)] = ep
-            else:
-                todo.append((spec, label, s))
+    todo = [(spec, label, s) for spec, label in zip(specs, labels) for s in seed_list if (label, s) not in done]
 
     reported: set[str] = set()
 
@@ -544,9 +575,15 @@ def evaluate(
     if progress:
         from tqdm.auto import tqdm
 
-        bar = tqdm(total=len(specs) * len(seed_list), initial=len(done), unit="episode", desc=scen.name,
-                   file=stream or sys.stderr, dynamic_ncols=True)
-    write = (bar.write if bar is not None else (lambda s: None))
+        bar = tqdm(
+            total=len(specs) * len(seed_list),
+            initial=len(done),
+            unit="episode",
+            desc=scen.name,
+            file=stream or sys.stderr,
+            dynamic_ncols=True,
+        )
+    write = bar.write if bar is not None else (lambda s: None)
 
     def record(label: str, s: int, ep: EpisodeResult | None, err: str | None) -> None:
         if ep is not None:
@@ -570,8 +607,12 @@ def evaluate(
             pool = cf.ProcessPoolExecutor(max_workers=min(jobs, len(remote)), initializer=_worker_init)
             try:
                 # with a folder the worker saves the trace and the parent reloads it lazily (no pickling)
-                futs = [pool.submit(_task, spec, scen, s, str(folder) if folder else None, digest,
-                                    keep_traces and folder is None) for spec, _, s in remote]
+                futs = [
+                    pool.submit(
+                        _task, spec, scen, s, str(folder) if folder else None, digest, keep_traces and folder is None
+                    )
+                    for spec, _, s in remote
+                ]
                 for fut in cf.as_completed(futs):
                     record(*fut.result())
                 pool.shutdown(wait=True)
@@ -596,12 +637,20 @@ def evaluate(
     finally:
         if bar is not None:
             bar.close()
-        results = Results(scenario=scen.resolved(), policies=[policy_result(lb) for lb in labels],
-                          seeds=seed_list, out_dir=str(folder) if folder else None,
-                          info={"scenario_digest": digest, "interrupted": interrupted,
-                                "errors": {f"{k[0]} seed {k[1]}": v for k, v in failed.items()}})
+        results = Results(
+            scenario=scen.resolved(),
+            policies=[policy_result(lb) for lb in labels],
+            seeds=seed_list,
+            out_dir=str(folder) if folder else None,
+            info={
+                "scenario_digest": digest,
+                "interrupted": interrupted,
+                "errors": {f"{k[0]} seed {k[1]}": v for k, v in failed.items()},
+            },
+        )
         if folder is not None and (interrupted or sys.exc_info()[0] is not None):
             with contextlib.suppress(Exception):  # save what was finished; never mask the original error
-                results.to_json(folder / "results.json")
-                results.to_markdown(folder / "results.md")
+                files = runs.results_paths(folder)
+                results.to_json(files["json"])
+                results.to_markdown(files["markdown"])
     return results

@@ -1,7 +1,7 @@
 """Tracking, model-mismatch, actuation and cost metrics of one episode, and their aggregation over seeds.
 
 Everything here is a pure function of recorded arrays, so it can be checked on synthetic data with known
-answers. The recorded arrays of one episode (see :class:`eval.harness.Trace`) are aligned per control step
+answers. The recorded arrays of one episode (see :class:`eval.results.Trace`) are aligned per control step
 ``k``: ``t[k]`` is the time *after* step ``k`` [s], the errors are those of the state reached by step ``k``,
 and ``tau``/``current``/``saturated``/``phi`` are what happened during step ``k``. ``phi_hat[k]`` is the
 controller's estimate output by the ``predict`` call of step ``k``, compared with the env's true
@@ -43,7 +43,8 @@ from __future__ import annotations
 
 import math
 import warnings
-from typing import Any, Mapping, Sequence
+from collections.abc import Mapping, Sequence
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -88,7 +89,7 @@ def rms(x: ArrayLike, axis: int | None = 0) -> NDArray[np.float64] | float:
     """Root mean square along ``axis``; NaN for an empty selection (no warning)."""
     a = np.asarray(x, dtype=np.float64)
     if a.size == 0 or (axis is not None and a.shape[axis] == 0):
-        shape = () if axis is None else a.shape[:axis] + a.shape[axis + 1:]
+        shape = () if axis is None else a.shape[:axis] + a.shape[axis + 1 :]
         out = np.full(shape, np.nan)
         return float(out) if out.ndim == 0 else out
     out = np.sqrt(np.mean(np.square(a), axis=axis))
@@ -124,7 +125,8 @@ def resolve_transient(transient: float | str | None, period: float | None, durat
         warnings.warn(
             f"the after-transient window is empty: transient {value:.4g} s >= episode duration "
             f"{duration:.4g} s, so after-transient metrics are NaN (set [metrics] transient in the scenario)",
-            RuntimeWarning, stacklevel=2,
+            RuntimeWarning,
+            stacklevel=2,
         )
     return value
 
@@ -204,8 +206,11 @@ def episode_metrics(
         model_rms = [math.nan, math.nan]
     else:
         mt = np.asarray(model_term, dtype=np.float64).reshape(n, 2)
-        ref = (np.full((n, 2), np.nan) if model_term_ref is None
-               else np.asarray(model_term_ref, dtype=np.float64).reshape(n, 2))
+        ref = (
+            np.full((n, 2), np.nan)
+            if model_term_ref is None
+            else np.asarray(model_term_ref, dtype=np.float64).reshape(n, 2)
+        )
         # where the law's term has no true counterpart its phi estimate is what it claims to know
         model_rms = tilde_rms(w, np.where(np.isnan(ref), tilde, mt - ref))
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -235,8 +240,18 @@ def episode_metrics(
     }
 
 
-_T975 = {1: 12.706204736, 2: 4.302652730, 3: 3.182446305, 4: 2.776445105, 5: 2.570581836,
-         6: 2.446911851, 7: 2.364624252, 8: 2.306004135, 9: 2.262157163, 10: 2.228138852}
+_T975 = {
+    1: 12.706204736,
+    2: 4.302652730,
+    3: 3.182446305,
+    4: 2.776445105,
+    5: 2.570581836,
+    6: 2.446911851,
+    7: 2.364624252,
+    8: 2.306004135,
+    9: 2.262157163,
+    10: 2.228138852,
+}
 
 
 def t_quantile(df: int, q: float = 0.975) -> float:
@@ -250,8 +265,9 @@ def t_quantile(df: int, q: float = 0.975) -> float:
     return float(stdtrit(df, q))
 
 
-def mean_interval(values: Sequence[float] | NDArray[np.float64], level: float = 0.95
-                  ) -> tuple[float, tuple[float, float] | None, float]:
+def mean_interval(
+    values: Sequence[float] | NDArray[np.float64], level: float = 0.95
+) -> tuple[float, tuple[float, float] | None, float]:
     """Mean, two-sided ``level`` confidence interval of the mean (Student t) and worst case (max).
 
     NaN samples are ignored; if all are NaN every output is NaN (interval None). With fewer than two
@@ -289,6 +305,7 @@ def aggregate(per_seed: Sequence[Mapping[str, Any]], level: float = 0.95) -> dic
         else:
             cols = [mean_interval(vals[:, j], level) for j in range(vals.shape[1])]
             mean[key] = [c[0] for c in cols]
-            interval[key] = None if any(c[1] is None for c in cols) else [list(c[1]) for c in cols]
+            bounds = [list(c[1]) for c in cols if c[1] is not None]
+            interval[key] = bounds if len(bounds) == len(cols) else None
             worst[key] = [c[2] for c in cols]
     return {"mean": mean, "interval95": interval, "worst": worst}

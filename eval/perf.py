@@ -22,23 +22,41 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
+
+from rfac_gym.io import atomic_write_text, to_jsonable
+
+from .runs import results_paths
 
 __all__ = ["add_arguments", "run", "measure_env", "measure_controllers", "measure_compare"]
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--steps", type=int, default=20000, help="env steps per measurement (default: 20000)")
-    p.add_argument("--n-envs", type=int, nargs="+", default=[1, 64], metavar="N",
-                   help="batch sizes for the controller cost (default: 1 64)")
-    p.add_argument("--policies", nargs="+", default=None, metavar="NAME",
-                   help="controllers to time (default: all)")
+    p.add_argument(
+        "--n-envs",
+        type=int,
+        nargs="+",
+        default=[1, 64],
+        metavar="N",
+        help="batch sizes for the controller cost (default: 1 64)",
+    )
+    p.add_argument("--policies", nargs="+", default=None, metavar="NAME", help="controllers to time (default: all)")
     p.add_argument("--no-compare", action="store_true", help="skip the compare wall-time measurement")
-    p.add_argument("--compare-args", default="", metavar="ARGS",
-                   help="extra arguments for the timed 'rfac-bench compare' (quoted), e.g. '--jobs 2'")
-    p.add_argument("--json", default=None, metavar="FILE",
-                   help="where to write the JSON (default: rfac-bench-runs/perf-<date>-<time>.json)")
+    p.add_argument(
+        "--compare-args",
+        default="",
+        metavar="ARGS",
+        help="extra arguments for the timed 'rfac-bench compare' (quoted), e.g. '--jobs 2'",
+    )
+    p.add_argument(
+        "--json",
+        default=None,
+        metavar="FILE",
+        help="where to write the JSON (default: rfac-bench-runs/perf-<date>-<time>.json)",
+    )
 
 
 def measure_env(steps: int = 20000) -> dict[str, Any]:
@@ -51,14 +69,13 @@ def measure_env(steps: int = 20000) -> dict[str, Any]:
 
         out["Reacher-v5"] = env_steps_per_second("Reacher-v5", steps)
         out["ratio"] = out["RFAC-Arm2-v0"] / out["Reacher-v5"]
-    except Exception as exc:  # noqa: BLE001 - mujoco is optional
+    except Exception as exc:
         out["Reacher-v5"] = None
         out["reacher_note"] = f"not measured: {type(exc).__name__}: {exc}"
     return out
 
 
-def measure_controllers(names: Sequence[str] | None = None, n_envs: Sequence[int] = (1, 64)
-                        ) -> dict[str, Any]:
+def measure_controllers(names: Sequence[str] | None = None, n_envs: Sequence[int] = (1, 64)) -> dict[str, Any]:
     """Microseconds per ``predict`` call and per env of every controller at each batch size.
 
     Returns ``{str(n_envs): {name: {"us_per_env": ..., "us_per_call": ...}}}`` from
@@ -71,8 +88,9 @@ def measure_controllers(names: Sequence[str] | None = None, n_envs: Sequence[int
     raw = benchmark_predict(names, n_envs)
     out: dict[str, Any] = {}
     for n in n_envs:
-        out[str(n)] = {name: {"us_per_env": float(raw[name][n]), "us_per_call": float(raw[name][n]) * n}
-                       for name in names}
+        out[str(n)] = {
+            name: {"us_per_env": float(raw[name][n]), "us_per_call": float(raw[name][n]) * n} for name in names
+        }
     return out
 
 
@@ -85,9 +103,12 @@ def measure_compare(extra: Sequence[str] = ()) -> dict[str, Any]:
         t0 = time.perf_counter()
         proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
         wall = time.perf_counter() - t0
-        result: dict[str, Any] = {"command": "rfac-bench compare " + " ".join(["--quiet", *extra]).strip(),
-                                  "wall_s": wall, "returncode": proc.returncode}
-        rj = Path(tmp) / "run" / "results.json"
+        result: dict[str, Any] = {
+            "command": "rfac-bench compare " + " ".join(["--quiet", *extra]).strip(),
+            "wall_s": wall,
+            "returncode": proc.returncode,
+        }
+        rj = results_paths(Path(tmp) / "run")["json"]
         if rj.is_file():
             info = json.loads(rj.read_text(encoding="utf-8")).get("info", {})
             result.update({k: info[k] for k in ("wall_s_episodes", "wall_s_figures") if k in info})
@@ -108,8 +129,11 @@ def _table(report: dict[str, Any]) -> str:
     ctrl = report.get("controllers")
     if ctrl:
         sizes = list(ctrl)
-        head = "  " + "controller".ljust(12) + "".join(
-            f"{'n_envs=' + s + ' [us/call]':>24}{'[us/env]':>11}" for s in sizes)
+        head = (
+            "  "
+            + "controller".ljust(12)
+            + "".join(f"{'n_envs=' + s + ' [us/call]':>24}{'[us/env]':>11}" for s in sizes)
+        )
         lines += ["", "controller predict cost (policies.bench)", head]
         names = list(ctrl[sizes[0]])
         for name in names:
@@ -122,10 +146,16 @@ def _table(report: dict[str, Any]) -> str:
         lines += ["", f"controller cost: not measured ({report['controllers_error']})"]
     cmp_ = report.get("compare")
     if cmp_:
-        lines += ["", f"compare wall time ({cmp_['command']}): {cmp_['wall_s']:.1f} s"
-                  + (f" (episodes {cmp_['wall_s_episodes']:.1f} s, figures {cmp_.get('wall_s_figures', 0):.1f} s)"
-                     if "wall_s_episodes" in cmp_ else "")
-                  + ("" if cmp_["returncode"] == 0 else f"  FAILED (exit {cmp_['returncode']})")]
+        lines += [
+            "",
+            f"compare wall time ({cmp_['command']}): {cmp_['wall_s']:.1f} s"
+            + (
+                f" (episodes {cmp_['wall_s_episodes']:.1f} s, figures {cmp_.get('wall_s_figures', 0):.1f} s)"
+                if "wall_s_episodes" in cmp_
+                else ""
+            )
+            + ("" if cmp_["returncode"] == 0 else f"  FAILED (exit {cmp_['returncode']})"),
+        ]
     return "\n".join(lines)
 
 
@@ -137,17 +167,15 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--n-envs must be >= 1, got {args.n_envs}")
     names = None
     if args.policies:
-        from .cli import _split_list
         from .harness import policy_names
 
-        names = _split_list(args.policies)
+        names = [p.strip() for v in args.policies for p in v.split(",") if p.strip()]  # "a,b c" -> [a, b, c]
         bad = [n for n in names if n not in policy_names()]
         if bad:
             raise ValueError(f"unknown controller(s) {bad}; valid names: {', '.join(policy_names())}")
     report: dict[str, Any] = {
         "created": _dt.datetime.now().isoformat(timespec="seconds"),
-        "machine": {"python": platform.python_version(), "platform": platform.platform(),
-                    "cpus": os.cpu_count()},
+        "machine": {"python": platform.python_version(), "platform": platform.platform(), "cpus": os.cpu_count()},
     }
     print("measuring env steps/s ...", file=sys.stderr, flush=True)
     report["env"] = measure_env(args.steps)
@@ -160,10 +188,11 @@ def run(args: argparse.Namespace) -> int:
         print("timing 'rfac-bench compare' ...", file=sys.stderr, flush=True)
         report["compare"] = measure_compare(args.compare_args.split())
     print(_table(report))
-    path = Path(args.json) if args.json else Path("rfac-bench-runs") / \
-        f"perf-{_dt.datetime.now().strftime('%Y%m%d-%H%M%S')}.json"
-    from .results import atomic_write_text, clean_json
-
-    atomic_write_text(path, json.dumps(clean_json(report), indent=2) + "\n")
+    path = (
+        Path(args.json)
+        if args.json
+        else Path("rfac-bench-runs") / f"perf-{_dt.datetime.now().strftime('%Y%m%d-%H%M%S')}.json"
+    )
+    atomic_write_text(path, json.dumps(to_jsonable(report), indent=2) + "\n")
     print(f"wrote {path}")
     return 0 if report.get("compare", {}).get("returncode", 0) == 0 else 1

@@ -8,19 +8,24 @@
 * :func:`plot_paths` - Fig. 9: end-effector path against the desired circle, one panel per policy.
 * :func:`plot_errors` - Cartesian error norm of every policy over time (log scale).
 
-:func:`plot_results` draws all of them for a :class:`eval.results.Results`. Nothing here touches pyplot's
-global state: figures are ``matplotlib.figure.Figure`` objects saved through the Agg canvas, so this is safe
-in worker processes and on machines without a display.
+:func:`plot_results` draws all of them for a :class:`eval.results.Results`, read through its attributes only:
+this module imports no other module of :mod:`eval`, so ``Results.plot`` can import it. Nothing here touches
+pyplot's global state: figures are ``matplotlib.figure.Figure`` objects saved through the Agg canvas, so this
+is safe in worker processes and on machines without a display.
 """
 
 from __future__ import annotations
 
+import io
 import math
 import re
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
+
+from rfac_gym.io import atomic_write_bytes
 
 __all__ = ["plot_results", "plot_policy", "plot_phi_tilde", "plot_paths", "plot_errors", "moving_rms"]
 
@@ -37,8 +42,20 @@ def _figure(figsize: tuple[float, float], **adjust: float) -> Any:
 
 
 #: tab10 without its grey (the desired path is drawn in black/grey).
-_PALETTE = ("#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b", "#e377c2", "#bcbd22", "#17becf",
-            "#000080", "#808000", "#800000")
+_PALETTE = (
+    "#1f77b4",
+    "#ff7f0e",
+    "#2ca02c",
+    "#d62728",
+    "#9467bd",
+    "#8c564b",
+    "#e377c2",
+    "#bcbd22",
+    "#17becf",
+    "#000080",
+    "#808000",
+    "#800000",
+)
 
 
 def _color(i: int) -> Any:
@@ -46,9 +63,6 @@ def _color(i: int) -> Any:
 
 
 def _save(fig: Any, path: Path, dpi: int) -> str:
-    from .results import atomic_write_bytes
-    import io
-
     buf = io.BytesIO()
     fig.savefig(buf, format=path.suffix[1:], dpi=dpi)
     atomic_write_bytes(path, buf.getvalue())
@@ -78,8 +92,7 @@ def _transient_line(ax: Any, trace: Any) -> None:
         ax.axvline(tr, color="0.6", lw=0.8, ls=":", zorder=0)
 
 
-def plot_policy(trace: Any, label: str, scenario_name: str = "", path: Path | None = None,
-                dpi: int = 110) -> Any:
+def plot_policy(trace: Any, label: str, scenario_name: str = "", path: Path | None = None, dpi: int = 110) -> Any:
     """Fig. 4-7 layout for one policy; rows: joint 1 and 2; columns: model term, angle, velocity, current.
 
     Returns the figure (and saves it when ``path`` is given).
@@ -104,8 +117,7 @@ def plot_policy(trace: Any, label: str, scenario_name: str = "", path: Path | No
             if has_est:
                 ax.plot(t, est, color="tab:red", lw=1.0, ls="--", label=r"estimate $\hat\phi$")
             else:
-                ax.text(0.5, 0.92, "no model estimate", transform=ax.transAxes, ha="center", va="top",
-                        color="tab:red")
+                ax.text(0.5, 0.92, "no model estimate", transform=ax.transAxes, ha="center", va="top", color="tab:red")
         ax.set_ylabel(f"joint {j + 1} [N m]")
         ax.set_title(f"({letters[j]}) model term, joint {j + 1}", fontsize=10, y=1.0)
         # the start-up transient dwarfs the steady state: zoom the y axis on the after-transient window
@@ -137,8 +149,9 @@ def plot_policy(trace: Any, label: str, scenario_name: str = "", path: Path | No
         ax.plot(t, trace.current[:, j], color="tab:green", lw=1.0, label="current")
         if math.isfinite(imax[j]):
             for s in (1, -1):
-                ax.axhline(s * imax[j], color="tab:red", lw=0.9, ls="--",
-                           label=r"limit $\pm i_{max}$" if s == 1 else None)
+                ax.axhline(
+                    s * imax[j], color="tab:red", lw=0.9, ls="--", label=r"limit $\pm i_{max}$" if s == 1 else None
+                )
         sat = float(np.mean(trace.saturated[:, j])) * 100
         ax.set_ylabel(f"i{j + 1} [A]")
         ax.set_title(f"motor {j + 1} current (saturated {sat:.1f} % of steps)", fontsize=10, y=1.0)
@@ -148,15 +161,25 @@ def plot_policy(trace: Any, label: str, scenario_name: str = "", path: Path | No
             a.grid(alpha=0.3)
     for a in axs[1]:
         a.set_xlabel("t [s]")
-    fig.suptitle(f"{label}" + (f" on '{scenario_name}'" if scenario_name else "") +
-                 " (cf. paper Fig. 4-7; dotted line: end of transient)", fontsize=12)
+    fig.suptitle(
+        f"{label}"
+        + (f" on '{scenario_name}'" if scenario_name else "")
+        + " (cf. paper Fig. 4-7; dotted line: end of transient)",
+        fontsize=12,
+    )
     if path is not None:
         _save(fig, path, dpi)
     return fig
 
 
-def plot_phi_tilde(traces: Sequence[tuple[str, Any]], joint: int = 0, scenario_name: str = "",
-                   path: Path | None = None, dpi: int = 110, colors: dict[str, Any] | None = None) -> Any:
+def plot_phi_tilde(
+    traces: Sequence[tuple[str, Any]],
+    joint: int = 0,
+    scenario_name: str = "",
+    path: Path | None = None,
+    dpi: int = 110,
+    colors: dict[str, Any] | None = None,
+) -> Any:
     """Fig. 8: ``phi_tilde = phi_hat - phi`` [N m] of one joint for every policy with an estimate."""
     fig = _figure((11.0, 9.5), left=0.09, right=0.98, bottom=0.06, top=0.95, hspace=0.2)
     ax1, ax2, ax3 = fig.subplots(3, 1, sharex=True)
@@ -192,25 +215,42 @@ def plot_phi_tilde(traces: Sequence[tuple[str, Any]], joint: int = 0, scenario_n
         if p99:
             lim = 2.0 * float(np.median(p99)) + 1e-6
             ax1.set_ylim(-lim, lim)
-            clipped = [lb for (lb, tr), q in zip([x for x in traces if np.any(np.isfinite(x[1].phi_hat))], p99)
-                       if q > lim]
+            clipped = [
+                lb for (lb, tr), q in zip([x for x in traces if np.any(np.isfinite(x[1].phi_hat))], p99) if q > lim
+            ]
             if clipped:
-                ax1.text(0.01, 0.04, f"y clipped at ±{lim:.2g} N m (see the RMS panel): " + ", ".join(clipped),
-                         transform=ax1.transAxes, fontsize=8, color="0.2",
-                         bbox={"facecolor": "white", "edgecolor": "0.7", "alpha": 0.9})
+                ax1.text(
+                    0.01,
+                    0.04,
+                    f"y clipped at ±{lim:.2g} N m (see the RMS panel): " + ", ".join(clipped),
+                    transform=ax1.transAxes,
+                    fontsize=8,
+                    color="0.2",
+                    bbox={"facecolor": "white", "edgecolor": "0.7", "alpha": 0.9},
+                )
         ax1.legend(loc="upper right", fontsize=8, ncol=2)
     ax1.axhline(0.0, color="k", lw=0.6)
     ax1.set_ylabel(rf"$\tilde\phi_{joint + 1} = \hat\phi_{joint + 1} - \phi_{joint + 1}$ [N m]")
-    ax1.set_title(f"Fig. 8: model mismatch of joint {joint + 1}" + (f" on '{scenario_name}'" if scenario_name else "")
-                  + " (cf. paper Fig. 8)", fontsize=11, y=1.0)
+    ax1.set_title(
+        f"Fig. 8: model mismatch of joint {joint + 1}"
+        + (f" on '{scenario_name}'" if scenario_name else "")
+        + " (cf. paper Fig. 8)",
+        fontsize=11,
+        y=1.0,
+    )
     ax2.set_ylabel(rf"RMS of $\tilde\phi_{joint + 1}$ over 50 ms [N m]")
     ax3.set_ylabel("RMS over 50 ms [N m]")
-    ax3.set_title(f"each law's own model-term mismatch, joint {joint + 1} (paper's Fig. 8 quantity: "
-                  r"$Y\tilde p$, $W^TZ$ error, $\tilde\phi$)", fontsize=10, y=1.0)
+    ax3.set_title(
+        f"each law's own model-term mismatch, joint {joint + 1} (paper's Fig. 8 quantity: "
+        r"$Y\tilde p$, $W^TZ$ error, $\tilde\phi$)",
+        fontsize=10,
+        y=1.0,
+    )
     ax3.set_xlabel("t [s]")
     if missing:
-        ax2.text(0.01, 0.02, "no model estimate: " + ", ".join(missing), transform=ax2.transAxes, fontsize=8,
-                 color="0.3")
+        ax2.text(
+            0.01, 0.02, "no model estimate: " + ", ".join(missing), transform=ax2.transAxes, fontsize=8, color="0.3"
+        )
     for a in (ax1, ax2, ax3):
         a.grid(alpha=0.3, which="both")
     if path is not None:
@@ -218,50 +258,79 @@ def plot_phi_tilde(traces: Sequence[tuple[str, Any]], joint: int = 0, scenario_n
     return fig
 
 
-def plot_paths(traces: Sequence[tuple[str, Any]], scenario_name: str = "", path: Path | None = None,
-               dpi: int = 110, colors: dict[str, Any] | None = None) -> Any:
+def plot_paths(
+    traces: Sequence[tuple[str, Any]],
+    scenario_name: str = "",
+    path: Path | None = None,
+    dpi: int = 110,
+    colors: dict[str, Any] | None = None,
+) -> Any:
     """Fig. 9: end-effector path [m] against the desired path, one panel per policy."""
     n = max(1, len(traces))
     ncols = min(4, n)
     nrows = math.ceil(n / ncols)
-    fig = _figure((3.6 * ncols + 0.4, 3.6 * nrows + 0.6), left=0.07, right=0.98, bottom=0.5 / (3.6 * nrows + 0.6),
-                  top=1 - 0.75 / (3.6 * nrows + 0.6), wspace=0.35, hspace=0.45)
+    fig = _figure(
+        (3.6 * ncols + 0.4, 3.6 * nrows + 0.6),
+        left=0.07,
+        right=0.98,
+        bottom=0.5 / (3.6 * nrows + 0.6),
+        top=1 - 0.75 / (3.6 * nrows + 0.6),
+        wspace=0.35,
+        hspace=0.45,
+    )
     axs = np.atleast_1d(fig.subplots(nrows, ncols, squeeze=False)).reshape(-1)
     for i, (label, tr) in enumerate(traces):
         ax = axs[i]
         ee0 = np.asarray(tr.meta.get("ee0", tr.ee[0]), dtype=float)
         ax.plot(tr.ee_d[:, 0], tr.ee_d[:, 1], color="k", lw=1.0, ls="--", label="desired")
-        ax.plot(np.r_[ee0[0], tr.ee[:, 0]], np.r_[ee0[1], tr.ee[:, 1]], color=(colors or {}).get(label, _color(i)),
-                lw=1.0, label="end effector")
+        ax.plot(
+            np.r_[ee0[0], tr.ee[:, 0]],
+            np.r_[ee0[1], tr.ee[:, 1]],
+            color=(colors or {}).get(label, _color(i)),
+            lw=1.0,
+            label="end effector",
+        )
         ax.plot([ee0[0]], [ee0[1]], "o", color="tab:red", ms=4, label="start")
         ax.set_aspect("equal", adjustable="datalim")
         tr_s = tr.meta.get("transient", 0.0) or 0.0
         sel = tr.t > tr_s
-        rms_txt = f" (RMS {1e3 * np.sqrt(np.mean(tr.ee_error[sel] ** 2)):.3g} mm after t = {tr_s:.2f} s)" \
-            if np.any(sel) else ""
+        rms_txt = (
+            f" (RMS {1e3 * np.sqrt(np.mean(tr.ee_error[sel] ** 2)):.3g} mm after t = {tr_s:.2f} s)"
+            if np.any(sel)
+            else ""
+        )
         ax.set_title(label + rms_txt, fontsize=9, y=1.0)
         ax.set_xlabel("x [m]")
         ax.set_ylabel("y [m]")
         ax.grid(alpha=0.3)
         if i == 0:
             ax.legend(loc="lower left", fontsize=7)
-    for ax in axs[len(traces):]:
+    for ax in axs[len(traces) :]:
         ax.set_visible(False)
-    fig.suptitle("Fig. 9: end-effector path against the desired circle" +  # placed above the panel titles
-                 (f" on '{scenario_name}'" if scenario_name else ""), fontsize=12)
+    fig.suptitle(
+        "Fig. 9: end-effector path against the desired circle"  # placed above the panel titles
+        + (f" on '{scenario_name}'" if scenario_name else ""),
+        fontsize=12,
+    )
     if path is not None:
         _save(fig, path, dpi)
     return fig
 
 
-def plot_errors(traces: Sequence[tuple[str, Any]], scenario_name: str = "", path: Path | None = None,
-                dpi: int = 110, colors: dict[str, Any] | None = None) -> Any:
+def plot_errors(
+    traces: Sequence[tuple[str, Any]],
+    scenario_name: str = "",
+    path: Path | None = None,
+    dpi: int = 110,
+    colors: dict[str, Any] | None = None,
+) -> Any:
     """Cartesian tracking error norm [mm] of every policy over time (log scale)."""
     fig = _figure((11.0, 4.8), left=0.08, right=0.98, bottom=0.11, top=0.92)
     ax = fig.subplots()
     for i, (label, tr) in enumerate(traces):
-        ax.semilogy(tr.t, np.maximum(1e3 * tr.ee_error, 1e-6), color=(colors or {}).get(label, _color(i)),
-                    lw=0.9, label=label)
+        ax.semilogy(
+            tr.t, np.maximum(1e3 * tr.ee_error, 1e-6), color=(colors or {}).get(label, _color(i)), lw=0.9, label=label
+        )
     if traces:
         _transient_line(ax, traces[0][1])
     ax.set_xlabel("t [s]")
@@ -278,8 +347,9 @@ def _policy_figure(trace: Any, label: str, scenario_name: str, path: Path, dpi: 
     return _save(plot_policy(trace, label, scenario_name), path, dpi)
 
 
-def plot_results(results: Any, folder: Path, policies: Sequence[str] | None = None, fmt: str = "png",
-                 dpi: int = 110, jobs: int = 1) -> list[str]:
+def plot_results(
+    results: Any, folder: Path, policies: Sequence[str] | None = None, fmt: str = "png", dpi: int = 110, jobs: int = 1
+) -> list[str]:
     """Draw the whole figure set for ``results`` into ``folder``; returns the file paths.
 
     Files: ``fig8_phi_tilde_joint1.<fmt>``, ``fig9_paths.<fmt>``, ``ee_error.<fmt>`` and, per policy,

@@ -24,11 +24,13 @@ import os
 import subprocess
 import sys
 import time
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
+
+from rfac_gym.io import atomic_write_text
 
 from .metrics import mean_interval
-from .results import atomic_write_text
 
 __all__ = ["main", "run_benchmark"]
 
@@ -47,13 +49,43 @@ def _status(run: Path) -> str | None:
         return None
 
 
-def _train_command(algo: str, base: str, scenario: str, timesteps: int, seed: int, run: Path,
-                   extra: Sequence[str]) -> list[str]:
-    cmd = [sys.executable, "-m", "eval", "train", "--algo", algo, "--base", base, "--scenario", scenario,
-           "--timesteps", str(timesteps), "--seed", str(seed), "--out", str(run), "--no-progress", "-v"]
+def _train_command(
+    algo: str, base: str, scenario: str, timesteps: int, seed: int, run: Path, extra: Sequence[str]
+) -> list[str]:
+    cmd = [
+        sys.executable,
+        "-m",
+        "eval",
+        "train",
+        "--algo",
+        algo,
+        "--base",
+        base,
+        "--scenario",
+        scenario,
+        "--timesteps",
+        str(timesteps),
+        "--seed",
+        str(seed),
+        "--out",
+        str(run),
+        "--no-progress",
+        "-v",
+    ]
     if _status(run) is not None:
-        cmd = [sys.executable, "-m", "eval", "train", "--out", str(run), "--resume", "--timesteps", str(timesteps),
-               "--no-progress", "-v"]
+        cmd = [
+            sys.executable,
+            "-m",
+            "eval",
+            "train",
+            "--out",
+            str(run),
+            "--resume",
+            "--timesteps",
+            str(timesteps),
+            "--no-progress",
+            "-v",
+        ]
     else:
         cmd += list(extra)
     return cmd
@@ -87,10 +119,18 @@ def _train_all(jobs: list[tuple[list[str], Path]], parallel: int) -> None:
         raise
 
 
-def run_benchmark(out: str | os.PathLike[str], seeds: Sequence[int] = (0, 1, 2), timesteps: int = 100_000,
-                  algo: str = "sac", scenario: str = "unmodeled", parallel: int = 2,
-                  train_args: Sequence[str] = (), extra_scenarios: Sequence[str] = (),
-                  checkpoint: str = "last", bases: Sequence[str] = ("rfac", "none")) -> dict[str, Any]:
+def run_benchmark(
+    out: str | os.PathLike[str],
+    seeds: Sequence[int] = (0, 1, 2),
+    timesteps: int = 100_000,
+    algo: str = "sac",
+    scenario: str = "unmodeled",
+    parallel: int = 2,
+    train_args: Sequence[str] = (),
+    extra_scenarios: Sequence[str] = (),
+    checkpoint: str = "last",
+    bases: Sequence[str] = ("rfac", "none"),
+) -> dict[str, Any]:
     """Train (or reuse) the agents, evaluate them with the harness and return the numbers (also in ``bench.json``)."""
     from .harness import evaluate
 
@@ -102,17 +142,23 @@ def run_benchmark(out: str | os.PathLike[str], seeds: Sequence[int] = (0, 1, 2),
             run = _run_dir(out, algo, base, seed)
             if _status(run) == "finished" and _trained_steps(run) >= timesteps:
                 continue
-            jobs.append((_train_command(algo, base, scenario, timesteps, seed, run, train_args),
-                         out / f"{run.name}.log"))
+            jobs.append(
+                (_train_command(algo, base, scenario, timesteps, seed, run, train_args), out / f"{run.name}.log")
+            )
     if jobs:
         _train_all(jobs, parallel)
     from policies.hybrid import load_agent
 
-    report: dict[str, Any] = {"algo": algo, "scenario": scenario, "timesteps": timesteps, "seeds": list(seeds),
-                              "checkpoint": checkpoint, "scenarios": {}}
+    report: dict[str, Any] = {
+        "algo": algo,
+        "scenario": scenario,
+        "timesteps": timesteps,
+        "seeds": list(seeds),
+        "checkpoint": checkpoint,
+        "scenarios": {},
+    }
     runs = {base: [_run_dir(out, algo, base, s) for s in seeds] for base in bases}
-    report["training"] = {
-        base: [{"run": str(r), **_train_info(r)} for r in rs] for base, rs in runs.items()}
+    report["training"] = {base: [{"run": str(r), **_train_info(r)} for r in rs] for base, rs in runs.items()}
     for scen in [scenario, *extra_scenarios]:
         policies: list[Any] = ["rfac"]
         labels = {}
@@ -133,9 +179,16 @@ def run_benchmark(out: str | os.PathLike[str], seeds: Sequence[int] = (0, 1, 2),
             m, ci, _ = mean_interval(vals)
             mr, cir, _ = mean_interval(red)
             dis = [di.get(f"{algo}+{base} s{s}", math.nan) for s in seeds]
-            entry["agents"][base] = {"per_seed": vals, "mean": m, "interval95": ci, "reduction_pct": red,
-                           "reduction_mean": mr, "reduction_interval95": cir, "di_rms_ma": dis,
-                           "di_rms_ma_mean": mean_interval(dis)[0]}
+            entry["agents"][base] = {
+                "per_seed": vals,
+                "mean": m,
+                "interval95": ci,
+                "reduction_pct": red,
+                "reduction_mean": mr,
+                "reduction_interval95": cir,
+                "di_rms_ma": dis,
+                "di_rms_ma_mean": mean_interval(dis)[0],
+            }
         report["scenarios"][scen] = entry
         if scen == scenario:  # time to target from the periodic evaluations (same deterministic scenario)
             for base, rs in runs.items():
@@ -205,9 +258,13 @@ def _train_info(run: Path) -> dict[str, Any]:
         cfg = json.loads((run / "config.json").read_text(encoding="utf-8"))
     except (OSError, json.JSONDecodeError):
         return {"status": "missing"}
-    return {"status": cfg.get("status"), "num_timesteps": cfg.get("num_timesteps"), "wall_s": cfg.get("wall_s"),
-            "control_steps": (cfg.get("num_timesteps") or 0) * round(1.0 / (cfg["residual"]["rate"] *
-                                                                            cfg["scenario"]["env"]["dt"]))}
+    return {
+        "status": cfg.get("status"),
+        "num_timesteps": cfg.get("num_timesteps"),
+        "wall_s": cfg.get("wall_s"),
+        "control_steps": (cfg.get("num_timesteps") or 0)
+        * round(1.0 / (cfg["residual"]["rate"] * cfg["scenario"]["env"]["dt"])),
+    }
 
 
 def _fmt_ci(ci: Any, f: str = "{:.4f}") -> str:
@@ -219,29 +276,44 @@ def format_report(rep: dict[str, Any]) -> str:
     algo = rep["algo"]
     lines = []
     for scen, e in rep["scenarios"].items():
-        lines += [f"### {scen}: RMS Cartesian error after the transient [mm] ({rep['checkpoint']} checkpoints, "
-                  f"{rep['timesteps']} training steps)", "",
-                  "| policy | per training seed | mean | 95 % interval | reduction vs rfac [%] (mean, 95 % interval) "
-                  "| current step RMS [mA] |",
-                  "|---|---|---|---|---|---|",
-                  f"| rfac alone | {e['rfac_alone']['ee_rms_mm']:.4f} | {e['rfac_alone']['ee_rms_mm']:.4f} | - | - | "
-                  f"{e['rfac_alone']['di_rms_ma']:.2f} |"]
+        lines += [
+            f"### {scen}: RMS Cartesian error after the transient [mm] ({rep['checkpoint']} checkpoints, "
+            f"{rep['timesteps']} training steps)",
+            "",
+            "| policy | per training seed | mean | 95 % interval | reduction vs rfac [%] (mean, 95 % interval) "
+            "| current step RMS [mA] |",
+            "|---|---|---|---|---|---|",
+            f"| rfac alone | {e['rfac_alone']['ee_rms_mm']:.4f} | {e['rfac_alone']['ee_rms_mm']:.4f} | - | - | "
+            f"{e['rfac_alone']['di_rms_ma']:.2f} |",
+        ]
         for base, v in e["agents"].items():
-            label = f"{algo} residual on rfac" if base == "rfac" else (f"{algo} from scratch" if base == "none"
-                                                                       else f"{algo} residual on {base}")
+            label = (
+                f"{algo} residual on rfac"
+                if base == "rfac"
+                else (f"{algo} from scratch" if base == "none" else f"{algo} residual on {base}")
+            )
             per = ", ".join("nan" if x is None or not math.isfinite(x) else f"{x:.4f}" for x in v["per_seed"])
-            lines.append(f"| {label} | {per} | {v['mean']:.4f} | {_fmt_ci(v['interval95'])} | "
-                         f"{v['reduction_mean']:.1f} {_fmt_ci(v['reduction_interval95'], '{:.1f}')} | "
-                         f"{v['di_rms_ma_mean']:.2f} |")
+            lines.append(
+                f"| {label} | {per} | {v['mean']:.4f} | {_fmt_ci(v['interval95'])} | "
+                f"{v['reduction_mean']:.1f} {_fmt_ci(v['reduction_interval95'], '{:.1f}')} | "
+                f"{v['di_rms_ma_mean']:.2f} |"
+            )
         lines.append("")
-    lines += ["### training runs", "", "| run | status | env steps | control steps (1 kHz) | wall time [s] "
-              "| first evaluation with >= 30 % reduction: steps, wall time [s] |", "|---|---|---|---|---|---|"]
+    lines += [
+        "### training runs",
+        "",
+        "| run | status | env steps | control steps (1 kHz) | wall time [s] "
+        "| first evaluation with >= 30 % reduction: steps, wall time [s] |",
+        "|---|---|---|---|---|---|",
+    ]
     for base, rs in rep["training"].items():
         for r in rs:
             tt = r.get("to_target")
             target = "not reached" if not tt else f"{tt['timesteps']}, {tt['wall_s']:.0f}"
-            lines.append(f"| {Path(r['run']).name} | {r.get('status')} | {r.get('num_timesteps')} | "
-                         f"{r.get('control_steps')} | {r.get('wall_s')} | {target} |")
+            lines.append(
+                f"| {Path(r['run']).name} | {r.get('status')} | {r.get('num_timesteps')} | "
+                f"{r.get('control_steps')} | {r.get('wall_s')} | {target} |"
+            )
     return "\n".join(lines) + "\n"
 
 
@@ -254,15 +326,33 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--scenario", default="unmodeled")
     p.add_argument("--bases", nargs="+", default=["rfac", "none"], help="base controllers (none = from scratch)")
     p.add_argument("--jobs", type=int, default=2, help="training runs in parallel (default 2)")
-    p.add_argument("--checkpoint", choices=["last", "best"], default="last",
-                   help="evaluate the last (default) or the best checkpoint of each run")
+    p.add_argument(
+        "--checkpoint",
+        choices=["last", "best"],
+        default="last",
+        help="evaluate the last (default) or the best checkpoint of each run",
+    )
     p.add_argument("--extra-scenario", action="append", default=[], help="also evaluate on this scenario")
-    p.add_argument("--train-arg", action="append", default=[],
-                   help="extra option passed to rfac-bench train, e.g. --train-arg=--rate=50 (repeatable)")
+    p.add_argument(
+        "--train-arg",
+        action="append",
+        default=[],
+        help="extra option passed to rfac-bench train, e.g. --train-arg=--rate=50 (repeatable)",
+    )
     args = p.parse_args(argv)
     t0 = time.perf_counter()
-    rep = run_benchmark(args.out, args.seeds, args.timesteps, args.algo, args.scenario, args.jobs, args.train_arg,
-                        args.extra_scenario, args.checkpoint, args.bases)
+    rep = run_benchmark(
+        args.out,
+        args.seeds,
+        args.timesteps,
+        args.algo,
+        args.scenario,
+        args.jobs,
+        args.train_arg,
+        args.extra_scenario,
+        args.checkpoint,
+        args.bases,
+    )
     print(format_report(rep))
     print(f"(bench.json in {args.out}; {time.perf_counter() - t0:.0f} s)")
     return 0

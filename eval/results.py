@@ -29,15 +29,19 @@ import io
 import json
 import math
 import os
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any
 
 import numpy as np
-
-from rfac_gym.io import atomic_write_bytes, atomic_write_text, to_jsonable
 from numpy.typing import NDArray
 
+from rfac_gym.io import atomic_write_bytes as _atomic_write_bytes
+from rfac_gym.io import atomic_write_text as _atomic_write_text
+from rfac_gym.io import to_jsonable as _to_jsonable
+
+from . import runs
 from .metrics import METRIC_UNITS, METRICS, aggregate
 
 __all__ = [
@@ -47,9 +51,6 @@ __all__ = [
     "EpisodeResult",
     "PolicyResult",
     "Results",
-    "atomic_write_text",
-    "atomic_write_bytes",
-    "clean_json",
 ]
 
 SCHEMA = "rfac-bench/1"
@@ -72,17 +73,17 @@ TRACE_FIELDS: dict[str, tuple[tuple[int, ...], str, str]] = {
     "phi": ((2,), "N m", "true phi = tau - qdd (eq. 19)"),
     "phi_hat": ((2,), "N m", "controller's estimate of phi (NaN: none)"),
     "model_term": ((2,), "N m", "controller's estimated model term of Fig. 4-7 a, c (NaN: none)"),
-    "model_term_ref": ((2,), "N m", "the same model term with the true model: the 'real' curve of Fig. 4-7 a, c "
-                                   "(NaN: the law's model term estimates phi itself)"),
+    "model_term_ref": (
+        (2,),
+        "N m",
+        "the same model term with the true model: the 'real' curve of Fig. 4-7 a, c "
+        "(NaN: the law's model term estimates phi itself)",
+    ),
     "tau_cmd": ((2,), "N m", "controller's torque command before saturation (NaN: unknown)"),
     "tau_disturbance": ((2,), "N m", "external disturbance torque"),
     "reward": ((), "-", "env reward"),
     "compute_s": ((), "s", "wall time of the predict call"),
 }
-
-
-#: Plain-JSON conversion (NaN/inf -> None, numpy -> Python), shared with the other layers.
-clean_json = to_jsonable
 
 
 def _nan_from_json(value: Any) -> Any:
@@ -117,15 +118,16 @@ class Trace:
 
     def to_npz_bytes(self) -> bytes:
         buf = io.BytesIO()
-        np.savez_compressed(buf, **self.data, __meta__=np.array(json.dumps(clean_json(self.meta))))
+        # numpy stubs: a **dict of arrays could also fill the bool allow_pickle keyword
+        np.savez_compressed(buf, **self.data, __meta__=np.array(json.dumps(_to_jsonable(self.meta))))  # type: ignore[arg-type]
         return buf.getvalue()
 
     def save(self, path: Path) -> None:
         """Write as a compressed ``.npz`` (atomically)."""
-        atomic_write_bytes(Path(path), self.to_npz_bytes())
+        _atomic_write_bytes(Path(path), self.to_npz_bytes())
 
     @classmethod
-    def load(cls, path: Path) -> "Trace":
+    def load(cls, path: Path) -> Trace:
         with np.load(Path(path), allow_pickle=False) as z:
             data = {k: z[k] for k in z.files if k != "__meta__"}
             meta = json.loads(str(z["__meta__"])) if "__meta__" in z.files else {}
@@ -161,8 +163,7 @@ class EpisodeResult:
         return self.trace
 
     def to_dict(self) -> dict[str, Any]:
-        return clean_json({"seed": self.seed, "metrics": self.metrics, "steps": self.steps,
-                           "wall_s": self.wall_s})
+        return _to_jsonable({"seed": self.seed, "metrics": self.metrics, "steps": self.steps, "wall_s": self.wall_s})
 
 
 @dataclass
@@ -187,12 +188,17 @@ class PolicyResult:
 
     def to_dict(self, episodes: bool = True) -> dict[str, Any]:
         agg = self.aggregate
-        out: dict[str, Any] = {"policy": self.policy, "metrics": agg["mean"], "interval95": agg["interval95"],
-                               "worst": agg["worst"], "n_episodes": len(self.episodes),
-                               "failed_seeds": list(self.failed_seeds)}
+        out: dict[str, Any] = {
+            "policy": self.policy,
+            "metrics": agg["mean"],
+            "interval95": agg["interval95"],
+            "worst": agg["worst"],
+            "n_episodes": len(self.episodes),
+            "failed_seeds": list(self.failed_seeds),
+        }
         if episodes:
             out["episodes"] = [e.to_dict() for e in sorted(self.episodes, key=lambda e: e.seed)]
-        return clean_json(out)
+        return _to_jsonable(out)
 
 
 # -- table layout -------------------------------------------------------------------------------------
@@ -212,7 +218,7 @@ _COLUMNS: tuple[tuple[str, str, int | None, float, str], ...] = (
 )
 
 
-def _flags(p: "PolicyResult") -> str:
+def _flags(p: PolicyResult) -> str:
     """`` (diverged 2/3, 1 failed)`` or empty."""
     parts = []
     nd = sum(1 for e in p.episodes if (e.metrics.get("diverged") or 0) > 0)
@@ -263,47 +269,59 @@ class Results:
 
     # -- JSON ----------------------------------------------------------------------------------------
     def to_dict(self, episodes: bool = True) -> dict[str, Any]:
-        return clean_json({"schema": SCHEMA, "scenario": self.scenario, "seeds": list(self.seeds),
-                           "results": [p.to_dict(episodes) for p in self.policies],
-                           "units": METRIC_UNITS, "info": self.info})
+        return _to_jsonable(
+            {
+                "schema": SCHEMA,
+                "scenario": self.scenario,
+                "seeds": list(self.seeds),
+                "results": [p.to_dict(episodes) for p in self.policies],
+                "units": METRIC_UNITS,
+                "info": self.info,
+            }
+        )
 
     def to_json(self, path: str | os.PathLike[str] | None = None, episodes: bool = True) -> str:
         """JSON text (schema in the module docstring); written atomically to ``path`` if given."""
         text = json.dumps(self.to_dict(episodes), indent=2, allow_nan=False) + "\n"
         if path is not None:
-            atomic_write_text(Path(path), text)
+            _atomic_write_text(Path(path), text)
         return text
 
     @classmethod
-    def from_dict(cls, data: Mapping[str, Any]) -> "Results":
+    def from_dict(cls, data: Mapping[str, Any]) -> Results:
         """Rebuild from :meth:`to_dict` output (traces are not part of the JSON)."""
         if data.get("schema") != SCHEMA:
             raise ValueError(f"not an rfac-bench result (schema {data.get('schema')!r}, expected {SCHEMA!r})")
         pols = []
         for r in data["results"]:
-            eps = [EpisodeResult(policy=r["policy"], seed=int(e["seed"]),
-                                 metrics={k: _nan_from_json(v) for k, v in e["metrics"].items()},
-                                 steps=int(e.get("steps", 0)), wall_s=_nan_from_json(e.get("wall_s")))
-                   for e in r.get("episodes", [])]
+            eps = [
+                EpisodeResult(
+                    policy=r["policy"],
+                    seed=int(e["seed"]),
+                    metrics={k: _nan_from_json(v) for k, v in e["metrics"].items()},
+                    steps=int(e.get("steps", 0)),
+                    wall_s=_nan_from_json(e.get("wall_s")),
+                )
+                for e in r.get("episodes", [])
+            ]
             pols.append(PolicyResult(r["policy"], eps, list(r.get("failed_seeds", []))))
-        return cls(scenario=dict(data["scenario"]), policies=pols, seeds=list(data.get("seeds", [])),
-                   info=dict(data.get("info", {})))
+        return cls(
+            scenario=dict(data["scenario"]),
+            policies=pols,
+            seeds=list(data.get("seeds", [])),
+            info=dict(data.get("info", {})),
+        )
 
     @classmethod
-    def load(cls, path: str | os.PathLike[str]) -> "Results":
+    def load(cls, path: str | os.PathLike[str]) -> Results:
         """Load a ``results.json`` (or a run folder holding one; traces are re-attached from the folder)."""
-        p = Path(path)
-        folder = p if p.is_dir() else p.parent
-        if p.is_dir():
-            p = p / "results.json"
+        folder, p = runs.results_file(path)
         res = cls.from_dict(json.loads(p.read_text(encoding="utf-8")))
         res.out_dir = str(folder)
-        from .harness import episode_paths  # local: harness imports this module
-
         for pr in res.policies:
             for e in pr.episodes:
-                tp = episode_paths(folder, pr.policy, e.seed)[1]
-                if tp.is_file():
+                tp = runs.trace_file(folder, pr.policy, e.seed)
+                if tp is not None:
                     e.trace_path = str(tp)
         return res
 
@@ -320,11 +338,27 @@ class Results:
                     v = e.metrics.get(key, math.nan)
                     if shape:
                         for j in range(shape[0]):
-                            rows.append({"policy": p.policy, "seed": e.seed, "metric": key, "joint": j + 1,
-                                         "value": _pick(v, j), "unit": unit})
+                            rows.append(
+                                {
+                                    "policy": p.policy,
+                                    "seed": e.seed,
+                                    "metric": key,
+                                    "joint": j + 1,
+                                    "value": _pick(v, j),
+                                    "unit": unit,
+                                }
+                            )
                     else:
-                        rows.append({"policy": p.policy, "seed": e.seed, "metric": key, "joint": "",
-                                     "value": _pick(v, None), "unit": unit})
+                        rows.append(
+                            {
+                                "policy": p.policy,
+                                "seed": e.seed,
+                                "metric": key,
+                                "joint": "",
+                                "value": _pick(v, None),
+                                "unit": unit,
+                            }
+                        )
         return rows
 
     def summary_rows(self) -> list[dict[str, Any]]:
@@ -362,11 +396,19 @@ class Results:
             w = csv.DictWriter(buf, fieldnames=list(rows[0].keys()), lineterminator="\n")
             w.writeheader()
             for r in rows:
-                w.writerow({k: ("" if isinstance(v, float) and not math.isfinite(v) else
-                                (f"{v:.9g}" if isinstance(v, float) else v)) for k, v in r.items()})
+                w.writerow(
+                    {
+                        k: (
+                            ""
+                            if isinstance(v, float) and not math.isfinite(v)
+                            else (f"{v:.9g}" if isinstance(v, float) else v)
+                        )
+                        for k, v in r.items()
+                    }
+                )
         text = buf.getvalue()
         if path is not None:
-            atomic_write_text(Path(path), text)
+            _atomic_write_text(Path(path), text)
         return text
 
     def _cells(self) -> tuple[list[str], list[list[str]]]:
@@ -406,14 +448,15 @@ class Results:
         headers, body = self._cells()
         n = len(self.seeds) or max((len(p.episodes) for p in self.policies), default=0)
         seeds = f"{n} seeds; mean ± 95 % interval half-width" if n > 1 else "one seed"
-        cap = (f"Scenario `{self.scenario.get('name', '?')}`, {seeds}; errors after the transient "
-               f"(t > {self.scenario.get('metrics', {}).get('transient_s', float('nan')):.3f} s).")
-        lines = ["| " + " | ".join(headers) + " |",
-                 "|" + "|".join(["---"] + ["---:"] * (len(headers) - 1)) + "|"]
+        cap = (
+            f"Scenario `{self.scenario.get('name', '?')}`, {seeds}; errors after the transient "
+            f"(t > {self.scenario.get('metrics', {}).get('transient_s', float('nan')):.3f} s)."
+        )
+        lines = ["| " + " | ".join(headers) + " |", "|" + "|".join(["---"] + ["---:"] * (len(headers) - 1)) + "|"]
         lines += ["| " + " | ".join(r) + " |" for r in body]
         text = cap + "\n\n" + "\n".join(lines) + "\n"
         if path is not None:
-            atomic_write_text(Path(path), text)
+            _atomic_write_text(Path(path), text)
         return text
 
     def summary_line(self, policy: str) -> str:
@@ -421,24 +464,30 @@ class Results:
         return summary_line(self[policy])
 
     # -- figures -------------------------------------------------------------------------------------
-    def plot(self, out_dir: str | os.PathLike[str] | None = None, policies: Sequence[str] | None = None,
-             fmt: str = "png", dpi: int = 110, jobs: int = 1) -> list[str]:
+    def plot(
+        self,
+        out_dir: str | os.PathLike[str] | None = None,
+        policies: Sequence[str] | None = None,
+        fmt: str = "png",
+        dpi: int = 110,
+        jobs: int = 1,
+    ) -> list[str]:
         """Draw the paper's figure set (see :mod:`eval.plots`) from the first seed of every policy.
 
         Args:
-            out_dir: folder for the image files (default: ``<out_dir>/figures`` of the run).
+            out_dir: folder for the image files (default: the run folder's ``figures``,
+                :func:`eval.runs.figures_dir`).
             policies: subset of policy labels (default: all).
             fmt, dpi: image format and resolution.
             jobs: processes for the per-policy figures.
         Returns:
             the paths written.
         """
-        from . import plots  # lazy: matplotlib is imported only when figures are drawn
-
-        folder = Path(out_dir) if out_dir is not None else (
-            Path(self.out_dir) / "figures" if self.out_dir else None)
+        folder = Path(out_dir) if out_dir is not None else (runs.figures_dir(self.out_dir) if self.out_dir else None)
         if folder is None:
             raise ValueError("plot needs out_dir (this result was not saved to a folder)")
+        from . import plots  # lazy: matplotlib only when figures are drawn; plots does not import this module
+
         return plots.plot_results(self, folder, policies=policies, fmt=fmt, dpi=dpi, jobs=jobs)
 
     def save(self, out_dir: str | os.PathLike[str], plots: bool = True) -> dict[str, str]:
@@ -447,17 +496,15 @@ class Results:
         folder = Path(out_dir)
         folder.mkdir(parents=True, exist_ok=True)
         self.out_dir = str(folder)
-        paths = {"json": folder / "results.json", "csv": folder / "episodes.csv",
-                 "summary_csv": folder / "summary.csv", "markdown": folder / "results.md",
-                 "scenario": folder / "scenario.json"}
-        atomic_write_text(paths["scenario"], json.dumps(clean_json(self.scenario), indent=2) + "\n")
+        paths = runs.results_paths(folder)
+        _atomic_write_text(paths["scenario"], json.dumps(_to_jsonable(self.scenario), indent=2) + "\n")
         self.to_json(paths["json"])
         self.to_csv(paths["csv"], kind="episodes")
         self.to_csv(paths["summary_csv"], kind="summary")
         self.to_markdown(paths["markdown"])
         out = {k: str(v) for k, v in paths.items()}
         if plots:
-            for i, p in enumerate(self.plot(folder / "figures")):
+            for i, p in enumerate(self.plot(runs.figures_dir(folder))):
                 out[f"figure{i}"] = p
         return out
 
@@ -466,13 +513,17 @@ def summary_line(p: PolicyResult) -> str:
     """``name: ee RMS 0.123 mm, max 0.456 mm, phi~ RMS (0.01, 0.02) N m, sat 1.2 %, 23.4 us/step``."""
     m = p.metrics
     tr = m["phi_tilde_rms"]
-    tr_s = "n/a" if tr is None or all(not math.isfinite(_pick(tr, j)) for j in range(2)) else \
-        f"({_pick(tr, 0):.4f}, {_pick(tr, 1):.4f}) N m"
+    tr_s = (
+        "n/a"
+        if tr is None or all(not math.isfinite(_pick(tr, j)) for j in range(2))
+        else f"({_pick(tr, 0):.4f}, {_pick(tr, 1):.4f}) N m"
+    )
     nd = sum(1 for e in p.episodes if (e.metrics.get("diverged") or 0) > 0)
     fail = (f", {len(p.failed_seeds)} FAILED" if p.failed_seeds else "") + (f", {nd} DIVERGED" if nd else "")
-    return (f"{p.policy}: ee RMS {_fmt(_pick(m['ee_rms_mm'], None), '{:.3f}')} mm, "
-            f"max {_fmt(_pick(m['ee_max_mm'], None), '{:.3f}')} mm, phi~ RMS {tr_s}, "
-            f"sat {_fmt(100 * _pick(m['saturation_fraction'], None), '{:.1f}')} %, "
-            f"{_fmt(_pick(m['compute_us'], None), '{:.1f}')} us/step "
-            f"[{len(p.episodes)} episode(s){fail}]")
-
+    return (
+        f"{p.policy}: ee RMS {_fmt(_pick(m['ee_rms_mm'], None), '{:.3f}')} mm, "
+        f"max {_fmt(_pick(m['ee_max_mm'], None), '{:.3f}')} mm, phi~ RMS {tr_s}, "
+        f"sat {_fmt(100 * _pick(m['saturation_fraction'], None), '{:.1f}')} %, "
+        f"{_fmt(_pick(m['compute_us'], None), '{:.1f}')} us/step "
+        f"[{len(p.episodes)} episode(s){fail}]"
+    )

@@ -47,11 +47,12 @@ import json
 import math
 import os
 import tomllib
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
-from rfac_gym.io import to_jsonable
+from rfac_gym.io import atomic_write_text, to_jsonable
 from rfac_gym.model import ArmParams
 
 __all__ = [
@@ -83,8 +84,11 @@ def env_keywords() -> dict[str, Any]:
     from rfac_gym.env import RFACArm2Env
 
     sig = inspect.signature(RFACArm2Env.__init__)
-    return {n: p.default for n, p in sig.parameters.items()
-            if n != "self" and n not in _EXCLUDED_ENV_KEYS and p.kind is not p.VAR_KEYWORD}
+    return {
+        n: p.default
+        for n, p in sig.parameters.items()
+        if n != "self" and n not in _EXCLUDED_ENV_KEYS and p.kind is not p.VAR_KEYWORD
+    }
 
 
 def _scenario_dir() -> Path:
@@ -113,8 +117,7 @@ def _unknown(keys: Any, valid: Any, where: str, origin: str) -> None:
         if key not in valid:
             close = difflib.get_close_matches(str(key), valid, n=1)
             hint = f" (did you mean {close[0]!r}?)" if close else ""
-            raise ValueError(f"scenario {origin}: unknown key {key!r} in {where}{hint}; valid keys: "
-                             f"{', '.join(valid)}")
+            raise ValueError(f"scenario {origin}: unknown key {key!r} in {where}{hint}; valid keys: {', '.join(valid)}")
 
 
 _jsonable = to_jsonable
@@ -200,8 +203,7 @@ class Scenario:
 
         import rfac_gym  # noqa: F401  (registers the env id)
 
-        return gymnasium.make("RFAC-Arm2-v0", disable_env_checker=True,
-                              **{**self.env_kwargs(), **overrides})
+        return gymnasium.make("RFAC-Arm2-v0", disable_env_checker=True, **{**self.env_kwargs(), **overrides})
 
     def true_arm(self) -> ArmParams:
         """The simulated arm: ``ArmParams`` defaults updated by ``[env.arm]``."""
@@ -262,12 +264,10 @@ class Scenario:
         """The resolved scenario as JSON text; written atomically to ``path`` if given."""
         text = json.dumps(self.resolved(), indent=2, allow_nan=False) + "\n"
         if path is not None:
-            from .results import atomic_write_text
-
             atomic_write_text(Path(path), text)
         return text
 
-    def with_overrides(self, overrides: Mapping[str, Any] | list[str]) -> "Scenario":
+    def with_overrides(self, overrides: Mapping[str, Any] | Sequence[str]) -> Scenario:
         """A copy with dotted-key overrides (``{"env.duration": 0.5}`` or ``["env.duration=0.5"]``)."""
         return load_scenario(self, overrides=overrides)
 
@@ -275,8 +275,13 @@ class Scenario:
 def _raw_from(spec: Any) -> tuple[dict[str, Any], str, Path | None]:
     """Raw dict, origin label and directory (for relative paths) of a scenario spec."""
     if isinstance(spec, Scenario):
-        raw = {"name": spec.name, "description": spec.description, "env": dict(spec.env),
-               "nominal": copy.deepcopy(dict(spec.nominal)), "metrics": dict(spec.metrics)}
+        raw = {
+            "name": spec.name,
+            "description": spec.description,
+            "env": dict(spec.env),
+            "nominal": copy.deepcopy(dict(spec.nominal)),
+            "metrics": dict(spec.metrics),
+        }
         return raw, spec.origin, None
     if isinstance(spec, Mapping):
         return _deep_merge({}, spec), "<dict>", None
@@ -289,8 +294,10 @@ def _raw_from(spec: Any) -> tuple[dict[str, Any], str, Path | None]:
             if text not in names:
                 close = difflib.get_close_matches(text, names, n=1)
                 hint = f" (did you mean {close[0]!r}?)" if close else ""
-                raise ValueError(f"unknown scenario {text!r}{hint}; valid names: {', '.join(names)} "
-                                 f"(or a path to a .toml/.json file)")
+                raise ValueError(
+                    f"unknown scenario {text!r}{hint}; valid names: {', '.join(names)} "
+                    f"(or a path to a .toml/.json file)"
+                )
             raw = tomllib.loads(_scenario_dir().joinpath(f"{text}.toml").read_text(encoding="utf-8"))
             return raw, f"builtin:{text}", None
         if not path.is_file():
@@ -309,8 +316,9 @@ def _raw_from(spec: Any) -> tuple[dict[str, Any], str, Path | None]:
     raise TypeError(f"a scenario must be a name, a path, a dict or a Scenario; got {type(spec).__name__}")
 
 
-def load_scenario(spec: Any = "paper", overrides: Mapping[str, Any] | list[str] | None = None,
-                  _depth: int = 0) -> Scenario:
+def load_scenario(
+    spec: Any = "paper", overrides: Mapping[str, Any] | Sequence[str] | None = None, _depth: int = 0
+) -> Scenario:
     """Load and validate a scenario.
 
     Args:
@@ -331,7 +339,7 @@ def load_scenario(spec: Any = "paper", overrides: Mapping[str, Any] | list[str] 
     if "base" in raw and raw["base"] is not None:
         base_spec = raw["base"]
         if folder is not None and isinstance(base_spec, str) and base_spec.endswith((".toml", ".json")):
-            base_spec = str((folder / base_spec))
+            base_spec = str(folder / base_spec)
         base = load_scenario(base_spec, _depth=_depth + 1)
         base_raw, _, _ = _raw_from(base)
         raw = _deep_merge(base_raw, {k: v for k, v in raw.items() if k != "base"})
@@ -343,8 +351,11 @@ def load_scenario(spec: Any = "paper", overrides: Mapping[str, Any] | list[str] 
     if isinstance(raw.get("metrics"), dict):
         raw["metrics"] = {k: v for k, v in raw["metrics"].items() if k != "transient_s"}
     if overrides:
-        items = overrides.items() if isinstance(overrides, Mapping) else [
-            (".".join(p), v) for p, v in map(parse_override, overrides)]
+        items = (
+            overrides.items()
+            if isinstance(overrides, Mapping)
+            else [(".".join(p), v) for p, v in map(parse_override, overrides)]
+        )
         for key, value in items:
             path = key.split(".") if isinstance(key, str) else list(key)
             _set_path(raw, path, value)
@@ -353,8 +364,10 @@ def load_scenario(spec: Any = "paper", overrides: Mapping[str, Any] | list[str] 
     env_names = list(valid_env)
     for key in raw:
         if key not in TOP_LEVEL_KEYS and key in env_names:
-            raise ValueError(f"scenario {label}: {key!r} is an env keyword; put it under [env] "
-                             f"(top-level keys: {', '.join(TOP_LEVEL_KEYS)})")
+            raise ValueError(
+                f"scenario {label}: {key!r} is an env keyword; put it under [env] "
+                f"(top-level keys: {', '.join(TOP_LEVEL_KEYS)})"
+            )
     _unknown(raw, TOP_LEVEL_KEYS, "the top level", label)
     for section in ("env", "nominal", "metrics"):
         if not isinstance(raw.get(section, {}), Mapping):
@@ -382,8 +395,10 @@ def load_scenario(spec: Any = "paper", overrides: Mapping[str, Any] | list[str] 
         if not p.is_absolute() and folder is not None:
             p = folder / p
         if not p.is_file():
-            raise ValueError(f"scenario {label}: [nominal] source {source!r} is neither 'arm', 'true' nor an "
-                             f"existing file of identified coefficients")
+            raise ValueError(
+                f"scenario {label}: [nominal] source {source!r} is neither 'arm', 'true' nor an "
+                f"existing file of identified coefficients"
+            )
         nominal["source"] = str(p)
     rel = nominal.get("relative_error", {}) or {}
     if not isinstance(rel, Mapping):
@@ -391,8 +406,10 @@ def load_scenario(spec: Any = "paper", overrides: Mapping[str, Any] | list[str] 
     _unknown(rel, _ARM_FIELDS, "[nominal.relative_error]", label)
     for f, e in rel.items():
         if isinstance(e, bool) or not isinstance(e, (int, float)) or not math.isfinite(e) or e <= -1.0:
-            raise ValueError(f"scenario {label}: [nominal.relative_error] {f} must be a finite fraction > -1 "
-                             f"(nominal = true * (1 + error)), got {e!r}")
+            raise ValueError(
+                f"scenario {label}: [nominal.relative_error] {f} must be a finite fraction > -1 "
+                f"(nominal = true * (1 + error)), got {e!r}"
+            )
     nominal_arm = nominal.get("arm", {}) or {}
     if not isinstance(nominal_arm, Mapping):
         raise ValueError(f"scenario {label}: [nominal.arm] must be a table of ArmParams fields")
@@ -400,16 +417,20 @@ def load_scenario(spec: Any = "paper", overrides: Mapping[str, Any] | list[str] 
     if source in ("true",) and (rel or nominal_arm):
         raise ValueError(f"scenario {label}: [nominal] relative_error/arm only apply to source = 'arm'")
     transient = metrics.get("transient", "period")
-    if transient != "period" and (isinstance(transient, bool) or not isinstance(transient, (int, float))
-                                  or not math.isfinite(transient) or transient < 0):
-        raise ValueError(f"scenario {label}: [metrics] transient must be 'period' or seconds >= 0, "
-                         f"got {transient!r}")
+    if transient != "period" and (
+        isinstance(transient, bool)
+        or not isinstance(transient, (int, float))
+        or not math.isfinite(transient)
+        or transient < 0
+    ):
+        raise ValueError(f"scenario {label}: [metrics] transient must be 'period' or seconds >= 0, got {transient!r}")
     name = raw.get("name", "unnamed")
     if not isinstance(name, str) or not name:
         raise ValueError(f"scenario {label}: name must be a non-empty string, got {name!r}")
 
-    scen = Scenario(name=name, description=str(raw.get("description", "")), env=env, nominal=nominal,
-                    metrics=metrics, origin=origin)
+    scen = Scenario(
+        name=name, description=str(raw.get("description", "")), env=env, nominal=nominal, metrics=metrics, origin=origin
+    )
     # Validate every value by building what the harness will build (cheap: ~20 ms).
     try:
         true_arm = scen.true_arm()

@@ -29,8 +29,20 @@ from .peers import ADRC, TDC
 from .rfac import RFAC
 
 __all__ = [
-    "make", "NAMES", "CONTROLLERS", "Controller", "NominalModel", "resolve_model",
-    "PD", "CTC", "RegressorAdaptive", "SlotineLi", "FAT", "RFAC", "TDC", "ADRC",
+    "make",
+    "NAMES",
+    "CONTROLLERS",
+    "Controller",
+    "NominalModel",
+    "resolve_model",
+    "PD",
+    "CTC",
+    "RegressorAdaptive",
+    "SlotineLi",
+    "FAT",
+    "RFAC",
+    "TDC",
+    "ADRC",
 ]
 
 #: name -> class

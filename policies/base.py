@@ -23,7 +23,7 @@ A model-based controller gets its *nominal* model from the user (``model=``, see
 Conventions
 -----------
 Error ``e = q - q_d`` [rad], ``e' = qd - qd_d`` [rad/s] (the only sign convention under which the paper's
-update laws are consistent). ``phi = tau - qdd`` [N m] (paper eq. 19, NOTES sec. 1). Plant
+update laws are consistent). ``phi = tau - qdd`` [N m] (paper eq. 19: with ``phi = M qdd + N + F qd - qdd + tau_a`` and the plant below). Plant
 ``M qdd + N + F qd + tau_a = tau``.
 
 Per-env state and resets
@@ -57,14 +57,16 @@ from __future__ import annotations
 
 import math
 import os
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any, ClassVar, Mapping, Sequence
+from typing import Any, ClassVar
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from rfac_gym.io import load_coefficients, read_coefficients
-from rfac_gym.model import COEFFICIENTS, ArmModel, ArmParams, COULOMB_SMOOTHING
+from rfac_gym.lumped import COEFFICIENTS, LumpedModel
+from rfac_gym.model import ArmModel, ArmParams
 
 __all__ = [
     "Controller",
@@ -185,43 +187,37 @@ def _columns(layout: Mapping[str, slice], names: Sequence[str]) -> slice | NDArr
 # ---------------------------------------------------------------------------------------------------------
 # nominal models
 # ---------------------------------------------------------------------------------------------------------
-class NominalModel:
-    """A controller's nominal model: the paper's 12 lumped coefficients (Section V) plus Coulomb levels.
+class NominalModel(LumpedModel):
+    """A controller's nominal model: a :class:`rfac_gym.lumped.LumpedModel` (the paper's 12 lumped coefficients,
+    Section V, plus optional Coulomb levels) with a label saying where it came from.
 
-    ``M = [[m11 + m11p c2, m12 + m12p c2], [m21 + m21p c2, m22]]``,
-    ``N = [-n11 s2 qd2^2 - n12 s2 qd1 qd2, n21 s2 qd1^2]``, ``F = diag(f11, f22)`` (N m, kg m^2, N m s/rad),
-    plus ``coulomb * tanh(qd / COULOMB_SMOOTHING)`` when Coulomb levels are known (an ``ArmParams`` with
-    Coulomb friction). Identified coefficients need not be physically consistent (``m12 != m21`` is
-    allowed). The formulas are the same as :meth:`rfac_gym.model.ArmModel.regressor` (tests check it);
-    they are written out here flat for speed.
+    Identified coefficients need not be physically consistent (``m12 != m21`` is allowed).
 
     Args:
-        coefficients: 12 values in the order of :data:`rfac_gym.COEFFICIENTS`.
+        coefficients: 12 values in the order of :data:`rfac_gym.COEFFICIENTS` [kg m^2, N m s/rad].
         coulomb: Coulomb friction levels [N m] (default zero).
         source: a label (for ``repr``).
     """
 
     def __init__(self, coefficients: ArrayLike, coulomb: ArrayLike = (0.0, 0.0), source: str = "") -> None:
-        c = np.asarray(coefficients, dtype=_F64).reshape(-1)
+        c = np.asarray(coefficients, dtype=_F64)
+        if c.size == 12:
+            c = c.reshape(12)
         if c.shape != (12,) or not np.all(np.isfinite(c)):
             raise ValueError(f"a nominal model needs 12 finite coefficients {COEFFICIENTS}, got {coefficients!r}")
-        fc = np.asarray(coulomb, dtype=_F64).reshape(-1)
-        if fc.shape != (2,) or not np.all(np.isfinite(fc)) or np.any(fc < 0):
-            raise ValueError(f"coulomb must be two non-negative levels [N m], got {coulomb!r}")
-        self.coefficients = c
-        self.coulomb = fc
+        super().__init__(c, coulomb)
         self.source = source
 
     def __repr__(self) -> str:
         return f"NominalModel({dict(zip(COEFFICIENTS, np.round(self.coefficients, 6)))}, source={self.source!r})"
 
     @classmethod
-    def from_arm_model(cls, model: ArmModel, source: str = "ArmModel") -> "NominalModel":
-        p = model.params
-        return cls(model.coefficients(), (p.coulomb1, p.coulomb2), source)
+    def from_arm_model(cls, model: ArmModel, source: str = "ArmModel") -> NominalModel:
+        """The arm's own coefficients and Coulomb levels."""
+        return cls(model.lumped.coefficients, model.lumped.coulomb, source)
 
     @classmethod
-    def from_mapping(cls, data: Mapping[str, Any], source: str = "mapping") -> "NominalModel":
+    def from_mapping(cls, data: Mapping[str, Any], source: str = "mapping") -> NominalModel:
         """From ``{"coefficients": {NAME: value}, ...}`` or ``{NAME: value}`` (:func:`rfac_gym.io.read_coefficients`).
 
         Raises:
@@ -231,32 +227,10 @@ class NominalModel:
         return cls([coeffs[n] for n in COEFFICIENTS], source=source)
 
     @classmethod
-    def from_json(cls, path: str | os.PathLike[str]) -> "NominalModel":
+    def from_json(cls, path: str | os.PathLike[str]) -> NominalModel:
         """Load identified coefficients from a JSON file (see :meth:`from_mapping`)."""
         coeffs = load_coefficients(path)
         return cls([coeffs[n] for n in COEFFICIENTS], source=os.fspath(path))
-
-    # -- fast batched evaluation (q, qd, a of shape (n, 2)) ----------------------------------------------
-    def torque(self, q: NDArray, qd: NDArray, a: NDArray, cs: tuple[NDArray, NDArray] | None = None) -> NDArray:
-        """``M(q) a + N(q, qd) + F qd (+ Coulomb)`` [N m], shape (n, 2); ``cs = (cos q2, sin q2)`` optional."""
-        c, s = cs if cs is not None else (np.cos(q[:, 1]), np.sin(q[:, 1]))
-        p = self.coefficients
-        a1, a2, w1, w2 = a[:, 0], a[:, 1], qd[:, 0], qd[:, 1]
-        out = np.empty_like(a)
-        out[:, 0] = (p[0] + p[1] * c) * a1 + (p[2] + p[3] * c) * a2 - s * (p[4] * w2 * w2 + p[5] * w1 * w2) + p[6] * w1
-        out[:, 1] = (p[7] + p[8] * c) * a1 + p[9] * a2 + p[10] * s * w1 * w1 + p[11] * w2
-        if self.coulomb[0] or self.coulomb[1]:
-            out += self.coulomb * np.tanh(qd / COULOMB_SMOOTHING)
-        return out
-
-    def bias(self, q: NDArray, qd: NDArray, cs: tuple[NDArray, NDArray] | None = None) -> NDArray:
-        """``N(q, qd) + F qd (+ Coulomb)`` [N m], shape (n, 2)."""
-        return self.torque(q, qd, np.zeros_like(qd), cs)
-
-    def mass_elements(self, c: NDArray) -> tuple[NDArray, NDArray, NDArray, NDArray]:
-        """``(M11, M12, M21, M22)`` for ``c = cos q2`` [kg m^2]."""
-        p = self.coefficients
-        return p[0] + p[1] * c, p[2] + p[3] * c, p[7] + p[8] * c, np.full_like(c, p[9])
 
 
 def resolve_model(model: Any, env: Any, name: str, required: bool = False) -> NominalModel | None:
@@ -338,8 +312,9 @@ def positive_scalar(name: str, value: Any, allow_zero: bool = False) -> float:
     return v
 
 
-def guarded_inverse(m11: NDArray, m12: NDArray, m21: NDArray, m22: NDArray,
-                    m_min: float) -> tuple[NDArray, NDArray, NDArray]:
+def guarded_inverse(
+    m11: NDArray, m12: NDArray, m21: NDArray, m22: NDArray, m_min: float
+) -> tuple[NDArray, NDArray, NDArray]:
     """Inverse of an estimated 2x2 inertia matrix, guarded against singularity.
 
     The estimate is symmetrised, ``S = (M + M^T)/2``, and shifted by ``max(0, m_min - lambda_min(S)) I`` so that
@@ -465,8 +440,13 @@ class Controller:
         self._any_fresh = n > 0
         self._allocate(n)
 
-    def predict(self, observation: ArrayLike, state: Any = None, episode_start: ArrayLike | None = None,
-                deterministic: bool = True) -> tuple[NDArray[np.float32], Any]:
+    def predict(
+        self,
+        observation: ArrayLike,
+        state: Any = None,
+        episode_start: ArrayLike | None = None,
+        deterministic: bool = True,
+    ) -> tuple[NDArray[np.float32], Any]:
         """One control step (Stable-Baselines3 signature).
 
         Args:

@@ -15,7 +15,8 @@ import argparse
 import json
 import math
 import time
-from typing import Any, Iterable, Sequence
+from collections.abc import Iterable, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -34,8 +35,13 @@ def nominal_arm(arm: ArmParams | None = None) -> ArmParams:
     """The imperfect nominal model of the tracking check: link-2 mass +30 %, hub inertias -20 % / +20 %,
     viscous friction x10 (of ``arm``, default the default arm)."""
     a = arm if arm is not None else ArmParams()
-    return a.replace(m2=1.3 * a.m2, rotor_inertia1=0.8 * a.rotor_inertia1, rotor_inertia2=1.2 * a.rotor_inertia2,
-                     viscous1=10 * a.viscous1 + 1e-3, viscous2=10 * a.viscous2 + 1e-3)
+    return a.replace(
+        m2=1.3 * a.m2,
+        rotor_inertia1=0.8 * a.rotor_inertia1,
+        rotor_inertia2=1.2 * a.rotor_inertia2,
+        viscous1=10 * a.viscous1 + 1e-3,
+        viscous2=10 * a.viscous2 + 1e-3,
+    )
 
 
 def _make_env(**kwargs: Any) -> Any:
@@ -69,9 +75,14 @@ def _observations(env: Any, steps: int, n: int, seed: int = 0) -> np.ndarray:
     return obs
 
 
-def benchmark_predict(names: Sequence[str] | None = None, n_envs: Iterable[int] = (1, 64), steps: int = 2000,
-                      repeats: int = 3, env: Any = None,
-                      controller_kwargs: dict[str, dict[str, Any]] | None = None) -> dict[str, dict[int, float]]:
+def benchmark_predict(
+    names: Sequence[str] | None = None,
+    n_envs: Iterable[int] = (1, 64),
+    steps: int = 2000,
+    repeats: int = 3,
+    env: Any = None,
+    controller_kwargs: dict[str, dict[str, Any]] | None = None,
+) -> dict[str, dict[int, float]]:
     """Microseconds per ``predict`` call per env, for each controller and batch size.
 
     Args:
@@ -140,8 +151,9 @@ def _rms(x: np.ndarray) -> float:
     return float(np.sqrt(np.mean(x * x))) if x.size else float("nan")
 
 
-def tracking_table(configs: Sequence[tuple[str, str, dict[str, Any]]] = TRACKING_CONFIGS, t_transient: float = 2.0,
-                   **env_kwargs: Any) -> list[dict[str, Any]]:
+def tracking_table(
+    configs: Sequence[tuple[str, str, dict[str, Any]]] = TRACKING_CONFIGS, t_transient: float = 2.0, **env_kwargs: Any
+) -> list[dict[str, Any]]:
     """One episode per controller on ``RFAC-Arm2-v0`` (default: the paper's scenario).
 
     For each row: ``rms_mm`` / ``max_mm`` Cartesian error after ``t_transient`` [s]; ``phi_tilde`` = RMS over both
@@ -177,16 +189,25 @@ def tracking_table(configs: Sequence[tuple[str, str, dict[str, Any]]] = TRACKING
             if terminated or truncated:
                 diverged = bool(info["diverged"])
                 break
-        t, ee, phit, fig8 = t[:k + 1], ee[:k + 1], phit[:k + 1], fig8[:k + 1]
+        t, ee, phit, fig8 = t[: k + 1], ee[: k + 1], phit[: k + 1], fig8[: k + 1]
         late = t > t_transient
         early = (t > 0.5) & (t <= 1.5)
-        rows.append({
-            "label": label, "name": name, "kwargs": {k: repr(v) for k, v in kw.items()},
-            "rms_mm": 1e3 * _rms(ee[late]), "max_mm": 1e3 * float(ee[late].max()) if late.any() else float("nan"),
-            "phi_tilde_early": _rms(phit[early]), "phi_tilde_late": _rms(phit[late]),
-            "fig8_early": _rms(fig8[early]), "fig8_late": _rms(fig8[late]),
-            "saturated_until": sat_last, "diverged": diverged, "steps": k + 1,
-        })
+        rows.append(
+            {
+                "label": label,
+                "name": name,
+                "kwargs": {k: repr(v) for k, v in kw.items()},
+                "rms_mm": 1e3 * _rms(ee[late]),
+                "max_mm": 1e3 * float(ee[late].max()) if late.any() else float("nan"),
+                "phi_tilde_early": _rms(phit[early]),
+                "phi_tilde_late": _rms(phit[late]),
+                "fig8_early": _rms(fig8[early]),
+                "fig8_late": _rms(fig8[late]),
+                "saturated_until": sat_last,
+                "diverged": diverged,
+                "steps": k + 1,
+            }
+        )
         env.close()
     return rows
 
@@ -209,12 +230,16 @@ def _print_perf(res: dict[str, dict[int, float]]) -> None:
 
 
 def _print_tracking(rows: list[dict[str, Any]]) -> None:
-    print(f"{'controller':30s}{'rms mm':>9s}{'max mm':>9s}{'phi~ early':>11s}{'phi~ late':>10s}"
-          f"{'fig8 early':>11s}{'fig8 late':>10s}{'sat until s':>12s}")
+    print(
+        f"{'controller':30s}{'rms mm':>9s}{'max mm':>9s}{'phi~ early':>11s}{'phi~ late':>10s}"
+        f"{'fig8 early':>11s}{'fig8 late':>10s}{'sat until s':>12s}"
+    )
     for r in rows:
-        print(f"{r['label']:30s}{r['rms_mm']:9.3f}{r['max_mm']:9.3f}{r['phi_tilde_early']:11.3g}"
-              f"{r['phi_tilde_late']:10.3g}{r['fig8_early']:11.3g}{r['fig8_late']:10.3g}{r['saturated_until']:12.3f}"
-              + ("  DIVERGED" if r["diverged"] else ""))
+        print(
+            f"{r['label']:30s}{r['rms_mm']:9.3f}{r['max_mm']:9.3f}{r['phi_tilde_early']:11.3g}"
+            f"{r['phi_tilde_late']:10.3g}{r['fig8_early']:11.3g}{r['fig8_late']:10.3g}{r['saturated_until']:12.3f}"
+            + ("  DIVERGED" if r["diverged"] else "")
+        )
 
 
 def main(argv: Sequence[str] | None = None) -> int:

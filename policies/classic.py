@@ -10,6 +10,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from rfac_gym.lumped import COEFFICIENTS
 from rfac_gym.model import ArmModel
 
 from .base import Controller, NominalModel, gain_vector, guarded_inverse, positive_scalar, resolve_model
@@ -78,8 +79,7 @@ class CTC(Controller):
 
     name = "ctc"
 
-    def __init__(self, env: Any, *, model: Any = None, kp: Any = 100.0, kv: Any = 10.0,
-                 m_min: float = 1e-3) -> None:
+    def __init__(self, env: Any, *, model: Any = None, kp: Any = 100.0, kv: Any = 10.0, m_min: float = 1e-3) -> None:
         super().__init__(env)
         self.model: NominalModel = resolve_model(model, env, "ctc", required=True)  # type: ignore[assignment]
         self.kp = gain_vector("kp", kp)
@@ -90,8 +90,6 @@ class CTC(Controller):
         self._K[[2, 3], [0, 1]] = -self.kv
 
     def param_estimate(self) -> dict[str, NDArray] | None:
-        from rfac_gym.model import COEFFICIENTS
-
         if self._n == 0:
             return None
         shape = () if self._single else (self._n,)
@@ -120,4 +118,4 @@ class CTC(Controller):
         if self._n == 0:
             return None
         q, qd, a_ref = self._last
-        return self._view(NominalModel.from_arm_model(model).torque(q, qd, a_ref))
+        return self._view(model.lumped.torque(q, qd, a_ref))

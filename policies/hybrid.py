@@ -33,8 +33,9 @@ from __future__ import annotations
 import json
 import os
 import zipfile
+from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -96,8 +97,10 @@ def policy_kwargs_to_json(policy_kwargs: Mapping[str, Any] | None) -> dict[str, 
         elif isinstance(v, tuple):
             out[k] = list(v)
         else:
-            raise ValueError(f"policy_kwargs.{k} = {v!r} cannot be stored as JSON (only plain data and "
-                             f"activation_fn names are supported)")
+            raise ValueError(
+                f"policy_kwargs.{k} = {v!r} cannot be stored as JSON (only plain data and "
+                f"activation_fn names are supported)"
+            )
     return out
 
 
@@ -132,8 +135,17 @@ class _SpacesEnv(gym.Env):
         raise RuntimeError("this placeholder env only carries spaces; it cannot be stepped")
 
 
-def build_model(algo: str, env: Any, *, policy: str = "MlpPolicy", policy_kwargs: Mapping[str, Any] | None = None,
-                seed: int | None = None, device: str = "cpu", verbose: int = 0, **algo_kwargs: Any) -> Any:
+def build_model(
+    algo: str,
+    env: Any,
+    *,
+    policy: str = "MlpPolicy",
+    policy_kwargs: Mapping[str, Any] | None = None,
+    seed: int | None = None,
+    device: str = "cpu",
+    verbose: int = 0,
+    **algo_kwargs: Any,
+) -> Any:
     """A fresh SB3 model (``policy_kwargs`` may name activation functions as strings).
 
     Raises:
@@ -142,12 +154,19 @@ def build_model(algo: str, env: Any, *, policy: str = "MlpPolicy", policy_kwargs
     cls = algo_class(algo)
     import inspect
 
-    valid = [p for p in inspect.signature(cls.__init__).parameters if p not in ("self", "policy", "env")]
+    valid = [p for p in inspect.signature(cls).parameters if p not in ("self", "policy", "env")]
     bad = sorted(set(algo_kwargs) - set(valid))
     if bad:
         raise ValueError(f"unknown {algo} hyperparameter(s) {bad}; valid: {', '.join(valid)}")
-    return cls(policy, env, policy_kwargs=policy_kwargs_from_json(policy_kwargs), seed=seed, device=device,
-               verbose=verbose, **algo_kwargs)
+    return cls(
+        policy,
+        env,
+        policy_kwargs=policy_kwargs_from_json(policy_kwargs),
+        seed=seed,
+        device=device,
+        verbose=verbose,
+        **algo_kwargs,
+    )
 
 
 def zero_init_residual(model: Any) -> None:
@@ -218,10 +237,23 @@ class HybridAgent:
     residual torque applied [N m].
     """
 
-    def __init__(self, model: Any, env: Any, base: Any = "rfac", *, base_kwargs: Mapping[str, Any] | None = None,
-                 scale: Any = 1.0, units: str = "torque", injection: str | None = None, rate: float = 100.0,
-                 features: Sequence[str] | None = None, filter_kp: Any = None, filter_kv: Any = None,
-                 name: str | None = None, config: Mapping[str, Any] | None = None) -> None:
+    def __init__(
+        self,
+        model: Any,
+        env: Any,
+        base: Any = "rfac",
+        *,
+        base_kwargs: Mapping[str, Any] | None = None,
+        scale: Any = 1.0,
+        units: str = "torque",
+        injection: str | None = None,
+        rate: float = 100.0,
+        features: Sequence[str] | None = None,
+        filter_kp: Any = None,
+        filter_kv: Any = None,
+        name: str | None = None,
+        config: Mapping[str, Any] | None = None,
+    ) -> None:
         if not hasattr(model, "predict"):
             raise TypeError(f"model must be an SB3 model with predict(), got {type(model).__name__}")
         self.model = model
@@ -231,22 +263,34 @@ class HybridAgent:
         if self.base_name is None:
             self.base_name = "none"
         view = _EnvView(env)
-        self.composer = ResidualComposer(view, controller, scale=scale, units=units, injection=injection,
-                                         features=features, filter_kp=filter_kp, filter_kv=filter_kv)
+        self.composer = ResidualComposer(
+            view,
+            controller,
+            scale=scale,
+            units=units,
+            injection=injection,
+            features=features,
+            filter_kp=filter_kp,
+            filter_kv=filter_kv,
+        )
         self.rate = float(rate)
         self.decimation = rate_to_decimation(rate, self.composer.dt)
         space = getattr(model, "observation_space", None)
         if space is not None and tuple(space.shape) != (self.composer.feature_dim,):
-            raise ValueError(f"the model observes {tuple(space.shape)} but this composition produces "
-                             f"({self.composer.feature_dim},) features {self.composer.features}")
+            raise ValueError(
+                f"the model observes {tuple(space.shape)} but this composition produces "
+                f"({self.composer.feature_dim},) features {self.composer.features}"
+            )
         self.name = name or f"{type(model).__name__.lower()}+{self.base_name}"
         self.config = dict(config or {})
         self._single = False
         self.reset(0)
 
     def __repr__(self) -> str:
-        return (f"HybridAgent(name={self.name!r}, base={self.base_name!r}, injection={self.composer.injection!r}, "
-                f"rate={self.rate:g} Hz)")
+        return (
+            f"HybridAgent(name={self.name!r}, base={self.base_name!r}, injection={self.composer.injection!r}, "
+            f"rate={self.rate:g} Hz)"
+        )
 
     def settings(self) -> dict[str, Any]:
         """The residual composition as JSON-friendly keywords (without ``base_kwargs``)."""
@@ -262,8 +306,13 @@ class HybridAgent:
         if self.base is not None and hasattr(self.base, "reset"):
             self.base.reset(n)
 
-    def predict(self, observation: ArrayLike, state: Any = None, episode_start: ArrayLike | None = None,
-                deterministic: bool = True) -> tuple[NDArray[np.float32], Any]:
+    def predict(
+        self,
+        observation: ArrayLike,
+        state: Any = None,
+        episode_start: ArrayLike | None = None,
+        deterministic: bool = True,
+    ) -> tuple[NDArray[np.float32], Any]:
         """One control step: the env action for env observation(s) ``observation`` ((13,) or (n_envs, 13)).
 
         ``deterministic`` applies to the residual policy (the base is deterministic). ``state`` is passed through.
@@ -338,12 +387,22 @@ class HybridAgent:
         f = getattr(self.base, "param_estimate", None)
         return f() if callable(f) else None
 
-    def save(self, path: str | os.PathLike[str], *, base_kwargs: Mapping[str, Any] | None = None,
-             env_kwargs: Mapping[str, Any] | None = None, extra: Mapping[str, Any] | None = None) -> Path:
+    def save(
+        self,
+        path: str | os.PathLike[str],
+        *,
+        base_kwargs: Mapping[str, Any] | None = None,
+        env_kwargs: Mapping[str, Any] | None = None,
+        extra: Mapping[str, Any] | None = None,
+    ) -> Path:
         """Save as an agent file (see :func:`save_agent`)."""
-        cfg = agent_config(self.model, {**self.settings(), "base_kwargs": dict(base_kwargs or {})},
-                           self.composer.feature_dim, env_kwargs=env_kwargs, extra={**self.config.get("extra", {}),
-                                                                                   **dict(extra or {})})
+        cfg = agent_config(
+            self.model,
+            {**self.settings(), "base_kwargs": dict(base_kwargs or {})},
+            self.composer.feature_dim,
+            env_kwargs=env_kwargs,
+            extra={**self.config.get("extra", {}), **dict(extra or {})},
+        )
         return save_agent(self.model, path, cfg)
 
 
@@ -361,15 +420,23 @@ def _load_kwargs(model: Any) -> dict[str, Any]:
     name = type(model).__name__.lower()
     if name == "sac":
         auto = getattr(model, "ent_coef_optimizer", None) is not None
-        return {"ent_coef": "auto" if auto else float(getattr(model, "ent_coef", 0.0)),
-                "use_sde": bool(getattr(model, "use_sde", False))}
+        return {
+            "ent_coef": "auto" if auto else float(getattr(model, "ent_coef", 0.0)),
+            "use_sde": bool(getattr(model, "use_sde", False)),
+        }
     if name == "ppo":
         return {"use_sde": bool(getattr(model, "use_sde", False))}
     return {}
 
 
-def agent_config(model: Any, residual: Mapping[str, Any], observation_dim: int, *,
-                 env_kwargs: Mapping[str, Any] | None = None, extra: Mapping[str, Any] | None = None) -> dict[str, Any]:
+def agent_config(
+    model: Any,
+    residual: Mapping[str, Any],
+    observation_dim: int,
+    *,
+    env_kwargs: Mapping[str, Any] | None = None,
+    extra: Mapping[str, Any] | None = None,
+) -> dict[str, Any]:
     """The ``rfac_agent.json`` content for ``model`` with the residual composition ``residual``."""
     algo = type(model).__name__.lower()
     if algo not in ALGOS:
@@ -379,21 +446,23 @@ def agent_config(model: Any, residual: Mapping[str, Any], observation_dim: int, 
         raise ValueError(f"residual settings lack {missing}")
     import stable_baselines3
 
-    return _jsonable({
-        "format": AGENT_FORMAT,
-        "version": AGENT_FORMAT_VERSION,
-        "algo": algo,
-        "policy": "MlpPolicy",
-        "policy_kwargs": policy_kwargs_to_json(getattr(model, "policy_kwargs", None)),
-        "load_kwargs": _load_kwargs(model),
-        "residual": {k: residual.get(k) for k in _RESIDUAL_KEYS if k in residual},
-        "observation_dim": int(observation_dim),
-        "action_dim": 2,
-        "num_timesteps": int(getattr(model, "num_timesteps", 0)),
-        "env_kwargs": dict(env_kwargs or {}),
-        "sb3_version": stable_baselines3.__version__,
-        "extra": dict(extra or {}),
-    })
+    return _jsonable(
+        {
+            "format": AGENT_FORMAT,
+            "version": AGENT_FORMAT_VERSION,
+            "algo": algo,
+            "policy": "MlpPolicy",
+            "policy_kwargs": policy_kwargs_to_json(getattr(model, "policy_kwargs", None)),
+            "load_kwargs": _load_kwargs(model),
+            "residual": {k: residual.get(k) for k in _RESIDUAL_KEYS if k in residual},
+            "observation_dim": int(observation_dim),
+            "action_dim": 2,
+            "num_timesteps": int(getattr(model, "num_timesteps", 0)),
+            "env_kwargs": dict(env_kwargs or {}),
+            "sb3_version": stable_baselines3.__version__,
+            "extra": dict(extra or {}),
+        }
+    )
 
 
 def save_agent(model: Any, path: str | os.PathLike[str], config: Mapping[str, Any]) -> Path:
@@ -426,9 +495,11 @@ def read_agent_config(path: str | os.PathLike[str]) -> dict[str, Any]:
     try:
         with zipfile.ZipFile(p) as zf:
             if AGENT_CONFIG_NAME not in zf.namelist():
-                raise ValueError(f"{str(p)!r} has no {AGENT_CONFIG_NAME}: it is not an agent saved by rfac-gym "
-                                 f"(rfac-bench train / policies.hybrid.save_agent), or it is truncated or corrupt; "
-                                 f"plain SB3 zips are not loaded because their 'data' member would be unpickled")
+                raise ValueError(
+                    f"{str(p)!r} has no {AGENT_CONFIG_NAME}: it is not an agent saved by rfac-gym "
+                    f"(rfac-bench train / policies.hybrid.save_agent), or it is truncated or corrupt; "
+                    f"plain SB3 zips are not loaded because their 'data' member would be unpickled"
+                )
             raw = zf.read(AGENT_CONFIG_NAME).decode("utf-8")
     except (zipfile.BadZipFile, zipfile.LargeZipFile, EOFError, OSError, UnicodeDecodeError) as exc:
         raise ValueError(f"{str(p)!r} is not a valid agent file (corrupt or not a zip archive): {exc}") from exc
@@ -439,14 +510,17 @@ def read_agent_config(path: str | os.PathLike[str]) -> dict[str, Any]:
     if not isinstance(cfg, dict) or cfg.get("format") != AGENT_FORMAT:
         raise ValueError(f"{str(p)!r}: {AGENT_CONFIG_NAME} is not an {AGENT_FORMAT} description")
     if cfg.get("version") != AGENT_FORMAT_VERSION:
-        raise ValueError(f"{str(p)!r}: agent format version {cfg.get('version')!r} is not supported "
-                         f"(this version reads {AGENT_FORMAT_VERSION})")
+        raise ValueError(
+            f"{str(p)!r}: agent format version {cfg.get('version')!r} is not supported "
+            f"(this version reads {AGENT_FORMAT_VERSION})"
+        )
     if cfg.get("algo") not in ALGOS:
         raise ValueError(f"{str(p)!r}: unknown algorithm {cfg.get('algo')!r}; valid: {', '.join(ALGOS)}")
     res = cfg.get("residual")
     if not isinstance(res, dict) or any(k not in res for k in ("base", "scale", "units", "rate", "features")):
-        raise ValueError(f"{str(p)!r}: {AGENT_CONFIG_NAME} lacks the residual settings (base, scale, units, rate, "
-                         f"features)")
+        raise ValueError(
+            f"{str(p)!r}: {AGENT_CONFIG_NAME} lacks the residual settings (base, scale, units, rate, features)"
+        )
     dim = cfg.get("observation_dim")
     if isinstance(dim, bool) or not isinstance(dim, int) or dim < 1:
         raise ValueError(f"{str(p)!r}: observation_dim must be a positive integer, got {dim!r}")
@@ -456,8 +530,9 @@ def read_agent_config(path: str | os.PathLike[str]) -> dict[str, Any]:
     return cfg
 
 
-def load_agent(path: str | os.PathLike[str], env: Any = None, *, device: str = "cpu",
-               name: str | None = None) -> HybridAgent:
+def load_agent(
+    path: str | os.PathLike[str], env: Any = None, *, device: str = "cpu", name: str | None = None
+) -> HybridAgent:
     """Load an agent file safely (no unpickling) as a :class:`HybridAgent` driving ``env``.
 
     Args:
@@ -487,20 +562,34 @@ def load_agent(path: str | os.PathLike[str], env: Any = None, *, device: str = "
     if algo in ("sac", "td3"):
         extra.update(buffer_size=1, learning_starts=0)
     try:
-        model = build_model(algo, _SpacesEnv(obs_space, act_space), policy_kwargs=cfg.get("policy_kwargs", {}),
-                            device=device, **extra)
+        model = build_model(
+            algo, _SpacesEnv(obs_space, act_space), policy_kwargs=cfg.get("policy_kwargs", {}), device=device, **extra
+        )
     except (TypeError, ValueError) as exc:
         raise ValueError(f"{str(path)!r}: cannot build a {algo} model from the saved configuration: {exc}") from exc
     try:
-        agent = HybridAgent(model, env, res["base"], base_kwargs=res.get("base_kwargs") or None, scale=res["scale"],
-                            units=res["units"], injection=res.get("injection"), rate=res["rate"],
-                            features=res["features"], filter_kp=res.get("filter_kp"), filter_kv=res.get("filter_kv"),
-                            name=name or Path(path).stem, config=cfg)
+        agent = HybridAgent(
+            model,
+            env,
+            res["base"],
+            base_kwargs=res.get("base_kwargs") or None,
+            scale=res["scale"],
+            units=res["units"],
+            injection=res.get("injection"),
+            rate=res["rate"],
+            features=res["features"],
+            filter_kp=res.get("filter_kp"),
+            filter_kv=res.get("filter_kv"),
+            name=name or Path(path).stem,
+            config=cfg,
+        )
     except (TypeError, ValueError, KeyError) as exc:
         raise ValueError(f"{str(path)!r}: the saved residual settings {res!r} do not fit this env: {exc}") from exc
     try:
         model.set_parameters(str(path), exact_match=True, device=device)
-    except Exception as exc:  # noqa: BLE001 - torch raises RuntimeError/UnpicklingError/KeyError/...: all mean "bad file"
-        raise ValueError(f"{str(path)!r}: the saved network parameters are corrupt or do not match the saved "
-                         f"architecture ({type(exc).__name__}: {exc})") from exc
+    except Exception as exc:
+        raise ValueError(
+            f"{str(path)!r}: the saved network parameters are corrupt or do not match the saved "
+            f"architecture ({type(exc).__name__}: {exc})"
+        ) from exc
     return agent

@@ -8,12 +8,11 @@ the parameter update of that step is skipped (the parameters couple the joints, 
 the arm receives less torque than commanded the Lyapunov argument does not hold and the update would only
 integrate the deficit; outside saturation the Lyapunov function bounds the estimates.
 
-Regressors. The 12 lumped coefficients of the paper's Section V (``rfac_gym.COEFFICIENTS``); row 1 of the
-regressor uses columns 0-6, row 2 columns 7-11 (as :meth:`rfac_gym.model.ArmModel.regressor`). The
-Christoffel-form regressor of Slotine-Li, ``Y(q, qd, v, vd) p = M vd + C(q, qd) v + F v`` with
-``C = h s2 [[-qd2, -(qd1 + qd2)], [qd1, 0]]``, splits the ``n12`` term symmetrically:
-row 1 ``[vd1, c2 vd1, vd2, c2 vd2, -s2 qd2 v2, -s2 (qd1 v2 + qd2 v1) / 2, v1]``, row 2
-``[vd1, c2 vd1, vd2, s2 qd1 v1, v2]``; with ``v = qd, vd = qdd`` it is the regressor of eq. 8.
+Regressors. The 12 lumped coefficients of the paper's Section V (``rfac_gym.COEFFICIENTS``) and the
+Christoffel-form regressor ``Y(q, qd, v, vd) p = M vd + C(q, qd) v + F v`` of :mod:`rfac_gym.lumped`
+(:func:`~rfac_gym.lumped.packed_regressor`; with ``v = qd, vd = qdd`` it is the regressor of eq. 8). The per-env
+estimates ``p_hat`` (n, 12) are evaluated through a :class:`~rfac_gym.lumped.LumpedModel` that holds them by
+reference.
 """
 
 from __future__ import annotations
@@ -25,57 +24,28 @@ import numpy as np
 import scipy.linalg
 from numpy.typing import NDArray
 
-from rfac_gym.model import COEFFICIENTS, ArmModel
+from rfac_gym.lumped import COEFFICIENT_ROW as _ROW
+from rfac_gym.lumped import COEFFICIENTS, LumpedModel, apply_packed, packed_regressor
+from rfac_gym.model import ArmModel
 
-from .base import (Controller, FiniteDifference, NominalModel, gain_vector, guarded_inverse, positive_scalar,
-                   resolve_model)
+from .base import (
+    Controller,
+    FiniteDifference,
+    NominalModel,
+    gain_vector,
+    guarded_inverse,
+    positive_scalar,
+    resolve_model,
+)
 
-__all__ = ["RegressorAdaptive", "SlotineLi", "FAT", "PAPER_P1", "regressor_features"]
+__all__ = ["RegressorAdaptive", "SlotineLi", "FAT", "PAPER_P1"]
 
 #: The paper's P1 for the regressor-based law (Section V-A), state order ``[e1, e2, e1', e2']``. It is *not* a
 #: solution of ``A^T P1 + P1 A = -Q`` with ``Q > 0`` for Kp = 100, Kv = 10 (``A^T P1 + P1 A`` is indefinite);
 #: only ``B^T P1`` enters the update law, where it weights ``0.008 e1 + 0.01 e1'`` and ``0.0025 e2 + 0.01 e2'``.
-PAPER_P1 = np.array([[6.05, 0.0, 0.008, 0.0],
-                     [0.0, 2.13, 0.0, 0.0025],
-                     [0.008, 0.0, 0.01, 0.0],
-                     [0.0, 0.0025, 0.0, 0.01]])
-
-_ROW = np.array([0] * 7 + [1] * 5)  # which torque row each coefficient belongs to
-_SPLIT = [0, 7]
-
-
-def regressor_features(c: NDArray, s: NDArray, qd: NDArray, v: NDArray, vd: NDArray) -> NDArray:
-    """Christoffel-form regressor ``Y(q, qd, v, vd)`` packed as (n, 12): row 1 in columns 0-6, row 2 in 7-11.
-
-    ``c, s = cos q2, sin q2``. ``Y(q, qd, qd, qdd)`` is the lumped regressor of eq. 8.
-    """
-    n = qd.shape[0]
-    F = np.empty((n, 12))
-    w1, w2 = qd[:, 0], qd[:, 1]
-    v1, v2 = v[:, 0], v[:, 1]
-    a1, a2 = vd[:, 0], vd[:, 1]
-    F[:, 0] = a1
-    F[:, 1] = c * a1
-    F[:, 2] = a2
-    F[:, 3] = c * a2
-    F[:, 4] = -s * w2 * v2
-    F[:, 5] = -0.5 * s * (w1 * v2 + w2 * v1)
-    F[:, 6] = v1
-    F[:, 7] = a1
-    F[:, 8] = F[:, 1]
-    F[:, 9] = a2
-    F[:, 10] = s * w1 * v1
-    F[:, 11] = v2
-    return F
-
-
-def _apply(F: NDArray, p: NDArray) -> NDArray:
-    """``Y p`` for packed features ``F`` (n, 12) and per-env parameters ``p`` (n, 12) -> (n, 2)."""
-    return np.add.reduceat(F * p, _SPLIT, axis=1)
-
-
-def _mass(p: NDArray, c: NDArray) -> tuple[NDArray, NDArray, NDArray, NDArray]:
-    return p[:, 0] + p[:, 1] * c, p[:, 2] + p[:, 3] * c, p[:, 7] + p[:, 8] * c, p[:, 9]
+PAPER_P1 = np.array(
+    [[6.05, 0.0, 0.008, 0.0], [0.0, 2.13, 0.0, 0.0025], [0.008, 0.0, 0.01, 0.0], [0.0, 0.0025, 0.0, 0.01]]
+)
 
 
 def _solve_guarded(inv: tuple[NDArray, NDArray, NDArray], r: NDArray) -> NDArray:
@@ -103,8 +73,14 @@ def _initial_parameters(model: NominalModel | None) -> NDArray:
 class _ParametricAdaptive(Controller):
     """Shared state of the two regressor laws: ``p_hat`` per env (n, 12)."""
 
+    #: initial estimate ``p_hat(0)`` (12,); set by the subclass's ``__init__``
+    _p0: NDArray[np.float64]
+    #: ``dt P2^-1`` (12,); set by the subclass's ``__init__``
+    _dt_gamma: NDArray[np.float64]
+
     def _allocate(self, n: int) -> None:
         self._p = np.zeros((n, 12))
+        self._lm = LumpedModel(self._p, copy=False)  # evaluates the estimates in place
 
     def _start(self, obs: NDArray, mask: NDArray[np.bool_]) -> None:
         self._p[mask] = self._p0
@@ -164,8 +140,18 @@ class RegressorAdaptive(_ParametricAdaptive):
     name = "regressor"
     _freeze_fresh = True
 
-    def __init__(self, env: Any, *, model: Any = None, kp: Any = 100.0, kv: Any = 10.0, p1: Any = "paper",
-                 p2: Any = 100.0, m_min: float = 0.02, accel_cutoff: float | None = None) -> None:
+    def __init__(
+        self,
+        env: Any,
+        *,
+        model: Any = None,
+        kp: Any = 100.0,
+        kv: Any = 10.0,
+        p1: Any = "paper",
+        p2: Any = 100.0,
+        m_min: float = 0.02,
+        accel_cutoff: float | None = None,
+    ) -> None:
         super().__init__(env)
         self.model = resolve_model(model, env, self.name, required=True)
         self._p0 = _initial_parameters(self.model)
@@ -181,8 +167,12 @@ class RegressorAdaptive(_ParametricAdaptive):
                 raise ValueError(f"p1 must be 'paper', 'lyapunov' or a 4x4 array, got {p1!r}")
         else:
             P1 = np.asarray(p1, dtype=np.float64)
-            if P1.shape != (4, 4) or not np.all(np.isfinite(P1)) or not np.allclose(P1, P1.T) or \
-                    np.min(np.linalg.eigvalsh(P1)) <= 0:
+            if (
+                P1.shape != (4, 4)
+                or not np.all(np.isfinite(P1))
+                or not np.allclose(P1, P1.T)
+                or np.min(np.linalg.eigvalsh(P1)) <= 0
+            ):
                 raise ValueError(f"p1 must be a symmetric positive definite 4x4 array, got {p1!r}")
         self.P1 = P1
         self._BtP1T = P1[2:4, :].T.copy()  # x @ this = (B^T P1 x)^T, shape (4, 2)
@@ -209,19 +199,19 @@ class RegressorAdaptive(_ParametricAdaptive):
         a_ref += obs[:, self._cqdd_des]
         c, s = np.cos(q[:, 1]), np.sin(q[:, 1])
         p = self._p
-        F_ref = regressor_features(c, s, qd, qd, a_ref)
-        tau = _apply(F_ref, p)
+        F_ref = packed_regressor(c, s, qd, qd, a_ref)
+        tau = apply_packed(F_ref, p)
         action, applied, delta = self._saturate(tau)
         qdd = self._fd.update(qd)
-        F = regressor_features(c, s, qd, qd, qdd)
-        m11, m12, m21, m22 = _mass(p, c)
+        F = packed_regressor(c, s, qd, qd, qdd)
+        m11, m12, m21, m22 = self._lm.mass_elements(c)
         inv = guarded_inverse(m11, m12, m21, m22, self.m_min)
         # phi_hat from the model's acceleration prediction for the applied torque
         bias = tau.copy()
         bias[:, 0] -= m11 * a_ref[:, 0] + m12 * a_ref[:, 1]
         bias[:, 1] -= m21 * a_ref[:, 0] + m22 * a_ref[:, 1]
         self._phi_hat = applied - _solve_guarded(inv, applied - bias)
-        self._model_term = _apply(F, p)
+        self._model_term = apply_packed(F, p)
         self._tau_cmd = tau
         # eq. 13: p_hat' = -P2^-1 Y^T M_hat^-T B^T P1 x
         w = _solve_guarded(inv, E @ self._BtP1T)
@@ -233,8 +223,7 @@ class RegressorAdaptive(_ParametricAdaptive):
         if self._n == 0:
             return None
         c, s, qd, qdd = self._last
-        F = regressor_features(c, s, qd, qd, qdd)
-        return self._view(_apply(F, np.broadcast_to(model.coefficients(), F.shape)))
+        return self._view(apply_packed(packed_regressor(c, s, qd, qd, qdd), model.coefficients()))
 
 
 class SlotineLi(_ParametricAdaptive):
@@ -266,8 +255,16 @@ class SlotineLi(_ParametricAdaptive):
 
     name = "slotine-li"
 
-    def __init__(self, env: Any, *, model: Any = None, lam: Any = 10.0, kd: Any = (200.0, 150.0),
-                 p2: Any = 1.0, m_min: float = 0.02) -> None:
+    def __init__(
+        self,
+        env: Any,
+        *,
+        model: Any = None,
+        lam: Any = 10.0,
+        kd: Any = (200.0, 150.0),
+        p2: Any = 1.0,
+        m_min: float = 0.02,
+    ) -> None:
         super().__init__(env)
         self.model = resolve_model(model, env, self.name)
         self._p0 = _initial_parameters(self.model)
@@ -289,16 +286,13 @@ class SlotineLi(_ParametricAdaptive):
         vd = obs[:, self._cqdd_des] - self.lam * E[:, 2:4]
         c, s = np.cos(q[:, 1]), np.sin(q[:, 1])
         p = self._p
-        F = regressor_features(c, s, qd, v, vd)
-        model_term = _apply(F, p)
+        F = packed_regressor(c, s, qd, v, vd)
+        model_term = apply_packed(F, p)
         tau = model_term - self.kd * s_err
         action, applied, delta = self._saturate(tau)
         # phi_hat: qdd_pred = M_hat^-1 (tau_applied - N_hat - F_hat qd), N_hat = C_hat qd
-        w1, w2 = qd[:, 0], qd[:, 1]
-        bias = np.empty_like(tau)
-        bias[:, 0] = -s * (p[:, 4] * w2 * w2 + p[:, 5] * w1 * w2) + p[:, 6] * w1
-        bias[:, 1] = p[:, 10] * s * w1 * w1 + p[:, 11] * w2
-        inv = guarded_inverse(*_mass(p, c), self.m_min)
+        bias = self._lm.bias(q, qd, (c, s))
+        inv = guarded_inverse(*self._lm.mass_elements(c), self.m_min)
         self._phi_hat = applied - _solve_guarded(inv, applied - bias)
         self._model_term = model_term
         self._tau_cmd = tau
@@ -309,8 +303,7 @@ class SlotineLi(_ParametricAdaptive):
     def reference_model_term(self, model: ArmModel) -> NDArray | None:
         if self._n == 0:
             return None
-        F = self._last
-        return self._view(_apply(F, np.broadcast_to(model.coefficients(), F.shape)))
+        return self._view(apply_packed(self._last, model.coefficients()))
 
 
 FAT_VARIANTS: tuple[str, ...] = ("huang", "kai")
@@ -357,10 +350,23 @@ class FAT(Controller):
 
     name = "fat"
 
-    def __init__(self, env: Any, *, variant: str = "huang", harmonics: int = 5, period: float | None = None,
-                 lam: Any = 10.0, kd: Any = (100.0, 75.0), gamma_m: float = 5.0, gamma_f: float = 5.0,
-                 gamma_n: float = 100.0, kp: Any = 100.0, kv: Any = 10.0, gamma: float = 200.0,
-                 m_min: float = 0.02) -> None:
+    def __init__(
+        self,
+        env: Any,
+        *,
+        variant: str = "huang",
+        harmonics: int = 5,
+        period: float | None = None,
+        lam: Any = 10.0,
+        kd: Any = (100.0, 75.0),
+        gamma_m: float = 5.0,
+        gamma_f: float = 5.0,
+        gamma_n: float = 100.0,
+        kp: Any = 100.0,
+        kv: Any = 10.0,
+        gamma: float = 200.0,
+        m_min: float = 0.02,
+    ) -> None:
         super().__init__(env)
         if variant not in FAT_VARIANTS:
             raise ValueError(f"variant must be one of {FAT_VARIANTS}, got {variant!r}")
@@ -372,8 +378,9 @@ class FAT(Controller):
         if period is None:
             period = self.period
             if period is None:
-                raise ValueError("fat needs the trajectory period for its Fourier basis: the env has none, "
-                                 "pass period=")
+                raise ValueError(
+                    "fat needs the trajectory period for its Fourier basis: the env has none, pass period="
+                )
         self.basis_period = positive_scalar("period", period)
         if self._ct is None:
             raise ValueError("fat needs the time 't' in the observation_layout")
@@ -424,8 +431,11 @@ class FAT(Controller):
             return None
         W = self._W[0:1] if self._single else self._W
         if self.variant == "huang":
-            out = {"W_M": W[:, 0:4].reshape(W.shape[0], 2, 2, -1).copy(), "W_F": W[:, 4:6].copy(),
-                   "W_N": W[:, 6:8].copy()}
+            out = {
+                "W_M": W[:, 0:4].reshape(W.shape[0], 2, 2, -1).copy(),
+                "W_F": W[:, 4:6].copy(),
+                "W_N": W[:, 6:8].copy(),
+            }
         else:
             out = {"W": W.copy()}
         return {k: (v[0] if self._single else v) for k, v in out.items()}

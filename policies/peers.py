@@ -153,8 +153,9 @@ class ADRC(Controller):
 
     name = "adrc"
 
-    def __init__(self, env: Any, *, model: Any = None, m_bar: Any = None, omega_c: Any = 10.0,
-                 omega_o: float = 1000.0) -> None:
+    def __init__(
+        self, env: Any, *, model: Any = None, m_bar: Any = None, omega_c: Any = 10.0, omega_o: float = 1000.0
+    ) -> None:
         super().__init__(env)
         self.model = resolve_model(model, env, self.name)
         self.m_bar = _m_bar(m_bar, self.model)

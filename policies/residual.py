@@ -13,7 +13,7 @@ Where the residual enters (``injection=``)
 An adaptive controller *cancels* a residual added to its output: with the RFAC law (paper eq. 19)
 ``tau = phi_hat + qdd_d - Kv e' - Kp e`` and an extra torque ``r``, the mismatch becomes
 ``X = e'' + Kv e' + Kp e = phi_hat + r - phi`` (eq. 20), and the update law drives ``X -> 0``, i.e.
-``phi_hat -> phi - r``: below the estimator bandwidth the residual is absorbed (NOTES sec. 2).
+``phi_hat -> phi - r``: below the estimator bandwidth the residual is absorbed.
 Two injection points are offered:
 
 ``"reference"`` (the default whenever there is a base controller)
@@ -66,13 +66,15 @@ name           size  content (scaling)
 =============  ====  =================================================================================
 
 Default: ``error, state, reference, phase`` plus ``offset`` with the reference injection (the filter state is part
-of the closed loop's state). The residual gets the state, not the base action (NOTES sec. 2).
+of the closed loop's state). The residual gets the state, not the base action
+(residual policy learning reports that this works best: Silver et al. 2018; Johannink et al. 2019).
 """
 
 from __future__ import annotations
 
 import math
-from typing import Any, Mapping, Sequence
+from collections.abc import Mapping, Sequence
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -96,8 +98,16 @@ __all__ = [
 INJECTIONS: tuple[str, ...] = ("reference", "output")
 UNITS: tuple[str, ...] = ("torque", "current")
 #: Feature name -> number of entries (see the module docstring).
-FEATURE_SIZES: dict[str, int] = {"error": 4, "state": 4, "reference": 6, "phase": 2, "offset": 4,
-                                 "phi_hat": 2, "residual": 2, "time": 1}
+FEATURE_SIZES: dict[str, int] = {
+    "error": 4,
+    "state": 4,
+    "reference": 6,
+    "phase": 2,
+    "offset": 4,
+    "phi_hat": 2,
+    "residual": 2,
+    "time": 1,
+}
 FEATURES: tuple[str, ...] = tuple(FEATURE_SIZES)
 REWARDS: tuple[str, ...] = ("log", "linear", "env")
 #: Every feature is clipped to +-FEATURE_BOUND (finite observation bounds).
@@ -164,9 +174,18 @@ class ResidualComposer:
     reference injection, the offset state ``delta[k], delta'[k]``.
     """
 
-    def __init__(self, env: Any, base: Any = None, *, scale: Any = 1.0, units: str = "torque",
-                 injection: str | None = None, features: Sequence[str] | None = None,
-                 filter_kp: Any = None, filter_kv: Any = None) -> None:
+    def __init__(
+        self,
+        env: Any,
+        base: Any = None,
+        *,
+        scale: Any = 1.0,
+        units: str = "torque",
+        injection: str | None = None,
+        features: Sequence[str] | None = None,
+        filter_kp: Any = None,
+        filter_kv: Any = None,
+    ) -> None:
         u = getattr(env, "unwrapped", env)
         for attr in ("dt", "tau_max", "observation_layout"):
             if not hasattr(u, attr):
@@ -190,8 +209,10 @@ class ResidualComposer:
         if injection not in INJECTIONS:
             raise ValueError(f"injection must be one of {INJECTIONS}, got {injection!r}")
         if injection == "reference" and base is None:
-            raise ValueError("injection='reference' needs a base controller (the residual shifts its reference); "
-                             "use injection='output' without a base")
+            raise ValueError(
+                "injection='reference' needs a base controller (the residual shifts its reference); "
+                "use injection='output' without a base"
+            )
         self.injection = injection
         feats = tuple(default_features(injection) if features is None else features)
         if isinstance(features, str):
@@ -225,9 +246,14 @@ class ResidualComposer:
     # -- state ------------------------------------------------------------------------------------
     def settings(self) -> dict[str, Any]:
         """The keywords that rebuild this composer (JSON-friendly; the base is described by the caller)."""
-        return {"scale": self.scale.tolist(), "units": self.units, "injection": self.injection,
-                "features": list(self.features), "filter_kp": self.filter_kp.tolist(),
-                "filter_kv": self.filter_kv.tolist()}
+        return {
+            "scale": self.scale.tolist(),
+            "units": self.units,
+            "injection": self.injection,
+            "features": list(self.features),
+            "filter_kp": self.filter_kp.tolist(),
+            "filter_kv": self.filter_kv.tolist(),
+        }
 
     def reset(self, n: int) -> None:
         """Allocate state for ``n`` envs, all zero (no residual, no offset)."""
@@ -277,8 +303,10 @@ class ResidualComposer:
             elif f == "phase":
                 parts.append(obs[:, lay["phase"]])
             elif f == "offset":
-                parts += [self.filter_kp * self.delta / self.scale_torque,
-                          self.filter_kv * self.delta_d / self.scale_torque]
+                parts += [
+                    self.filter_kp * self.delta / self.scale_torque,
+                    self.filter_kv * self.delta_d / self.scale_torque,
+                ]
             elif f == "phi_hat":
                 parts.append(self.last_phi_hat / self.tau_max)
             elif f == "residual":
@@ -341,8 +369,10 @@ def rate_to_decimation(rate: float, dt: float) -> int:
     ratio = 1.0 / (rate * dt)
     k = int(round(ratio))
     if k < 1 or abs(ratio - k) > 1e-6 * max(1.0, ratio):
-        raise ValueError(f"rate {rate} Hz must divide the control rate {1.0 / dt:g} Hz (1 / (rate * dt) = {ratio:g} "
-                         f"is not an integer >= 1); e.g. {1.0 / dt:g}, {0.1 / dt:g}, {0.02 / dt:g} Hz")
+        raise ValueError(
+            f"rate {rate} Hz must divide the control rate {1.0 / dt:g} Hz (1 / (rate * dt) = {ratio:g} "
+            f"is not an integer >= 1); e.g. {1.0 / dt:g}, {0.1 / dt:g}, {0.02 / dt:g} Hz"
+        )
     return k
 
 
@@ -400,31 +430,74 @@ class ResidualEnv(gym.Wrapper, gym.utils.RecordConstructorArgs):
       trajectory period, 1 s if none).
     """
 
-    def __init__(self, env: gym.Env, base: Any = "rfac", *, base_kwargs: Mapping[str, Any] | None = None,
-                 scale: Any = 1.0, units: str = "torque", injection: str | None = None, rate: float = 100.0,
-                 features: Sequence[str] | None = None, filter_kp: Any = None, filter_kv: Any = None,
-                 reward: str = "log", reward_scale: float = 1e-3, residual_penalty: float = 0.0,
-                 smoothness_penalty: float = 0.0, transient: float | None = None) -> None:
+    def __init__(
+        self,
+        env: gym.Env,
+        base: Any = "rfac",
+        *,
+        base_kwargs: Mapping[str, Any] | None = None,
+        scale: Any = 1.0,
+        units: str = "torque",
+        injection: str | None = None,
+        rate: float = 100.0,
+        features: Sequence[str] | None = None,
+        filter_kp: Any = None,
+        filter_kv: Any = None,
+        reward: str = "log",
+        reward_scale: float = 1e-3,
+        residual_penalty: float = 0.0,
+        smoothness_penalty: float = 0.0,
+        transient: float | None = None,
+    ) -> None:
         gym.utils.RecordConstructorArgs.__init__(
-            self, base=base, base_kwargs=base_kwargs, scale=scale, units=units, injection=injection, rate=rate,
-            features=features, filter_kp=filter_kp, filter_kv=filter_kv, reward=reward, reward_scale=reward_scale,
-            residual_penalty=residual_penalty, smoothness_penalty=smoothness_penalty, transient=transient)
+            self,
+            base=base,
+            base_kwargs=base_kwargs,
+            scale=scale,
+            units=units,
+            injection=injection,
+            rate=rate,
+            features=features,
+            filter_kp=filter_kp,
+            filter_kv=filter_kv,
+            reward=reward,
+            reward_scale=reward_scale,
+            residual_penalty=residual_penalty,
+            smoothness_penalty=smoothness_penalty,
+            transient=transient,
+        )
         gym.Wrapper.__init__(self, env)
         u = env.unwrapped
         self.base_name = base if isinstance(base, str) or base is None else getattr(base, "name", type(base).__name__)
         self.base_kwargs = dict(base_kwargs or {})
         controller = make_base(base, env, base_kwargs)
-        self.composer = ResidualComposer(env, controller, scale=scale, units=units, injection=injection,
-                                         features=features, filter_kp=filter_kp, filter_kv=filter_kv)
+        self.composer = ResidualComposer(
+            env,
+            controller,
+            scale=scale,
+            units=units,
+            injection=injection,
+            features=features,
+            filter_kp=filter_kp,
+            filter_kv=filter_kv,
+        )
         self.rate = float(rate) if not isinstance(rate, bool) and isinstance(rate, (int, float)) else rate
         self.decimation = rate_to_decimation(rate, self.composer.dt)
         if reward not in REWARDS:
             raise ValueError(f"reward must be one of {REWARDS}, got {reward!r}")
         self.reward_mode = reward
-        for name, val, strict in (("reward_scale", reward_scale, True), ("residual_penalty", residual_penalty, False),
-                                  ("smoothness_penalty", smoothness_penalty, False)):
-            if isinstance(val, bool) or not isinstance(val, (int, float)) or not math.isfinite(val) or val < 0 \
-                    or (strict and val == 0):
+        for name, val, strict in (
+            ("reward_scale", reward_scale, True),
+            ("residual_penalty", residual_penalty, False),
+            ("smoothness_penalty", smoothness_penalty, False),
+        ):
+            if (
+                isinstance(val, bool)
+                or not isinstance(val, (int, float))
+                or not math.isfinite(val)
+                or val < 0
+                or (strict and val == 0)
+            ):
                 raise ValueError(f"{name} must be a finite number {'> 0' if strict else '>= 0'}, got {val!r}")
         self.reward_scale = float(reward_scale)
         self.residual_penalty = float(residual_penalty)
@@ -432,13 +505,18 @@ class ResidualEnv(gym.Wrapper, gym.utils.RecordConstructorArgs):
         if transient is None:
             period = getattr(u, "period", None)
             transient = float(period) if period else 1.0
-        elif isinstance(transient, bool) or not isinstance(transient, (int, float)) or not math.isfinite(transient) \
-                or transient < 0:
+        elif (
+            isinstance(transient, bool)
+            or not isinstance(transient, (int, float))
+            or not math.isfinite(transient)
+            or transient < 0
+        ):
             raise ValueError(f"transient must be seconds >= 0 or None, got {transient!r}")
         self.transient = float(transient)
         self.action_space = spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32)
-        self.observation_space = spaces.Box(-FEATURE_BOUND, FEATURE_BOUND, shape=(self.composer.feature_dim,),
-                                            dtype=np.float32)
+        self.observation_space = spaces.Box(
+            -FEATURE_BOUND, FEATURE_BOUND, shape=(self.composer.feature_dim,), dtype=np.float32
+        )
         self._raw: NDArray[np.float64] | None = None
         self._fresh = True
         self._stats = self._new_stats()
@@ -451,16 +529,28 @@ class ResidualEnv(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
     def settings(self) -> dict[str, Any]:
         """Everything that rebuilds the same composition for another env (JSON-friendly, without base kwargs)."""
-        return {"base": self.base_name if self.base_name is not None else "none", **self.composer.settings(),
-                "rate": self.rate}
+        return {
+            "base": self.base_name if self.base_name is not None else "none",
+            **self.composer.settings(),
+            "rate": self.rate,
+        }
 
     @staticmethod
     def _new_stats() -> dict[str, Any]:
-        return {"n": 0, "ee2": 0.0, "n_after": 0, "ee2_after": 0.0, "phit2": np.zeros(2), "n_phit": 0,
-                "sat": 0, "res2": 0.0}
+        return {
+            "n": 0,
+            "ee2": 0.0,
+            "n_after": 0,
+            "ee2_after": 0.0,
+            "phit2": np.zeros(2),
+            "n_phit": 0,
+            "sat": 0,
+            "res2": 0.0,
+        }
 
-    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None
-              ) -> tuple[NDArray[np.float32], dict[str, Any]]:
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[NDArray[np.float32], dict[str, Any]]:
         obs, info = self.env.reset(seed=seed, options=options)
         self._raw = np.asarray(obs, dtype=np.float64).reshape(1, -1)
         self.composer.reset(1)

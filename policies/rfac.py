@@ -15,7 +15,7 @@ the pole (an m-fold pole at ``-a``, "critically damped" as in the paper) or the 
 
 Realisations (``realisation=``)
 -------------------------------
-``"integrator"`` (default, needs no acceleration; NOTES sec. 1). Integrating the update law m times,
+``"integrator"`` (default, needs no acceleration: X enters the update only after at least one integration). Integrating the update law m times,
 ``phi_hat = -sum_i a_i I^{m-i}[X] + I^m[f]`` (``I^k`` = k-fold integral from the episode start), and the first
 integral of X is known exactly from measured signals::
 
@@ -75,8 +75,9 @@ integrating the deficit.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any, Callable, Sequence
+from typing import Any
 
 import numpy as np
 import scipy.linalg
@@ -113,7 +114,7 @@ def pole_coefficients(order: int, poles: float | Sequence[float]) -> NDArray[np.
         p = np.repeat(p, order)
     if p.shape != (order,) or not np.all(np.isfinite(p)) or np.any(p <= 0):
         raise ValueError(f"a must be a positive pole [rad/s] or {order} positive poles, got {poles!r}")
-    return np.poly(-p)[::-1][:-1].real.copy()
+    return np.asarray(np.poly(-p)[::-1][:-1].real.copy(), dtype=np.float64)
 
 
 def _companion(acoef: NDArray) -> NDArray:
@@ -307,10 +308,21 @@ class RFAC(Controller):
 
     name = "rfac"
 
-    def __init__(self, env: Any, *, order: int = 1, a: float | Sequence[float] | None = None,
-                 kp: Any = 100.0, kv: Any = 10.0, realisation: str = "integrator",
-                 accel_cutoff: float | None = 50.0, f_gain: Any = "lyapunov", q1: float = 1.0,
-                 q2: float = 1.0, anti_windup: bool = True) -> None:
+    def __init__(
+        self,
+        env: Any,
+        *,
+        order: int = 1,
+        a: float | Sequence[float] | None = None,
+        kp: Any = 100.0,
+        kv: Any = 10.0,
+        realisation: str = "integrator",
+        accel_cutoff: float | None = 50.0,
+        f_gain: Any = "lyapunov",
+        q1: float = 1.0,
+        q2: float = 1.0,
+        anti_windup: bool = True,
+    ) -> None:
         super().__init__(env)
         self.kp = gain_vector("kp", kp)
         self.kv = gain_vector("kv", kv)
@@ -344,8 +356,16 @@ class RFAC(Controller):
         self.f_gain = K
         beta = 1.0 if self.accel_cutoff is None else 1.0 - math.exp(-2.0 * math.pi * self.accel_cutoff * self.dt)
         self._laws = [
-            _JointLaw(self.dt, float(self.kp[j]), float(self.kv[j]), tuple(self.acoef), float(K[j, 0]),
-                      float(K[j, 1]), 1.0 if self.anti_windup else 0.0, beta)
+            _JointLaw(
+                self.dt,
+                float(self.kp[j]),
+                float(self.kv[j]),
+                tuple(self.acoef),
+                float(K[j, 0]),
+                float(K[j, 1]),
+                1.0 if self.anti_windup else 0.0,
+                beta,
+            )
             for j in range(2)
         ]
         if realisation == "integrator":
@@ -372,7 +392,7 @@ class RFAC(Controller):
         Bd = np.zeros((2, nx))
         N0 = np.zeros((4, nx))
         for j, mat in enumerate(self.matrices):
-            rin = [j, 2 + j]
+            rin = np.array([j, 2 + j])
             rx = 4 + j * ns + np.arange(ns)
             cx = j * ns + np.arange(ns)
             g_phi[rx, j] = mat["C"]
@@ -402,8 +422,14 @@ class RFAC(Controller):
             self._Bu = self.tau_max[:, None] * Bd
         self._G = G
         self._W = W
-        self._sl = (slice(0, 4), slice(4, 6), slice(6, 6 + nx), slice(6 + nx, 8 + nx), slice(8 + nx, 10 + nx),
-                    slice(10 + nx, 12 + nx))
+        self._sl = (
+            slice(0, 4),
+            slice(4, 6),
+            slice(6, 6 + nx),
+            slice(6 + nx, 8 + nx),
+            slice(8 + nx, 10 + nx),
+            slice(10 + nx, 12 + nx),
+        )
 
     # -- state -------------------------------------------------------------------------------------
     def _allocate(self, n: int) -> None:
@@ -442,8 +468,9 @@ class RFAC(Controller):
         return self._views[self._cur][2].copy()
 
     # -- analysis ----------------------------------------------------------------------------------
-    def scalar_step(self, joint: int, xi: Sequence[float], e: float, de: float,
-                    delta: float = 0.0) -> tuple[float, list[float]]:
+    def scalar_step(
+        self, joint: int, xi: Sequence[float], e: float, de: float, delta: float = 0.0
+    ) -> tuple[float, list[float]]:
         """The readable scalar law of one joint: returns ``(phi_hat - 0, xi_next)`` (for tests and documentation)."""
         return self._law(self._laws[joint], xi, e, de, delta)
 
@@ -453,8 +480,16 @@ class RFAC(Controller):
         return self._g_tau.T.copy(), self._g_x.T.copy()
 
 
-def closed_loop_matrix(g_tau: NDArray, g_state: NDArray, model: ArmModel, q: ArrayLike, qd: ArrayLike,
-                       qdd: ArrayLike, dt: float, eps: float = 1e-6) -> NDArray[np.float64]:
+def closed_loop_matrix(
+    g_tau: NDArray,
+    g_state: NDArray,
+    model: ArmModel,
+    q: ArrayLike,
+    qd: ArrayLike,
+    qdd: ArrayLike,
+    dt: float,
+    eps: float = 1e-6,
+) -> NDArray[np.float64]:
     """Sampled closed loop of a controller that is linear in ``[e, e', xi]``, linearised on the arm.
 
     The plant ``qdd = M^-1 (tau - N - F qd)`` is linearised at ``(q, qd)`` with the torque that produces ``qdd``

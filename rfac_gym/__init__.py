@@ -7,17 +7,38 @@ imports it for you).
 from gymnasium.envs.registration import register, registry
 
 from .env import OBSERVATION_LAYOUT, RFACArm2Env, make_disturbance
-from .model import (BASE_PARAMETERS, COEFFICIENT_FORMULAS, COEFFICIENTS, ArmModel, ArmParams)
+from .lumped import BASE_PARAMETERS, COEFFICIENTS, LumpedModel
+from .model import COEFFICIENT_FORMULAS, ArmModel, ArmParams
 from .sim import ArmSimulation
-from .trajectories import (CircleTrajectory, FourierTrajectory, SumTrajectory, Trajectory,
-                           evaluate_trajectory, make_trajectory)
+from .trajectories import (
+    CircleTrajectory,
+    FourierTrajectory,
+    SumTrajectory,
+    Trajectory,
+    evaluate_trajectory,
+    make_trajectory,
+)
 
 __version__ = "0.1.0"
 
 __all__ = [
-    "ArmParams", "ArmModel", "COEFFICIENTS", "BASE_PARAMETERS", "COEFFICIENT_FORMULAS", "ArmSimulation",
-    "RFACArm2Env", "OBSERVATION_LAYOUT", "make_disturbance", "Trajectory", "CircleTrajectory",
-    "FourierTrajectory", "SumTrajectory", "evaluate_trajectory", "make_trajectory", "ENV_ID",
+    "ArmParams",
+    "ArmModel",
+    "LumpedModel",
+    "COEFFICIENTS",
+    "BASE_PARAMETERS",
+    "COEFFICIENT_FORMULAS",
+    "ArmSimulation",
+    "RFACArm2Env",
+    "OBSERVATION_LAYOUT",
+    "make_disturbance",
+    "Trajectory",
+    "CircleTrajectory",
+    "FourierTrajectory",
+    "SumTrajectory",
+    "evaluate_trajectory",
+    "make_trajectory",
+    "ENV_ID",
 ]
 
 ENV_ID = "RFAC-Arm2-v0"

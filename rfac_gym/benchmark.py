@@ -16,15 +16,16 @@ import gymnasium as gym
 import numpy as np
 
 
-def env_steps_per_second(env_id: str, steps: int = 20000, seed: int = 0, repeats: int = 3,
-                         **kwargs: Any) -> float:
+def env_steps_per_second(env_id: str, steps: int = 20000, seed: int = 0, repeats: int = 3, **kwargs: Any) -> float:
     """Best of ``repeats`` runs of ``steps`` random-action steps [steps/s] (resets included)."""
     if env_id.startswith("RFAC"):
         import rfac_gym  # noqa: F401  (registers the id)
     env = gym.make(env_id, **kwargs)
     rng = np.random.default_rng(seed)
-    low, high = env.action_space.low, env.action_space.high
-    actions = rng.uniform(low, high, size=(steps,) + env.action_space.shape).astype(env.action_space.dtype)
+    space = env.action_space
+    if not isinstance(space, gym.spaces.Box):
+        raise TypeError(f"{env_id}: the benchmark needs a Box action space, got {type(space).__name__}")
+    actions = rng.uniform(space.low, space.high, size=(steps,) + space.shape).astype(space.dtype)
     best = 0.0
     for _ in range(repeats):
         env.reset(seed=seed)
@@ -43,7 +44,7 @@ def compare_with_reacher(steps: int = 20000, seed: int = 0) -> dict[str, float |
     out: dict[str, float | None] = {"RFAC-Arm2-v0": env_steps_per_second("RFAC-Arm2-v0", steps, seed)}
     try:
         out["Reacher-v5"] = env_steps_per_second("Reacher-v5", steps, seed)
-    except Exception as exc:  # noqa: BLE001 - mujoco is optional
+    except Exception as exc:
         out["Reacher-v5"] = None
         out["reacher_error"] = str(exc)  # type: ignore[assignment]
     if out.get("Reacher-v5"):

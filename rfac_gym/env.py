@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 import math
-from typing import Any, Callable, Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -43,11 +44,13 @@ def make_disturbance(spec: DisturbanceSpec) -> Callable[[float], tuple[float, fl
     if spec is None:
         return None
     if callable(spec):
+
         def fn(t: float) -> tuple[float, float]:
-            v = np.asarray(spec(t), dtype=np.float64)  # type: ignore[operator]
+            v = np.asarray(spec(t), dtype=np.float64)
             if v.shape != (2,) or not np.all(np.isfinite(v)):
                 raise ValueError(f"disturbance callable must return 2 finite torques [N m], got {v!r}")
             return float(v[0]), float(v[1])
+
         return fn
     if isinstance(spec, Mapping):
         valid = {"constant", "amplitude", "frequency", "phase"}
@@ -175,13 +178,23 @@ class RFACArm2Env(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
     ) -> None:
         self.arm = arm if isinstance(arm, ArmParams) else ArmParams.from_dict(arm or {})
         self.model = ArmModel(self.arm)
-        for name, val, lo in (("dt", dt, 0.0), ("duration", duration, 0.0), ("max_speed", max_speed, 0.0),
-                              ("max_joint_separation", max_joint_separation, 0.0)):
+        for name, val, lo in (
+            ("dt", dt, 0.0),
+            ("duration", duration, 0.0),
+            ("max_speed", max_speed, 0.0),
+            ("max_joint_separation", max_joint_separation, 0.0),
+        ):
             if not (isinstance(val, (int, float)) and math.isfinite(val) and val > lo):
                 raise ValueError(f"{name} must be a finite number > {lo}, got {val!r}")
-        for name, val in (("initial_noise", initial_noise), ("q_noise_std", q_noise_std),
-                          ("qd_noise_std", qd_noise_std), ("encoder_resolution", encoder_resolution),
-                          ("w_ee", w_ee), ("w_q", w_q), ("w_current", w_current)):
+        for name, val in (
+            ("initial_noise", initial_noise),
+            ("q_noise_std", q_noise_std),
+            ("qd_noise_std", qd_noise_std),
+            ("encoder_resolution", encoder_resolution),
+            ("w_ee", w_ee),
+            ("w_q", w_q),
+            ("w_current", w_current),
+        ):
             if not (isinstance(val, (int, float)) and math.isfinite(val) and val >= 0):
                 raise ValueError(f"{name} must be a finite number >= 0, got {val!r}")
         if not (isinstance(substeps, int) and substeps >= 1):
@@ -204,11 +217,12 @@ class RFACArm2Env(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         self._disturbance = make_disturbance(disturbance)
         self.disturbance_spec = disturbance
 
-        self.trajectory = make_trajectory(trajectory, self.model, omega=omega, center=circle_center,
-                                          radius=circle_radius, elbow=elbow)
+        self.trajectory = make_trajectory(
+            trajectory, self.model, omega=omega, center=circle_center, radius=circle_radius, elbow=elbow
+        )
         period = getattr(self.trajectory, "period", None)
         self.period: float | None = float(period) if period else None
-        t_grid = np.arange(self.n_steps + 1) * self.dt
+        t_grid = np.asarray(np.arange(self.n_steps + 1) * self.dt, dtype=np.float64)
         q_d, qd_d, qdd_d = evaluate_trajectory(self.trajectory, t_grid)
         self._ref = np.concatenate([q_d, qd_d, qdd_d], axis=1)  # (n+1, 6)
         self._ref_rows = self._ref.tolist()
@@ -233,8 +247,7 @@ class RFACArm2Env(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         self.action_space = spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32)
         # Finite bounds (Gymnasium warns on infinite ones): angles may wind, so +-1e3 rad; speeds up to the
         # divergence limit; reference accelerations +-1e5 rad/s^2.
-        high = np.array([1e3, 1e3, max_speed, max_speed, 1e3, 1e3, 1e4, 1e4, 1e5, 1e5, 0, 1, 1],
-                        dtype=np.float32)
+        high = np.array([1e3, 1e3, max_speed, max_speed, 1e3, 1e3, 1e4, 1e4, 1e5, 1e5, 0, 1, 1], dtype=np.float32)
         low = -high
         low[OBSERVATION_LAYOUT["t"]], high[OBSERVATION_LAYOUT["t"]] = 0.0, np.float32(self.duration + 1.0)
         low[OBSERVATION_LAYOUT["phase"]], high[OBSERVATION_LAYOUT["phase"]] = -1.0, 1.0
@@ -262,8 +275,9 @@ class RFACArm2Env(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         k = self._k
         r = self._ref_rows[k]
         ph = self._phase[k]
-        return np.array([q1, q2, w1, w2, r[0], r[1], r[2], r[3], r[4], r[5], k * self.dt, ph[0], ph[1]],
-                        dtype=np.float32)
+        return np.array(
+            [q1, q2, w1, w2, r[0], r[1], r[2], r[3], r[4], r[5], k * self.dt, ph[0], ph[1]], dtype=np.float32
+        )
 
     def _ee(self) -> tuple[float, float]:
         q1, q2 = self._state[0], self._state[1]
@@ -273,12 +287,18 @@ class RFACArm2Env(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
     def _state_info(self) -> dict[str, Any]:
         q1, q2, w1, w2 = self._state
         ex, ey = self._ee()
-        return {"t": self._k * self.dt, "q": np.array([q1, q2]), "qd": np.array([w1, w2]),
-                "ee": np.array([ex, ey]), "ee_d": np.array(self._ee_d[self._k])}
+        return {
+            "t": self._k * self.dt,
+            "q": np.array([q1, q2]),
+            "qd": np.array([w1, w2]),
+            "ee": np.array([ex, ey]),
+            "ee_d": np.array(self._ee_d[self._k]),
+        }
 
     # -- Gymnasium API -------------------------------------------------------------------------------
-    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None
-              ) -> tuple[NDArray[np.float32], dict[str, Any]]:
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[NDArray[np.float32], dict[str, Any]]:
         """Start a new episode (the pymunk space is rebuilt, so nothing carries over)."""
         super().reset(seed=seed)
         q0 = self._q0.copy()
@@ -366,8 +386,13 @@ class RFACArm2Env(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
             return None
         from .render import draw_arm  # lazy: only needed when rendering
 
-        img = draw_arm(self.model, np.array(self._state[:2]), np.array(self._ee_d[self._k]),
-                       getattr(self.trajectory, "cartesian", None), self.period)
+        img = draw_arm(
+            self.model,
+            np.array(self._state[:2]),
+            np.array(self._ee_d[self._k]),
+            getattr(self.trajectory, "cartesian", None),
+            self.period,
+        )
         if self.render_mode == "rgb_array":
             return img
         import matplotlib.pyplot as plt  # lazy optional import

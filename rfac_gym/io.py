@@ -10,16 +10,25 @@ from __future__ import annotations
 import math
 import os
 import tempfile
+from collections.abc import Mapping
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike
 
 from .model import COEFFICIENTS, ArmParams
 
-__all__ = ["atomic_write_bytes", "atomic_write_text", "to_jsonable", "COEFFICIENT_FILE_KEYS",
-           "coefficients_dict", "read_coefficients", "load_coefficients", "save_coefficients"]
+__all__ = [
+    "atomic_write_bytes",
+    "atomic_write_text",
+    "to_jsonable",
+    "COEFFICIENT_FILE_KEYS",
+    "coefficients_dict",
+    "read_coefficients",
+    "load_coefficients",
+    "save_coefficients",
+]
 
 _UMASK = os.umask(0)
 os.umask(_UMASK)
@@ -111,8 +120,11 @@ def coefficients_dict(values: ArrayLike | Mapping[str, Any], where: str = "coeff
     out: dict[str, float] = {}
     for k in COEFFICIENTS:
         v = values[k]
-        if isinstance(v, bool) or not isinstance(v, (int, float, np.floating, np.integer)) \
-                or not math.isfinite(float(v)):
+        if (
+            isinstance(v, bool)
+            or not isinstance(v, (int, float, np.floating, np.integer))
+            or not math.isfinite(float(v))
+        ):
             raise ValueError(f"{where}: coefficient {k!r} must be a finite number, got {v!r}")
         out[k] = float(v)
     return out
@@ -133,13 +145,13 @@ def read_coefficients(doc: Any, where: str = "coefficient file") -> dict[str, fl
     if unknown:
         raise ValueError(f"{where}: unknown key(s) {unknown}; valid keys: {list(COEFFICIENT_FILE_KEYS)}")
     if "coefficients" not in doc:
-        raise ValueError(f"{where}: missing key 'coefficients' (an object {{NAME: value}} with NAME in "
-                         f"{list(COEFFICIENTS)})")
+        raise ValueError(
+            f"{where}: missing key 'coefficients' (an object {{NAME: value}} with NAME in {list(COEFFICIENTS)})"
+        )
     if "arm" in doc:
         ArmParams.from_dict(doc["arm"])  # validates field names and values
     if not isinstance(doc["coefficients"], Mapping):
-        raise ValueError(f"{where}: 'coefficients' must be an object {{NAME: value}} with NAME in "
-                         f"{list(COEFFICIENTS)}")
+        raise ValueError(f"{where}: 'coefficients' must be an object {{NAME: value}} with NAME in {list(COEFFICIENTS)}")
     return coefficients_dict(doc["coefficients"], f"{where}: 'coefficients'")
 
 
@@ -159,9 +171,13 @@ def load_coefficients(path: str | os.PathLike[str]) -> dict[str, float]:
     return read_coefficients(doc, str(path))
 
 
-def save_coefficients(path: str | os.PathLike[str], coefficients: ArrayLike | Mapping[str, Any],
-                      method: str | None = None, arm: ArmParams | Mapping[str, Any] | None = None,
-                      **extra: Any) -> Path:
+def save_coefficients(
+    path: str | os.PathLike[str],
+    coefficients: ArrayLike | Mapping[str, Any],
+    method: str | None = None,
+    arm: ArmParams | Mapping[str, Any] | None = None,
+    **extra: Any,
+) -> Path:
     """Write a coefficient file atomically: ``{"coefficients": {...}, "method": ..., "arm": {...}, ...}``.
 
     ``extra`` may hold ``base_parameters``, ``source`` and ``meta``; any other key raises ``ValueError``.

@@ -18,15 +18,9 @@ link it drives:
   this choice keeps the simulation and the analytic model identical. Consequence: ``m12 = m21 = m22``, which
   differs from the paper's Table I (``m12 = 0.009``, ``m22 = 0.222``).
 
-Equations (paper Section V, with ``e = q - q_d`` conventions handled by the controllers)::
-
-    M(q) qdd + N(q, qd) + F qd + tau_c(qd) + tau_a = tau
-
-    M = [[m11 + m11p cos q2, m12 + m12p cos q2],
-         [m21 + m21p cos q2, m22            ]]
-    N = [-n11 sin q2 qd2^2 - n12 sin q2 qd1 qd2,
-          n21 sin q2 qd1^2]
-    F = diag(f11, f22)
+Equations: ``M(q) qdd + N(q, qd) + F qd + tau_c(qd) + tau_a = tau``. ``M``, ``N`` and ``F`` are the paper's lumped
+model (Section V), written once in :mod:`rfac_gym.lumped`; :meth:`ArmModel.coefficients` computes its 12
+coefficients from the physical parameters and :attr:`ArmModel.lumped` evaluates the dynamics with them.
 
 ``tau_c`` is Coulomb friction and ``tau_a`` an external disturbance: both are outside the paper's model and
 are not represented by the 12 lumped coefficients.
@@ -36,11 +30,14 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any, Mapping
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+
+from .lumped import BASE_PARAMETERS, COEFFICIENTS, COULOMB_SMOOTHING, LumpedModel, as_pair, base_to_coefficients_matrix
 
 __all__ = [
     "ArmParams",
@@ -50,17 +47,6 @@ __all__ = [
     "COEFFICIENT_FORMULAS",
     "COULOMB_SMOOTHING",
 ]
-
-#: Names of the 12 lumped coefficients of the paper's model (Section V, Table I), ``p`` = prime.
-COEFFICIENTS: tuple[str, ...] = (
-    "m11", "m11p", "m12", "m12p", "n11", "n12", "f11",
-    "m21", "m21p", "m22", "n21", "f22",
-)
-
-#: Names of the physically minimal (base) parameter set of this arm.
-#: ``b_m11`` = I1 + I2 + m2 l1^2 (+ hubs), ``b_I2`` = inertia of link 2 about joint 2 (+ hub),
-#: ``b_h`` = l1 (m2 c2 + m_payload l2), ``b_f1`` and ``b_f2`` the viscous friction coefficients.
-BASE_PARAMETERS: tuple[str, ...] = ("b_m11", "b_I2", "b_h", "b_f1", "b_f2")
 
 #: The paper's "Equivalent" column of Table I, and this arm's formula (``I2j`` is link 2's inertia about
 #: joint 2 including the elbow hub; ``h = m2 l1 c2``).
@@ -79,13 +65,8 @@ COEFFICIENT_FORMULAS: dict[str, tuple[str, str]] = {
     "f22": ("(viscous friction)", "f2"),
 }
 
-#: Velocity scale [rad/s] of the smoothed Coulomb friction ``tau_c = c * tanh(qd / COULOMB_SMOOTHING)``.
-COULOMB_SMOOTHING: float = 0.01
-
-_POSITIVE = ("l1", "l2", "m1", "m2", "I1", "I2", "gear_ratio1", "gear_ratio2", "k_t1", "k_t2",
-             "i_max1", "i_max2")
-_NON_NEGATIVE = ("rotor_inertia1", "rotor_inertia2", "viscous1", "viscous2", "coulomb1", "coulomb2",
-                 "payload")
+_POSITIVE = ("l1", "l2", "m1", "m2", "I1", "I2", "gear_ratio1", "gear_ratio2", "k_t1", "k_t2", "i_max1", "i_max2")
+_NON_NEGATIVE = ("rotor_inertia1", "rotor_inertia2", "viscous1", "viscous2", "coulomb1", "coulomb2", "payload")
 
 
 def _rod(m: float, length: float) -> float:
@@ -154,13 +135,12 @@ class ArmParams:
         for c, length in (("c1", "l1"), ("c2", "l2")):
             if not 0.0 <= getattr(self, c) <= getattr(self, length):
                 raise ValueError(
-                    f"ArmParams.{c} must lie in [0, {length}] = [0, {getattr(self, length)}], "
-                    f"got {getattr(self, c)!r}"
+                    f"ArmParams.{c} must lie in [0, {length}] = [0, {getattr(self, length)}], got {getattr(self, c)!r}"
                 )
 
     # -- construction helpers -------------------------------------------------------------------
     @classmethod
-    def from_dict(cls, data: Mapping[str, Any]) -> "ArmParams":
+    def from_dict(cls, data: Mapping[str, Any]) -> ArmParams:
         """Build from a mapping of field names; unknown keys raise ``ValueError`` listing the valid ones."""
         if isinstance(data, ArmParams):
             return data
@@ -174,7 +154,7 @@ class ArmParams:
         """All fields as a plain dict (JSON/TOML friendly)."""
         return dataclasses.asdict(self)
 
-    def replace(self, **changes: float) -> "ArmParams":
+    def replace(self, **changes: float) -> ArmParams:
         """A copy with some fields changed (validated again)."""
         return self.from_dict({**self.to_dict(), **changes})
 
@@ -204,8 +184,7 @@ class ArmParams:
         moment about its com [kg m^2])``. This is exactly what the pymunk body carries."""
         m = self.m2 + self.payload
         com = (self.m2 * self.c2 + self.payload * self.l2) / m
-        moment = (self.I2 + self.m2 * (self.c2 - com) ** 2 + self.payload * (self.l2 - com) ** 2
-                  + self.hub_inertia[1])
+        moment = self.I2 + self.m2 * (self.c2 - com) ** 2 + self.payload * (self.l2 - com) ** 2 + self.hub_inertia[1]
         return m, com, moment
 
     def link1_rigid_body(self) -> tuple[float, float, float]:
@@ -213,19 +192,21 @@ class ArmParams:
         return self.m1, self.c1, self.I1 + self.hub_inertia[0]
 
 
-def _as_pair(x: ArrayLike, name: str) -> NDArray[np.float64]:
-    a = np.asarray(x, dtype=np.float64)
-    if a.shape[-1:] != (2,):
-        raise ValueError(f"{name} must have a trailing dimension of 2, got shape {a.shape}")
-    return a
-
-
 class ArmModel:
     """Analytic rigid-body model of the arm built from :class:`ArmParams`.
 
-    All methods accept a single state (shape ``(2,)``) or a batch (shape ``(..., 2)``) and broadcast.
-    Angles in rad, velocities in rad/s, accelerations in rad/s^2, torques in N m, lengths in m.
+    The dynamics are the paper's lumped model (:class:`rfac_gym.lumped.LumpedModel`) evaluated with this arm's
+    coefficients (:meth:`coefficients`) and Coulomb levels; the kinematics are written here. All methods accept a
+    single state (shape ``(2,)``) or a batch (shape ``(..., 2)``) and broadcast. Angles in rad, velocities in rad/s,
+    accelerations in rad/s^2, torques in N m, lengths in m.
     """
+
+    #: The lumped regressor of paper eq. 8 (:meth:`rfac_gym.lumped.LumpedModel.regressor`), shape ``(..., 2, 12)``.
+    regressor = staticmethod(LumpedModel.regressor)
+    #: The base-parameter regressor (:meth:`rfac_gym.lumped.LumpedModel.base_regressor`), shape ``(..., 2, 5)``.
+    base_regressor = staticmethod(LumpedModel.base_regressor)
+    #: Matrix ``P`` (12 x 5) with ``coefficients = P @ base_parameters`` (:func:`rfac_gym.lumped.base_to_coefficients_matrix`).
+    base_to_coefficients_matrix = staticmethod(base_to_coefficients_matrix)
 
     def __init__(self, params: ArmParams | Mapping[str, Any] | None = None) -> None:
         if params is None:
@@ -240,7 +221,8 @@ class ArmModel:
         self._I1j = p.I1 + p.m1 * p.c1**2 + p.hub_inertia[0]
         self._m11 = self._I1j + self._I2j + m2e * p.l1**2
         self._f = np.array([p.viscous1, p.viscous2])
-        self._fc = np.array([p.coulomb1, p.coulomb2])
+        #: the dynamics: the lumped model with this arm's coefficients and Coulomb levels
+        self.lumped: LumpedModel = LumpedModel(self.coefficients(), (p.coulomb1, p.coulomb2))
 
     def __repr__(self) -> str:
         return f"ArmModel({self.params!r})"
@@ -257,132 +239,73 @@ class ArmModel:
         return np.array([self._m11, self._I2j, self._h, self._f[0], self._f[1]])
 
     @staticmethod
-    def base_to_coefficients_matrix() -> NDArray[np.float64]:
-        """Matrix ``P`` (12 x 5) with ``coefficients = P @ base_parameters`` for every arm of this mechanism.
-
-        Hence the base regressor is ``regressor(q, qd, qdd) @ P``.
-        """
-        P = np.zeros((12, 5))
-        rows = {"m11": (0, 1.0), "m11p": (2, 2.0), "m12": (1, 1.0), "m12p": (2, 1.0), "n11": (2, 1.0),
-                "n12": (2, 2.0), "f11": (3, 1.0), "m21": (1, 1.0), "m21p": (2, 1.0), "m22": (1, 1.0),
-                "n21": (2, 1.0), "f22": (4, 1.0)}
-        for i, name in enumerate(COEFFICIENTS):
-            col, val = rows[name]
-            P[i, col] = val
-        return P
-
-    @staticmethod
     def coefficients_to_base(coefficients: ArrayLike) -> NDArray[np.float64]:
         """Least-squares projection of 12 lumped coefficients onto the base set (exact when consistent)."""
         c = np.asarray(coefficients, dtype=np.float64)
         if c.shape[-1:] != (12,):
             raise ValueError(f"coefficients must have 12 entries, got shape {c.shape}")
-        P = ArmModel.base_to_coefficients_matrix()
-        return np.linalg.lstsq(P, c.T, rcond=None)[0].T
+        P = base_to_coefficients_matrix()
+        return np.asarray(np.linalg.lstsq(P, c.T, rcond=None)[0].T, dtype=np.float64)
 
-    @staticmethod
-    def regressor(q: ArrayLike, qd: ArrayLike, qdd: ArrayLike) -> NDArray[np.float64]:
-        """The lumped regressor ``Y`` of shape ``(..., 2, 12)`` with ``Y @ coefficients() = M qdd + N + F qd``.
-
-        Row 1 uses columns 0-6 (m11, m11p, m12, m12p, n11, n12, f11), row 2 columns 7-11 (m21, m21p, m22,
-        n21, f22), so the per-row least squares of paper eq. 25 is well posed.
-        """
-        q, qd, qdd = _as_pair(q, "q"), _as_pair(qd, "qd"), _as_pair(qdd, "qdd")
-        q, qd, qdd = np.broadcast_arrays(q, qd, qdd)
-        c, s = np.cos(q[..., 1]), np.sin(q[..., 1])
-        Y = np.zeros(q.shape[:-1] + (2, 12))
-        Y[..., 0, 0] = qdd[..., 0]
-        Y[..., 0, 1] = c * qdd[..., 0]
-        Y[..., 0, 2] = qdd[..., 1]
-        Y[..., 0, 3] = c * qdd[..., 1]
-        Y[..., 0, 4] = -s * qd[..., 1] ** 2
-        Y[..., 0, 5] = -s * qd[..., 0] * qd[..., 1]
-        Y[..., 0, 6] = qd[..., 0]
-        Y[..., 1, 7] = qdd[..., 0]
-        Y[..., 1, 8] = c * qdd[..., 0]
-        Y[..., 1, 9] = qdd[..., 1]
-        Y[..., 1, 10] = s * qd[..., 0] ** 2
-        Y[..., 1, 11] = qd[..., 1]
-        return Y
-
-    @classmethod
-    def base_regressor(cls, q: ArrayLike, qd: ArrayLike, qdd: ArrayLike) -> NDArray[np.float64]:
-        """Regressor of the base parameters, shape ``(..., 2, 5)``."""
-        return cls.regressor(q, qd, qdd) @ cls.base_to_coefficients_matrix()
-
-    # -- dynamics -------------------------------------------------------------------------------------
+    # -- dynamics (the lumped model) -----------------------------------------------------------------
     def mass_matrix(self, q: ArrayLike) -> NDArray[np.float64]:
         """Inertia matrix ``M(q)`` [kg m^2], shape ``(..., 2, 2)``."""
-        q = _as_pair(q, "q")
-        c = np.cos(q[..., 1])
-        M = np.empty(q.shape[:-1] + (2, 2))
-        M[..., 0, 0] = self._m11 + 2 * self._h * c
-        M[..., 0, 1] = M[..., 1, 0] = self._I2j + self._h * c
-        M[..., 1, 1] = self._I2j
-        return M
+        return self.lumped.mass_matrix(q)
 
     def nonlinear(self, q: ArrayLike, qd: ArrayLike) -> NDArray[np.float64]:
         """Centrifugal and Coriolis torques ``N = C(q, qd) qd`` [N m] (no gravity in the horizontal plane)."""
-        q, qd = np.broadcast_arrays(_as_pair(q, "q"), _as_pair(qd, "qd"))
-        s = np.sin(q[..., 1])
-        hs = self._h * s
-        out = np.empty(q.shape)
-        out[..., 0] = -hs * (qd[..., 1] ** 2 + 2 * qd[..., 0] * qd[..., 1])
-        out[..., 1] = hs * qd[..., 0] ** 2
-        return out
+        return self.lumped.nonlinear(q, qd)
 
     def viscous(self, qd: ArrayLike) -> NDArray[np.float64]:
         """Viscous friction torque ``F qd`` [N m] (in the paper's model)."""
-        return self._f * _as_pair(qd, "qd")
+        return self.lumped.viscous(qd)
 
     def coulomb(self, qd: ArrayLike) -> NDArray[np.float64]:
         """Smoothed Coulomb friction ``c tanh(qd / COULOMB_SMOOTHING)`` [N m] (not in the paper's model)."""
-        return self._fc * np.tanh(_as_pair(qd, "qd") / COULOMB_SMOOTHING)
+        return self.lumped.coulomb_torque(qd)
 
     def friction(self, qd: ArrayLike) -> NDArray[np.float64]:
         """Total friction torque: viscous plus Coulomb [N m]."""
         return self.viscous(qd) + self.coulomb(qd)
 
-    def inverse_dynamics(self, q: ArrayLike, qd: ArrayLike, qdd: ArrayLike,
-                         include_coulomb: bool = True) -> NDArray[np.float64]:
+    def inverse_dynamics(
+        self, q: ArrayLike, qd: ArrayLike, qdd: ArrayLike, include_coulomb: bool = True
+    ) -> NDArray[np.float64]:
         """Joint torque ``M qdd + N + F qd (+ tau_c)`` [N m] that produces ``qdd`` (paper eq. 1, 3).
 
         With ``include_coulomb=False`` this equals ``regressor(q, qd, qdd) @ coefficients()``.
         """
-        q, qd, qdd = np.broadcast_arrays(_as_pair(q, "q"), _as_pair(qd, "qd"), _as_pair(qdd, "qdd"))
-        tau = np.einsum("...ij,...j->...i", self.mass_matrix(q), qdd) + self.nonlinear(q, qd)
-        return tau + (self.friction(qd) if include_coulomb else self.viscous(qd))
+        q, qd, qdd = np.broadcast_arrays(as_pair(q, "q"), as_pair(qd, "qd"), as_pair(qdd, "qdd"))
+        tau = self.lumped.christoffel_torque(q, qd, qd, qdd)
+        return tau + self.coulomb(qd) if include_coulomb else tau
 
-    def forward_dynamics(self, q: ArrayLike, qd: ArrayLike, tau: ArrayLike,
-                         disturbance: ArrayLike | None = None) -> NDArray[np.float64]:
+    def forward_dynamics(
+        self, q: ArrayLike, qd: ArrayLike, tau: ArrayLike, disturbance: ArrayLike | None = None
+    ) -> NDArray[np.float64]:
         """Joint acceleration ``M^-1 (tau - N - F qd - tau_c - tau_a)`` [rad/s^2]."""
-        q, qd, tau = np.broadcast_arrays(_as_pair(q, "q"), _as_pair(qd, "qd"), _as_pair(tau, "tau"))
-        rhs = tau - self.nonlinear(q, qd) - self.friction(qd)
-        if disturbance is not None:
-            rhs = rhs - np.asarray(disturbance, dtype=np.float64)
-        return np.linalg.solve(self.mass_matrix(q), rhs[..., None])[..., 0]
+        return self.lumped.forward_dynamics(q, qd, tau, disturbance)
 
     def kinetic_energy(self, q: ArrayLike, qd: ArrayLike) -> NDArray[np.float64]:
         """Kinetic energy ``qd^T M qd / 2`` [J]."""
-        qd = _as_pair(qd, "qd")
+        qd = as_pair(qd, "qd")
         return 0.5 * np.einsum("...i,...ij,...j->...", qd, self.mass_matrix(q), qd)
 
     # -- kinematics -----------------------------------------------------------------------------------
     def forward_kinematics(self, q: ArrayLike) -> NDArray[np.float64]:
         """End-effector position ``(x, y)`` [m], shape ``(..., 2)``."""
-        q = _as_pair(q, "q")
+        q = as_pair(q, "q")
         l1, l2 = self.params.l1, self.params.l2
         a1, a12 = q[..., 0], q[..., 0] + q[..., 1]
         return np.stack([l1 * np.cos(a1) + l2 * np.cos(a12), l1 * np.sin(a1) + l2 * np.sin(a12)], axis=-1)
 
     def elbow_position(self, q: ArrayLike) -> NDArray[np.float64]:
         """Position of joint 2 [m], shape ``(..., 2)``."""
-        q = _as_pair(q, "q")
+        q = as_pair(q, "q")
         return self.params.l1 * np.stack([np.cos(q[..., 0]), np.sin(q[..., 0])], axis=-1)
 
     def jacobian(self, q: ArrayLike) -> NDArray[np.float64]:
         """End-effector Jacobian ``d(x, y)/dq`` [m/rad], shape ``(..., 2, 2)``."""
-        q = _as_pair(q, "q")
+        q = as_pair(q, "q")
         l1, l2 = self.params.l1, self.params.l2
         a1, a12 = q[..., 0], q[..., 0] + q[..., 1]
         J = np.empty(q.shape[:-1] + (2, 2))
@@ -394,12 +317,17 @@ class ArmModel:
 
     def jacobian_dot_qd(self, q: ArrayLike, qd: ArrayLike) -> NDArray[np.float64]:
         """``dJ/dt qd`` [m/s^2], the velocity-product term of the end-effector acceleration."""
-        q, qd = np.broadcast_arrays(_as_pair(q, "q"), _as_pair(qd, "qd"))
+        q, qd = np.broadcast_arrays(as_pair(q, "q"), as_pair(qd, "qd"))
         l1, l2 = self.params.l1, self.params.l2
         a1, a12 = q[..., 0], q[..., 0] + q[..., 1]
         w1, w12 = qd[..., 0], qd[..., 0] + qd[..., 1]
-        return np.stack([-l1 * np.cos(a1) * w1**2 - l2 * np.cos(a12) * w12**2,
-                         -l1 * np.sin(a1) * w1**2 - l2 * np.sin(a12) * w12**2], axis=-1)
+        return np.stack(
+            [
+                -l1 * np.cos(a1) * w1**2 - l2 * np.cos(a12) * w12**2,
+                -l1 * np.sin(a1) * w1**2 - l2 * np.sin(a12) * w12**2,
+            ],
+            axis=-1,
+        )
 
     def inverse_kinematics(self, x: ArrayLike, y: ArrayLike, elbow: int = 1) -> NDArray[np.float64]:
         """Joint angles ``q`` [rad] placing the end effector at ``(x, y)`` [m], shape ``(..., 2)``.

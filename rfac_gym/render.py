@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 from numpy.typing import NDArray
@@ -13,8 +13,15 @@ SIZE = 400
 _BG = np.array([250, 250, 250], dtype=np.uint8)
 
 
-def _paint_segment(img: NDArray[np.uint8], yy: NDArray, xx: NDArray, p0: NDArray, p1: NDArray,
-                   width: float, color: tuple[int, int, int]) -> None:
+def _paint_segment(
+    img: NDArray[np.uint8],
+    yy: NDArray,
+    xx: NDArray,
+    p0: NDArray,
+    p1: NDArray,
+    width: float,
+    color: tuple[int, int, int],
+) -> None:
     d = p1 - p0
     L2 = float(d @ d) or 1e-12
     t = np.clip(((xx - p0[0]) * d[0] + (yy - p0[1]) * d[1]) / L2, 0.0, 1.0)
@@ -22,13 +29,19 @@ def _paint_segment(img: NDArray[np.uint8], yy: NDArray, xx: NDArray, p0: NDArray
     img[dist2 <= width * width] = color
 
 
-def _paint_disc(img: NDArray[np.uint8], yy: NDArray, xx: NDArray, c: NDArray, r: float,
-                color: tuple[int, int, int]) -> None:
+def _paint_disc(
+    img: NDArray[np.uint8], yy: NDArray, xx: NDArray, c: NDArray, r: float, color: tuple[int, int, int]
+) -> None:
     img[(xx - c[0]) ** 2 + (yy - c[1]) ** 2 <= r * r] = color
 
 
-def draw_arm(model: ArmModel, q: NDArray[np.float64], ee_d: NDArray[np.float64],
-             cartesian: Callable | None = None, period: float | None = None) -> NDArray[np.uint8]:
+def draw_arm(
+    model: ArmModel,
+    q: NDArray[np.float64],
+    ee_d: NDArray[np.float64],
+    cartesian: Callable | None = None,
+    period: float | None = None,
+) -> NDArray[np.uint8]:
     """Draw links, joints, the desired point (red) and the reference path (grey) into a SIZE x SIZE image."""
     reach = model.params.l1 + model.params.l2
     scale = (SIZE / 2 - 10) / reach  # pixels per metre

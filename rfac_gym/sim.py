@@ -15,7 +15,7 @@ disturbance torque are evaluated from the velocities at the start of each subste
 from __future__ import annotations
 
 import math
-from typing import Callable, Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 import pymunk
@@ -29,8 +29,9 @@ try:  # Fast path: pymunk's cffi bindings, skipping per-call Python bookkeeping 
     # no callbacks). Falls back to the public API if a future pymunk changes these internals.
     from pymunk._chipmunk_cffi import lib as _lib
 
-    _FAST = all(hasattr(_lib, n) for n in ("cpSpaceStep", "cpBodySetTorque", "cpBodyGetAngularVelocity",
-                                            "cpBodyGetAngle"))
+    _FAST = all(
+        hasattr(_lib, n) for n in ("cpSpaceStep", "cpBodySetTorque", "cpBodyGetAngularVelocity", "cpBodyGetAngle")
+    )
 except ImportError:  # pragma: no cover
     _lib, _FAST = None, False
 
@@ -125,8 +126,9 @@ class ArmSimulation:
         return max(math.hypot(base.x, base.y), math.hypot(e1.x - e2.x, e1.y - e2.y))
 
     # -- dynamics ------------------------------------------------------------------------------------
-    def step(self, tau1: float, tau2: float, dt: float, substeps: int = 1,
-             dist1: float = 0.0, dist2: float = 0.0) -> None:
+    def step(
+        self, tau1: float, tau2: float, dt: float, substeps: int = 1, dist1: float = 0.0, dist2: float = 0.0
+    ) -> None:
         """Advance by ``dt`` [s] holding motor torques ``tau`` [N m] and disturbance ``tau_a`` [N m] constant.
 
         The plant is ``M qdd + N + F qd + tau_c + tau_a = tau`` (paper eq. 1 and 19).
@@ -166,9 +168,15 @@ class ArmSimulation:
         self.time += dt
 
 
-def simulate_open_loop(params: ArmParams, tau: Callable[[float], Sequence[float]] | ArrayLike, dt: float,
-                       steps: int, q0: ArrayLike = (0.0, 0.0), qd0: ArrayLike = (0.0, 0.0),
-                       substeps: int = 1) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+def simulate_open_loop(
+    params: ArmParams,
+    tau: Callable[[float], Sequence[float]] | ArrayLike,
+    dt: float,
+    steps: int,
+    q0: ArrayLike = (0.0, 0.0),
+    qd0: ArrayLike = (0.0, 0.0),
+    substeps: int = 1,
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Integrate an open-loop torque profile with pymunk.
 
     Args:
@@ -184,16 +192,28 @@ def simulate_open_loop(params: ArmParams, tau: Callable[[float], Sequence[float]
     table = None if callable(tau) else np.asarray(tau, dtype=np.float64)
     out = np.empty((steps + 1, 4))
     out[0] = sim.joint_state()
+    u: NDArray[np.float64] | Sequence[float]
     for k in range(steps):
-        u = table[k] if table is not None else tau(k * dt)
+        if table is not None:
+            u = table[k]
+        elif callable(tau):
+            u = tau(k * dt)
+        else:  # unreachable: table is None only for a callable tau
+            raise TypeError(f"tau must be a callable or an array of torques, got {type(tau).__name__}")
         sim.step(float(u[0]), float(u[1]), dt, substeps)
         out[k + 1] = sim.joint_state()
     return out[:, :2], out[:, 2:]
 
 
-def integrate_analytic(params: ArmParams, tau: ArrayLike, dt: float, q0: ArrayLike = (0.0, 0.0),
-                       qd0: ArrayLike = (0.0, 0.0), rtol: float = 1e-10,
-                       atol: float = 1e-12) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+def integrate_analytic(
+    params: ArmParams,
+    tau: ArrayLike,
+    dt: float,
+    q0: ArrayLike = (0.0, 0.0),
+    qd0: ArrayLike = (0.0, 0.0),
+    rtol: float = 1e-10,
+    atol: float = 1e-12,
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Reference solution of the analytic model for a piecewise-constant torque table (scipy DOP853).
 
     ``qdd = M^-1 (tau - N - F qd - tau_c)`` is integrated interval by interval (the torque is smooth inside
@@ -210,6 +230,7 @@ def integrate_analytic(params: ArmParams, tau: ArrayLike, dt: float, q0: ArrayLi
     out = np.empty((len(table) + 1, 4))
     out[0] = x
     for k, u in enumerate(table):
+
         def rhs(t: float, s: NDArray[np.float64], u: NDArray[np.float64] = u) -> NDArray[np.float64]:
             return np.concatenate([s[2:], model.forward_dynamics(s[:2], s[2:], u)])
 

@@ -8,7 +8,8 @@ shape ``t.shape + (2,)``. The classes here compute every derivative analytically
 from __future__ import annotations
 
 import math
-from typing import Any, Callable, Protocol, Sequence, runtime_checkable
+from collections.abc import Callable, Sequence
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -47,7 +48,7 @@ def evaluate_trajectory(traj: Callable[[Any], Any], t: NDArray[np.float64]) -> T
         arrs = [np.asarray(a, dtype=np.float64) for a in out]
         if len(arrs) != 3 or any(a.shape != t.shape + (2,) for a in arrs):
             raise TypeError
-    except Exception:  # noqa: BLE001 - fall back to per-sample evaluation for scalar-only callables
+    except Exception:
         rows = [traj(float(ti)) for ti in t]
         try:
             arrs = [np.array([np.asarray(r[k], dtype=np.float64) for r in rows]) for k in range(3)]
@@ -57,7 +58,7 @@ def evaluate_trajectory(traj: Callable[[Any], Any], t: NDArray[np.float64]) -> T
             raise ValueError(
                 f"a trajectory must return (q_d, qd_d, qdd_d) of shape (2,) each; got shapes "
                 f"{[a.shape[1:] for a in arrs]}"
-            )
+            ) from None
     for name, a in zip(("q_d", "qd_d", "qdd_d"), arrs):
         if not np.all(np.isfinite(a)):
             raise ValueError(f"trajectory returned non-finite {name}")
@@ -83,9 +84,16 @@ class CircleTrajectory:
         ValueError: if the circle leaves the reachable annulus (with the margin) or a value is invalid.
     """
 
-    def __init__(self, arm: ArmParams | ArmModel | None = None, center: Sequence[float] = (0.24, 0.24),
-                 radius: float = 0.15, omega: float = 4.0, phase: float = 0.0, elbow: int = 1,
-                 margin: float = 0.005) -> None:
+    def __init__(
+        self,
+        arm: ArmParams | ArmModel | None = None,
+        center: Sequence[float] = (0.24, 0.24),
+        radius: float = 0.15,
+        omega: float = 4.0,
+        phase: float = 0.0,
+        elbow: int = 1,
+        margin: float = 0.005,
+    ) -> None:
         self.model = arm if isinstance(arm, ArmModel) else ArmModel(arm)
         c = np.asarray(center, dtype=np.float64)
         if c.shape != (2,) or not np.all(np.isfinite(c)):
@@ -131,13 +139,17 @@ class CircleTrajectory:
         x, xd, xdd = self.cartesian(t)
         q = self.model.inverse_kinematics(x[..., 0], x[..., 1], elbow=self.elbow)
         J = self.model.jacobian(q)
-        qd = np.linalg.solve(J, xd[..., None])[..., 0]
-        qdd = np.linalg.solve(J, (xdd - self.model.jacobian_dot_qd(q, qd))[..., None])[..., 0]
+        qd = np.asarray(np.linalg.solve(J, xd[..., None])[..., 0], dtype=np.float64)
+        qdd = np.asarray(
+            np.linalg.solve(J, (xdd - self.model.jacobian_dot_qd(q, qd))[..., None])[..., 0], dtype=np.float64
+        )
         return q, qd, qdd
 
     def __repr__(self) -> str:
-        return (f"CircleTrajectory(center={tuple(self.center)}, radius={self.radius}, omega={self.omega}, "
-                f"phase={self.phase}, elbow={self.elbow})")
+        return (
+            f"CircleTrajectory(center={tuple(self.center)}, radius={self.radius}, omega={self.omega}, "
+            f"phase={self.phase}, elbow={self.elbow})"
+        )
 
 
 class FourierTrajectory:
@@ -174,8 +186,14 @@ class FourierTrajectory:
         return 2 * math.pi / self.omega_f
 
     @classmethod
-    def random(cls, rng: np.random.Generator, harmonics: int = 5, omega_f: float = 2 * math.pi * 0.1,
-               amplitude: float = 0.5, q0: ArrayLike = (0.0, 1.2)) -> "FourierTrajectory":
+    def random(
+        cls,
+        rng: np.random.Generator,
+        harmonics: int = 5,
+        omega_f: float = 2 * math.pi * 0.1,
+        amplitude: float = 0.5,
+        q0: ArrayLike = (0.0, 1.2),
+    ) -> FourierTrajectory:
         """Random coefficients with ``|q - q0| <= amplitude`` [rad] guaranteed (scaled by the l1 bound)."""
         a = rng.normal(size=(2, harmonics)) / np.arange(1, harmonics + 1)
         b = rng.normal(size=(2, harmonics)) / np.arange(1, harmonics + 1)
@@ -212,10 +230,11 @@ class SumTrajectory:
 
     def __call__(self, t: ArrayLike) -> Triple:
         outs = [evaluate_trajectory(p, np.atleast_1d(np.asarray(t, dtype=np.float64))) for p in self.parts]
-        res = tuple(sum(o[k] for o in outs) for k in range(3))
+        # sum from 0 + the first part (a new array, as plain sum() makes), typed as an array rather than int | array
+        q, qd, qdd = (sum((o[k] for o in outs[1:]), 0 + outs[0][k]) for k in range(3))
         if np.ndim(t) == 0:
-            return tuple(r[0] for r in res)  # type: ignore[return-value]
-        return res  # type: ignore[return-value]
+            return q[0], qd[0], qdd[0]
+        return q, qd, qdd
 
 
 #: Default excitation of eq. 24 (5 harmonics, base frequency 0.2 Hz, period 5 s), hand-chosen to span the
@@ -231,7 +250,7 @@ DEFAULT_FOURIER: dict[str, Any] = {
 def _check_keys(cls: type, spec: dict[str, Any], kind: str) -> None:
     import inspect
 
-    valid = [n for n in inspect.signature(cls.__init__).parameters if n not in ("self", "arm")]
+    valid = [n for n in inspect.signature(cls).parameters if n not in ("self", "arm")]
     unknown = sorted(set(spec) - set(valid))
     if unknown:
         raise ValueError(f"unknown key(s) {unknown} for a {kind} trajectory; valid: {valid}")
@@ -256,7 +275,9 @@ def make_trajectory(spec: Any, arm: ArmParams | ArmModel | None = None, **circle
     if isinstance(spec, str):
         spec = {"type": spec}
     if not isinstance(spec, dict):
-        raise ValueError(f"trajectory must be 'circle', 'fourier', 'circle+fourier', a dict or a callable; got {spec!r}")
+        raise ValueError(
+            f"trajectory must be 'circle', 'fourier', 'circle+fourier', a dict or a callable; got {spec!r}"
+        )
     spec = dict(spec)
     kind = spec.pop("type", "circle")
     if kind == "circle":
@@ -269,8 +290,14 @@ def make_trajectory(spec: Any, arm: ArmParams | ArmModel | None = None, **circle
         extra = set(spec) - {"circle", "fourier"}
         if extra:
             raise ValueError(f"unknown key(s) {sorted(extra)} for circle+fourier; valid: ['circle', 'fourier']")
-        fourier = {**DEFAULT_FOURIER, "q0": [0.0, 0.0], "a": (0.3 * np.asarray(DEFAULT_FOURIER["a"])).tolist(),
-                   "b": (0.3 * np.asarray(DEFAULT_FOURIER["b"])).tolist(), **spec.get("fourier", {})}
-        return SumTrajectory(CircleTrajectory(arm, **{**circle_kwargs, **spec.get("circle", {})}),
-                             FourierTrajectory(**fourier))
+        fourier = {
+            **DEFAULT_FOURIER,
+            "q0": [0.0, 0.0],
+            "a": (0.3 * np.asarray(DEFAULT_FOURIER["a"])).tolist(),
+            "b": (0.3 * np.asarray(DEFAULT_FOURIER["b"])).tolist(),
+            **spec.get("fourier", {}),
+        }
+        return SumTrajectory(
+            CircleTrajectory(arm, **{**circle_kwargs, **spec.get("circle", {})}), FourierTrajectory(**fourier)
+        )
     raise ValueError(f"unknown trajectory type {kind!r}; valid: 'circle', 'fourier', 'circle+fourier'")

@@ -28,8 +28,7 @@ def test_benchmark_covers_every_controller():
 
 
 def test_tracking_table_rows():
-    rows = tracking_table([("rfac", "rfac", {}), ("ctc", "ctc", {"model": "nominal"})], duration=0.6,
-                          t_transient=0.3)
+    rows = tracking_table([("rfac", "rfac", {}), ("ctc", "ctc", {"model": "nominal"})], duration=0.6, t_transient=0.3)
     assert [r["label"] for r in rows] == ["rfac", "ctc"]
     for r in rows:
         assert r["steps"] == 600 and not r["diverged"] and math.isfinite(r["rms_mm"])

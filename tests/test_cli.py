@@ -77,13 +77,15 @@ def test_list_scenarios_and_metrics(capsys):
 
 def test_subcommands_are_one_line_each_and_imported_lazily(monkeypatch, tmp_path, capsys):
     mod = tmp_path / "fake_sub_cmd.py"
-    mod.write_text(textwrap.dedent("""
+    mod.write_text(
+        textwrap.dedent("""
         def add_arguments(p):
             p.add_argument("--x", type=int, default=1, help="a number")
         def run(args):
             print("fake ran with", args.x)
             return 0
-    """))
+    """)
+    )
     monkeypatch.syspath_prepend(str(tmp_path))
     monkeypatch.setitem(cli.SUBCOMMANDS, "fake", ("fake_sub_cmd", "a fake subcommand"))
     monkeypatch.setitem(cli.SUBCOMMANDS, "ghost", ("no_such_module_anywhere", "not installed"))
@@ -99,8 +101,13 @@ def test_subcommands_are_one_line_each_and_imported_lazily(monkeypatch, tmp_path
 
 
 def test_python_dash_m_eval_runs():
-    proc = subprocess.run([sys.executable, "-m", "eval", "list", "scenarios"], cwd=ROOT, capture_output=True,
-                          text=True, env={"PYTHONPATH": str(ROOT), "PATH": "/usr/bin:/bin"})
+    proc = subprocess.run(
+        [sys.executable, "-m", "eval", "list", "scenarios"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        env={"PYTHONPATH": str(ROOT), "PATH": "/usr/bin:/bin"},
+    )
     assert proc.returncode == 0, proc.stderr
     assert "paper" in proc.stdout
 
@@ -111,15 +118,24 @@ policies = pytest.importorskip("policies")
 
 def test_compare_end_to_end(capsys, tmp_path, short):
     out = tmp_path / "run"
-    code, stdout, err = run(["compare", "--policies", "pd,rfac", "--scenario", short, "--out", out,
-                             "--json", tmp_path / "copy.json"], capsys)
+    code, stdout, err = run(
+        ["compare", "--policies", "pd,rfac", "--scenario", short, "--out", out, "--json", tmp_path / "copy.json"],
+        capsys,
+    )
     assert code == 0, err
     data = json.loads((out / "results.json").read_text())
     assert data["scenario"]["name"] == "short" and data["scenario"]["env"]["duration"] == 0.3
     assert [r["policy"] for r in data["results"]] == ["pd", "rfac"]
     for r in data["results"]:
-        for key in ("ee_rms_mm", "ee_max_mm", "q_rms_rad", "phi_tilde_rms", "current_peak_a",
-                    "saturation_fraction", "compute_us"):
+        for key in (
+            "ee_rms_mm",
+            "ee_max_mm",
+            "q_rms_rad",
+            "phi_tilde_rms",
+            "current_peak_a",
+            "saturation_fraction",
+            "compute_us",
+        ):
             assert key in r["metrics"]
     assert data["results"][0]["metrics"]["phi_tilde_rms"] == [None, None]  # pd has no model estimate
     assert all(v is not None for v in data["results"][1]["metrics"]["phi_tilde_rms"])
@@ -138,8 +154,7 @@ def test_compare_end_to_end(capsys, tmp_path, short):
 
 
 def test_compare_unknown_policy_lists_valid_names(capsys, short, tmp_path):
-    code, _, err = run(["compare", "--policies", "pd,rfca", "--scenario", short, "--out", tmp_path / "x"],
-                       capsys)
+    code, _, err = run(["compare", "--policies", "pd,rfca", "--scenario", short, "--out", tmp_path / "x"], capsys)
     assert code == 2 and "did you mean 'rfac'" in err
     for name in policies.NAMES:
         assert name in err
@@ -148,8 +163,20 @@ def test_compare_unknown_policy_lists_valid_names(capsys, short, tmp_path):
 
 def test_resume_recomputes_only_missing_episodes(capsys, short, tmp_path):
     out = tmp_path / "run"
-    args = ["compare", "--policies", "pd", "rfac", "--scenario", short, "--seeds", "2", "--out", out,
-            "--no-plots", "--quiet"]
+    args = [
+        "compare",
+        "--policies",
+        "pd",
+        "rfac",
+        "--scenario",
+        short,
+        "--seeds",
+        "2",
+        "--out",
+        out,
+        "--no-plots",
+        "--quiet",
+    ]
     assert run(args, capsys)[0] == 0
     assert not (out / "figures").exists()
     episodes = sorted((out / "episodes").glob("*.json"))
@@ -177,6 +204,5 @@ def test_default_folder_and_resume_without_out(capsys, short, tmp_path, monkeypa
     code, out, _ = run(args + ["--resume"], capsys)
     assert code == 0 and str(runs[0].name) in out
     assert len(list((tmp_path / cli.DEFAULT_RUNS_DIR).iterdir())) == 1  # resumed, no new folder
-    code, _, err = run(["compare", "--policies", "pd", "--scenario", short, "--set", "env.omega=3", "--resume"],
-                       capsys)
+    code, _, err = run(["compare", "--policies", "pd", "--scenario", short, "--set", "env.omega=3", "--resume"], capsys)
     assert code == 2 and "no earlier run" in err

@@ -11,16 +11,24 @@ import pytest
 import rfac_gym
 from rfac_gym import ArmParams, RFACArm2Env
 
-PERTURBED = dict(arm={"payload": 0.1, "coulomb1": 0.05, "m2": 0.5}, q_noise_std=1e-4, qd_noise_std=1e-3,
-                 encoder_resolution=1e-4, disturbance={"constant": [0.1, -0.1], "amplitude": [0.2, 0.1],
-                                                       "frequency": 1.0}, omega=6.0, duration=0.5)
+PERTURBED = dict(
+    arm={"payload": 0.1, "coulomb1": 0.05, "m2": 0.5},
+    q_noise_std=1e-4,
+    qd_noise_std=1e-3,
+    encoder_resolution=1e-4,
+    disturbance={"constant": [0.1, -0.1], "amplitude": [0.2, 0.1], "frequency": 1.0},
+    omega=6.0,
+    duration=0.5,
+)
 
 
 def test_make_after_import_and_with_module_prefix_in_a_fresh_interpreter():
     env = gym.make("RFAC-Arm2-v0")
     assert isinstance(env.unwrapped, RFACArm2Env)
-    code = ("import gymnasium as gym; e = gym.make('rfac_gym:RFAC-Arm2-v0', duration=0.1); "
-            "o, _ = e.reset(seed=0); print(o.shape)")
+    code = (
+        "import gymnasium as gym; e = gym.make('rfac_gym:RFAC-Arm2-v0', duration=0.1); "
+        "o, _ = e.reset(seed=0); print(o.shape)"
+    )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "(13,)"
 

@@ -1,4 +1,4 @@
-"""Tests of eval.excitation: the condition-number criterion, limits and the Swevers-style optimisation."""
+"""Tests of eval.identification.excitation: the condition-number criterion, limits and Swevers-style optimisation."""
 
 from __future__ import annotations
 
@@ -8,8 +8,14 @@ import math
 import numpy as np
 import pytest
 
-from eval.excitation import (CRITERIA, SCALINGS, ExcitationLimits, design_excitation, limit_usage,
-                             regressor_condition)
+from eval.identification.excitation import (
+    CRITERIA,
+    SCALINGS,
+    ExcitationLimits,
+    design_excitation,
+    limit_usage,
+    regressor_condition,
+)
 from rfac_gym.model import ArmModel, ArmParams
 from rfac_gym.trajectories import FourierTrajectory, evaluate_trajectory, make_trajectory
 
@@ -17,8 +23,7 @@ FAST = dict(n_starts=1, maxiter=25, n_grid=150)
 
 
 def test_condition_number_criteria() -> None:
-    rich = FourierTrajectory.random(np.random.default_rng(0), harmonics=5, omega_f=1.0, amplitude=0.8,
-                                    q0=(0.0, 1.2))
+    rich = FourierTrajectory.random(np.random.default_rng(0), harmonics=5, omega_f=1.0, amplitude=0.8, q0=(0.0, 1.2))
     t = np.linspace(0, 2 * math.pi, 300, endpoint=False)
     for c in CRITERIA:
         for s in SCALINGS:
@@ -76,8 +81,20 @@ def test_design_is_deterministic_and_serialisable() -> None:
 
 
 def test_design_without_optimisation_and_other_arms() -> None:
-    arm = ArmParams(l1=0.3, l2=0.3, m1=2.0, m2=1.2, c1=0.15, c2=0.16, I1=0.02, I2=0.01, gear_ratio1=80,
-                    gear_ratio2=60, i_max1=6.0, i_max2=5.0)
+    arm = ArmParams(
+        l1=0.3,
+        l2=0.3,
+        m1=2.0,
+        m2=1.2,
+        c1=0.15,
+        c2=0.16,
+        I1=0.02,
+        I2=0.01,
+        gear_ratio1=80,
+        gear_ratio2=60,
+        i_max1=6.0,
+        i_max2=5.0,
+    )
     d = design_excitation(nominal=arm, optimize_coefficients=False, **FAST)
     assert not d.optimized and d.condition_number == d.initial_condition_number
     assert d.within_limits()

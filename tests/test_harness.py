@@ -9,10 +9,10 @@ import math
 import numpy as np
 import pytest
 
-from eval.harness import (EpisodeError, episode_paths, evaluate, parse_policy_spec, register_agent_loader,
-                          resolve_policy, run_episode)
+from eval.harness import EpisodeError, evaluate, parse_policy_spec, register_agent_loader, resolve_policy, run_episode
 from eval.metrics import episode_metrics
 from eval.results import Results
+from eval.runs import episode_paths
 from eval.scenarios import load_scenario
 from rfac_gym import ArmParams
 
@@ -24,8 +24,13 @@ class JointPD:
     """A tiny model-free policy with SB3's predict (kept here so the harness tests do not depend on
     the controllers)."""
 
-    def __init__(self, name: str = "joint-pd", phi_hat: float | None = None, fail_at: int | None = None,
-                 interrupt_at: int | None = None):
+    def __init__(
+        self,
+        name: str = "joint-pd",
+        phi_hat: float | None = None,
+        fail_at: int | None = None,
+        interrupt_at: int | None = None,
+    ):
         self.name = name
         self.calls = 0
         self._phi = phi_hat
@@ -58,9 +63,20 @@ def test_trace_is_aligned_and_metrics_follow_from_it():
     np.testing.assert_allclose(tr.current, np.clip(tr.action, -1, 1) * np.asarray(tr.meta["i_max"]), rtol=1e-6)
     qdd = np.diff(np.vstack([[0.0, 0.0], tr.qd]), axis=0) / 0.001
     np.testing.assert_allclose(tr.phi, tr.tau - qdd, atol=1e-9)
-    m = episode_metrics(tr.t, tr.ee_error, tr.q_error, tr.phi, tr.phi_hat, tr.current, tr.saturated,
-                        tr.compute_s, transient=0.1, final_window=scen.period, model_term=tr.model_term,
-                        model_term_ref=tr.model_term_ref)
+    m = episode_metrics(
+        tr.t,
+        tr.ee_error,
+        tr.q_error,
+        tr.phi,
+        tr.phi_hat,
+        tr.current,
+        tr.saturated,
+        tr.compute_s,
+        transient=0.1,
+        final_window=scen.period,
+        model_term=tr.model_term,
+        model_term_ref=tr.model_term_ref,
+    )
     for k, v in m.items():
         np.testing.assert_equal(ep.metrics[k], v)
     assert all(math.isnan(v) for v in ep.metrics["phi_tilde_rms"])  # no estimate -> NaN

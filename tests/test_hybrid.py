@@ -14,15 +14,25 @@ import torch
 
 import policies
 import rfac_gym  # noqa: F401
-from policies.hybrid import (AGENT_CONFIG_NAME, HybridAgent, agent_config, build_model, load_agent,
-                             read_agent_config, save_agent, zero_init_residual)
+from policies.hybrid import (
+    AGENT_CONFIG_NAME,
+    HybridAgent,
+    agent_config,
+    build_model,
+    load_agent,
+    read_agent_config,
+    save_agent,
+    zero_init_residual,
+)
 from policies.residual import ResidualEnv
 
 torch.set_num_threads(1)
 KW = {"duration": 0.2}
-SMALL = {"sac": {"learning_starts": 20, "batch_size": 32, "buffer_size": 1000},
-         "td3": {"learning_starts": 20, "batch_size": 32, "buffer_size": 1000},
-         "ppo": {"n_steps": 32, "batch_size": 16, "n_epochs": 1}}
+SMALL = {
+    "sac": {"learning_starts": 20, "batch_size": 32, "buffer_size": 1000},
+    "td3": {"learning_starts": 20, "batch_size": 32, "buffer_size": 1000},
+    "ppo": {"n_steps": 32, "batch_size": 16, "n_epochs": 1},
+}
 
 
 def raw_env(**kw):
@@ -150,8 +160,13 @@ def test_load_through_the_harness(tmp_path):
     from eval import harness
 
     model, renv = trained("sac")
-    path = str(save_agent(model, tmp_path / "a.zip",
-                          agent_config(model, {**renv.settings(), "base_kwargs": {}}, renv.composer.feature_dim)))
+    path = str(
+        save_agent(
+            model,
+            tmp_path / "a.zip",
+            agent_config(model, {**renv.settings(), "base_kwargs": {}}, renv.composer.feature_dim),
+        )
+    )
     scen = {"name": "short", "env": {"duration": 0.2}, "metrics": {"transient": 0.1}}
     ep = harness.run_episode(lambda env: load_agent(path, env), scen, seed=0, label="agent")
     assert ep.steps == 200 and np.isfinite(ep.metrics["ee_rms_mm"])
@@ -190,9 +205,11 @@ class _Evil:
 
 def test_bad_files_give_clear_errors(tmp_path):
     model, renv = trained("sac")
-    good = save_agent(model, tmp_path / "good.zip",
-                      agent_config(model, {**renv.settings(), "base_kwargs": {}}, renv.composer.feature_dim,
-                                   env_kwargs=KW))
+    good = save_agent(
+        model,
+        tmp_path / "good.zip",
+        agent_config(model, {**renv.settings(), "base_kwargs": {}}, renv.composer.feature_dim, env_kwargs=KW),
+    )
     env = raw_env()
     with pytest.raises(ValueError, match="does not exist"):
         load_agent(tmp_path / "missing.zip", env)
@@ -238,14 +255,17 @@ def test_bad_files_give_clear_errors(tmp_path):
 
 def test_loading_never_unpickles(tmp_path):
     model, renv = trained("sac")
-    good = save_agent(model, tmp_path / "good.zip",
-                      agent_config(model, {**renv.settings(), "base_kwargs": {}}, renv.composer.feature_dim,
-                                   env_kwargs=KW))
+    good = save_agent(
+        model,
+        tmp_path / "good.zip",
+        agent_config(model, {**renv.settings(), "base_kwargs": {}}, renv.composer.feature_dim, env_kwargs=KW),
+    )
     env = raw_env()
     # a pickle payload in SB3's data member is never read: loading works and runs no code
     marker1 = tmp_path / "pwned-data"
-    payload = json.dumps({"observation_space": {":type:": "<class 'x'>",
-                                                ":serialized:": pickle.dumps(_Evil(str(marker1))).hex()}})
+    payload = json.dumps(
+        {"observation_space": {":type:": "<class 'x'>", ":serialized:": pickle.dumps(_Evil(str(marker1))).hex()}}
+    )
     evil_data = tmp_path / "evil_data.zip"
     _rewrite(good, evil_data, {"data": payload.encode()})
     agent = load_agent(evil_data, env)
@@ -284,12 +304,30 @@ def test_compare_cli_accepts_an_agent_path(tmp_path, monkeypatch):
     from eval.cli import main
 
     model, renv = trained("sac")
-    path = save_agent(model, tmp_path / "agent.zip",
-                      agent_config(model, {**renv.settings(), "base_kwargs": {}}, renv.composer.feature_dim))
+    path = save_agent(
+        model,
+        tmp_path / "agent.zip",
+        agent_config(model, {**renv.settings(), "base_kwargs": {}}, renv.composer.feature_dim),
+    )
     monkeypatch.setattr(policies, "load_agent", load_agent, raising=False)
     out = tmp_path / "cmp"
-    code = main(["compare", "--policies", f"rfac,{path}", "--scenario", "unmodeled", "--set", "env.duration=0.3",
-                 "--set", "metrics.transient=0.1", "--out", str(out), "--no-plots", "--quiet"])
+    code = main(
+        [
+            "compare",
+            "--policies",
+            f"rfac,{path}",
+            "--scenario",
+            "unmodeled",
+            "--set",
+            "env.duration=0.3",
+            "--set",
+            "metrics.transient=0.1",
+            "--out",
+            str(out),
+            "--no-plots",
+            "--quiet",
+        ]
+    )
     assert code == 0
     results = json.loads((out / "results.json").read_text())
     text = json.dumps(results)

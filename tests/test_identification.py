@@ -10,20 +10,61 @@ import pytest
 from scipy import signal
 
 from eval import identification as ident
-from eval.identification import (DiscreteFilter, ExperimentData, LowPass, base_ls, build_regression,
-                                 estimate, estimate_acceleration, estimator_lag_filter, load_parameters,
-                                 per_row_ls, relative_error, save_parameters, total_ls, weighted_ls)
+from eval.identification import (
+    DiscreteFilter,
+    ExperimentData,
+    LowPass,
+    base_ls,
+    build_regression,
+    estimate,
+    estimate_acceleration,
+    estimator_lag_filter,
+    load_parameters,
+    per_row_ls,
+    relative_error,
+    save_parameters,
+    total_ls,
+    weighted_ls,
+)
 from rfac_gym.model import BASE_PARAMETERS, COEFFICIENTS, ArmModel, ArmParams
 from rfac_gym.trajectories import FourierTrajectory
 
 #: The default arm and two others with different masses, lengths, hubs and friction.
 ARMS = {
     "default": ArmParams(),
-    "long-light": ArmParams(l1=0.35, l2=0.2, m1=0.9, m2=0.3, c1=0.2, c2=0.08, I1=0.01, I2=0.002,
-                            rotor_inertia1=5e-5, rotor_inertia2=3e-5, viscous1=0.004, viscous2=0.002),
-    "heavy-payload": ArmParams(l1=0.3, l2=0.3, m1=2.0, m2=1.2, c1=0.15, c2=0.16, I1=0.02, I2=0.01,
-                               gear_ratio1=80, gear_ratio2=60, rotor_inertia1=1e-4, rotor_inertia2=6e-5,
-                               viscous1=0.02, viscous2=0.01, payload=0.3, i_max1=6.0, i_max2=5.0),
+    "long-light": ArmParams(
+        l1=0.35,
+        l2=0.2,
+        m1=0.9,
+        m2=0.3,
+        c1=0.2,
+        c2=0.08,
+        I1=0.01,
+        I2=0.002,
+        rotor_inertia1=5e-5,
+        rotor_inertia2=3e-5,
+        viscous1=0.004,
+        viscous2=0.002,
+    ),
+    "heavy-payload": ArmParams(
+        l1=0.3,
+        l2=0.3,
+        m1=2.0,
+        m2=1.2,
+        c1=0.15,
+        c2=0.16,
+        I1=0.02,
+        I2=0.01,
+        gear_ratio1=80,
+        gear_ratio2=60,
+        rotor_inertia1=1e-4,
+        rotor_inertia2=6e-5,
+        viscous1=0.02,
+        viscous2=0.01,
+        payload=0.3,
+        i_max1=6.0,
+        i_max2=5.0,
+    ),
 }
 INERTIAL_IDX = [COEFFICIENTS.index(n) for n in ident.INERTIAL]
 
@@ -255,14 +296,16 @@ def test_lag_filter_validation() -> None:
 # ---------------------------------------------------------------------------------------------------------
 # regression assembly on a synthetic sampled experiment
 # ---------------------------------------------------------------------------------------------------------
-def _synthetic_experiment(arm: ArmParams, a: float = 80.0, seconds: float = 6.0, dt: float = 1e-3,
-                          qd_noise: float = 0.0, seed: int = 0) -> ExperimentData:
+def _synthetic_experiment(
+    arm: ArmParams, a: float = 80.0, seconds: float = 6.0, dt: float = 1e-3, qd_noise: float = 0.0, seed: int = 0
+) -> ExperimentData:
     """Sampled data that satisfies the midpoint relation exactly: tau_k = Y(q_mid, qd_mid, dqd/dt) p,
     and phi_hat = H[phi] (the m = 1 forward-Euler law) with phi_k = tau_k - (qd_{k+1} - qd_k)/dt."""
     model = ArmModel(arm)
     rng = np.random.default_rng(seed)
-    traj = FourierTrajectory.random(np.random.default_rng(11), harmonics=4, omega_f=2 * math.pi * 0.4,
-                                    amplitude=1.0, q0=(0.2, 1.3))
+    traj = FourierTrajectory.random(
+        np.random.default_rng(11), harmonics=4, omega_f=2 * math.pi * 0.4, amplitude=1.0, q0=(0.2, 1.3)
+    )
     K = int(round(seconds / dt))
     t = np.arange(K + 1) * dt
     q, qd, qdd = traj(t)
@@ -271,8 +314,18 @@ def _synthetic_experiment(arm: ArmParams, a: float = 80.0, seconds: float = 6.0,
     phi = tau - acc
     phi_hat = estimator_lag_filter([a], dt).apply(phi)
     qd_meas = qd + rng.normal(size=qd.shape) * qd_noise
-    return ExperimentData(dt=dt, q=q, qd=qd_meas, q_d=q, qd_d=qd, qdd_d=qdd, tau=tau, phi_hat=phi_hat,
-                          saturated=np.zeros((K, 2), bool), phi_true=phi)
+    return ExperimentData(
+        dt=dt,
+        q=q,
+        qd=qd_meas,
+        q_d=q,
+        qd_d=qd,
+        qdd_d=qdd,
+        tau=tau,
+        phi_hat=phi_hat,
+        saturated=np.zeros((K, 2), bool),
+        phi_true=phi,
+    )
 
 
 def test_build_regression_torque_and_lag_exact_plain_phi_biased(arm: ArmParams) -> None:
@@ -304,9 +357,8 @@ def test_build_regression_selection_and_errors() -> None:
     data.saturated[1500:1600, 0] = True
     reg = build_regression(data, "torque", LowPass(20.0), transient=0.5, x_threshold=None)
     assert reg.mask[1500:1600].all()  # saturated steps are kept by default (the applied torque is known)
-    reg = build_regression(data, "torque", LowPass(20.0), transient=0.5, x_threshold=None,
-                           exclude_saturated=True)
-    assert not reg.mask[: 500].any()
+    reg = build_regression(data, "torque", LowPass(20.0), transient=0.5, x_threshold=None, exclude_saturated=True)
+    assert not reg.mask[:500].any()
     assert not reg.mask[1500:1600].any()
     assert reg.selection["unsaturated"] < reg.selection["after_transient"]
     X_true = data.phi_hat - data.phi_true
@@ -319,8 +371,17 @@ def test_build_regression_selection_and_errors() -> None:
         build_regression(data, "phi_lag")
     with pytest.raises(ValueError, match="samples selected"):
         build_regression(data, "phi", x_threshold=1e-9)
-    nodata = ExperimentData(dt=data.dt, q=data.q, qd=data.qd, q_d=data.q_d, qd_d=data.qd_d, qdd_d=data.qdd_d,
-                            tau=data.tau, phi_hat=np.full_like(data.tau, np.nan), saturated=data.saturated)
+    nodata = ExperimentData(
+        dt=data.dt,
+        q=data.q,
+        qd=data.qd,
+        q_d=data.q_d,
+        qd_d=data.qd_d,
+        qdd_d=data.qdd_d,
+        tau=data.tau,
+        phi_hat=np.full_like(data.tau, np.nan),
+        saturated=data.saturated,
+    )
     with pytest.raises(ValueError, match="no finite phi_hat"):
         build_regression(nodata, "phi")
     build_regression(nodata, "torque", x_threshold=None)  # torque alone needs no phi_hat
@@ -335,9 +396,17 @@ def test_experiment_data_round_trip(tmp_path) -> None:
     np.testing.assert_array_equal(back.saturated, data.saturated)
     assert back.meta == {"note": "x"} and back.dt == data.dt
     with pytest.raises(ValueError, match="shape"):
-        ExperimentData(dt=1e-3, q=np.zeros((3, 2)), qd=np.zeros((3, 2)), q_d=np.zeros((3, 2)),
-                       qd_d=np.zeros((3, 2)), qdd_d=np.zeros((3, 2)), tau=np.zeros((3, 2)),
-                       phi_hat=np.zeros((2, 2)), saturated=np.zeros((2, 2)))
+        ExperimentData(
+            dt=1e-3,
+            q=np.zeros((3, 2)),
+            qd=np.zeros((3, 2)),
+            q_d=np.zeros((3, 2)),
+            qd_d=np.zeros((3, 2)),
+            qdd_d=np.zeros((3, 2)),
+            tau=np.zeros((3, 2)),
+            phi_hat=np.zeros((2, 2)),
+            saturated=np.zeros((2, 2)),
+        )
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -345,8 +414,9 @@ def test_experiment_data_round_trip(tmp_path) -> None:
 # ---------------------------------------------------------------------------------------------------------
 def test_parameter_file_round_trip(tmp_path) -> None:
     model = ArmModel(ARMS["heavy-payload"])
-    path = save_parameters(tmp_path / "sub" / "p.json", model.coefficients(), method="torque_ls",
-                           arm=ARMS["heavy-payload"])
+    path = save_parameters(
+        tmp_path / "sub" / "p.json", model.coefficients(), method="torque_ls", arm=ARMS["heavy-payload"]
+    )
     doc = json.loads(path.read_text())
     assert list(doc["coefficients"]) == list(COEFFICIENTS)
     assert doc["method"] == "torque_ls" and doc["arm"]["m2"] == 1.2
@@ -358,16 +428,19 @@ def test_parameter_file_round_trip(tmp_path) -> None:
     assert load_parameters(tmp_path / "min.json")["m22"] == 0.1
 
 
-@pytest.mark.parametrize("doc, match", [
-    ({"coefficients": {**dict(zip(COEFFICIENTS[:-1], [0.1] * 11))}}, "missing coefficient.*f22"),
-    ({"coefficients": {**dict(zip(COEFFICIENTS, [0.1] * 12)), "m33": 1.0}}, "unknown coefficient.*m33"),
-    ({"coefficients": {**dict(zip(COEFFICIENTS, [0.1] * 12)), "m11": "big"}}, "'m11' must be a finite number"),
-    ({"coefficients": {**dict(zip(COEFFICIENTS, [0.1] * 12)), "n21": float("nan")}}, "'n21' must be a finite"),
-    ({"coeficients": dict(zip(COEFFICIENTS, [0.1] * 12))}, "unknown key.*coeficients"),
-    ({"method": "phi_ls"}, "missing key 'coefficients'"),
-    ([1, 2, 3], "JSON object"),
-    ({"coefficients": dict(zip(COEFFICIENTS, [0.1] * 12)), "arm": {"mass": 1.0}}, "unknown ArmParams field"),
-])
+@pytest.mark.parametrize(
+    "doc, match",
+    [
+        ({"coefficients": {**dict(zip(COEFFICIENTS[:-1], [0.1] * 11))}}, "missing coefficient.*f22"),
+        ({"coefficients": {**dict(zip(COEFFICIENTS, [0.1] * 12)), "m33": 1.0}}, "unknown coefficient.*m33"),
+        ({"coefficients": {**dict(zip(COEFFICIENTS, [0.1] * 12)), "m11": "big"}}, "'m11' must be a finite number"),
+        ({"coefficients": {**dict(zip(COEFFICIENTS, [0.1] * 12)), "n21": float("nan")}}, "'n21' must be a finite"),
+        ({"coeficients": dict(zip(COEFFICIENTS, [0.1] * 12))}, "unknown key.*coeficients"),
+        ({"method": "phi_ls"}, "missing key 'coefficients'"),
+        ([1, 2, 3], "JSON object"),
+        ({"coefficients": dict(zip(COEFFICIENTS, [0.1] * 12)), "arm": {"mass": 1.0}}, "unknown ArmParams field"),
+    ],
+)
 def test_bad_parameter_file_gives_clear_error(tmp_path, doc, match) -> None:
     path = tmp_path / "bad.json"
     path.write_text(json.dumps(doc))
@@ -393,17 +466,19 @@ FULL_METHODS = ["phi_ls", "phi_lag_ls", "phi_lag_base", "torque_ls", "torque_bas
 
 
 def _short_run(name: str, kind: str = "circle+fourier", duration: float = 8.0, **kw):
-    from eval.excitation import design_excitation
+    from eval.identification.excitation import design_excitation
 
     arm = ARMS[name]
     design = design_excitation(kind=kind, nominal=arm, n_starts=1, maxiter=40, n_grid=200)
-    return ident.run_identification(arm=arm, design=design, duration=duration, transient=1.0,
-                                    methods=FULL_METHODS, lowpass=LowPass(10.0), **kw)
+    return ident.run_identification(
+        arm=arm, design=design, duration=duration, transient=1.0, methods=FULL_METHODS, lowpass=LowPass(10.0), **kw
+    )
 
 
-@pytest.mark.parametrize("name, kind, phi_bound", [("default", "circle+fourier", 0.05),
-                                                   ("long-light", "fourier", None),
-                                                   ("heavy-payload", "circle+fourier", 0.05)])
+@pytest.mark.parametrize(
+    "name, kind, phi_bound",
+    [("default", "circle+fourier", 0.05), ("long-light", "fourier", None), ("heavy-payload", "circle+fourier", 0.05)],
+)
 def test_full_procedure_reaches_targets_noise_free(name: str, kind: str, phi_bound: float | None) -> None:
     res = _short_run(name, kind)
     assert res.selection["phi"]["selected"] > 1000
@@ -488,9 +563,25 @@ def test_cli_identify_end_to_end(tmp_path, capsys) -> None:
     arm_file = tmp_path / "arm.toml"
     arm_file.write_text("# a different arm\nm2 = 0.6\nl1 = 0.28\n")
     out = tmp_path / "run"
-    code = main(["identify", "--arm", str(arm_file), "--duration", "4", "--transient", "1", "--no-optimize",
-                 "--methods", "phi_ls,phi_lag_base", "torque_ls", "--out", str(out),
-                 "--json", str(tmp_path / "res.json")])
+    code = main(
+        [
+            "identify",
+            "--arm",
+            str(arm_file),
+            "--duration",
+            "4",
+            "--transient",
+            "1",
+            "--no-optimize",
+            "--methods",
+            "phi_ls,phi_lag_base",
+            "torque_ls",
+            "--out",
+            str(out),
+            "--json",
+            str(tmp_path / "res.json"),
+        ]
+    )
     text = capsys.readouterr().out
     assert code == 0, text
     assert "max |err| inertial" in text and "condition number" in text
@@ -500,8 +591,7 @@ def test_cli_identify_end_to_end(tmp_path, capsys) -> None:
     assert set(doc["relative_error"]) == {"phi_ls", "phi_lag_base", "torque_ls"}
     assert (out / "table1.md").read_text().startswith("# Table I")
     assert load_parameters(out / "identified.json")  # valid parameter file for ctc
-    assert sorted(p.name for p in (out / "params").iterdir()) == ["phi_lag_base.json", "phi_ls.json",
-                                                                  "torque_ls.json"]
+    assert sorted(p.name for p in (out / "params").iterdir()) == ["phi_lag_base.json", "phi_ls.json", "torque_ls.json"]
 
 
 def test_cli_identify_bad_input(tmp_path, capsys) -> None:

@@ -9,7 +9,8 @@ import pytest
 import rfac_gym
 from policies import make
 from policies.base import guarded_inverse
-from policies.lyapunov import PAPER_P1, regressor_features
+from policies.lyapunov import PAPER_P1
+from rfac_gym.lumped import packed_regressor as regressor_features
 
 LAYOUT = rfac_gym.OBSERVATION_LAYOUT
 MODEL = rfac_gym.ArmModel()
@@ -151,8 +152,9 @@ def test_fat_basis_and_hand_steps():
     assert c.n_basis == 5 and np.isclose(c.basis_period, env.unwrapped.period)
     t = np.array([0.3])
     w = 2 * np.pi / env.unwrapped.period
-    np.testing.assert_allclose(c.basis(t)[0], [1, np.cos(w * 0.3), np.sin(w * 0.3), np.cos(2 * w * 0.3),
-                                              np.sin(2 * w * 0.3)])
+    np.testing.assert_allclose(
+        c.basis(t)[0], [1, np.cos(w * 0.3), np.sin(w * 0.3), np.cos(2 * w * 0.3), np.sin(2 * w * 0.3)]
+    )
     q_d, qd_d, qdd_d = np.array([0.1, 1.2]), np.array([0.5, -0.4]), np.array([2.0, -3.0])
     q, qd = q_d + [0.002, -0.001], qd_d + [0.01, 0.02]
     c.predict(_obs(q, qd, q_d, qd_d, qdd_d, t=0.3))

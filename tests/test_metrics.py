@@ -7,8 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from eval.metrics import (METRICS, aggregate, episode_metrics, mean_interval, resolve_transient, rms,
-                          t_quantile)
+from eval.metrics import METRICS, aggregate, episode_metrics, mean_interval, resolve_transient, rms, t_quantile
 
 DT = 0.001
 
@@ -36,8 +35,15 @@ def test_metric_keys_are_the_documented_ones():
     for key, (shape, _, _) in METRICS.items():
         assert np.shape(m[key]) == shape, key
     # the required JSON keys
-    for key in ("ee_rms_mm", "ee_max_mm", "q_rms_rad", "phi_tilde_rms", "current_peak_a",
-                "saturation_fraction", "compute_us"):
+    for key in (
+        "ee_rms_mm",
+        "ee_max_mm",
+        "q_rms_rad",
+        "phi_tilde_rms",
+        "current_peak_a",
+        "saturation_fraction",
+        "compute_us",
+    ):
         assert key in m
 
 
@@ -81,8 +87,7 @@ def test_model_term_mismatch_uses_reference_or_phi_tilde():
     ref = np.full((n, 2), np.nan)
     ref[:, 0] = 5.0  # joint 1: the law's own term has a true counterpart; joint 2: none -> phi_hat - phi
     mt = np.stack([np.full(n, 5.2), np.full(n, 99.0)], axis=1)
-    m = episode_metrics(**_episode(n, phi=phi, phi_hat=phi - 0.3), transient=1.0, model_term=mt,
-                        model_term_ref=ref)
+    m = episode_metrics(**_episode(n, phi=phi, phi_hat=phi - 0.3), transient=1.0, model_term=mt, model_term_ref=ref)
     np.testing.assert_allclose(m["model_tilde_rms"], [0.2, 0.3], rtol=1e-9)
     m = episode_metrics(**_episode(n, phi=phi), transient=1.0)
     assert all(math.isnan(v) for v in m["model_tilde_rms"])
@@ -159,10 +164,16 @@ def test_mean_interval_known_answer():
 
 def test_aggregate_over_seeds_scalar_and_per_joint():
     eps = []
-    for k, v in enumerate([1.0, 2.0, 3.0]):
-        m = episode_metrics(**_episode(2000, ee_error=np.full(2000, v * 1e-3),
-                                       q_error=np.tile([v, 10 * v], (2000, 1)),
-                                       phi_hat=np.full((2000, 2), np.nan)), transient=0.5)
+    for _k, v in enumerate([1.0, 2.0, 3.0]):
+        m = episode_metrics(
+            **_episode(
+                2000,
+                ee_error=np.full(2000, v * 1e-3),
+                q_error=np.tile([v, 10 * v], (2000, 1)),
+                phi_hat=np.full((2000, 2), np.nan),
+            ),
+            transient=0.5,
+        )
         eps.append(m)
     agg = aggregate(eps)
     assert agg["mean"]["ee_rms_mm"] == pytest.approx(2.0)

@@ -11,8 +11,21 @@ from rfac_gym.model import BASE_PARAMETERS
 
 OTHER_ARMS = [
     ArmParams(),
-    ArmParams(l1=0.3, l2=0.2, m1=1.2, m2=0.8, c1=0.1, c2=0.08, I1=0.01, I2=0.004, payload=0.2,
-              viscous1=0.05, viscous2=0.03, rotor_inertia1=1e-5, rotor_inertia2=2e-5),
+    ArmParams(
+        l1=0.3,
+        l2=0.2,
+        m1=1.2,
+        m2=0.8,
+        c1=0.1,
+        c2=0.08,
+        I1=0.01,
+        I2=0.004,
+        payload=0.2,
+        viscous1=0.05,
+        viscous2=0.03,
+        rotor_inertia1=1e-5,
+        rotor_inertia2=2e-5,
+    ),
     ArmParams(l1=0.4, l2=0.35, m1=2.0, m2=1.5, c1=0.2, c2=0.15, I1=0.03, I2=0.02, gear_ratio2=20.0),
 ]
 
@@ -32,8 +45,9 @@ def test_default_arm_matches_table_one_where_physically_possible():
     assert (p.l1, p.l2) == (0.25, 0.25)
 
 
-@pytest.mark.parametrize("field", ["l1", "l2", "m1", "m2", "I1", "I2", "k_t1", "k_t2", "i_max1", "i_max2",
-                                   "gear_ratio1"])
+@pytest.mark.parametrize(
+    "field", ["l1", "l2", "m1", "m2", "I1", "I2", "k_t1", "k_t2", "i_max1", "i_max2", "gear_ratio1"]
+)
 def test_non_positive_fields_raise_naming_the_field(field):
     for bad in (0.0, -1.0):
         with pytest.raises(ValueError, match=field):
@@ -112,8 +126,12 @@ def test_mass_matrix_symmetric_positive_definite_and_equals_energy_hessian():
         v1 = p.c1 * qd[0]
         ve = np.array([-p.l1 * np.sin(a1), p.l1 * np.cos(a1)]) * qd[0]
         v2 = ve + p.c2 * np.array([-np.sin(a12), np.cos(a12)]) * qd.sum()
-        T = 0.5 * (p.m1 * v1**2 + (p.I1 + p.hub_inertia[0]) * qd[0] ** 2 + p.m2 * v2 @ v2
-                   + (p.I2 + p.hub_inertia[1]) * qd.sum() ** 2)
+        T = 0.5 * (
+            p.m1 * v1**2
+            + (p.I1 + p.hub_inertia[0]) * qd[0] ** 2
+            + p.m2 * v2 @ v2
+            + (p.I2 + p.hub_inertia[1]) * qd.sum() ** 2
+        )
         assert m.kinetic_energy(qq, qd) == pytest.approx(T, rel=1e-12)
 
 
@@ -124,8 +142,12 @@ def test_coriolis_is_consistent_with_christoffel_symbols():
     eps = 1e-6
     dM = (m.mass_matrix(q + [0, eps]) - m.mass_matrix(q - [0, eps])) / (2 * eps)
     dMdq = np.stack([np.zeros((2, 2)), dM], axis=-1)  # dM_ij/dq_k
-    N = np.array([sum((dMdq[i, j, k] - 0.5 * dMdq[j, k, i]) * qd[j] * qd[k] for j in range(2) for k in range(2))
-                  for i in range(2)])
+    N = np.array(
+        [
+            sum((dMdq[i, j, k] - 0.5 * dMdq[j, k, i]) * qd[j] * qd[k] for j in range(2) for k in range(2))
+            for i in range(2)
+        ]
+    )
     assert np.allclose(m.nonlinear(q, qd), N, atol=1e-8)
 
 
@@ -134,6 +156,7 @@ def test_kinematics_round_trip_and_jacobian():
     rng = np.random.default_rng(2)
     q = np.stack([rng.uniform(-3, 3, 20), rng.uniform(0.2, 2.8, 20)], axis=-1)
     x = m.forward_kinematics(q)
+
     def wrapped(a):
         return np.angle(np.exp(1j * a))
 
@@ -143,8 +166,10 @@ def test_kinematics_round_trip_and_jacobian():
     assert np.allclose(wrapped(m.inverse_kinematics(xn[:, 0], xn[:, 1], elbow=-1) - qn), 0)
     eps = 1e-7
     J = m.jacobian(q[0])
-    Jfd = np.stack([(m.forward_kinematics(q[0] + e) - m.forward_kinematics(q[0] - e)) / (2 * eps)
-                    for e in np.eye(2) * eps], axis=-1)
+    Jfd = np.stack(
+        [(m.forward_kinematics(q[0] + e) - m.forward_kinematics(q[0] - e)) / (2 * eps) for e in np.eye(2) * eps],
+        axis=-1,
+    )
     assert np.allclose(J, Jfd, atol=1e-7)
     qd = np.array([0.5, -1.5])
     Jdot = (m.jacobian(q[0] + qd * eps) - m.jacobian(q[0] - qd * eps)) / (2 * eps)

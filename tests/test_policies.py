@@ -175,13 +175,16 @@ def test_model_resolution_forms(tmp_path):
     assert np.allclose(ctc.model.coefficients, 1.1 * c_true)
 
 
-@pytest.mark.parametrize("content, match", [
-    ({"coefficients": {"m11": 1.0}}, "missing"),
-    ({**{k: 0.1 for k in rfac_gym.COEFFICIENTS}, "m99": 1.0}, "unknown.*m99"),
-    ({**{k: 0.1 for k in rfac_gym.COEFFICIENTS}, "m11": "heavy"}, "m11.*finite number"),
-    ({**{k: 0.1 for k in rfac_gym.COEFFICIENTS}, "f22": None}, "f22"),
-    ([1, 2, 3], "JSON object"),
-])
+@pytest.mark.parametrize(
+    "content, match",
+    [
+        ({"coefficients": {"m11": 1.0}}, "missing"),
+        ({**{k: 0.1 for k in rfac_gym.COEFFICIENTS}, "m99": 1.0}, "unknown.*m99"),
+        ({**{k: 0.1 for k in rfac_gym.COEFFICIENTS}, "m11": "heavy"}, "m11.*finite number"),
+        ({**{k: 0.1 for k in rfac_gym.COEFFICIENTS}, "f22": None}, "f22"),
+        ([1, 2, 3], "JSON object"),
+    ],
+)
 def test_bad_coefficient_files_raise(tmp_path, content, match):
     env = _env()
     path = tmp_path / "bad.json"
@@ -398,21 +401,21 @@ def test_read_env_from_wrapped_and_vec_envs():
 # ---------------------------------------------------------------------------------------------------------------
 #: label -> upper bound on the post-transient (t > 2 s) RMS Cartesian error [mm]; measured values in comments
 RMS_BOUNDS_MM = {
-    "pd": 20.0,                  # 11.3
-    "ctc-oracle": 0.3,           # 0.141
-    "ctc-nominal": 10.0,         # 5.74
-    "regressor": 8.0,            # 4.24
-    "slotine-li": 0.6,           # 0.221 (limit-cycles against the current limit, see below)
-    "slotine-li-nominal": 0.3,   # 0.074
-    "slotine-li-kd": 0.6,        # 0.224
-    "fat": 0.35,                 # 0.106
-    "fat-kai": 35.0,             # 16.4
-    "rfac": 2.5,                 # 1.28
-    "rfac-acc": 2.5,             # 1.28
-    "rfac2": 0.8,                # 0.373
-    "rfac3": 0.3,                # 0.122
-    "tdc": 2.0,                  # 0.92
-    "adrc": 3.5,                 # 1.63
+    "pd": 20.0,  # 11.3
+    "ctc-oracle": 0.3,  # 0.141
+    "ctc-nominal": 10.0,  # 5.74
+    "regressor": 8.0,  # 4.24
+    "slotine-li": 0.6,  # 0.221 (limit-cycles against the current limit, see below)
+    "slotine-li-nominal": 0.3,  # 0.074
+    "slotine-li-kd": 0.6,  # 0.224
+    "fat": 0.35,  # 0.106
+    "fat-kai": 35.0,  # 16.4
+    "rfac": 2.5,  # 1.28
+    "rfac-acc": 2.5,  # 1.28
+    "rfac2": 0.8,  # 0.373
+    "rfac3": 0.3,  # 0.122
+    "tdc": 2.0,  # 0.92
+    "adrc": 3.5,  # 1.63
 }
 
 
@@ -435,8 +438,19 @@ def test_tracks_the_circle_with_saturating_transient(label):
 
 
 #: without current saturation (20x current limits): what holds and what does not
-NO_SAT_BOUNDS_MM = {"pd": 20.0, "ctc-oracle": 0.3, "regressor": 9.0, "slotine-li": None, "slotine-li-kd": 0.4,
-                    "fat": 0.35, "fat-kai": 45.0, "rfac": 2.5, "rfac2": 0.8, "tdc": 2.0, "adrc": 3.5}
+NO_SAT_BOUNDS_MM = {
+    "pd": 20.0,
+    "ctc-oracle": 0.3,
+    "regressor": 9.0,
+    "slotine-li": None,
+    "slotine-li-kd": 0.4,
+    "fat": 0.35,
+    "fat-kai": 45.0,
+    "rfac": 2.5,
+    "rfac2": 0.8,
+    "tdc": 2.0,
+    "adrc": 3.5,
+}
 
 
 @pytest.mark.parametrize("label", list(NO_SAT_BOUNDS_MM))

@@ -76,8 +76,9 @@ def _base_trajectory(name, kw, steps):
 def test_zero_residual_equals_base(name, injection):
     kw = {"duration": 0.3}
     ref = _base_trajectory(name, kw, 300)
-    env = ResidualEnv(raw_env(**kw), name, base_kwargs={"model": "true"} if name == "ctc" else None,
-                      injection=injection, rate=200.0)
+    env = ResidualEnv(
+        raw_env(**kw), name, base_kwargs={"model": "true"} if name == "ctc" else None, injection=injection, rate=200.0
+    )
     env.reset(seed=3)
     qs = []
     truncated = False
@@ -91,8 +92,9 @@ def test_zero_residual_equals_base(name, injection):
 def _run_constant(injection, action, duration=3.0):
     """Base rfac on the paper's circle (started on the reference), constant residual; returns the mean joint error
     and the mean phi_hat - phi over the last second."""
-    env = ResidualEnv(raw_env(duration=duration, initial_q="reference"), "rfac", scale=1.0, injection=injection,
-                      rate=100.0)
+    env = ResidualEnv(
+        raw_env(duration=duration, initial_q="reference"), "rfac", scale=1.0, injection=injection, rate=100.0
+    )
     env.reset(seed=0)
     qe, pt = [], []
     truncated = False
@@ -169,9 +171,9 @@ def test_reward_modes_and_penalties():
     assert np.all(env_r < 0) and not np.allclose(env_r, plain)
     smooth, _ = rewards(smoothness_penalty=0.2)
     steps = [actions[0], actions[1] - actions[0], actions[2] - actions[1]]
-    np.testing.assert_allclose(plain - smooth, [0.2 * np.sum(d ** 2) for d in steps], rtol=1e-12)
+    np.testing.assert_allclose(plain - smooth, [0.2 * np.sum(d**2) for d in steps], rtol=1e-12)
     mag, _ = rewards(residual_penalty=0.1)
-    np.testing.assert_allclose(plain - mag, [0.1 * np.sum(a ** 2) for a in actions], rtol=1e-12)
+    np.testing.assert_allclose(plain - mag, [0.1 * np.sum(a**2) for a in actions], rtol=1e-12)
 
 
 def test_seeded_reset_is_deterministic():
@@ -188,23 +190,26 @@ def test_seeded_reset_is_deterministic():
     assert not np.array_equal(run(1), run(2))
 
 
-@pytest.mark.parametrize("kwargs, match", [
-    ({"rate": 300.0}, "must divide"),
-    ({"rate": 0.0}, "positive"),
-    ({"rate": True}, "number"),
-    ({"scale": 0.0}, "scale"),
-    ({"scale": [1.0, -1.0]}, "scale"),
-    ({"units": "amps"}, "units"),
-    ({"injection": "input"}, "injection"),
-    ({"features": ["error", "bogus"]}, "features"),
-    ({"features": "error"}, "features"),
-    ({"features": ["offset"], "injection": "output"}, "offset"),
-    ({"reward": "exp"}, "reward"),
-    ({"reward_scale": 0.0}, "reward_scale"),
-    ({"residual_penalty": -1.0}, "residual_penalty"),
-    ({"smoothness_penalty": float("nan")}, "smoothness_penalty"),
-    ({"transient": -1.0}, "transient"),
-])
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        ({"rate": 300.0}, "must divide"),
+        ({"rate": 0.0}, "positive"),
+        ({"rate": True}, "number"),
+        ({"scale": 0.0}, "scale"),
+        ({"scale": [1.0, -1.0]}, "scale"),
+        ({"units": "amps"}, "units"),
+        ({"injection": "input"}, "injection"),
+        ({"features": ["error", "bogus"]}, "features"),
+        ({"features": "error"}, "features"),
+        ({"features": ["offset"], "injection": "output"}, "offset"),
+        ({"reward": "exp"}, "reward"),
+        ({"reward_scale": 0.0}, "reward_scale"),
+        ({"residual_penalty": -1.0}, "residual_penalty"),
+        ({"smoothness_penalty": float("nan")}, "smoothness_penalty"),
+        ({"transient": -1.0}, "transient"),
+    ],
+)
 def test_bad_keywords_raise(kwargs, match):
     with pytest.raises(ValueError, match=match):
         ResidualEnv(raw_env(), "rfac", **kwargs)

@@ -11,9 +11,10 @@ import numpy as np
 import pytest
 
 from eval.metrics import METRICS, episode_metrics
-from eval.results import (SCHEMA, EpisodeResult, PolicyResult, Results, Trace, atomic_write_text,
-                          clean_json)
+from eval.results import SCHEMA, EpisodeResult, PolicyResult, Results, Trace
 from eval.scenarios import load_scenario
+from rfac_gym.io import atomic_write_text
+from rfac_gym.io import to_jsonable as clean_json
 
 N = 600  # 0.6 s at 1 kHz
 
@@ -26,31 +27,55 @@ def _trace(offset: float, estimate: bool) -> Trace:
     phi = np.stack([np.sin(w * t), np.cos(w * t)], axis=1)
     ee_d = np.stack([0.24 + 0.15 * np.cos(w * t), 0.24 + 0.15 * np.sin(w * t)], axis=1)
     data = {
-        "t": t, "q": q, "qd": np.gradient(q, t, axis=0), "q_d": q_d, "qd_d": np.gradient(q_d, t, axis=0),
-        "ee": ee_d + offset, "ee_d": ee_d, "ee_error": np.full(N, offset * math.sqrt(2)),
-        "q_error": q - q_d, "action": np.zeros((N, 2)), "tau": phi, "current": 2.0 * phi,
-        "saturated": np.zeros((N, 2), dtype=bool), "phi": phi,
+        "t": t,
+        "q": q,
+        "qd": np.gradient(q, t, axis=0),
+        "q_d": q_d,
+        "qd_d": np.gradient(q_d, t, axis=0),
+        "ee": ee_d + offset,
+        "ee_d": ee_d,
+        "ee_error": np.full(N, offset * math.sqrt(2)),
+        "q_error": q - q_d,
+        "action": np.zeros((N, 2)),
+        "tau": phi,
+        "current": 2.0 * phi,
+        "saturated": np.zeros((N, 2), dtype=bool),
+        "phi": phi,
         "phi_hat": phi + 0.1 if estimate else np.full((N, 2), np.nan),
-        "model_term": np.full((N, 2), np.nan), "tau_cmd": phi, "tau_disturbance": np.zeros((N, 2)),
-        "reward": np.zeros(N), "compute_s": np.full(N, 1e-5),
+        "model_term": np.full((N, 2), np.nan),
+        "tau_cmd": phi,
+        "tau_disturbance": np.zeros((N, 2)),
+        "reward": np.zeros(N),
+        "compute_s": np.full(N, 1e-5),
     }
-    meta = {"i_max": [4.0, 3.0], "tau_max": [20.0, 15.0], "dt": 0.001, "period": 1.0, "q0": [0.0, 0.0],
-            "ee0": [0.5, 0.0], "transient": 0.2, "diverged": False}
+    meta = {
+        "i_max": [4.0, 3.0],
+        "tau_max": [20.0, 15.0],
+        "dt": 0.001,
+        "period": 1.0,
+        "q0": [0.0, 0.0],
+        "ee0": [0.5, 0.0],
+        "transient": 0.2,
+        "diverged": False,
+    }
     return Trace(data=data, meta=meta)
 
 
 def _episode(policy: str, seed: int, offset: float, estimate: bool) -> EpisodeResult:
     tr = _trace(offset, estimate)
-    m = episode_metrics(tr.t, tr.ee_error, tr.q_error, tr.phi, tr.phi_hat, tr.current, tr.saturated,
-                        tr.compute_s, transient=0.2)
+    m = episode_metrics(
+        tr.t, tr.ee_error, tr.q_error, tr.phi, tr.phi_hat, tr.current, tr.saturated, tr.compute_s, transient=0.2
+    )
     return EpisodeResult(policy=policy, seed=seed, metrics=m, steps=N, wall_s=0.1, trace=tr)
 
 
 @pytest.fixture()
 def results() -> Results:
     scen = load_scenario("paper", overrides=["env.duration=0.6", "metrics.transient=0.2"])
-    pols = [PolicyResult("est", [_episode("est", s, 0.001 * (s + 1), True) for s in range(3)]),
-            PolicyResult("noest", [_episode("noest", 0, 0.002, False)], failed_seeds=[1])]
+    pols = [
+        PolicyResult("est", [_episode("est", s, 0.001 * (s + 1), True) for s in range(3)]),
+        PolicyResult("noest", [_episode("noest", 0, 0.002, False)], failed_seeds=[1]),
+    ]
     return Results(scenario=scen.resolved(), policies=pols, seeds=[0, 1, 2])
 
 
@@ -132,8 +157,11 @@ def test_atomic_write_leaves_no_temporary_files(tmp_path):
 
 
 def test_clean_json():
-    assert clean_json({"a": np.float64("nan"), "b": (1, np.int64(2)), "c": np.array([1.0, np.inf])}) == \
-        {"a": None, "b": [1, 2], "c": [1.0, None]}
+    assert clean_json({"a": np.float64("nan"), "b": (1, np.int64(2)), "c": np.array([1.0, np.inf])}) == {
+        "a": None,
+        "b": [1, 2],
+        "c": [1.0, None],
+    }
 
 
 def test_save_writes_every_output_and_figures(results, tmp_path):
@@ -141,8 +169,7 @@ def test_save_writes_every_output_and_figures(results, tmp_path):
     for key in ("json", "csv", "summary_csv", "markdown", "scenario"):
         assert (tmp_path / "run").joinpath(paths[key].split("/")[-1]).is_file()
     figs = sorted(p.name for p in (tmp_path / "run" / "figures").iterdir())
-    assert figs == ["ee_error.png", "est_fig4-7.png", "fig8_phi_tilde_joint1.png", "fig9_paths.png",
-                    "noest_fig4-7.png"]
+    assert figs == ["ee_error.png", "est_fig4-7.png", "fig8_phi_tilde_joint1.png", "fig9_paths.png", "noest_fig4-7.png"]
     for f in (tmp_path / "run" / "figures").iterdir():
         assert f.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert json.loads((tmp_path / "run" / "scenario.json").read_text())["name"] == "paper"
@@ -152,8 +179,12 @@ def test_figure_axes_have_labels_with_units(results):
     from eval import plots
 
     traces = [(p.policy, p.episodes[0].trace) for p in results.policies]
-    figs = [plots.plot_policy(traces[0][1], "est"), plots.plot_phi_tilde(traces), plots.plot_paths(traces),
-            plots.plot_errors(traces)]
+    figs = [
+        plots.plot_policy(traces[0][1], "est"),
+        plots.plot_phi_tilde(traces),
+        plots.plot_paths(traces),
+        plots.plot_errors(traces),
+    ]
     for fig in figs:
         xlabels = []
         for ax in fig.axes:

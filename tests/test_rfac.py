@@ -63,7 +63,7 @@ def test_lyapunov_gain_m1_by_hand():
 
 
 def test_paper_identity_p_matrices_are_not_lyapunov_solutions():
-    """NOTES sec. 1: with P1 = I, A^T P1 + P1 A is indefinite for these A (the proof's P1 = P2 = I is loose)."""
+    """Theorem 1: with P1 = I, A^T P1 + P1 A is indefinite for these A (the proof's P1 = P2 = I is loose)."""
     A = np.array([[0.0, 1.0], [-100.0, -10.0]])
     assert np.max(np.linalg.eigvalsh(A.T + A)) > 0
 
@@ -88,12 +88,23 @@ def _spectral_radius_on_circle(ctrl, n=13):
     traj = rfac_gym.CircleTrajectory(model)
     g_tau, g_state = ctrl.feedback_matrices()
     q, qd, qdd = traj(np.linspace(0, traj.period, n, endpoint=False))
-    return max(np.max(np.abs(np.linalg.eigvals(closed_loop_matrix(g_tau, g_state, model, *x, ctrl.dt))))
-               for x in zip(q, qd, qdd))
+    return max(
+        np.max(np.abs(np.linalg.eigvals(closed_loop_matrix(g_tau, g_state, model, *x, ctrl.dt))))
+        for x in zip(q, qd, qdd)
+    )
 
 
-@pytest.mark.parametrize("kw", [{}, {"order": 2}, {"order": 3}, {"realisation": "acceleration"},
-                                {"order": 2, "realisation": "acceleration"}, {"f_gain": "zero"}])
+@pytest.mark.parametrize(
+    "kw",
+    [
+        {},
+        {"order": 2},
+        {"order": 3},
+        {"realisation": "acceleration"},
+        {"order": 2, "realisation": "acceleration"},
+        {"f_gain": "zero"},
+    ],
+)
 def test_linearised_sampled_closed_loop_is_stable_on_the_circle(kw):
     rho = _spectral_radius_on_circle(make("rfac", _env(), **kw))
     assert rho < 1.0
@@ -101,7 +112,7 @@ def test_linearised_sampled_closed_loop_is_stable_on_the_circle(kw):
 
 
 def test_bandwidth_vs_inertia_limit():
-    """(a_{m-1} + Kv) dt < 2 lambda_min(M) (NOTES sec. 1): m = 2 with a double pole at -80 violates it on this arm
+    """(a_{m-1} + Kv) dt < 2 lambda_min(M) (the sampled-loop bound): m = 2 with a double pole at -80 violates it on this arm
     (lambda_min = 0.080 kg m^2: 170 * 0.001 > 0.16) and its sampled loop is unstable; a = 70 (150) is stable."""
     env = _env()
     assert _spectral_radius_on_circle(make("rfac", env, order=2, a=80.0)) > 1.05
@@ -160,9 +171,11 @@ def test_realisations_solve_the_update_law(order, realisation):
     dd = -0.01 * w**2 * np.sin(w * t[:, None] + 0.3)
     X = dd + c.kv * d + c.kp * e
     f = c.f_gain[:, 0] * e + c.f_gain[:, 1] * d
+
     # reference by fine numerical integration (cumulative trapezoid)
     def integ(y):
         return np.concatenate([np.zeros((1, 2)), np.cumsum(0.5 * (y[1:] + y[:-1]) * dt, axis=0)])
+
     ref = np.zeros_like(e)
     for i in range(order):  # -a_i I^{m-i}[X]
         y = X

@@ -9,8 +9,7 @@ import math
 import numpy as np
 import pytest
 
-from eval.scenarios import (Scenario, env_keywords, list_scenarios, load_scenario, parse_override,
-                            scenario_names)
+from eval.scenarios import Scenario, env_keywords, list_scenarios, load_scenario, parse_override, scenario_names
 from rfac_gym import ArmParams, RFACArm2Env
 
 
@@ -59,11 +58,22 @@ def test_env_keywords_are_the_env_signature():
 
 def test_every_env_keyword_can_be_set():
     defaults = env_keywords()
-    raw = {"name": "all-keys", "env": {k: v for k, v in defaults.items() if v is not None},
-           "metrics": {"transient": 0.1}}
-    raw["env"].update(duration=0.5, omega=5.0, q_noise_std=1e-4, qd_noise_std=1e-3, encoder_resolution=1e-5,
-                      disturbance={"constant": [0.1, 0.0]}, initial_q=[0.0, 0.1], initial_noise=0.01,
-                      arm={"payload": 0.1, "coulomb1": 0.05})
+    raw = {
+        "name": "all-keys",
+        "env": {k: v for k, v in defaults.items() if v is not None},
+        "metrics": {"transient": 0.1},
+    }
+    raw["env"].update(
+        duration=0.5,
+        omega=5.0,
+        q_noise_std=1e-4,
+        qd_noise_std=1e-3,
+        encoder_resolution=1e-5,
+        disturbance={"constant": [0.1, 0.0]},
+        initial_q=[0.0, 0.1],
+        initial_noise=0.01,
+        arm={"payload": 0.1, "coulomb1": 0.05},
+    )
     s = load_scenario(raw)
     u = s.make_env().unwrapped
     assert u.duration == 0.5 and u.period == pytest.approx(2 * math.pi / 5)
@@ -72,14 +82,17 @@ def test_every_env_keyword_can_be_set():
     assert s.transient == 0.1
 
 
-@pytest.mark.parametrize("body, bad_key", [
-    ("[env]\nomga = 4.0\n", "omga"),
-    ("[env.arm]\nmass2 = 1.0\n", "mass2"),
-    ("[nominal]\nrelative_eror = { m2 = 0.1 }\n", "relative_eror"),
-    ("[nominal.relative_error]\nmasss = 0.1\n", "masss"),
-    ("[metrics]\ntransent = 1.0\n", "transent"),
-    ("colour = 'red'\n", "colour"),
-])
+@pytest.mark.parametrize(
+    "body, bad_key",
+    [
+        ("[env]\nomga = 4.0\n", "omga"),
+        ("[env.arm]\nmass2 = 1.0\n", "mass2"),
+        ("[nominal]\nrelative_eror = { m2 = 0.1 }\n", "relative_eror"),
+        ("[nominal.relative_error]\nmasss = 0.1\n", "masss"),
+        ("[metrics]\ntransent = 1.0\n", "transent"),
+        ("colour = 'red'\n", "colour"),
+    ],
+)
 def test_bad_key_in_file_names_the_key_and_lists_valid_ones(tmp_path, body, bad_key):
     f = tmp_path / "bad.toml"
     f.write_text('name = "bad"\n' + body)
@@ -100,16 +113,19 @@ def test_env_keyword_at_top_level_is_explained():
         load_scenario({"omega": 4.0})
 
 
-@pytest.mark.parametrize("raw, match", [
-    ({"env": {"duration": -1.0}}, "duration"),
-    ({"env": {"omega": 0.0}}, "omega"),
-    ({"env": {"circle_radius": 0.4}}, "circle"),
-    ({"env": {"arm": {"m2": -1.0}}}, "m2"),
-    ({"nominal": {"relative_error": {"m2": -1.5}}}, "m2"),
-    ({"nominal": {"source": "no/such/file.json"}}, "source"),
-    ({"metrics": {"transient": "later"}}, "transient"),
-    ({"env": "fast"}, r"\[env\] must be a table"),
-])
+@pytest.mark.parametrize(
+    "raw, match",
+    [
+        ({"env": {"duration": -1.0}}, "duration"),
+        ({"env": {"omega": 0.0}}, "omega"),
+        ({"env": {"circle_radius": 0.4}}, "circle"),
+        ({"env": {"arm": {"m2": -1.0}}}, "m2"),
+        ({"nominal": {"relative_error": {"m2": -1.5}}}, "m2"),
+        ({"nominal": {"source": "no/such/file.json"}}, "source"),
+        ({"metrics": {"transient": "later"}}, "transient"),
+        ({"env": "fast"}, r"\[env\] must be a table"),
+    ],
+)
 def test_bad_values_raise_clear_errors(raw, match):
     with pytest.raises(ValueError, match=match):
         load_scenario(raw)
@@ -153,8 +169,12 @@ def test_parse_override():
 
 
 def test_nominal_model_relative_error_and_sources():
-    s = load_scenario({"env": {"arm": {"payload": 0.3, "coulomb1": 0.2}},
-                       "nominal": {"relative_error": {"m2": 0.5, "viscous1": -0.5}, "arm": {"l1": 0.26}}})
+    s = load_scenario(
+        {
+            "env": {"arm": {"payload": 0.3, "coulomb1": 0.2}},
+            "nominal": {"relative_error": {"m2": 0.5, "viscous1": -0.5}, "arm": {"l1": 0.26}},
+        }
+    )
     true, nom = s.true_arm(), s.nominal_model()
     assert nom.m2 == pytest.approx(1.5 * true.m2)
     assert nom.viscous1 == pytest.approx(0.5 * true.viscous1)

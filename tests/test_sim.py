@@ -26,8 +26,13 @@ def analytic_reference(params, table, n, q0, qd0):
     return integrate_analytic(params, table, DT, q0, qd0)
 
 
-@pytest.mark.parametrize("params", [ArmParams(), ArmParams(l1=0.3, l2=0.2, m1=1.0, m2=0.7, c1=0.15, c2=0.1,
-                                                          I1=0.01, I2=0.003, viscous1=0.05, viscous2=0.02)])
+@pytest.mark.parametrize(
+    "params",
+    [
+        ArmParams(),
+        ArmParams(l1=0.3, l2=0.2, m1=1.0, m2=0.7, c1=0.15, c2=0.1, I1=0.01, I2=0.003, viscous1=0.05, viscous2=0.02),
+    ],
+)
 def test_open_loop_agrees_with_scipy_and_converges_first_order(params):
     n = 1000
     traj, table = circle_feedforward(params, n)

@@ -10,8 +10,8 @@ import pytest
 import torch
 from stable_baselines3.common.callbacks import BaseCallback
 
-from eval import training
 from eval.training import ALGOS, load_hyperparams, train
+from eval.training import runner as training  # where train() calls _callbacks
 from policies.hybrid import build_model, load_agent
 
 # a short scenario: 0.3 s episodes (30 residual steps at 100 Hz), metrics after 0.1 s
@@ -69,8 +69,14 @@ def test_smoke_training_run_writes_everything(tmp_path):
     assert res.best["ee_rms_mm"] == min(r["ee_rms_mm"] for r in res.evaluations)
     progress = _rows(out / "logs" / "run1" / "progress.csv")
     keys = set(progress[0])
-    for k in ("episode/ee_rms_mm", "episode/phi_tilde_rms_1", "episode/phi_tilde_rms_2",
-              "episode/saturation_fraction", "eval/ee_rms_mm", "train/actor_loss"):
+    for k in (
+        "episode/ee_rms_mm",
+        "episode/phi_tilde_rms_1",
+        "episode/phi_tilde_rms_2",
+        "episode/saturation_fraction",
+        "eval/ee_rms_mm",
+        "train/actor_loss",
+    ):
         assert k in keys, k
     assert any(p.name.startswith("events.out.tfevents") for p in (out / "logs" / "run1").iterdir())
     # the first evaluation is the base controller alone (zero-initialised residual)
@@ -80,8 +86,9 @@ def test_smoke_training_run_writes_everything(tmp_path):
     assert res.evaluations[0]["ee_rms_mm"] == pytest.approx(base.metrics["ee_rms_mm"], rel=1e-12)
     # checkpoints load safely and evaluate like the training evaluation did
     agent = load_agent(out / "last.zip")
-    ep = run_episode(lambda env: load_agent(out / "last.zip", env), training.load_scenario(SCEN), seed=1000,
-                     keep_trace=False)
+    ep = run_episode(
+        lambda env: load_agent(out / "last.zip", env), training.load_scenario(SCEN), seed=1000, keep_trace=False
+    )
     assert ep.metrics["ee_rms_mm"] == pytest.approx(res.evaluations[-1]["ee_rms_mm"], rel=1e-12)
     assert agent.config["num_timesteps"] == 300
 
@@ -146,10 +153,38 @@ def test_cli_train(tmp_path, capsys):
     from eval.cli import main
 
     out = tmp_path / "cli"
-    args = ["train", "--algo", "sac", "--base", "rfac", "--scenario", "unmodeled", "--set", "env.duration=0.3",
-            "--set", "metrics.transient=0.1", "--timesteps", "60", "--seed", "2", "--out", str(out),
-            "--no-progress", "--eval-freq", "30", "--scale", "1.5", "--rate", "50",
-            "--hp", "learning_starts=20", "--hp", "batch_size=16", "--hp", "policy_kwargs.net_arch=[8,8]"]
+    args = [
+        "train",
+        "--algo",
+        "sac",
+        "--base",
+        "rfac",
+        "--scenario",
+        "unmodeled",
+        "--set",
+        "env.duration=0.3",
+        "--set",
+        "metrics.transient=0.1",
+        "--timesteps",
+        "60",
+        "--seed",
+        "2",
+        "--out",
+        str(out),
+        "--no-progress",
+        "--eval-freq",
+        "30",
+        "--scale",
+        "1.5",
+        "--rate",
+        "50",
+        "--hp",
+        "learning_starts=20",
+        "--hp",
+        "batch_size=16",
+        "--hp",
+        "policy_kwargs.net_arch=[8,8]",
+    ]
     assert main(args) == 0
     text = capsys.readouterr().out
     assert "before training (base alone)" in text and "best" in text
@@ -170,18 +205,36 @@ def test_cli_interrupt_returns_130(tmp_path, monkeypatch, capsys):
     real = training._callbacks
     monkeypatch.setattr(training, "_callbacks", lambda trainer, freq: real(trainer, freq) + [StopAt(25)])
     out = tmp_path / "int"
-    code = main(["train", "--scenario", "unmodeled", "--set", "env.duration=0.3", "--timesteps", "100",
-                 "--out", str(out), "--no-progress", "--eval-freq", "0", "--hp", "learning_starts=10",
-                 "--hp", "policy_kwargs.net_arch=[8,8]", "--hp", "batch_size=8"])
+    code = main(
+        [
+            "train",
+            "--scenario",
+            "unmodeled",
+            "--set",
+            "env.duration=0.3",
+            "--timesteps",
+            "100",
+            "--out",
+            str(out),
+            "--no-progress",
+            "--eval-freq",
+            "0",
+            "--hp",
+            "learning_starts=10",
+            "--hp",
+            "policy_kwargs.net_arch=[8,8]",
+            "--hp",
+            "batch_size=8",
+        ]
+    )
     assert code == 130 and "--resume" in capsys.readouterr().err
     assert load_agent(out / "last.zip").config["num_timesteps"] == 25
 
 
 @pytest.mark.parametrize("algo", ALGOS)
 def test_shipped_hyperparameters_build(algo):
-    from policies.residual import ResidualEnv
-
     from eval.scenarios import load_scenario
+    from policies.residual import ResidualEnv
 
     scen = load_scenario(SCEN)
     for base, section in (("rfac", "residual"), (None, "scratch")):

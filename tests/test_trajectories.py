@@ -11,12 +11,15 @@ def numeric_derivative(f, t, eps=1e-6):
     return (f(t + eps) - f(t - eps)) / (2 * eps)
 
 
-@pytest.mark.parametrize("traj", [
-    CircleTrajectory(),
-    CircleTrajectory(ArmParams(l1=0.3, l2=0.25), omega=-6.0, phase=1.0, elbow=-1),
-    FourierTrajectory(**DEFAULT_FOURIER),
-    make_trajectory("circle+fourier"),
-])
+@pytest.mark.parametrize(
+    "traj",
+    [
+        CircleTrajectory(),
+        CircleTrajectory(ArmParams(l1=0.3, l2=0.25), omega=-6.0, phase=1.0, elbow=-1),
+        FourierTrajectory(**DEFAULT_FOURIER),
+        make_trajectory("circle+fourier"),
+    ],
+)
 def test_derivatives_are_consistent(traj):
     t = np.linspace(0.0, 3.0, 37)
     q, qd, qdd = traj(t)

@@ -27,13 +27,15 @@ multiplied by the nominal value of its coefficient: the condition number then bo
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Callable, Sequence
+from typing import Any, TypedDict
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy import optimize
 
+from rfac_gym.lumped import ROW_COLUMNS, LumpedModel
 from rfac_gym.model import ArmModel, ArmParams
 from rfac_gym.trajectories import CircleTrajectory, FourierTrajectory, SumTrajectory, evaluate_trajectory
 
@@ -52,8 +54,6 @@ __all__ = [
 KINDS: tuple[str, ...] = ("circle+fourier", "fourier", "circle")
 CRITERIA: tuple[str, ...] = ("lumped", "base")
 SCALINGS: tuple[str, ...] = ("nominal", "none")
-
-_ROW_COLUMNS = (slice(0, 7), slice(7, 12))
 
 
 @dataclass(frozen=True)
@@ -89,8 +89,12 @@ class ExcitationLimits:
         object.__setattr__(self, "current_fraction", float(cf))
 
     def to_dict(self) -> dict[str, Any]:
-        return {"q_min": list(self.q_min), "q_max": list(self.q_max), "qd_max": list(self.qd_max),
-                "current_fraction": self.current_fraction}
+        return {
+            "q_min": list(self.q_min),
+            "q_max": list(self.q_max),
+            "qd_max": list(self.qd_max),
+            "current_fraction": self.current_fraction,
+        }
 
 
 def _grid(horizon: float, n_grid: int) -> NDArray[np.float64]:
@@ -99,15 +103,14 @@ def _grid(horizon: float, n_grid: int) -> NDArray[np.float64]:
 
 def _stacked_regressor(traj: Callable[[Any], Any], t: NDArray[np.float64]) -> NDArray[np.float64]:
     q, qd, qdd = evaluate_trajectory(traj, t)
-    return ArmModel.regressor(q, qd, qdd)
+    return LumpedModel.regressor(q, qd, qdd)
 
 
-def _condition_from_regressor(Y: NDArray[np.float64], criterion: str,
-                              scale: NDArray[np.float64] | None) -> float:
+def _condition_from_regressor(Y: NDArray[np.float64], criterion: str, scale: NDArray[np.float64] | None) -> float:
     if criterion == "lumped":
         Ys = Y * scale if scale is not None else Y
         conds = []
-        for cols in _ROW_COLUMNS:
+        for cols in ROW_COLUMNS:
             A = Ys[:, :, cols][:, 0 if cols.start == 0 else 1, :]
             s = np.linalg.svd(A, compute_uv=False)
             conds.append(s[0] / s[-1] if s[-1] > 0 else math.inf)
@@ -136,8 +139,13 @@ def _scale_vector(criterion: str, scaling: str, nominal: ArmModel) -> NDArray[np
     return p
 
 
-def regressor_condition(traj: Callable[[Any], Any], t: ArrayLike, criterion: str = "lumped",
-                        scaling: str = "nominal", nominal: ArmParams | ArmModel | None = None) -> float:
+def regressor_condition(
+    traj: Callable[[Any], Any],
+    t: ArrayLike,
+    criterion: str = "lumped",
+    scaling: str = "nominal",
+    nominal: ArmParams | ArmModel | None = None,
+) -> float:
     """Condition number of the stacked regressor of ``traj`` sampled at times ``t`` [s].
 
     Args:
@@ -155,8 +163,9 @@ def regressor_condition(traj: Callable[[Any], Any], t: ArrayLike, criterion: str
     return _condition_from_regressor(Y, criterion, _scale_vector(criterion, scaling, model))
 
 
-def limit_usage(traj: Callable[[Any], Any], t: ArrayLike, limits: ExcitationLimits,
-                nominal: ArmParams | ArmModel | None = None) -> dict[str, list[float]]:
+def limit_usage(
+    traj: Callable[[Any], Any], t: ArrayLike, limits: ExcitationLimits, nominal: ArmParams | ArmModel | None = None
+) -> dict[str, list[float]]:
     """Worst-case use of each limit on the grid ``t`` [s]: values <= 1 mean the limit holds.
 
     Returns ``{"q": [..], "qd": [..], "current": [..]}`` per joint: ``q`` is the largest excursion as a
@@ -222,30 +231,47 @@ class ExcitationDesign:
             return {"type": "fourier", **self.fourier.to_dict()}
         circle = self.circle
         assert circle is not None
-        cspec = {"center": circle.center.tolist(), "radius": circle.radius, "omega": circle.omega,
-                 "phase": circle.phase, "elbow": circle.elbow}
+        cspec = {
+            "center": circle.center.tolist(),
+            "radius": circle.radius,
+            "omega": circle.omega,
+            "phase": circle.phase,
+            "elbow": circle.elbow,
+        }
         if self.kind == "circle":
             return {"type": "circle", **cspec}
         assert self.fourier is not None
         return {"type": "circle+fourier", "circle": cspec, "fourier": self.fourier.to_dict()}
 
     def to_dict(self) -> dict[str, Any]:
-        return {"kind": self.kind, "trajectory": self.trajectory_spec(), "criterion": self.criterion,
-                "scaling": self.scaling, "condition_number": self.condition_number,
-                "initial_condition_number": self.initial_condition_number, "horizon_s": self.horizon,
-                "usage": self.usage, "optimized": self.optimized, "success": self.success,
-                "message": self.message, "limits": self.limits.to_dict()}
+        return {
+            "kind": self.kind,
+            "trajectory": self.trajectory_spec(),
+            "criterion": self.criterion,
+            "scaling": self.scaling,
+            "condition_number": self.condition_number,
+            "initial_condition_number": self.initial_condition_number,
+            "horizon_s": self.horizon,
+            "usage": self.usage,
+            "optimized": self.optimized,
+            "success": self.success,
+            "message": self.message,
+            "limits": self.limits.to_dict(),
+        }
 
     def summary(self) -> str:
         u = self.usage
         opt = "optimised" if self.optimized else "not optimised"
-        return (f"excitation {self.kind} ({opt}): condition number {self.condition_number:.3g} "
-                f"({self.criterion}, scaling={self.scaling}; start {self.initial_condition_number:.3g}); "
-                f"limit use q {max(u['q']):.2f}, qd {max(u['qd']):.2f}, current {max(u['current']):.2f}")
+        return (
+            f"excitation {self.kind} ({opt}): condition number {self.condition_number:.3g} "
+            f"({self.criterion}, scaling={self.scaling}; start {self.initial_condition_number:.3g}); "
+            f"limit use q {max(u['q']):.2f}, qd {max(u['qd']):.2f}, current {max(u['current']):.2f}"
+        )
 
 
-def _build(kind: str, circle: CircleTrajectory | None, a: NDArray, b: NDArray, omega_f: float,
-           q0: NDArray) -> tuple[Callable[[Any], Any], FourierTrajectory | None]:
+def _build(
+    kind: str, circle: CircleTrajectory | None, a: NDArray, b: NDArray, omega_f: float, q0: NDArray
+) -> tuple[Callable[[Any], Any], FourierTrajectory | None]:
     if kind == "circle":
         assert circle is not None
         return circle, None
@@ -256,14 +282,35 @@ def _build(kind: str, circle: CircleTrajectory | None, a: NDArray, b: NDArray, o
     return SumTrajectory(circle, f), f
 
 
-def design_excitation(kind: str = "circle+fourier", harmonics: int = 5, omega_f: float = 2 * math.pi * 0.2,
-                      nominal: ArmParams | ArmModel | None = None, limits: ExcitationLimits | None = None,
-                      optimize_coefficients: bool = True, criterion: str = "lumped", scaling: str = "nominal",
-                      seed: int = 0, n_starts: int = 3, maxiter: int = 100, n_grid: int = 250,
-                      horizon: float | None = None, amplitude: float = 0.5,
-                      q0: Sequence[float] = (0.0, 1.2), omega: float = 4.0,
-                      circle_center: Sequence[float] = (0.24, 0.24), circle_radius: float = 0.15,
-                      elbow: int = 1, initial: tuple[ArrayLike, ArrayLike] | None = None) -> ExcitationDesign:
+class _BestPoint(TypedDict):
+    """Best feasible point an SLSQP run visited: coefficients ``x`` and criterion value ``v``."""
+
+    x: NDArray[np.float64]
+    v: float
+
+
+def design_excitation(
+    kind: str = "circle+fourier",
+    harmonics: int = 5,
+    omega_f: float = 2 * math.pi * 0.2,
+    nominal: ArmParams | ArmModel | None = None,
+    limits: ExcitationLimits | None = None,
+    optimize_coefficients: bool = True,
+    criterion: str = "lumped",
+    scaling: str = "nominal",
+    seed: int = 0,
+    n_starts: int = 3,
+    maxiter: int = 100,
+    n_grid: int = 250,
+    horizon: float | None = None,
+    amplitude: float = 0.5,
+    q0: Sequence[float] = (0.0, 1.2),
+    omega: float = 4.0,
+    circle_center: Sequence[float] = (0.24, 0.24),
+    circle_radius: float = 0.15,
+    elbow: int = 1,
+    initial: tuple[ArrayLike, ArrayLike] | None = None,
+) -> ExcitationDesign:
     """Build an excitation trajectory and optionally optimise its Fourier coefficients (Swevers 1997).
 
     Args:
@@ -329,10 +376,23 @@ def design_excitation(kind: str = "circle+fourier", harmonics: int = 5, omega_f:
     if kind == "circle":
         traj, _ = _build(kind, circle, np.zeros(shape), np.zeros(shape), omega_f, offset)
         q, qd, qdd = evaluate_trajectory(traj, t)
-        cond = _condition_from_regressor(ArmModel.regressor(q, qd, qdd), criterion, scale_vec)
-        return ExcitationDesign(traj, kind, None, circle, cond, cond, criterion, scaling, horizon,
-                                _usage(q, qd, qdd, limits, model), False, True, "circle only (nothing to optimise)",
-                                limits)
+        cond = _condition_from_regressor(LumpedModel.regressor(q, qd, qdd), criterion, scale_vec)
+        return ExcitationDesign(
+            traj,
+            kind,
+            None,
+            circle,
+            cond,
+            cond,
+            criterion,
+            scaling,
+            horizon,
+            _usage(q, qd, qdd, limits, model),
+            False,
+            True,
+            "circle only (nothing to optimise)",
+            limits,
+        )
 
     # pre-evaluate the circle on the grid once (the optimiser only changes the Fourier part)
     if circle is not None:
@@ -345,7 +405,7 @@ def design_excitation(kind: str = "circle+fourier", harmonics: int = 5, omega_f:
 
     def signals(x: NDArray[np.float64]) -> tuple[NDArray, NDArray, NDArray]:
         a = x[: 2 * harmonics].reshape(shape)
-        b = x[2 * harmonics:].reshape(shape)
+        b = x[2 * harmonics :].reshape(shape)
         q = cq + offset + S @ a.T + C @ b.T
         qd = cqd + (C * kgrid) @ a.T - (S * kgrid) @ b.T
         qdd = cqdd - (S * kgrid**2) @ a.T - (C * kgrid**2) @ b.T
@@ -360,8 +420,10 @@ def design_excitation(kind: str = "circle+fourier", harmonics: int = 5, omega_f:
         if hit is None:
             q, qd, qdd = signals(x)
             u = _usage(q, qd, qdd, limits, model)
-            hit = (_condition_from_regressor(ArmModel.regressor(q, qd, qdd), criterion, scale_vec),
-                   1.0 - np.array(u["q"] + u["qd"] + u["current"]))
+            hit = (
+                _condition_from_regressor(LumpedModel.regressor(q, qd, qdd), criterion, scale_vec),
+                1.0 - np.array(u["q"] + u["qd"] + u["current"]),
+            )
             if len(cache) > 4096:
                 cache.clear()
             cache[key] = hit
@@ -416,7 +478,7 @@ def design_excitation(kind: str = "circle+fourier", harmonics: int = 5, omega_f:
             first_val = v0
         x_opt, v_opt, ok, msg = x0f, v0, True, "start point (not optimised)"
         if optimize_coefficients and maxiter > 0:
-            seen = {"x": x0f, "v": v0}
+            seen: _BestPoint = {"x": x0f, "v": v0}
 
             def objective(x: NDArray[np.float64]) -> float:
                 if not np.all(np.isfinite(x)):
@@ -430,9 +492,13 @@ def design_excitation(kind: str = "circle+fourier", harmonics: int = 5, omega_f:
             # optimise in units of a typical coefficient size (well-scaled first SLSQP steps)
             unit = max(float(np.max(np.abs(x0f))), 1e-3) * 0.3
             with np.errstate(all="ignore"):
-                res = optimize.minimize(lambda z: objective(z * unit), x0f / unit, method="SLSQP",  # noqa: B023
-                                        constraints=[{"type": "ineq", "fun": lambda z: margins(z * unit)}],
-                                        options={"maxiter": maxiter, "ftol": 1e-6})
+                res = optimize.minimize(
+                    lambda z: objective(z * unit),
+                    x0f / unit,
+                    method="SLSQP",
+                    constraints=[{"type": "ineq", "fun": lambda z: margins(z * unit)}],
+                    options={"maxiter": maxiter, "ftol": 1e-6},
+                )
             xr = res.x * unit
             if np.all(np.isfinite(xr)) and np.all(margins(xr) >= 0):
                 vc = criterion_value(xr)
@@ -446,10 +512,24 @@ def design_excitation(kind: str = "circle+fourier", harmonics: int = 5, omega_f:
         raise ValueError(
             "no excitation within the limits: even the zero-amplitude trajectory violates them "
             f"(usage of the base trajectory: {usage_of(np.zeros(4 * harmonics))}); relax ExcitationLimits "
-            "(e.g. a larger current_fraction) or use kind='fourier' (no circle)")
+            "(e.g. a larger current_fraction) or use kind='fourier' (no circle)"
+        )
     a = best_x[: 2 * harmonics].reshape(shape)
-    b = best_x[2 * harmonics:].reshape(shape)
+    b = best_x[2 * harmonics :].reshape(shape)
     traj, four = _build(kind, circle, a, b, omega_f, offset)
-    return ExcitationDesign(traj, kind, four, circle, float(best_val), float(first_val), criterion, scaling,
-                            float(horizon), usage_of(best_x), bool(optimize_coefficients and maxiter > 0),
-                            success, message, limits)
+    return ExcitationDesign(
+        traj,
+        kind,
+        four,
+        circle,
+        float(best_val),
+        float(first_val),
+        criterion,
+        scaling,
+        float(horizon),
+        usage_of(best_x),
+        bool(optimize_coefficients and maxiter > 0),
+        success,
+        message,
+        limits,
+    )

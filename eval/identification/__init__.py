@@ -1,0 +1,120 @@
+"""Model identification from the regressor-free adaptive controller (paper Section IV, eq. 24-25, Table I).
+
+The paper's procedure: run the regressor-free adaptive controller (``rfac``) on a rich excitation (a Fourier
+series, eq. 24, superposed on the circle), take ``phi_hat`` at the samples where the closed loop satisfies
+``X = e'' + Kv e' + Kp e ~ 0`` (then ``phi_hat ~ phi = tau - qdd``), and solve the least-squares problem of
+eq. 25 for the 12 lumped coefficients of Section V. Since ``phi = tau - qdd`` and the model is
+``M qdd + N + F qd = Y(q, qd, qdd) p``, the regression is ``Y p = phi_hat + qdd``.
+
+The package, from the bottom up (each module imports only the ones above it):
+
+* :mod:`~eval.identification.signals`: :class:`LowPass` (zero-phase or causal Butterworth),
+  :func:`estimate_acceleration` (low-pass + differentiation of sampled velocities), and
+  :class:`DiscreteFilter` / :func:`estimator_lag_filter` (the transfer function ``phi -> phi_hat`` of the
+  adaptation law, used to filter the regressor the same way and so remove the estimator lag);
+* :mod:`~eval.identification.estimators`: estimators on stacked data ``Y (N, 2, 12)``, ``B (N, 2)``:
+  :func:`per_row_ls` (eq. 25, one problem per joint row), :func:`weighted_ls`, :func:`total_ls` (the paper's
+  suggested improvement), :func:`base_ls` (the physically minimal parameter set, with Gautier-Khalil
+  per-joint weighting), :func:`instrumental_ls`, and :func:`estimate` dispatching by name;
+* :mod:`~eval.identification.excitation`: the excitation of eq. 24, optimised for the regressor's condition
+  number under angle, speed and current limits (Swevers et al. 1997): :func:`design_excitation`;
+* :mod:`~eval.identification.data`: :class:`ExperimentData`, what an experiment records;
+* :mod:`~eval.identification.regression`: :func:`build_regression` (midpoint alignment, filtering, regime
+  mask) returning a :class:`Regression`;
+* :mod:`~eval.identification.report`: :func:`identify` (several methods on one experiment) returning an
+  :class:`IdentificationResult` that prints Table I as text and Markdown and writes JSON and parameter files
+  (:func:`save_parameters` / :func:`load_parameters`: plain JSON, never pickle, read by
+  ``policies.make("ctc", env, model=FILE)``);
+* :mod:`~eval.identification.experiment`: :func:`collect_data` (runs a controller in ``RFAC-Arm2-v0`` and
+  records everything a real experiment would have) and :func:`run_identification` (the whole pipeline);
+* :mod:`~eval.identification.cli`: the ``rfac-bench identify`` subcommand, :func:`add_arguments` and
+  :func:`run`.
+
+What the numbers say (measured with ``rfac-bench identify``, see the README): ``phi_hat`` is a *filtered*
+``phi``: with ``X = phi_hat - phi`` (eq. 20) the update law (22) gives ``phi_hat = H(s) phi`` with
+``H = 1 - s^m / A(s)`` (first-order low-pass ``a / (s + a)`` for m = 1), so on a rich excitation the
+estimator lags (measured ``|X|`` RMS 0.7-1 N m for m = 1, a = 80, against torques of 4-6 N m RMS). Because
+``phi = tau - qdd`` and ``M < I`` on this arm, ``phi`` is dominated by ``-qdd`` and the lag on ``qdd`` is
+what biases the paper's plain regression (``phi_*`` methods: tens of percent on inertia, thousands of
+percent on friction). Filtering the regressor with the same ``H`` (``phi_lag_*``) removes most of it; what
+is left is a sampled-data effect (the zero-order hold of the torque over a step, about ``dt/2`` times the
+reference jerk) that this continuous-time lag model does not describe. Modelling the sampled law
+*exactly* is possible but is algebraically the torque method: ``phi_hat - X + qdd = tau``. The
+torque-based IDIM (``torque_*``) is therefore both the anchor and the best the phi route can reach.
+
+Units: angles rad, velocities rad/s, accelerations rad/s^2, torques N m, time s, frequencies Hz unless a
+name says ``omega`` (rad/s). The lumped coefficients are in kg m^2 (inertial) and N m s/rad (viscous).
+"""
+
+from rfac_gym.io import coefficients_dict
+
+from .cli import PAPER_NOISY_SENSORS, add_arguments, run
+from .data import ExperimentData
+from .estimators import (
+    ESTIMATORS,
+    INERTIAL,
+    ROW_COLUMNS,
+    VISCOUS,
+    base_ls,
+    estimate,
+    instrumental_ls,
+    per_row_ls,
+    relative_error,
+    total_ls,
+    weighted_ls,
+)
+from .excitation import ExcitationDesign, ExcitationLimits, design_excitation
+from .experiment import collect_data, lag_filter_for, load_arm_file, run_identification
+from .regression import SOURCES, Regression, build_regression
+from .report import (
+    DEFAULT_METHODS,
+    METHODS,
+    TARGETS,
+    IdentificationResult,
+    identify,
+    load_parameters,
+    parse_method,
+    save_parameters,
+)
+from .signals import DiscreteFilter, LowPass, estimate_acceleration, estimator_lag_filter
+
+__all__ = [
+    "ROW_COLUMNS",
+    "INERTIAL",
+    "VISCOUS",
+    "ESTIMATORS",
+    "SOURCES",
+    "METHODS",
+    "DEFAULT_METHODS",
+    "TARGETS",
+    "PAPER_NOISY_SENSORS",
+    "LowPass",
+    "DiscreteFilter",
+    "estimator_lag_filter",
+    "lag_filter_for",
+    "estimate_acceleration",
+    "per_row_ls",
+    "weighted_ls",
+    "total_ls",
+    "base_ls",
+    "instrumental_ls",
+    "estimate",
+    "parse_method",
+    "relative_error",
+    "coefficients_dict",
+    "save_parameters",
+    "load_parameters",
+    "load_arm_file",
+    "ExperimentData",
+    "Regression",
+    "build_regression",
+    "collect_data",
+    "IdentificationResult",
+    "identify",
+    "run_identification",
+    "ExcitationLimits",
+    "ExcitationDesign",
+    "design_excitation",
+    "add_arguments",
+    "run",
+]

@@ -1,0 +1,342 @@
+"""Identification methods, :func:`identify` and its result: Table I as text, Markdown, JSON and parameter files.
+
+* Methods are ``SOURCE_ESTIMATOR`` (:data:`METHODS`, :func:`parse_method`): a right-hand side of
+  :data:`~eval.identification.regression.SOURCES` with an estimator of
+  :data:`~eval.identification.estimators.ESTIMATORS`; :data:`DEFAULT_METHODS` is the set run by default.
+* :func:`identify` runs several methods on one :class:`~eval.identification.data.ExperimentData` (the
+  ``phi*`` methods on the same samples, in the paper's regime ``|X| <= x_threshold``) and returns an
+  :class:`IdentificationResult`: the true coefficients and every estimate, with the paper's Table I as
+  Markdown (:meth:`IdentificationResult.markdown`), a terminal table (:meth:`IdentificationResult.summary`),
+  JSON (:meth:`IdentificationResult.to_json`) and parameter files for ``policies.make("ctc", env,
+  model=FILE)`` (:meth:`IdentificationResult.save_parameters`).
+* :func:`save_parameters` / :func:`load_parameters`: the coefficient file of :mod:`rfac_gym.io` (plain JSON,
+  written atomically, never a pickle).
+* ``_report_text`` / ``_report_markdown``: the run header (arm, excitation, filter, sample counts) plus the
+  table, as printed and written by ``rfac-bench identify``.
+
+Coefficients in kg m^2 (inertial) and N m s/rad (viscous); relative errors are dimensionless.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from rfac_gym.io import atomic_write_text as _atomic_write_text
+from rfac_gym.io import coefficients_dict, load_coefficients, save_coefficients, to_jsonable
+from rfac_gym.model import BASE_PARAMETERS, COEFFICIENT_FORMULAS, COEFFICIENTS, ArmModel, ArmParams
+
+from .data import ExperimentData
+from .estimators import ESTIMATORS, INERTIAL, ROW_COLUMNS, VISCOUS, estimate, relative_error
+from .regression import SOURCES, build_regression
+from .signals import DiscreteFilter, LowPass
+
+__all__ = [
+    "METHODS",
+    "DEFAULT_METHODS",
+    "TARGETS",
+    "parse_method",
+    "save_parameters",
+    "load_parameters",
+    "IdentificationResult",
+    "identify",
+]
+
+#: The coefficient file lives in :mod:`rfac_gym.io` (one format for ``identify`` and ``policies.make(model=FILE)``).
+save_parameters = save_coefficients
+load_parameters = load_coefficients
+
+
+#: Every method name ``SOURCE_ESTIMATOR`` understood by :func:`identify`.
+METHODS: tuple[str, ...] = tuple(f"{s}_{e}" for s in SOURCES for e in ESTIMATORS)
+#: The default set: the paper's method and its improvements from phi_hat, and the torque anchor (IDIM).
+DEFAULT_METHODS: tuple[str, ...] = (
+    "phi_ls",
+    "phi_wls",
+    "phi_tls",
+    "phi_base",
+    "phi_lag_ls",
+    "phi_lag_base",
+    "torque_ls",
+    "torque_base",
+)
+#: Accuracy thresholds (relative error of the inertial and viscous coefficients; noise-free unless "_noisy") that
+#: the test suite holds the identification methods to on the default excitation.
+TARGETS: dict[str, float] = {"inertial": 0.01, "viscous": 0.10, "inertial_noisy": 0.05}
+
+
+def parse_method(method: str) -> tuple[str, str]:
+    """Split ``"phi_lag_ls"`` into ``("phi_lag", "ls")``; ValueError listing the valid names otherwise."""
+    if method in METHODS:
+        source, _, est = method.rpartition("_")
+        return source, est
+    raise ValueError(f"unknown identification method {method!r}; valid: {list(METHODS)}")
+
+
+@dataclass
+class IdentificationResult:
+    """Table I reproduced: the true coefficients of the simulated arm and every method's estimate.
+
+    Attributes:
+        true: ``(12,)`` true coefficients (``ArmModel(arm).coefficients()``), order ``rfac_gym.COEFFICIENTS``.
+        estimates: ``{METHOD: (12,)}``.
+        arm: the true ``ArmParams`` of the simulation.
+        selection: ``{SOURCE: selection info}`` from :func:`build_regression` (threshold, counts, X stats).
+        condition: condition numbers of the regressor actually used (column-normalised, per row).
+        settings: every setting of the run (excitation, controller, filter, noise, durations).
+        excitation: the excitation design summary (or None when the data came from elsewhere).
+        data: the :class:`ExperimentData` (not serialised); design: the
+            :class:`~eval.identification.excitation.ExcitationDesign` (not serialised).
+    """
+
+    true: NDArray[np.float64]
+    estimates: dict[str, NDArray[np.float64]]
+    arm: ArmParams
+    selection: dict[str, Any] = field(default_factory=dict)
+    condition: dict[str, Any] = field(default_factory=dict)
+    settings: dict[str, Any] = field(default_factory=dict)
+    excitation: dict[str, Any] | None = None
+    data: ExperimentData | None = field(default=None, repr=False)
+    design: Any = field(default=None, repr=False)
+
+    @property
+    def methods(self) -> list[str]:
+        return list(self.estimates)
+
+    def relative_error(self, method: str) -> NDArray[np.float64]:
+        return relative_error(self.estimates[method], self.true)
+
+    def max_error(self, method: str, group: str = "inertial") -> float:
+        """Largest |relative error| of a method over ``group`` = ``"inertial"``, ``"viscous"`` or ``"all"``."""
+        names = {"inertial": INERTIAL, "viscous": VISCOUS, "all": COEFFICIENTS}[group]
+        e = self.relative_error(method)
+        return float(np.nanmax(np.abs([e[COEFFICIENTS.index(n)] for n in names])))
+
+    def coefficients(self, method: str) -> dict[str, float]:
+        return coefficients_dict(self.estimates[method])
+
+    def save_parameters(self, path: str | os.PathLike[str], method: str = "phi_lag_base") -> Path:
+        """Write one method's coefficients as a parameter file for ``policies.make("ctc", env, model=FILE)``."""
+        if method not in self.estimates:
+            raise ValueError(f"method {method!r} was not run; available: {self.methods}")
+        base = ArmModel.coefficients_to_base(self.estimates[method])
+        return save_parameters(
+            path,
+            self.estimates[method],
+            method=method,
+            arm=self.arm,
+            base_parameters=dict(zip(BASE_PARAMETERS, base.tolist())),
+            source="rfac-bench identify",
+        )
+
+    def to_dict(self) -> dict[str, Any]:
+        coeffs: dict[str, Any] = {}
+        for i, name in enumerate(COEFFICIENTS):
+            entry: dict[str, Any] = {
+                "true": float(self.true[i]),
+                "formula_paper": COEFFICIENT_FORMULAS[name][0],
+                "formula_arm": COEFFICIENT_FORMULAS[name][1],
+            }
+            for m, p in self.estimates.items():
+                entry[m] = float(p[i])
+            coeffs[name] = entry
+        rel = {m: {n: _json_float(v) for n, v in zip(COEFFICIENTS, self.relative_error(m))} for m in self.estimates}
+        worst = {m: {g: self.max_error(m, g) for g in ("inertial", "viscous")} for m in self.estimates}
+        base_true = ArmModel(self.arm).base_parameters()
+        base = {"true": dict(zip(BASE_PARAMETERS, base_true.tolist()))}
+        for m, p in self.estimates.items():
+            base[m] = dict(zip(BASE_PARAMETERS, ArmModel.coefficients_to_base(p).tolist()))
+        return {
+            "coefficients": coeffs,
+            "relative_error": rel,
+            "max_relative_error": worst,
+            "targets": TARGETS,
+            "base_parameters": base,
+            "selection": self.selection,
+            "condition": self.condition,
+            "excitation": self.excitation,
+            "settings": self.settings,
+            "arm": self.arm.to_dict(),
+        }
+
+    def to_json(self, path: str | os.PathLike[str] | None = None) -> str:
+        text = json.dumps(_jsonable(self.to_dict()), indent=2) + "\n"
+        if path is not None:
+            _atomic_write_text(path, text)
+        return text
+
+    def markdown(self) -> str:
+        """Table I as Markdown: coefficient, the paper's formula, the true value, each estimate with its
+        relative error, then the worst inertial and viscous error of each method."""
+        head = ["Var.", "Paper's equivalent", "This arm", "True"] + self.methods
+        lines = ["| " + " | ".join(head) + " |", "|" + "|".join(["---"] * len(head)) + "|"]
+        for i, name in enumerate(COEFFICIENTS):
+            row = [f"`{name}`", COEFFICIENT_FORMULAS[name][0], COEFFICIENT_FORMULAS[name][1], f"{self.true[i]:.5g}"]
+            for m in self.methods:
+                e = self.relative_error(m)[i]
+                row.append(f"{self.estimates[m][i]:.5g} ({100 * e:+.2f} %)")
+            lines.append("| " + " | ".join(row) + " |")
+        lines.append(
+            "| **max \\|err\\| inertial** | | | "
+            + "".join(f"| {100 * self.max_error(m, 'inertial'):.2f} % " for m in self.methods)
+            + "|"
+        )
+        lines.append(
+            "| **max \\|err\\| viscous** | | | "
+            + "".join(f"| {100 * self.max_error(m, 'viscous'):.1f} % " for m in self.methods)
+            + "|"
+        )
+        return "\n".join(lines) + "\n"
+
+    def summary(self) -> str:
+        """Plain-text table for the terminal: estimate and relative error per coefficient and method."""
+        cells = {
+            m: [f"{self.estimates[m][i]:.4g} ({100 * self.relative_error(m)[i]:+.2f}%)" for i in range(12)]
+            for m in self.methods
+        }
+        w = {m: max(len(m), *(len(c) for c in cells[m])) for m in self.methods}
+        out = [f"{'coef':16s} {'true':>9s}  " + "  ".join(f"{m:>{w[m]}s}" for m in self.methods)]
+        for i, name in enumerate(COEFFICIENTS):
+            out.append(f"{name:16s} {self.true[i]:9.4g}  " + "  ".join(f"{cells[m][i]:>{w[m]}s}" for m in self.methods))
+        for g, fmt in (("inertial", ".2f"), ("viscous", ".1f")):
+            out.append(
+                f"{'max |err| ' + g:16s} {'':9s}  "
+                + "  ".join(f"{format(100 * self.max_error(m, g), fmt) + ' %':>{w[m]}s}" for m in self.methods)
+            )
+        return "\n".join(out)
+
+
+def _json_float(v: float) -> float | None:
+    v = float(v)
+    return v if math.isfinite(v) else None
+
+
+_jsonable = to_jsonable
+
+
+def _row_conditions(Y: NDArray[np.float64]) -> list[float]:
+    out = []
+    for row, cols in enumerate(ROW_COLUMNS):
+        A = Y[:, row, cols]
+        n = np.linalg.norm(A, axis=0)
+        s = np.linalg.svd(A / np.where(n > 0, n, 1.0), compute_uv=False)
+        out.append(float(s[0] / s[-1]) if s[-1] > 0 else math.inf)
+    return out
+
+
+def identify(
+    data: ExperimentData,
+    arm: ArmParams | Mapping[str, float] | None,
+    methods: Sequence[str] = DEFAULT_METHODS,
+    lowpass: LowPass | None = None,
+    lag: DiscreteFilter | None = None,
+    transient: float = 2.0,
+    x_threshold: float | None = 0.5,
+    exclude_saturated: bool = False,
+) -> IdentificationResult:
+    """Estimate the 12 lumped coefficients from one experiment with several methods.
+
+    All ``phi*`` methods use the same samples: those in the paper's regime ``|X| <= x_threshold`` [N m]
+    after the ``transient`` [s] (see :func:`build_regression`); the ``torque*`` methods (IDIM needs no regime)
+    use every step after the transient of the same experiment. A method is ``SOURCE_ESTIMATOR`` with SOURCE in ``phi``
+    (the paper: ``Y p = phi_hat + qdd``, eq. 25), ``phi_lag`` (the same with the regressor filtered by the
+    estimator's lag ``lag``) or ``torque`` (IDIM from the applied torque), and ESTIMATOR in ``ls``, ``wls``,
+    ``tls``, ``base``, ``iv`` (see :func:`estimate`).
+
+    Args:
+        data: the experiment (:func:`collect_data`).
+        arm: the true arm of the simulation (for the "true" column only; None = default arm).
+        lag: the estimator's transfer function (needed for ``phi_lag_*``, :func:`lag_filter_for`).
+
+    Returns:
+        :class:`IdentificationResult`.
+    """
+    arm = arm if isinstance(arm, ArmParams) else ArmParams.from_dict(arm or {})
+    methods = list(dict.fromkeys(methods))
+    if not methods:
+        raise ValueError(f"methods must name at least one of {list(METHODS)}")
+    parsed = [parse_method(m) for m in methods]
+    sources = sorted({s for s, _ in parsed}, key=SOURCES.index)
+    lp = lowpass if lowpass is not None else LowPass()
+    # the regime |X| <= x_threshold is the paper's requirement on phi_hat; the torque method needs no regime
+    # and uses every step after the transient of the same experiment
+    regs = {
+        s: build_regression(data, s, lp, lag, transient, None if s == "torque" else x_threshold, exclude_saturated)
+        for s in sources
+    }
+    phi_sources = [s for s in sources if s != "torque"]
+    phi_mask = np.logical_and.reduce([regs[s].mask for s in phi_sources]) if phi_sources else None
+    if phi_mask is not None and int(phi_mask.sum()) < 24:
+        raise ValueError(f"only {int(phi_mask.sum())} samples are common to the selections of {phi_sources}")
+    estimates: dict[str, NDArray[np.float64]] = {}
+    condition: dict[str, Any] = {}
+    selection: dict[str, Any] = {}
+    for s, r in regs.items():
+        mask = r.mask if s == "torque" else phi_mask
+        assert mask is not None
+        keep = mask[r.mask]
+        Y, B, Z = r.Y[keep], r.B[keep], r.Z[keep]
+        condition[s] = {"row_condition_column_normalised": _row_conditions(Y), "samples": int(len(B))}
+        selection[s] = {**r.selection, "selected": int(keep.sum()), "b_rms_nm": np.sqrt(np.mean(B**2, axis=0)).tolist()}
+        for (src, est), m in zip(parsed, methods):
+            if src == s:
+                estimates[m] = estimate(Y, B, est, instruments=Z)
+    settings = {
+        "methods": methods,
+        "filter": lp.describe(),
+        "cutoff_hz": lp.cutoff_hz,
+        "causal": lp.causal,
+        "transient_s": transient,
+        "x_threshold_nm": x_threshold,
+        "exclude_saturated": exclude_saturated,
+        "lag_filter": None if lag is None else {"b": list(lag.b), "a": list(lag.a)},
+    }
+    return IdentificationResult(
+        ArmModel(arm).coefficients(), {m: estimates[m] for m in methods}, arm, selection, condition, settings, data=data
+    )
+
+
+def _report_header(result: IdentificationResult) -> list[str]:
+    s = result.settings
+    ex = result.excitation or {}
+    lines = [
+        f"arm: {s.get('scenario', 'default')}; controller: {s.get('controller')} {s.get('controller_kwargs')}; "
+        f"dt {s.get('dt_s')} s; env settings: {s.get('env', {})}",
+        f"excitation: {ex.get('kind')} (optimised: {ex.get('optimized')}), condition number "
+        f"{ex.get('condition_number', float('nan')):.4g} ({ex.get('criterion')}, scaling {ex.get('scaling')}), "
+        f"duration {s.get('duration_s')} s; filter: {s.get('filter')}; transient {s.get('transient_s')} s discarded",
+    ]
+    for src, sel in result.selection.items():
+        regime = (
+            f"|X| <= {sel.get('x_threshold_nm')} N m"
+            if sel.get("x_threshold_nm") is not None
+            else "no regime selection"
+        )
+        lines.append(
+            f"{src} samples: {sel.get('selected')} of {sel.get('steps')} ({regime}); measured |X| RMS "
+            f"{_fmt_pair(sel.get('x_rms_nm'))} N m; right-hand side RMS {_fmt_pair(sel.get('b_rms_nm'))} N m"
+        )
+    return lines
+
+
+def _fmt_pair(v: Any) -> str:
+    try:
+        return "(" + ", ".join(f"{float(x):.3g}" for x in v) + ")"
+    except TypeError:
+        return str(v)
+
+
+def _report_text(result: IdentificationResult) -> str:
+    return "\n".join(_report_header(result)) + "\n\n" + result.summary()
+
+
+def _report_markdown(result: IdentificationResult) -> str:
+    return "# Table I reproduced\n\n" + "\n".join(f"- {l}" for l in _report_header(result)) + "\n\n" + result.markdown()

@@ -1,0 +1,364 @@
+"""The run folder: where an evaluation's files go, and which of its episodes are already finished.
+
+``evaluate(..., out=DIR)`` and ``rfac-bench compare --out DIR`` write::
+
+    DIR/
+      run.json                            what the folder holds: scenario name and digest, policies, seeds,
+                                          start time, command line (checked before anything is added)
+      scenario.json                       the resolved scenario
+      episodes/<slug>.s<seed>.npz         the trace of one finished episode (written first)
+      episodes/<slug>.s<seed>.json        its metrics; this file's presence means "finished" (written last)
+      episodes/<slug>.s<seed>.error.txt   the traceback of an episode that failed
+      results.json  episodes.csv  summary.csv  results.md     :meth:`eval.results.Results.save`
+      figures/                            :meth:`eval.results.Results.plot`
+
+``<slug>`` is the policy label with every character outside ``[A-Za-z0-9._=-]`` replaced by ``_`` (at most 60
+characters) plus ``-`` and the first 6 hex digits of the label's SHA-1, so two labels never share a file.
+
+Every file is written atomically (:func:`rfac_gym.io.atomic_write_bytes`): an interrupted or crashed run leaves
+each file either complete or absent, and :func:`finished_episodes` (resume) trusts what it finds.
+
+This module deals in paths, bytes and plain data (dicts), and imports no other module of :mod:`eval`, so the
+harness and the result objects both build on it.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import hashlib
+import json
+import math
+import os
+import re
+from collections.abc import Iterable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+from rfac_gym.io import atomic_write_bytes as _atomic_write_bytes
+from rfac_gym.io import atomic_write_text as _atomic_write_text
+from rfac_gym.io import to_jsonable as _to_jsonable
+
+__all__ = [
+    "RUN_FILE",
+    "SCENARIO_FILE",
+    "EPISODES_DIR",
+    "FIGURES_DIR",
+    "RESULTS_FILES",
+    "policy_slug",
+    "episode_paths",
+    "error_path",
+    "results_paths",
+    "results_file",
+    "run_file",
+    "figures_dir",
+    "trace_file",
+    "start_run",
+    "save_episode",
+    "load_episode",
+    "finished_episodes",
+    "save_error",
+    "LOCK_FILE",
+    "RunFolderError",
+    "check_output_dir",
+    "lock_output_dir",
+]
+
+#: The run's description (scenario digest, policies, seeds), checked before a folder is reused.
+RUN_FILE = "run.json"
+#: The resolved scenario.
+SCENARIO_FILE = "scenario.json"
+#: Sub-folder of the per-episode files.
+EPISODES_DIR = "episodes"
+#: Sub-folder of the figures.
+FIGURES_DIR = "figures"
+#: The result files written by :meth:`eval.results.Results.save`: key -> file name.
+RESULTS_FILES: dict[str, str] = {
+    "json": "results.json",
+    "csv": "episodes.csv",
+    "summary_csv": "summary.csv",
+    "markdown": "results.md",
+    "scenario": SCENARIO_FILE,
+}
+
+
+# -- layout ------------------------------------------------------------------------------------------------
+def policy_slug(label: str) -> str:
+    """The file-name stem of a policy label (see the module docstring)."""
+    s = re.sub(r"[^A-Za-z0-9._=-]+", "_", label).strip("._")[:60] or "policy"
+    return f"{s}-{hashlib.sha1(label.encode()).hexdigest()[:6]}"
+
+
+def _stem(policy: str, seed: int) -> str:
+    return f"{policy_slug(policy)}.s{int(seed)}"
+
+
+def episode_paths(folder: str | os.PathLike[str], policy: str, seed: int) -> tuple[Path, Path]:
+    """``(metrics JSON, trace NPZ)`` paths of one episode inside a run folder."""
+    stem = _stem(policy, seed)
+    folder = Path(folder) / EPISODES_DIR
+    return folder / f"{stem}.json", folder / f"{stem}.npz"
+
+
+def error_path(folder: str | os.PathLike[str], policy: str, seed: int) -> Path:
+    """Where the traceback of a failed episode goes."""
+    return Path(folder) / EPISODES_DIR / f"{_stem(policy, seed)}.error.txt"
+
+
+def results_paths(folder: str | os.PathLike[str]) -> dict[str, Path]:
+    """The result files of a run folder: key (see :data:`RESULTS_FILES`) -> path."""
+    folder = Path(folder)
+    return {key: folder / name for key, name in RESULTS_FILES.items()}
+
+
+def results_file(path: str | os.PathLike[str]) -> tuple[Path, Path]:
+    """``(run folder, results.json)`` for a run folder or a results file given directly."""
+    p = Path(path)
+    if p.is_dir():
+        return p, p / RESULTS_FILES["json"]
+    return p.parent, p
+
+
+def run_file(folder: str | os.PathLike[str]) -> Path:
+    """The run's ``run.json``."""
+    return Path(folder) / RUN_FILE
+
+
+def figures_dir(folder: str | os.PathLike[str]) -> Path:
+    """The figures folder of a run folder."""
+    return Path(folder) / FIGURES_DIR
+
+
+def trace_file(folder: str | os.PathLike[str], policy: str, seed: int) -> Path | None:
+    """The saved trace of an episode, or None if the folder has none."""
+    path = episode_paths(folder, policy, seed)[1]
+    return path if path.is_file() else None
+
+
+# -- the run -----------------------------------------------------------------------------------------------
+def start_run(
+    folder: str | os.PathLike[str],
+    *,
+    scenario: str,
+    digest: str,
+    policies: Sequence[str],
+    seeds: Sequence[int],
+    scenario_json: str,
+    argv: Sequence[str],
+) -> Path:
+    """Create (or reuse) a run folder: check ``run.json``, write ``scenario.json`` and the updated ``run.json``.
+
+    A folder that already holds a run keeps its policies and seeds (``run.json`` lists the union).
+
+    Raises:
+        ValueError: the folder holds results of a scenario with another digest.
+    """
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    path = run_file(folder)
+    labels, seed_list = list(policies), [int(s) for s in seeds]
+    if path.is_file():
+        old = json.loads(path.read_text(encoding="utf-8"))
+        if old.get("scenario_digest") != digest:
+            raise ValueError(
+                f"{folder} holds results of a different scenario ({old.get('scenario')!r}, digest "
+                f"{old.get('scenario_digest')}); use another output folder"
+            )
+        old_policies = [p for p in old.get("policies", []) if p not in labels]
+        old_seeds = [s for s in old.get("seeds", []) if s not in seed_list]
+    else:
+        old_policies, old_seeds = [], []
+    _atomic_write_text(folder / SCENARIO_FILE, scenario_json)
+    _atomic_write_text(
+        path,
+        json.dumps(
+            _to_jsonable(
+                {
+                    "scenario": scenario,
+                    "scenario_digest": digest,
+                    "policies": old_policies + labels,
+                    "seeds": sorted(set(old_seeds + seed_list)),
+                    "started": _dt.datetime.now().isoformat(timespec="seconds"),
+                    "argv": list(argv),
+                }
+            ),
+            indent=2,
+        )
+        + "\n",
+    )
+    return path
+
+
+# -- episodes ----------------------------------------------------------------------------------------------
+def save_episode(
+    folder: str | os.PathLike[str],
+    policy: str,
+    seed: int,
+    digest: str,
+    *,
+    metrics: Mapping[str, Any],
+    steps: int,
+    wall_s: float,
+    trace_npz: bytes | None = None,
+) -> Path | None:
+    """Write one finished episode: its trace (``trace_npz``, the ``.npz`` bytes) first, then its JSON record.
+
+    The record holds the policy, seed, scenario digest, ``status = "ok"``, steps, wall time, metrics, the trace
+    file's name and the finishing time. Returns the trace path (None without a trace).
+    """
+    jpath, npath = episode_paths(folder, policy, seed)
+    if trace_npz is not None:
+        _atomic_write_bytes(npath, trace_npz)  # the trace first: the JSON's presence means "finished"
+    rec = {
+        "policy": policy,
+        "seed": int(seed),
+        "scenario_digest": digest,
+        "status": "ok",
+        "steps": steps,
+        "wall_s": wall_s,
+        "metrics": metrics,
+        "trace": npath.name if trace_npz is not None else None,
+        "finished": _dt.datetime.now().isoformat(timespec="seconds"),
+    }
+    _atomic_write_text(jpath, json.dumps(_to_jsonable(rec), indent=1) + "\n")
+    return npath if trace_npz is not None else None
+
+
+def _nan(value: Any) -> Any:
+    if value is None:
+        return math.nan
+    if isinstance(value, list):
+        return [math.nan if x is None else x for x in value]
+    return value
+
+
+def load_episode(folder: str | os.PathLike[str], policy: str, seed: int, digest: str) -> dict[str, Any] | None:
+    """The saved record of a finished episode, or None if it is not finished (absent, unreadable, not "ok").
+
+    Returns ``{"policy", "seed", "metrics", "steps", "wall_s", "trace_path"}``: metrics with ``null`` read back
+    as NaN, ``trace_path`` the ``.npz`` file as a string (None if it is missing).
+
+    Raises:
+        ValueError: the episode was computed for a scenario with another digest.
+    """
+    jpath, npath = episode_paths(folder, policy, seed)
+    if not jpath.is_file():
+        return None
+    try:
+        rec = json.loads(jpath.read_text(encoding="utf-8"))
+    except (OSError, json.JSONDecodeError):
+        return None  # unreadable (cannot happen with atomic writes, but never trust a file): recompute
+    if rec.get("scenario_digest") != digest:
+        raise ValueError(
+            f"{jpath} was computed for a different scenario (digest {rec.get('scenario_digest')} "
+            f"!= {digest}); use another --out folder or drop the changed options"
+        )
+    if rec.get("status") != "ok" or rec.get("policy") != policy:
+        return None
+    return {
+        "policy": policy,
+        "seed": int(seed),
+        "metrics": {k: _nan(v) for k, v in rec["metrics"].items()},
+        "steps": int(rec.get("steps", 0)),
+        "wall_s": float(rec.get("wall_s") or math.nan),
+        "trace_path": str(npath) if npath.is_file() else None,
+    }
+
+
+def finished_episodes(
+    folder: str | os.PathLike[str], policies: Iterable[str], seeds: Iterable[int], digest: str
+) -> dict[tuple[str, int], dict[str, Any]]:
+    """Resume: ``(policy, seed) -> record`` (see :func:`load_episode`) of every episode already finished.
+
+    Raises:
+        ValueError: an episode in the folder was computed for a scenario with another digest.
+    """
+    seed_list = [int(s) for s in seeds]
+    done: dict[tuple[str, int], dict[str, Any]] = {}
+    for policy in policies:
+        for s in seed_list:
+            rec = load_episode(folder, policy, s, digest)
+            if rec is not None:
+                done[(policy, s)] = rec
+    return done
+
+
+def save_error(folder: str | os.PathLike[str], policy: str, seed: int, details: str) -> Path:
+    """Write the traceback of a failed episode (:func:`error_path`)."""
+    path = error_path(folder, policy, seed)
+    _atomic_write_text(path, details)
+    return path
+
+
+# -- claiming a folder -------------------------------------------------------------------------------------
+#: Name of the lock file inside a run folder (held while a command writes to the folder).
+LOCK_FILE = ".rfac-bench.lock"
+
+
+class RunFolderError(ValueError):
+    """An output folder cannot be used: it is not a folder, is not writable, holds another run, or is locked."""
+
+
+def check_output_dir(folder: str | os.PathLike[str], *, resume: bool, marker: str = RUN_FILE) -> Path:
+    """Check (before any long work) that ``folder`` can receive a run, and create it.
+
+    A folder that already holds a run (``marker`` exists) is refused unless ``resume`` is true, so a second run
+    never silently mixes its files (stale figures, episodes) with an earlier one's; ``resume`` on a folder without
+    a run starts one. An existing folder without a run (no ``marker``) is used as it is.
+
+    Raises:
+        RunFolderError: naming the folder and what is wrong (a file, not writable, holds a run without
+            ``resume``).
+    """
+    path = Path(folder)
+    if path.exists() and not path.is_dir():
+        raise RunFolderError(f"output folder {str(path)!r} exists and is not a folder")
+    if path.is_dir() and (path / marker).exists() and not resume:
+        raise RunFolderError(
+            f"output folder {str(path)!r} already holds a run ({marker}); pass --resume to continue it, "
+            f"or choose another --out"
+        )
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        probe = path / f".write-test-{os.getpid()}"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as exc:
+        raise RunFolderError(f"output folder {str(path)!r} is not writable: {exc.strerror or exc}") from None
+    return path
+
+
+def lock_output_dir(folder: str | os.PathLike[str]) -> Any:
+    """Hold an exclusive lock on a run folder while writing to it (``with lock_output_dir(out): ...``).
+
+    A second writer (another ``rfac-bench`` process on the same folder) is refused at once rather than
+    overwriting the first one's results. The lock is released when the block exits, also on Ctrl-C or an error;
+    a lock left by a killed process is released by the operating system.
+
+    Raises:
+        RunFolderError: the folder is locked by another process.
+    """
+    from filelock import FileLock, Timeout
+
+    path = Path(folder)
+    lock = FileLock(str(path / LOCK_FILE), timeout=0)
+    try:
+        lock.acquire()
+    except Timeout:
+        raise RunFolderError(
+            f"output folder {str(path)!r} is in use by another rfac-bench process (lock {LOCK_FILE}); wait for it "
+            f"to finish or choose another --out"
+        ) from None
+    return _Held(lock)
+
+
+class _Held:
+    """Context manager releasing an acquired :class:`filelock.FileLock`."""
+
+    def __init__(self, lock: Any) -> None:
+        self.lock = lock
+
+    def __enter__(self) -> _Held:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.lock.release()

@@ -1,0 +1,70 @@
+"""Training residual RL agents on top of a controller: :func:`train` and ``rfac-bench train``.
+
+``rfac-bench train --algo sac|td3|ppo --base rfac|ctc|pd|none --scenario NAME --timesteps N --seed S --out DIR``
+trains a Stable-Baselines3 agent on :class:`policies.residual.ResidualEnv` (the base controller runs inside the env,
+the agent learns the residual; ``--base none`` learns the whole action from scratch, the baseline) and writes into
+``DIR``:
+
+==========================  ===============================================================================
+``config.json``             the resolved configuration (algorithm, every hyperparameter, residual settings,
+                            base keywords, the fully expanded scenario, seed, versions, status)
+``last.zip`` / ``best.zip``  agent files (:func:`policies.hybrid.save_agent`; load with
+                            :func:`policies.hybrid.load_agent` or ``rfac-bench compare --policies DIR/best.zip``);
+                            ``best`` = lowest after-transient RMS Cartesian error in the periodic evaluations
+``evaluations.csv``         one row per evaluation (timesteps, wall time, the harness's metrics)
+``logs/runK/``              SB3's logger: ``progress.csv`` and TensorBoard events (``tensorboard --logdir DIR/logs``),
+                            with per-episode ``episode/ee_rms_mm``, ``episode/phi_tilde_rms_1/2``,
+                            ``episode/saturation_fraction`` (a callback) and ``eval/*``; K counts resumes
+``last.replay.npz``         the replay buffer (SAC, TD3) as plain arrays, for ``--resume``
+``trainer_state.json``      step and episode counters, evaluations, wall time, for ``--resume``
+==========================  ===============================================================================
+
+Periodic evaluation runs the *current* policy as a :class:`policies.hybrid.HybridAgent` through the benchmark harness
+(:func:`eval.harness.run_episode`) on a fresh env of the same scenario seeded ``eval_seed, eval_seed + 1, ...``
+(separate from the training env), before training (the base controller alone, since the residual starts at zero)
+and every ``eval_freq`` steps. Ctrl-C (or SIGTERM) stops training and saves ``last.zip`` with the replay buffer;
+``--resume`` continues from it: weights, optimiser states, entropy coefficient, replay buffer and step count are
+restored (the episode in progress restarts and the random streams are reseeded, so a resumed run is not
+bit-identical to an uninterrupted one).
+
+Hyperparameters come from ``eval/hyperparams/<algo>.toml`` (``[default]``, then ``[scenario.<name>]``), overridable
+with ``--hp KEY=VALUE`` (dotted keys; values read as TOML) and the shortcuts ``--scale``, ``--rate``, ...
+
+"Timesteps" are steps of the training env, i.e. residual decisions: at ``rate = 100 Hz`` one step is 10 control
+steps of the 1 kHz simulation.
+
+Modules (within the package each imports only modules listed before it; of the project's other modules only
+:mod:`eval.harness`, :mod:`eval.scenarios`, :mod:`policies` and :mod:`rfac_gym.io`, none of which imports
+:mod:`eval.training`):
+
+* :mod:`.hyperparams`: the TOML files, overrides and validation (:func:`load_hyperparams`);
+* :mod:`.envs`: the residual training env from a scenario, the evaluation agent;
+* :mod:`.state`: :class:`~.state.RunState`, the bookkeeping of one run;
+* :mod:`.checkpoints`: ``last.zip``, ``best.zip``, replay buffer, ``trainer_state.json``, ``config.json``, resume;
+* :mod:`.evaluation`: harness evaluations and ``evaluations.csv``;
+* :mod:`.callbacks`: the SB3 callbacks (per-episode logging, periodic evaluation);
+* :mod:`.runner`: :func:`train` and :class:`TrainResult`;
+* :mod:`.cli`: ``rfac-bench train`` (:func:`add_arguments`, :func:`run`).
+
+Heavy dependencies (torch, Stable-Baselines3) are imported only when a run starts. :func:`train` looks up the
+callback factory as ``eval.training.runner._callbacks`` when it runs: patch it there (not here) to change the
+callbacks of every run.
+"""
+
+from __future__ import annotations
+
+from .cli import BASES, add_arguments, run
+from .hyperparams import ALGOS, HYPERPARAM_SECTIONS, hyperparams_path, load_hyperparams
+from .runner import TrainResult, train
+
+__all__ = [
+    "train",
+    "TrainResult",
+    "load_hyperparams",
+    "hyperparams_path",
+    "add_arguments",
+    "run",
+    "ALGOS",
+    "BASES",
+    "HYPERPARAM_SECTIONS",
+]

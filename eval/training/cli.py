@@ -1,0 +1,182 @@
+"""``rfac-bench train``: the options (:func:`add_arguments`) and :func:`run`, a thin layer over :func:`.runner.train`.
+
+The shortcuts ``--scale``, ``--units``, ``--injection``, ``--rate``, ``--features`` and ``--reward`` are
+``--hp residual.<key>=...`` (``scratch.<key>`` with ``--base none``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+from typing import Any
+
+from ..scenarios import parse_override
+from .hyperparams import ALGOS
+from .runner import train
+
+__all__ = ["BASES", "add_arguments", "run"]
+
+#: Base controllers offered by the command line (any name of ``policies.NAMES`` works through :func:`train`).
+BASES: tuple[str, ...] = ("rfac", "ctc", "pd", "none")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of ``rfac-bench train``."""
+    parser.description = (
+        "Train a residual RL agent (Stable-Baselines3) on top of a controller: the base controller runs inside the "
+        "env at 1 kHz, the agent learns a residual at --rate Hz (--base none: the whole action, from scratch). "
+        "Writes config.json, last.zip, best.zip, evaluations.csv and logs/ (CSV + TensorBoard) into --out."
+    )
+    parser.add_argument("--algo", choices=ALGOS, default=None, help="RL algorithm (default: sac)")
+    parser.add_argument(
+        "--base",
+        default=None,
+        metavar="|".join(BASES),
+        help="base controller (any controller name, or none = learn from scratch; default: rfac)",
+    )
+    parser.add_argument(
+        "--base-arg",
+        dest="base_args",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="keyword of the base controller, e.g. --base-arg order=2 (repeatable; TOML values)",
+    )
+    parser.add_argument("--scenario", default=None, metavar="NAME|FILE", help="scenario (default: unmodeled)")
+    parser.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a scenario value, e.g. --set env.duration=5 (repeatable)",
+    )
+    parser.add_argument(
+        "--timesteps",
+        type=int,
+        default=100_000,
+        metavar="N",
+        help="training env steps = residual decisions (default: 100000)",
+    )
+    parser.add_argument("--seed", type=int, default=None, metavar="S", help="seed (default: 0)")
+    parser.add_argument("--out", required=True, metavar="DIR", help="run folder (created; must be new unless --resume)")
+    parser.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
+    h = parser.add_argument_group("hyperparameters (eval/hyperparams/<algo>.toml)")
+    h.add_argument(
+        "--hp",
+        dest="hp",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a hyperparameter, e.g. --hp learning_rate=1e-3 --hp policy_kwargs.net_arch=[256,256] "
+        "--hp residual.scale=1.0 (repeatable; TOML values)",
+    )
+    h.add_argument("--hyperparams", default=None, metavar="FILE", help="another hyperparameter TOML file")
+    h.add_argument(
+        "--scale",
+        type=float,
+        default=None,
+        help="residual scale (N m per unit action, or fraction of i_max with --units current)",
+    )
+    h.add_argument("--units", choices=["torque", "current"], default=None, help="residual units")
+    h.add_argument("--injection", choices=["reference", "output"], default=None, help="where the residual enters")
+    h.add_argument("--rate", type=float, default=None, metavar="HZ", help="residual decisions per second")
+    h.add_argument(
+        "--features", default=None, metavar="A,B,...", help="residual observation features (policies.residual.FEATURES)"
+    )
+    h.add_argument("--reward", choices=["log", "linear", "env"], default=None, help="residual env reward")
+    e = parser.add_argument_group("evaluation and logging")
+    e.add_argument("--eval-freq", type=int, default=10_000, metavar="N", help="evaluate every N steps (default 10000)")
+    e.add_argument("--eval-episodes", type=int, default=1, metavar="N", help="episodes per evaluation (default 1)")
+    e.add_argument("--eval-seed", type=int, default=1000, metavar="S", help="first evaluation env seed (default 1000)")
+    e.add_argument("--no-progress", action="store_true", help="no progress bar")
+    e.add_argument("--no-tensorboard", action="store_true", help="CSV logs only")
+    e.add_argument("--device", default="cpu", help="torch device (default cpu)")
+    e.add_argument("-v", "--verbose", action="count", default=0, help="print SB3's logs and every evaluation")
+
+
+def _kv(items: Sequence[str], what: str) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for item in items:
+        keys, value = parse_override(item)
+        if len(keys) != 1:
+            raise ValueError(f"{what} {item!r} must be KEY=VALUE with a plain key")
+        out[keys[0]] = value
+    return out
+
+
+def _hyperparam_overrides(args: argparse.Namespace) -> dict[str, Any]:
+    """``--hp`` items and the residual shortcuts as dotted keys -> values."""
+    hp: dict[str, Any] = {}
+    for item in args.hp:
+        keys, value = parse_override(item)
+        hp[".".join(keys)] = value
+    section = "scratch" if args.base == "none" else "residual"
+    for flag, key in (
+        ("scale", "scale"),
+        ("units", "units"),
+        ("injection", "injection"),
+        ("rate", "rate"),
+        ("reward", "reward"),
+    ):
+        v = getattr(args, flag)
+        if v is not None:
+            hp[f"{section}.{key}"] = v
+    if args.features is not None:
+        hp[f"{section}.features"] = [f.strip() for f in args.features.split(",") if f.strip()]
+    return hp
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run ``rfac-bench train``; returns the exit code (0 done, 130 interrupted with the checkpoint saved)."""
+    hp = _hyperparam_overrides(args)
+    result = train(
+        args.algo,
+        args.base,
+        args.scenario,
+        args.timesteps,
+        args.seed,
+        args.out,
+        scenario_overrides=args.overrides or None,
+        hyperparams=hp or None,
+        hyperparams_file=args.hyperparams,
+        base_kwargs=_kv(args.base_args, "--base-arg") or None,
+        eval_freq=args.eval_freq,
+        eval_episodes=args.eval_episodes,
+        eval_seed=args.eval_seed,
+        resume=args.resume,
+        progress_bar=not args.no_progress,
+        tensorboard=not args.no_tensorboard,
+        verbose=args.verbose,
+        device=args.device,
+    )
+    cfg = result.config
+    print(
+        f"{cfg['algo']} on base {cfg['base']}, scenario {cfg['scenario']['name']}: {result.num_timesteps} steps "
+        f"in {result.wall_s:.0f} s -> {result.out_dir}"
+    )
+    first = result.evaluations[0] if result.evaluations else None
+    if first is not None and first["timesteps"] == 0:
+        print(
+            f"  before training ({'base alone' if cfg['base'] != 'none' else 'untrained'}): "
+            f"ee_rms_mm = {first['ee_rms_mm']:.4f}"
+        )
+    if result.last is not None:
+        print(
+            f"  last ({result.last['timesteps']} steps): ee_rms_mm = {result.last['ee_rms_mm']:.4f}   "
+            f"{result.last_path}"
+        )
+    if result.best is not None and result.best_path is not None:
+        print(
+            f"  best ({result.best['timesteps']} steps): ee_rms_mm = {result.best['ee_rms_mm']:.4f}   "
+            f"{result.best_path}"
+        )
+    if result.interrupted:
+        print(
+            f"interrupted: checkpoint saved to {result.last_path}; continue with "
+            f"rfac-bench train --out {result.out_dir} --resume",
+            file=sys.stderr,
+        )
+        return 130
+    return 0

@@ -1,0 +1,381 @@
+"""The training run: :func:`train` resolves the configuration (new or resumed), builds the model and learns.
+
+A new run resolves everything into ``config.json`` first (algorithm, hyperparameters from
+:mod:`.hyperparams`, residual settings, base keywords, the fully expanded scenario, seed, versions); a resumed
+run reads it back and only the step budget may change. :func:`_run_training` then builds the training env
+(:mod:`.envs`) and the model, restores it (:mod:`.checkpoints`) or initialises the residual to zero, sets up
+SB3's logger (``logs/runK/``, K counting the sessions), learns with the callbacks of :mod:`.callbacks`, runs the
+final evaluation and, whatever happens (Ctrl-C, SIGTERM, an error), saves ``last.zip`` and the status.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import datetime as _dt
+import json
+import os
+import platform
+import signal
+import sys
+import threading
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..scenarios import Scenario, load_scenario
+from .callbacks import make_callbacks as _callbacks
+from .checkpoints import clean, save_checkpoint, write_config
+from .checkpoints import resume as resume_run
+from .envs import base_kwargs_for, make_residual_env
+from .evaluation import BEST_METRIC, evaluate, finite
+from .hyperparams import ALGOS, hyperparams_path, load_hyperparams
+from .hyperparams import action_noise as _action_noise
+from .state import RunState
+
+# _run_training looks ``_callbacks`` up here when it runs: patching ``eval.training.runner._callbacks`` changes the
+# callbacks of every run (tests do). ``_action_noise`` keeps the name tests use.
+
+__all__ = ["train", "TrainResult"]
+
+
+@dataclass
+class TrainResult:
+    """What :func:`train` produced.
+
+    Attributes:
+        out_dir: the run folder.
+        last_path: the last checkpoint (agent file).
+        best_path: the best checkpoint by the after-transient RMS Cartesian error (None without evaluations).
+        config: the resolved configuration (as in ``config.json``).
+        num_timesteps: training env steps done in total (over resumes).
+        wall_s: wall time of training in total [s] (over resumes).
+        interrupted: True if stopped by Ctrl-C / SIGTERM (the checkpoint is saved; resume to continue).
+        evaluations: one dict per evaluation (``timesteps``, ``wall_s`` and the metrics).
+    """
+
+    out_dir: Path
+    last_path: Path
+    best_path: Path | None
+    config: dict[str, Any]
+    num_timesteps: int
+    wall_s: float
+    interrupted: bool
+    evaluations: list[dict[str, Any]] = field(default_factory=list)
+
+    @property
+    def best(self) -> dict[str, Any] | None:
+        """The evaluation row of the best checkpoint."""
+        rows = [r for r in self.evaluations if finite(r.get(BEST_METRIC))]
+        return min(rows, key=lambda r: r[BEST_METRIC]) if rows else None
+
+    @property
+    def last(self) -> dict[str, Any] | None:
+        """The last evaluation row."""
+        return self.evaluations[-1] if self.evaluations else None
+
+
+def train(
+    algo: str | None = None,
+    base: str | None = None,
+    scenario: Any = None,
+    timesteps: int = 100_000,
+    seed: int | None = None,
+    out: str | os.PathLike[str] = "runs/train",
+    *,
+    scenario_overrides: Sequence[str] | Mapping[str, Any] | None = None,
+    hyperparams: Mapping[str, Any] | Sequence[str] | None = None,
+    hyperparams_file: str | os.PathLike[str] | None = None,
+    base_kwargs: Mapping[str, Any] | None = None,
+    eval_freq: int = 10_000,
+    eval_episodes: int = 1,
+    eval_seed: int = 1000,
+    resume: bool = False,
+    progress_bar: bool = False,
+    tensorboard: bool = True,
+    verbose: int = 0,
+    device: str = "cpu",
+    callbacks: Sequence[Any] = (),
+) -> TrainResult:
+    """Train a residual (or from-scratch) agent and save it; :mod:`eval.training` lists the files written.
+
+    Args:
+        algo: ``"sac"`` (default), ``"td3"`` or ``"ppo"``.
+        base: base controller name (``"rfac"`` default, ``"ctc"``, ``"pd"``, any of ``policies.NAMES``) or ``"none"``
+            (learn the whole action: the from-scratch baseline). Model-based bases get the scenario's nominal model
+            unless ``base_kwargs`` has ``model``.
+        scenario: a scenario name, file, dict or :class:`~eval.scenarios.Scenario` (default ``"unmodeled"``).
+        timesteps: total training env steps (residual decisions); with ``resume`` the new total.
+        seed: seed of the model and the training env (default 0).
+        out: run folder. It must not hold a run unless ``resume``.
+        scenario_overrides: dotted scenario overrides (``["env.duration=2"]``).
+        hyperparams: overrides of the hyperparameter file (dotted keys, see :func:`load_hyperparams`).
+        hyperparams_file: another TOML file instead of ``eval/hyperparams/<algo>.toml``.
+        base_kwargs: keywords for ``policies.make(base, env, ...)`` (e.g. ``{"order": 2}`` for rfac).
+        eval_freq: evaluate (and checkpoint) every this many steps (0: only before and after training).
+        eval_episodes: episodes per evaluation (env seeds ``eval_seed ...``).
+        eval_seed: first seed of the evaluation episodes.
+        resume: continue the run in ``out`` (its saved configuration is used; only ``timesteps`` may change).
+        progress_bar: show SB3's progress bar.
+        tensorboard: also write TensorBoard events (CSV is always written).
+        verbose: 1 prints SB3's log tables and the evaluations.
+        device: torch device (default ``"cpu"``).
+        callbacks: extra SB3 callbacks.
+
+    Returns:
+        :class:`TrainResult` (also when interrupted: ``interrupted=True``, the checkpoint saved).
+
+    Raises:
+        ValueError: bad settings (unknown algorithm, base, hyperparameter; a run folder that already holds a run
+            without ``resume``; ``resume`` with conflicting settings or nothing to resume).
+    """
+    import torch
+
+    torch.set_num_threads(1)
+    out = Path(out)
+    if isinstance(timesteps, bool) or not isinstance(timesteps, (int, np.integer)) or timesteps < 1:
+        raise ValueError(f"timesteps must be an integer >= 1, got {timesteps!r}")
+    for name, val, lo in (("eval_freq", eval_freq, 0), ("eval_episodes", eval_episodes, 1)):
+        if isinstance(val, bool) or not isinstance(val, (int, np.integer)) or val < lo:
+            raise ValueError(f"{name} must be an integer >= {lo}, got {val!r}")
+    if resume:
+        cfg, scen = _resumed_config(
+            out, algo, base, scenario, timesteps, seed, bool(hyperparams or scenario_overrides or base_kwargs)
+        )
+    else:
+        cfg, scen = _new_config(
+            out,
+            algo,
+            base,
+            scenario,
+            timesteps,
+            seed,
+            scenario_overrides,
+            hyperparams,
+            hyperparams_file,
+            base_kwargs,
+            eval_freq,
+            eval_episodes,
+            eval_seed,
+            device,
+        )
+        out.mkdir(parents=True, exist_ok=True)
+    run = RunState(cfg, scen, out, device, verbose)
+    return _run_training(run, resume, progress_bar, tensorboard, list(callbacks))
+
+
+def _resumed_config(
+    out: Path, algo: str | None, base: str | None, scenario: Any, timesteps: int, seed: int | None, changes: bool
+) -> tuple[dict[str, Any], Scenario]:
+    """The saved configuration of the run in ``out`` with the new ``timesteps``; anything else given must match."""
+    cfg_path = out / "config.json"
+    if not cfg_path.is_file() or not (out / "last.zip").is_file():
+        raise ValueError(
+            f"--resume: {str(out)!r} holds no checkpoint (config.json and last.zip); start a new run without --resume"
+        )
+    cfg = json.loads(cfg_path.read_text(encoding="utf-8"))
+    given = {"algo": algo, "base": base, "seed": seed}
+    conflicts = {k: (v, cfg.get(k)) for k, v in given.items() if v is not None and v != cfg.get(k)}
+    if scenario is not None and (scenario if isinstance(scenario, str) else getattr(scenario, "name", None)) not in (
+        cfg["scenario"]["name"],
+        cfg.get("scenario_spec"),
+    ):
+        conflicts["scenario"] = (scenario, cfg["scenario"]["name"])
+    if conflicts or changes:
+        detail = ", ".join(f"{k}: given {a!r}, saved {b!r}" for k, (a, b) in conflicts.items())
+        raise ValueError(
+            f"--resume continues the saved configuration of {str(out)!r}; only --timesteps may "
+            f"change ({detail or 'drop --hp/--set/--base-arg'})"
+        )
+    scen = load_scenario(cfg["scenario"])
+    cfg["timesteps"] = int(timesteps)
+    return cfg, scen
+
+
+def _new_config(
+    out: Path,
+    algo: str | None,
+    base: str | None,
+    scenario: Any,
+    timesteps: int,
+    seed: int | None,
+    scenario_overrides: Sequence[str] | Mapping[str, Any] | None,
+    hyperparams: Mapping[str, Any] | Sequence[str] | None,
+    hyperparams_file: str | os.PathLike[str] | None,
+    base_kwargs: Mapping[str, Any] | None,
+    eval_freq: int,
+    eval_episodes: int,
+    eval_seed: int,
+    device: str,
+) -> tuple[dict[str, Any], Scenario]:
+    """The resolved configuration of a new run in ``out`` (``config.json``, status ``"created"``)."""
+    if (out / "config.json").exists():
+        raise ValueError(
+            f"{str(out)!r} already holds a training run (config.json); continue it with --resume or "
+            f"choose another --out"
+        )
+    algo = algo or "sac"
+    base = base or "rfac"
+    seed = 0 if seed is None else seed
+    if algo not in ALGOS:
+        raise ValueError(f"unknown algorithm {algo!r}; valid: {', '.join(ALGOS)}")
+    import policies
+
+    if base != "none" and base not in policies.NAMES:
+        raise ValueError(f"unknown base controller {base!r}; valid: none, {', '.join(policies.NAMES)}")
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise ValueError(f"seed must be an integer >= 0, got {seed!r}")
+    spec = "unmodeled" if scenario is None else scenario
+    scen = load_scenario(spec, scenario_overrides) if scenario_overrides or not isinstance(spec, Scenario) else spec
+    hp = load_hyperparams(algo, scen.name, hyperparams, hyperparams_file)
+    residual = hp["scratch"] if base == "none" else hp["residual"]
+    cfg = {
+        "algo": algo,
+        "base": base,
+        "seed": int(seed),
+        "timesteps": int(timesteps),
+        "scenario_spec": spec if isinstance(spec, str) else None,
+        "scenario": scen.resolved(),
+        "scenario_overrides": list(scenario_overrides or [])
+        if not isinstance(scenario_overrides, Mapping)
+        else dict(scenario_overrides),
+        "hyperparams": hp,
+        "hyperparams_file": str(hyperparams_file or hyperparams_path(algo)),
+        "residual": residual,
+        "base_kwargs": base_kwargs_for(base, scen, base_kwargs),
+        "env_kwargs": scen.env_kwargs(),
+        "eval": {"freq": int(eval_freq), "episodes": int(eval_episodes), "seed": int(eval_seed)},
+        "device": device,
+        "versions": _versions(),
+        "command": list(sys.argv),
+        "created": _dt.datetime.now().isoformat(timespec="seconds"),
+        "status": "created",
+    }
+    return clean(cfg), scen
+
+
+def _run_training(
+    run: RunState, resume: bool, progress_bar: bool, tensorboard: bool, extra_callbacks: list[Any]
+) -> TrainResult:
+    from stable_baselines3.common.logger import configure
+    from stable_baselines3.common.monitor import Monitor
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    from policies.hybrid import build_model
+
+    cfg, out = run.cfg, run.out
+    algo, seed = cfg["algo"], int(cfg["seed"])
+    hp = cfg["hyperparams"]
+    renv = make_residual_env(run.scen, run.base, run.residual_kwargs, run.base_kwargs)
+    run.settings = renv.settings()
+    venv = DummyVecEnv([lambda: Monitor(renv)])
+    model_kw = dict(hp["model"])
+    policy = model_kw.pop("policy", "MlpPolicy")
+    if "action_noise" in model_kw:
+        model_kw["action_noise"] = _action_noise(model_kw["action_noise"])
+    model = build_model(algo, venv, policy=policy, seed=seed, device=run.device, **model_kw)
+    run.model = model
+    if resume:
+        resume_run(run)
+    else:
+        _initialise(model, algo, cfg["base"], hp.get("init", {}))
+    runs = sorted((out / "logs").glob("run*")) if (out / "logs").is_dir() else []
+    log_dir = out / "logs" / f"run{len(runs) + 1}"
+    formats = ["csv"] + (["tensorboard"] if tensorboard else []) + (["stdout"] if run.verbose else [])
+    model.set_logger(configure(str(log_dir), formats))
+    write_config(run, status="running", log_dirs=[str(p.relative_to(out)) for p in runs + [log_dir]])
+    remaining = int(cfg["timesteps"]) - int(model.num_timesteps)
+    run.t_start = time.perf_counter()
+    interrupted = False
+    callbacks = _callbacks(run, int(cfg["eval"]["freq"])) + extra_callbacks
+    try:
+        with _sigterm_as_interrupt():
+            if remaining > 0:
+                model.learn(
+                    total_timesteps=remaining,
+                    callback=callbacks,
+                    progress_bar=progress_bar,
+                    reset_num_timesteps=not resume,
+                    log_interval=4 if algo != "ppo" else 1,
+                )
+            done_evals = [r["timesteps"] for r in run.evaluations]
+            if not done_evals or max(done_evals) < model.num_timesteps:
+                evaluate(run, model.logger)
+    except KeyboardInterrupt:
+        interrupted = True
+    finally:
+        # save whatever happened (also on an unexpected error, so nothing trained is lost)
+        save_checkpoint(run, "last")
+        write_config(
+            run,
+            status="interrupted"
+            if interrupted
+            else ("finished" if model.num_timesteps >= int(cfg["timesteps"]) else "failed"),
+            num_timesteps=int(model.num_timesteps),
+            wall_s=round(run.wall_s(), 2),
+        )
+        with contextlib.suppress(Exception):
+            model.logger.close()
+        venv.close()
+    best = out / "best.zip"
+    return TrainResult(
+        out_dir=out,
+        last_path=out / "last.zip",
+        best_path=best if best.is_file() else None,
+        config=run.cfg,
+        num_timesteps=int(model.num_timesteps),
+        wall_s=run.wall_s(),
+        interrupted=interrupted,
+        evaluations=list(run.evaluations),
+    )
+
+
+def _initialise(model: Any, algo: str, base: str, init: Mapping[str, Any]) -> None:
+    """A new run's model: the residual output zeroed (with a base, unless ``init.zero_init`` is false) and
+    SAC's ``init.log_std_bias``."""
+    from policies.hybrid import zero_init_residual
+
+    if base != "none" and init.get("zero_init", True):
+        zero_init_residual(model)
+    lsb = init.get("log_std_bias")
+    if lsb is not None:
+        if algo != "sac":
+            raise ValueError("init.log_std_bias applies to SAC only (PPO: policy_kwargs.log_std_init)")
+        import torch
+
+        with torch.no_grad():
+            model.policy.actor.log_std.bias.fill_(float(lsb))
+
+
+@contextlib.contextmanager
+def _sigterm_as_interrupt() -> Any:
+    """Turn SIGTERM into KeyboardInterrupt while training (so ``kill PID`` also saves a checkpoint)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handler(signum: int, frame: Any) -> None:
+        raise KeyboardInterrupt(f"signal {signum}")
+
+    old = signal.signal(signal.SIGTERM, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, old)
+
+
+def _versions() -> dict[str, str]:
+    import gymnasium
+    import stable_baselines3
+    import torch
+
+    return {
+        "python": platform.python_version(),
+        "stable_baselines3": stable_baselines3.__version__,
+        "torch": torch.__version__,
+        "gymnasium": gymnasium.__version__,
+        "numpy": np.__version__,
+    }
