@@ -10,7 +10,9 @@ scenario::
 Modules: :mod:`eval.metrics` (metric definitions), :mod:`eval.scenarios` (scenarios as TOML/dict data),
 :mod:`eval.harness` (episodes, policies, parallel runs), :mod:`eval.runs` (the run folder's layout and
 resume), :mod:`eval.results` (result objects and files), :mod:`eval.plots` (the paper's figures),
-:mod:`eval.cli` (``rfac-bench``), :mod:`eval.perf` (``rfac-bench perf``).
+:mod:`eval.cli` (``rfac-bench``), :mod:`eval.perf` (``rfac-bench perf``), :mod:`eval.soak` (``rfac-bench soak``),
+:mod:`eval.report` (``rfac-bench report``); the packages :mod:`eval.identification` (``rfac-bench identify``) and
+:mod:`eval.training` (``rfac-bench train``).
 """
 
 from .harness import PolicyPredictor, evaluate, parse_policy_spec, register_agent_loader, resolve_policy, run_episode

@@ -5,7 +5,8 @@ that provides ``add_arguments(parser)`` and ``run(args) -> int``, and a one-line
 imported only when that subcommand runs, and a registered module that is not installed is simply not offered.
 
 Exit codes: 0 success, 1 some episodes failed or an internal error, 2 bad usage (unknown name, bad
-option or scenario), 130 interrupted (everything finished so far is saved; rerun with ``--resume``).
+option, policy spec, scenario or output folder; reported before any episode runs), 130 interrupted (everything
+finished so far is saved; rerun with ``--resume``), 141 standard output closed early (``| head``).
 """
 
 from __future__ import annotations
@@ -24,6 +25,8 @@ from pathlib import Path
 from types import SimpleNamespace
 from typing import Any
 
+from .runs import DEFAULT_RUNS_DIR
+
 __all__ = ["main", "SUBCOMMANDS", "build_parser", "UsageError", "DEFAULT_RUNS_DIR"]
 
 #: name -> (provider, help). ``provider`` is ``"module"`` or ``"module:attribute"``; it must have
@@ -35,10 +38,15 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "identify": ("eval.identification", "identify the arm's model coefficients (paper Sec. IV)"),
     "train": ("eval.training", "train a residual RL agent on top of a controller"),
     "report": ("eval.cli:REPORT", "rewrite the generated tables of the docs from run folders"),
+    "soak": ("eval.soak", "long run of every controller on every scenario: bounded, finite, error not growing"),
 }
 
-#: Parent folder of the run folders that ``compare`` names when ``--out`` is not given.
-DEFAULT_RUNS_DIR = "rfac-bench-runs"
+#: Most seeds per policy ``compare`` accepts (a typo such as --seeds 1000000 would otherwise run for days).
+MAX_SEEDS = 10_000
+#: Choices of ``compare --save-traces`` (``eval.harness.SAVE_TRACES``; repeated here to keep imports lazy).
+SAVE_TRACES_CHOICES: tuple[str, ...] = ("figures", "all", "none")
+#: Exit code when the reader of standard output went away (``rfac-bench list | head -n 1``): 128 + SIGPIPE.
+EXIT_BROKEN_PIPE = 141
 
 
 class UsageError(ValueError):
@@ -60,10 +68,28 @@ def _load(provider: str) -> Any:
 
 
 def _split_list(values: Sequence[str] | None) -> list[str]:
+    """Items of comma- or space-separated arguments; commas inside ``[...]``, ``{...}`` or quotes do not split
+    (``sac:a.zip:net_arch=[64,64]`` is one item)."""
     out: list[str] = []
     for v in values or []:
-        out.extend(p.strip() for p in v.split(",") if p.strip())
-    return out
+        depth, quote = 0, ""
+        item: list[str] = []
+        for ch in v:
+            if quote:
+                quote = "" if ch == quote else quote
+            elif ch in "\"'":
+                quote = ch
+            elif ch in "[{":
+                depth += 1
+            elif ch in "]}":
+                depth = max(0, depth - 1)
+            elif ch == "," and depth == 0:
+                out.append("".join(item).strip())
+                item = []
+                continue
+            item.append(ch)
+        out.append("".join(item).strip())
+    return [p for p in out if p]
 
 
 # -- compare ---------------------------------------------------------------------------------------
@@ -74,9 +100,11 @@ def _compare_arguments(p: argparse.ArgumentParser) -> None:
         metavar="POLICY",
         default=None,
         help="controller names (comma or space separated; 'all' = every controller), with optional "
-        "keywords as NAME:KEY=VALUE (e.g. rfac:order=2, ctc:model=true for the oracle), or paths "
-        "to saved agents (*.zip). Default: all controllers plus the oracle ctc:model=true and "
-        "rfac:order=2",
+        "keywords as NAME:KEY=VALUE (e.g. rfac:order=2, ctc:model=true for the oracle), paths "
+        "to agents saved by 'rfac-bench train' (*.zip), or plain Stable-Baselines3 zips as ALGO:PATH "
+        "(ALGO = sac, td3, ddpg, ppo, a2c; tensors only; e.g. sac:agent.zip:net_arch=[64,64]). Every spec "
+        "is built once before the run; all bad ones are reported together (exit 2). Default: all "
+        "controllers plus the oracle ctc:model=true and rfac:order=2",
     )
     p.add_argument(
         "--scenario",
@@ -93,21 +121,47 @@ def _compare_arguments(p: argparse.ArgumentParser) -> None:
         help="override a scenario value, e.g. --set env.duration=2 --set metrics.transient=0.5 "
         "(repeatable; values are TOML)",
     )
-    p.add_argument("--seeds", type=int, default=1, metavar="N", help="number of seeds per policy (default: 1)")
-    p.add_argument("--first-seed", type=int, default=0, metavar="S", help="first seed (default: 0)")
+    p.add_argument(
+        "--seeds",
+        type=int,
+        default=1,
+        metavar="N",
+        help=f"number of seeds per policy, 1 .. {MAX_SEEDS} (default: 1)",
+    )
+    p.add_argument("--first-seed", type=int, default=0, metavar="S", help="first seed, an integer >= 0 (default: 0)")
     p.add_argument("--jobs", type=int, default=1, metavar="N", help="parallel episodes across processes (default: 1)")
     p.add_argument(
         "--out",
         default=None,
         metavar="DIR",
-        help=f"output folder (default: {DEFAULT_RUNS_DIR}/<scenario>-<date>-<time>)",
+        help=f"output folder (default: a new {DEFAULT_RUNS_DIR}/<scenario>-<date>-<time>). A folder that already "
+        "holds a run (run.json) is refused unless --resume; a folder another rfac-bench process is writing to is "
+        "refused (it is locked while a run writes to it)",
     )
     p.add_argument(
         "--resume",
         action="store_true",
-        help="skip episodes already saved in the output folder (without --out: the newest run of the same scenario)",
+        help="continue the run in the output folder: skip the episodes already saved there (the scenario must be "
+        "the same; without --out: the newest run of the same scenario)",
     )
     p.add_argument("--no-plots", action="store_true", help="do not draw figures")
+    p.add_argument(
+        "--save-traces",
+        nargs="?",
+        const="all",
+        default="figures",
+        choices=SAVE_TRACES_CHOICES,
+        metavar="WHICH",
+        help="which per-step traces to keep in episodes/*.npz: 'figures' (default) only the episodes the figures "
+        "draw (first seed of each policy; float32, the plotted fields), 'all' (also the bare flag) the full "
+        "float64 trace of every episode, 'none' none (and no figures)",
+    )
+    p.add_argument(
+        "--unsafe-pickle",
+        action="store_true",
+        help="let ALGO:PATH agents be loaded with ALGO.load(PATH), which UNPICKLES the file and can run "
+        "arbitrary code from it: only for files you trust (default: tensors only)",
+    )
     p.add_argument(
         "--json", default=None, metavar="FILE", help="also write the results JSON to FILE ('-' for standard output)"
     )
@@ -125,14 +179,30 @@ def _default_policies() -> list[str]:
     return list(policy_names()) + list(DEFAULT_EXTRA_POLICIES)
 
 
+def _folder_name(name: str) -> str:
+    """A scenario name as one safe path component (no separators, no ``..``)."""
+    import re
+
+    return re.sub(r"[^A-Za-z0-9._=+-]+", "_", name).strip("._") or "scenario"
+
+
 def _find_resume_dir(scenario: Any) -> Path:
     from .runs import run_file
 
     root = Path(DEFAULT_RUNS_DIR)
     digest = scenario.digest()
-    candidates = (
-        sorted(root.glob(f"{scenario.name}-*"), key=lambda p: p.stat().st_mtime, reverse=True) if root.is_dir() else []
-    )
+    try:
+        candidates = (
+            sorted(
+                (c for c in root.glob(f"{_folder_name(scenario.name)}-*") if c.is_dir()),
+                key=lambda p: p.stat().st_mtime,
+                reverse=True,
+            )
+            if root.is_dir()
+            else []
+        )
+    except OSError as exc:
+        raise UsageError(f"--resume: cannot look for earlier runs in {root}/: {exc.strerror or exc}") from None
     for c in candidates:
         try:
             if json.loads(run_file(c).read_text(encoding="utf-8")).get("scenario_digest") == digest:
@@ -146,38 +216,114 @@ def _find_resume_dir(scenario: Any) -> Path:
 
 def run_compare(args: argparse.Namespace) -> int:
     """``rfac-bench compare``: evaluate, print the table, save JSON/CSV/Markdown/figures."""
-    from .harness import check_policy_specs, evaluate
-    from .results import summary_line
-    from .runs import figures_dir
+    from .harness import MAX_SEED, check_policy_specs
+    from .runs import check_output_dir, lock_output_dir
     from .scenarios import load_scenario
 
+    # Every check of the command line runs here, before any folder is created or any episode starts.
     try:
-        if args.seeds < 1:
-            raise UsageError(f"--seeds must be >= 1, got {args.seeds}")
+        if not 1 <= args.seeds <= MAX_SEEDS:
+            raise UsageError(f"--seeds must be between 1 and {MAX_SEEDS} (seeds per policy), got {args.seeds}")
+        if args.first_seed < 0:
+            raise UsageError(f"--first-seed must be an integer >= 0 (seeds are non-negative), got {args.first_seed}")
+        if args.first_seed + args.seeds - 1 > MAX_SEED:
+            raise UsageError(
+                f"--first-seed {args.first_seed} with --seeds {args.seeds}: the last seed must be at most "
+                f"2**63 - 1 = {MAX_SEED}"
+            )
         if args.jobs < 1:
             raise UsageError(f"--jobs must be >= 1, got {args.jobs}")
+        _check_json_target(args.json)
         scenario = load_scenario(args.scenario, overrides=args.overrides or None)
-        specs = _split_list(args.policies) or ["all"]
+        specs = _split_list(args.policies)
+        if args.policies is not None and not specs:
+            raise UsageError(
+                "--policies got no policy (an empty value); name controllers, e.g. --policies rfac,pd, or 'all'"
+            )
+        specs = specs or ["all"]
         if "all" in specs:
             i = specs.index("all")
             specs[i : i + 1] = [n for n in _default_policies() if n not in specs]
-        if len(set(specs)) != len(specs):
-            raise UsageError(f"--policies lists a policy twice: {specs}")
-        check_policy_specs(specs)
+        twice = sorted({x for x in specs if specs.count(x) > 1})
+        if twice:
+            raise UsageError(f"--policies lists {', '.join(map(repr, twice))} twice")
+        if args.unsafe_pickle:
+            print(
+                "rfac-bench compare: WARNING: --unsafe-pickle: ALGO:PATH agents are loaded with ALGO.load, which "
+                "unpickles the file and can run arbitrary code from it; use it only for files you trust",
+                file=sys.stderr,
+            )
+        check_policy_specs(specs, scenario, unsafe_pickle=args.unsafe_pickle)
     except ValueError as exc:
         raise UsageError(str(exc)) from exc
+    if scenario.transient >= scenario.duration:
+        print(
+            f"rfac-bench compare: warning: the transient of scenario '{scenario.name}' ({scenario.transient:.4g} s, "
+            f"derived: one reference period) is not shorter than its {scenario.duration:g} s episodes, so the after-transient "
+            f"metrics will be n/a; set e.g. --set metrics.transient={scenario.duration / 3:.3g}",
+            file=sys.stderr,
+        )
 
+    target: str | Path
     if args.out is not None:
-        out = Path(args.out)
+        target = args.out  # the string itself: --out '' must not become '.'
     elif args.resume:
-        out = _find_resume_dir(scenario)
+        target = _find_resume_dir(scenario)
     else:
-        stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
-        out = Path(DEFAULT_RUNS_DIR) / f"{scenario.name}-{stamp}"
-        n = 1
-        while out.exists():
-            n += 1
-            out = Path(DEFAULT_RUNS_DIR) / f"{scenario.name}-{stamp}-{n}"
+        target = _new_run_dir(scenario.name)
+    out = check_output_dir(target, resume=args.resume)  # RunFolderError (a ValueError): exit 2, naming the folder
+    with lock_output_dir(out):  # a second writer on the same folder is refused (exit 2) instead of mixing files
+        check_output_dir(out, resume=args.resume)  # again under the lock: a run may have finished meanwhile
+        return _compare_in(args, scenario, specs, out)
+
+
+def _check_json_target(target: str | None) -> None:
+    """``--json FILE`` must be writable; checked before the run rather than failing after it."""
+    if target is None or target == "-":
+        return
+    path = Path(target)
+    try:
+        if path.is_dir():
+            raise UsageError(f"--json {target!r} is a folder; give a file name")
+        parent = path.parent if str(path.parent) else Path(".")
+        if not parent.is_dir():
+            raise UsageError(f"--json {target!r}: folder {str(parent)!r} does not exist")
+        if not os.access(parent, os.W_OK) or (path.exists() and not os.access(path, os.W_OK)):
+            raise UsageError(f"--json {target!r} is not writable")
+    except (OSError, ValueError) as exc:
+        if isinstance(exc, UsageError):
+            raise
+        raise UsageError(f"--json {target!r} is not a valid file name: {exc}") from None
+
+
+def _new_run_dir(name: str) -> Path:
+    """A new, empty run folder ``rfac-bench-runs/<name>-<date>-<time>[-n]``, created atomically (two runs started
+    in the same second get different folders)."""
+    stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
+    root = Path(DEFAULT_RUNS_DIR)
+    base = f"{_folder_name(name)}-{stamp}"
+    try:
+        root.mkdir(parents=True, exist_ok=True)
+        for n in range(1, 10_000):
+            out = root / (base if n == 1 else f"{base}-{n}")
+            try:
+                out.mkdir()
+                return out
+            except FileExistsError:
+                continue
+    except OSError as exc:
+        raise UsageError(
+            f"cannot create a run folder in {str(root)!r}: {exc.strerror or exc}; pass --out DIR"
+        ) from None
+    raise UsageError(f"cannot find a free run folder name {base}-N in {str(root)!r}; pass --out DIR")
+
+
+def _compare_in(args: argparse.Namespace, scenario: Any, specs: list[str], out: Path) -> int:
+    """The run itself, in the checked and locked output folder ``out``."""
+    from .harness import evaluate
+    from .results import summary_line
+    from .runs import figures_dir
+
     seeds = list(range(args.first_seed, args.first_seed + args.seeds))
     progress = not args.quiet
     # with --json - the JSON owns standard output; the human-readable report goes to standard error
@@ -201,7 +347,18 @@ def run_compare(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     try:
         results = evaluate(
-            specs, scenario, seeds, jobs=args.jobs, out=out, resume=args.resume, progress=progress, on_policy_done=done
+            specs,
+            scenario,
+            seeds,
+            jobs=args.jobs,
+            out=out,
+            resume=args.resume,
+            progress=progress,
+            on_policy_done=done,
+            keep_traces=False,  # the figures read the saved traces: the same for a fresh and a resumed run
+            save_traces=args.save_traces,
+            unsafe_pickle=args.unsafe_pickle,
+            check=False,  # done above, before the folder was touched
         )
     except KeyboardInterrupt:
         print(
@@ -291,8 +448,8 @@ def run_list(args: argparse.Namespace) -> int:
 
     if args.what in ("all", "policies"):
         print(
-            "policies (controllers; also NAME:KEY=VALUE and saved agents *.zip; [model] = gets the scenario's "
-            "nominal model unless model= is given):"
+            "policies (controllers; also NAME:KEY=VALUE, saved agents *.zip and plain SB3 zips ALGO:PATH; "
+            "[model] = gets the scenario's nominal model unless model= is given):"
         )
         for name, text in _policy_descriptions().items():
             print(f"  {name:<12} {'[model] ' if takes_model(name) else ''}{text}")
@@ -387,13 +544,20 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser(argv)
     try:
         args = parser.parse_args(argv)
+        if args.command is None or not hasattr(args, "_run"):
+            parser.print_help()
+            return 2
+        sys.stdout.flush()
     except SystemExit as exc:  # argparse: 2 on bad usage, 0 for --help
         return int(exc.code or 0)
-    if args.command is None or not hasattr(args, "_run"):
-        parser.print_help()
-        return 2
+    except BrokenPipeError:
+        return _broken_pipe()
     try:
-        return int(args._run(args) or 0)
+        code = int(args._run(args) or 0)
+        sys.stdout.flush()  # here, so that a closed pipe is seen now rather than at interpreter exit
+        return code
+    except BrokenPipeError:
+        return _broken_pipe()
     except (UsageError, ValueError) as exc:
         print(f"rfac-bench {args.command}: error: {exc}", file=sys.stderr)
         return 2
@@ -403,6 +567,22 @@ def main(argv: Sequence[str] | None = None) -> int:
     except Exception:
         traceback.print_exc()
         return 1
+
+
+def _broken_pipe() -> int:
+    """The reader of standard output went away (``rfac-bench list | head -n 1``): stop quietly.
+
+    As the Python docs' "Note on SIGPIPE" advises, standard output is pointed at ``os.devnull`` so that the
+    interpreter's final flush does not fail again; the exit code is 141 (128 + SIGPIPE), what a shell reports for
+    a program stopped by the closed pipe.
+    """
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        os.close(devnull)
+    except (OSError, ValueError, AttributeError):  # standard output without a file descriptor (tests, IDEs)
+        pass
+    return EXIT_BROKEN_PIPE
 
 
 if __name__ == "__main__":  # pragma: no cover

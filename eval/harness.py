@@ -4,7 +4,10 @@ A *policy* is anything with Stable-Baselines3's ``predict`` signature (:class:`P
 of :mod:`policies`, an SB3 agent, or a hybrid agent. :func:`evaluate` also accepts controller names (built per
 scenario with ``policies.make(name, env, model=<the scenario's nominal model>)``), names with keywords
 (``"rfac:order=2:a=60"``, ``"ctc:model=true"``), paths to saved agents (``*.zip``, through the loader hook
-:func:`register_agent_loader`) and factories ``env -> policy``.
+:func:`register_agent_loader`), plain Stable-Baselines3 zips named with their algorithm (``"sac:path/agent.zip"``,
+also ``td3``, ``ddpg``, ``ppo``, ``a2c``; :func:`policies.hybrid.load_sb3_agent`, tensors only) and factories
+``env -> policy``. :func:`check_policy_specs` builds every such spec once on the scenario's env before a run, so a
+bad name, keyword, value, ``model=`` file or agent file is reported at once (all of them, in one ``ValueError``).
 
 Per control step the harness records the true state, the reference, the applied torque and current, the
 saturation flags, the env's true ``phi = tau - qdd`` (paper eq. 19), the policy's estimate ``phi_hat`` and
@@ -14,7 +17,9 @@ wall time of ``predict``; :func:`eval.metrics.episode_metrics` turns that into m
 With an output folder every finished episode is written at once, atomically (``episodes/<policy>.s<seed>
 .npz`` then ``.json``), so an interrupted or crashed run loses nothing already computed, and ``resume=True``
 skips the episodes already on disk (after checking they were computed for the same scenario). The folder's
-layout and the resume check live in :mod:`eval.runs`.
+layout and the resume check live in :mod:`eval.runs`. Which traces go to disk is ``save_traces``: by default
+(``"figures"``) only the episode each figure draws (the first seed of every policy), as a light float32 trace
+(:data:`eval.results.FIGURE_FIELDS`); ``"all"`` writes the full float64 trace of every episode, ``"none"`` none.
 """
 
 from __future__ import annotations
@@ -44,12 +49,20 @@ __all__ = [
     "run_episode",
     "resolve_policy",
     "parse_policy_spec",
+    "parse_agent_spec",
     "policy_names",
     "register_agent_loader",
     "EpisodeError",
     "takes_model",
     "check_policy_specs",
+    "SAVE_TRACES",
+    "MAX_SEED",
 ]
+
+#: Values of ``evaluate(save_traces=...)`` (``rfac-bench compare --save-traces``).
+SAVE_TRACES: tuple[str, ...] = ("figures", "all", "none")
+#: Largest seed accepted (``env.reset(seed=...)`` takes any non-negative integer; this keeps seeds int64-safe).
+MAX_SEED = 2**63 - 1
 
 
 @runtime_checkable
@@ -126,23 +139,56 @@ def _parse_value(raw: str) -> Any:
         return raw
 
 
-def parse_policy_spec(spec: str) -> tuple[str, dict[str, Any]]:
-    """Split ``"name:key=value:key=value"`` into ``(name, {key: value})``; values are read as TOML values
-    (``2`` -> int, ``0.5`` -> float, ``true`` -> bool), anything else stays a string (``model=true`` is the
-    string ``"true"`` for the ``model`` keyword, which ``policies.make`` reads as the oracle)."""
-    if not isinstance(spec, str) or not spec.strip():
-        raise ValueError(f"a policy must be a non-empty name or path, got {spec!r}")
-    parts = spec.strip().split(":")
-    name, kwargs = parts[0], {}
-    for part in parts[1:]:
+def _parse_kwargs(spec: str, parts: Sequence[str]) -> dict[str, Any]:
+    kwargs: dict[str, Any] = {}
+    for part in parts:
         if "=" not in part:
             raise ValueError(f"policy {spec!r}: {part!r} must look like key=value (e.g. rfac:order=2)")
         k, v = part.split("=", 1)
         k = k.strip()
         if not k.isidentifier():
             raise ValueError(f"policy {spec!r}: {k!r} is not a keyword name")
+        if k in kwargs:
+            raise ValueError(f"policy {spec!r}: keyword {k!r} is given twice")
         kwargs[k] = v.strip() if k == "model" else _parse_value(v.strip())
-    return name, kwargs
+    return kwargs
+
+
+def parse_policy_spec(spec: str) -> tuple[str, dict[str, Any]]:
+    """Split ``"name:key=value:key=value"`` into ``(name, {key: value})``; values are read as TOML values
+    (``2`` -> int, ``0.5`` -> float, ``true`` -> bool, ``[64,64]`` -> list), anything else stays a string
+    (``model=true`` is the string ``"true"`` for the ``model`` keyword, which ``policies.make`` reads as the
+    oracle)."""
+    if not isinstance(spec, str) or not spec.strip():
+        raise ValueError(f"a policy must be a non-empty name or path, got {spec!r}")
+    parts = spec.strip().split(":")
+    return parts[0], _parse_kwargs(spec, parts[1:])
+
+
+def _sb3_algos() -> tuple[str, ...]:
+    try:
+        from policies.hybrid import SB3_ALGOS
+    except ImportError:
+        return ()
+    return tuple(SB3_ALGOS)
+
+
+def parse_agent_spec(spec: Any) -> tuple[str, str, dict[str, Any]] | None:
+    """``"ALGO:PATH[:key=value...]"`` (a plain SB3 zip, ALGO one of ``policies.hybrid.SB3_ALGOS``) ->
+    ``(algo, path, kwargs)``; None for any other spec.
+
+    Raises:
+        ValueError: ``ALGO:`` without a path, or a malformed keyword.
+    """
+    if not isinstance(spec, str):
+        return None
+    parts = spec.strip().split(":")
+    if len(parts) < 2 or parts[0].lower() not in _sb3_algos() or "=" in parts[1]:
+        return None
+    algo, path = parts[0].lower(), parts[1].strip()
+    if not path:
+        raise ValueError(f"policy {spec!r}: {algo}: needs the path of a saved SB3 model, e.g. {algo}:agent.zip")
+    return algo, path, _parse_kwargs(spec, parts[2:])
 
 
 def _is_agent_path(name: str) -> bool:
@@ -164,38 +210,123 @@ def takes_model(name: str) -> bool:
     return False
 
 
-def check_policy_specs(specs: Sequence[Any]) -> None:
-    """Raise ``ValueError`` (listing the valid names) for an unknown controller name or missing agent file."""
-    names = None
-    for spec in specs:
-        if not isinstance(spec, str):
-            continue
-        name, _ = parse_policy_spec(spec)
-        if _is_agent_path(name):
-            if not Path(name).is_file():
-                raise ValueError(f"saved agent {name!r} does not exist")
-            _agent_loader(name)
-            continue
-        names = names or policy_names()
-        if name not in names:
-            import difflib
-
-            close = difflib.get_close_matches(name, names, n=1)
-            hint = f" (did you mean {close[0]!r}?)" if close else ""
-            raise ValueError(
-                f"unknown policy {name!r}{hint}; valid controller names: {', '.join(names)} "
-                f"(or a path to a saved agent, *.zip)"
-            )
+class _UnknownName(ValueError):
+    """An unknown controller name (the valid names are listed once, after every problem)."""
 
 
-def resolve_policy(spec: Any, env: Any, scenario: Scenario | None = None) -> PolicyPredictor:
+def _valid_names_text() -> str:
+    algos = _sb3_algos()
+    return (
+        f"valid controller names: {', '.join(policy_names())} (or a path to a saved agent, *.zip"
+        + (f"; or a plain SB3 agent as ALGO:PATH, ALGO one of {', '.join(algos)}" if algos else "")
+        + ")"
+    )
+
+
+def _check_name(name: str) -> None:
+    names = policy_names()
+    if name in names:
+        return
+    import difflib
+
+    close = difflib.get_close_matches(name, names, n=1)
+    hint = f" (did you mean {close[0]!r}?)" if close else ""
+    if name.lower() in _sb3_algos():
+        hint = f" ({name} is an RL algorithm: give its saved model as {name.lower()}:path/to/agent.zip)"
+    raise _UnknownName(f"unknown policy {name!r}{hint}")
+
+
+def _check_syntax(spec: str) -> None:
+    """The cheap checks of one spec string: syntax, a known name, an existing agent file with a loader."""
+    agent = parse_agent_spec(spec)
+    if agent is not None:
+        if not Path(agent[1]).is_file():
+            raise ValueError(f"saved agent {agent[1]!r} does not exist")
+        return
+    name, _ = parse_policy_spec(spec)
+    if _is_agent_path(name):
+        if not Path(name).is_file():
+            raise ValueError(f"saved agent {name!r} does not exist")
+        _agent_loader(name)
+        return
+    _check_name(name)
+
+
+def _problem(spec: str, exc: BaseException) -> str:
+    text = str(exc).strip() if isinstance(exc, (ValueError, TypeError)) else f"{type(exc).__name__}: {exc}"
+    text = text or type(exc).__name__
+    return text if text.startswith(("policy ", "unknown policy ")) else f"policy {spec!r}: {text}"
+
+
+def check_policy_specs(
+    specs: Sequence[Any], scenario: Any = None, *, unsafe_pickle: bool = False, env: Any = None
+) -> None:
+    """Check every policy spec before a run; raise one ``ValueError`` listing every bad one.
+
+    Always: the syntax (``name:key=value``), the name (unknown names get the valid ones listed) and that agent
+    files exist. With ``scenario`` (anything :func:`load_scenario` accepts), each string spec is also *built*
+    once, as the episodes will build it, on one env of the scenario (cheap: under 2 ms per controller), so a
+    wrong keyword or value (``rfac:order=abc``, ``rfac:kp=-1``), a missing ``model=`` file and an agent file
+    that does not load (corrupt, not an agent, tensors that do not fit) are caught before any episode runs.
+    Objects and factories are not checked (they are built in the episode's process).
+
+    Args:
+        specs: the policies (strings are checked; other specs are skipped).
+        scenario: build every string spec on this scenario's env (None: only the cheap checks).
+        unsafe_pickle: as for :func:`resolve_policy` (``ALGO:PATH`` specs are then unpickled here too).
+        env: an env of the scenario to build on (default: one made here, and closed).
+
+    Raises:
+        ValueError: one line per bad spec (the valid names listed once when a name is unknown).
+    """
+    scen = None
+    if scenario is not None:
+        scen = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
+    problems: list[str] = []
+    unknown = False
+    own_env = None
+    try:
+        for spec in specs:
+            if not isinstance(spec, str):
+                continue
+            try:
+                _check_syntax(spec)
+                if scen is not None:
+                    if env is None:
+                        env = own_env = scen.make_env()
+                    with warnings.catch_warnings():
+                        warnings.filterwarnings("ignore", message="unsafe_pickle")
+                        resolve_policy(spec, env, scen, unsafe_pickle=unsafe_pickle)
+            except _UnknownName as exc:
+                unknown = True
+                problems.append(_problem(spec, exc))
+            except KeyboardInterrupt:
+                raise
+            except Exception as exc:
+                problems.append(_problem(spec, exc))
+    finally:
+        if own_env is not None:
+            own_env.close()
+    if not problems:
+        return
+    tail = f"; {_valid_names_text()}" if unknown else ""
+    if len(problems) == 1:
+        raise ValueError(problems[0] + tail)
+    raise ValueError(f"{len(problems)} bad policies:\n  " + "\n  ".join(problems) + (f"\n{tail[2:]}" if tail else ""))
+
+
+def resolve_policy(
+    spec: Any, env: Any, scenario: Scenario | None = None, *, unsafe_pickle: bool = False
+) -> PolicyPredictor:
     """Turn a policy spec into an object with ``predict``, built for ``env``.
 
     * an object with ``predict``: returned unchanged;
     * a callable without ``predict``: a factory, called as ``spec(env)``;
     * ``"name"`` / ``"name:key=value:..."``: ``policies.make(name, env, **kwargs)``, with
       ``model=scenario.nominal_model()`` added for model-based controllers unless ``model`` is given;
-    * a path to a saved agent (``*.zip``): the registered loader (see :func:`register_agent_loader`).
+    * a path to a saved agent (``*.zip``): the registered loader (see :func:`register_agent_loader`);
+    * ``"ALGO:PATH[:key=value...]"``: a plain SB3 zip, :func:`policies.hybrid.load_sb3_agent` (tensors only;
+      ``unsafe_pickle=True`` unpickles the file with ``ALGO.load`` instead: only for files you trust).
 
     Raises:
         ValueError: an unknown name (the message lists the valid ones) or an agent file with no loader.
@@ -211,12 +342,23 @@ def resolve_policy(spec: Any, env: Any, scenario: Scenario | None = None) -> Pol
         raise TypeError(
             f"a policy must be a name, a path, an object with predict() or a factory; got {type(spec).__name__}"
         )
+    agent = parse_agent_spec(spec)
+    if agent is not None:
+        from policies.hybrid import load_sb3_agent
+
+        algo, path, kw = agent
+        if not Path(path).is_file():
+            raise ValueError(f"saved agent {path!r} does not exist")
+        return load_sb3_agent(path, env, algo, unsafe_pickle=unsafe_pickle, name=spec.strip(), **kw)
     name, kwargs = parse_policy_spec(spec)
     if _is_agent_path(name):
         if not Path(name).is_file():
             raise ValueError(f"saved agent {name!r} does not exist")
         return _agent_loader(name)(name, env, **kwargs)
-    check_policy_specs([spec])
+    try:
+        _check_name(name)
+    except _UnknownName as exc:
+        raise ValueError(f"{exc}; {_valid_names_text()}") from None
     import policies
 
     if scenario is not None and "model" not in kwargs and takes_model(name):
@@ -234,7 +376,13 @@ def _estimate(policy: Any, attr: str) -> Any:
 
 
 def run_episode(
-    policy: Any, scenario: Any = "paper", seed: int = 0, label: str | None = None, keep_trace: bool = True
+    policy: Any,
+    scenario: Any = "paper",
+    seed: int = 0,
+    label: str | None = None,
+    keep_trace: bool = True,
+    *,
+    unsafe_pickle: bool = False,
 ) -> EpisodeResult:
     """Run one episode of ``policy`` on ``scenario`` with env seed ``seed`` and compute its metrics.
 
@@ -244,13 +392,14 @@ def run_episode(
         seed: passed to ``env.reset(seed=seed)`` (sensor noise and initial noise are drawn from it).
         label: the policy's name in the results (default: the spec string or the class name).
         keep_trace: keep the recorded arrays in the result (needed for figures).
+        unsafe_pickle: let ``ALGO:PATH`` specs unpickle their file (see :func:`resolve_policy`).
     """
     scen = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
     label = label or _label(policy)
     start = time.perf_counter()
     env = scen.make_env()
     try:
-        pol = resolve_policy(policy, env, scen)
+        pol = resolve_policy(policy, env, scen, unsafe_pickle=unsafe_pickle)
         u = env.unwrapped
         obs, info0 = env.reset(seed=int(seed))
         if hasattr(pol, "reset") and callable(pol.reset):
@@ -412,7 +561,12 @@ def _label(policy: Any) -> str:
 
 
 # -- files (layout and resume: eval.runs) -------------------------------------------------------------
-def _save_episode(folder: Path, ep: EpisodeResult, digest: str) -> None:
+def _save_episode(folder: Path, ep: EpisodeResult, digest: str, trace: str | None = "full") -> None:
+    """Write one episode; ``trace`` = ``"full"``, ``"light"`` (:data:`eval.results.FIGURE_FIELDS`, float32) or
+    None (no trace file)."""
+    npz = None
+    if ep.trace is not None and trace is not None:
+        npz = ep.trace.to_npz_bytes(light=trace == "light")
     trace_path = runs.save_episode(
         folder,
         ep.policy,
@@ -421,7 +575,7 @@ def _save_episode(folder: Path, ep: EpisodeResult, digest: str) -> None:
         metrics=ep.metrics,
         steps=ep.steps,
         wall_s=ep.wall_s,
-        trace_npz=ep.trace.to_npz_bytes() if ep.trace is not None else None,
+        trace_npz=npz,
     )
     if trace_path is not None:
         ep.trace_path = str(trace_path)
@@ -439,16 +593,32 @@ def _episode_from_record(rec: Mapping[str, Any]) -> EpisodeResult:
 
 
 def _task(
-    policy: Any, scenario: Scenario, seed: int, folder: str | None, digest: str, keep_trace: bool
+    policy: Any,
+    scenario: Scenario,
+    seed: int,
+    folder: str | None,
+    digest: str,
+    keep_trace: bool,
+    trace: str | None = "full",
+    unsafe_pickle: bool = False,
 ) -> tuple[str, int, EpisodeResult | None, str | None]:
-    """Run one episode and save it (in a worker process or in-process). Never raises for episode errors."""
+    """Run one episode and save it (in a worker process or in-process) with a ``trace`` file of that kind
+    (``"full"``, ``"light"`` or None). Never raises for episode errors."""
     label = _label(policy)
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)
-            ep = run_episode(policy, scenario, seed, label=label, keep_trace=keep_trace or folder is not None)
+            warnings.filterwarnings("ignore", message="unsafe_pickle")  # said once, by the caller
+            ep = run_episode(
+                policy,
+                scenario,
+                seed,
+                label=label,
+                keep_trace=keep_trace or (folder is not None and trace is not None),
+                unsafe_pickle=unsafe_pickle,
+            )
         if folder is not None:
-            _save_episode(Path(folder), ep, digest)
+            _save_episode(Path(folder), ep, digest, trace)
             if not keep_trace:
                 ep.trace = None
         return label, seed, ep, None
@@ -474,9 +644,16 @@ def _seeds(seeds: int | Iterable[int]) -> list[int]:
         if seeds < 1:
             raise ValueError(f"seeds must be >= 1 (a count) or a list of seeds, got {seeds}")
         return list(range(int(seeds)))
-    out = [int(s) for s in seeds]
+    out = []
+    for s in seeds:
+        if isinstance(s, bool) or not isinstance(s, (int, np.integer)):
+            raise ValueError(f"seeds must be integers, got {s!r}")
+        out.append(int(s))
     if not out:
         raise ValueError("seeds must not be empty")
+    bad = [s for s in out if not 0 <= s <= MAX_SEED]
+    if bad:
+        raise ValueError(f"seeds must be integers in 0 .. 2**63 - 1 (numpy SeedSequence seeds), got {bad[:5]}")
     if len(set(out)) != len(out):
         raise ValueError(f"seeds must be distinct, got {out}")
     return out
@@ -495,6 +672,9 @@ def evaluate(
     on_policy_done: Callable[[PolicyResult], None] | None = None,
     keep_traces: bool = True,
     stream: Any = None,
+    save_traces: str = "figures",
+    unsafe_pickle: bool = False,
+    check: bool = True,
 ) -> Results:
     """Evaluate one policy or a list of policies on a scenario over seeds.
 
@@ -511,16 +691,24 @@ def evaluate(
         overrides: dotted scenario overrides (``["env.duration=0.5"]``).
         progress: show a tqdm progress bar over episodes.
         on_policy_done: called with each :class:`PolicyResult` as soon as all its seeds are finished.
-        keep_traces: keep per-step arrays in memory (they are on disk anyway when ``out`` is set).
+        keep_traces: keep per-step arrays in memory (False: the figures read the traces saved in ``out``).
         stream: file for the progress bar (default standard error).
+        save_traces: which per-step traces go to ``out``: ``"figures"`` (default) only those the figures draw
+            (the first seed of every policy), light (:data:`eval.results.FIGURE_FIELDS`, float32); ``"all"``
+            the full float64 trace of every episode; ``"none"`` none. Metrics never depend on it. On resume, a
+            finished first-seed episode without a trace file is run again (unless ``"none"``).
+        unsafe_pickle: let ``ALGO:PATH`` specs unpickle their file with ``ALGO.load`` (runs code from the file).
+        check: build every string spec once before the run (:func:`check_policy_specs` with the scenario);
+            False when the caller already did.
 
     Returns:
         :class:`Results`. Failed episodes are listed in ``PolicyResult.failed_seeds`` (their traceback in
         ``results.info["errors"]`` and in ``episodes/*.error.txt``).
 
     Raises:
-        ValueError: bad scenario, unknown policy name, ``resume`` without ``out``, a folder holding a
-            different scenario's results.
+        ValueError: bad scenario, seeds or ``save_traces``, a policy spec that does not build (every bad one
+            listed, see :func:`check_policy_specs`), ``resume`` without ``out``, a folder holding a different
+            scenario's results.
         KeyboardInterrupt: after writing what was finished (partial ``results.json``) and stopping workers.
     """
     scen = scenario if isinstance(scenario, Scenario) and not overrides else load_scenario(scenario, overrides)
@@ -530,8 +718,10 @@ def evaluate(
     labels = [_label(p) for p in specs]
     if len(set(labels)) != len(labels):
         raise ValueError(f"policy labels must be distinct, got {labels}")
-    check_policy_specs(specs)
+    if save_traces not in SAVE_TRACES:
+        raise ValueError(f"save_traces must be one of {', '.join(SAVE_TRACES)}, got {save_traces!r}")
     seed_list = _seeds(seeds)
+    check_policy_specs(specs, scen if check else None, unsafe_pickle=unsafe_pickle)
     if not isinstance(jobs, int) or jobs < 1:
         raise ValueError(f"jobs must be an integer >= 1, got {jobs!r}")
     if resume and out is None:
@@ -554,6 +744,20 @@ def evaluate(
         done = {
             k: _episode_from_record(rec) for k, rec in runs.finished_episodes(folder, labels, seed_list, digest).items()
         }
+    fig_seed = min(seed_list)  # the seed the figures draw (Results.plot: the first seed of every policy)
+
+    def trace_kind(s: int) -> str | None:
+        if folder is None or save_traces == "none":
+            return None
+        if save_traces == "all":
+            return "full"
+        return "light" if s == fig_seed else None
+
+    if save_traces != "none":
+        for label in labels:  # a resumed first-seed episode saved without its trace: run it again for the figures
+            rec = done.get((label, fig_seed))
+            if rec is not None and rec.trace_path is None:
+                del done[(label, fig_seed)]
     failed: dict[tuple[str, int], str] = {}
     todo = [(spec, label, s) for spec, label in zip(specs, labels) for s in seed_list if (label, s) not in done]
 
@@ -609,7 +813,15 @@ def evaluate(
                 # with a folder the worker saves the trace and the parent reloads it lazily (no pickling)
                 futs = [
                     pool.submit(
-                        _task, spec, scen, s, str(folder) if folder else None, digest, keep_traces and folder is None
+                        _task,
+                        spec,
+                        scen,
+                        s,
+                        str(folder) if folder else None,
+                        digest,
+                        keep_traces and folder is None,
+                        trace_kind(s),
+                        unsafe_pickle,
                     )
                     for spec, _, s in remote
                 ]
@@ -630,7 +842,11 @@ def evaluate(
         else:
             local_run = remote + local
         for spec, label, s in local_run:
-            record(*_task(spec, scen, s, str(folder) if folder else None, digest, keep_traces))
+            record(
+                *_task(
+                    spec, scen, s, str(folder) if folder else None, digest, keep_traces, trace_kind(s), unsafe_pickle
+                )
+            )
     except KeyboardInterrupt:
         interrupted = True
         raise

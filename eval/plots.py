@@ -353,7 +353,8 @@ def plot_results(
     """Draw the whole figure set for ``results`` into ``folder``; returns the file paths.
 
     Files: ``fig8_phi_tilde_joint1.<fmt>``, ``fig9_paths.<fmt>``, ``ee_error.<fmt>`` and, per policy,
-    ``<policy>_fig4-7.<fmt>``. The first seed of every policy is drawn. With ``jobs > 1`` the per-policy
+    ``<policy>_fig4-7.<fmt>``. The first seed of every policy is drawn (the first seed that has a trace, when
+    only some episodes kept theirs). With ``jobs > 1`` the per-policy
     figures are drawn in parallel processes.
     """
     folder = Path(folder)
@@ -363,10 +364,11 @@ def plot_results(
     for pr in results.policies:
         if pr.policy not in wanted or not pr.episodes:
             continue
-        ep = sorted(pr.episodes, key=lambda e: e.seed)[0]
-        tr = ep.get_trace()
-        if tr is not None:
-            traces.append((pr.policy, tr))
+        for ep in sorted(pr.episodes, key=lambda e: e.seed):  # the first seed that has a trace
+            tr = ep.get_trace()
+            if tr is not None:
+                traces.append((pr.policy, tr))
+                break
     if not traces:
         return []
     colors = {label: _color(i) for i, (label, _) in enumerate(traces)}

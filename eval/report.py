@@ -23,6 +23,7 @@ kind              file                         written by                       
 ``identify``      ``identification.json``      ``rfac-bench identify --out DIR``      ``identify-<arm/scenario>``
 ``perf``          ``perf.json`` (or the file)  ``rfac-bench perf --json FILE``        ``perf``
 ``residual``      ``bench.json``               ``python -m eval.residual_bench``      ``residual-<scenario>``
+``soak``          ``soak.json``                ``rfac-bench soak --out DIR``          ``soak``
 ================  ===========================  =====================================  ============================
 
 ``NAME=PATH`` gives a run another name (two runs of the same scenario, or one page block per variant).
@@ -71,6 +72,7 @@ RUN_FILES: dict[str, str] = {
     "identify": "identification.json",
     "perf": "perf.json",
     "residual": "bench.json",
+    "soak": "soak.json",
 }
 
 _NAME = re.compile(r"^[A-Za-z0-9_.-]+$")
@@ -86,7 +88,7 @@ class Run:
 
     Attributes:
         name: the name blocks refer to it by.
-        kind: ``compare``, ``identify``, ``perf`` or ``residual`` (see :data:`RUN_FILES`).
+        kind: ``compare``, ``identify``, ``perf``, ``residual`` or ``soak`` (see :data:`RUN_FILES`).
         path: the results file that was read.
         data: its parsed JSON.
     """
@@ -161,6 +163,8 @@ def _kind_of(data: Any) -> str | None:
         return "residual"
     if isinstance(data.get("env"), Mapping) and "machine" in data:
         return "perf"
+    if data.get("schema") == "rfac-bench-soak/1" and isinstance(data.get("cases"), list):
+        return "soak"
     return None
 
 
@@ -171,6 +175,8 @@ def _default_name(kind: str, data: Mapping[str, Any]) -> str:
         return "identify-" + str(data.get("settings", {}).get("scenario") or "default")
     if kind == "residual":
         return "residual-" + str(data.get("scenario") or "bench")
+    if kind == "soak":
+        return "soak"
     return "perf"
 
 
@@ -201,7 +207,7 @@ def load_run(path: str | os.PathLike[str], name: str | None = None) -> Run:
     kind = _kind_of(data)
     if kind is None:
         raise ReportError(
-            f"{str(file)!r} is not a results file of rfac-bench compare, identify, perf or eval.residual_bench"
+            f"{str(file)!r} is not a results file of rfac-bench compare, identify, perf, soak or eval.residual_bench"
         )
     run_name = name if name is not None else _default_name(kind, data)
     if not _NAME.match(run_name):
@@ -494,8 +500,9 @@ def _identify_experiment(run: Run) -> str:
         lines.append(
             f"- excitation `{ex.get('kind')}`: condition number {_f(ex.get('condition_number'), '{:.0f}')}"
             + (f" (random start: {start:.3g})" if math.isfinite(start) else "")
-            + f"; peak feed-forward current {_pair_text((ex.get('usage') or {}).get('current'), '{:.2f}')}"
+            + f"; peak feed-forward current {_pair_text((ex.get('usage_run') or ex.get('usage') or {}).get('current'), '{:.2f}')}"
             f" of the limit {_f((ex.get('limits') or {}).get('current_fraction'), '{:g}')} i_max"
+            + (" over the whole run" if ex.get("usage_run") else "")
         )
     for src, sel in (run.data.get("selection") or {}).items():
         thr = sel.get("x_threshold_nm")
@@ -506,6 +513,12 @@ def _identify_experiment(run: Run) -> str:
             f"|X| RMS {_pair_text(sel.get('x_rms_nm'))} N m; right-hand side RMS "
             f"{_pair_text(sel.get('b_rms_nm'))} N m"
         )
+    sat = ((run.data.get("selection") or {}).get("torque") or {}).get("saturated_fraction")
+    if sat is not None:
+        lines.append(
+            f"- current saturated after the transient: {_slash([100 * _num(v) for v in sat], '{:.2g}')} % of the steps"
+        )
+    lines.extend(f"- warning: {w}" for w in run.data.get("warnings") or [])
     return "\n".join(lines) + "\n"
 
 
@@ -710,6 +723,17 @@ def _residual_training(run: Run) -> str:
     return _table(head, rows, ["---", "---"] + ["---:"] * 4)
 
 
+# -- soak ----------------------------------------------------------------------------------------------------
+def _soak_table(run: Run) -> str:
+    from .soak import SoakResult
+
+    try:
+        res = SoakResult.from_dict(run.data)
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ReportError(f"{str(run.path)!r}: cannot read the soak result ({exc})") from exc
+    return res.to_markdown()
+
+
 # -- registry ------------------------------------------------------------------------------------------------
 #: table -> (run kind, takes several runs, renderer, description). A renderer of a single-run table gets a
 #: :class:`Run`, one of a multi-run table a list of them.
@@ -727,6 +751,7 @@ TABLES: dict[str, tuple[str, bool, Callable[[Any], str], str]] = {
     "compare": ("perf", False, _perf_compare, "wall time of rfac-bench compare with its defaults"),
     "errors": ("residual", False, _residual_errors, "residual RL bench: errors per scenario and agent"),
     "training": ("residual", False, _residual_training, "residual RL bench: training runs"),
+    "soak": ("soak", False, _soak_table, "soak test: per-window error, peak command, saturation and verdict"),
 }
 
 

@@ -47,6 +47,7 @@ from .metrics import METRIC_UNITS, METRICS, aggregate
 __all__ = [
     "SCHEMA",
     "TRACE_FIELDS",
+    "FIGURE_FIELDS",
     "Trace",
     "EpisodeResult",
     "PolicyResult",
@@ -86,6 +87,26 @@ TRACE_FIELDS: dict[str, tuple[tuple[int, ...], str, str]] = {
 }
 
 
+#: The fields the figures draw (:mod:`eval.plots`): what a *light* trace (``Trace.to_npz_bytes(light=True)``, the
+#: default of ``rfac-bench compare``) keeps, as float32 (``t`` stays float64).
+FIGURE_FIELDS: tuple[str, ...] = (
+    "t",
+    "q",
+    "qd",
+    "q_d",
+    "qd_d",
+    "ee",
+    "ee_d",
+    "ee_error",
+    "current",
+    "saturated",
+    "phi",
+    "phi_hat",
+    "model_term",
+    "model_term_ref",
+)
+
+
 def _nan_from_json(value: Any) -> Any:
     if value is None:
         return math.nan
@@ -116,15 +137,30 @@ class Trace:
     def __len__(self) -> int:
         return int(self.data["t"].shape[0])
 
-    def to_npz_bytes(self) -> bytes:
+    def to_npz_bytes(self, light: bool = False) -> bytes:
+        """The trace as compressed ``.npz`` bytes (plain arrays, no pickle; ``__meta__`` is JSON text).
+
+        ``light=True`` keeps only :data:`FIGURE_FIELDS`, stored as float32 (``t`` as float64): about a third of
+        the full float64 trace, enough to redraw every figure; metrics are always computed from the full
+        float64 arrays before saving. The meta records which (``"stored": "light"`` or ``"full"``).
+        """
+        if light:
+            data = {
+                k: (v.astype(np.float32) if v.dtype == np.float64 and k != "t" else v)
+                for k, v in self.data.items()
+                if k in FIGURE_FIELDS
+            }
+        else:
+            data = dict(self.data)
+        meta = {**self.meta, "stored": "light" if light else "full"}
         buf = io.BytesIO()
         # numpy stubs: a **dict of arrays could also fill the bool allow_pickle keyword
-        np.savez_compressed(buf, **self.data, __meta__=np.array(json.dumps(_to_jsonable(self.meta))))  # type: ignore[arg-type]
+        np.savez_compressed(buf, **data, __meta__=np.array(json.dumps(_to_jsonable(meta))))  # type: ignore[arg-type]
         return buf.getvalue()
 
-    def save(self, path: Path) -> None:
-        """Write as a compressed ``.npz`` (atomically)."""
-        _atomic_write_bytes(Path(path), self.to_npz_bytes())
+    def save(self, path: Path, light: bool = False) -> None:
+        """Write as a compressed ``.npz`` (atomically); see :meth:`to_npz_bytes` for ``light``."""
+        _atomic_write_bytes(Path(path), self.to_npz_bytes(light=light))
 
     @classmethod
     def load(cls, path: Path) -> Trace:

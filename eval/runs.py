@@ -39,6 +39,7 @@ from rfac_gym.io import atomic_write_text as _atomic_write_text
 from rfac_gym.io import to_jsonable as _to_jsonable
 
 __all__ = [
+    "DEFAULT_RUNS_DIR",
     "RUN_FILE",
     "SCENARIO_FILE",
     "EPISODES_DIR",
@@ -62,6 +63,9 @@ __all__ = [
     "check_output_dir",
     "lock_output_dir",
 ]
+
+#: Parent folder of the run folders that ``compare``, ``identify`` and ``soak`` name when ``--out`` is not given.
+DEFAULT_RUNS_DIR = "rfac-bench-runs"
 
 #: The run's description (scenario digest, policies, seeds), checked before a folder is reused.
 RUN_FILE = "run.json"
@@ -306,24 +310,33 @@ def check_output_dir(folder: str | os.PathLike[str], *, resume: bool, marker: st
     a run starts one. An existing folder without a run (no ``marker``) is used as it is.
 
     Raises:
-        RunFolderError: naming the folder and what is wrong (a file, not writable, holds a run without
-            ``resume``).
+        RunFolderError: naming the folder and what is wrong (an empty or invalid path, a file, not writable,
+            holds a run without ``resume``).
     """
+    text = os.fspath(folder)
+    if not str(text).strip():
+        raise RunFolderError("the output folder must not be empty (--out '')")
     path = Path(folder)
-    if path.exists() and not path.is_dir():
-        raise RunFolderError(f"output folder {str(path)!r} exists and is not a folder")
-    if path.is_dir() and (path / marker).exists() and not resume:
-        raise RunFolderError(
-            f"output folder {str(path)!r} already holds a run ({marker}); pass --resume to continue it, "
-            f"or choose another --out"
-        )
     try:
+        if path.exists() and not path.is_dir():
+            raise RunFolderError(f"output folder {str(path)!r} exists and is not a folder")
+        if path.is_dir() and (path / marker).exists() and not resume:
+            raise RunFolderError(
+                f"output folder {str(path)!r} already holds a run ({marker}); pass --resume to continue it, "
+                f"or choose another --out"
+            )
         path.mkdir(parents=True, exist_ok=True)
         probe = path / f".write-test-{os.getpid()}"
         probe.write_bytes(b"")
         probe.unlink()
+    except RunFolderError:
+        raise
     except OSError as exc:
-        raise RunFolderError(f"output folder {str(path)!r} is not writable: {exc.strerror or exc}") from None
+        raise RunFolderError(
+            f"output folder {str(path)!r} cannot be created or written to: {exc.strerror or exc}"
+        ) from None
+    except ValueError as exc:  # e.g. an embedded NUL character
+        raise RunFolderError(f"output folder {str(path)!r} is not a valid path: {exc}") from None
     return path
 
 
@@ -335,11 +348,20 @@ def lock_output_dir(folder: str | os.PathLike[str]) -> Any:
     a lock left by a killed process is released by the operating system.
 
     Raises:
-        RunFolderError: the folder is locked by another process.
+        RunFolderError: the folder is locked by another process, or is not an existing folder.
     """
     from filelock import FileLock, Timeout
 
     path = Path(folder)
+    try:
+        if not path.is_dir():
+            raise RunFolderError(
+                f"output folder {str(path)!r} cannot be locked: it is not an existing folder (check_output_dir first)"
+            )
+    except (OSError, ValueError) as exc:
+        if isinstance(exc, RunFolderError):
+            raise
+        raise RunFolderError(f"output folder {str(path)!r} cannot be locked: {exc}") from None
     lock = FileLock(str(path / LOCK_FILE), timeout=0)
     try:
         lock.acquire()
@@ -347,6 +369,10 @@ def lock_output_dir(folder: str | os.PathLike[str]) -> Any:
         raise RunFolderError(
             f"output folder {str(path)!r} is in use by another rfac-bench process (lock {LOCK_FILE}); wait for it "
             f"to finish or choose another --out"
+        ) from None
+    except (OSError, ValueError) as exc:
+        raise RunFolderError(
+            f"output folder {str(path)!r} cannot be locked: {getattr(exc, 'strerror', None) or exc}"
         ) from None
     return _Held(lock)
 

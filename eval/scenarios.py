@@ -300,20 +300,38 @@ def _raw_from(spec: Any) -> tuple[dict[str, Any], str, Path | None]:
                 )
             raw = tomllib.loads(_scenario_dir().joinpath(f"{text}.toml").read_text(encoding="utf-8"))
             return raw, f"builtin:{text}", None
-        if not path.is_file():
-            raise ValueError(f"scenario file {text!r} does not exist")
-        try:
-            if path.suffix.lower() == ".json":
-                raw = json.loads(path.read_text(encoding="utf-8"))
-            else:
-                raw = tomllib.loads(path.read_text(encoding="utf-8"))
-        except (tomllib.TOMLDecodeError, json.JSONDecodeError) as exc:
-            raise ValueError(f"scenario file {text!r} is not valid {path.suffix[1:].upper()}: {exc}") from exc
+        raw = _read_file(path, text)
         if not isinstance(raw, dict):
             raise ValueError(f"scenario file {text!r} must hold a table/object at the top level")
         raw.setdefault("name", path.stem)
         return raw, str(path), path.parent
     raise TypeError(f"a scenario must be a name, a path, a dict or a Scenario; got {type(spec).__name__}")
+
+
+def _read_file(path: Path, text: str) -> Any:
+    """The parsed content of a scenario file; every failure is a ``ValueError`` naming the file."""
+    kind = "JSON" if path.suffix.lower() == ".json" else "TOML"
+    try:
+        if path.is_dir():
+            raise ValueError(f"scenario file {text!r} is a directory, not a .toml/.json file")
+        if not path.is_file():
+            raise ValueError(f"scenario file {text!r} does not exist")
+        data = path.read_bytes()
+    except OSError as exc:
+        raise ValueError(f"cannot read scenario file {text!r}: {exc.strerror or exc}") from None
+    try:
+        body = data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ValueError(
+            f"scenario file {text!r} is not UTF-8 text (byte {data[exc.start : exc.start + 1]!r} at offset "
+            f"{exc.start}); save it as UTF-8"
+        ) from None
+    try:
+        return json.loads(body) if kind == "JSON" else tomllib.loads(body)
+    except (tomllib.TOMLDecodeError, json.JSONDecodeError) as exc:
+        raise ValueError(f"scenario file {text!r} is not valid {kind}: {exc}") from exc
+    except RecursionError:
+        raise ValueError(f"scenario file {text!r} is not valid {kind}: nested too deeply") from None
 
 
 def load_scenario(
@@ -338,9 +356,14 @@ def load_scenario(
     label = repr(origin)
     if "base" in raw and raw["base"] is not None:
         base_spec = raw["base"]
+        if not isinstance(base_spec, str):
+            raise ValueError(f"scenario {label}: base must be a scenario name or a .toml/.json file, got {base_spec!r}")
         if folder is not None and isinstance(base_spec, str) and base_spec.endswith((".toml", ".json")):
             base_spec = str(folder / base_spec)
-        base = load_scenario(base_spec, _depth=_depth + 1)
+        try:
+            base = load_scenario(base_spec, _depth=_depth + 1)
+        except ValueError as exc:
+            raise ValueError(f"scenario {label}: base = {raw['base']!r}: {exc}") from exc
         base_raw, _, _ = _raw_from(base)
         raw = _deep_merge(base_raw, {k: v for k, v in raw.items() if k != "base"})
         if "description" not in {k for k in raw if k != "base"}:
@@ -431,20 +454,40 @@ def load_scenario(
     scen = Scenario(
         name=name, description=str(raw.get("description", "")), env=env, nominal=nominal, metrics=metrics, origin=origin
     )
-    # Validate every value by building what the harness will build (cheap: ~20 ms).
+    # Validate every value by building what the harness will build (cheap: ~20 ms). Any failure to build is a bad
+    # value of that section (a wrong type can surface as TypeError, AttributeError, ...): a ValueError naming it.
     try:
-        true_arm = scen.true_arm()
-    except ValueError as exc:
-        raise ValueError(f"scenario {label}: [env.arm]: {exc}") from exc
+        scen.true_arm()
+    except Exception as exc:
+        raise ValueError(f"scenario {label}: [env.arm]: {_why(exc)}") from exc
     try:
         scen.nominal_model()
-    except ValueError as exc:
-        raise ValueError(f"scenario {label}: [nominal]: {exc}") from exc
+    except Exception as exc:
+        raise ValueError(f"scenario {label}: [nominal]: {_why(exc)}") from exc
     try:
         env_obj = scen.make_env()
-    except (ValueError, TypeError) as exc:
-        raise ValueError(f"scenario {label}: [env]: {exc}") from exc
-    period = env_obj.unwrapped.period
-    env_obj.close()
-    del true_arm
-    return dataclasses.replace(scen, period=period)
+    except Exception as exc:
+        raise ValueError(f"scenario {label}: [env]: {_why(exc)}") from exc
+    try:
+        period = env_obj.unwrapped.period
+        duration = float(env_obj.unwrapped.duration)
+    finally:
+        env_obj.close()
+    if transient != "period" and float(transient) >= duration:
+        raise ValueError(
+            f"scenario {label}: [metrics] transient = {transient!r} s is not shorter than the episode "
+            f"([env] duration = {duration:g} s), so no sample would be scored after the transient; set "
+            f"[metrics] transient below {duration:g} (e.g. --set metrics.transient={duration / 3:.3g}) or "
+            f"lengthen [env] duration"
+        )
+    scen = dataclasses.replace(scen, period=period)
+    try:
+        scen.to_json()  # what every run saves (and digests): plain, finite JSON
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"scenario {label}: a value cannot be saved as JSON: {_why(exc)}") from exc
+    return scen
+
+
+def _why(exc: BaseException) -> str:
+    """An exception as message text (its type named when it is not a ValueError)."""
+    return str(exc) if isinstance(exc, ValueError) else f"{type(exc).__name__}: {exc}"

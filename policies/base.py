@@ -37,9 +37,17 @@ chain of ``rfac`` starts at zero mismatch-integral for the measured initial erro
 Anti-windup
 -----------
 Every law with internal states keeps them bounded while the current saturates; each law's docstring
-states which mechanism it uses. The helpers here return the saturated torque and the *saturation deficit*
-``delta = tau_applied - tau_cmd`` [N m] (back-calculation) and the per-env saturation flag (conditional
-integration).
+states which mechanism it uses (back-calculation, conditional integration, leakage, projection). The helpers
+here return the saturated torque and the *saturation deficit* ``delta = tau_applied - tau_cmd`` [N m]
+(back-calculation) and the per-env saturation flag (conditional integration, leakage while saturated).
+
+Sampled-loop stability checks
+-----------------------------
+Gains that predictably violate a known stability bound of the zero-order-hold loop are reported when the
+controller is made (keyword ``check_stability``: ``"warn"`` (default) issues a :class:`StabilityWarning`,
+``"raise"`` refuses with ``ValueError``, ``"off"`` skips the check); the problems found are also kept in
+``controller.stability_problems``. The checks use only what the controller knows: its nominal model if it has
+one, otherwise the inertia bound ``inertia_min`` (default :data:`DEFAULT_INERTIA_MIN`).
 
 After every ``predict`` these attributes hold arrays shaped like the returned action ((2,) for a single
 observation, (n_envs, 2) for a batch):
@@ -57,6 +65,7 @@ from __future__ import annotations
 
 import math
 import os
+import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, ClassVar
@@ -79,6 +88,15 @@ __all__ = [
     "guarded_inverse",
     "FiniteDifference",
     "REQUIRED_LAYOUT",
+    "StabilityWarning",
+    "DEFAULT_INERTIA_MIN",
+    "STABILITY_MODES",
+    "stability_mode",
+    "report_stability",
+    "inertia_matrices",
+    "velocity_loop_ratio",
+    "leak_factor",
+    "check_cutoff",
 ]
 
 #: Observation entries every controller needs.
@@ -334,6 +352,85 @@ def guarded_inverse(
 
 
 # ---------------------------------------------------------------------------------------------------------
+# construction-time checks of the sampled loop, leakage
+# ---------------------------------------------------------------------------------------------------------
+class StabilityWarning(UserWarning):
+    """The gains of a controller predictably violate a known stability bound of the sampled loop (issued when the
+    controller is made; see the module docstring)."""
+
+
+#: ``lambda_min(M)`` [kg m^2] assumed by the construction-time checks of laws without a nominal model: the smallest
+#: eigenvalue of the default (paper-like) arm's inertia matrix over the paper's circle (0.080 kg m^2; the reflected
+#: rotor inertias ``n_r^2 J`` dominate it). It is a property of *this* arm, not a universal bound: pass
+#: ``inertia_min=`` for another arm (a light link 2 can have 0.01 kg m^2).
+DEFAULT_INERTIA_MIN = 0.08
+
+#: Values of the ``check_stability`` keyword (``True`` means ``"warn"``, ``False`` means ``"off"``).
+STABILITY_MODES: tuple[str, ...] = ("warn", "raise", "off")
+
+
+def stability_mode(value: Any) -> str:
+    """Validate ``check_stability``: ``"warn"``, ``"raise"``, ``"off"``, ``True`` (= ``"warn"``) or ``False``."""
+    if value is True or (isinstance(value, np.bool_) and bool(value)):
+        return "warn"
+    if value is False or (isinstance(value, np.bool_) and not bool(value)):
+        return "off"
+    if isinstance(value, str) and value in STABILITY_MODES:
+        return value
+    raise ValueError(
+        f"check_stability must be one of {STABILITY_MODES}, True (= 'warn') or False (= 'off'), got {value!r}"
+    )
+
+
+def report_stability(name: str, problems: Sequence[str], mode: str) -> None:
+    """Warn (:class:`StabilityWarning`) or raise ``ValueError`` listing ``problems``; nothing if there are none."""
+    if not problems or mode == "off":
+        return
+    text = (
+        f"{name}: predictably unstable sampled loop: "
+        + "; ".join(problems)
+        + ". Change the gains, or pass check_stability='off' to skip this check ('raise' refuses such settings)"
+    )
+    if mode == "raise":
+        raise ValueError(text)
+    warnings.warn(text, StabilityWarning, stacklevel=4)
+
+
+def inertia_matrices(model: LumpedModel, n: int = 73) -> NDArray[np.float64]:
+    """The symmetrised inertia matrix ``(M + M^T) / 2`` of ``model`` at ``n`` elbow angles ``q2`` in [-pi, pi]
+    (the inertia of the paper's model depends on ``q2`` only), shape (n, 2, 2) [kg m^2]."""
+    c2 = np.cos(np.linspace(-math.pi, math.pi, n))
+    m11, m12, m21, m22 = model.mass_elements(c2)
+    M = np.stack([np.stack([m11, m12], -1), np.stack([m21, m22], -1)], -2)
+    return np.asarray(0.5 * (M + np.swapaxes(M, -1, -2)), dtype=_F64)
+
+
+def velocity_loop_ratio(
+    gains: ArrayLike, dt: float, model: LumpedModel | None = None, inertia_min: float = DEFAULT_INERTIA_MIN
+) -> float:
+    """Largest eigenvalue of ``M^-1 G dt`` for diagonal velocity gains ``G`` [N m s/rad] at step ``dt`` [s].
+
+    A torque ``-G e'`` held for one step changes the velocity error by ``-M^-1 G dt e'``: the zero-order-hold loop
+    is unstable once an eigenvalue of ``M^-1 G dt`` exceeds 2 (``docs/environment.md``). With a nominal ``model`` the
+    maximum is taken over every elbow angle (:func:`inertia_matrices`); without one ``M = inertia_min I`` (the
+    smallest inertia, the worst case). ``inf`` if the nominal inertia is not positive definite somewhere.
+    """
+    G = np.diag(np.asarray(gains, dtype=_F64).reshape(2))
+    if model is None:
+        return float(np.max(np.diag(G)) * dt / inertia_min)
+    M = inertia_matrices(model)
+    if np.min(np.linalg.eigvalsh(M)) <= 0:
+        return math.inf
+    return float(np.max(np.linalg.eigvals(np.linalg.solve(M, G[None])).real) * dt)
+
+
+def leak_factor(rate: float, dt: float) -> float:
+    """``1 - exp(-rate dt)``: the fraction of ``theta - theta_0`` that the leakage ``theta' = -rate (theta -
+    theta_0)`` (sigma-modification with rate ``rate`` [1/s]) removes in one step of ``dt`` [s] (exact)."""
+    return -math.expm1(-rate * dt)
+
+
+# ---------------------------------------------------------------------------------------------------------
 # the base class
 # ---------------------------------------------------------------------------------------------------------
 class Controller:
@@ -380,6 +477,8 @@ class Controller:
         self._phi_hat: NDArray = nan
         self._model_term: NDArray = nan
         self._tau_cmd: NDArray = nan
+        #: problems found by the construction-time stability check (see the module docstring); empty if none
+        self.stability_problems: list[str] = []
 
     # -- public API -------------------------------------------------------------------------------
     def __repr__(self) -> str:
@@ -545,6 +644,17 @@ class Controller:
         raise NotImplementedError
 
 
+def check_cutoff(name: str, cutoff_hz: float, dt: float) -> None:
+    """Raise ``ValueError`` unless ``0 < cutoff_hz < 1 / (2 dt)`` (a low-pass cutoff at or above the Nyquist frequency
+    of the control step filters nothing: use None for no filter)."""
+    nyquist = 0.5 / dt
+    if not cutoff_hz < nyquist:
+        raise ValueError(
+            f"{name} must be below the Nyquist frequency 1 / (2 dt) = {nyquist:g} Hz of the control step "
+            f"(at or above it the filter does nothing; use None for no filter), got {cutoff_hz!r}"
+        )
+
+
 class FiniteDifference:
     """Joint acceleration estimate ``(qd_k - qd_{k-1}) / dt`` [rad/s^2], optionally low-pass filtered.
 
@@ -561,6 +671,7 @@ class FiniteDifference:
             self.beta = 1.0
         else:
             fc = positive_scalar("accel_cutoff", cutoff_hz)
+            check_cutoff("accel_cutoff", fc, dt)
             self.beta = 1.0 - math.exp(-2.0 * math.pi * fc * dt)
         self.prev = np.zeros((0, 2))
         self.value = np.zeros((0, 2))

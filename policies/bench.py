@@ -24,11 +24,23 @@ from rfac_gym.model import ArmParams
 
 from . import NAMES, make
 
-__all__ = ["benchmark_predict", "tracking_table", "BENCH_KWARGS", "TRACKING_CONFIGS", "nominal_arm", "main"]
+__all__ = [
+    "vector_steps_per_second",
+    "benchmark_predict",
+    "tracking_table",
+    "BENCH_KWARGS",
+    "TRACKING_CONFIGS",
+    "nominal_arm",
+    "main",
+]
 
 #: Keywords each controller needs for the timing benchmark (model-based laws need a model; the cost does not
 #: depend on which).
-BENCH_KWARGS: dict[str, dict[str, Any]] = {"ctc": {"model": "true"}, "regressor": {"model": "true"}}
+BENCH_KWARGS: dict[str, dict[str, Any]] = {
+    "ctc": {"model": "true"},
+    "regressor": {"model": "true"},
+    "slotine-li": {"check_stability": "off"},  # the paper's gains warn on this arm; the cost is the same
+}
 
 
 def nominal_arm(arm: ArmParams | None = None) -> ArmParams:
@@ -242,6 +254,137 @@ def _print_tracking(rows: list[dict[str, Any]]) -> None:
         )
 
 
+def vector_steps_per_second(
+    num_envs: tuple[int, ...] | list[int] = (1, 8, 64),
+    controllers: tuple[str, ...] | list[str] = ("zero", "pd", "rfac"),
+    arm_steps: int = 20000,
+    repeats: int = 5,
+    seed: int = 0,
+    **env_kwargs: Any,
+) -> list[dict[str, Any]]:
+    """Arm control steps per second of ``RFACArm2VectorEnv`` beside N single envs, measured side by side
+    (``python -m policies.bench --vector``).
+
+    For every ``N`` in ``num_envs`` and every controller (``"zero"``: a zero action; else ``policies.make(name,
+    env)`` predicting for the batch of N observations), three runners make ``max(arm_steps // N, 50)`` lockstep
+    steps of N arms built with ``env_kwargs`` (autoresets included): ``vector`` (:class:`RFACArm2VectorEnv`),
+    ``loop`` (a Python loop over N :class:`RFACArm2Env`, each reset as it ends) and ``sync`` (Gymnasium's
+    ``SyncVectorEnv`` over N single envs). The three run in turn within every repeat; each number is the best
+    of ``repeats`` [arm steps/s, one process, so per core]. Beside them the per-arm floors of one control step:
+    ``sim_step_floor`` = 1 / (``ArmSimulation.step`` + ``joint_state``, what the vector env calls per arm) and
+    ``space_step_floor`` = 1 / (``substeps`` x one pymunk ``Space.step``, as ``ArmSimulation`` calls it).
+    """
+    from functools import partial
+
+    import gymnasium as gym
+
+    from rfac_gym import RFACArm2Env
+    from rfac_gym.sim import ArmSimulation
+    from rfac_gym.sim import _lib as cp_lib
+    from rfac_gym.vector import RFACArm2VectorEnv
+
+    # floors, per arm and control step
+    probe = RFACArm2Env(**env_kwargs)
+    sim = ArmSimulation(probe.arm)
+    dt, substeps, m = probe.dt, probe.substeps, 20000
+
+    def sim_step() -> float:
+        sim.reset()
+        t0 = time.perf_counter()
+        for _ in range(m):
+            sim.step(0.1, 0.1, dt, substeps, 0.0, 0.0)
+            sim.joint_state()
+        return time.perf_counter() - t0
+
+    def space_step() -> float:
+        sim.reset()
+        h = dt / substeps
+        if getattr(sim, "_fast", False):
+            step, space = cp_lib.cpSpaceStep, sim._cspace
+            t0 = time.perf_counter()
+            for _ in range(m):
+                step(space, h)
+        else:  # pragma: no cover - pymunk without the cffi fast path
+            step_py = sim.space.step
+            t0 = time.perf_counter()
+            for _ in range(m):
+                step_py(h)
+        return (time.perf_counter() - t0) * substeps
+
+    rows: list[dict[str, Any]] = []
+    for n in num_envs:
+        steps = max(arm_steps // n, 50)
+        vec = RFACArm2VectorEnv(num_envs=n, **env_kwargs)
+        singles = [RFACArm2Env(**env_kwargs) for _ in range(n)]
+        sync = gym.vector.SyncVectorEnv([partial(RFACArm2Env, **env_kwargs) for _ in range(n)])
+        zero = np.zeros((n, 2), dtype=np.float32)
+        for name in controllers:
+
+            def policy() -> Any:
+                if name == "zero":
+                    return lambda obs, start: zero
+                ctrl = make(name, vec)
+                return lambda obs, start: ctrl.predict(obs, episode_start=start)[0]
+
+            def run_vector(env: Any = None) -> float:
+                env = vec if env is None else env
+                act = policy()
+                obs, _ = env.reset(seed=seed)
+                start = np.ones(n, dtype=bool)
+                t0 = time.perf_counter()
+                for _ in range(steps):
+                    obs, _, term, trunc, _ = env.step(act(obs, start))
+                    start = term | trunc
+                return time.perf_counter() - t0
+
+            def run_loop() -> float:
+                act = policy()
+                obs = np.stack([e.reset(seed=seed + i)[0] for i, e in enumerate(singles)])
+                start = np.ones(n, dtype=bool)
+                t0 = time.perf_counter()
+                for _ in range(steps):
+                    a = act(obs, start)
+                    for i, e in enumerate(singles):
+                        o, _, term, trunc, _ = e.step(a[i])
+                        start[i] = term or trunc
+                        if start[i]:
+                            o, _ = e.reset()
+                        obs[i] = o
+                return time.perf_counter() - t0
+
+            runners = (
+                ("vector", run_vector, n * steps),
+                ("loop", run_loop, n * steps),
+                ("sync", lambda: run_vector(sync), n * steps),
+                ("sim_step_floor", sim_step, m),
+                ("space_step_floor", space_step, m),
+            )
+            best = {key: 0.0 for key, _, _ in runners}
+            for _ in range(repeats):  # side by side: every runner and floor in turn, every repeat
+                for key, fn, count in runners:
+                    best[key] = max(best[key], count / fn())
+            rows.append({"num_envs": n, "controller": name, "steps": steps, **best})
+        sync.close()
+        vec.close()
+    return rows
+
+
+def _format_table(rows: list[dict[str, Any]]) -> str:
+    head = (
+        "| N | controller | vector | loop of single envs | SyncVectorEnv | vector/loop | vector/sync "
+        "| sim.step floor | Space.step floor |"
+    )
+    lines = [head, "|" + "---|" * 9]
+    for r in rows:
+        lines.append(
+            f"| {r['num_envs']} | {r['controller']} | {r['vector']:,.0f} | {r['loop']:,.0f} | {r['sync']:,.0f} "
+            f"| {r['vector'] / r['loop']:.2f} | {r['vector'] / r['sync']:.2f} | {r['sim_step_floor']:,.0f} "
+            f"| {r['space_step_floor']:,.0f} |"
+        )
+    lines.append("(arm control steps per second, one process, best of the repeats; floors: per-arm cost only)")
+    return "\n".join(lines)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """``python -m policies.bench [--names ...] [--n-envs 1 64] [--steps N] [--json] [--tracking]``."""
     ap = argparse.ArgumentParser(prog="python -m policies.bench", description=__doc__.split("\n\n")[0])
@@ -250,8 +393,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--steps", type=int, default=2000, help="predict calls per measurement (default 2000)")
     ap.add_argument("--repeats", type=int, default=3, help="measurements per case, best reported (default 3)")
     ap.add_argument("--tracking", action="store_true", help="run the paper-scenario tracking check instead")
+    ap.add_argument(
+        "--vector",
+        action="store_true",
+        help="measure the lockstep vector env (rfac_gym.vector) against single envs instead (--n-envs: N arms)",
+    )
     ap.add_argument("--json", action="store_true", help="print JSON instead of a table")
     args = ap.parse_args(argv)
+    if args.vector:
+        n_envs = args.n_envs if args.n_envs != [1, 64] else [1, 8, 64]
+        vrows = vector_steps_per_second(n_envs, repeats=args.repeats)
+        print(json.dumps(vrows, indent=1)) if args.json else print(_format_table(vrows))
+        return 0
     if args.tracking:
         rows = tracking_table()
         print(json.dumps(rows, indent=1)) if args.json else _print_tracking(rows)

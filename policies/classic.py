@@ -1,6 +1,11 @@
 """Non-adaptive controllers: PD on the joint error, and computed torque (feedback linearisation).
 
 Both are stateless: nothing can wind up when the current saturates.
+
+Construction-time stability check (``check_stability``, :mod:`policies.base`): ``pd`` checks the velocity-loop bound
+``Kv dt < 2 lambda_min(M)`` with ``lambda_min(M) = inertia_min`` (it has no model; default 0.08 kg m^2, the default
+arm's); ``ctc``'s velocity gain is ``M_hat Kv``, and with ``M = M_hat`` (all it knows) the bound
+``eig(M^-1 M_hat Kv dt) < 2`` reduces to ``Kv dt < 2``.
 """
 
 from __future__ import annotations
@@ -13,7 +18,18 @@ from numpy.typing import NDArray
 from rfac_gym.lumped import COEFFICIENTS
 from rfac_gym.model import ArmModel
 
-from .base import Controller, NominalModel, gain_vector, guarded_inverse, positive_scalar, resolve_model
+from .base import (
+    DEFAULT_INERTIA_MIN,
+    Controller,
+    NominalModel,
+    gain_vector,
+    guarded_inverse,
+    positive_scalar,
+    report_stability,
+    resolve_model,
+    stability_mode,
+    velocity_loop_ratio,
+)
 
 __all__ = ["PD", "CTC"]
 
@@ -25,16 +41,38 @@ class PD(Controller):
         env: the environment (reads dt, tau_max, observation_layout).
         kp: proportional gain per joint [N m/rad] (default 100, the paper's PD gain used as a torque gain).
         kv: derivative gain per joint [N m s/rad] (default 10).
+        check_stability: ``"warn"`` (default), ``"raise"`` or ``"off"``: checks ``Kv dt < 2 inertia_min`` when the
+            controller is made (module docstring).
+        inertia_min: ``lambda_min(M)`` that check assumes [kg m^2] (default 0.08, the default arm's).
 
     Needs to know: nothing about the arm. ``phi_hat`` and ``model_term`` are NaN (no model).
     """
 
     name = "pd"
 
-    def __init__(self, env: Any, *, kp: Any = 100.0, kv: Any = 10.0) -> None:
+    def __init__(
+        self,
+        env: Any,
+        *,
+        kp: Any = 100.0,
+        kv: Any = 10.0,
+        check_stability: Any = "warn",
+        inertia_min: float = DEFAULT_INERTIA_MIN,
+    ) -> None:
         super().__init__(env)
         self.kp = gain_vector("kp", kp)
         self.kv = gain_vector("kv", kv, allow_zero=True)
+        self.check_stability = stability_mode(check_stability)
+        self.inertia_min = positive_scalar("inertia_min", inertia_min)
+        if self.check_stability != "off":
+            ratio = velocity_loop_ratio(self.kv, self.dt, None, self.inertia_min)
+            if ratio >= 2.0:
+                self.stability_problems = [
+                    f"Kv = {self.kv.tolist()} N m s/rad at dt = {self.dt:g} s with lambda_min(M) = inertia_min = "
+                    f"{self.inertia_min:g} kg m^2: Kv dt / lambda_min(M) = {ratio:.3f}, the sampled velocity loop "
+                    f"needs < 2"
+                ]
+            report_stability(self.name, self.stability_problems, self.check_stability)
         # [e1, e2, e1', e2'] @ K = -Kp e - Kv e'; with one tau_max, [e, e'] @ [K, K / tau_max] = [tau, tau / tau_max]
         self._K = np.zeros((4, 2))
         self._K[[0, 1], [0, 1]] = -self.kp
@@ -71,6 +109,8 @@ class CTC(Controller):
         kp: [1/s^2] per joint (default 100, the paper's value).
         kv: [1/s] per joint (default 10, the paper's value).
         m_min: floor on the eigenvalues of the estimated inertia matrix when inverting it for ``phi_hat`` [kg m^2].
+        check_stability: ``"warn"`` (default), ``"raise"`` or ``"off"``: checks ``Kv dt < 2`` when the controller is
+            made (module docstring).
 
     Outputs: ``model_term = M_hat a_ref + N_hat + F_hat qd`` (the nominal inverse-dynamics torque);
     ``phi_hat = tau_applied - qdd_pred`` with ``qdd_pred = a_ref + M_hat^-1 (tau_applied - tau_cmd)`` the
@@ -79,12 +119,28 @@ class CTC(Controller):
 
     name = "ctc"
 
-    def __init__(self, env: Any, *, model: Any = None, kp: Any = 100.0, kv: Any = 10.0, m_min: float = 1e-3) -> None:
+    def __init__(
+        self,
+        env: Any,
+        *,
+        model: Any = None,
+        kp: Any = 100.0,
+        kv: Any = 10.0,
+        m_min: float = 1e-3,
+        check_stability: Any = "warn",
+    ) -> None:
         super().__init__(env)
         self.model: NominalModel = resolve_model(model, env, "ctc", required=True)  # type: ignore[assignment]
         self.kp = gain_vector("kp", kp)
         self.kv = gain_vector("kv", kv, allow_zero=True)
         self.m_min = positive_scalar("m_min", m_min)
+        self.check_stability = stability_mode(check_stability)
+        if self.check_stability != "off" and np.max(self.kv) * self.dt >= 2.0:
+            self.stability_problems = [
+                f"Kv = {self.kv.tolist()} 1/s at dt = {self.dt:g} s: Kv dt = {np.max(self.kv) * self.dt:.3g}, the "
+                f"sampled velocity loop needs eig(M^-1 M_hat Kv dt) < 2, i.e. Kv dt < 2 with M = M_hat"
+            ]
+        report_stability(self.name, self.stability_problems, self.check_stability)
         self._K = np.zeros((4, 2))
         self._K[[0, 1], [0, 1]] = -self.kp
         self._K[[2, 3], [0, 1]] = -self.kv

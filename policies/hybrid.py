@@ -21,6 +21,19 @@ saved architecture, and calls ``model.set_parameters(path)``, which reads only t
 that is not a zip, lacks the JSON, has a malformed JSON, or whose tensors do not match the saved architecture
 raises ``ValueError`` naming the file and the problem.
 
+Plain Stable-Baselines3 agents
+------------------------------
+:func:`load_sb3_agent` (``rfac-bench compare --policies sac:path/to/agent.zip``; also ``td3``, ``ppo``, ``a2c``,
+``ddpg``) loads a zip written by any SB3 script (RL Zoo, ``model.save``) as an :class:`SB3Agent` that acts on the
+env's observation directly. It never unpickles the file either: it builds a fresh ``MlpPolicy`` model of the named
+algorithm from the env's spaces and calls ``model.set_parameters(path)`` (tensors only, ``weights_only``). The
+architecture comes from the spec's keywords (``net_arch``, ``activation_fn``, ``use_sde``, ``n_critics``), else from
+the plain-JSON fields of the zip's ``data`` member (``policy_kwargs.net_arch``, the *name* of
+``policy_kwargs.activation_fn``, ``use_sde``; its pickled ``:serialized:`` entries are never decoded), else from the
+tensors' shapes (the activation then defaults to SB3's: ReLU for SAC/TD3/DDPG, Tanh for PPO/A2C). A mismatch is a
+``ValueError`` naming the file, what was tried and what the tensors say. ``unsafe_pickle=True`` uses
+``ALGO.load(path)`` instead, which unpickles ``data`` and so can run arbitrary code from the file (opt-in only).
+
 Zero initialisation
 -------------------
 :func:`zero_init_residual` sets the last layer of the residual network to zero (weights and bias) so that an
@@ -55,6 +68,10 @@ __all__ = [
     "policy_kwargs_to_json",
     "policy_kwargs_from_json",
     "ALGOS",
+    "SB3_ALGOS",
+    "SB3_AGENT_KEYWORDS",
+    "SB3Agent",
+    "load_sb3_agent",
     "AGENT_CONFIG_NAME",
     "AGENT_FORMAT",
 ]
@@ -498,7 +515,8 @@ def read_agent_config(path: str | os.PathLike[str]) -> dict[str, Any]:
                 raise ValueError(
                     f"{str(p)!r} has no {AGENT_CONFIG_NAME}: it is not an agent saved by rfac-gym "
                     f"(rfac-bench train / policies.hybrid.save_agent), or it is truncated or corrupt; "
-                    f"plain SB3 zips are not loaded because their 'data' member would be unpickled"
+                    f"a plain SB3 zip is not loaded this way (its 'data' member would be unpickled): name its "
+                    f"algorithm to load only its tensors, e.g. sac:{p} (also td3, ddpg, ppo, a2c)"
                 )
             raw = zf.read(AGENT_CONFIG_NAME).decode("utf-8")
     except (zipfile.BadZipFile, zipfile.LargeZipFile, EOFError, OSError, UnicodeDecodeError) as exc:
@@ -593,3 +611,338 @@ def load_agent(
             f"architecture ({type(exc).__name__}: {exc})"
         ) from exc
     return agent
+
+
+# -- plain SB3 zips (ALGO:PATH) --------------------------------------------------------------------
+#: Algorithms whose plain SB3 zips :func:`load_sb3_agent` reads (name -> import path).
+SB3_ALGOS: dict[str, str] = {
+    "sac": "stable_baselines3:SAC",
+    "td3": "stable_baselines3:TD3",
+    "ddpg": "stable_baselines3:DDPG",
+    "ppo": "stable_baselines3:PPO",
+    "a2c": "stable_baselines3:A2C",
+}
+#: Keywords of :func:`load_sb3_agent` that describe the network (``ALGO:PATH:KEY=VALUE``).
+SB3_AGENT_KEYWORDS: tuple[str, ...] = ("net_arch", "activation_fn", "use_sde", "n_critics")
+_OFF_POLICY = ("sac", "td3", "ddpg")
+#: SB3's default activation per algorithm (used when neither the spec nor the file's JSON names one).
+_DEFAULT_ACTIVATION = {"sac": "ReLU", "td3": "ReLU", "ddpg": "ReLU", "ppo": "Tanh", "a2c": "Tanh"}
+_MAX_DATA_BYTES = 16 * 2**20
+
+
+class SB3Agent:
+    """A plain Stable-Baselines3 model acting on the env's observation (``predict`` passes through).
+
+    It has no ``phi_hat`` / ``model_term``: the harness records NaN for them.
+    """
+
+    def __init__(self, model: Any, name: str, source: str = "") -> None:
+        self.model = model
+        self.name = name
+        self.source = source
+
+    def __repr__(self) -> str:
+        return f"SB3Agent(name={self.name!r}, algo={type(self.model).__name__}, {self.source})"
+
+    def predict(
+        self,
+        observation: ArrayLike,
+        state: Any = None,
+        episode_start: ArrayLike | None = None,
+        deterministic: bool = True,
+    ) -> tuple[Any, Any]:
+        return self.model.predict(observation, state=state, episode_start=episode_start, deterministic=deterministic)
+
+
+def _sb3_class(algo: str) -> Any:
+    if algo not in SB3_ALGOS:
+        raise ValueError(f"unknown algorithm {algo!r} for a plain SB3 agent; valid: {', '.join(SB3_ALGOS)}")
+    import importlib
+
+    module, _, name = SB3_ALGOS[algo].partition(":")
+    return getattr(importlib.import_module(module), name)
+
+
+def _layer_sizes(sd: Mapping[str, Any], prefix: str) -> list[int]:
+    """Output sizes of the ``Linear`` layers ``{prefix}.{i}.weight`` of a ``Sequential``, in order."""
+    idx = sorted(
+        int(k[len(prefix) + 1 : -len(".weight")])
+        for k in sd
+        if k.startswith(prefix + ".") and k.endswith(".weight") and k[len(prefix) + 1 : -len(".weight")].isdigit()
+    )
+    return [int(sd[f"{prefix}.{i}.weight"].shape[0]) for i in idx]
+
+
+def _from_tensors(algo: str, sd: Mapping[str, Any]) -> dict[str, Any]:
+    """What the policy tensors' names and shapes say about the architecture (net_arch, use_sde, n_critics)."""
+    out: dict[str, Any] = {}
+    if algo in _OFF_POLICY:
+        pi = _layer_sizes(sd, "actor.latent_pi") if algo == "sac" else _layer_sizes(sd, "actor.mu")[:-1]
+        qf = _layer_sizes(sd, "critic.qf0")[:-1]
+        if pi or qf:
+            out["net_arch"] = pi if pi == qf else {"pi": pi, "qf": qf}
+        n = sum(1 for k in sd if k.startswith("critic.qf") and k.endswith(".0.weight") and k.count(".") == 3)
+        if n:
+            out["n_critics"] = n
+        if algo == "sac":
+            out["use_sde"] = "actor.log_std" in sd and "actor.log_std.weight" not in sd
+    else:
+        pi, vf = _layer_sizes(sd, "mlp_extractor.policy_net"), _layer_sizes(sd, "mlp_extractor.value_net")
+        out["net_arch"] = pi if pi == vf else {"pi": pi, "vf": vf}
+        log_std = sd.get("log_std")
+        if log_std is not None:
+            out["use_sde"] = len(log_std.shape) == 2
+    return out
+
+
+def _tensor_family(sd: Mapping[str, Any]) -> tuple[str, ...] | None:
+    """The algorithms whose MlpPolicy has these tensor names (None: not recognised)."""
+    if any(k.startswith("actor.latent_pi.") for k in sd):
+        return ("sac",)
+    if any(k.startswith("actor.mu.") for k in sd):
+        return ("td3", "ddpg")
+    if any(k.startswith("mlp_extractor.") for k in sd):
+        return ("ppo", "a2c")
+    return None
+
+
+def _from_data_json(zf: zipfile.ZipFile) -> dict[str, Any]:
+    """The plain-JSON architecture fields of SB3's ``data`` member (never its pickled ``:serialized:`` entries)."""
+    try:
+        info = zf.getinfo("data")
+        if info.file_size > _MAX_DATA_BYTES:
+            return {}
+        d = json.loads(zf.read(info).decode("utf-8"))
+    except (KeyError, ValueError, OSError, zipfile.BadZipFile, RecursionError):
+        return {}
+    out: dict[str, Any] = {}
+    if not isinstance(d, dict):
+        return out
+    pk = d.get("policy_kwargs")
+    if isinstance(pk, dict):
+        arch = pk.get("net_arch")
+        if isinstance(arch, list) and all(isinstance(x, int) for x in arch):
+            out["net_arch"] = arch
+        elif isinstance(arch, dict) and all(
+            isinstance(v, list) and all(isinstance(x, int) for x in v) for v in arch.values()
+        ):
+            out["net_arch"] = arch
+        act = pk.get("activation_fn")
+        if isinstance(act, str):  # SB3 writes the class's repr: "<class 'torch.nn.modules.activation.ReLU'>"
+            name = act.rstrip("'>").rsplit(".", 1)[-1]
+            out["activation_fn"] = name if name in _ACTIVATIONS else act
+        if isinstance(pk.get("n_critics"), int) and not isinstance(pk.get("n_critics"), bool):
+            out["n_critics"] = pk["n_critics"]
+        for key in ("features_extractor_class", "share_features_extractor", "optimizer_class"):
+            if key in pk:
+                out.setdefault("_unsupported", []).append(key)
+    if isinstance(d.get("use_sde"), bool):
+        out["use_sde"] = d["use_sde"]
+    return out
+
+
+def _check_keywords(path: str, algo: str, kwargs: Mapping[str, Any]) -> dict[str, Any]:
+    bad = sorted(set(kwargs) - set(SB3_AGENT_KEYWORDS))
+    if bad:
+        raise ValueError(
+            f"{path!r}: unknown keyword(s) {bad} for a plain SB3 agent; valid: {', '.join(SB3_AGENT_KEYWORDS)} "
+            f"(e.g. {algo}:{path}:net_arch=[64,64]:activation_fn=ReLU)"
+        )
+    out = dict(kwargs)
+    arch = out.get("net_arch")
+    if arch is not None:
+        ok_list = isinstance(arch, list) and all(isinstance(x, int) and not isinstance(x, bool) and x > 0 for x in arch)
+        ok_dict = isinstance(arch, dict) and all(
+            isinstance(v, list) and all(isinstance(x, int) and not isinstance(x, bool) and x > 0 for x in v)
+            for v in arch.values()
+        )
+        if not (ok_list or ok_dict):
+            raise ValueError(
+                f"{path!r}: net_arch must be a list of layer sizes such as [64,64] (or a table such as "
+                f"{{pi=[64,64],qf=[400,300]}}), got {arch!r}"
+            )
+    act = out.get("activation_fn")
+    if act is not None and act not in _ACTIVATIONS:
+        raise ValueError(f"{path!r}: activation_fn must be one of {', '.join(_ACTIVATIONS)}, got {act!r}")
+    if "use_sde" in out and not isinstance(out["use_sde"], bool):
+        raise ValueError(f"{path!r}: use_sde must be true or false, got {out['use_sde']!r}")
+    nc = out.get("n_critics")
+    if nc is not None and (isinstance(nc, bool) or not isinstance(nc, int) or nc < 1):
+        raise ValueError(f"{path!r}: n_critics must be an integer >= 1, got {nc!r}")
+    return out
+
+
+def _toml(value: Any) -> str:
+    """A value as the TOML text the spec keywords take (``[64,64]``, ``{pi=[64],qf=[64]}``, ``true``)."""
+    if isinstance(value, Mapping):
+        return "{" + ",".join(f"{k}={_toml(v)}" for k, v in value.items()) + "}"
+    if isinstance(value, str):
+        return value
+    return json.dumps(value).replace(" ", "")
+
+
+def _fmt_arch(arch: Mapping[str, Any]) -> str:
+    return ", ".join(f"{k}={_toml(v)}" for k, v in arch.items() if not k.startswith("_"))
+
+
+def load_sb3_agent(
+    path: str | os.PathLike[str],
+    env: Any,
+    algo: str,
+    *,
+    unsafe_pickle: bool = False,
+    device: str = "cpu",
+    name: str | None = None,
+    **kwargs: Any,
+) -> SB3Agent:
+    """Load a plain SB3 zip (any ``model.save``; RL Zoo) as an :class:`SB3Agent` acting on ``env``'s observation.
+
+    Args:
+        path: the ``.zip`` written by ``model.save``.
+        env: the env the agent drives: the model is built from its observation and action spaces.
+        algo: ``"sac"``, ``"td3"``, ``"ddpg"``, ``"ppo"`` or ``"a2c"`` (the file does not say safely).
+        unsafe_pickle: use ``ALGO.load(path)``, which unpickles the file's ``data`` member and can therefore run
+            arbitrary code from it. Only for files you trust; never the default.
+        device: torch device (default ``"cpu"``).
+        name: label (default ``"<algo>:<file stem>"``).
+        **kwargs: the network, when neither the file's JSON nor its tensors tell it: ``net_arch`` (``[64, 64]``
+            or ``{"pi": [...], "qf": [...]}`` / ``{"pi": [...], "vf": [...]}``), ``activation_fn`` (a
+            ``torch.nn`` name such as ``"ReLU"``), ``use_sde``, ``n_critics``.
+
+    Raises:
+        ValueError: a missing or corrupt file, not an SB3 model, an unknown keyword or algorithm, tensors that do
+            not match the architecture or the env's spaces (the message says what the tensors suggest).
+    """
+    algo = str(algo).lower()
+    cls = _sb3_class(algo)
+    p = str(path)
+    label = name or f"{algo}:{Path(p).stem}"
+    if not Path(p).is_file():
+        raise ValueError(f"agent file {p!r} does not exist")
+    spec_kw = _check_keywords(p, algo, kwargs)
+    obs_space = getattr(env, "observation_space", None)
+    act_space = getattr(env, "action_space", None)
+    if obs_space is None or act_space is None:
+        raise ValueError(f"{p!r}: the env has no observation/action space to build the {algo} model from")
+    try:
+        with zipfile.ZipFile(p) as zf:
+            members = set(zf.namelist())
+            if "policy.pth" not in members:
+                raise ValueError(
+                    f"{p!r} has no policy.pth: it is not a Stable-Baselines3 model file (written by model.save)"
+                )
+            described = _from_data_json(zf)
+    except (zipfile.BadZipFile, zipfile.LargeZipFile, EOFError, OSError) as exc:
+        raise ValueError(f"{p!r} is not a valid SB3 model file (corrupt or not a zip archive): {exc}") from exc
+
+    if unsafe_pickle:
+        import warnings
+
+        if spec_kw:
+            raise ValueError(
+                f"{p!r}: the keywords {sorted(spec_kw)} are not used with --unsafe-pickle (the file's own "
+                f"description is unpickled); drop them"
+            )
+        warnings.warn(
+            f"unsafe_pickle: unpickling {p!r} with {cls.__name__}.load can run arbitrary code from the file",
+            UserWarning,
+            stacklevel=2,
+        )
+        try:
+            model = cls.load(p, device=device, custom_objects={"learning_rate": 0.0, "lr_schedule": lambda _: 0.0})
+        except Exception as exc:
+            raise ValueError(f"{p!r}: {cls.__name__}.load failed ({type(exc).__name__}: {exc})") from exc
+        for what, have, want in (
+            ("observation", model.observation_space, obs_space),
+            ("action", model.action_space, act_space),
+        ):
+            if tuple(getattr(have, "shape", ()) or ()) != tuple(getattr(want, "shape", ()) or ()):
+                raise ValueError(
+                    f"{p!r}: the agent's {what} space {have} does not fit the env's {want} (a {algo} agent here acts "
+                    f"on the env's observation directly)"
+                )
+        return SB3Agent(model, label, f"unpickled from {p}")
+
+    from stable_baselines3.common.save_util import load_from_zip_file
+
+    try:
+        _, params, _ = load_from_zip_file(p, device=device, load_data=False)  # torch.load(weights_only=True)
+        sd: dict[str, Any] = dict(params["policy"])
+    except Exception as exc:
+        raise ValueError(
+            f"{p!r}: its policy tensors cannot be read safely ({type(exc).__name__}: {exc}); the file is corrupt "
+            f"or holds more than plain tensors"
+        ) from exc
+    family = _tensor_family(sd)
+    if family is not None and algo not in family:
+        raise ValueError(
+            f"{p!r}: its tensors are those of a {' or '.join(family)} policy, not {algo}; name the algorithm it was "
+            f"trained with, e.g. {family[0]}:{p}"
+        )
+    tensors = _from_tensors(algo, sd)
+    for key in ("activation_fn", "net_arch", "use_sde", "n_critics"):
+        if key in spec_kw and key in described and spec_kw[key] != described[key]:
+            raise ValueError(
+                f"{p!r}: {key}={spec_kw[key]!r} is given, but the file says it was trained with "
+                f"{key}={described[key]!r}"
+            )
+    arch = {**tensors, **{k: v for k, v in described.items() if not k.startswith("_")}, **spec_kw}
+    arch.setdefault("activation_fn", _DEFAULT_ACTIVATION[algo])
+    if arch["activation_fn"] not in _ACTIVATIONS:
+        raise ValueError(
+            f"{p!r}: the file was trained with activation_fn {arch['activation_fn']!r}, which is not one of "
+            f"{', '.join(_ACTIVATIONS)}"
+        )
+    policy_kwargs: dict[str, Any] = {"activation_fn": arch["activation_fn"]}
+    if "net_arch" in arch:
+        policy_kwargs["net_arch"] = arch["net_arch"]
+    extra: dict[str, Any] = {}
+    if algo in _OFF_POLICY:
+        extra.update(buffer_size=1, learning_starts=0)
+        if "n_critics" in arch:
+            policy_kwargs["n_critics"] = arch["n_critics"]
+    if algo == "sac":
+        extra["ent_coef"] = "auto" if "ent_coef_optimizer.pth" in members else 0.1
+    if algo in ("sac", "ppo", "a2c") and "use_sde" in arch:
+        extra["use_sde"] = bool(arch["use_sde"])
+    tried = _fmt_arch({k: v for k, v in arch.items() if k in SB3_AGENT_KEYWORDS})
+    hint = (
+        f"; the tensors suggest {_fmt_arch(tensors)}"
+        + (" (the activation cannot be read from tensors)" if "activation_fn" not in described else "")
+        + f"; pass the architecture as keywords, e.g. {algo}:{p}:{_fmt_arch(tensors).replace(', ', ':')}"
+        if tensors
+        else ""
+    )
+    unsupported = described.get("_unsupported", [])
+    try:
+        model = cls(
+            "MlpPolicy",
+            _SpacesEnv(obs_space, act_space),
+            policy_kwargs=policy_kwargs_from_json(policy_kwargs),
+            device=device,
+            verbose=0,
+            **extra,
+        )
+    except Exception as exc:
+        raise ValueError(f"{p!r}: cannot build a {algo} MlpPolicy with {tried}: {type(exc).__name__}: {exc}") from exc
+    try:
+        model.set_parameters(p, exact_match=True, device=device)
+    except Exception as exc:
+        obs_in = None
+        first = next((v for k, v in sd.items() if k.endswith("0.weight") and len(v.shape) == 2), None)
+        if first is not None:
+            obs_in = int(first.shape[1])
+        env_dim = int(np.prod(obs_space.shape)) if getattr(obs_space, "shape", None) else None
+        where = (
+            f"; the agent observes {obs_in} values but this env gives {env_dim} (it must have been trained on "
+            f"RFAC-Arm2-v0's own observation)"
+            if obs_in is not None and env_dim is not None and algo in _OFF_POLICY + ("ppo", "a2c") and obs_in != env_dim
+            else ""
+        )
+        more = f"; the file's policy_kwargs also set {unsupported}, which is not supported" if unsupported else ""
+        first_line = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+        raise ValueError(
+            f"{p!r}: its tensors do not fit a {algo} MlpPolicy with {tried} ({type(exc).__name__}: "
+            f"{first_line}){where or hint}{more}"
+        ) from exc
+    return SB3Agent(model, label, f"tensors of {p} ({tried})")

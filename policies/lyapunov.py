@@ -3,10 +3,28 @@
 
 All use ``e = q - q_d`` (the paper's update laws are consistent only with this sign).
 
-Anti-windup (all three): *conditional integration*. In an env where the current of either joint saturates,
-the parameter update of that step is skipped (the parameters couple the joints, so both are frozen). While
-the arm receives less torque than commanded the Lyapunov argument does not hold and the update would only
-integrate the deficit; outside saturation the Lyapunov function bounds the estimates.
+Anti-windup and robustness (all three), in this order in every step:
+
+1. *Conditional integration* of the gradient (as before): in an env where the current of either joint saturates the
+   gradient step of eqs. 13, 16, 17/18 is skipped (the parameters couple the joints, so both are frozen). While the
+   arm receives ``tau_cmd + delta`` instead of ``tau_cmd`` the error equations (9, 15) carry the deficit ``delta`` as if
+   it were a parameter error, the Lyapunov argument does not hold and the gradient would integrate the deficit.
+2. *Leakage while saturated* (sigma-modification, Ioannou & Kokotovic 1983, switched on by saturation):
+   ``theta' = -leakage (theta - theta_0)`` [1/s] in the saturated envs, towards the prior ``theta_0`` (the nominal
+   model, or zero without one), integrated exactly (:func:`policies.base.leak_factor`). Freezing alone keeps whatever
+   the estimates had reached when saturation began: wound-up estimates make the command saturate, which freezes them,
+   for good (measured: FAT on the ``fast`` scenario, model term 2.0e4 N m, 100 % saturated from t = 10 s on). The
+   leakage forgets them at the rate ``leakage`` while the loop cannot learn, so the law falls back on its prior and
+   recovers once the torque is achievable again. It is zero while the current does not saturate, so the laws (and
+   their Lyapunov proofs) are unchanged there.
+3. *Parameter projection* onto a convex set that contains the true parameters (Ioannou & Sun, Robust Adaptive Control,
+   1996, Sec. 8.5.2): the estimate is replaced by its Euclidean projection onto the set after every step. Projection
+   onto a convex set containing the truth never increases the distance to it, so ``V`` of eqs. 11/16/17 is not
+   increased by it, and the estimates are bounded by construction whatever the regressors do. The regressor laws
+   use the box ``|p_hat_i - p_0_i| <= p_radius`` (projection onto a box is coordinate-wise clipping); FAT bounds the
+   Euclidean norm of each function's weights so that ``|W^T z(t)|`` stays below a physical bound. The default sets
+   contain every estimate measured on the paper's circle with a wide margin (they never act there: the paper
+   scenario's numbers are unchanged) and bound what saturation can do elsewhere.
 
 Regressors. The 12 lumped coefficients of the paper's Section V (``rfac_gym.COEFFICIENTS``) and the
 Christoffel-form regressor ``Y(q, qd, v, vd) p = M vd + C(q, qd) v + F v`` of :mod:`rfac_gym.lumped`
@@ -29,13 +47,19 @@ from rfac_gym.lumped import COEFFICIENTS, LumpedModel, apply_packed, packed_regr
 from rfac_gym.model import ArmModel
 
 from .base import (
+    DEFAULT_INERTIA_MIN,
     Controller,
     FiniteDifference,
     NominalModel,
+    check_cutoff,
     gain_vector,
     guarded_inverse,
+    leak_factor,
     positive_scalar,
+    report_stability,
     resolve_model,
+    stability_mode,
+    velocity_loop_ratio,
 )
 
 __all__ = ["RegressorAdaptive", "SlotineLi", "FAT", "PAPER_P1"]
@@ -70,13 +94,50 @@ def _initial_parameters(model: NominalModel | None) -> NDArray:
     return np.zeros(12) if model is None else model.coefficients.copy()
 
 
+def _radius(name: str, value: Any, size: int) -> NDArray:
+    """A projection radius: a positive number or ``size`` positive numbers."""
+    arr = np.asarray(value, dtype=np.float64).reshape(-1)
+    if arr.size == 1:
+        arr = np.repeat(arr, size)
+    if arr.shape != (size,) or not np.all(np.isfinite(arr)) or np.any(arr <= 0):
+        raise ValueError(f"{name} must be a positive number or {size} positive numbers, got {value!r}")
+    return arr
+
+
+def _kd_problems(kd: NDArray, lam: NDArray, dt: float, model: NominalModel | None, inertia_min: float) -> list[str]:
+    """Slotine-Li / FAT: the velocity loop has gain ``K_D + M Lambda``; stable at ``dt`` only if every eigenvalue of
+    ``M^-1 K_D dt`` plus ``Lambda dt`` stays below 2 (module :mod:`policies.base`, ``docs/environment.md``)."""
+    ratio = velocity_loop_ratio(kd, dt, model, inertia_min) + float(np.max(lam)) * dt
+    if ratio < 2.0:
+        return []
+    where = (
+        f"the nominal model's inertia over every elbow angle ({model.source or 'model'})"
+        if model is not None
+        else f"M = inertia_min I = {inertia_min:g} kg m^2 (no nominal model)"
+    )
+    return [
+        f"K_D = {kd.tolist()} N m s/rad, Lambda = {lam.tolist()} 1/s at dt = {dt:g} s with {where}: largest eigenvalue of "
+        f"M^-1 K_D dt + Lambda dt = {ratio:.3f}, the sampled velocity loop needs < 2"
+    ]
+
+
 class _ParametricAdaptive(Controller):
-    """Shared state of the two regressor laws: ``p_hat`` per env (n, 12)."""
+    """Shared state of the two regressor laws: ``p_hat`` per env (n, 12), its leakage and projection box."""
 
     #: initial estimate ``p_hat(0)`` (12,); set by the subclass's ``__init__``
     _p0: NDArray[np.float64]
     #: ``dt P2^-1`` (12,); set by the subclass's ``__init__``
     _dt_gamma: NDArray[np.float64]
+    #: fraction of ``p_hat - p_0`` removed per saturated step (leakage); set by :meth:`_robust`
+    _leak: float = 0.0
+
+    def _robust(self, p_radius: Any, leakage: Any) -> None:
+        """Store the projection box ``p_0 +- p_radius`` and the leakage rate [1/s] (module docstring)."""
+        self.p_radius = _radius("p_radius", p_radius, 12)
+        self.leakage = positive_scalar("leakage", leakage, allow_zero=True)
+        self._leak = leak_factor(self.leakage, self.dt)
+        self._lo = self._p0 - self.p_radius
+        self._hi = self._p0 + self.p_radius
 
     def _allocate(self, n: int) -> None:
         self._p = np.zeros((n, 12))
@@ -95,14 +156,18 @@ class _ParametricAdaptive(Controller):
     _freeze_fresh = False
 
     def _update(self, grad: NDArray, delta: NDArray) -> None:
-        """``p_hat -= dt P2^-1 grad`` except in envs that saturate (conditional integration)."""
+        """``p_hat -= dt P2^-1 grad`` except in envs that saturate (conditional integration), where ``p_hat`` leaks
+        towards ``p_0`` instead; then the projection onto the box ``p_0 +- p_radius``."""
         step = grad * self._dt_gamma
-        frozen = np.any(delta != 0.0, axis=1)
-        if self._any_fresh and self._freeze_fresh:
-            frozen |= self._fresh
+        sat = np.any(delta != 0.0, axis=1)
+        frozen = sat | self._fresh if (self._any_fresh and self._freeze_fresh) else sat
         if frozen.any():
             step[frozen] = 0.0
-        self._p -= step
+        p = self._p
+        p -= step
+        if self._leak > 0.0 and sat.any():
+            p[sat] -= self._leak * (p[sat] - self._p0)
+        np.clip(p, self._lo, self._hi, out=p)
 
 
 class RegressorAdaptive(_ParametricAdaptive):
@@ -131,7 +196,20 @@ class RegressorAdaptive(_ParametricAdaptive):
             on the paper's circle (measured: at t = 5.9 s with the current limits, 0.4 s without); 100 tracks
             (4.2 mm RMS from a 30 %-off nominal model).
         m_min: eigenvalue floor of ``M_hat`` for the inverse [kg m^2] (default 0.02).
-        accel_cutoff: low-pass cutoff of the acceleration estimate [Hz] (None: raw backward difference).
+        accel_cutoff: low-pass cutoff of the acceleration estimate [Hz] (None: raw backward difference; must be below
+            the Nyquist frequency ``1 / (2 dt)``).
+        p_radius: half-width of the projection box ``|p_hat_i - p_0_i| <= p_radius`` [kg m^2 for the inertial
+            coefficients, N m s/rad for ``f11, f22``] (scalar or 12 values; default 1: every coefficient of the
+            default arm is below 0.6, and on the paper's circle the estimates stay within ``p_0 +- 0.002``).
+        leakage: rate of the leakage towards ``p_0`` while the current saturates [1/s] (default 1: a time constant of
+            1 s; 0 = conditional integration only). Without it the law's error grows in every 10 s window of the
+            ``fast`` scenario (148, 158, 166, 174, 179, 185 mm): during the few unsaturated steps the gradient sees the
+            error the saturation caused and the estimates drift; with it they stay near ``p_0`` there.
+        check_stability: ``"warn"`` (default), ``"raise"`` or ``"off"``: checks ``Kv dt < 2`` when the law is made
+            (the velocity gain is ``M_hat Kv`` and the law knows no other inertia than ``M_hat``, so the bound
+            ``eig(M^-1 M_hat Kv dt) < 2`` reduces to that).
+
+    Anti-windup: conditional integration, leakage while saturated, projection (module docstring).
 
     Outputs: ``model_term = Y(q, qd, qdd) p_hat`` with the measured ``qdd`` (Figs. 4 a/c);
     ``phi_hat = tau_applied - qdd_pred``, ``qdd_pred = M_hat^-1 (tau_applied - N_hat - F_hat qd)``.
@@ -151,10 +229,15 @@ class RegressorAdaptive(_ParametricAdaptive):
         p2: Any = 100.0,
         m_min: float = 0.02,
         accel_cutoff: float | None = None,
+        p_radius: Any = 1.0,
+        leakage: float = 1.0,
+        check_stability: Any = "warn",
     ) -> None:
         super().__init__(env)
         self.model = resolve_model(model, env, self.name, required=True)
         self._p0 = _initial_parameters(self.model)
+        self._robust(p_radius, leakage)
+        self.check_stability = stability_mode(check_stability)
         self.kp = gain_vector("kp", kp)
         self.kv = gain_vector("kv", kv)
         if isinstance(p1, str):
@@ -183,6 +266,13 @@ class RegressorAdaptive(_ParametricAdaptive):
         self._K = np.zeros((4, 2))
         self._K[[0, 1], [0, 1]] = -self.kp
         self._K[[2, 3], [0, 1]] = -self.kv
+        if self.check_stability != "off":
+            if np.max(self.kv) * self.dt >= 2.0:
+                self.stability_problems = [
+                    f"Kv = {self.kv.tolist()} 1/s at dt = {self.dt:g} s: Kv dt = {np.max(self.kv) * self.dt:.3g}, the "
+                    f"sampled velocity loop needs eig(M^-1 M_hat Kv dt) < 2, i.e. Kv dt < 2 with M = M_hat"
+                ]
+            report_stability(self.name, self.stability_problems, self.check_stability)
 
     def _allocate(self, n: int) -> None:
         super()._allocate(n)
@@ -248,6 +338,21 @@ class SlotineLi(_ParametricAdaptive):
         kd: ``K_D`` per joint [N m s/rad] (default (200, 150), the paper's).
         p2: ``P2`` (scalar or 12 diagonal entries; default 1, the paper's ``P2 = I``).
         m_min: eigenvalue floor of ``M_hat`` when inverting it for ``phi_hat`` only [kg m^2].
+        p_radius: half-width of the projection box ``|p_hat_i - p_0_i| <= p_radius`` [kg m^2, N m s/rad for ``f11,
+            f22``] (scalar or 12 values; default 1; on the paper's circle the estimates stay within ``p_0 +- 0.07``
+            from the nominal model and within 0.36 of zero from zero).
+        leakage: rate of the leakage towards ``p_0`` while the current saturates [1/s] (default 0: conditional
+            integration only). The law does not wind up with the default gains (on the ``fast`` scenario its model
+            term stays below 60 N m, its error flat at 171 mm: its large command there is ``K_D s`` with ``|s|`` up to
+            25 rad/s, not the estimates), and with the paper's ``K_D`` it saturates in a limit cycle 7 % of the time on
+            the paper's circle, where a leakage towards the +20 % nominal model would cost tracking.
+        check_stability: ``"warn"`` (default), ``"raise"`` or ``"off"``: the construction-time check of
+            ``eig(M^-1 K_D dt) + Lambda dt < 2`` with the nominal model (over every elbow angle), or with
+            ``M = inertia_min I`` without one.
+        inertia_min: ``lambda_min(M)`` assumed by that check without a nominal model [kg m^2] (default 0.08, the
+            default arm's; the paper's ``K_D`` gives 2.51 there and 2.06 with the true inertia, so the check warns).
+
+    Anti-windup: conditional integration and projection (module docstring; leakage only if ``leakage > 0``).
 
     Outputs: ``model_term = Y(q, qd, v, vd) p_hat`` (Fig. 5 a/c); ``phi_hat = tau_applied - qdd_pred`` with
     ``qdd_pred = M_hat^-1 (tau_applied - C_hat qd - F_hat qd)``.
@@ -264,12 +369,22 @@ class SlotineLi(_ParametricAdaptive):
         kd: Any = (200.0, 150.0),
         p2: Any = 1.0,
         m_min: float = 0.02,
+        p_radius: Any = 1.0,
+        leakage: float = 0.0,
+        check_stability: Any = "warn",
+        inertia_min: float = DEFAULT_INERTIA_MIN,
     ) -> None:
         super().__init__(env)
         self.model = resolve_model(model, env, self.name)
         self._p0 = _initial_parameters(self.model)
+        self._robust(p_radius, leakage)
         self.lam = gain_vector("lam", lam)
         self.kd = gain_vector("kd", kd)
+        self.check_stability = stability_mode(check_stability)
+        self.inertia_min = positive_scalar("inertia_min", inertia_min)
+        if self.check_stability != "off":
+            self.stability_problems = _kd_problems(self.kd, self.lam, self.dt, self.model, self.inertia_min)
+            report_stability(self.name, self.stability_problems, self.check_stability)
         self.gamma = _gamma("p2", p2, 12)
         self._dt_gamma = self.dt * self.gamma
         self.m_min = positive_scalar("m_min", m_min)
@@ -342,6 +457,26 @@ class FAT(Controller):
         kp, kv: PD gains of eq. 19 (kai; default 100, 10).
         gamma: ``Q^-1`` (kai).
         m_min: eigenvalue floor of ``M_hat`` when inverting it for ``phi_hat`` (huang) [kg m^2].
+        m_max, f_max, n_max: bounds of the projection (huang): ``|M_hat_ij(t)| <= m_max`` [kg m^2] (default 2: three
+            times the default arm's largest inertia eigenvalue, 0.61), ``|F_hat_i(t)| <= f_max`` [N m s/rad] (default
+            1), ``|N_hat_i(t)| <= n_max`` [N m] per joint (default: ``tau_max``, a bias torque the motor cannot produce
+            cannot be compensated). Each function's weights are projected onto the ball ``||w|| <= bound /
+            sqrt(1 + H)``, which guarantees the bound because ``||z(t)||^2 = 1 + H``. On the paper's circle the
+            weights stay below 0.38 (M), 0.09 (F), 0.83 (N) of the radii 0.82, 0.41, 4.1 / 3.1.
+        psi_max: bound of ``|psi_hat_i(t)|`` (kai) [N m] per joint (default ``10 tau_max``; ``psi`` estimates
+            ``phi = tau - qdd``, 12 times the current limit on the ``fast`` scenario; on the paper's circle the weights
+            stay below 40 % of the radius).
+        leakage: rate of the leakage of the weights towards zero while the current saturates [1/s] (default 1; 0 =
+            conditional integration only). Without it (measured on the ``fast`` scenario, 60 s): the few unsaturated
+            steps of the first seconds push ``M_hat`` far off (model term 2.0e4 N m against current limits of 10 and
+            7.5 N m), the command then saturates 100 % of the time, conditional integration freezes the wound-up
+            weights and the error never recovers (219 mm RMS in the first 10 s, 292-324 mm after).
+        check_stability: ``"warn"`` (default), ``"raise"`` or ``"off"``: the construction-time check of the sampled
+            velocity loop, ``eig(M^-1 K_D dt) + Lambda dt < 2`` (huang) or ``Kv dt / lambda_min(M) < 2`` (kai: the torque
+            of eq. 19 has unit inertia), with ``M = inertia_min I`` (FAT has no model).
+        inertia_min: ``lambda_min(M)`` assumed by that check [kg m^2] (default 0.08, the default arm's).
+
+    Anti-windup: conditional integration, leakage while saturated, projection (module docstring).
 
     Outputs: ``model_term = M_hat vd + F_hat v + N_hat`` (huang, Fig. 6 a/c) or ``psi_hat`` (kai);
     ``phi_hat = tau_applied - M_hat^-1 (tau_applied - N_hat - F_hat qd)`` (huang) or ``psi_hat`` (kai).
@@ -366,6 +501,13 @@ class FAT(Controller):
         kv: Any = 10.0,
         gamma: float = 200.0,
         m_min: float = 0.02,
+        m_max: float = 2.0,
+        f_max: float = 1.0,
+        n_max: Any = None,
+        psi_max: Any = None,
+        leakage: float = 1.0,
+        check_stability: Any = "warn",
+        inertia_min: float = DEFAULT_INERTIA_MIN,
     ) -> None:
         super().__init__(env)
         if variant not in FAT_VARIANTS:
@@ -382,6 +524,8 @@ class FAT(Controller):
                     "fat needs the trajectory period for its Fourier basis: the env has none, pass period="
                 )
         self.basis_period = positive_scalar("period", period)
+        if self.harmonics > 0:
+            check_cutoff("the highest basis frequency harmonics / period", self.harmonics / self.basis_period, self.dt)
         if self._ct is None:
             raise ValueError("fat needs the time 't' in the observation_layout")
         self._omega = 2.0 * math.pi / self.basis_period
@@ -395,21 +539,47 @@ class FAT(Controller):
         self.gamma_n = positive_scalar("gamma_n", gamma_n)
         self.gamma = positive_scalar("gamma", gamma)
         self.m_min = positive_scalar("m_min", m_min)
+        tau_max = np.max(np.atleast_2d(self.tau_max), axis=0)  # (2,): the largest over the envs of a VecEnv
+        self.m_max = positive_scalar("m_max", m_max)
+        self.f_max = positive_scalar("f_max", f_max)
+        self.n_max = tau_max.copy() if n_max is None else gain_vector("n_max", n_max)
+        self.psi_max = 10.0 * tau_max if psi_max is None else gain_vector("psi_max", psi_max)
+        self.leakage = positive_scalar("leakage", leakage, allow_zero=True)
+        self._leak = leak_factor(self.leakage, self.dt)
+        self.check_stability = stability_mode(check_stability)
+        self.inertia_min = positive_scalar("inertia_min", inertia_min)
         if variant == "huang":
             self._rows = 8  # M11, M12, M21, M22, F1, F2, N1, N2
             self._dt_g = self.dt * np.array([self.gamma_m] * 4 + [self.gamma_f] * 2 + [self.gamma_n] * 2)
+            bounds = np.r_[np.full(4, self.m_max), np.full(2, self.f_max), self.n_max]
             self._S = np.zeros((4, 2))
             self._S[[0, 1], [0, 1]] = self.lam
             self._S[[2, 3], [0, 1]] = 1.0
+            problems = _kd_problems(self.kd, self.lam, self.dt, None, self.inertia_min)
         else:
             self._rows = 2
             self._dt_g = self.dt * np.full(2, self.gamma)
+            bounds = self.psi_max.copy()
+            ratio = float(np.max(self.kv)) * self.dt / self.inertia_min
+            problems = (
+                []
+                if ratio < 2.0
+                else [
+                    f"Kv = {self.kv.tolist()} at dt = {self.dt:g} s with M = inertia_min I = {self.inertia_min:g} kg m^2: "
+                    f"Kv dt / lambda_min(M) = {ratio:.3f}, the sampled velocity loop needs < 2"
+                ]
+            )
             A = np.block([[np.zeros((2, 2)), np.eye(2)], [-np.diag(self.kp), -np.diag(self.kv)]])
             self.P = scipy.linalg.solve_continuous_lyapunov(A.T, -np.eye(4))
             self._PB = self.P[:, 2:4].copy()  # x @ PB = x^T P B
             self._K = np.zeros((4, 2))
             self._K[[0, 1], [0, 1]] = -self.kp
             self._K[[2, 3], [0, 1]] = -self.kv
+        #: radius of the projection ball of each row's weights: ``bound / sqrt(1 + H)`` (``||z(t)|| = sqrt(1 + H)``)
+        self.weight_radius = bounds / math.sqrt(1.0 + self.harmonics)
+        if self.check_stability != "off":
+            self.stability_problems = problems
+            report_stability(self.name, problems, self.check_stability)
 
     def basis(self, t: NDArray) -> NDArray:
         """``z(t)`` of shape (n, 2 H + 1) for times ``t`` (n,) [s]."""
@@ -474,10 +644,17 @@ class FAT(Controller):
             g = E @ self._PB  # x^T P B
         self._tau_cmd = tau
         step = (g * self._dt_g)[:, :, None] * z[:, None, :]
-        frozen = np.any(delta != 0.0, axis=1)
-        if frozen.any():
-            step[frozen] = 0.0
+        sat = np.any(delta != 0.0, axis=1)
+        if sat.any():
+            step[sat] = 0.0  # conditional integration of the gradient ...
         W -= step
+        if self._leak > 0.0 and sat.any():
+            W[sat] *= 1.0 - self._leak  # ... and leakage towards zero while saturated
+        # projection of every row onto the ball ||w|| <= radius
+        norm = np.sqrt(np.einsum("nrb,nrb->nr", W, W))
+        over = norm > self.weight_radius
+        if over.any():
+            W *= np.where(over, self.weight_radius / np.where(over, norm, 1.0), 1.0)[:, :, None]
         return action
 
     def reference_model_term(self, model: ArmModel) -> NDArray | None:

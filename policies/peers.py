@@ -5,6 +5,11 @@ ADRC's ``b0 = 1 / M_bar``). Both are stable only if ``M_bar`` is not too large: 
 ``M(q)^-1 M_bar`` in (0, 2). The default ``M_bar = (0.12, 0.06)`` kg m^2 was tuned for the default arm (eigenvalues
 of ``M^-1 M_bar`` in [0.15, 0.97] over the paper's circle); with ``model=`` it is designed from the nominal model
 (:func:`design_m_bar`).
+
+Construction-time stability check (``check_stability``, :mod:`policies.base`): ``tdc`` checks ``eig(M^-1 M_bar) < 2``
+with its nominal model (over every elbow angle) or, without one, ``max(M_bar) / inertia_min < 2`` (default
+``inertia_min`` 0.08 kg m^2, the default arm's; the default ``M_bar`` gives 1.5). ``adrc`` has no comparably simple
+bound (its stability depends on ``b0 / b``, ``omega_c``, ``omega_o`` and ``dt`` together) and is not checked.
 """
 
 from __future__ import annotations
@@ -15,7 +20,17 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from .base import Controller, NominalModel, gain_vector, positive_scalar, resolve_model
+from .base import (
+    DEFAULT_INERTIA_MIN,
+    Controller,
+    NominalModel,
+    gain_vector,
+    inertia_matrices,
+    positive_scalar,
+    report_stability,
+    resolve_model,
+    stability_mode,
+)
 
 __all__ = ["TDC", "ADRC", "design_m_bar", "DEFAULT_M_BAR", "eso_gain"]
 
@@ -35,8 +50,7 @@ def design_m_bar(model: NominalModel, scale: float = 1.0) -> NDArray[np.float64]
     c2 = np.cos(np.linspace(-math.pi, math.pi, 73))
     m11, m12, m21, m22 = model.mass_elements(c2)
     M = np.stack([np.stack([m11, m12], -1), np.stack([m21, m22], -1)], -2)
-    Ms = 0.5 * (M + np.swapaxes(M, -1, -2))
-    if np.min(np.linalg.eigvalsh(Ms)) <= 0:
+    if np.min(np.linalg.eigvalsh(inertia_matrices(model))) <= 0:
         raise ValueError(f"the nominal inertia matrix of {model!r} is not positive definite; cannot design M_bar")
     m11c, _, _, m22c = model.mass_elements(np.array([0.0]))
     shape = np.array([m11c[0], m22c[0]])
@@ -64,19 +78,37 @@ class TDC(Controller):
 
     Args:
         env: the environment.
-        model: optional nominal model used only to design ``M_bar`` (:func:`design_m_bar`).
+        model: optional nominal model used to design ``M_bar`` (:func:`design_m_bar`) and by the stability check.
         m_bar: constant diagonal inertia [kg m^2] (default :data:`DEFAULT_M_BAR`, or from ``model``).
         kp, kv: [1/s^2], [1/s] (default 100, 10 as the paper's PD).
+        check_stability: ``"warn"`` (default), ``"raise"`` or ``"off"``: checks ``0 < eig(M^-1 M_bar) < 2`` when the
+            controller is made (module docstring).
+        inertia_min: ``lambda_min(M)`` that check assumes without a nominal model [kg m^2] (default 0.08).
 
     Outputs: ``model_term = h_hat``; ``phi_hat = tau_applied - (tau_applied - h_hat) / M_bar``.
     """
 
     name = "tdc"
 
-    def __init__(self, env: Any, *, model: Any = None, m_bar: Any = None, kp: Any = 100.0, kv: Any = 10.0) -> None:
+    def __init__(
+        self,
+        env: Any,
+        *,
+        model: Any = None,
+        m_bar: Any = None,
+        kp: Any = 100.0,
+        kv: Any = 10.0,
+        check_stability: Any = "warn",
+        inertia_min: float = DEFAULT_INERTIA_MIN,
+    ) -> None:
         super().__init__(env)
         self.model = resolve_model(model, env, self.name)
         self.m_bar = _m_bar(m_bar, self.model)
+        self.check_stability = stability_mode(check_stability)
+        self.inertia_min = positive_scalar("inertia_min", inertia_min)
+        if self.check_stability != "off":
+            self.stability_problems = self._stability_problems()
+            report_stability(self.name, self.stability_problems, self.check_stability)
         self.kp = gain_vector("kp", kp)
         self.kv = gain_vector("kv", kv)
         self._K = np.zeros((4, 2))
@@ -84,6 +116,24 @@ class TDC(Controller):
         self._K[[2, 3], [0, 1]] = -self.kv
         self._inv_dt = 1.0 / self.dt
         self._inv_m = 1.0 / self.m_bar
+
+    def _stability_problems(self) -> list[str]:
+        """``eig(M^-1 M_bar) < 2`` with the nominal model over every elbow angle, else ``max(M_bar) / inertia_min < 2``."""
+        if self.model is not None:
+            M = inertia_matrices(self.model)
+            if np.min(np.linalg.eigvalsh(M)) <= 0:
+                return ["its nominal inertia matrix is not positive definite at every elbow angle"]
+            ratio = float(np.max(np.linalg.eigvals(np.linalg.solve(M, np.diag(self.m_bar)[None])).real))
+            where = "with the nominal model's inertia over every elbow angle"
+        else:
+            ratio = float(np.max(self.m_bar)) / self.inertia_min
+            where = f"with M = inertia_min I = {self.inertia_min:g} kg m^2 (no nominal model)"
+        if ratio < 2.0:
+            return []
+        return [
+            f"M_bar = {self.m_bar.tolist()} kg m^2 {where}: largest eigenvalue of M^-1 M_bar = {ratio:.3f}, the "
+            f"time-delay estimate needs 0 < eig(M^-1 M_bar) < 2"
+        ]
 
     def _allocate(self, n: int) -> None:
         self._qd_prev = np.zeros((n, 2))

@@ -34,6 +34,18 @@ eigenvalues of the linearised sampled closed loop). Hence the defaults: ``a = 80
 experiment) and, for ``m > 1``, poles five times the PD natural frequency ``sqrt(Kp)`` (the paper's "at least five
 times faster"): 50 for ``Kp = 100``.
 
+Construction-time checks. ``order`` must be an integer in ``1 .. MAX_ORDER`` (6): the Lyapunov design below solves a
+Lyapunov equation with the companion matrix of ``(s + a)^m``, whose conditioning grows like ``a^(2m-2)``; with the paper's
+pole rule (``a >= 5 sqrt(Kp)`` = 50) its relative residual is 4e-10 for m = 3, 5e-4 for m = 5 and 8 (meaningless) for
+m = 6, and already with poles at ``2 sqrt(Kp)`` (20) it is 0.3 for m = 7; orders above 6 are therefore refused, and so is
+any design whose residual exceeds :data:`LYAPUNOV_TOLERANCE` (lower the order or the poles). Because the velocity gain ``a_{m-1} + Kv`` grows with the order (``m a``
+for an m-fold pole), at 1 kHz on the default arm only ``m <= 3`` is stable with ``a = 50``: the law checks the sampled
+closed loop when it is made (``check_stability``; :func:`inertia_loop_radius`: the same linearised, zero-order-hold loop as
+:func:`closed_loop_matrix`, on the worst-case decoupled plant ``lambda_min(M) qdd = tau`` with ``lambda_min(M) =
+inertia_min``, default 0.08 kg m^2 = the default arm's; on the paper's circle this reproduces the arm's spectral radius
+to 1e-4) and warns (or refuses) when an eigenvalue modulus reaches 1, quoting the bound above. The law is model-free, so
+``inertia_min`` is the one piece of arm knowledge this check needs; pass your arm's value.
+
 ``"acceleration"`` (the paper's experimental form): ``X`` is computed from the measured acceleration, the backward
 difference of ``e'``, low-pass filtered (first order, ``accel_cutoff`` Hz), and the update law is integrated
 numerically through m integrators. Its extra filter lag costs stability margin.
@@ -85,7 +97,15 @@ from numpy.typing import ArrayLike, NDArray
 
 from rfac_gym.model import ArmModel
 
-from .base import Controller, gain_vector, positive_scalar
+from .base import (
+    DEFAULT_INERTIA_MIN,
+    Controller,
+    check_cutoff,
+    gain_vector,
+    positive_scalar,
+    report_stability,
+    stability_mode,
+)
 
 __all__ = [
     "RFAC",
@@ -94,10 +114,21 @@ __all__ = [
     "lyapunov_design",
     "paper_closed_loop",
     "closed_loop_matrix",
+    "sampled_closed_loop",
+    "inertia_loop_radius",
     "REALISATIONS",
+    "MAX_ORDER",
+    "LYAPUNOV_TOLERANCE",
 ]
 
 REALISATIONS: tuple[str, ...] = ("integrator", "acceleration")
+
+#: Largest order m of eq. 21 a controller accepts (see the module docstring: beyond it the Lyapunov design of eq. 23
+#: is not accurate in double precision for poles faster than the PD poles).
+MAX_ORDER = 6
+
+#: Largest relative residual ``|H^T P2 + P2 H + Q2| / |Q2|`` of the Lyapunov design a controller accepts.
+LYAPUNOV_TOLERANCE = 1e-3
 
 
 def pole_coefficients(order: int, poles: float | Sequence[float]) -> NDArray[np.float64]:
@@ -301,6 +332,16 @@ class RFAC(Controller):
             array ``[[K_e, K_e'] per joint]``.
         q1, q2: weights ``Q1 = q1 I``, ``Q2 = q2 I`` of the Lyapunov design.
         anti_windup: tell the estimator the saturation deficit (default True; see the module docstring).
+        check_stability: check the sampled closed loop when the controller is made: ``"warn"`` (default; a
+            :class:`policies.base.StabilityWarning`), ``"raise"`` (``ValueError``) or ``"off"`` (``True`` = ``"warn"``,
+            ``False`` = ``"off"``); the problems found are in ``stability_problems``.
+        inertia_min: ``lambda_min(M)`` the stability check assumes [kg m^2] (default 0.08, the default arm's smallest
+            inertia eigenvalue over the paper's circle; the law itself never uses it).
+
+    Raises:
+        ValueError: ``order`` outside ``1 .. MAX_ORDER`` (6), a Lyapunov design that cannot be solved accurately
+            (relative residual above :data:`LYAPUNOV_TOLERANCE`), an ``accel_cutoff`` at or above the Nyquist
+            frequency ``1 / (2 dt)``, or (``check_stability="raise"``) a predictably unstable sampled loop.
 
     Needs to know: nothing about the arm (dt and the torque per unit action only). ``phi_hat`` is the estimate of
     eq. 19; ``model_term = phi_hat``; no parameter estimates.
@@ -322,18 +363,31 @@ class RFAC(Controller):
         q1: float = 1.0,
         q2: float = 1.0,
         anti_windup: bool = True,
+        check_stability: Any = "warn",
+        inertia_min: float = DEFAULT_INERTIA_MIN,
     ) -> None:
         super().__init__(env)
+        if isinstance(order, bool) or not isinstance(order, (int, np.integer)) or not 1 <= order <= MAX_ORDER:
+            raise ValueError(
+                f"order must be an integer in 1 .. {MAX_ORDER} (the order m of eq. 21; above {MAX_ORDER} the Lyapunov "
+                f"design of eq. 23 is not accurate in double precision for poles faster than the PD poles), got {order!r}"
+            )
         self.kp = gain_vector("kp", kp)
         self.kv = gain_vector("kv", kv)
         if a is None:
             a = 80.0 if order == 1 else 5.0 * math.sqrt(float(np.max(self.kp)))
         self.acoef = pole_coefficients(order, a)
         self.order = int(order)
+        #: the poles of eq. 21 [rad/s] (positive numbers: the roots are at ``-poles``)
+        self.poles = np.broadcast_to(np.asarray(a, dtype=np.float64).reshape(-1), (self.order,)).copy()
         if realisation not in REALISATIONS:
             raise ValueError(f"realisation must be one of {REALISATIONS}, got {realisation!r}")
         self.realisation = realisation
         self.accel_cutoff = None if accel_cutoff is None else positive_scalar("accel_cutoff", accel_cutoff)
+        if self.accel_cutoff is not None:
+            check_cutoff("accel_cutoff", self.accel_cutoff, self.dt)
+        self.check_stability = stability_mode(check_stability)
+        self.inertia_min = positive_scalar("inertia_min", inertia_min)
         self.q1 = positive_scalar("q1", q1)
         self.q2 = positive_scalar("q2", q2)
         if not isinstance(anti_windup, (bool, np.bool_)):
@@ -342,6 +396,17 @@ class RFAC(Controller):
         self.designs: list[LyapunovDesign] = [
             lyapunov_design(self.kp[j], self.kv[j], self.acoef, self.q1, self.q2) for j in range(2)
         ]
+        for j, d in enumerate(self.designs):
+            res = max(
+                float(np.abs(X.T @ P + P @ X + Q).max() / np.abs(Q).max())
+                for P, Q, X in ((d.P1, d.Q1, d.A), (d.P2, d.Q2, d.H))
+            )
+            if not res <= LYAPUNOV_TOLERANCE:
+                raise ValueError(
+                    f"order={self.order} with poles at -{self.poles.tolist()} rad/s: "
+                    f"the Lyapunov design of eq. 23 (joint {j + 1}) cannot be solved accurately in double precision "
+                    f"(relative residual {res:.2g} > {LYAPUNOV_TOLERANCE:g}); use a lower order or slower poles a"
+                )
         if isinstance(f_gain, str):
             if f_gain == "lyapunov":
                 K = np.array([d.K for d in self.designs])
@@ -375,6 +440,26 @@ class RFAC(Controller):
         self.n_states = ns
         self.matrices = [_probe(self._law, self._init, p, ns) for p in self._laws]
         self._build(ns)
+        if self.check_stability != "off":
+            self.stability_problems = self._stability_problems()
+            report_stability(self.name, self.stability_problems, self.check_stability)
+
+    def _stability_problems(self) -> list[str]:
+        """The construction-time check (module docstring): the sampled loop on ``inertia_min qdd = tau``."""
+        g_tau, g_state = self.feedback_matrices()
+        rho = inertia_loop_radius(g_tau, g_state, self.inertia_min, self.dt)
+        if rho < 1.0:
+            return []
+        vel = (self.acoef[-1] + self.kv) * self.dt
+        j = int(np.argmax(vel))
+        bound = 2.0 * self.inertia_min
+        verdict = ">=" if vel[j] >= bound else "<"
+        return [
+            f"order={self.order}, a_{{m-1}} = {self.acoef[-1]:g}, Kv = {self.kv[j]:g}, dt = {self.dt:g} s on an arm with "
+            f"lambda_min(M) = inertia_min = {self.inertia_min:g} kg m^2: largest eigenvalue modulus of the sampled closed "
+            f"loop {rho:.4f} (must be < 1); the bound (a_{{m-1}} + Kv) dt < 2 lambda_min(M) gives "
+            f"({self.acoef[-1]:g} + {self.kv[j]:g}) * {self.dt:g} = {vel[j]:.4g} {verdict} {bound:.4g}"
+        ]
 
     def _build(self, ns: int) -> None:
         """Assemble the vectorised law from the per-joint matrices.
@@ -511,6 +596,12 @@ def closed_loop_matrix(
         Jt[:, k] = (model.forward_dynamics(q, qd, tau0 + dv) - model.forward_dynamics(q, qd, tau0 - dv)) / (2 * eps)
     Ac = np.block([[np.zeros((2, 2)), np.eye(2)], [Jq, Jqd]])
     Bc = np.vstack([np.zeros((2, 2)), Jt])
+    return sampled_closed_loop(g_tau, g_state, Ac, Bc, dt)
+
+
+def sampled_closed_loop(g_tau: NDArray, g_state: NDArray, Ac: NDArray, Bc: NDArray, dt: float) -> NDArray[np.float64]:
+    """The zero-order-hold discretisation at ``dt`` of the linear plant ``[e, e']' = Ac [e, e'] + Bc delta_tau`` (4 x 4,
+    4 x 2) closed with ``delta_tau = g_tau @ [e, e', xi]``, ``xi+ = g_state @ [e, e', xi]``."""
     big = np.zeros((6, 6))
     big[:4, :4] = Ac
     big[:4, 4:] = Bc
@@ -518,4 +609,17 @@ def closed_loop_matrix(
     Phi, Gam = Ed[:4, :4], Ed[:4, 4:]
     ns = g_state.shape[0]
     top = np.hstack([Phi, np.zeros((4, ns))]) + Gam @ g_tau
-    return np.vstack([top, g_state])
+    return np.asarray(np.vstack([top, g_state]), dtype=np.float64)
+
+
+def inertia_loop_radius(g_tau: NDArray, g_state: NDArray, inertia: float | ArrayLike, dt: float) -> float:
+    """Spectral radius of the sampled closed loop on the decoupled plant ``diag(inertia) qdd = tau`` [kg m^2].
+
+    The worst case of the velocity-gain bound is the smallest inertia, so with ``inertia = lambda_min(M)`` this is the
+    model-free stability check of :class:`RFAC` (Coriolis and friction terms are neglected; on the default arm along
+    the paper's circle it agrees with :func:`closed_loop_matrix` to 1e-4). Stable iff the result is below 1.
+    """
+    inv = 1.0 / np.broadcast_to(np.asarray(inertia, dtype=np.float64), (2,))
+    Ac = np.block([[np.zeros((2, 2)), np.eye(2)], [np.zeros((2, 2)), np.zeros((2, 2))]])
+    Bc = np.vstack([np.zeros((2, 2)), np.diag(inv)])
+    return float(np.max(np.abs(np.linalg.eigvals(sampled_closed_loop(g_tau, g_state, Ac, Bc, dt)))))

@@ -6,7 +6,7 @@ imports it for you).
 
 from gymnasium.envs.registration import register, registry
 
-from .env import OBSERVATION_LAYOUT, RFACArm2Env, make_disturbance
+from .env import OBSERVATION_BOUNDS, OBSERVATION_LAYOUT, ResetNeededError, RFACArm2Env, make_disturbance
 from .lumped import BASE_PARAMETERS, COEFFICIENTS, LumpedModel
 from .model import COEFFICIENT_FORMULAS, ArmModel, ArmParams
 from .sim import ArmSimulation
@@ -31,6 +31,8 @@ __all__ = [
     "ArmSimulation",
     "RFACArm2Env",
     "OBSERVATION_LAYOUT",
+    "OBSERVATION_BOUNDS",
+    "ResetNeededError",
     "make_disturbance",
     "Trajectory",
     "CircleTrajectory",
@@ -44,4 +46,4 @@ __all__ = [
 ENV_ID = "RFAC-Arm2-v0"
 
 if ENV_ID not in registry:
-    register(id=ENV_ID, entry_point="rfac_gym.env:RFACArm2Env")
+    register(id=ENV_ID, entry_point="rfac_gym.env:RFACArm2Env", vector_entry_point="rfac_gym.vector:RFACArm2VectorEnv")

@@ -26,6 +26,7 @@ __all__ = [
     "COEFFICIENT_FILE_KEYS",
     "coefficients_dict",
     "read_coefficients",
+    "read_json_file",
     "load_coefficients",
     "save_coefficients",
 ]
@@ -120,13 +121,15 @@ def coefficients_dict(values: ArrayLike | Mapping[str, Any], where: str = "coeff
     out: dict[str, float] = {}
     for k in COEFFICIENTS:
         v = values[k]
-        if (
-            isinstance(v, bool)
-            or not isinstance(v, (int, float, np.floating, np.integer))
-            or not math.isfinite(float(v))
-        ):
+        if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, float, np.floating, np.integer)):
             raise ValueError(f"{where}: coefficient {k!r} must be a finite number, got {v!r}")
-        out[k] = float(v)
+        try:
+            f = float(v)
+        except OverflowError:  # an integer beyond the float range
+            f = math.inf
+        if not math.isfinite(f):
+            raise ValueError(f"{where}: coefficient {k!r} must be a finite number, got {v!r}")
+        out[k] = f
     return out
 
 
@@ -149,26 +152,67 @@ def read_coefficients(doc: Any, where: str = "coefficient file") -> dict[str, fl
             f"{where}: missing key 'coefficients' (an object {{NAME: value}} with NAME in {list(COEFFICIENTS)})"
         )
     if "arm" in doc:
-        ArmParams.from_dict(doc["arm"])  # validates field names and values
+        if not isinstance(doc["arm"], Mapping):
+            raise ValueError(f"{where}: 'arm' must be an object of ArmParams fields, got {doc['arm']!r}")
+        try:
+            ArmParams.from_dict(doc["arm"])  # validates field names and values
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"{where}: 'arm': {exc}") from None
+    if "method" in doc and not isinstance(doc["method"], str):
+        raise ValueError(f"{where}: 'method' must be a string, got {doc['method']!r}")
     if not isinstance(doc["coefficients"], Mapping):
         raise ValueError(f"{where}: 'coefficients' must be an object {{NAME: value}} with NAME in {list(COEFFICIENTS)}")
     return coefficients_dict(doc["coefficients"], f"{where}: 'coefficients'")
 
 
-def load_coefficients(path: str | os.PathLike[str]) -> dict[str, float]:
-    """Read and validate a coefficient file (plain JSON, never a pickle); see :func:`read_coefficients`."""
+def read_json_file(path: str | os.PathLike[str], what: str = "file") -> Any:
+    """Parse a UTF-8 JSON file (a UTF-8 byte-order mark is allowed).
+
+    Raises:
+        ValueError: naming ``what``, the file and the problem: missing, a directory, unreadable, not UTF-8
+            (with the byte offset) or not valid JSON (with line and column).
+    """
     import json
 
     path = Path(path)
+    label = f"{what} {str(path)!r}"
     try:
-        text = path.read_text(encoding="utf-8")
+        data = path.read_bytes()
     except FileNotFoundError:
-        raise ValueError(f"coefficient file {str(path)!r} does not exist") from None
+        raise ValueError(f"{label} does not exist") from None
+    except IsADirectoryError:
+        raise ValueError(f"{label} is a directory, not a file") from None
+    except OSError as exc:
+        if path.is_dir():  # Windows reports a directory as PermissionError
+            raise ValueError(f"{label} is a directory, not a file") from None
+        raise ValueError(f"{label} cannot be read: {exc.strerror or exc}") from None
+    bom = 3 if data.startswith(b"\xef\xbb\xbf") else 0  # a UTF-8 byte-order mark (some editors write one)
     try:
-        doc = json.loads(text)
+        text = data[bom:].decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ValueError(
+            f"{label} is not UTF-8 text (byte {data[bom + exc.start]:#04x} at offset {bom + exc.start}); it must be "
+            "a UTF-8 JSON file"
+        ) from None
+    try:
+        return json.loads(text)
     except json.JSONDecodeError as exc:
-        raise ValueError(f"{path}: not valid JSON ({exc})") from None
-    return read_coefficients(doc, str(path))
+        raise ValueError(f"{label} is not valid JSON: {exc.msg} at line {exc.lineno}, column {exc.colno}") from None
+    except RecursionError:
+        raise ValueError(f"{label} is not usable JSON: nested too deeply") from None
+    except ValueError as exc:  # e.g. an integer literal beyond Python's digit limit
+        raise ValueError(f"{label} is not usable JSON: {exc}") from None
+
+
+def load_coefficients(path: str | os.PathLike[str]) -> dict[str, float]:
+    """Read and validate a coefficient file (plain UTF-8 JSON, never a pickle); see :func:`read_coefficients`.
+
+    Raises:
+        ValueError: naming the file and the problem: missing, a directory, unreadable, not UTF-8, not JSON, or
+            a bad document (see :func:`read_coefficients`).
+    """
+    doc = read_json_file(path, "coefficient file")
+    return read_coefficients(doc, f"coefficient file {str(Path(path))!r}")
 
 
 def save_coefficients(

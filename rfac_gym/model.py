@@ -137,6 +137,22 @@ class ArmParams:
                 raise ValueError(
                     f"ArmParams.{c} must lie in [0, {length}] = [0, {getattr(self, length)}], got {getattr(self, c)!r}"
                 )
+        try:  # the derived inertias and limits (what the simulation and the model use) must be finite too
+            derived = (
+                *self.link1_rigid_body(),
+                *self.link2_rigid_body(),
+                *self.hub_inertia,
+                *self.tau_max,
+                self.l1 * self.l1 * (self.m2 + self.payload),
+            )
+            finite = all(math.isfinite(float(v)) for v in derived)
+        except OverflowError:
+            finite = False
+        if not finite:
+            raise ValueError(
+                "ArmParams: the derived link inertias, hub inertias or torque limits overflow; the values are "
+                f"too large to simulate ({self!r})"
+            )
 
     # -- construction helpers -------------------------------------------------------------------
     @classmethod

@@ -1,7 +1,10 @@
-"""Headless rendering of the arm into an RGB array with numpy only (no display, no extra dependency)."""
+"""Rendering of the arm: an RGB array with numpy only (no display, no extra dependency), and the display check
+for ``render_mode="human"`` (a matplotlib window)."""
 
 from __future__ import annotations
 
+import os
+import sys
 from collections.abc import Callable
 
 import numpy as np
@@ -11,6 +14,63 @@ from .model import ArmModel
 
 SIZE = 400
 _BG = np.array([250, 250, 250], dtype=np.uint8)
+
+#: matplotlib backends that draw to files or memory only (no window), as matplotlib's backend registry lists them.
+NON_INTERACTIVE_BACKENDS = frozenset({"agg", "cairo", "pdf", "pgf", "ps", "svg", "template"})
+#: Where the X11/Wayland variables decide whether a window can open (not macOS or Windows).
+_X11_PLATFORMS = ("linux", "freebsd", "openbsd", "netbsd", "sunos", "aix")
+
+
+def display_problem() -> str | None:
+    """Why a window cannot open in this process, from the environment alone (cheap); ``None`` if it may."""
+    if sys.platform.startswith(_X11_PLATFORMS) and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+        return "no display is available (neither DISPLAY nor WAYLAND_DISPLAY is set)"
+    backend = os.environ.get("MPLBACKEND", "")
+    if backend.lower() in NON_INTERACTIVE_BACKENDS:
+        return f"MPLBACKEND={backend!r} selects a matplotlib backend that cannot open a window"
+    return None
+
+
+def available_render_modes() -> list[str]:
+    """The render modes this process can serve: ``"rgb_array"`` always, ``"human"`` only with a display."""
+    return ["rgb_array"] if display_problem() is not None else ["human", "rgb_array"]
+
+
+def _matplotlib_backend() -> str:
+    import matplotlib
+    import matplotlib.pyplot  # resolves the automatic backend choice
+
+    return str(matplotlib.get_backend())
+
+
+def check_human_rendering() -> None:
+    """Fail now, with the reason and the alternative, if ``render_mode="human"`` could not show a window.
+
+    Raises:
+        ValueError: naming ``render_mode`` and the missing display (or non-interactive matplotlib backend).
+        gymnasium.error.DependencyNotInstalled: matplotlib is not installed.
+    """
+    problem = display_problem()
+    if problem is None:
+        try:
+            backend = _matplotlib_backend()
+        except ImportError as exc:
+            from gymnasium.error import DependencyNotInstalled
+
+            raise DependencyNotInstalled(
+                f"render_mode='human' draws with matplotlib, which is not installed ({exc}); `pip install "
+                "matplotlib`, or use render_mode='rgb_array' (numpy only)"
+            ) from exc
+        name = backend.lower()
+        if name in NON_INTERACTIVE_BACKENDS or "inline" in name:
+            problem = f"matplotlib's backend {backend!r} cannot open a window"
+    if problem is not None:
+        raise ValueError(
+            f"render_mode='human' opens a matplotlib window, but {problem}. Use render_mode='rgb_array' instead: "
+            "it works headless and env.render() returns each frame as a (400, 400, 3) uint8 array (e.g. "
+            "gymnasium.wrappers.RecordVideo saves them as a video); or run with a display and an interactive "
+            "matplotlib backend (e.g. MPLBACKEND=TkAgg or QtAgg)."
+        )
 
 
 def _paint_segment(

@@ -15,6 +15,7 @@ disturbance torque are evaluated from the velocities at the start of each subste
 from __future__ import annotations
 
 import math
+import weakref
 from collections.abc import Callable, Sequence
 
 import numpy as np
@@ -34,6 +35,18 @@ try:  # Fast path: pymunk's cffi bindings, skipping per-call Python bookkeeping 
     )
 except ImportError:  # pragma: no cover
     _lib, _FAST = None, False
+
+
+def _release(space: pymunk.Space) -> None:
+    """Take the joints and bodies out of a space that is about to be dropped.
+
+    pymunk frees a space by iterating over its contents with Python callbacks while Chipmunk holds the space
+    locked; a garbage collection that starts inside such a callback can finalise a joint of that same space
+    (pymunk bodies and joints form reference cycles), and Chipmunk then aborts the whole process ("Failed
+    condition: !space->locked"). An emptied space has nothing to iterate over.
+    """
+    space.remove(*space.constraints)
+    space.remove(*space.bodies)
 
 
 class ArmSimulation:
@@ -59,6 +72,9 @@ class ArmSimulation:
 
     def reset(self, q: ArrayLike = (0.0, 0.0), qd: ArrayLike = (0.0, 0.0)) -> None:
         """Rebuild the space (no solver state carries over) with the arm at ``q`` [rad], ``qd`` [rad/s]."""
+        release = getattr(self, "_release", None)
+        if release is not None:
+            release()  # empties the previous space now (see _release)
         p = self.params
         q1, q2 = (float(v) for v in np.asarray(q, dtype=np.float64))
         w1, w2 = (float(v) for v in np.asarray(qd, dtype=np.float64))
@@ -91,6 +107,8 @@ class ArmSimulation:
         space.add(b1, b2, j1, j2)
         space.step(0.0)  # lets pymunk validate the bodies once
         self.space, self.link1, self.link2 = space, b1, b2
+        self._release = weakref.finalize(self, _release, space)
+        self._release.atexit = False
         self._fast = _FAST and hasattr(space, "_space") and hasattr(b1, "_body")
         if self._fast:
             self._cspace, self._cb1, self._cb2 = space._space, b1._body, b2._body

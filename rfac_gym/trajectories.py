@@ -8,7 +8,7 @@ shape ``t.shape + (2,)``. The classes here compute every derivative analytically
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Collection, Mapping, Sequence
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
@@ -24,9 +24,107 @@ __all__ = [
     "evaluate_trajectory",
     "make_trajectory",
     "DEFAULT_FOURIER",
+    "circle_option_conflicts",
 ]
 
 Triple = tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]
+
+
+# -- argument checks shared with rfac_gym.env ----------------------------------------------------------------
+def is_real(value: Any) -> bool:
+    """True for a real number: ``int``, ``float`` or a numpy integer/floating scalar; never ``bool`` or ``str``."""
+    return isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, (bool, np.bool_))
+
+
+def _fmt(x: float) -> str:
+    return f"{x:g}"
+
+
+def check_real(
+    name: str,
+    value: Any,
+    *,
+    low: float | None = None,
+    high: float | None = None,
+    low_open: bool = False,
+    high_open: bool = False,
+    nonzero: bool = False,
+    unit: str = "",
+) -> float:
+    """``value`` as a finite ``float`` in the given range, else ``ValueError`` naming ``name`` and the range.
+
+    Accepts ``int``, ``float`` and numpy integer/floating scalars (``np.float32(0.001)``, ``np.int64(2)``);
+    rejects ``bool``, strings, arrays and everything else.
+    """
+    rng = ""
+    if low is not None and high is not None:
+        rng = f" in {'(' if low_open else '['}{_fmt(low)}, {_fmt(high)}{')' if high_open else ']'}"
+    elif low is not None:
+        rng = f" {'>' if low_open else '>='} {_fmt(low)}"
+    elif high is not None:
+        rng = f" {'<' if high_open else '<='} {_fmt(high)}"
+    rule = f"a finite{', non-zero' if nonzero else ''} real number{rng}" + (f" [{unit}]" if unit else "")
+    if not is_real(value):
+        raise ValueError(
+            f"{name} must be {rule} (int, float or a numpy scalar; not bool or str), "
+            f"got {value!r} ({type(value).__name__})"
+        )
+    try:
+        v = float(value)
+    except OverflowError:  # a Python int beyond the float range
+        v = math.inf
+    if (
+        not math.isfinite(v)
+        or (low is not None and (v <= low if low_open else v < low))
+        or (high is not None and (v >= high if high_open else v > high))
+        or (nonzero and v == 0.0)
+    ):
+        raise ValueError(f"{name} must be {rule}, got {value!r}")
+    return v
+
+
+def check_pair(name: str, value: Any, unit: str = "") -> tuple[float, float]:
+    """Two finite real numbers (a list, tuple or numpy array of shape ``(2,)``) as floats, else ``ValueError``."""
+    what = (
+        f"{name} must be two finite real numbers{f' [{unit}]' if unit else ''} (a list, tuple or array of shape (2,))"
+    )
+    items: list[Any]
+    if isinstance(value, np.ndarray):
+        if value.shape != (2,) or value.dtype.kind not in "iuf":
+            raise ValueError(f"{what}, got an array of shape {value.shape} and dtype {value.dtype}")
+        items = [value[0], value[1]]
+    elif isinstance(value, (str, bytes, Mapping)) or not isinstance(value, (Sequence, Collection)):
+        raise ValueError(f"{what}, got {value!r} ({type(value).__name__})")
+    else:
+        items = list(value)
+        if len(items) != 2 or not all(is_real(x) for x in items):
+            raise ValueError(f"{what}, got {value!r}")
+    try:
+        out = (float(items[0]), float(items[1]))
+    except OverflowError:
+        out = (math.inf, math.inf)
+    if not (math.isfinite(out[0]) and math.isfinite(out[1])):
+        raise ValueError(f"{what}, got {value!r}")
+    return out
+
+
+def check_sign(name: str, value: Any) -> int:
+    """``+1`` or ``-1`` (an int, or a real number equal to it; not bool), else ``ValueError`` naming ``name``."""
+    if not is_real(value) or value not in (1, -1):
+        raise ValueError(f"{name} must be +1 or -1, got {value!r}")
+    return 1 if value == 1 else -1
+
+
+def _real_array(name: str, value: Any) -> NDArray[np.float64]:
+    if isinstance(value, (str, bytes, Mapping)):
+        raise ValueError(f"{name} must be an array of real numbers, got {value!r}")
+    try:
+        raw = np.asarray(value)
+    except (TypeError, ValueError) as exc:  # ragged nesting
+        raise ValueError(f"{name} must be an array of real numbers, got {value!r}") from exc
+    if raw.dtype.kind not in "iuf":
+        raise ValueError(f"{name} must be an array of real numbers, got {value!r} (dtype {raw.dtype})")
+    return np.asarray(raw, dtype=np.float64)
 
 
 @runtime_checkable
@@ -78,10 +176,11 @@ class CircleTrajectory:
         omega: angular rate of the reference on the circle [rad/s]; paper: 4. Negative runs clockwise.
         phase: angle of the reference point at ``t = 0`` [rad].
         elbow: +1 (``q2 >= 0``) or -1 branch of the inverse kinematics.
-        margin: minimum distance [m] the circle must keep from the workspace boundary (singularities).
+        margin: minimum distance [m] (> 0) the circle must keep from the workspace boundary (singularities).
 
     Raises:
-        ValueError: if the circle leaves the reachable annulus (with the margin) or a value is invalid.
+        ValueError: if the circle leaves the reachable annulus (with the margin) or a value is invalid (not a
+            finite real number, ``bool`` or ``str``, out of range); the message names the argument.
     """
 
     def __init__(
@@ -95,18 +194,12 @@ class CircleTrajectory:
         margin: float = 0.005,
     ) -> None:
         self.model = arm if isinstance(arm, ArmModel) else ArmModel(arm)
-        c = np.asarray(center, dtype=np.float64)
-        if c.shape != (2,) or not np.all(np.isfinite(c)):
-            raise ValueError(f"center must be two finite numbers [m], got {center!r}")
-        for name, val in (("radius", radius), ("omega", omega), ("phase", phase), ("margin", margin)):
-            if not math.isfinite(float(val)):
-                raise ValueError(f"{name} must be finite, got {val!r}")
-        if radius <= 0:
-            raise ValueError(f"radius must be > 0 m, got {radius!r}")
-        if omega == 0:
-            raise ValueError("omega must be non-zero [rad/s]")
-        if elbow not in (1, -1):
-            raise ValueError(f"elbow must be +1 or -1, got {elbow!r}")
+        c = np.array(check_pair("center", center, "m"), dtype=np.float64)
+        radius = check_real("radius", radius, low=0.0, low_open=True, unit="m")
+        omega = check_real("omega", omega, nonzero=True, unit="rad/s")
+        phase = check_real("phase", phase, unit="rad")
+        margin = check_real("margin", margin, low=0.0, low_open=True, unit="m")  # 0 admits a singular point
+        elbow = check_sign("elbow", elbow)
         self.center, self.radius, self.omega = c, float(radius), float(omega)
         self.phase, self.elbow = float(phase), int(elbow)
         l1, l2 = self.model.params.l1, self.model.params.l2
@@ -115,7 +208,7 @@ class CircleTrajectory:
         inner, outer = abs(l1 - l2) + margin, l1 + l2 - margin
         if r_max > outer or r_min < inner:
             raise ValueError(
-                f"circle (center {tuple(c)}, radius {radius}) spans distances [{r_min:.4f}, {r_max:.4f}] m "
+                f"circle (center {tuple(c.tolist())}, radius {radius}) spans distances [{r_min:.4f}, {r_max:.4f}] m "
                 f"from the base; the workspace with margin {margin} m is [{inner:.4f}, {outer:.4f}] m"
             )
 
@@ -164,17 +257,14 @@ class FourierTrajectory:
     """
 
     def __init__(self, a: ArrayLike, b: ArrayLike, omega_f: float, q0: ArrayLike = (0.0, 0.0)) -> None:
-        self.a = np.atleast_2d(np.asarray(a, dtype=np.float64))
-        self.b = np.atleast_2d(np.asarray(b, dtype=np.float64))
-        self.q0 = np.asarray(q0, dtype=np.float64)
-        if self.a.shape != self.b.shape or self.a.shape[0] != 2:
+        self.a = np.atleast_2d(_real_array("a", a))
+        self.b = np.atleast_2d(_real_array("b", b))
+        self.q0 = np.array(check_pair("q0", q0, "rad"), dtype=np.float64)
+        if self.a.shape != self.b.shape or self.a.ndim != 2 or self.a.shape[0] != 2:
             raise ValueError(f"a and b must both have shape (2, N); got {self.a.shape} and {self.b.shape}")
-        if self.q0.shape != (2,):
-            raise ValueError(f"q0 must have shape (2,), got {self.q0.shape}")
-        if not (np.all(np.isfinite(self.a)) and np.all(np.isfinite(self.b)) and np.all(np.isfinite(self.q0))):
-            raise ValueError("Fourier coefficients and offset must be finite")
-        if not math.isfinite(omega_f) or omega_f <= 0:
-            raise ValueError(f"omega_f must be a finite positive frequency [rad/s], got {omega_f!r}")
+        if not (np.all(np.isfinite(self.a)) and np.all(np.isfinite(self.b))):
+            raise ValueError("Fourier coefficients a and b must be finite")
+        omega_f = check_real("omega_f", omega_f, low=0.0, low_open=True, unit="rad/s")
         self.omega_f = float(omega_f)
 
     @property
@@ -237,6 +327,21 @@ class SumTrajectory:
         return q, qd, qdd
 
 
+def shortest_period(traj: Any) -> float | None:
+    """Period [s] of the fastest periodic component of ``traj`` (``None`` if it declares none).
+
+    A circle: its period; a Fourier series: the period of its highest harmonic; a sum: the shortest of its parts';
+    any other callable: its ``period`` attribute if it has one.
+    """
+    if isinstance(traj, FourierTrajectory):
+        return traj.period / max(traj.harmonics, 1)
+    if isinstance(traj, SumTrajectory):
+        periods = [p for p in (shortest_period(part) for part in traj.parts) if p is not None]
+        return min(periods) if periods else None
+    period: Any = getattr(traj, "period", None)
+    return float(period) if is_real(period) else None
+
+
 #: Default excitation of eq. 24 (5 harmonics, base frequency 0.2 Hz, period 5 s), hand-chosen to span the
 #: workspace around q = (0, 1.2) rad within |q - q0| <= 0.8 rad and |qd| below 4 rad/s.
 DEFAULT_FOURIER: dict[str, Any] = {
@@ -256,6 +361,45 @@ def _check_keys(cls: type, spec: dict[str, Any], kind: str) -> None:
         raise ValueError(f"unknown key(s) {unknown} for a {kind} trajectory; valid: {valid}")
 
 
+_KINDS = "'circle', 'fourier', 'circle+fourier', a dict {'type': ..., ...} or a callable t -> (q_d, qd_d, qdd_d)"
+
+
+def _parse_spec(spec: Any) -> tuple[str, dict[str, Any]] | None:
+    """``(kind, keys)`` of a name or dict spec; ``None`` for a callable. Raises ``ValueError`` for anything else."""
+    if callable(spec) and not isinstance(spec, (str, dict)):
+        return None
+    if isinstance(spec, str):
+        spec = {"type": spec}
+    if not isinstance(spec, dict):
+        raise ValueError(f"trajectory must be {_KINDS}; got {spec!r} ({type(spec).__name__})")
+    spec = dict(spec)
+    kind = spec.pop("type", "circle")
+    if kind not in ("circle", "fourier", "circle+fourier"):
+        raise ValueError(f"unknown trajectory type {kind!r}; valid: 'circle', 'fourier', 'circle+fourier'")
+    if kind == "circle+fourier":
+        extra = set(spec) - {"circle", "fourier"}
+        if extra:
+            raise ValueError(f"unknown key(s) {sorted(extra)} for circle+fourier; valid: ['circle', 'fourier']")
+        for part in ("circle", "fourier"):
+            if not isinstance(spec.get(part, {}), dict):
+                raise ValueError(f"circle+fourier: {part!r} must be a dict of {part} options, got {spec[part]!r}")
+    return kind, spec
+
+
+def circle_option_conflicts(spec: Any, options: Collection[str]) -> tuple[list[str], list[str]]:
+    """Which circle options :func:`make_trajectory` would not take from its keywords for ``spec``.
+
+    Returns ``(ignored, duplicated)``: the options that ``spec`` has no circle for (``"fourier"``, a fourier dict,
+    a callable), and those its dict already sets (``{"type": "circle", "omega": 8}`` with ``omega=``).
+    """
+    parsed = _parse_spec(spec)
+    if parsed is None or parsed[0] == "fourier":
+        return sorted(options), []
+    kind, keys = parsed
+    own = keys if kind == "circle" else keys.get("circle", {})
+    return [], sorted(o for o in options if o in own)
+
+
 def make_trajectory(spec: Any, arm: ArmParams | ArmModel | None = None, **circle_kwargs: Any) -> Callable[[Any], Any]:
     """Build a trajectory from a name, a dict spec or a callable.
 
@@ -267,37 +411,39 @@ def make_trajectory(spec: Any, arm: ArmParams | ArmModel | None = None, **circle
       arguments (for ``circle+fourier``: ``"circle": {...}`` and ``"fourier": {...}``).
     * any callable ``t -> (q_d, qd_d, qdd_d)`` is returned unchanged.
 
+    ``circle_kwargs`` only apply to a circle (``"circle"``, ``"circle+fourier"`` or their dict specs) and must not
+    repeat a key the dict spec sets: anything that would be ignored raises instead.
+
     Raises:
-        ValueError: for an unknown name or key (the message lists the valid ones).
+        ValueError: for an unknown name or key (the message lists the valid ones), circle options given for a
+            trajectory without a circle or given twice, or an invalid value (the message names it).
     """
-    if callable(spec) and not isinstance(spec, (str, dict)):
-        return spec
-    if isinstance(spec, str):
-        spec = {"type": spec}
-    if not isinstance(spec, dict):
+    ignored, duplicated = circle_option_conflicts(spec, circle_kwargs)
+    if ignored:
         raise ValueError(
-            f"trajectory must be 'circle', 'fourier', 'circle+fourier', a dict or a callable; got {spec!r}"
+            f"circle option(s) {ignored} only apply to circle trajectories ('circle', 'circle+fourier'); "
+            f"trajectory {spec!r} has no circle"
         )
-    spec = dict(spec)
-    kind = spec.pop("type", "circle")
+    if duplicated:
+        raise ValueError(f"circle option(s) {duplicated} are given both as keywords and in the trajectory spec")
+    parsed = _parse_spec(spec)
+    if parsed is None:
+        return spec
+    kind, spec = parsed
     if kind == "circle":
         _check_keys(CircleTrajectory, spec, "circle")
         return CircleTrajectory(arm, **{**circle_kwargs, **spec})
     if kind == "fourier":
         _check_keys(FourierTrajectory, spec, "fourier")
         return FourierTrajectory(**{**DEFAULT_FOURIER, **spec})
-    if kind == "circle+fourier":
-        extra = set(spec) - {"circle", "fourier"}
-        if extra:
-            raise ValueError(f"unknown key(s) {sorted(extra)} for circle+fourier; valid: ['circle', 'fourier']")
-        fourier = {
-            **DEFAULT_FOURIER,
-            "q0": [0.0, 0.0],
-            "a": (0.3 * np.asarray(DEFAULT_FOURIER["a"])).tolist(),
-            "b": (0.3 * np.asarray(DEFAULT_FOURIER["b"])).tolist(),
-            **spec.get("fourier", {}),
-        }
-        return SumTrajectory(
-            CircleTrajectory(arm, **{**circle_kwargs, **spec.get("circle", {})}), FourierTrajectory(**fourier)
-        )
-    raise ValueError(f"unknown trajectory type {kind!r}; valid: 'circle', 'fourier', 'circle+fourier'")
+    circle_spec, fourier_spec = spec.get("circle", {}), spec.get("fourier", {})
+    _check_keys(CircleTrajectory, circle_spec, "circle+fourier 'circle'")
+    _check_keys(FourierTrajectory, fourier_spec, "circle+fourier 'fourier'")
+    fourier = {
+        **DEFAULT_FOURIER,
+        "q0": [0.0, 0.0],
+        "a": (0.3 * np.asarray(DEFAULT_FOURIER["a"])).tolist(),
+        "b": (0.3 * np.asarray(DEFAULT_FOURIER["b"])).tolist(),
+        **fourier_spec,
+    }
+    return SumTrajectory(CircleTrajectory(arm, **{**circle_kwargs, **circle_spec}), FourierTrajectory(**fourier))

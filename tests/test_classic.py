@@ -60,3 +60,22 @@ def test_ctc_nominal_model_is_used_not_the_truth():
     assert not np.allclose(c.model.coefficients, env.unwrapped.model.coefficients())
     with pytest.raises(ValueError, match="nominal model"):
         make("ctc", env)
+
+
+def test_sampled_loop_check_when_made():
+    import warnings
+
+    from policies.base import StabilityWarning
+
+    env = gymnasium.make("RFAC-Arm2-v0")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", StabilityWarning)
+        assert make("pd", env).stability_problems == []  # 10 * 0.001 / 0.08 = 0.125
+        assert make("ctc", env, model="true").stability_problems == []
+    with pytest.warns(StabilityWarning, match=r"Kv dt / lambda_min\(M\) = 2\.500"):
+        make("pd", env, kv=200.0)
+    with pytest.warns(StabilityWarning, match="Kv dt = 2"):
+        make("ctc", env, model="true", kv=2000.0)
+    with pytest.raises(ValueError, match="predictably unstable"):
+        make("pd", env, kv=200.0, check_stability="raise")
+    assert make("pd", env, kv=200.0, inertia_min=1.0).stability_problems == []

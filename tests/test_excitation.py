@@ -12,7 +12,9 @@ from eval.identification.excitation import (
     CRITERIA,
     SCALINGS,
     ExcitationLimits,
+    default_omega_f,
     design_excitation,
+    excitation_period,
     limit_usage,
     regressor_condition,
 )
@@ -123,3 +125,117 @@ def test_infeasible_limits_and_bad_arguments() -> None:
         ExcitationLimits(current_fraction=1.5)
     with pytest.raises(ValueError, match="qd_max"):
         ExcitationLimits(qd_max=(0.0, 1.0))
+
+
+# ---------------------------------------------------------------------------------------------------------
+# the whole horizon: periodic by default, otherwise checked over the run
+# ---------------------------------------------------------------------------------------------------------
+def test_excitation_period() -> None:
+    assert excitation_period("circle+fourier", 4.0 / 3.0, 4.0) == pytest.approx(1.5 * math.pi)
+    assert excitation_period("circle+fourier", default_omega_f(4.0), 4.0) == pytest.approx(1.5 * math.pi)
+    assert excitation_period("circle+fourier", 0.8, 4.0) == pytest.approx(2 * math.pi / 0.8)  # ratio 5
+    assert excitation_period("circle+fourier", 1.5, 4.0) == pytest.approx(3 * 2 * math.pi / 1.5)  # ratio 8/3
+    assert excitation_period("circle+fourier", 2 * math.pi * 0.2, 4.0) is None  # ratio 10/pi: never repeats
+    assert excitation_period("fourier", 2 * math.pi * 0.2, 4.0) == pytest.approx(5.0)
+    assert excitation_period("circle", 1.0, -4.0) == pytest.approx(math.pi / 2)
+    with pytest.raises(ValueError, match="kind"):
+        excitation_period("square", 1.0)
+
+
+def _run_current_use(d, duration: float, dt: float = 1e-3) -> np.ndarray:
+    """max |feed-forward current| / (current_fraction i_max) per joint on the samples of a run, recomputed."""
+    t = np.arange(int(round(duration / dt)) + 1) * dt
+    model = ArmModel(d.nominal)
+    q, qd, qdd = evaluate_trajectory(d.trajectory, t)
+    cur = np.abs(model.inverse_dynamics(q, qd, qdd)) / model.params.torque_per_amp
+    return cur.max(axis=0) / (d.limits.current_fraction * model.params.i_max)
+
+
+def test_default_design_is_periodic_and_holds_its_limits_for_any_run_length() -> None:
+    d = design_excitation(**FAST)
+    assert d.period == pytest.approx(1.5 * math.pi) and d.checked_s == pytest.approx(d.period)
+    assert d.covers(12.0) and d.covers(1000.0)
+    assert d.within_limits()
+    # the trajectory really repeats, so one period stands for every run length
+    t = np.linspace(0.0, d.period, 400)
+    for x, y in zip(evaluate_trajectory(d.trajectory, t), evaluate_trajectory(d.trajectory, t + 7 * d.period)):
+        np.testing.assert_allclose(x, y, atol=1e-9)
+    for duration in (12.0, 60.0):
+        use = _run_current_use(d, duration)
+        assert np.all(use <= 1.0 + 1e-3), use
+        assert d.usage_over(duration)["current"] == pytest.approx(use.tolist())
+        assert max(max(v) for v in d.usage_over(duration).values()) <= 1.0 + 1e-3
+
+
+def test_non_commensurate_omega_f_is_checked_over_the_whole_run() -> None:
+    omega_f = 2 * math.pi * 0.2  # the old default: the circle + Fourier sum never repeats
+    with pytest.raises(ValueError, match="not commensurate"):
+        design_excitation(omega_f=omega_f, **FAST)
+    d = design_excitation(omega_f=omega_f, duration=12.0, **FAST)
+    assert d.period is None and d.checked_s == pytest.approx(12.0) and d.horizon == pytest.approx(12.0)
+    assert d.covers(12.0) and not d.covers(13.0)
+    assert np.all(_run_current_use(d, 12.0) <= 1.0 + 1e-3)
+    # the old behaviour, a 5 s design window: the limits do not hold over the 12 s run (the bug this guards)
+    short = design_excitation(omega_f=omega_f, horizon=5.0, **FAST)
+    assert short.within_limits() and not short.covers(12.0)
+    assert max(max(v) for v in short.usage_over(12.0).values()) > 1.0
+
+
+def test_analytic_gradients_match_finite_differences() -> None:
+    from eval.identification import excitation as ex
+    from rfac_gym.lumped import LumpedModel
+    from rfac_gym.trajectories import CircleTrajectory
+
+    model = ArmModel(ArmParams(coulomb1=0.01, coulomb2=0.02))
+    t = np.linspace(0.0, 1.5 * math.pi, 200, endpoint=False)
+    base = evaluate_trajectory(CircleTrajectory(model), t)
+    x = np.random.default_rng(1).normal(size=20) * 0.05
+    for criterion in CRITERIA:
+        scale = ex._scale_vector(criterion, "nominal", model)
+        problem = ex._Problem(t, base, 5, 4.0 / 3.0, criterion, scale, ExcitationLimits(), model)
+        q, qd, qdd = problem.signals(x)
+        F, _ = ex._packed_and_derivatives(q, qd, qdd)
+        Y = LumpedModel.regressor(q, qd, qdd)
+        np.testing.assert_allclose(F[:, :7], Y[:, 0, :7], atol=1e-13)
+        np.testing.assert_allclose(F[:, 7:], Y[:, 1, 7:], atol=1e-13)
+        lc, gc, use, gu = problem.evaluate(x)
+        assert 10 ** np.max(lc) == pytest.approx(ex._condition_from_regressor(Y, criterion, scale), rel=1e-10)
+        exact = limit_usage(lambda tt: (q, qd, qdd), t, ExcitationLimits(), model)
+        smooth_vs_exact = use - np.array(exact["q"] + exact["qd"] + exact["current"])
+        assert np.all(smooth_vs_exact >= -1e-12) and np.all(smooth_vs_exact < 0.02)  # conservative, close
+        h = 1e-6
+        num_c, num_u = np.zeros_like(gc), np.zeros_like(gu)
+        for j in range(x.size):
+            e = np.zeros(x.size)
+            e[j] = h
+            lp, _, up, _ = problem.evaluate(x + e)
+            lm, _, um, _ = problem.evaluate(x - e)
+            num_c[:, j], num_u[:, j] = (lp - lm) / (2 * h), (up - um) / (2 * h)
+        np.testing.assert_allclose(gc, num_c, atol=1e-6 * np.max(np.abs(gc)))
+        np.testing.assert_allclose(gu, num_u, atol=1e-6 * np.max(np.abs(gu)))
+
+
+def test_optimiser_converges_and_is_insensitive_to_rounding_of_its_start() -> None:
+    rng = np.random.default_rng(7)
+    f = FourierTrajectory.random(rng, harmonics=5, omega_f=default_omega_f(), amplitude=0.5)
+    kw = dict(n_starts=1, n_grid=150, initial=(f.a, f.b))
+    d = design_excitation(**kw)
+    assert d.success and d.starts[0]["iterations"] < 1000, d.starts
+    assert d.condition_number < 0.2 * d.initial_condition_number
+    # a start perturbed by 1e-12 (relative): the optimum found moves by far less than the old finite-difference
+    # SLSQP moved (1874 -> 1832, 2 %, for a change of the regressor's rounding alone)
+    pert = np.random.default_rng(8)
+    a = f.a * (1 + 1e-12 * pert.standard_normal(f.a.shape))
+    b = f.b * (1 + 1e-12 * pert.standard_normal(f.b.shape))
+    d2 = design_excitation(**{**kw, "initial": (a, b)})
+    assert d2.condition_number == pytest.approx(d.condition_number, rel=5e-3)
+
+
+def test_ties_between_starts_go_to_the_earlier_start() -> None:
+    d = design_excitation(n_starts=3, n_grid=150, maxiter=60)
+    finals = [r["final"] for r in d.starts]
+    best = min(finals)
+    first_within = next(v for v in finals if v <= best * (1 + 1e-2))
+    assert d.condition_number == first_within
+    assert [r["start"] for r in d.starts] == [0, 1, 2]
+    assert json.loads(json.dumps(d.to_dict()))["period_s"] == pytest.approx(1.5 * math.pi)

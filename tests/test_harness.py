@@ -106,7 +106,7 @@ def test_crash_of_one_episode_loses_nothing(tmp_path):
         return JointPD(name="crasher", fail_at=100)
 
     crashing.name = "crasher"
-    res = evaluate([JointPD(), crashing], SHORT, seeds=2, out=tmp_path)
+    res = evaluate([JointPD(), crashing], SHORT, seeds=2, out=tmp_path, save_traces="all")
     assert res["joint-pd"].failed_seeds == [] and len(res["joint-pd"].episodes) == 2
     assert res["crasher"].failed_seeds == [0, 1] and res["crasher"].episodes == []
     assert "simulated controller crash" in next(iter(res.info["errors"].values()))

@@ -69,7 +69,7 @@ def rollout(policy, env, steps, seed=0):
 @pytest.mark.parametrize("algo", ["sac", "td3", "ppo"])
 def test_untrained_zero_init_hybrid_equals_base(algo):
     from stable_baselines3.common.evaluation import evaluate_policy
-    from stable_baselines3.common.vec_env import DummyVecEnv
+    from stable_baselines3.common.vec_env import DummyVecEnv, VecMonitor
 
     model, renv = trained(algo, steps=40)  # trained a little: the output layer is not zero any more
     env = raw_env()
@@ -79,7 +79,7 @@ def test_untrained_zero_init_hybrid_equals_base(algo):
     agent = agent_for(model, renv, env)
     np.testing.assert_array_equal(rollout(agent, env, 200), rollout(base, env, 200))
     # and through evaluate_policy on a VecEnv (batched observations)
-    venv = DummyVecEnv([raw_env])
+    venv = VecMonitor(DummyVecEnv([raw_env]))
     r_agent, _ = evaluate_policy(agent_for(model, renv, venv), venv, n_eval_episodes=1)
     r_base, _ = evaluate_policy(policies.make("rfac", venv), venv, n_eval_episodes=1)
     assert r_agent == r_base
@@ -118,10 +118,10 @@ def test_hybrid_reproduces_the_training_wrapper(base):
 
 def test_evaluate_policy_batched_and_episode_start():
     from stable_baselines3.common.evaluation import evaluate_policy
-    from stable_baselines3.common.vec_env import DummyVecEnv
+    from stable_baselines3.common.vec_env import DummyVecEnv, VecMonitor
 
     model, renv = trained("sac")
-    venv = DummyVecEnv([raw_env, raw_env])
+    venv = VecMonitor(DummyVecEnv([raw_env, raw_env]))
     agent = agent_for(model, renv, venv)
     rewards, lengths = evaluate_policy(agent, venv, n_eval_episodes=4, return_episode_rewards=True)
     assert len(rewards) == 4 and all(n == 200 for n in lengths)
@@ -199,8 +199,8 @@ class _Evil:
     def __init__(self, marker):
         self.marker = marker
 
-    def __reduce__(self):
-        return (open, (self.marker, "w"))
+    def __reduce__(self):  # unpickling creates the marker folder (and leaves no file handle open)
+        return (os.mkdir, (self.marker,))
 
 
 def test_bad_files_give_clear_errors(tmp_path):
@@ -274,7 +274,7 @@ def test_loading_never_unpickles(tmp_path):
     # a pickle payload instead of the policy tensors is refused (torch weights_only) and runs no code
     marker2 = tmp_path / "pwned-pth"
     evil_pth = tmp_path / "evil_pth.zip"
-    _rewrite(good, evil_pth, {"policy.pth": pickle.dumps(_Evil(str(marker2)))})
+    _rewrite(good, evil_pth, {"policy.pth": pickle.dumps(_Evil(str(marker2)), protocol=2)})
     with pytest.raises(ValueError, match="corrupt or do not match"):
         load_agent(evil_pth, env)
     assert not marker2.exists()
@@ -332,3 +332,151 @@ def test_compare_cli_accepts_an_agent_path(tmp_path, monkeypatch):
     results = json.loads((out / "results.json").read_text())
     text = json.dumps(results)
     assert "rfac" in text and str(path) in text
+
+
+# -- plain SB3 zips: ALGO:PATH, tensors only ------------------------------------------------------------------
+PLAIN = {
+    "sac": {"buffer_size": 10, "policy_kwargs": {"net_arch": [16, 8], "activation_fn": torch.nn.Tanh}},
+    "td3": {"buffer_size": 10, "policy_kwargs": {"net_arch": {"pi": [8], "qf": [16]}}},
+    "ddpg": {"buffer_size": 10, "policy_kwargs": {"net_arch": [8]}},
+    "ppo": {"n_steps": 8, "batch_size": 8, "policy_kwargs": {"net_arch": [8], "activation_fn": torch.nn.ReLU}},
+    "a2c": {"n_steps": 8, "use_sde": True, "policy_kwargs": {"net_arch": {"pi": [8], "vf": [4]}}},
+}
+
+
+def plain_zip(tmp_path, algo, learn=0, **kw):
+    from policies.hybrid import _sb3_class
+
+    model = _sb3_class(algo)("MlpPolicy", raw_env(), seed=0, device="cpu", **{**PLAIN[algo], **kw})
+    if learn:
+        model.learn(learn)
+    path = tmp_path / f"{algo}-plain.zip"
+    model.save(path)  # exactly what an RL Zoo / plain SB3 script writes
+    return model, path
+
+
+def _without(src, dst, names):
+    with zipfile.ZipFile(src) as zin, zipfile.ZipFile(dst, "w") as zout:
+        for item in zin.infolist():
+            if item.filename not in names:
+                zout.writestr(item, zin.read(item.filename))
+    return dst
+
+
+def _same_actions(a, b, n=20):
+    env = raw_env()
+    obs, _ = env.reset(seed=3)
+    for k in range(n):
+        x, _ = a.predict(obs, deterministic=True)
+        y, _ = b.predict(obs, deterministic=True)
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+        obs, *_ = env.step(x)
+
+
+@pytest.mark.parametrize("algo", ["sac", "td3", "ddpg", "ppo", "a2c"])
+def test_plain_sb3_zip_loads_its_tensors_as_a_policy(tmp_path, algo):
+    from eval import harness
+
+    model, path = plain_zip(tmp_path, algo, learn=16 if algo in ("sac", "ppo") else 0)
+    env = raw_env()
+    agent = harness.resolve_policy(f"{algo}:{path}", env)
+    assert agent.name == f"{algo}:{path}" and not hasattr(agent, "phi_hat")
+    _same_actions(agent, model)
+    # without SB3's data member the architecture comes from the tensors (the activation from the keyword)
+    bare = _without(path, tmp_path / "bare.zip", {"data"})
+    default = torch.nn.ReLU if algo in ("sac", "td3", "ddpg") else torch.nn.Tanh
+    act = PLAIN[algo]["policy_kwargs"].get("activation_fn", default).__name__
+    kw = f":activation_fn={act}" if act != default.__name__ else ""  # SB3's default needs no keyword
+    _same_actions(harness.resolve_policy(f"{algo}:{bare}{kw}", env), model)
+
+
+def test_plain_sb3_zip_errors_are_clear(tmp_path):
+    from eval import harness
+    from policies.hybrid import load_sb3_agent
+
+    model, path = plain_zip(tmp_path, "sac")
+    env = raw_env()
+    bare = _without(path, tmp_path / "bare.zip", {"data"})
+    with pytest.raises(
+        ValueError, match=r"do not fit a sac MlpPolicy with net_arch=\[64,64\].*tensors suggest net_arch=\[16,8\]"
+    ):
+        load_sb3_agent(bare, env, "sac", net_arch=[64, 64])
+    with pytest.raises(ValueError, match=r"net_arch=\[64, 64\] is given, but the file says .*\[16, 8\]"):
+        load_sb3_agent(path, env, "sac", net_arch=[64, 64])
+    with pytest.raises(ValueError, match=r"activation_fn='ReLU' is given, but the file says .*Tanh"):
+        load_sb3_agent(path, env, "sac", activation_fn="ReLU")
+    with pytest.raises(ValueError, match=r"tensors are those of a sac policy, not ppo"):
+        load_sb3_agent(path, env, "ppo")
+    with pytest.raises(ValueError, match=r"unknown keyword\(s\) \['gamma'\]"):
+        load_sb3_agent(path, env, "sac", gamma=0.9)
+    with pytest.raises(ValueError, match="net_arch must be a list"):
+        load_sb3_agent(path, env, "sac", net_arch="big")
+    junk = tmp_path / "junk.zip"
+    junk.write_bytes(os.urandom(500))
+    with pytest.raises(ValueError, match="not a valid SB3 model file"):
+        load_sb3_agent(junk, env, "sac")
+    with pytest.raises(ValueError, match="no policy.pth"):
+        load_sb3_agent(_without(path, tmp_path / "nopolicy.zip", {"policy.pth"}), env, "sac")
+    from stable_baselines3 import SAC
+
+    SAC("MlpPolicy", gym.make("Pendulum-v1"), buffer_size=10).save(tmp_path / "pendulum.zip")
+    with pytest.raises(ValueError, match="observes 3 values but this env gives 13"):
+        load_sb3_agent(tmp_path / "pendulum.zip", env, "sac")
+    with pytest.raises(ValueError, match="needs the path"):
+        harness.parse_agent_spec("sac:")
+    # the rfac-gym loader points a plain zip to the way in
+    with pytest.raises(ValueError, match=r"not an agent saved by rfac-gym.*sac:"):
+        load_agent(path, env)
+
+
+def test_plain_sb3_zip_is_never_unpickled_unless_asked(tmp_path):
+    import base64
+
+    from policies.hybrid import load_sb3_agent
+
+    model, path = plain_zip(tmp_path, "sac")
+    marker = tmp_path / "pwned"
+    data = json.loads(zipfile.ZipFile(path).read("data"))
+    evil = base64.b64encode(pickle.dumps(_Evil(str(marker)))).decode()
+    data["policy_kwargs"][":serialized:"] = evil
+    data["observation_space"][":serialized:"] = evil
+    evil_zip = tmp_path / "evil.zip"
+    _rewrite(path, evil_zip, {"data": json.dumps(data).encode()})
+    agent = load_sb3_agent(evil_zip, raw_env(), "sac")  # tensors only: nothing in data is unpickled
+    assert not marker.exists()
+    _same_actions(agent, model)
+    with pytest.warns(UserWarning, match="can run arbitrary code"), pytest.raises(ValueError):
+        load_sb3_agent(evil_zip, raw_env(), "sac", unsafe_pickle=True)
+    assert marker.exists()  # what --unsafe-pickle risks, and why it is never the default
+    with pytest.warns(UserWarning, match="unsafe_pickle"):
+        _same_actions(load_sb3_agent(path, raw_env(), "sac", unsafe_pickle=True), model)
+
+
+def test_compare_cli_with_plain_sb3_agents(tmp_path, capsys):
+    from eval.cli import main
+
+    _, sac_path = plain_zip(tmp_path, "sac")
+    _, ppo_path = plain_zip(tmp_path, "ppo")
+    bare = _without(sac_path, tmp_path / "bare.zip", {"data"})
+    out = tmp_path / "cmp"
+    scen = ["--scenario", "paper", "--set", "env.duration=0.2", "--set", "metrics.transient=0.1"]
+    code = main(
+        ["compare", "--policies", f"pd,sac:{bare}:net_arch=[16,8]:activation_fn=Tanh,ppo:{ppo_path}", *scen]
+        + ["--out", str(out), "--no-plots", "--quiet"]
+    )
+    err = capsys.readouterr().err
+    assert code == 0, err
+    labels = [r["policy"] for r in json.loads((out / "results.json").read_text())["results"]]
+    assert labels == ["pd", f"sac:{bare}:net_arch=[16,8]:activation_fn=Tanh", f"ppo:{ppo_path}"]
+    # a bad one is refused before the run, with every problem listed
+    code = main(
+        ["compare", "--policies", f"sac:{bare}:net_arch=[4]", f"td3:{sac_path}", *scen, "--out", str(tmp_path / "x")]
+    )
+    err = capsys.readouterr().err
+    assert code == 2 and "2 bad policies" in err and "tensors suggest" in err and "not td3" in err
+    assert not (tmp_path / "x").exists()
+    code = main(
+        ["compare", "--policies", f"sac:{sac_path}", *scen, "--out", str(tmp_path / "u"), "--unsafe-pickle", "--quiet"]
+    )
+    err = capsys.readouterr().err
+    assert code == 0 and "WARNING: --unsafe-pickle" in err

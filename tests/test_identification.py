@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 
 import numpy as np
 import pytest
@@ -297,15 +298,22 @@ def test_lag_filter_validation() -> None:
 # regression assembly on a synthetic sampled experiment
 # ---------------------------------------------------------------------------------------------------------
 def _synthetic_experiment(
-    arm: ArmParams, a: float = 80.0, seconds: float = 6.0, dt: float = 1e-3, qd_noise: float = 0.0, seed: int = 0
+    arm: ArmParams,
+    a: float = 80.0,
+    seconds: float = 6.0,
+    dt: float = 1e-3,
+    qd_noise: float = 0.0,
+    seed: int = 0,
+    traj=None,
 ) -> ExperimentData:
     """Sampled data that satisfies the midpoint relation exactly: tau_k = Y(q_mid, qd_mid, dqd/dt) p,
     and phi_hat = H[phi] (the m = 1 forward-Euler law) with phi_k = tau_k - (qd_{k+1} - qd_k)/dt."""
     model = ArmModel(arm)
     rng = np.random.default_rng(seed)
-    traj = FourierTrajectory.random(
-        np.random.default_rng(11), harmonics=4, omega_f=2 * math.pi * 0.4, amplitude=1.0, q0=(0.2, 1.3)
-    )
+    if traj is None:
+        traj = FourierTrajectory.random(
+            np.random.default_rng(11), harmonics=4, omega_f=2 * math.pi * 0.4, amplitude=1.0, q0=(0.2, 1.3)
+        )
     K = int(round(seconds / dt))
     t = np.arange(K + 1) * dt
     q, qd, qdd = traj(t)
@@ -607,3 +615,237 @@ def test_cli_identify_bad_input(tmp_path, capsys) -> None:
     assert "--transient" in capsys.readouterr().err
     assert main(["identify", "--arm", str(tmp_path / "missing.toml")]) == 2
     assert "does not exist" in capsys.readouterr().err
+
+
+# ---------------------------------------------------------------------------------------------------------
+# reliability: limits over the whole run, validation before the simulation, warnings on thin data
+# ---------------------------------------------------------------------------------------------------------
+def test_default_run_respects_the_current_limit_over_the_whole_run_and_does_not_saturate() -> None:
+    """The excitation run_identification designs by default (the one `rfac-bench identify` uses) keeps its
+    feed-forward current within the design fraction over the entire 12 s run, not only over a design window, and
+    the closed loop does not saturate after the transient (before, with a 5 s design window: 1.27 / 1.12 i_max
+    instead of 0.7, and 2.4 % of the steps saturated on joint 1)."""
+    res = ident.run_identification(methods=["phi_lag_base", "torque_ls"])
+    d = res.design
+    assert res.settings["duration_s"] == 12.0 and res.data.steps == 12000
+    t = np.arange(res.data.steps + 1) * res.data.dt
+    model = ArmModel(d.nominal)
+    q, qd, qdd = d.trajectory(t)
+    np.testing.assert_allclose(q, res.data.q_d, atol=1e-12)  # the trajectory the run really followed
+    cur = np.abs(model.inverse_dynamics(q, qd, qdd)) / model.params.torque_per_amp
+    frac = cur.max(axis=0) / model.params.i_max
+    assert np.all(frac <= d.limits.current_fraction * (1 + 1e-3)), frac
+    assert res.excitation["usage_run"]["current"] == pytest.approx((frac / d.limits.current_fraction).tolist())
+    assert max(res.selection["torque"]["saturated_fraction"]) < 1e-3
+    assert not res.warnings
+    # the CLI's defaults are run_identification's: the same design
+    import argparse
+
+    parser = argparse.ArgumentParser()
+    ident.add_arguments(parser)
+    defaults = parser.parse_args([])
+    assert defaults.omega_f is None and defaults.duration == 12.0 and defaults.harmonics == 5
+    assert defaults.current_fraction == d.limits.current_fraction
+
+
+def _no_simulation(monkeypatch) -> None:
+    """Make the excitation design and the simulation fail loudly: validation must come first."""
+    from eval.identification import experiment
+
+    def boom(*a, **k):
+        raise AssertionError("the slow part started before the arguments were checked")
+
+    monkeypatch.setattr(experiment, "design_excitation", boom)
+    monkeypatch.setattr(experiment, "collect_data", boom)
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        ({"duration": -1.0}, "duration must be a finite number > 0"),
+        ({"duration": float("nan")}, "duration must be"),
+        ({"duration": "12"}, "duration must be"),
+        ({"duration": 3.0, "transient": 3.0}, r"transient \(3 s\) must be shorter than duration \(3 s\)"),
+        ({"transient": -0.5}, "transient must be a finite number >= 0"),
+        ({"harmonics": 0}, "harmonics must be an integer >= 1"),
+        ({"harmonics": 2.5}, "harmonics must be an integer"),
+        ({"omega_f": 0.0}, "omega_f must be a finite number > 0"),
+        ({"excitation": "square"}, r"excitation must be one of \['circle\+fourier', 'fourier', 'circle'\]"),
+        ({"optimize_excitation": "yes"}, "optimize_excitation must be True or False"),
+        ({"methods": ["phi_magic"]}, "unknown identification method 'phi_magic'"),
+        ({"methods": []}, "at least one"),
+        ({"controller": "nosuch"}, "unknown controller 'nosuch'; valid"),
+        ({"controller_kwargs": {"order": 0}}, "order must be an integer"),
+        ({"controller_kwargs": {"a": -80.0}}, "a must be a positive pole"),
+        ({"controller_kwargs": {"bogus": 1}}, "bogus"),
+        ({"controller": "pd", "methods": ["phi_lag_ls"]}, "no regressor-free update law"),
+        ({"env_kwargs": {"qd_noise_std": -1.0}}, "qd_noise_std must be a finite .*>= 0"),
+        ({"env_kwargs": {"q_noise": 0.1}}, r"unknown key\(s\) \['q_noise'\]; valid: .*q_noise_std"),
+        ({"env_kwargs": {"trajectory": "circle"}}, "must not set 'trajectory'"),
+        ({"env_kwargs": {"dt": 0.01}, "lowpass": LowPass(60.0)}, "Nyquist"),
+        ({"lowpass": 10.0}, "lowpass must be a LowPass or None"),
+        ({"x_threshold": -0.5}, "x_threshold must be a finite number > 0"),
+        ({"exclude_saturated": 1}, "exclude_saturated must be True or False"),
+        ({"limits": {"current_fraction": 1.5}}, r"current_fraction must be in \(0, 1\]"),
+        ({"limits": {"i_max": 1.0}}, r"unknown field\(s\) \['i_max'\]; valid: \['q_min'"),
+        ({"arm": "no/such/arm.toml"}, "does not exist"),
+        ({"arm": {"mass2": 0.6}}, "mass2"),
+        ({"seed": -1}, "seed must be an integer >= 0"),
+        ({"design": "circle"}, "design must be an ExcitationDesign"),
+    ],
+)
+def test_run_identification_validates_before_the_simulation(monkeypatch, kwargs, match) -> None:
+    _no_simulation(monkeypatch)
+    with pytest.raises(ValueError, match=match):
+        ident.run_identification(**kwargs)
+
+
+def test_a_design_that_does_not_cover_the_run_is_refused_before_the_simulation(monkeypatch) -> None:
+    from eval.identification import experiment
+    from eval.identification.excitation import design_excitation
+
+    short = design_excitation(omega_f=2 * math.pi * 0.2, horizon=5.0, n_starts=1, maxiter=25, n_grid=150)
+    monkeypatch.setattr(experiment, "collect_data", lambda *a, **k: (_ for _ in ()).throw(AssertionError("ran")))
+    with pytest.raises(ValueError, match="exceeds its limits during the 12 s run"):
+        ident.run_identification(design=short, duration=12.0)
+
+
+def test_identify_warns_when_the_samples_are_too_few() -> None:
+    data = _synthetic_experiment(ArmParams(), a=10.0, seconds=3.5, dt=0.05)  # 60 samples after 0.5 s, over 3 s
+    with pytest.warns(ident.IdentificationWarning, match="row 1: only 60 equations for 7 unknowns"):
+        res = ident.identify(data, None, ["torque_ls"], LowPass(None), transient=0.5, x_threshold=None)
+    assert len(res.warnings) == 1 and "fewer than 10 per unknown" in res.warnings[0]
+    assert res.to_dict()["warnings"] == res.warnings
+    from eval.identification.report import _report_markdown, _report_text
+
+    assert "WARNING: torque methods: row 1: only 60 equations" in _report_text(res)
+    assert "WARNING:" in _report_markdown(res)
+    # enough samples: no warning
+    import warnings as _w
+
+    with _w.catch_warnings():
+        _w.simplefilter("error", ident.IdentificationWarning)
+        ok = ident.identify(
+            _synthetic_experiment(ArmParams(), seconds=2.0),
+            None,
+            ["torque_ls"],
+            LowPass(None),
+            transient=0.5,
+            x_threshold=None,
+        )
+    assert ok.warnings == []
+
+
+def test_identify_names_badly_conditioned_and_unidentifiable_coefficients() -> None:
+    def wobble(amplitude: float):
+        """Joint 1 swings; joint 2 moves by ``amplitude`` [rad] only, so cos q2 hardly changes."""
+
+        def traj(t):
+            t = np.asarray(t, dtype=np.float64)
+            q = np.stack([0.8 * np.sin(2 * t) + 0.3 * np.sin(5 * t), 1.2 + amplitude * np.sin(3 * t)], axis=-1)
+            qd = np.stack([1.6 * np.cos(2 * t) + 1.5 * np.cos(5 * t), 3 * amplitude * np.cos(3 * t)], axis=-1)
+            qdd = np.stack([-3.2 * np.sin(2 * t) - 7.5 * np.sin(5 * t), -9 * amplitude * np.sin(3 * t)], axis=-1)
+            return q, qd, qdd
+
+        return traj
+
+    data = _synthetic_experiment(ArmParams(), seconds=3.0, traj=wobble(1e-3))
+    with pytest.warns(ident.IdentificationWarning, match="badly conditioned") as rec:
+        res = ident.identify(data, None, ["torque_ls"], LowPass(None), transient=0.5, x_threshold=None)
+    text = " ".join(str(w.message) for w in rec)
+    assert "row 1" in text and "m11p" in text and "m11" in text, text
+    assert any("badly conditioned" in w for w in res.warnings)
+    # joint 2 fixed: the cos q2 columns are copies of the constant ones and its velocity columns are zero
+    frozen = _synthetic_experiment(ArmParams(), seconds=3.0, traj=wobble(0.0))
+    with pytest.raises(ValueError, match=r"rank deficient|not excited") as err:
+        ident.identify(frozen, None, ["torque_ls"], LowPass(None), transient=0.5, x_threshold=None)
+    assert "f22" in str(err.value) or "m11p" in str(err.value)
+
+
+def _main_quiet(argv):
+    from eval.cli import main
+
+    return main(argv)
+
+
+@pytest.mark.parametrize(
+    "argv, match",
+    [
+        (["--duration", "-1"], "--duration must be a finite number > 0"),
+        (["--duration", "nan"], "--duration must be"),
+        (["--transient", "-1"], "--transient must be a finite number >= 0"),
+        (["--harmonics", "0"], "--harmonics must be an integer >= 1"),
+        (["--omega-f", "0"], "--omega-f must be a finite number > 0"),
+        (["--current-fraction", "1.5"], "--current-fraction must be a finite number > 0 and <= 1"),
+        (["--order", "0"], "--order must be an integer >= 1"),
+        (["--pole", "-80"], "--pole must be a finite number > 0"),
+        (["--x-threshold", "-0.5"], "--x-threshold must be a finite number >= 0"),
+        (["--cutoff", "600"], "Nyquist"),
+        (["--qd-noise-std", "-0.1"], "--qd-noise-std must be a finite number >= 0"),
+        (["--seed", "-3"], "--seed must be an integer >= 0"),
+        (["--scenario", "nosuch"], "nosuch"),
+        (["--methods", "torque_ls", "--save-method", "phi_ls"], "--save-method 'phi_ls' is not among the methods"),
+        (["--methods", "phi_foo"], "--methods: unknown method 'phi_foo'"),
+        (["--json", "no/such/folder/r.json"], "--json: folder"),
+    ],
+)
+def test_cli_identify_validates_before_the_simulation(tmp_path, capsys, monkeypatch, argv, match) -> None:
+    _no_simulation(monkeypatch)
+    assert _main_quiet(["identify", *argv, "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert re.search(match, err), err
+
+
+FAST_CLI = ["--duration", "3", "--transient", "1", "--no-optimize", "--methods", "torque_ls", "--x-threshold", "0"]
+
+
+def test_cli_identify_json_to_stdout_is_only_json_and_folders_are_not_reused(tmp_path, capsys) -> None:
+    out = tmp_path / "run"
+    assert _main_quiet(["identify", *FAST_CLI, "--out", str(out), "--json", "-"]) == 0
+    captured = capsys.readouterr()
+    doc = json.loads(captured.out)  # standard output is the JSON and nothing else
+    assert set(doc["relative_error"]) == {"torque_ls"}
+    assert "max |err| inertial" in captured.err and "wrote" in captured.err
+    assert (out / "identification.json").is_file() and (out / "table1.md").is_file()
+    # a second run into the same folder is refused before it starts (stale files would sit beside new ones)
+    before = (out / "identification.json").read_text()
+    assert _main_quiet(["identify", *FAST_CLI, "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "already holds an identify run (identification.json)" in err and "new --out" in err
+    assert (out / "identification.json").read_text() == before
+    # an existing folder without a run is fine
+    other = tmp_path / "empty"
+    other.mkdir()
+    (other / "notes.txt").write_text("mine")
+    assert _main_quiet(["identify", *FAST_CLI, "--out", str(other)]) == 0
+    assert (other / "notes.txt").read_text() == "mine"
+
+
+def test_cli_identify_refuses_a_locked_folder(tmp_path, capsys, monkeypatch) -> None:
+    from eval.runs import lock_output_dir
+
+    _no_simulation(monkeypatch)
+    out = tmp_path / "busy"
+    out.mkdir()
+    with lock_output_dir(out):
+        assert _main_quiet(["identify", *FAST_CLI, "--out", str(out)]) == 2
+    assert "in use by another rfac-bench process" in capsys.readouterr().err
+
+
+def test_default_output_folder_has_one_name_everywhere(tmp_path, monkeypatch, capsys) -> None:
+    import datetime
+    from pathlib import Path
+
+    from eval.identification.cli import DEFAULT_OUT, default_output_dir
+
+    monkeypatch.chdir(tmp_path)
+    now = datetime.datetime(2026, 1, 2, 3, 4, 5)
+    assert default_output_dir("default", now) == Path("rfac-bench-runs/identify-default-20260102-030405")
+    Path("rfac-bench-runs/identify-paper-noisy-20260102-030405").mkdir(parents=True)
+    assert default_output_dir("paper-noisy", now) == Path("rfac-bench-runs/identify-paper-noisy-20260102-030405-2")
+    assert DEFAULT_OUT == "rfac-bench-runs/identify-<arm>-<date>-<time>"
+    assert _main_quiet(["identify", "--help"]) == 0
+    assert DEFAULT_OUT in re.sub(r"\s+", "", capsys.readouterr().out)  # argparse may wrap at the hyphens
+    docs = Path(__file__).resolve().parents[1] / "docs"
+    assert DEFAULT_OUT in (docs / "identification.md").read_text()
+    assert DEFAULT_OUT in (docs / "cli.md").read_text()

@@ -183,3 +183,154 @@ def test_fat_needs_a_period():
         make("fat", _env(trajectory=lambda t: (np.zeros(2), np.zeros(2), np.zeros(2))))
     c = make("fat", _env(trajectory=lambda t: (np.zeros(2), np.zeros(2), np.zeros(2))), period=2.0)
     assert c.basis_period == 2.0
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# robustness: leakage while saturated, projection, recovery after a saturating transient, stability checks
+# ---------------------------------------------------------------------------------------------------------------
+def _params(c):
+    return np.array([c.param_estimate()[k] for k in rfac_gym.COEFFICIENTS])
+
+
+def test_parametric_leakage_while_saturated_and_box_projection_hand_steps():
+    """Saturated step: no gradient, p_hat -= (1 - exp(-leakage dt)) (p_hat - p_0); every step: clip to p_0 +- p_radius."""
+    env = _env()
+    q_d, qd_d, qdd_d = np.array([0.1, 1.2]), np.array([0.5, -0.4]), np.array([2.0, -3.0])
+    q, qd = q_d + [0.002, -0.001], qd_d + [0.01, 0.02]
+    c = make("slotine-li", env, model="true", leakage=5.0, check_stability="off")
+    c.predict(_obs(q, qd, q_d, qd_d, qdd_d))
+    p1 = _params(c)
+    assert not np.allclose(p1, P_TRUE)  # an unsaturated gradient step (checked by hand above)
+    c.predict(_obs(q + 0.5, qd, q_d, qd_d, qdd_d))
+    assert np.any(np.abs(c.tau_cmd) > c.tau_max)
+    np.testing.assert_allclose(_params(c), p1 - (1 - np.exp(-5.0 * 0.001)) * (p1 - P_TRUE), rtol=1e-12, atol=1e-15)
+    # projection onto the box p_0 +- p_radius (coordinate-wise clipping)
+    r = 1e-5
+    c = make("slotine-li", env, model="true", p_radius=r, check_stability="off")
+    c.predict(_obs(q, qd, q_d, qd_d, qdd_d))
+    e, de = q - q_d, qd - qd_d
+    s = de + 10 * e
+    Y = _unpack(
+        regressor_features(
+            np.cos(q[None, 1]), np.sin(q[None, 1]), qd[None], (qd_d - 10 * e)[None], (qdd_d - 10 * de)[None]
+        )
+    )[0]
+    free = P_TRUE - 0.001 * Y.T @ s
+    assert np.abs(free - P_TRUE).max() > r  # the box acts
+    np.testing.assert_allclose(_params(c), np.clip(free, P_TRUE - r, P_TRUE + r), rtol=1e-12, atol=1e-15)
+    with pytest.raises(ValueError, match="p_radius"):
+        make("slotine-li", env, p_radius=0.0)
+    with pytest.raises(ValueError, match="leakage"):
+        make("regressor", env, model="true", leakage=-1.0)
+
+
+def test_fat_leakage_while_saturated_and_ball_projection():
+    """FAT: a saturated step skips the gradient and scales the weights by exp(-leakage dt); every row of weights is
+    projected onto the ball ||w|| <= bound / sqrt(1 + H), which bounds |W^T z(t)| by the bound."""
+    env = _env()
+    q_d, qd_d, qdd_d = np.array([0.1, 1.2]), np.array([0.5, -0.4]), np.array([2.0, -3.0])
+    q, qd = q_d + [0.002, -0.001], qd_d + [0.01, 0.02]
+    c = make("fat", env, harmonics=2, leakage=4.0)
+    c.predict(_obs(q, qd, q_d, qd_d, qdd_d, t=0.3))
+    W1 = c._W.copy()
+    assert np.abs(W1).max() > 0
+    c.predict(_obs(q + 0.5, qd, q_d, qd_d, qdd_d, t=0.301))
+    assert np.any(np.abs(c.tau_cmd) > c.tau_max)
+    np.testing.assert_allclose(c._W, W1 * np.exp(-4.0 * 0.001), rtol=1e-12)
+    # a tight ball: the rows stay on it, and the function bound holds at every time
+    c = make("fat", env, harmonics=2, m_max=1e-6, f_max=1e-6, n_max=1e-6, leakage=0.0)
+    rng = np.random.default_rng(0)
+    for k in range(50):
+        c.predict(_obs(q + rng.normal(0, 0.01, 2), qd + rng.normal(0, 0.1, 2), q_d, qd_d, qdd_d, t=0.001 * k))
+    norms = np.linalg.norm(c._W[0], axis=1)
+    np.testing.assert_allclose(norms, 1e-6 / np.sqrt(3), rtol=1e-9)
+    t = np.linspace(0, c.basis_period, 200)
+    assert np.abs(c._W[0] @ c.basis(t).T).max() <= 1e-6 * (1 + 1e-9)
+    np.testing.assert_allclose(c.weight_radius, [1e-6 / np.sqrt(3)] * 8)
+    k = make("fat", env, variant="kai", harmonics=1)
+    np.testing.assert_allclose(k.weight_radius, 10 * env.unwrapped.tau_max / np.sqrt(2))
+
+
+def _handover(name, t_fast=5.0, t_paper=6.0, **kw):
+    """Drive the controller on the fast circle (omega = 8 rad/s: the motors cannot follow it, the current saturates
+    almost all the time), then hand the same controller state over to the paper's circle and run it there."""
+    fast = _env(omega=8.0, duration=t_fast)
+    c = make(name, fast, **kw)
+    obs, _ = fast.reset(seed=0)
+    model_peak = 0.0
+    for _ in range(fast.unwrapped.n_steps):
+        a, _ = c.predict(obs)
+        obs, *_ = fast.step(a)
+        model_peak = max(model_peak, float(np.abs(c.model_term).max()))
+    paper = _env(duration=t_paper)
+    obs, _ = paper.reset(seed=0)
+    ee, sat = [], []
+    for _ in range(paper.unwrapped.n_steps):
+        a, _ = c.predict(obs)  # no episode_start: the state wound up on the fast circle is kept
+        obs, _, _, _, info = paper.step(a)
+        ee.append(info["ee_error"])
+        sat.append(info["saturated"].any())
+    return c, model_peak, np.array(ee), np.array(sat)
+
+
+def test_fat_stays_bounded_and_recovers_after_winding_up():
+    """Measured before the fix (no leakage, no projection): after 5 s on the fast circle the model term had reached
+    4.7e3 N m, and 4-6 s after the hand-over to the paper's circle the error was still 0.51 mm RMS with the current
+    saturating 3.7 % of the time. Now the projection caps it (370 N m: |M_hat| <= m_max = 2 kg m^2 times the reference
+    acceleration) and the arm tracks as well as a fresh controller (0.077 mm; fresh 0.116 mm)."""
+    c, model_peak, ee, sat = _handover("fat")
+    assert model_peak < 600.0
+    assert np.all(np.linalg.norm(c._W[0], axis=1) <= c.weight_radius * (1 + 1e-9))
+    late = slice(-2000, None)
+    assert 1e3 * np.sqrt(np.mean(ee[late] ** 2)) < 0.25
+    assert not sat[late].any()
+
+
+def test_regressor_recovers_after_the_fast_circle():
+    """Measured before the fix (conditional integration only): the estimates drift during the few unsaturated steps
+    of the fast circle, and 4-6 s after the hand-over the error is 5.71 mm RMS (a fresh controller: 4.59 mm). With the
+    leakage while saturated they stay near the nominal model (max |p_hat - p_0| 0.001) and the error is 4.57 mm."""
+    from policies.bench import nominal_arm
+
+    c, _, ee, sat = _handover("regressor", model=nominal_arm())
+    assert np.abs(_params(c) - c._p0).max() <= 1.0  # inside the projection box
+    late = slice(-2000, None)
+    assert 1e3 * np.sqrt(np.mean(ee[late] ** 2)) < 5.1
+    assert not sat[late].any()
+
+
+def test_sampled_loop_checks_of_slotine_li_fat_and_regressor():
+    from policies.base import StabilityWarning
+
+    env = _env()
+    with pytest.warns(StabilityWarning, match=r"M\^-1 K_D dt \+ Lambda dt = 2\.07.*needs < 2"):
+        c = make("slotine-li", env, model="true")  # the paper's K_D on the true inertia (docs/environment.md: 2.06)
+    assert len(c.stability_problems) == 1
+    with pytest.warns(StabilityWarning, match=r"inertia_min I = 0\.08 kg m\^2 \(no nominal model\).*2\.510"):
+        make("slotine-li", env)
+    with pytest.raises(ValueError, match="predictably unstable"):
+        make("slotine-li", env, model="true", check_stability="raise")
+    with pytest.raises(ValueError, match="check_stability"):
+        make("slotine-li", env, check_stability="maybe")
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", StabilityWarning)
+        assert make("slotine-li", env, model="true", check_stability="off").stability_problems == []
+        assert make("slotine-li", env, kd=(100.0, 75.0)).stability_problems == []
+        assert make("slotine-li", env, inertia_min=0.2).stability_problems == []  # a heavier arm
+        make("fat", env)
+        make("fat", env, variant="kai")
+        make("regressor", env, model="true")
+    with pytest.warns(StabilityWarning, match="K_D"):
+        make("fat", env, kd=(200.0, 150.0))
+    with pytest.warns(StabilityWarning, match="Kv dt"):
+        make("regressor", env, model="true", kv=2500.0)
+
+
+def test_fat_rejects_basis_frequencies_above_nyquist():
+    env = _env()
+    with pytest.raises(ValueError, match="Nyquist"):
+        make("fat", env, harmonics=1000)  # 1000 / 1.571 s = 637 Hz > 500 Hz
+    with pytest.raises(ValueError, match="Nyquist"):
+        make("regressor", env, model="true", accel_cutoff=500.0)

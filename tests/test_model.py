@@ -192,3 +192,10 @@ def test_payload_changes_coefficients_like_a_point_mass():
     assert d["m22"] == pytest.approx(0.3 * 0.25**2)
     assert d["m11p"] == pytest.approx(2 * 0.3 * 0.25 * 0.25)
     assert d["m11"] == pytest.approx(0.3 * (0.25**2 + 0.25**2))
+
+
+def test_params_whose_derived_inertias_overflow_are_rejected():
+    with pytest.raises(ValueError, match="overflow"):
+        ArmParams(l2=1e155, c2=0.1)
+    with pytest.raises(ValueError, match="overflow"):
+        ArmParams(rotor_inertia1=1e300, gear_ratio1=1e10)

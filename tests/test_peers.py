@@ -72,3 +72,25 @@ def test_adrc_observer_estimates_a_constant_disturbance():
         q, qd = q + dt * qd + 0.5 * dt * dt * acc, qd + dt * acc
     np.testing.assert_allclose(-c.model_term * b0, f, rtol=1e-3)  # model_term = -z3 / b0
     assert np.abs(q).max() < 1e-3
+
+
+def test_tdc_stability_check_when_made():
+    """0 < eig(M^-1 M_bar) < 2: with the nominal model over every elbow angle, else max(M_bar) / inertia_min."""
+    import warnings
+
+    import pytest
+
+    from policies.base import StabilityWarning
+
+    env = gymnasium.make("RFAC-Arm2-v0")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", StabilityWarning)
+        assert make("tdc", env).stability_problems == []  # 0.12 / 0.08 = 1.5
+        assert make("tdc", env, model="true").stability_problems == []  # designed: 1.0
+        make("adrc", env)  # not checked (no simple bound)
+    with pytest.warns(StabilityWarning, match=r"M\^-1 M_bar = 2\.500.*0 < eig\(M\^-1 M_bar\) < 2"):
+        make("tdc", env, m_bar=(0.2, 0.05))
+    with pytest.warns(StabilityWarning, match="nominal model's inertia"):
+        make("tdc", env, model="true", m_bar=(1.0, 1.0))
+    with pytest.raises(ValueError, match="predictably unstable"):
+        make("tdc", env, m_bar=(0.2, 0.05), check_stability="raise")

@@ -152,6 +152,39 @@ def test_bad_gain_values_raise_clear_errors():
         make("regressor", env)
 
 
+def test_default_gains_pass_the_construction_time_stability_check():
+    """No StabilityWarning for any controller's defaults, with the model the harness gives it (the paper scenario's
+    nominal model, +20 % inertia) or none, except slotine-li without a model: its default K_D (the paper's) is past the
+    1 kHz sampled-loop limit of this arm (2.06 with the true inertia, docs/environment.md), and without a model the check
+    assumes lambda_min(M) = 0.08 kg m^2 (2.51)."""
+    import warnings
+
+    from eval.scenarios import load_scenario
+    from policies.base import StabilityWarning
+
+    env = _env()
+    nominal = load_scenario("paper").nominal_model()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", StabilityWarning)
+        for name in NAMES:
+            takes_model = "model" in inspect.signature(policies.CONTROLLERS[name].__init__).parameters
+            c = make(name, env, **({"model": nominal} if takes_model else {}))
+            assert c.stability_problems == [], name
+        for name in NAMES:
+            if name != "slotine-li":
+                make(name, env, **NEEDS.get(name, {}))
+    with pytest.warns(StabilityWarning, match="slotine-li"):
+        make("slotine-li", env)
+    # the check changes nothing else: every law (and the kai variant) works with it off
+    obs, _ = env.reset(seed=0)
+    for name, kw in [(n, NEEDS.get(n, {})) for n in NAMES] + [("fat", {"variant": "kai"})]:
+        if "check_stability" not in inspect.signature(policies.CONTROLLERS[name].__init__).parameters:
+            continue
+        on, off = make(name, env, check_stability="warn", **kw), make(name, env, check_stability="off", **kw)
+        for _ in range(3):
+            np.testing.assert_array_equal(on.predict(obs)[0], off.predict(obs)[0])
+
+
 # ---------------------------------------------------------------------------------------------------------------
 # model= resolution
 # ---------------------------------------------------------------------------------------------------------------
@@ -471,11 +504,17 @@ def test_tracks_the_circle_without_saturation(label):
 
 
 def test_regressor_with_the_papers_p2_diverges_on_this_arm():
-    """The paper's P2 = I (hence not the default): diverges on the paper's circle, at t = 5.9 s with the current
-    limits and at 0.4 s without them (the adaptation gain scales with M_hat^-1, three times larger on this arm)."""
-    for env_kwargs, t_max in ((None, 7.0), ({"arm": BIG_CURRENT}, 1.0)):
-        r = run_episode("regressor", env_kwargs, model="nominal", p2=1.0)
-        assert r["diverged"] and r["t"][-1] < t_max
+    """The paper's P2 = I (hence not the default) fails on the paper's circle: without the current limits it diverges
+    at 0.4 s (the adaptation gain scales with M_hat^-1, three times larger on this arm). With the limits it diverged at
+    t = 5.9 s while the estimates drifted during saturation (conditional integration only, ``leakage=0``, still does);
+    the leakage while saturated now keeps them near the nominal model and the simulation bounded, but the law still
+    does not track (measured 435 mm RMS after 2 s, the current saturated 73 % of the time)."""
+    r = run_episode("regressor", {"arm": BIG_CURRENT}, model="nominal", p2=1.0)
+    assert r["diverged"] and r["t"][-1] < 1.0
+    r = run_episode("regressor", None, model="nominal", p2=1.0, leakage=0.0)
+    assert r["diverged"] and r["t"][-1] < 7.0
+    r = run_episode("regressor", None, model="nominal", p2=1.0)
+    assert r["diverged"] or (1e3 * rms(window(r, "ee", 2.0)) > 100.0 and window(r, "sat", 2.0).any(axis=1).mean() > 0.3)
 
 
 def test_oracle_and_rfac_accuracy():

@@ -54,7 +54,11 @@ def test_gymnasium_and_sb3_check_env():
     from gymnasium.utils.env_checker import check_env
     from stable_baselines3.common.env_checker import check_env as sb3_check_env
 
-    check_env(ResidualEnv(raw_env(duration=0.05), "rfac"), skip_render_check=True)
+    # The wrapper is what the agent trains on, so the wrapper is what must pass: its spaces, reset and step are its
+    # own (checking env.unwrapped would check the arm, which tests/test_env.py does). Gymnasium's checker warns
+    # about any env that is not its own unwrapped version; here that is expected, so it is asserted.
+    with pytest.warns(UserWarning, match="different from the unwrapped version"):
+        check_env(ResidualEnv(raw_env(duration=0.05), "rfac"), skip_render_check=True)
     sb3_check_env(ResidualEnv(raw_env(duration=0.05), "rfac", rate=50.0), warn=True)
     sb3_check_env(ResidualEnv(raw_env(duration=0.05), None, units="current", scale=1.0), warn=True)
 

@@ -203,3 +203,27 @@ def test_figure_axes_have_labels_with_units(results):
 def test_plot_without_folder_raises(results):
     with pytest.raises(ValueError, match="out_dir"):
         results.plot()
+
+
+def test_light_trace_keeps_the_figure_fields_as_float32(tmp_path):
+    from eval.results import FIGURE_FIELDS
+
+    tr = _trace(0.01, True)
+    full, light = tr.to_npz_bytes(), tr.to_npz_bytes(light=True)
+    assert len(light) < 0.6 * len(full)
+    tr.save(tmp_path / "light.npz", light=True)
+    back = Trace.load(tmp_path / "light.npz")
+    assert set(back.data) == set(FIGURE_FIELDS) & set(tr.data) and back.meta["stored"] == "light"
+    assert back.q.dtype == np.float32 and back.t.dtype == np.float64 and back.saturated.dtype == bool
+    np.testing.assert_allclose(back.phi_hat, tr.phi_hat, rtol=1e-6)
+    np.testing.assert_array_equal(back.t, tr.t)
+    with pytest.raises(AttributeError):
+        back.action  # noqa: B018  (not a figure field)
+    tr.save(tmp_path / "full.npz")
+    assert Trace.load(tmp_path / "full.npz").meta["stored"] == "full"
+    # every figure draws from a light trace
+    ep = EpisodeResult("rfac", 0, {}, trace_path=str(tmp_path / "light.npz"))
+    from eval import plots
+
+    res = Results(scenario={"name": "s"}, policies=[PolicyResult("rfac", [ep])], seeds=[0])
+    assert len(plots.plot_results(res, tmp_path / "figs")) == 4

@@ -9,6 +9,7 @@ import scipy.linalg
 
 import rfac_gym
 from policies import make
+from policies.base import StabilityWarning
 from policies.rfac import closed_loop_matrix, lyapunov_design, paper_closed_loop, pole_coefficients
 
 LAYOUT = rfac_gym.OBSERVATION_LAYOUT
@@ -115,11 +116,12 @@ def test_bandwidth_vs_inertia_limit():
     """(a_{m-1} + Kv) dt < 2 lambda_min(M) (the sampled-loop bound): m = 2 with a double pole at -80 violates it on this arm
     (lambda_min = 0.080 kg m^2: 170 * 0.001 > 0.16) and its sampled loop is unstable; a = 70 (150) is stable."""
     env = _env()
-    assert _spectral_radius_on_circle(make("rfac", env, order=2, a=80.0)) > 1.05
+    with pytest.warns(StabilityWarning, match=r"\(a_\{m-1\} \+ Kv\) dt < 2 lambda_min"):  # said when it is made
+        assert _spectral_radius_on_circle(make("rfac", env, order=2, a=80.0)) > 1.05
     assert _spectral_radius_on_circle(make("rfac", env, order=2, a=70.0)) < 1.0
     # and in the simulation: the a = 80 loop keeps hitting the current limit long after the transient
     env = _env(duration=1.5)
-    c = make("rfac", env, order=2, a=80.0)
+    c = make("rfac", env, order=2, a=80.0, check_stability="off")
     obs, _ = env.reset(seed=0)
     sat_late = 0
     for k in range(1500):
@@ -244,3 +246,65 @@ def test_anti_windup_keeps_the_estimate_bounded_and_tracking():
     r = res[False]
     assert np.abs(r["phi_hat"]).max() > 10 * np.abs(r["phi"][:200]).max()  # winds up
     assert r["ee"][1000:].max() > 0.05 and r["sat"][1000:].mean() > 0.5
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# what is accepted when the controller is made: the order range, the Lyapunov design, the sampled-loop check
+# ---------------------------------------------------------------------------------------------------------------
+def test_order_is_validated():
+    """m in 1 .. 6; and a design whose Lyapunov equation cannot be solved accurately is refused (m = 6 with the
+    default poles at 50 rad/s: relative residual 8), while slower poles at the same order are accepted."""
+    from policies.rfac import MAX_ORDER
+
+    env = _env()
+    assert MAX_ORDER == 6
+    for bad in (0, 7, 10, -1, 2.5, True, "2"):
+        with pytest.raises(ValueError, match=r"order must be an integer in 1 \.\. 6"):
+            make("rfac", env, order=bad)
+    with pytest.raises(ValueError, match=r"Lyapunov design of eq\. 23.*relative residual"):
+        make("rfac", env, order=6)
+    assert make("rfac", env, order=6, a=20.0).order == 6
+    with pytest.raises(ValueError, match="Nyquist"):
+        make("rfac", env, realisation="acceleration", accel_cutoff=600.0)
+
+
+def test_stability_check_when_the_controller_is_made():
+    """rfac:order=2:a=80 (the docs' unstable example) is reported with the bound it violates and the eigenvalue modulus
+    found; the defaults (m = 1, 2, 3, both realisations) are not."""
+    import warnings
+
+    from policies.base import StabilityWarning
+
+    env = _env()
+    with pytest.warns(StabilityWarning) as rec:
+        c = make("rfac", env, order=2, a=80.0)
+    msg = str(rec[0].message)
+    assert r"(a_{m-1} + Kv) dt < 2 lambda_min(M)" in msg and "(160 + 10) * 0.001 = 0.17 >= 0.16" in msg
+    assert "largest eigenvalue modulus of the sampled closed loop 1.087" in msg
+    assert c.stability_problems and "1.087" in c.stability_problems[0]
+    with pytest.raises(ValueError, match="predictably unstable"):
+        make("rfac", env, order=2, a=80.0, check_stability="raise")
+    with pytest.warns(StabilityWarning, match="order=4"):
+        make("rfac", env, order=4)  # the default poles: 4 * 50 + 10 = 210 > 160
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", StabilityWarning)
+        for kw in ({}, {"order": 2}, {"order": 3}, {"realisation": "acceleration"}, {"order": 2, "a": 70.0}):
+            assert make("rfac", env, **kw).stability_problems == [], kw
+        assert make("rfac", env, order=2, a=80.0, check_stability="off").stability_problems == []
+        assert make("rfac", env, order=2, a=80.0, check_stability=False).stability_problems == []
+        assert make("rfac", env, order=2, a=80.0, inertia_min=0.2).stability_problems == []  # a heavier arm
+
+
+@pytest.mark.parametrize("kw", [{}, {"order": 2}, {"order": 2, "a": 80.0}, {"order": 3, "realisation": "acceleration"}])
+def test_model_free_check_agrees_with_the_arm(kw):
+    """The construction-time check (decoupled plant lambda_min(M) qdd = tau) gives the spectral radius of the
+    linearised sampled loop on the default arm along the circle to 1e-3."""
+    import warnings
+
+    from policies.rfac import inertia_loop_radius
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        c = make("rfac", _env(), **kw)
+    g_tau, g_state = c.feedback_matrices()
+    assert abs(inertia_loop_radius(g_tau, g_state, 0.08, c.dt) - _spectral_radius_on_circle(c)) < 1e-3

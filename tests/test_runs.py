@@ -106,3 +106,61 @@ def test_runs_imports_no_other_eval_module():
             assert node.level == 0 and not (node.module or "").startswith("eval"), ast.dump(node)
         elif isinstance(node, ast.Import):
             assert not any(a.name.startswith("eval") for a in node.names)
+
+
+# -- claiming a folder: check_output_dir and lock_output_dir --------------------------------------------------
+def test_check_output_dir_creates_refuses_and_names_the_folder(tmp_path):
+    new = tmp_path / "a" / "b"
+    assert runs.check_output_dir(new, resume=False) == new and new.is_dir()
+    assert list(new.iterdir()) == []  # the write probe leaves nothing behind
+    runs.check_output_dir(new, resume=False)  # an existing folder without a run is fine
+    (new / runs.RUN_FILE).write_text("{}")
+    with pytest.raises(runs.RunFolderError, match=r"already holds a run.*--resume") as exc:
+        runs.check_output_dir(new, resume=False)
+    assert str(new) in str(exc.value) and isinstance(exc.value, ValueError)
+    assert runs.check_output_dir(new, resume=True) == new
+    assert runs.check_output_dir(new, resume=False, marker="identification.json") == new  # another marker
+    a_file = tmp_path / "file"
+    a_file.write_text("x")
+    with pytest.raises(runs.RunFolderError, match="exists and is not a folder"):
+        runs.check_output_dir(a_file, resume=True)
+    with pytest.raises(runs.RunFolderError, match="cannot be created or written to"):
+        runs.check_output_dir(a_file / "sub", resume=False)
+    with pytest.raises(runs.RunFolderError, match="must not be empty"):
+        runs.check_output_dir("", resume=False)
+    with pytest.raises(runs.RunFolderError, match="not a valid path"):
+        runs.check_output_dir(str(tmp_path / "nul\x00"), resume=False)
+    with pytest.raises(runs.RunFolderError, match="cannot be created or written to"):
+        runs.check_output_dir(tmp_path / ("x" * 300), resume=False)  # a name longer than the file system takes
+
+
+def test_lock_output_dir_refuses_a_second_holder_until_released(tmp_path):
+    with runs.lock_output_dir(tmp_path):
+        with pytest.raises(runs.RunFolderError, match="in use by another rfac-bench process") as exc:
+            runs.lock_output_dir(tmp_path)
+        assert str(tmp_path) in str(exc.value)
+    with runs.lock_output_dir(tmp_path):  # released: can be taken again
+        pass
+    with pytest.raises(RuntimeError), runs.lock_output_dir(tmp_path):  # released on an error too
+        raise RuntimeError("boom")
+    with runs.lock_output_dir(tmp_path):
+        pass
+    with pytest.raises(runs.RunFolderError, match="cannot be locked"):
+        runs.lock_output_dir(tmp_path / "missing" / "folder")
+
+
+def test_lock_output_dir_across_processes(tmp_path):
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    code = (
+        "import sys\nfrom eval.runs import lock_output_dir, RunFolderError\n"
+        "try:\n    lock_output_dir(sys.argv[1])\nexcept RunFolderError as e:\n    print(e); sys.exit(3)\n"
+    )
+    with runs.lock_output_dir(tmp_path):
+        proc = subprocess.run([sys.executable, "-c", code, str(tmp_path)], cwd=root, capture_output=True, text=True)
+    assert proc.returncode == 3 and "in use" in proc.stdout, proc.stderr
+    proc = subprocess.run([sys.executable, "-c", code, str(tmp_path)], cwd=root, capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stdout + proc.stderr

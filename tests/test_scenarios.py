@@ -199,3 +199,140 @@ def test_resolved_scenario_is_complete_and_round_trips(tmp_path):
     assert again.nominal_model() == s.nominal_model() and again.true_arm() == s.true_arm()
     assert json.loads(path.read_text())["name"] == "unmodeled"
     assert load_scenario("paper").digest() != s.digest()
+
+
+# -- files that cannot be read, windows that cannot be scored ---------------------------------------------
+def test_unreadable_scenario_files_name_the_file(tmp_path):
+    latin1 = tmp_path / "latin1.toml"
+    latin1.write_bytes('name = "café"\n'.encode("latin-1"))
+    with pytest.raises(ValueError, match=r"latin1\.toml.*not UTF-8"):
+        load_scenario(latin1)
+    folder = tmp_path / "folder.toml"
+    folder.mkdir()
+    with pytest.raises(ValueError, match=r"folder\.toml.*is a directory"):
+        load_scenario(folder)
+    with pytest.raises(ValueError, match=r"is a directory"):
+        load_scenario(str(tmp_path) + "/")
+    nested = tmp_path / "deep.json"
+    nested.write_text("[" * 100_000 + "]" * 100_000)
+    with pytest.raises(ValueError, match=r"deep\.json.*not valid JSON"):
+        load_scenario(nested)
+    with pytest.raises(ValueError, match=r"base must be a scenario name"):
+        load_scenario({"base": 3})
+
+
+def test_explicit_transient_must_be_shorter_than_the_episode(tmp_path):
+    with pytest.raises(ValueError, match=r"\[metrics\] transient = 0\.5 s .*\[env\] duration = 0\.3 s"):
+        load_scenario({"env": {"duration": 0.3}, "metrics": {"transient": 0.5}})
+    with pytest.raises(ValueError, match=r"\[metrics\] transient"):
+        load_scenario({"env": {"duration": 0.3}, "metrics": {"transient": 0.3}})
+    f = tmp_path / "short.toml"
+    f.write_text('base = "paper"\n[env]\nduration = 2.0\n[metrics]\ntransient = 1.0\n')
+    assert load_scenario(f).transient == 1.0
+    with pytest.raises(ValueError, match=r"short\.toml.*\[metrics\] transient"):
+        load_scenario(f, overrides=["env.duration=0.5"])  # an override that leaves nothing to score
+
+
+def test_derived_transient_longer_than_a_shortened_episode_only_warns_in_the_episode():
+    """``transient = "period"`` (derived) with a user-shortened episode loads; the harness warns (RuntimeWarning)
+    and the after-transient metrics are NaN: the short training/evaluation scenarios rely on this."""
+    s = load_scenario("unmodeled", overrides=["env.duration=0.3"])
+    assert s.transient == pytest.approx(s.period) and s.transient > s.duration
+    from eval.harness import run_episode
+
+    with pytest.warns(RuntimeWarning, match="after-transient window is empty"):
+        ep = run_episode(lambda env: __import__("policies").make("pd", env), s, label="pd")
+    assert math.isnan(ep.metrics["ee_rms_mm"]) and math.isfinite(ep.metrics["ee_rms_mm_total"])
+
+
+# -- property-based: any scenario file loads or raises a ValueError naming the file -----------------------
+from hypothesis import HealthCheck, given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+_SCALARS = st.one_of(
+    st.integers(-3, 20),
+    st.floats(allow_nan=True, allow_infinity=True),
+    st.booleans(),
+    st.sampled_from(["period", "arm", "true", "circle", "", "paper", "x.json", "fast"]),
+    st.text(max_size=6),
+)
+_VALUES = st.recursive(
+    _SCALARS, lambda inner: st.lists(inner, max_size=3) | st.dictionaries(st.text("abc", max_size=3), inner, max_size=2)
+)
+_ENV_KEYS = st.sampled_from(sorted(env_keywords()) + ["omga", "arm", "duration", "duration"])
+_ARM_KEYS = st.sampled_from(["m1", "m2", "payload", "coulomb1", "l1", "viscous1", "mass"])
+
+
+def _toml_value(v):
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, float):
+        return "nan" if v != v else ("inf" if v == float("inf") else "-inf" if v == float("-inf") else repr(v))
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, str):
+        return json.dumps(v)
+    if isinstance(v, list):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    return "{" + ", ".join(f"{json.dumps(k)} = {_toml_value(x)}" for k, x in v.items()) + "}"
+
+
+@st.composite
+def _scenario_text(draw):
+    lines = []
+    if draw(st.booleans()):
+        lines.append(f"base = {_toml_value(draw(st.sampled_from(['paper', 'fast', 'nope', 3])))}")
+    if draw(st.integers(0, 4)) == 0:
+        lines.append(
+            f"{draw(st.sampled_from(['name', 'description', 'colour', 'omega']))} = {_toml_value(draw(_VALUES))}"
+        )
+    env = {
+        draw(_ENV_KEYS): draw(st.one_of(_SCALARS, st.just(0.2), st.just(0.4))) for _ in range(draw(st.integers(0, 3)))
+    }
+    env.setdefault("duration", draw(st.sampled_from([0.2, 0.3, -1.0, "x", 0.0])))
+    env.pop("arm", None)
+    lines.append("[env]")
+    lines += [f"{k} = {_toml_value(v)}" for k, v in env.items()]
+    if draw(st.booleans()):
+        lines.append("[env.arm]")
+        lines += [f"{draw(_ARM_KEYS)} = {_toml_value(draw(_SCALARS))}" for _ in range(draw(st.integers(1, 2)))]
+    if draw(st.booleans()):
+        lines.append("[nominal]")
+        key = draw(st.sampled_from(["source", "relative_error", "arm", "bogus"]))
+        lines.append(f"{key} = {_toml_value(draw(_VALUES))}")
+    if draw(st.booleans()):
+        lines.append("[metrics]")
+        lines.append(f"{draw(st.sampled_from(['transient', 'transent']))} = {_toml_value(draw(_SCALARS))}")
+    text = "\n".join(dict.fromkeys(lines)) + "\n"  # a repeated line would only be a TOML duplicate-key error
+    if draw(st.integers(0, 9)) == 0:
+        text = text[: draw(st.integers(0, len(text)))]  # truncated
+    return text
+
+
+@settings(max_examples=50, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(text=_scenario_text(), encoding=st.sampled_from(["utf-8", "utf-8", "utf-8", "utf-16"]))
+def test_any_scenario_file_loads_or_names_the_file(text, encoding, tmp_path_factory):
+    f = tmp_path_factory.mktemp("scen") / "generated.toml"
+    f.write_bytes(text.encode(encoding))
+    try:
+        s = load_scenario(f)
+    except ValueError as exc:
+        assert "generated.toml" in str(exc), str(exc)
+        return
+    # what loaded is usable: the env builds, the scenario saves and reloads to the same digest
+    assert s.transient < s.duration or s.metrics.get("transient", "period") == "period"
+    again = tmp_path_factory.mktemp("again") / "scenario.json"
+    s.to_json(again)
+    assert load_scenario(again).digest() == s.digest()
+
+
+@settings(max_examples=50, deadline=None)
+@given(
+    key=st.sampled_from(["env.duration", "env.omega", "metrics.transient", "env.arm.m2", "nominal.source", "x"]),
+    value=st.one_of(_SCALARS.map(_toml_value), st.text(max_size=5)),
+)
+def test_any_override_works_or_raises_value_error(key, value):
+    try:
+        load_scenario({"env": {"duration": 0.3}, "metrics": {"transient": 0.1}}, overrides=[f"{key}={value}"])
+    except ValueError as exc:
+        assert str(exc)

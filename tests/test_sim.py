@@ -112,3 +112,31 @@ def test_state_initialisation_is_consistent():
     assert sim.joint_separation() < 1e-12
     with pytest.raises(ValueError, match="iterations"):
         ArmSimulation(iterations=2)
+
+
+def test_reset_and_garbage_collection_empty_the_previous_space():
+    """pymunk frees a space by iterating over it with Python callbacks while Chipmunk holds it locked; a garbage
+    collection inside one could finalise a joint of that space and Chipmunk aborted the process ("Failed
+    condition: !space->locked", seen in long Hypothesis runs). The simulation therefore empties every space it
+    drops, so there is nothing left to iterate over."""
+    import gc
+
+    sim = ArmSimulation()
+    old = sim.space
+    assert old.bodies and old.constraints
+    sim.reset((0.1, 0.2), (0.0, 0.0))
+    assert not old.bodies and not old.constraints
+    assert len(sim.space.bodies) == 2 and len(sim.space.constraints) == 2
+    last = sim.space
+    del sim
+    gc.collect()
+    assert not last.bodies and not last.constraints
+    # the numbers do not depend on it
+    runs = []
+    for _ in range(2):
+        s = ArmSimulation()
+        s.reset((0.1, 0.5), (0.0, 1.0))
+        for _ in range(50):
+            s.step(0.3, -0.2, DT, 2)
+        runs.append(s.joint_state())
+    assert runs[0] == runs[1]

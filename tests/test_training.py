@@ -4,12 +4,16 @@ from __future__ import annotations
 
 import csv
 import json
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 from stable_baselines3.common.callbacks import BaseCallback
 
+from eval.runs import RunFolderError, lock_output_dir
 from eval.training import ALGOS, load_hyperparams, train
 from eval.training import runner as training  # where train() calls _callbacks
 from policies.hybrid import build_model, load_agent
@@ -17,7 +21,8 @@ from policies.hybrid import build_model, load_agent
 # a short scenario: 0.3 s episodes (30 residual steps at 100 Hz), metrics after 0.1 s
 SCEN = {"name": "short", "base": "unmodeled", "env": {"duration": 0.3}, "metrics": {"transient": 0.1}}
 FAST = {"learning_starts": 30, "batch_size": 32, "buffer_size": 2000, "policy_kwargs.net_arch": [16, 16]}
-FAST_PPO = {"n_steps": 64, "batch_size": 32, "n_epochs": 1, "policy_kwargs.net_arch": [16, 16]}
+# (n_steps divides the 70 steps of test_other_algorithms_and_bases: PPO trains whole rollouts only)
+FAST_PPO = {"n_steps": 35, "batch_size": 35, "n_epochs": 1, "policy_kwargs.net_arch": [16, 16]}
 
 
 def _fast(algo):
@@ -212,6 +217,8 @@ def test_cli_interrupt_returns_130(tmp_path, monkeypatch, capsys):
             "unmodeled",
             "--set",
             "env.duration=0.3",
+            "--set",
+            "metrics.transient=0.1",
             "--timesteps",
             "100",
             "--out",
@@ -271,3 +278,214 @@ def test_hyperparameter_errors(tmp_path):
         train(out=tmp_path / "t", timesteps=0)
     with pytest.raises(ValueError, match="unknown base controller"):
         train(base="nope", out=tmp_path / "t2", timesteps=10)
+
+
+# -- the step budget -----------------------------------------------------------------------------------
+class FakeBar:
+    """Stands in for SB3's tqdm progress bar: records its total and the steps it was advanced by."""
+
+    bars: list[FakeBar] = []
+
+    def __init__(self, total):
+        self.total, self.n = total, 0
+        FakeBar.bars.append(self)
+
+    def update(self, k):
+        self.n += k
+
+    def refresh(self):
+        pass
+
+    def close(self):
+        pass
+
+
+def test_ppo_budget_must_be_whole_rollouts(tmp_path, capsys):
+    from eval.cli import main
+    from eval.training.hyperparams import check_budget
+
+    out = tmp_path / "ppo"
+    with pytest.raises(ValueError, match=r"--timesteps 600 is not a whole number of PPO rollouts") as err:
+        train("ppo", "rfac", SCEN, 600, 0, out, hyperparams={"n_steps": 2048, "batch_size": 64})
+    msg = str(err.value)
+    assert "n_steps * n_envs = 2048 * 1 = 2048" in msg and "would train 2048 steps" in msg
+    assert "--timesteps 2048" in msg and "--hp n_steps=600 --hp batch_size=60" in msg
+    assert not out.exists()  # refused before anything was written
+    args = ["train", "--algo", "ppo", "--timesteps", "600", "--out", str(out), "--no-progress"]
+    assert main([*args, "--hp", "n_steps=2048", "--hp", "batch_size=64"]) == 2
+    err_text = capsys.readouterr().err
+    assert "--timesteps 600" in err_text and "2048" in err_text and "--hp n_steps=" in err_text
+    assert not out.exists()
+    # the shipped ppo.toml fits the default budget of `rfac-bench train` (--timesteps 100000)
+    assert check_budget("ppo", load_hyperparams("ppo")["model"], 100_000) == []
+
+
+def test_ppo_trains_exactly_the_budget_and_the_progress_bar_says_so(tmp_path, monkeypatch):
+    import stable_baselines3.common.callbacks as sb3_callbacks
+
+    monkeypatch.setattr(sb3_callbacks, "tqdm", FakeBar)
+    FakeBar.bars.clear()
+    hp = {"n_steps": 64, "batch_size": 32, "n_epochs": 1, "policy_kwargs.net_arch": [8, 8]}
+    out = tmp_path / "ppo"
+    res = train("ppo", "rfac", SCEN, 128, 0, out, hyperparams=hp, eval_freq=0, progress_bar=True)
+    assert res.num_timesteps == 128 and FakeBar.bars[-1].total == 128 and FakeBar.bars[-1].n == 128
+    # interrupted within a rollout, a resume must still end on a whole rollout
+    out2 = tmp_path / "ppo2"
+    res = train("ppo", "rfac", SCEN, 128, 0, out2, hyperparams=hp, eval_freq=0, callbacks=[StopAt(100)])
+    assert res.interrupted and res.num_timesteps == 100
+    with pytest.raises(ValueError, match="leaves 156 steps to train after the 100 already trained") as err:
+        train(out=out2, timesteps=256, resume=True)
+    assert "use --timesteps 228 or 292" in str(err.value) and "--hp" not in str(err.value)  # resume takes no --hp
+    res = train(out=out2, timesteps=228, resume=True, progress_bar=True)
+    assert res.num_timesteps == 228 and FakeBar.bars[-1].total == 128 and FakeBar.bars[-1].n == 128
+
+
+def test_off_policy_budget_rules(tmp_path, monkeypatch):
+    import stable_baselines3.common.callbacks as sb3_callbacks
+
+    out = tmp_path / "sac"
+    with pytest.raises(ValueError, match=r"--timesteps 50 is not a whole number of SAC collection rounds") as err:
+        train("sac", "rfac", SCEN, 50, 0, out, hyperparams={**FAST, "train_freq": 4})
+    assert "train_freq = 4" in str(err.value) and "--timesteps 48 or 52" in str(err.value)
+    assert not out.exists()
+    # learning_starts >= the budget: SB3 would never take a gradient step; warned before training
+    monkeypatch.setattr(sb3_callbacks, "tqdm", FakeBar)
+    with pytest.warns(UserWarning, match=r"learning_starts = 40 >= --timesteps 40: .* never learns"):
+        res = train(
+            "sac", "rfac", SCEN, 40, 0, out, hyperparams={**FAST, "learning_starts": 40}, eval_freq=0, progress_bar=True
+        )
+    assert res.num_timesteps == 40 and FakeBar.bars[-1].total == 40 and FakeBar.bars[-1].n == 40
+    assert json.loads((out / "trainer_state.json").read_text())["n_updates"] == 0
+    with pytest.warns(UserWarning, match="whole episodes"):
+        train(
+            "td3",
+            "rfac",
+            SCEN,
+            40,
+            0,
+            tmp_path / "td3",
+            hyperparams={**FAST, "train_freq": [1, "episode"]},
+            eval_freq=0,
+        )
+
+
+@pytest.mark.parametrize(
+    "algo, key, value, match",
+    [
+        ("sac", "learning_rate", "abc", r"learning_rate = 'abc' \(str\): sac expects a number"),
+        ("sac", "batch_size", 32.5, r"batch_size = 32.5 \(float\): sac expects an integer"),
+        ("ppo", "n_steps", "64", r"n_steps = '64' \(str\): ppo expects an integer"),
+        ("sac", "gamma", 1.5, r"gamma = 1.5: must be in \[0, 1\]"),
+        ("sac", "learning_starts", -1, r"learning_starts = -1: must be >= 0"),
+        ("td3", "train_freq", [1, "epoch"], r"train_freq = \[1, 'epoch'\]: unit must be"),
+        ("ppo", "batch_size", 1, r"batch_size = 1: must be >= 2"),
+        ("sac", "ent_coef", "automatic", r"ent_coef = 'automatic'"),
+        ("sac", "policy_kwargs.net_arch", "big", r"policy_kwargs.net_arch = 'big'"),
+        ("sac", "policy_kwargs.activation_fn", "Swish", r"policy_kwargs.activation_fn must be one of"),
+        ("sac", "policy_kwargs.bogus", 1, r"cannot build the sac model .*bogus"),
+        ("td3", "action_noise.sigma", -0.1, r"action_noise: .*sigma must be > 0"),
+        ("td3", "init.log_std_bias", -1.0, r"init.log_std_bias applies to SAC only"),
+        ("sac", "init.zero_init", "yes", r"init.zero_init = 'yes'"),
+        ("sac", "residual.rate", "fast", r"\[residual\].*rate must be a number"),
+        ("sac", "residual.scale", -1.0, r"\[residual\].*scale must be a positive number"),
+    ],
+)
+def test_bad_hyperparameter_values_fail_before_training(tmp_path, algo, key, value, match):
+    out = tmp_path / "run"
+    with pytest.raises(ValueError, match=match):
+        train(
+            algo,
+            "rfac",
+            SCEN,
+            64,
+            0,
+            out,
+            hyperparams={**_fast(algo), "n_steps": 32, key: value} if algo == "ppo" else {**_fast(algo), key: value},
+        )
+    assert not out.exists()  # nothing written: no folder, no config.json, no checkpoint
+
+
+def test_cli_bad_hyperparameter_value_exits_2_naming_the_key(tmp_path, capsys):
+    from eval.cli import main
+
+    out = tmp_path / "cli"
+    assert main(["train", "--out", str(out), "--timesteps", "10", "--hp", "learning_rate=abc"]) == 2
+    assert "learning_rate = 'abc'" in capsys.readouterr().err and not out.exists()
+    assert main(["train", "--out", str(out), "--timesteps", "10", "--hp", "policy_kwargs.net_arch=[0]"]) == 2
+    assert "policy_kwargs.net_arch" in capsys.readouterr().err
+
+
+def test_empty_after_transient_window_is_warned_before_training(tmp_path):
+    scen = {"name": "short", "base": "unmodeled", "env": {"duration": 0.3}}  # transient: one period, 1.57 s
+    with pytest.warns(RuntimeWarning, match="after-transient window is empty") as record:
+        res = train("sac", "rfac", scen, 40, 0, tmp_path / "run", hyperparams=FAST, eval_freq=0)
+    # once by train() before training, saying what it means for the run; then by the harness's evaluations
+    assert "no best.zip will be written" in str(record[0].message) and record[0].filename == __file__
+    assert res.best_path is None and not (tmp_path / "run" / "best.zip").exists()
+
+
+# -- the run folder ------------------------------------------------------------------------------------
+class TryToShare(BaseCallback):
+    """While training, a second train() on the same folder, as a second process would."""
+
+    def __init__(self, out):
+        super().__init__()
+        self.out, self.errors = out, {}
+
+    def _on_step(self):
+        if self.num_timesteps == 20 and not self.errors:
+            for name, kwargs in (
+                ("resume", {"out": self.out, "timesteps": 60, "resume": True}),
+                ("new", {"algo": "sac", "scenario": SCEN, "timesteps": 60, "out": self.out, "hyperparams": FAST}),
+            ):
+                try:
+                    train(**kwargs)
+                except ValueError as exc:
+                    self.errors[name] = exc
+        return True
+
+
+def test_run_folder_refused_and_locked_while_training(tmp_path):
+    out = tmp_path / "run"
+    probe = TryToShare(out)
+    res = train("sac", "rfac", SCEN, 40, 0, out, hyperparams=FAST, eval_freq=0, callbacks=[probe])
+    assert isinstance(probe.errors["resume"], RunFolderError) and "in use by another" in str(probe.errors["resume"])
+    assert "already holds a training run" in str(probe.errors["new"])
+    assert res.num_timesteps == 40 and json.loads((out / "config.json").read_text())["status"] == "finished"
+    # the refusal names the folder and says how to resume
+    with pytest.raises(ValueError, match="already holds a training run") as err:
+        train("sac", "rfac", SCEN, 40, 0, out)
+    assert repr(str(out)) in str(err.value) and f"rfac-bench train --out {out} --resume" in str(err.value)
+
+
+def test_run_folder_locked_by_another_process(tmp_path, capsys):
+    from eval.cli import main
+
+    out = tmp_path / "run"
+    out.mkdir()
+    holder = subprocess.Popen(
+        [
+            sys.executable,
+            "-c",
+            "import sys\nfrom eval.runs import lock_output_dir\nwith lock_output_dir(sys.argv[1]):"
+            "\n    print('locked', flush=True)\n    sys.stdin.read()",
+            str(out),
+        ],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        text=True,
+        cwd=Path(__file__).resolve().parent.parent,
+    )
+    try:
+        assert holder.stdout.readline().strip() == "locked"
+        with pytest.raises(RunFolderError, match="in use by another rfac-bench process"):
+            train("sac", "rfac", SCEN, 40, 0, out, hyperparams=FAST, eval_freq=0)
+        assert main(["train", "--out", str(out), "--timesteps", "40", "--hp", "learning_starts=10"]) == 2
+        assert "in use by another" in capsys.readouterr().err
+        assert not (out / "config.json").exists()
+    finally:
+        holder.stdin.close()
+        holder.wait(timeout=60)
+        holder.stdout.close()
+    with lock_output_dir(out):  # released when the holder exits
+        pass

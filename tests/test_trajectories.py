@@ -2,9 +2,18 @@
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from rfac_gym import ArmModel, ArmParams, CircleTrajectory, FourierTrajectory, SumTrajectory
-from rfac_gym.trajectories import DEFAULT_FOURIER, evaluate_trajectory, make_trajectory
+from rfac_gym.trajectories import (
+    DEFAULT_FOURIER,
+    check_pair,
+    check_real,
+    evaluate_trajectory,
+    make_trajectory,
+    shortest_period,
+)
 
 
 def numeric_derivative(f, t, eps=1e-6):
@@ -90,3 +99,100 @@ def test_sum_and_make_trajectory_specs():
         make_trajectory("square")
     with pytest.raises(ValueError, match="speed.*valid"):
         make_trajectory({"type": "circle", "speed": 1.0})
+
+
+# -- argument validation -------------------------------------------------------------------------------------
+
+
+def test_circle_and_fourier_arguments_are_checked_by_name():
+    for kw, bad in (
+        ("radius", "0.1"),
+        ("radius", True),
+        ("omega", "4"),
+        ("omega", np.nan),
+        ("phase", [0.0]),
+        ("margin", -0.01),
+        ("margin", 0.0),
+        ("center", "ab"),
+        ("center", (0.24, 0.24, 0.0)),
+        ("center", ("0.2", "0.2")),
+        ("elbow", True),
+        ("elbow", 0),
+    ):
+        with pytest.raises(ValueError, match=kw):
+            CircleTrajectory(**{kw: bad})
+    c = CircleTrajectory(center=np.array([0.24, 0.24], dtype=np.float32), radius=np.float32(0.15), omega=np.int64(4))
+    assert c.omega == 4.0 and c.radius == float(np.float32(0.15))
+    for kw, bad in (
+        ("a", "x"),
+        ("a", [[0.1], ["y"]]),
+        ("q0", [0.0]),
+        ("q0", "ab"),
+        ("omega_f", "1"),
+        ("omega_f", True),
+    ):
+        args = {"a": np.zeros((2, 2)), "b": np.zeros((2, 2)), "omega_f": 1.0, **{kw: bad}}
+        with pytest.raises(ValueError, match=kw):
+            FourierTrajectory(**args)
+
+
+def test_make_trajectory_never_ignores_circle_options():
+    with pytest.raises(ValueError, match=r"\['omega'\] only apply to circle"):
+        make_trajectory("fourier", omega=5.0)
+    with pytest.raises(ValueError, match="only apply to circle"):
+        make_trajectory(lambda t: (np.zeros(2),) * 3, radius=0.1)
+    with pytest.raises(ValueError, match=r"\['omega'\] are given both"):
+        make_trajectory({"type": "circle", "omega": 8.0}, omega=6.0)
+    with pytest.raises(ValueError, match=r"\['radius'\] are given both"):
+        make_trajectory({"type": "circle+fourier", "circle": {"radius": 0.1}}, radius=0.12)
+    assert make_trajectory("circle+fourier", omega=5.0).parts[0].omega == 5.0
+    with pytest.raises(ValueError, match=r"speed.*valid"):
+        make_trajectory({"type": "circle+fourier", "circle": {"speed": 1.0}})
+    with pytest.raises(ValueError, match="'fourier' must be a dict"):
+        make_trajectory({"type": "circle+fourier", "fourier": 5})
+    with pytest.raises(ValueError, match="trajectory must be"):
+        make_trajectory(3.0)
+
+
+def test_shortest_period_is_what_the_env_must_sample():
+    assert shortest_period(CircleTrajectory(omega=-8.0)) == pytest.approx(2 * np.pi / 8)
+    f = FourierTrajectory(**DEFAULT_FOURIER)
+    assert shortest_period(f) == pytest.approx(f.period / 5)
+    assert shortest_period(make_trajectory("circle+fourier")) == pytest.approx(1.0)
+    assert shortest_period(lambda t: t) is None
+
+
+def test_scalar_checks():
+    assert check_real("x", np.float32(0.5)) == 0.5 and check_real("x", np.int64(3), low=3) == 3.0
+    for bad in (True, np.bool_(False), "1", None, [1.0], complex(1, 0), 10**400, np.nan):
+        with pytest.raises(ValueError, match="x must be a finite"):
+            check_real("x", bad)
+    with pytest.raises(ValueError, match=r"x must be a finite real number in \(0, 1\]"):
+        check_real("x", 0.0, low=0.0, high=1.0, low_open=True)
+    assert check_pair("p", np.array([1, 2])) == (1.0, 2.0)
+    for bad in ("ab", b"ab", {"a": 1, "b": 2}, [1.0], [1.0, None], np.zeros((2, 1)), [True, 1.0], 5):
+        with pytest.raises(ValueError, match="p must be two finite"):
+            check_pair("p", bad)
+
+
+_value = st.one_of(
+    st.floats(allow_nan=True, allow_infinity=True),
+    st.integers(-5, 5),
+    st.booleans(),
+    st.text(max_size=3),
+    st.none(),
+    st.lists(st.floats(-1, 1), max_size=3),
+    st.floats(-0.5, 0.5),
+)
+
+
+@settings(max_examples=100, deadline=None)
+@given(st.dictionaries(st.sampled_from(["center", "radius", "omega", "phase", "elbow", "margin"]), _value, min_size=1))
+def test_circle_arguments_work_or_raise_naming_one(kwargs):
+    try:
+        traj = CircleTrajectory(**kwargs)
+    except ValueError as exc:
+        assert any(k in str(exc) for k in kwargs), (kwargs, str(exc))
+        return
+    q, qd, qdd = traj(np.linspace(0.0, 1.0, 5))
+    assert np.all(np.isfinite(q)) and np.all(np.isfinite(qd)) and np.all(np.isfinite(qdd))

@@ -17,11 +17,13 @@ The package, from the bottom up (each module imports only the ones above it):
   suggested improvement), :func:`base_ls` (the physically minimal parameter set, with Gautier-Khalil
   per-joint weighting), :func:`instrumental_ls`, and :func:`estimate` dispatching by name;
 * :mod:`~eval.identification.excitation`: the excitation of eq. 24, optimised for the regressor's condition
-  number under angle, speed and current limits (Swevers et al. 1997): :func:`design_excitation`;
+  number under angle, speed and current limits (Swevers et al. 1997) that hold over the whole run (periodic by
+  default: ``omega_f`` = a third of the circle's rate): :func:`design_excitation`;
 * :mod:`~eval.identification.data`: :class:`ExperimentData`, what an experiment records;
 * :mod:`~eval.identification.regression`: :func:`build_regression` (midpoint alignment, filtering, regime
   mask) returning a :class:`Regression`;
-* :mod:`~eval.identification.report`: :func:`identify` (several methods on one experiment) returning an
+* :mod:`~eval.identification.report`: :func:`identify` (several methods on one experiment; warns with
+  :class:`IdentificationWarning` when the samples are too few or the regression badly conditioned) returning an
   :class:`IdentificationResult` that prints Table I as text and Markdown and writes JSON and parameter files
   (:func:`save_parameters` / :func:`load_parameters`: plain JSON, never pickle, read by
   ``policies.make("ctc", env, model=FILE)``);
@@ -33,7 +35,7 @@ The package, from the bottom up (each module imports only the ones above it):
 What the numbers say (measured with ``rfac-bench identify``, see the README): ``phi_hat`` is a *filtered*
 ``phi``: with ``X = phi_hat - phi`` (eq. 20) the update law (22) gives ``phi_hat = H(s) phi`` with
 ``H = 1 - s^m / A(s)`` (first-order low-pass ``a / (s + a)`` for m = 1), so on a rich excitation the
-estimator lags (measured ``|X|`` RMS 0.7-1 N m for m = 1, a = 80, against torques of 4-6 N m RMS). Because
+estimator lags (measured ``|X|`` RMS 0.6-0.9 N m for m = 1, a = 80, against torques of 2.4-3.8 N m RMS). Because
 ``phi = tau - qdd`` and ``M < I`` on this arm, ``phi`` is dominated by ``-qdd`` and the lag on ``qdd`` is
 what biases the paper's plain regression (``phi_*`` methods: tens of percent on inertia, thousands of
 percent on friction). Filtering the regressor with the same ``H`` (``phi_lag_*``) removes most of it; what
@@ -48,7 +50,7 @@ name says ``omega`` (rad/s). The lumped coefficients are in kg m^2 (inertial) an
 
 from rfac_gym.io import coefficients_dict
 
-from .cli import PAPER_NOISY_SENSORS, add_arguments, run
+from .cli import DEFAULT_OUT, PAPER_NOISY_SENSORS, RESULT_FILE, add_arguments, default_output_dir, run
 from .data import ExperimentData
 from .estimators import (
     ESTIMATORS,
@@ -63,17 +65,21 @@ from .estimators import (
     total_ls,
     weighted_ls,
 )
-from .excitation import ExcitationDesign, ExcitationLimits, design_excitation
+from .excitation import ExcitationDesign, ExcitationLimits, default_omega_f, design_excitation, excitation_period
 from .experiment import collect_data, lag_filter_for, load_arm_file, run_identification
 from .regression import SOURCES, Regression, build_regression
 from .report import (
+    COND_WARN,
     DEFAULT_METHODS,
     METHODS,
+    MIN_SAMPLES_PER_UNKNOWN,
     TARGETS,
     IdentificationResult,
+    IdentificationWarning,
     identify,
     load_parameters,
     parse_method,
+    regression_diagnostics,
     save_parameters,
 )
 from .signals import DiscreteFilter, LowPass, estimate_acceleration, estimator_lag_filter
@@ -88,6 +94,13 @@ __all__ = [
     "DEFAULT_METHODS",
     "TARGETS",
     "PAPER_NOISY_SENSORS",
+    "DEFAULT_OUT",
+    "RESULT_FILE",
+    "default_output_dir",
+    "MIN_SAMPLES_PER_UNKNOWN",
+    "COND_WARN",
+    "IdentificationWarning",
+    "regression_diagnostics",
     "LowPass",
     "DiscreteFilter",
     "estimator_lag_filter",
@@ -115,6 +128,8 @@ __all__ = [
     "ExcitationLimits",
     "ExcitationDesign",
     "design_excitation",
+    "default_omega_f",
+    "excitation_period",
     "add_arguments",
     "run",
 ]

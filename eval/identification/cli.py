@@ -1,18 +1,24 @@
 """``rfac-bench identify``: the argparse options (:func:`add_arguments`) and the run (:func:`run`).
 
 Argument handling only: the procedure is :func:`~eval.identification.experiment.run_identification`, the
-reports are :mod:`eval.identification.report`. Writes ``table1.md``, ``identification.json``,
-``identified.json`` and ``params/<method>.json`` to the output folder.
+reports are :mod:`eval.identification.report`. Writes ``params/<method>.json``, ``identified.json``,
+``table1.md`` and, last, ``identification.json`` (:data:`RESULT_FILE`, the file that marks a finished run) to the
+output folder, by default :data:`DEFAULT_OUT` (:func:`default_output_dir`). A folder that already holds a run is
+refused (identify has no ``--resume``: a run is one simulation), and the folder is locked while the command runs.
+Every option is checked before the excitation design and the simulation; a bad one exits with code 2 and a
+message naming it.
 """
 
 from __future__ import annotations
 
 import argparse
+import datetime
 import math
+import re
 import sys
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, TextIO
 
 from rfac_gym.io import atomic_write_text as _atomic_write_text
 from rfac_gym.model import ArmParams
@@ -22,12 +28,32 @@ from .experiment import load_arm_file, run_identification
 from .report import DEFAULT_METHODS, METHODS, _report_markdown, _report_text, parse_method
 from .signals import LowPass
 
-__all__ = ["PAPER_NOISY_SENSORS", "add_arguments", "run"]
+__all__ = ["PAPER_NOISY_SENSORS", "RESULT_FILE", "DEFAULT_OUT", "default_output_dir", "add_arguments", "run"]
+
+#: The result JSON of a run, written last: its presence marks a folder that holds a finished identify run.
+RESULT_FILE = "identification.json"
+#: The default output folder (``<arm>``: the arm file's stem, the scenario's name, or ``default``).
+DEFAULT_OUT = "rfac-bench-runs/identify-<arm>-<date>-<time>"
 
 #: Sensor noise of the shipped ``paper-noisy`` scenario (``eval/scenarios/paper-noisy.toml``).
 PAPER_NOISY_SENSORS: dict[str, float] = {"encoder_resolution": 2 * math.pi / 65536, "qd_noise_std": 0.02}
 
 _SENSOR_KEYS = ("q_noise_std", "qd_noise_std", "encoder_resolution")
+
+
+def default_output_dir(arm: str, now: datetime.datetime | None = None) -> Path:
+    """:data:`DEFAULT_OUT` for an arm label: ``rfac-bench-runs/identify-<arm>-<YYYYmmdd>-<HHMMSS>`` (with ``-2``,
+    ``-3``, ... appended if that folder exists, like ``compare``)."""
+    from ..runs import DEFAULT_RUNS_DIR
+
+    label = re.sub(r"[^A-Za-z0-9._=-]+", "_", arm).strip("._") or "default"
+    stamp = (now or datetime.datetime.now()).strftime("%Y%m%d-%H%M%S")
+    out = Path(DEFAULT_RUNS_DIR) / f"identify-{label}-{stamp}"
+    n = 1
+    while out.exists():
+        n += 1
+        out = Path(DEFAULT_RUNS_DIR) / f"identify-{label}-{stamp}-{n}"
+    return out
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -79,9 +105,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     e.add_argument(
         "--omega-f",
         type=float,
-        default=2 * math.pi * 0.2,
+        default=None,
         metavar="RAD_S",
-        help="base frequency of eq. 24 [rad/s] (default 2 pi 0.2)",
+        help="base frequency of eq. 24 [rad/s] (default: the circle's 4 rad/s / 3 = 1.333, so circle and series "
+        "repeat together every 3 pi/2 s; a frequency not commensurate with the circle is designed over the "
+        "whole --duration)",
     )
     e.add_argument(
         "--current-fraction",
@@ -130,9 +158,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     s.add_argument("--exclude-saturated", action="store_true", help="drop samples near current saturation")
     o = parser.add_argument_group("output")
     o.add_argument(
-        "--out", default=None, metavar="DIR", help="output folder (default: rfac-bench-runs/identify-<date>-<time>)"
+        "--out",
+        default=None,
+        metavar="DIR",
+        help=f"output folder, new or without an earlier identify run; default: {DEFAULT_OUT} "
+        "(<arm> = the arm file's stem, the scenario's name or 'default')",
     )
-    o.add_argument("--json", default=None, metavar="FILE", help="also write the result JSON to FILE ('-' = stdout)")
+    o.add_argument(
+        "--json",
+        default=None,
+        metavar="FILE",
+        help="also write the result JSON to FILE ('-' = standard output: then only the JSON goes there, the "
+        "report goes to standard error)",
+    )
     o.add_argument(
         "--save-method",
         default=None,
@@ -148,30 +186,80 @@ def _methods_from(values: Sequence[str] | None) -> list[str]:
     for v in values:
         out.extend(p.strip() for p in v.split(",") if p.strip())
     for m in out:
-        parse_method(m)
-    return out
+        try:
+            parse_method(m)
+        except ValueError:
+            raise ValueError(f"--methods: unknown method {m!r}; valid: {' '.join(METHODS)}") from None
+    return list(dict.fromkeys(out))
+
+
+def _check_number(option: str, value: float | None, *, zero_ok: bool = False, upper: float | None = None) -> None:
+    """``value`` must be finite and > 0 (>= 0 with ``zero_ok``) and at most ``upper``; ValueError naming the option."""
+    if value is None:
+        return
+    ok = math.isfinite(value) and (value >= 0 if zero_ok else value > 0) and (upper is None or value <= upper)
+    if not ok:
+        rng = (">= 0" if zero_ok else "> 0") + ("" if upper is None else f" and <= {upper:g}")
+        raise ValueError(f"{option} must be a finite number {rng}, got {value!r}")
+
+
+def _check_args(args: argparse.Namespace) -> None:
+    """Every numeric option, before anything runs (run_identification checks its own arguments again)."""
+    for option, value, zero_ok, upper in (
+        ("--duration", args.duration, False, None),
+        ("--transient", args.transient, True, None),
+        ("--omega-f", args.omega_f, False, None),
+        ("--current-fraction", args.current_fraction, False, 1.0),
+        ("--pole", args.pole, False, None),
+        ("--x-threshold", args.x_threshold, True, None),
+        ("--cutoff", args.cutoff, True, None),
+        ("--q-noise-std", args.q_noise_std, True, None),
+        ("--qd-noise-std", args.qd_noise_std, True, None),
+        ("--encoder-resolution", args.encoder_resolution, True, None),
+    ):
+        _check_number(option, value, zero_ok=zero_ok, upper=upper)
+    if args.transient >= args.duration:
+        raise ValueError(f"--transient ({args.transient:g} s) must be shorter than --duration ({args.duration:g} s)")
+    for option, value, low in (
+        ("--harmonics", args.harmonics, 1),
+        ("--order", args.order, 1),
+        ("--seed", args.seed, 0),
+    ):
+        if value < low:
+            raise ValueError(f"{option} must be an integer >= {low}, got {value}")
 
 
 def run(args: argparse.Namespace) -> int:
     """Run ``rfac-bench identify``: returns the exit code (0 on success; bad usage raises ValueError)."""
-    import datetime
+    from ..runs import RunFolderError, check_output_dir, lock_output_dir
 
+    # with --json - the JSON owns standard output; the human-readable report goes to standard error
+    human: TextIO = sys.stderr if args.json == "-" else sys.stdout
+    _check_args(args)
     methods = _methods_from(args.methods)
+    save_method = args.save_method or ("phi_lag_base" if "phi_lag_base" in methods else methods[0])
+    if save_method not in methods:
+        raise ValueError(f"--save-method {save_method!r} is not among the methods run: {' '.join(methods)}")
     env_kwargs: dict[str, Any] = {}
     arm: ArmParams | None = None
-    nominal: ArmParams | None = None
     scenario_name = "default"
     if args.scenario is not None:
         from ..scenarios import load_scenario
 
-        sc = load_scenario(args.scenario)
+        try:
+            sc = load_scenario(args.scenario)
+        except (ValueError, TypeError) as exc:
+            raise ValueError(f"--scenario: {exc}") from None
         scenario_name = sc.name
         arm = sc.true_arm()
         for k in (*_SENSOR_KEYS, "dt", "substeps", "disturbance"):
             if k in sc.env:
                 env_kwargs[k] = sc.env[k]
     if args.arm is not None:
-        arm = load_arm_file(args.arm)
+        try:
+            arm = load_arm_file(args.arm)
+        except ValueError as exc:
+            raise ValueError(f"--arm: {exc}") from None
         scenario_name = Path(args.arm).stem
     if args.noisy:
         env_kwargs.update(PAPER_NOISY_SENSORS)
@@ -179,67 +267,66 @@ def run(args: argparse.Namespace) -> int:
         v = getattr(args, k)
         if v is not None:
             env_kwargs[k] = v
-    for name in ("duration", "transient", "omega_f", "current_fraction"):
-        v = getattr(args, name)
-        if not math.isfinite(v) or v < 0 or (v == 0 and name != "transient"):
-            raise ValueError(f"--{name.replace('_', '-')} must be a positive number, got {v!r}")
-    if args.transient >= args.duration:
-        raise ValueError(f"--transient ({args.transient} s) must be shorter than --duration ({args.duration} s)")
-    if args.current_fraction > 1:
-        raise ValueError(f"--current-fraction must be in (0, 1], got {args.current_fraction}")
     ctrl_kwargs: dict[str, Any] = {"order": args.order}
     if args.pole is not None:
         ctrl_kwargs["a"] = args.pole
     lowpass = LowPass(None if args.cutoff == 0 else args.cutoff, causal=args.causal)
     x_thr = None if args.x_threshold == 0 else args.x_threshold
     arm_used = arm if arm is not None else ArmParams()
-    # the excitation is designed on the simulated arm itself (limits and scaling need only rough values)
-    result = run_identification(
-        arm=arm_used,
-        excitation=args.excitation,
-        optimize_excitation=not args.no_optimize,
-        harmonics=args.harmonics,
-        omega_f=args.omega_f,
-        duration=args.duration,
-        transient=args.transient,
-        controller="rfac",
-        controller_kwargs=ctrl_kwargs,
-        methods=methods,
-        lowpass=lowpass,
-        x_threshold=x_thr,
-        exclude_saturated=args.exclude_saturated,
-        env_kwargs=env_kwargs,
-        nominal=nominal,
-        limits=ExcitationLimits(current_fraction=args.current_fraction),
-        seed=args.seed,
-    )
-    result.settings["scenario"] = scenario_name
-    result.settings["cli_args"] = {k: v for k, v in vars(args).items() if not k.startswith("_") and k != "command"}
-
-    if args.out is not None:
-        out = Path(args.out)
-    else:
-        stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
-        out = Path("rfac-bench-runs") / f"identify-{scenario_name}-{stamp}"
-    out.mkdir(parents=True, exist_ok=True)
-    save_method = args.save_method or ("phi_lag_base" if "phi_lag_base" in methods else methods[0])
-    if save_method not in result.estimates:
-        raise ValueError(f"--save-method {save_method!r} was not run; methods: {methods}")
-    md = _report_markdown(result)
-    _atomic_write_text(out / "table1.md", md)
-    result.to_json(out / "identification.json")
-    for m in methods:
-        result.save_parameters(out / "params" / f"{m}.json", m)
-    result.save_parameters(out / "identified.json", save_method)
-    print(_report_text(result))
+    if args.json not in (None, "-"):
+        parent = Path(args.json).resolve().parent
+        if not parent.is_dir():
+            raise ValueError(f"--json: folder {str(parent)!r} of {args.json!r} does not exist")
+    out = Path(args.out) if args.out is not None else default_output_dir(scenario_name)
+    try:
+        check_output_dir(out, resume=False, marker=RESULT_FILE)
+    except RunFolderError as exc:
+        if (out / RESULT_FILE).exists():
+            raise RunFolderError(
+                f"output folder {str(out)!r} already holds an identify run ({RESULT_FILE}); identify does not "
+                "resume (a run is one simulation): choose a new --out folder"
+            ) from None
+        raise exc
+    with lock_output_dir(out):
+        # the excitation is designed on the simulated arm itself (limits and scaling need only rough values)
+        result = run_identification(
+            arm=arm_used,
+            excitation=args.excitation,
+            optimize_excitation=not args.no_optimize,
+            harmonics=args.harmonics,
+            omega_f=args.omega_f,
+            duration=args.duration,
+            transient=args.transient,
+            controller="rfac",
+            controller_kwargs=ctrl_kwargs,
+            methods=methods,
+            lowpass=lowpass,
+            x_threshold=x_thr,
+            exclude_saturated=args.exclude_saturated,
+            env_kwargs=env_kwargs,
+            nominal=None,
+            limits=ExcitationLimits(current_fraction=args.current_fraction),
+            seed=args.seed,
+        )
+        result.settings["scenario"] = scenario_name
+        result.settings["cli_args"] = {k: v for k, v in vars(args).items() if not k.startswith("_") and k != "command"}
+        # the parameter files and the table first, the result JSON last: its presence marks a finished run
+        for m in methods:
+            result.save_parameters(out / "params" / f"{m}.json", m)
+        result.save_parameters(out / "identified.json", save_method)
+        _atomic_write_text(out / "table1.md", _report_markdown(result))
+        result.to_json(out / RESULT_FILE)
+    print(_report_text(result), file=human)
     print(
-        f"\nwrote {out / 'table1.md'}, {out / 'identification.json'}, {out / 'identified.json'} ({save_method}) "
-        f"and one parameter file per method in {out / 'params'}"
+        f"\nwrote {out / 'table1.md'}, {out / RESULT_FILE}, {out / 'identified.json'} ({save_method}) "
+        f"and one parameter file per method in {out / 'params'}",
+        file=human,
     )
-    print(f"use it: policies.make('ctc', env, model='{out / 'identified.json'}')")
+    print(f"use it: policies.make('ctc', env, model='{out / 'identified.json'}')", file=human)
     if args.json is not None:
         if args.json == "-":
             sys.stdout.write(result.to_json())
+            sys.stdout.flush()
         else:
             result.to_json(args.json)
     return 0

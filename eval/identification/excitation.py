@@ -11,6 +11,7 @@ model: the true arm is unknown before identification).
 Public API:
 
 * :class:`ExcitationLimits`: angle, velocity and current limits;
+* :func:`excitation_period`: the period of the circle + Fourier sum (None when the two do not repeat together);
 * :func:`regressor_condition`: the condition number of the stacked regressor on a time grid (the criterion);
 * :func:`limit_usage`: the worst-case use of each limit along a trajectory;
 * :func:`design_excitation`: build (and optionally optimise) an excitation, returning an
@@ -22,6 +23,24 @@ number of the stacked base regressor (``2 T x 5``). With ``scaling="nominal"`` e
 multiplied by the nominal value of its coefficient: the condition number then bounds the amplification of
 *relative* errors, which is what the identification targets (a coefficient's relative error) are about;
 ``scaling="none"`` uses the raw columns (mixed units).
+
+The whole horizon: the limits must hold over the whole run, not only over the window the criterion is computed
+on. By default the Fourier base frequency is a third of the circle's rate (``omega_f = omega / 3``; 4/3 rad/s
+for the paper's 4 rad/s circle), so the circle and the series repeat together every ``2 pi / omega_f`` s and
+one period stands for a run of any length. For an ``omega_f`` that is not commensurate with the circle the
+sum never repeats: the design then needs the run length (``duration``) and checks the limits over all of it.
+Either way the limits of the returned design are verified on a dense grid (at most 1 ms apart) of that window,
+and the Fourier part is scaled down if a peak between the optimiser's grid points exceeds them.
+
+The optimisation is made smooth and far less sensitive to rounding: the criterion's gradient is computed analytically from the
+singular vectors (``d s_i = u_i^T dA v_i``) and the regressor's derivatives, the max of the two rows is an
+epigraph variable, and each limit ``max_t |u(t)| <= 1`` is a log-sum-exp smooth maximum (slightly conservative)
+with its analytic gradient; the variables are scaled by ``1 / l^2`` (harmonic l enters the accelerations with
+``l^2``), and SLSQP runs twice, first on a smoother (more conservative) maximum, then on the sharp one, from the first
+result (continuation). So SLSQP converges to a local minimum instead of stopping wherever finite-difference noise
+led it, the continuation makes that minimum much less dependent on rounding-level details of the path, and the best
+of ``n_starts`` seeded random starts is kept (a start within 1 % of the best loses to an earlier one, so rounding
+cannot flip the choice between two nearly equal designs).
 """
 
 from __future__ import annotations
@@ -29,13 +48,14 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any, TypedDict
+from fractions import Fraction
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy import optimize
 
-from rfac_gym.lumped import ROW_COLUMNS, LumpedModel
+from rfac_gym.lumped import COULOMB_SMOOTHING, ROW_COLUMNS, LumpedModel
 from rfac_gym.model import ArmModel, ArmParams
 from rfac_gym.trajectories import CircleTrajectory, FourierTrajectory, SumTrajectory, evaluate_trajectory
 
@@ -45,6 +65,10 @@ __all__ = [
     "KINDS",
     "CRITERIA",
     "SCALINGS",
+    "OMEGA_RATIO",
+    "LIMIT_CHECK_DT",
+    "default_omega_f",
+    "excitation_period",
     "regressor_condition",
     "limit_usage",
     "design_excitation",
@@ -54,6 +78,48 @@ __all__ = [
 KINDS: tuple[str, ...] = ("circle+fourier", "fourier", "circle")
 CRITERIA: tuple[str, ...] = ("lumped", "base")
 SCALINGS: tuple[str, ...] = ("nominal", "none")
+#: Default ratio of the circle's rate to the Fourier base frequency: ``omega_f = omega / OMEGA_RATIO``.
+OMEGA_RATIO: int = 3
+#: Largest spacing [s] of the grid on which a design's limits are verified (the env's default step).
+LIMIT_CHECK_DT: float = 1e-3
+#: A design's limit usage is brought to at most this on the dense grid (a margin for other sample grids).
+_FIT = 0.999
+#: Two starts whose criteria are within this relative difference count as equal (the earlier one wins).
+_TIE_RTOL = 1e-2
+#: Sharpness of the log-sum-exp smooth maximum of the limit constraints in the successive SLSQP stages
+#: (continuation: a smooth, conservative problem first, then close to the true maximum). Usage is ~1 at the limit;
+#: the smooth maximum exceeds the true one by at most ln(number of samples near the peak) / sharpness.
+_STAGES: tuple[float, ...] = (20.0, 200.0)
+#: Iterates of the optimiser whose smooth limit usage exceeds 1 by at most this count as feasible (the result is
+#: scaled into the limits on the dense grid afterwards).
+_TRACK_TOL = 5e-3
+#: Largest denominator of omega / omega_f for which the circle + Fourier sum counts as periodic.
+_MAX_DENOMINATOR = 12
+
+
+def default_omega_f(omega: float = 4.0) -> float:
+    """The default base frequency of eq. 24 [rad/s]: ``|omega| / OMEGA_RATIO`` (4/3 rad/s for the paper's circle)."""
+    return abs(float(omega)) / OMEGA_RATIO
+
+
+def excitation_period(kind: str, omega_f: float, omega: float = 4.0) -> float | None:
+    """The period [s] of an excitation, or None when the circle and the Fourier series never repeat together.
+
+    ``"fourier"``: ``2 pi / omega_f``; ``"circle"``: ``2 pi / |omega|``; ``"circle+fourier"``: the common period
+    when ``|omega| / omega_f = p / q`` is rational with ``q <= 12`` (to 1e-9 relative): ``q 2 pi / omega_f``.
+    """
+    if kind not in KINDS:
+        raise ValueError(f"kind must be one of {list(KINDS)}, got {kind!r}")
+    if kind == "circle":
+        return 2 * math.pi / abs(omega)
+    tf = 2 * math.pi / omega_f
+    if kind == "fourier":
+        return tf
+    ratio = abs(omega) / omega_f
+    frac = Fraction(ratio).limit_denominator(_MAX_DENOMINATOR)
+    if frac.numerator == 0 or abs(float(frac) - ratio) > 1e-9 * ratio:
+        return None
+    return frac.denominator * tf
 
 
 @dataclass(frozen=True)
@@ -200,10 +266,17 @@ class ExcitationDesign:
         condition_number: the criterion value on the design grid (the number to report).
         initial_condition_number: the criterion of the starting point (before optimisation).
         criterion, scaling: how the condition number was computed (see :func:`regressor_condition`).
-        horizon: length [s] of the time grid the criterion and the limits were evaluated on.
-        usage: worst-case limit usage (see :func:`limit_usage`; <= 1 means within limits).
-        optimized: whether the coefficients were optimised; ``success``/``message`` from scipy.
+        horizon: length [s] of the time grid the criterion was evaluated on (``n_grid`` samples).
+        usage: worst-case limit usage over the checked window ``[0, checked_s]`` on a grid at most
+            :data:`LIMIT_CHECK_DT` apart (see :func:`limit_usage`; <= 1 means within limits).
+        optimized: whether the coefficients were optimised; ``success``/``message`` from scipy (of the kept start).
         limits: the :class:`ExcitationLimits` used.
+        period: the excitation's period [s] (:func:`excitation_period`), or None if it does not repeat.
+        checked_s: the window [s] the limits were verified on: one period for a periodic excitation (so they
+            hold for any run length), else the run length the design was made for.
+        nominal: the nominal arm of the current limit and the scaling.
+        starts: one record per start of the optimiser (initial and final criterion, iterations, status).
+        n_grid: samples of the design grid.
     """
 
     trajectory: Callable[[Any], Any]
@@ -220,9 +293,25 @@ class ExcitationDesign:
     success: bool
     message: str
     limits: ExcitationLimits = field(default_factory=ExcitationLimits)
+    period: float | None = None
+    checked_s: float = 0.0
+    nominal: ArmParams = field(default_factory=ArmParams)
+    starts: list[dict[str, Any]] = field(default_factory=list)
+    n_grid: int = 250
 
     def within_limits(self, tol: float = 1e-6) -> bool:
         return all(v <= 1.0 + tol for vals in self.usage.values() for v in vals)
+
+    def covers(self, duration: float) -> bool:
+        """Whether the verified window covers a run of ``duration`` [s] (always true for a periodic excitation)."""
+        if self.period is not None and self.checked_s >= self.period * (1 - 1e-12):
+            return True
+        return self.checked_s >= duration - 1e-9
+
+    def usage_over(self, duration: float, dt: float = LIMIT_CHECK_DT) -> dict[str, list[float]]:
+        """Limit usage (:func:`limit_usage`) on the samples ``t = k dt``, ``0 <= t <= duration`` of a run."""
+        n = int(round(duration / dt))
+        return limit_usage(self.trajectory, np.arange(n + 1) * dt, self.limits, self.nominal)
 
     def trajectory_spec(self) -> dict[str, Any]:
         """The trajectory as a ``rfac_gym.make_trajectory`` dict spec (plain data, JSON/TOML friendly)."""
@@ -252,21 +341,179 @@ class ExcitationDesign:
             "condition_number": self.condition_number,
             "initial_condition_number": self.initial_condition_number,
             "horizon_s": self.horizon,
+            "n_grid": self.n_grid,
+            "period_s": self.period,
+            "limits_checked_s": self.checked_s,
             "usage": self.usage,
             "optimized": self.optimized,
             "success": self.success,
             "message": self.message,
+            "starts": self.starts,
             "limits": self.limits.to_dict(),
         }
 
     def summary(self) -> str:
         u = self.usage
         opt = "optimised" if self.optimized else "not optimised"
-        return (
-            f"excitation {self.kind} ({opt}): condition number {self.condition_number:.3g} "
-            f"({self.criterion}, scaling={self.scaling}; start {self.initial_condition_number:.3g}); "
-            f"limit use q {max(u['q']):.2f}, qd {max(u['qd']):.2f}, current {max(u['current']):.2f}"
+        window = (
+            f"over one period ({self.period:.3g} s, repeats)"
+            if self.period is not None and self.checked_s >= self.period * (1 - 1e-12)
+            else f"over {self.checked_s:.3g} s"
         )
+        return (
+            f"excitation {self.kind} ({opt}): condition number {self.condition_number:.4g} "
+            f"({self.criterion}, scaling={self.scaling}; start {self.initial_condition_number:.3g}); "
+            f"limit use {window}: q {max(u['q']):.2f}, qd {max(u['qd']):.2f}, current {max(u['current']):.2f}"
+        )
+
+
+def _packed_and_derivatives(
+    q: NDArray[np.float64], qd: NDArray[np.float64], qdd: NDArray[np.float64]
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """The packed lumped regressor ``F`` (T, 12) (row 1 in columns 0-6, row 2 in 7-11; the same numbers as
+    ``LumpedModel.regressor``, checked by the tests) and its exact partial derivatives (5, T, 12) with respect to
+    ``q2, qd1, qd2, qdd1, qdd2`` (the regressor does not depend on ``q1``)."""
+    c, s = np.cos(q[:, 1]), np.sin(q[:, 1])
+    w1, w2 = qd[:, 0], qd[:, 1]
+    a1, a2 = qdd[:, 0], qdd[:, 1]
+    z, o = np.zeros_like(c), np.ones_like(c)
+    F = np.column_stack([a1, c * a1, a2, c * a2, -s * w2 * w2, -s * w1 * w2, w1, a1, c * a1, a2, s * w1 * w1, w2])
+    dF = np.stack(
+        [
+            np.column_stack([z, -s * a1, z, -s * a2, -c * w2 * w2, -c * w1 * w2, z, z, -s * a1, z, c * w1 * w1, z]),
+            np.column_stack([z, z, z, z, z, -s * w2, o, z, z, z, 2 * s * w1, z]),
+            np.column_stack([z, z, z, z, -2 * s * w2, -s * w1, z, z, z, z, z, o]),
+            np.column_stack([o, c, z, z, z, z, z, o, c, z, z, z]),
+            np.column_stack([z, z, o, c, z, z, z, z, z, o, z, z]),
+        ]
+    )
+    return F, dF
+
+
+#: (signal kind 0 = q, 1 = qd, 2 = qdd; joint) of the five derivatives of :func:`_packed_and_derivatives`.
+_SIGNAL_OF = ((0, 1), (1, 0), (1, 1), (2, 0), (2, 1))
+
+
+def _log_cond_and_gradient(A: NDArray[np.float64], dA: NDArray[np.float64]) -> tuple[float, NDArray[np.float64]]:
+    """``log10 cond(A)`` and its derivative with respect to each row's signals: ``dA`` is (5, R, n), the result
+    (5, R): ``d log10 cond = sum_r w[s, r] d signal_s(r)`` from ``d s_i = u_i^T dA v_i``."""
+    U, sv, Vt = np.linalg.svd(A, full_matrices=False)
+    if not sv[-1] > 0:
+        return math.inf, np.zeros(dA.shape[:2])
+    g = (dA @ Vt[0]) * (U[:, 0] / sv[0]) - (dA @ Vt[-1]) * (U[:, -1] / sv[-1])
+    return float(math.log10(sv[0] / sv[-1])), g / math.log(10.0)
+
+
+def _smooth_abs_max(v: NDArray[np.float64], beta: float) -> tuple[float, NDArray[np.float64]]:
+    """Log-sum-exp smooth maximum of ``|v|`` (>= max |v|) and its gradient with respect to ``v``."""
+    vv = np.concatenate([v, -v])
+    m = float(np.max(vv))
+    e = np.exp(beta * (vv - m))
+    total = float(np.sum(e))
+    p = e / total
+    return m + math.log(total) / beta, p[: v.size] - p[v.size :]
+
+
+class _Problem:
+    """The smooth optimisation problem on the design grid: criterion and limits with analytic gradients in the
+    Fourier coefficients ``x = [a.ravel(), b.ravel()]`` (a, b of shape (2, N))."""
+
+    def __init__(
+        self,
+        t: NDArray[np.float64],
+        base: tuple[NDArray, NDArray, NDArray],
+        harmonics: int,
+        omega_f: float,
+        criterion: str,
+        scale: NDArray[np.float64] | None,
+        limits: ExcitationLimits,
+        model: ArmModel,
+    ) -> None:
+        self.base = base
+        self.N = harmonics
+        k = np.arange(1, harmonics + 1) * omega_f
+        ang = t[:, None] * k[None, :]
+        S, C = np.sin(ang), np.cos(ang)
+        # [a_i, b_i] -> joint i's q, qd, qdd on the grid
+        self.J = np.stack([np.hstack([S, C]), np.hstack([C * k, -S * k]), np.hstack([-S * k**2, -C * k**2])])
+        self.criterion = criterion
+        self.scale = scale if scale is not None else np.ones(12 if criterion == "lumped" else 5)
+        self.P = ArmModel.base_to_coefficients_matrix()
+        lo, hi = np.asarray(limits.q_min), np.asarray(limits.q_max)
+        self.mid, self.half = (lo + hi) / 2, (hi - lo) / 2
+        self.qd_max = np.asarray(limits.qd_max)
+        self.tau_lim = limits.current_fraction * model.params.i_max * model.params.torque_per_amp
+        self.p = model.coefficients()
+        self.coulomb = np.array([model.params.coulomb1, model.params.coulomb2])
+        self._cache: dict[bytes, tuple[NDArray, NDArray, NDArray, NDArray]] = {}
+        self.sharpness = _STAGES[-1]
+
+    def set_sharpness(self, sharpness: float) -> None:
+        """The sharpness of the smooth maxima of the limits (clears the cache)."""
+        self.sharpness = float(sharpness)
+        self._cache.clear()
+
+    def signals(self, x: NDArray[np.float64]) -> NDArray[np.float64]:
+        """(3, T, 2): q, qd, qdd on the grid."""
+        a, b = x[: 2 * self.N].reshape(2, -1), x[2 * self.N :].reshape(2, -1)
+        return np.stack(self.base) + self.J @ np.hstack([a, b]).T
+
+    def _x_gradient(self, w: NDArray[np.float64]) -> NDArray[np.float64]:
+        """(3, T, 2) weights on q, qd, qdd -> gradient in x."""
+        g = np.einsum("ktm,kti->im", self.J, w)  # (joint, [a_i, b_i])
+        return np.concatenate([g[:, : self.N].ravel(), g[:, self.N :].ravel()])
+
+    def _signal_weights(self, w5: NDArray[np.float64]) -> NDArray[np.float64]:
+        w = np.zeros((3,) + (w5.shape[1], 2))
+        for s, (kind, joint) in enumerate(_SIGNAL_OF):
+            w[kind, :, joint] += w5[s]
+        return w
+
+    def evaluate(self, x: NDArray[np.float64]) -> tuple[NDArray, NDArray, NDArray, NDArray]:
+        """(log10 conds, their gradients, smooth limit usages (6,), their gradients), cached per x."""
+        key = np.asarray(x, dtype=np.float64).tobytes()
+        hit = self._cache.get(key)
+        if hit is not None:
+            return hit
+        q, qd, qdd = self.signals(x)
+        F, dF = _packed_and_derivatives(q, qd, qdd)
+        conds, cgrads = [], []
+        if self.criterion == "lumped":
+            for cols in ROW_COLUMNS:
+                sc = self.scale[cols]
+                v, w5 = _log_cond_and_gradient(F[:, cols] * sc, dF[:, :, cols] * sc)
+                conds.append(v)
+                cgrads.append(self._x_gradient(self._signal_weights(w5)))
+        else:
+            r1, r2 = ROW_COLUMNS
+            W = np.stack([F[:, r1] @ self.P[r1], F[:, r2] @ self.P[r2]], axis=1)  # (T, 2, 5)
+            dW = np.stack([dF[:, :, r1] @ self.P[r1], dF[:, :, r2] @ self.P[r2]], axis=2)  # (5, T, 2, 5)
+            T = W.shape[0]
+            v, w5 = _log_cond_and_gradient(W.reshape(2 * T, 5) * self.scale, dW.reshape(5, 2 * T, 5) * self.scale)
+            conds.append(v)
+            cgrads.append(self._x_gradient(self._signal_weights(w5.reshape(5, T, 2).sum(axis=2))))
+        use, ugrads = [], []
+        for kind, values, lim in ((0, q - self.mid, self.half), (1, qd, self.qd_max)):
+            for j in (0, 1):
+                m, dv = _smooth_abs_max(values[:, j] / lim[j], self.sharpness)
+                w = np.zeros((3,) + q.shape)
+                w[kind, :, j] = dv / lim[j]
+                use.append(m)
+                ugrads.append(self._x_gradient(w))
+        for j, cols in enumerate(ROW_COLUMNS):
+            th = np.tanh(qd[:, j] / COULOMB_SMOOTHING) if self.coulomb[j] else None
+            tau = F[:, cols] @ self.p[cols] + (self.coulomb[j] * th if th is not None else 0.0)
+            dtau = dF[:, :, cols] @ self.p[cols]  # (5, T)
+            if th is not None:
+                dtau[1 + j] += self.coulomb[j] / COULOMB_SMOOTHING * (1 - th**2)
+            m, dv = _smooth_abs_max(tau / self.tau_lim[j], self.sharpness)
+            use.append(m)
+            ugrads.append(self._x_gradient(self._signal_weights(dtau * (dv / self.tau_lim[j]))))
+        hit = (np.array(conds), np.array(cgrads), np.array(use), np.array(ugrads))
+        if len(self._cache) > 2048:
+            self._cache.clear()
+        self._cache[key] = hit
+        return hit
 
 
 def _build(
@@ -282,27 +529,50 @@ def _build(
     return SumTrajectory(circle, f), f
 
 
-class _BestPoint(TypedDict):
-    """Best feasible point an SLSQP run visited: coefficients ``x`` and criterion value ``v``."""
-
-    x: NDArray[np.float64]
-    v: float
+def _resolve_window(
+    kind: str, omega_f: float, omega: float, horizon: float | None, duration: float | None
+) -> tuple[float, float | None, float]:
+    """(criterion horizon, period or None, window the limits are checked on) [s]."""
+    period = excitation_period(kind, omega_f, omega)
+    if horizon is not None:
+        if isinstance(horizon, bool) or not (
+            isinstance(horizon, (int, float)) and math.isfinite(horizon) and horizon > 0
+        ):
+            raise ValueError(f"horizon must be a positive time [s], got {horizon!r}")
+        h = float(horizon)
+    elif period is not None:
+        h = period if duration is None else min(period, duration)
+    elif duration is not None:
+        h = duration
+    else:
+        raise ValueError(
+            f"omega_f = {omega_f:g} rad/s is not commensurate with the circle's omega = {omega:g} rad/s (ratio "
+            f"{abs(omega) / omega_f:.6g}): the circle + Fourier sum never repeats, so the limits must be checked over "
+            f"the whole run: pass duration= (the run length [s]) or horizon=, or use omega_f = omega / k for an "
+            f"integer k (default omega / {OMEGA_RATIO})"
+        )
+    if period is not None and h >= period * (1 - 1e-12):
+        checked = period
+    else:
+        checked = max(h, duration or 0.0)
+    return h, period, checked
 
 
 def design_excitation(
     kind: str = "circle+fourier",
     harmonics: int = 5,
-    omega_f: float = 2 * math.pi * 0.2,
+    omega_f: float | None = None,
     nominal: ArmParams | ArmModel | None = None,
     limits: ExcitationLimits | None = None,
     optimize_coefficients: bool = True,
     criterion: str = "lumped",
     scaling: str = "nominal",
     seed: int = 0,
-    n_starts: int = 3,
-    maxiter: int = 100,
-    n_grid: int = 250,
+    n_starts: int = 6,
+    maxiter: int = 1000,
+    n_grid: int | None = None,
     horizon: float | None = None,
+    duration: float | None = None,
     amplitude: float = 0.5,
     q0: Sequence[float] = (0.0, 1.2),
     omega: float = 4.0,
@@ -317,7 +587,9 @@ def design_excitation(
         kind: ``"circle+fourier"`` (the paper: eq. 24 superposed on the circle, zero Fourier offset),
             ``"fourier"`` (eq. 24 alone around ``q0``) or ``"circle"`` (no Fourier part; usually too poor).
         harmonics: number of harmonics N of eq. 24.
-        omega_f: base angular frequency [rad/s] of eq. 24 (period ``2 pi / omega_f``).
+        omega_f: base angular frequency [rad/s] of eq. 24 (period ``2 pi / omega_f``); default
+            :func:`default_omega_f` = ``|omega| / 3`` (4/3 rad/s), commensurate with the circle, so the
+            excitation repeats every ``2 pi / omega_f`` s.
         nominal: nominal arm for the current limit and the column scaling (default ``ArmParams()``; use
             your prior knowledge, not the unknown true arm).
         limits: :class:`ExcitationLimits` (defaults if None).
@@ -325,22 +597,30 @@ def design_excitation(
             random start (scaled into the limits) is returned.
         criterion, scaling: see :func:`regressor_condition`.
         seed: seed of the random starting coefficients (``np.random.default_rng(seed)``).
-        n_starts: random starts of the optimiser (the best is kept).
-        maxiter: SLSQP iterations per start.
-        n_grid: samples of the time grid for the criterion and the limits.
-        horizon: time span [s] of the grid; default: one Fourier period (and at least one circle period).
+        n_starts: random starts of the optimiser (the best is kept; within 1 % the earlier start wins).
+        maxiter: SLSQP iterations per start and continuation stage.
+        n_grid: samples of the design grid of the criterion and the optimiser's limits (default
+            ``max(250, 50 / s x horizon)``). The limits of the result are verified on a grid at most
+            :data:`LIMIT_CHECK_DT` apart.
+        horizon: time span [s] of the design grid; default one period of the excitation
+            (:func:`excitation_period`) or, when the circle and the Fourier series are not commensurate,
+            ``duration``.
+        duration: the length [s] of the run the excitation is for. Needed only when the excitation does not
+            repeat (then the limits are checked over all of it); a periodic excitation is checked over one
+            period, which covers any run length.
         amplitude: bound [rad] on each joint's Fourier excursion of the random start (before scaling into
             the limits).
         q0: offset [rad] of the Fourier series for ``kind="fourier"`` (kept fixed).
         omega, circle_center, circle_radius, elbow: the circle (paper: 4 rad/s, (0.24, 0.24) m, 0.15 m).
-        initial: optional starting coefficients ``(a, b)`` of shape ``(2, harmonics)`` [rad] instead of the
-            random start.
+        initial: optional starting coefficients ``(a, b)`` of shape ``(2, harmonics)`` [rad], the first start
+            (before the random ones).
 
     Returns:
         :class:`ExcitationDesign`.
 
     Raises:
-        ValueError: invalid arguments, or no starting point within the limits could be found.
+        ValueError: invalid arguments, a non-repeating excitation without ``duration``/``horizon``, or no
+            starting point within the limits could be found.
     """
     if kind not in KINDS:
         raise ValueError(f"kind must be one of {list(KINDS)}, got {kind!r}")
@@ -350,108 +630,103 @@ def design_excitation(
         raise ValueError(f"scaling must be one of {list(SCALINGS)}, got {scaling!r}")
     if not isinstance(harmonics, int) or isinstance(harmonics, bool) or harmonics < 1:
         raise ValueError(f"harmonics must be an integer >= 1, got {harmonics!r}")
-    if not (isinstance(omega_f, (int, float)) and math.isfinite(omega_f) and omega_f > 0):
+    if not (isinstance(omega, (int, float)) and math.isfinite(omega) and omega != 0):
+        raise ValueError(f"omega must be a finite non-zero rate [rad/s], got {omega!r}")
+    if omega_f is None:
+        omega_f = default_omega_f(omega)
+    if isinstance(omega_f, bool) or not (isinstance(omega_f, (int, float)) and math.isfinite(omega_f) and omega_f > 0):
         raise ValueError(f"omega_f must be a positive frequency [rad/s], got {omega_f!r}")
-    for name, v, lo in (("n_starts", n_starts, 1), ("maxiter", maxiter, 0), ("n_grid", n_grid, 24)):
-        if not isinstance(v, int) or isinstance(v, bool) or v < lo:
-            raise ValueError(f"{name} must be an integer >= {lo}, got {v!r}")
+    omega_f = float(omega_f)
+    if duration is not None and (
+        isinstance(duration, bool)
+        or not (isinstance(duration, (int, float)) and math.isfinite(duration) and duration > 0)
+    ):
+        raise ValueError(f"duration must be a positive time [s] or None, got {duration!r}")
+    for name, count, lo in (("n_starts", n_starts, 1), ("maxiter", maxiter, 0)):
+        if not isinstance(count, int) or isinstance(count, bool) or count < lo:
+            raise ValueError(f"{name} must be an integer >= {lo}, got {count!r}")
+    if n_grid is not None and (not isinstance(n_grid, int) or isinstance(n_grid, bool) or n_grid < 24):
+        raise ValueError(f"n_grid must be an integer >= 24 or None, got {n_grid!r}")
     model = nominal if isinstance(nominal, ArmModel) else ArmModel(nominal)
     limits = limits if limits is not None else ExcitationLimits()
+    if not isinstance(limits, ExcitationLimits):
+        raise ValueError(f"limits must be an ExcitationLimits or None, got {type(limits).__name__}")
     circle = None
     if kind != "fourier":
         circle = CircleTrajectory(model, center=circle_center, radius=circle_radius, omega=omega, elbow=elbow)
-    if horizon is None:
-        horizon = 2 * math.pi / omega_f if kind != "circle" else circle.period  # type: ignore[union-attr]
-        if circle is not None:
-            horizon = max(horizon, circle.period)
-    if not (math.isfinite(horizon) and horizon > 0):
-        raise ValueError(f"horizon must be a positive time [s], got {horizon!r}")
+    horizon, period, checked = _resolve_window(kind, omega_f, omega, horizon, duration)
+    n_grid = n_grid if n_grid is not None else max(250, int(math.ceil(50.0 * horizon)))
     t = _grid(horizon, n_grid)
+    t_check = np.linspace(0.0, checked, max(4 * n_grid, int(math.ceil(checked / LIMIT_CHECK_DT)) + 1))
     offset = np.zeros(2) if kind != "fourier" else np.asarray(q0, dtype=np.float64)
     if offset.shape != (2,):
         raise ValueError(f"q0 must be two angles [rad], got {q0!r}")
     scale_vec = _scale_vector(criterion, scaling, model)
     shape = (2, harmonics)
+    common = dict(
+        criterion=criterion,
+        scaling=scaling,
+        horizon=float(horizon),
+        limits=limits,
+        period=period,
+        checked_s=float(checked),
+        nominal=model.params,
+        n_grid=n_grid,
+    )
 
     if kind == "circle":
         traj, _ = _build(kind, circle, np.zeros(shape), np.zeros(shape), omega_f, offset)
         q, qd, qdd = evaluate_trajectory(traj, t)
         cond = _condition_from_regressor(LumpedModel.regressor(q, qd, qdd), criterion, scale_vec)
         return ExcitationDesign(
-            traj,
-            kind,
-            None,
-            circle,
-            cond,
-            cond,
-            criterion,
-            scaling,
-            horizon,
-            _usage(q, qd, qdd, limits, model),
-            False,
-            True,
-            "circle only (nothing to optimise)",
-            limits,
+            trajectory=traj,
+            kind=kind,
+            fourier=None,
+            circle=circle,
+            condition_number=cond,
+            initial_condition_number=cond,
+            usage=_usage(*evaluate_trajectory(traj, t_check), limits, model),
+            optimized=False,
+            success=True,
+            message="circle only (nothing to optimise)",
+            **common,  # type: ignore[arg-type]
         )
 
-    # pre-evaluate the circle on the grid once (the optimiser only changes the Fourier part)
-    if circle is not None:
-        cq, cqd, cqdd = evaluate_trajectory(circle, t)
-    else:
-        cq = cqd = cqdd = np.zeros((t.size, 2))
-    kgrid = np.arange(1, harmonics + 1) * omega_f
-    ang = t[:, None] * kgrid[None, :]
-    S, C = np.sin(ang), np.cos(ang)  # (T, N)
+    def base_signals(tt: NDArray[np.float64]) -> tuple[NDArray, NDArray, NDArray]:
+        if circle is None:
+            z = np.zeros((tt.size, 2))
+            return z + offset, z, z.copy()
+        return evaluate_trajectory(circle, tt)
 
-    def signals(x: NDArray[np.float64]) -> tuple[NDArray, NDArray, NDArray]:
-        a = x[: 2 * harmonics].reshape(shape)
-        b = x[2 * harmonics :].reshape(shape)
-        q = cq + offset + S @ a.T + C @ b.T
-        qd = cqd + (C * kgrid) @ a.T - (S * kgrid) @ b.T
-        qdd = cqdd - (S * kgrid**2) @ a.T - (C * kgrid**2) @ b.T
-        return q, qd, qdd
-
-    cache: dict[bytes, tuple[float, NDArray[np.float64]]] = {}
-
-    def evaluate(x: NDArray[np.float64]) -> tuple[float, NDArray[np.float64]]:
-        """(criterion, limit margins) at x, cached (SLSQP asks for both at the same points)."""
-        key = np.asarray(x, dtype=np.float64).tobytes()
-        hit = cache.get(key)
-        if hit is None:
-            q, qd, qdd = signals(x)
-            u = _usage(q, qd, qdd, limits, model)
-            hit = (
-                _condition_from_regressor(LumpedModel.regressor(q, qd, qdd), criterion, scale_vec),
-                1.0 - np.array(u["q"] + u["qd"] + u["current"]),
-            )
-            if len(cache) > 4096:
-                cache.clear()
-            cache[key] = hit
-        return hit
+    problem = _Problem(t, base_signals(t), harmonics, omega_f, criterion, scale_vec, limits, model)
+    dense = _Problem(t_check, base_signals(t_check), harmonics, omega_f, criterion, scale_vec, limits, model)
 
     def criterion_value(x: NDArray[np.float64]) -> float:
-        return evaluate(x)[0]
+        q, qd, qdd = problem.signals(x)
+        return _condition_from_regressor(LumpedModel.regressor(q, qd, qdd), criterion, scale_vec)
 
-    def usage_of(x: NDArray[np.float64]) -> dict[str, list[float]]:
-        return _usage(*signals(x), limits, model)
+    def exact_usage(x: NDArray[np.float64]) -> dict[str, list[float]]:
+        """Usage on the dense check grid, from the nominal model's own inverse dynamics."""
+        q, qd, qdd = dense.signals(x)
+        return _usage(q, qd, qdd, limits, model)
 
-    def margins(x: NDArray[np.float64]) -> NDArray[np.float64]:
-        return evaluate(x)[1]
+    def worst(x: NDArray[np.float64]) -> float:
+        return max(v for vals in exact_usage(x).values() for v in vals)
 
-    def feasible_scale(x: NDArray[np.float64]) -> NDArray[np.float64] | None:
-        """Largest scaling s in (0, 1] with x * s within the limits (bisection), or None."""
-        if np.all(margins(x) >= 0):
-            return x
-        lo, hi = 0.0, 1.0
-        if np.any(margins(x * 1e-6) < 0):
+    def fit_scale(x: NDArray[np.float64], target: float) -> float | None:
+        """Largest s in (0, 1] with the dense usage of ``s x`` at most ``target`` (bisection), or None."""
+        if worst(x) <= target:
+            return 1.0
+        if worst(x * 1e-6) > target:
             return None  # even the pure circle/offset violates the limits
+        lo, hi = 0.0, 1.0
         for _ in range(40):
             mid = 0.5 * (lo + hi)
-            if np.all(margins(x * mid) >= 0):
+            if worst(x * mid) <= target:
                 lo = mid
             else:
                 hi = mid
-        return x * lo * 0.9
+        return lo
 
     rng = np.random.default_rng(seed)
     starts: list[NDArray[np.float64]] = []
@@ -465,71 +740,135 @@ def design_excitation(
         f = FourierTrajectory.random(rng, harmonics=harmonics, omega_f=omega_f, amplitude=amplitude)
         starts.append(np.concatenate([f.a.ravel(), f.b.ravel()]))
 
-    best_x: NDArray[np.float64] | None = None
-    best_val = math.inf
+    records: list[dict[str, Any]] = []
+    results: list[tuple[float, NDArray[np.float64], bool, str]] = []
     first_val = math.nan
-    success, message = False, "no feasible start"
-    for i, x0 in enumerate(starts):
-        x0f = feasible_scale(x0)
-        if x0f is None:
+    for i, x_start in enumerate(starts):
+        s0 = fit_scale(x_start, 1.0)
+        if s0 is None:
+            records.append({"start": i, "status": "infeasible start"})
             continue
-        v0 = criterion_value(x0f)
-        if i == 0 or math.isnan(first_val):
+        x0 = x_start * s0 * (0.9 if s0 < 1.0 else 1.0)
+        v0 = criterion_value(x0)
+        if math.isnan(first_val):
             first_val = v0
-        x_opt, v_opt, ok, msg = x0f, v0, True, "start point (not optimised)"
+        x_opt, ok, msg, nit = x0, True, "start point (not optimised)", 0
         if optimize_coefficients and maxiter > 0:
-            seen: _BestPoint = {"x": x0f, "v": v0}
-
-            def objective(x: NDArray[np.float64]) -> float:
-                if not np.all(np.isfinite(x)):
-                    return 1e6
-                v = criterion_value(x)
-                # SLSQP may end on an infeasible iterate: keep the best feasible point it visited
-                if v < seen["v"] and np.all(margins(x) >= 0):
-                    seen["x"], seen["v"] = x.copy(), v
-                return math.log10(v) if v > 0 and math.isfinite(v) else 1e6
-
-            # optimise in units of a typical coefficient size (well-scaled first SLSQP steps)
-            unit = max(float(np.max(np.abs(x0f))), 1e-3) * 0.3
-            with np.errstate(all="ignore"):
-                res = optimize.minimize(
-                    lambda z: objective(z * unit),
-                    x0f / unit,
-                    method="SLSQP",
-                    constraints=[{"type": "ineq", "fun": lambda z: margins(z * unit)}],
-                    options={"maxiter": maxiter, "ftol": 1e-6},
-                )
-            xr = res.x * unit
-            if np.all(np.isfinite(xr)) and np.all(margins(xr) >= 0):
-                vc = criterion_value(xr)
-                if vc < seen["v"]:
-                    seen["x"], seen["v"] = xr, vc
-            x_opt, v_opt = seen["x"], seen["v"]
-            ok, msg = bool(res.success), str(res.message)
-        if v_opt < best_val:
-            best_x, best_val, success, message = x_opt, v_opt, ok, msg
-    if best_x is None:
+            x_opt, ok, msg, nit = _optimise(problem, x0, maxiter)
+        s1 = fit_scale(x_opt, _FIT)
+        if s1 is None:  # cannot happen: the start itself was feasible
+            x_opt, s1 = x0, 1.0
+        x_opt = x_opt * s1
+        v = criterion_value(x_opt)
+        records.append(
+            {
+                "start": i,
+                "initial": v0,
+                "final": v,
+                "iterations": nit,
+                "success": ok,
+                "message": msg,
+                "rescaled": s1 < 1.0,
+            }
+        )
+        results.append((v, x_opt, ok, msg))
+    if not results:
         raise ValueError(
             "no excitation within the limits: even the zero-amplitude trajectory violates them "
-            f"(usage of the base trajectory: {usage_of(np.zeros(4 * harmonics))}); relax ExcitationLimits "
-            "(e.g. a larger current_fraction) or use kind='fourier' (no circle)"
+            f"(usage of the base trajectory: {exact_usage(np.zeros(4 * harmonics))}); relax the limits "
+            "(e.g. a larger current_fraction, --current-fraction) or use kind='fourier' (--excitation fourier: no circle)"
         )
+    best_val = min(r[0] for r in results)
+    # the first start within _TIE_RTOL of the best: rounding-level differences cannot change the choice
+    chosen = next(r for r in results if r[0] <= best_val * (1 + _TIE_RTOL))
+    v, best_x, success, message = chosen
     a = best_x[: 2 * harmonics].reshape(shape)
     b = best_x[2 * harmonics :].reshape(shape)
     traj, four = _build(kind, circle, a, b, omega_f, offset)
     return ExcitationDesign(
-        traj,
-        kind,
-        four,
-        circle,
-        float(best_val),
-        float(first_val),
-        criterion,
-        scaling,
-        float(horizon),
-        usage_of(best_x),
-        bool(optimize_coefficients and maxiter > 0),
-        success,
-        message,
-        limits,
+        trajectory=traj,
+        kind=kind,
+        fourier=four,
+        circle=circle,
+        condition_number=float(v),
+        initial_condition_number=float(first_val),
+        usage=exact_usage(best_x),
+        optimized=bool(optimize_coefficients and maxiter > 0),
+        success=success,
+        message=message,
+        starts=records,
+        **common,  # type: ignore[arg-type]
     )
+
+
+def _optimise(problem: _Problem, x0: NDArray[np.float64], maxiter: int) -> tuple[NDArray[np.float64], bool, str, int]:
+    """:func:`_slsqp` in the stages of :data:`_STAGES` (each from the previous result, ``maxiter`` iterations each).
+
+    The continuation makes the result far less dependent on rounding-level details of the path: measured on the
+    default design, a start perturbed by 1e-12 ends within 1e-5 of the unperturbed result for most starts, and
+    different starts often reach the same minimum (a single sharp stage ends in different minima, up to 3 % apart).
+    Returns the point, whether the last stage converged, its message and the iterations of all stages."""
+    x, ok, msg, total = x0, True, "", 0
+    for sharpness in _STAGES:
+        problem.set_sharpness(sharpness)
+        x, ok, msg, nit = _slsqp(problem, x, maxiter)
+        total += nit
+    problem.set_sharpness(_STAGES[-1])
+    return x, ok, msg, total
+
+
+def _slsqp(problem: _Problem, x0: NDArray[np.float64], maxiter: int) -> tuple[NDArray[np.float64], bool, str, int]:
+    """SLSQP from ``x0`` on the smooth problem: minimise ``tau`` subject to ``tau >= log10 cond_r`` (epigraph of
+    the max over the rows) and smooth limit usages ``<= 1``. Returns the best feasible point (the final iterate, or
+    the best iterate it visited if it ended infeasible), the success flag, the message and the iterations."""
+    # optimise in units of a typical coefficient size divided by the harmonic's number squared: the harmonic l
+    # enters the accelerations (and so the current and the inertial columns) with l^2, and this scaling makes
+    # SLSQP converge in a few hundred iterations instead of crawling along the current limit
+    n = x0.size
+    harmonic = np.tile(np.arange(1, n // 4 + 1), 4).astype(np.float64)
+    unit = max(float(np.max(np.abs(x0))), 1e-3) * 0.3 / harmonic**2
+
+    def split(y: NDArray[np.float64]) -> tuple[NDArray[np.float64], float]:
+        return y[:n] * unit, float(y[n])
+
+    def cons(y: NDArray[np.float64]) -> NDArray[np.float64]:
+        x, tau = split(y)
+        lc, _, use, _ = problem.evaluate(x)
+        return np.concatenate([tau - lc, 1.0 - use])
+
+    def cons_jac(y: NDArray[np.float64]) -> NDArray[np.float64]:
+        x, _ = split(y)
+        _, gc, _, gu = problem.evaluate(x)
+        top = np.hstack([-gc * unit, np.ones((gc.shape[0], 1))])
+        bottom = np.hstack([-gu * unit, np.zeros((gu.shape[0], 1))])
+        return np.vstack([top, bottom])
+
+    grad_f = np.zeros(n + 1)
+    grad_f[n] = 1.0
+    best: dict[str, Any] = {"x": x0, "v": math.inf}
+
+    def track(y: NDArray[np.float64]) -> None:
+        x, _ = split(np.asarray(y, dtype=np.float64))
+        if not np.all(np.isfinite(x)):
+            return
+        lc, _, use, _ = problem.evaluate(x)
+        v = float(np.max(lc))
+        if v < best["v"] and np.all(use <= 1.0 + _TRACK_TOL):
+            best["x"], best["v"] = x.copy(), v
+
+    lc0, _, use0, _ = problem.evaluate(x0)
+    if np.all(use0 <= 1.0 + _TRACK_TOL):
+        best["v"] = float(np.max(lc0))
+    y0 = np.concatenate([x0 / unit, [float(np.max(lc0))]])
+    with np.errstate(all="ignore"):
+        res = optimize.minimize(
+            lambda y: float(y[n]),
+            y0,
+            jac=lambda y: grad_f,
+            method="SLSQP",
+            constraints=[{"type": "ineq", "fun": cons, "jac": cons_jac}],
+            options={"maxiter": maxiter, "ftol": 1e-10},
+            callback=track,
+        )
+    track(res.x)
+    return np.asarray(best["x"], dtype=np.float64), bool(res.success), str(res.message), int(res.nit)

@@ -13,6 +13,7 @@ Angles rad, velocities rad/s, torques N m, time s, ``omega_f`` rad/s.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -26,11 +27,15 @@ from rfac_gym.io import to_jsonable as _jsonable
 from rfac_gym.model import ArmParams
 
 from .data import ExperimentData
-from .excitation import design_excitation
-from .report import DEFAULT_METHODS, IdentificationResult, identify, parse_method
+from .excitation import KINDS, ExcitationDesign, ExcitationLimits, design_excitation
+from .report import DEFAULT_METHODS, METHODS, IdentificationResult, identify, parse_method
 from .signals import DiscreteFilter, LowPass, estimator_lag_filter
 
 __all__ = ["collect_data", "lag_filter_for", "load_arm_file", "run_identification"]
+
+#: A design may exceed its limits by this much on the run's own samples (it is fitted to 0.999 on a grid at most
+#: 1 ms apart; another grid sees a slightly different peak).
+_RUN_USAGE_TOL = 2e-3
 
 
 def collect_data(env: Any, controller: Any, seed: int | None = 0, steps: int | None = None) -> ExperimentData:
@@ -150,25 +155,109 @@ def load_arm_file(path: str | os.PathLike[str]) -> ArmParams:
         raise ValueError(f"arm file {str(path)!r}: {exc}") from exc
 
 
+def _number(name: str, value: Any, *, low: float = 0.0, strict: bool = True, unit: str = "") -> float:
+    """``value`` as a finite float ``> low`` (``>= low`` with ``strict=False``); ValueError naming it otherwise."""
+    rel = ">" if strict else ">="
+    ok = isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, (bool, np.bool_))
+    if ok:
+        v = float(value)
+        ok = math.isfinite(v) and (v > low if strict else v >= low)
+    if not ok:
+        raise ValueError(f"{name} must be a finite number {rel} {low:g}{unit}, got {value!r}")
+    return float(value)
+
+
+def _integer(name: str, value: Any, low: int) -> int:
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)) or value < low:
+        raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
+    return int(value)
+
+
+def _methods_list(methods: Sequence[str] | str) -> list[str]:
+    """The method names (a sequence, or one comma-separated string), each checked against :data:`METHODS`."""
+    if isinstance(methods, str):
+        methods = [m.strip() for m in methods.split(",") if m.strip()]
+    try:
+        out = list(dict.fromkeys(methods))
+    except TypeError:
+        raise ValueError(f"methods must be a list of names from {list(METHODS)}, got {methods!r}") from None
+    if not out:
+        raise ValueError(f"methods must name at least one of {list(METHODS)}")
+    for m in out:
+        if not isinstance(m, str):
+            raise ValueError(f"methods must be names from {list(METHODS)}, got {m!r}")
+        parse_method(m)
+    return out
+
+
+def _limits_from(limits: Any) -> ExcitationLimits | None:
+    if limits is None or isinstance(limits, ExcitationLimits):
+        return limits
+    if isinstance(limits, Mapping):
+        valid = [f.name for f in dataclasses.fields(ExcitationLimits)]
+        unknown = sorted(set(limits) - set(valid))
+        if unknown:
+            raise ValueError(f"limits: unknown field(s) {unknown}; valid: {valid}")
+        return ExcitationLimits(**limits)
+    valid = [f.name for f in dataclasses.fields(ExcitationLimits)]
+    raise ValueError(f"limits must be an ExcitationLimits, a dict of its fields {valid} or None, got {limits!r}")
+
+
+def _probe_env(true_arm: ArmParams, duration: float, kw: Mapping[str, Any]) -> Any:
+    """An environment with the run's settings and a joint-space trajectory (reachable by any arm), built before the
+    excitation design and the simulation so that a bad setting fails at once (ValueError naming it)."""
+    import inspect
+
+    from rfac_gym.env import RFACArm2Env
+
+    valid = [
+        p
+        for p in inspect.signature(RFACArm2Env.__init__).parameters
+        if p not in ("self", "arm", "trajectory", "duration")
+    ]
+    unknown = sorted(set(kw) - set(valid))
+    if unknown:
+        raise ValueError(f"env_kwargs: unknown key(s) {unknown}; valid: {valid}")
+    try:
+        return RFACArm2Env(arm=true_arm, trajectory="fourier", duration=duration, **kw)
+    except TypeError as exc:
+        raise ValueError(f"env_kwargs: {exc}") from None
+    except ValueError as exc:
+        raise ValueError(f"env_kwargs: {exc}") from None
+
+
+def _make_controller(controller: str, env: Any, kwargs: Mapping[str, Any]) -> Any:
+    import policies
+
+    if not isinstance(controller, str) or controller not in policies.NAMES:
+        raise ValueError(f"unknown controller {controller!r}; valid: {list(policies.NAMES)}")
+    try:
+        return policies.make(controller, env, **kwargs)
+    except TypeError as exc:
+        raise ValueError(f"controller_kwargs: {exc}") from None
+    except ValueError as exc:
+        raise ValueError(f"controller {controller!r}: {exc}") from None
+
+
 def run_identification(
     arm: ArmParams | Mapping[str, Any] | str | os.PathLike[str] | None = None,
     excitation: str = "circle+fourier",
     optimize_excitation: bool = True,
     harmonics: int = 5,
-    omega_f: float = 2 * math.pi * 0.2,
+    omega_f: float | None = None,
     duration: float = 12.0,
     transient: float = 2.0,
     controller: str = "rfac",
     controller_kwargs: Mapping[str, Any] | None = None,
-    methods: Sequence[str] = DEFAULT_METHODS,
+    methods: Sequence[str] | str = DEFAULT_METHODS,
     lowpass: LowPass | None = None,
     x_threshold: float | None = 0.5,
     exclude_saturated: bool = False,
     env_kwargs: Mapping[str, Any] | None = None,
-    nominal: ArmParams | Mapping[str, Any] | None = None,
-    limits: Any = None,
+    nominal: ArmParams | Mapping[str, Any] | str | os.PathLike[str] | None = None,
+    limits: ExcitationLimits | Mapping[str, Any] | None = None,
     seed: int = 0,
-    design: Any = None,
+    design: ExcitationDesign | None = None,
 ) -> IdentificationResult:
     """The paper's identification procedure end to end (Section IV).
 
@@ -176,24 +265,84 @@ def run_identification(
        ``kind=excitation`` (default: the Fourier series on the circle, as the paper does), optimised for the
        condition number of the stacked regressor under angle, speed and current limits (the current and the
        column scaling from the *nominal* arm ``nominal``; default: the simulated arm itself, i.e. a designer
-       who knows the geometry, the drives and roughly the inertias) unless ``optimize_excitation=False``.
+       who knows the geometry, the drives and roughly the inertias) unless ``optimize_excitation=False``. The
+       limits hold over the whole run: the default ``omega_f`` makes the excitation periodic, any other is
+       designed over ``[0, duration]``; the design is checked on the run's own samples before the simulation.
     2. Experiment: ``RFAC-Arm2-v0`` with ``trajectory=`` the excitation, starting on the reference
        (``initial_q="reference"``), ``duration`` [s], sensor noise etc. from ``env_kwargs``; the
        ``controller`` (default ``"rfac"``, built by ``policies.make``) closes the loop.
     3. Estimation: :func:`identify` with every method in ``methods`` on the same samples (after
        ``transient`` [s], unsaturated, ``|X| <= x_threshold`` [N m]).
 
+    Every argument is checked before the design and the simulation start.
+
     Args:
         arm: the true (simulated) arm: ``ArmParams``, a dict of fields, or a TOML/JSON file of fields.
-        design: an existing :class:`~eval.identification.excitation.ExcitationDesign` to use instead of designing one.
+        omega_f: base frequency of eq. 24 [rad/s]; default ``omega / 3`` of the circle (4/3 rad/s).
+        limits: :class:`~eval.identification.excitation.ExcitationLimits` (or a dict of its fields).
+        design: an existing :class:`~eval.identification.excitation.ExcitationDesign` to use instead of designing
+            one (its limits must hold over ``duration``).
 
     Returns:
         :class:`IdentificationResult` with ``.data`` (the :class:`ExperimentData`) and ``.design`` attached.
+
+    Raises:
+        ValueError: a bad argument (the message names it and what is allowed), an excitation that exceeds its
+            limits during the run, a diverged closed loop, or too few samples for the estimators.
     """
     from rfac_gym.env import RFACArm2Env
 
-    true_arm = _parse_arm(arm)
-    nominal_arm = _parse_arm(nominal) if nominal is not None else true_arm
+    # -- every check first: nothing slow (design, simulation) runs on bad input
+    try:
+        true_arm = _parse_arm(arm)
+        nominal_arm = _parse_arm(nominal) if nominal is not None else true_arm
+    except TypeError as exc:
+        raise ValueError(f"arm/nominal: {exc}") from None
+    if excitation not in KINDS:
+        raise ValueError(f"excitation must be one of {list(KINDS)}, got {excitation!r}")
+    if not isinstance(optimize_excitation, (bool, np.bool_)):
+        raise ValueError(f"optimize_excitation must be True or False, got {optimize_excitation!r}")
+    if not isinstance(exclude_saturated, (bool, np.bool_)):
+        raise ValueError(f"exclude_saturated must be True or False, got {exclude_saturated!r}")
+    harmonics = _integer("harmonics", harmonics, 1)
+    seed = _integer("seed", seed, 0)
+    if omega_f is not None:
+        omega_f = _number("omega_f", omega_f, unit=" rad/s")
+    duration = _number("duration", duration, unit=" s")
+    transient = _number("transient", transient, strict=False, unit=" s")
+    if transient >= duration:
+        raise ValueError(f"transient ({transient:g} s) must be shorter than duration ({duration:g} s)")
+    if x_threshold is not None:
+        x_threshold = _number("x_threshold", x_threshold, unit=" N m (or None: no regime selection)")
+    if lowpass is not None and not isinstance(lowpass, LowPass):
+        raise ValueError(f"lowpass must be a LowPass or None, got {lowpass!r}")
+    method_list = _methods_list(methods)
+    limits = _limits_from(limits)
+    if design is not None and not isinstance(design, ExcitationDesign):
+        raise ValueError(f"design must be an ExcitationDesign (from design_excitation) or None, got {design!r}")
+    if env_kwargs is not None and not isinstance(env_kwargs, Mapping):
+        raise ValueError(f"env_kwargs must be a dict of RFACArm2Env keywords, got {env_kwargs!r}")
+    if controller_kwargs is not None and not isinstance(controller_kwargs, Mapping):
+        raise ValueError(f"controller_kwargs must be a dict of the controller's keywords, got {controller_kwargs!r}")
+    kw = dict(env_kwargs or {})
+    for k in ("arm", "trajectory", "duration"):
+        if k in kw:
+            raise ValueError(f"env_kwargs must not set {k!r} (run_identification sets it)")
+    kw.setdefault("initial_q", "reference")
+    probe = _probe_env(true_arm, duration, kw)
+    ctrl_kwargs = dict(controller_kwargs or {})
+    lag = lag_filter_for(_make_controller(controller, probe, ctrl_kwargs), probe.dt)
+    if lag is None and any(parse_method(m)[0] == "phi_lag" for m in method_list):
+        raise ValueError(
+            f"controller {controller!r} has no regressor-free update law to take the lag from; "
+            "drop the phi_lag_* methods"
+        )
+    lp = lowpass if lowpass is not None else LowPass()
+    lp.sos(probe.dt)  # the cut-off must be below the Nyquist frequency of the env's step
+    dt, n_steps = float(probe.dt), int(probe.n_steps)
+    probe.close()
+
+    # -- excitation (eq. 24), valid over the whole run
     if design is None:
         design = design_excitation(
             kind=excitation,
@@ -201,30 +350,27 @@ def run_identification(
             omega_f=omega_f,
             nominal=nominal_arm,
             limits=limits,
-            optimize_coefficients=optimize_excitation,
+            optimize_coefficients=bool(optimize_excitation),
             seed=seed,
-            horizon=None,
+            duration=duration,
         )
-    kw = dict(env_kwargs or {})
-    for k in ("arm", "trajectory", "duration"):
-        if k in kw:
-            raise ValueError(f"env_kwargs must not set {k!r} (run_identification sets it)")
-    kw.setdefault("initial_q", "reference")
-    env = RFACArm2Env(arm=true_arm, trajectory=design.trajectory, duration=duration, **kw)
-    import policies
+    run_usage = design.usage_over(n_steps * dt, dt)
+    over = {k: [round(v, 4) for v in vals] for k, vals in run_usage.items() if max(vals) > 1.0 + _RUN_USAGE_TOL}
+    if over:
+        raise ValueError(
+            f"the excitation exceeds its limits during the {duration:g} s run (use of each limit per joint, "
+            f"1 = at the limit): {over}; it was checked over {design.checked_s:.3g} s only: design it with "
+            "duration= the run length, or with an omega_f commensurate with the circle (default omega / 3)"
+        )
 
-    ctrl_kwargs = dict(controller_kwargs or {})
-    ctrl = policies.make(controller, env, **ctrl_kwargs)
+    # -- experiment
+    env = RFACArm2Env(arm=true_arm, trajectory=design.trajectory, duration=duration, **kw)
+    ctrl = _make_controller(controller, env, ctrl_kwargs)
     data = collect_data(env, ctrl, seed=seed)
     data.meta.update({"controller": controller, "controller_kwargs": ctrl_kwargs, "duration_s": duration})
     lag = lag_filter_for(ctrl, env.dt)
-    if lag is None and any(parse_method(m)[0] == "phi_lag" for m in methods):
-        raise ValueError(
-            f"controller {controller!r} has no regressor-free update law to take the lag from; "
-            "drop the phi_lag_* methods"
-        )
-    result = identify(data, true_arm, methods, lowpass, lag, transient, x_threshold, exclude_saturated)
-    result.excitation = design.to_dict()
+    result = identify(data, true_arm, method_list, lp, lag, transient, x_threshold, bool(exclude_saturated))
+    result.excitation = {**design.to_dict(), "usage_run": run_usage}
     result.settings.update(
         {
             "controller": controller,

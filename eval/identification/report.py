@@ -22,6 +22,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -43,6 +44,11 @@ __all__ = [
     "METHODS",
     "DEFAULT_METHODS",
     "TARGETS",
+    "MIN_SAMPLES_PER_UNKNOWN",
+    "COND_WARN",
+    "COND_RANK_DEFICIENT",
+    "IdentificationWarning",
+    "regression_diagnostics",
     "parse_method",
     "save_parameters",
     "load_parameters",
@@ -73,6 +79,16 @@ DEFAULT_METHODS: tuple[str, ...] = (
 TARGETS: dict[str, float] = {"inertial": 0.01, "viscous": 0.10, "inertial_noisy": 0.05}
 
 
+#: Fewest samples per unknown of a row (7 for joint 1, 5 for joint 2 and the base form) below which
+#: :func:`identify` warns that the data are too few.
+MIN_SAMPLES_PER_UNKNOWN: int = 10
+#: Condition number of a column-normalised regressor above which :func:`identify` warns that the regression is
+#: badly conditioned (and names the coefficients it does not determine well).
+COND_WARN: float = 1e3
+#: Condition number at which the regression counts as rank deficient (the estimators refuse it).
+COND_RANK_DEFICIENT: float = 1e10
+
+
 def parse_method(method: str) -> tuple[str, str]:
     """Split ``"phi_lag_ls"`` into ``("phi_lag", "ls")``; ValueError listing the valid names otherwise."""
     if method in METHODS:
@@ -93,6 +109,8 @@ class IdentificationResult:
         condition: condition numbers of the regressor actually used (column-normalised, per row).
         settings: every setting of the run (excitation, controller, filter, noise, durations).
         excitation: the excitation design summary (or None when the data came from elsewhere).
+        warnings: what :func:`identify` warned about (too few samples, a badly conditioned regression), one
+            sentence each (also issued as :class:`IdentificationWarning`).
         data: the :class:`ExperimentData` (not serialised); design: the
             :class:`~eval.identification.excitation.ExcitationDesign` (not serialised).
     """
@@ -104,6 +122,7 @@ class IdentificationResult:
     condition: dict[str, Any] = field(default_factory=dict)
     settings: dict[str, Any] = field(default_factory=dict)
     excitation: dict[str, Any] | None = None
+    warnings: list[str] = field(default_factory=list)
     data: ExperimentData | None = field(default=None, repr=False)
     design: Any = field(default=None, repr=False)
 
@@ -163,6 +182,7 @@ class IdentificationResult:
             "selection": self.selection,
             "condition": self.condition,
             "excitation": self.excitation,
+            "warnings": list(self.warnings),
             "settings": self.settings,
             "arm": self.arm.to_dict(),
         }
@@ -232,6 +252,80 @@ def _row_conditions(Y: NDArray[np.float64]) -> list[float]:
     return out
 
 
+class IdentificationWarning(UserWarning):
+    """The identification ran but its data are too few, or its regression is badly conditioned."""
+
+
+def _weak_directions(A: NDArray[np.float64], names: Sequence[str], limit: float) -> tuple[float, list[str]]:
+    """Condition number of the column-normalised ``A`` and, for the (at most three) weakest singular values below
+    ``s_max / limit``, the combination of coefficients each leaves undetermined, e.g. ``"1.00 m11p - 0.98 n12"``
+    (coefficients of at least 0.2 of the largest)."""
+    n = np.linalg.norm(A, axis=0)
+    dead = [nm for nm, v in zip(names, n) if v == 0.0]
+    if dead:
+        return math.inf, [f"{nm} (column is zero: not excited)" for nm in dead]
+    _, sv, Vt = np.linalg.svd(A / n, full_matrices=False)
+    cond = float(sv[0] / sv[-1]) if sv[-1] > 0 else math.inf
+    weak = []
+    for s_i, v in list(zip(sv, Vt))[::-1][:3]:  # the (at most three) weakest directions, weakest first
+        if not (s_i * limit < sv[0]):
+            continue
+        v = v / np.max(np.abs(v)) * (1 if v[np.argmax(np.abs(v))] > 0 else -1)
+        parts = [(abs(c), c, nm) for c, nm in zip(v, names) if abs(c) >= 0.2]
+        parts.sort(reverse=True)
+        weak.append(" ".join(f"{'+' if c > 0 else '-'} {abs(c):.2f} {nm}" for _, c, nm in parts).lstrip("+ "))
+    return cond, weak
+
+
+def regression_diagnostics(
+    Y: NDArray[np.float64], estimators: Sequence[str], label: str = ""
+) -> tuple[list[str], list[str], dict[str, Any]]:
+    """Check one stacked regression ``Y`` (n, 2, 12) before estimating: enough samples per unknown, and the
+    conditioning of each problem the ``estimators`` solve (the two joint rows; the stacked base form for ``base``).
+
+    Returns:
+        ``(warnings, errors, info)``: sentences for a badly conditioned or thin regression, sentences for a
+        rank-deficient one (the estimators cannot run), and the numbers (condition numbers, samples).
+    """
+    n = int(Y.shape[0])
+    warn: list[str] = []
+    errors: list[str] = []
+    info: dict[str, Any] = {"samples": n}
+    problems: list[tuple[str, NDArray[np.float64], list[str]]] = []
+    if any(e != "base" for e in estimators):
+        for row, cols in enumerate(ROW_COLUMNS):
+            problems.append((f"row {row + 1}", Y[:, row, cols], list(COEFFICIENTS[cols])))
+    if "base" in estimators:
+        W = (Y @ ArmModel.base_to_coefficients_matrix()).reshape(-1, len(BASE_PARAMETERS))
+        problems.append(("base form", W, list(BASE_PARAMETERS)))
+    prefix = f"{label}: " if label else ""
+    for where, A, names in problems:
+        unknowns = len(names)
+        if A.shape[0] < MIN_SAMPLES_PER_UNKNOWN * unknowns:
+            warn.append(
+                f"{prefix}{where}: only {A.shape[0]} equations for {unknowns} unknowns (fewer than "
+                f"{MIN_SAMPLES_PER_UNKNOWN} per unknown) after the transient, saturation and |X| masks; the "
+                "estimates are unreliable: use a longer run, a larger x_threshold or a shorter transient"
+            )
+        if A.shape[0] < unknowns:
+            errors.append(f"{prefix}{where}: {A.shape[0]} equations for {unknowns} unknowns")
+            continue
+        cond, weak = _weak_directions(A, names, COND_WARN)
+        info[where] = cond
+        if not cond < COND_RANK_DEFICIENT:
+            _, null = _weak_directions(A, names, COND_RANK_DEFICIENT)
+            errors.append(
+                f"{prefix}{where} is rank deficient (condition number {cond:.3g} of the column-normalised "
+                f"regressor): not identifiable from these data: {'; '.join(null or weak)}"
+            )
+        elif cond > COND_WARN:
+            warn.append(
+                f"{prefix}{where} is badly conditioned (condition number {cond:.3g} of the column-normalised "
+                f"regressor, above {COND_WARN:g}): poorly determined: {'; '.join(weak)}"
+            )
+    return warn, errors, info
+
+
 def identify(
     data: ExperimentData,
     arm: ArmParams | Mapping[str, float] | None,
@@ -256,8 +350,17 @@ def identify(
         arm: the true arm of the simulation (for the "true" column only; None = default arm).
         lag: the estimator's transfer function (needed for ``phi_lag_*``, :func:`lag_filter_for`).
 
+    Before estimating, each regression is checked (:func:`regression_diagnostics`): fewer than
+    :data:`MIN_SAMPLES_PER_UNKNOWN` samples per unknown, or a column-normalised condition number above
+    :data:`COND_WARN`, issues an :class:`IdentificationWarning` naming the poorly determined coefficients and adds a
+    line to the report (:attr:`IdentificationResult.warnings`).
+
     Returns:
         :class:`IdentificationResult`.
+
+    Raises:
+        ValueError: an unknown method, too few samples, or a rank-deficient regression (the message names the
+            coefficients the data do not determine).
     """
     arm = arm if isinstance(arm, ArmParams) else ArmParams.from_dict(arm or {})
     methods = list(dict.fromkeys(methods))
@@ -279,16 +382,30 @@ def identify(
     estimates: dict[str, NDArray[np.float64]] = {}
     condition: dict[str, Any] = {}
     selection: dict[str, Any] = {}
+    notes: list[str] = []
+    kept: dict[str, tuple[NDArray, NDArray, NDArray]] = {}
     for s, r in regs.items():
         mask = r.mask if s == "torque" else phi_mask
         assert mask is not None
         keep = mask[r.mask]
         Y, B, Z = r.Y[keep], r.B[keep], r.Z[keep]
-        condition[s] = {"row_condition_column_normalised": _row_conditions(Y), "samples": int(len(B))}
+        ests = [est for src, est in parsed if src == s]
+        warn, errors, info = regression_diagnostics(Y, ests, f"{s} methods")
+        if errors:
+            raise ValueError("; ".join(errors) + " (use a richer excitation, a longer run or a larger x_threshold)")
+        notes.extend(warn)
+        condition[s] = {
+            "row_condition_column_normalised": _row_conditions(Y),
+            "samples": int(len(B)),
+            "diagnostics": info,
+        }
         selection[s] = {**r.selection, "selected": int(keep.sum()), "b_rms_nm": np.sqrt(np.mean(B**2, axis=0)).tolist()}
-        for (src, est), m in zip(parsed, methods):
-            if src == s:
-                estimates[m] = estimate(Y, B, est, instruments=Z)
+        kept[s] = (Y, B, Z)
+    for note in notes:
+        warnings.warn(note, IdentificationWarning, stacklevel=2)
+    for (src, est), m in zip(parsed, methods):
+        Y, B, Z = kept[src]
+        estimates[m] = estimate(Y, B, est, instruments=Z)
     settings = {
         "methods": methods,
         "filter": lp.describe(),
@@ -300,7 +417,14 @@ def identify(
         "lag_filter": None if lag is None else {"b": list(lag.b), "a": list(lag.a)},
     }
     return IdentificationResult(
-        ArmModel(arm).coefficients(), {m: estimates[m] for m in methods}, arm, selection, condition, settings, data=data
+        ArmModel(arm).coefficients(),
+        {m: estimates[m] for m in methods},
+        arm,
+        selection,
+        condition,
+        settings,
+        warnings=notes,
+        data=data,
     )
 
 
@@ -314,6 +438,14 @@ def _report_header(result: IdentificationResult) -> list[str]:
         f"{ex.get('condition_number', float('nan')):.4g} ({ex.get('criterion')}, scaling {ex.get('scaling')}), "
         f"duration {s.get('duration_s')} s; filter: {s.get('filter')}; transient {s.get('transient_s')} s discarded",
     ]
+    usage = ex.get("usage_run") or ex.get("usage")
+    if usage:
+        frac = (ex.get("limits") or {}).get("current_fraction")
+        lines.append(
+            f"excitation limit use over the run (1 = at the limit; current limit {frac} i_max): q "
+            f"{_fmt_pair(usage.get('q'))}, qd {_fmt_pair(usage.get('qd'))}, feed-forward current "
+            f"{_fmt_pair(usage.get('current'))}"
+        )
     for src, sel in result.selection.items():
         regime = (
             f"|X| <= {sel.get('x_threshold_nm')} N m"
@@ -322,8 +454,10 @@ def _report_header(result: IdentificationResult) -> list[str]:
         )
         lines.append(
             f"{src} samples: {sel.get('selected')} of {sel.get('steps')} ({regime}); measured |X| RMS "
-            f"{_fmt_pair(sel.get('x_rms_nm'))} N m; right-hand side RMS {_fmt_pair(sel.get('b_rms_nm'))} N m"
+            f"{_fmt_pair(sel.get('x_rms_nm'))} N m; right-hand side RMS {_fmt_pair(sel.get('b_rms_nm'))} N m; "
+            f"saturated after the transient {_fmt_pair([100 * v for v in sel.get('saturated_fraction') or []])} %"
         )
+    lines.extend(f"WARNING: {w}" for w in result.warnings)
     return lines
 
 

@@ -28,16 +28,31 @@ restored (the episode in progress restarts and the random streams are reseeded, 
 bit-identical to an uninterrupted one).
 
 Hyperparameters come from ``eval/hyperparams/<algo>.toml`` (``[default]``, then ``[scenario.<name>]``), overridable
-with ``--hp KEY=VALUE`` (dotted keys; values read as TOML) and the shortcuts ``--scale``, ``--rate``, ...
+with ``--hp KEY=VALUE`` (dotted keys; values read as TOML) and the shortcuts ``--scale``, ``--rate``, ... An unknown
+key, a value of the wrong type or out of range is an error naming the key, raised before anything is trained or
+written (``rfac-bench train`` exits with code 2).
+
+The budget is honest: exactly ``timesteps`` steps are trained (and SB3's progress bar counts them). SB3 collects
+whole rollouts, so PPO's ``n_steps`` (times the one env) and SAC/TD3's ``train_freq`` must divide the steps to
+train; otherwise :func:`train` refuses before training, naming ``--timesteps``, the rollout size and values that
+fit (``--hp n_steps=...``), rather than training more or changing a hyperparameter behind the user's back.
+SAC/TD3 with ``learning_starts >= timesteps`` (no gradient step would ever be taken) and an empty after-transient
+window (no ``best.zip``) are warned about before training.
+
+The run folder is locked (:func:`eval.runs.lock_output_dir`) for the whole run, so a second ``train`` on the same
+folder (a new run or ``--resume``) fails at once with :class:`eval.runs.RunFolderError` instead of writing into
+it; a new run into a folder that already holds one (``config.json``) is refused with the ``--resume`` command to
+use instead.
 
 "Timesteps" are steps of the training env, i.e. residual decisions: at ``rate = 100 Hz`` one step is 10 control
 steps of the 1 kHz simulation.
 
 Modules (within the package each imports only modules listed before it; of the project's other modules only
-:mod:`eval.harness`, :mod:`eval.scenarios`, :mod:`policies` and :mod:`rfac_gym.io`, none of which imports
-:mod:`eval.training`):
+:mod:`eval.harness`, :mod:`eval.runs`, :mod:`eval.scenarios`, :mod:`policies` and :mod:`rfac_gym.io`, none of which
+imports :mod:`eval.training`):
 
-* :mod:`.hyperparams`: the TOML files, overrides and validation (:func:`load_hyperparams`);
+* :mod:`.hyperparams`: the TOML files, overrides and validation (:func:`load_hyperparams`), the step budget
+  (:func:`~.hyperparams.check_budget`);
 * :mod:`.envs`: the residual training env from a scenario, the evaluation agent;
 * :mod:`.state`: :class:`~.state.RunState`, the bookkeeping of one run;
 * :mod:`.checkpoints`: ``last.zip``, ``best.zip``, replay buffer, ``trainer_state.json``, ``config.json``, resume;

@@ -7,8 +7,10 @@ The shortcuts ``--scale``, ``--units``, ``--injection``, ``--rate``, ``--feature
 from __future__ import annotations
 
 import argparse
+import contextlib
 import sys
-from collections.abc import Sequence
+import warnings
+from collections.abc import Iterator, Sequence
 from typing import Any
 
 from ..scenarios import parse_override
@@ -57,10 +59,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         type=int,
         default=100_000,
         metavar="N",
-        help="training env steps = residual decisions (default: 100000)",
+        help="training env steps = residual decisions (default: 100000); exactly this many are trained, so it must "
+        "be a multiple of PPO's n_steps (SAC/TD3: of train_freq)",
     )
     parser.add_argument("--seed", type=int, default=None, metavar="S", help="seed (default: 0)")
-    parser.add_argument("--out", required=True, metavar="DIR", help="run folder (created; must be new unless --resume)")
+    parser.add_argument(
+        "--out",
+        required=True,
+        metavar="DIR",
+        help="run folder (created; must be new unless --resume; locked while training)",
+    )
     parser.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
     h = parser.add_argument_group("hyperparameters (eval/hyperparams/<algo>.toml)")
     h.add_argument(
@@ -128,10 +136,33 @@ def _hyperparam_overrides(args: argparse.Namespace) -> dict[str, Any]:
     return hp
 
 
+@contextlib.contextmanager
+def _plain_warnings() -> Iterator[None]:
+    """Show the warnings :func:`train` raises about the settings (attributed to this module's call, stacklevel)
+    as ``rfac-bench train: warning: ...`` instead of Python's file:line format; others as usual."""
+    with warnings.catch_warnings():
+        show = warnings.showwarning
+
+        def showwarning(message: Any, category: Any, filename: str, lineno: int, *rest: Any, **kw: Any) -> None:
+            if filename == __file__:
+                print(f"rfac-bench train: warning: {message}", file=sys.stderr)
+            else:
+                show(message, category, filename, lineno, *rest, **kw)
+
+        warnings.showwarning = showwarning
+        yield
+
+
 def run(args: argparse.Namespace) -> int:
     """Run ``rfac-bench train``; returns the exit code (0 done, 130 interrupted with the checkpoint saved)."""
     hp = _hyperparam_overrides(args)
-    result = train(
+    with _plain_warnings():
+        result = _train(args, hp)
+    return _report(result)
+
+
+def _train(args: argparse.Namespace, hp: dict[str, Any]) -> Any:
+    return train(
         args.algo,
         args.base,
         args.scenario,
@@ -151,6 +182,9 @@ def run(args: argparse.Namespace) -> int:
         verbose=args.verbose,
         device=args.device,
     )
+
+
+def _report(result: Any) -> int:
     cfg = result.config
     print(
         f"{cfg['algo']} on base {cfg['base']}, scenario {cfg['scenario']['name']}: {result.num_timesteps} steps "

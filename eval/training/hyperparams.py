@@ -4,16 +4,27 @@ A file has a ``[default]`` table and optional ``[scenario.<name>]`` tables (merg
 scenario). Besides the algorithm's own Stable-Baselines3 keywords a set has the sub-tables ``residual``
 (:class:`policies.residual.ResidualEnv` keywords with a base controller), ``scratch`` (the same without one) and
 ``init`` (``zero_init``, ``log_std_bias``). Overrides are dotted keys (``--hp KEY=VALUE`` on the command line,
-values read as TOML); :func:`load_hyperparams` rejects unknown keys and lists the valid ones.
+values read as TOML); :func:`load_hyperparams` rejects unknown keys (listing the valid ones) and values of the
+wrong type or out of range (:func:`check_model_hyperparams`, naming the key), before any training starts.
+
+The step budget (:func:`check_budget`): SB3's algorithms collect whole rollouts before they stop, so
+``learn(total_timesteps=N)`` can train more than ``N`` steps. PPO collects ``n_steps * n_envs`` steps per update
+(``n_envs`` is 1 here), SAC and TD3 ``train_freq`` steps between updates; :func:`check_budget` refuses a budget
+that is not a whole number of these (the message names ``--timesteps``, the rollout size and the
+``--hp n_steps=...`` that would fit) instead of silently training more, and warns when SAC or TD3 would never
+learn (``learning_starts`` >= the budget).
 """
 
 from __future__ import annotations
 
+import collections.abc
 import copy
 import inspect
 import math
 import os
 import tomllib
+import types
+import typing
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -22,12 +33,23 @@ import numpy as np
 
 from ..scenarios import parse_override
 
-__all__ = ["ALGOS", "HYPERPARAM_SECTIONS", "hyperparams_path", "load_hyperparams", "action_noise"]
+__all__ = [
+    "ALGOS",
+    "HYPERPARAM_SECTIONS",
+    "N_ENVS",
+    "hyperparams_path",
+    "load_hyperparams",
+    "check_model_hyperparams",
+    "check_budget",
+    "action_noise",
+]
 
 ALGOS: tuple[str, ...] = ("sac", "td3", "ppo")
 #: Sub-tables of a hyperparameter set besides the algorithm's own keywords.
 HYPERPARAM_SECTIONS: tuple[str, ...] = ("residual", "scratch", "init")
 _INIT_KEYS = ("zero_init", "log_std_bias")
+#: Training envs per run (``rfac-bench train`` trains on one env): PPO's rollout is ``n_steps * N_ENVS`` steps.
+N_ENVS = 1
 #: Folder of the shipped files (package data of :mod:`eval`).
 _HYPERPARAMS_DIR = Path(__file__).parent.parent / "hyperparams"
 
@@ -139,7 +161,298 @@ def load_hyperparams(
     bad = sorted(set(out["init"]) - set(_INIT_KEYS))
     if bad:
         raise ValueError(f"unknown init setting(s) {bad}; valid: {', '.join(_INIT_KEYS)}")
+    check_model_hyperparams(algo, out["model"])
+    _check_init(algo, out["init"])
     return out
+
+
+# -- types and ranges --------------------------------------------------------------------------------
+def _is_int(v: Any) -> bool:
+    return isinstance(v, (int, np.integer)) and not isinstance(v, (bool, np.bool_))
+
+
+def _is_number(v: Any) -> bool:
+    return isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, (bool, np.bool_))
+
+
+def _matches(value: Any, ann: Any) -> bool | None:
+    """Whether ``value`` (plain data) fits the annotation ``ann``; None: cannot tell (any value accepted)."""
+    if ann is inspect.Parameter.empty or ann is Any:
+        return None
+    origin = typing.get_origin(ann)
+    if origin in (typing.Union, types.UnionType):
+        results = [_matches(value, a) for a in typing.get_args(ann)]
+        return True if True in results else (None if None in results else False)
+    if ann is type(None):
+        return value is None
+    if ann is bool:
+        return isinstance(value, (bool, np.bool_))
+    if ann is int:
+        return _is_int(value)
+    if ann is float:
+        return _is_number(value)
+    if ann is str:
+        return isinstance(value, str)
+    if ann is dict or origin is dict:
+        return isinstance(value, Mapping)
+    if origin is tuple:
+        args = typing.get_args(ann)
+        return (
+            isinstance(value, (list, tuple))
+            and len(value) == len(args)
+            and all(_matches(v, a) is not False for v, a in zip(value, args))
+        )
+    if origin is collections.abc.Callable or ann is collections.abc.Callable:
+        return callable(value)
+    if origin is type:
+        return isinstance(value, type)
+    if isinstance(ann, type):
+        return isinstance(value, ann)
+    return None
+
+
+def _describe(ann: Any) -> str:
+    """What a TOML value for ``ann`` looks like (``"an integer or a list [integer, string]"``)."""
+    names = {bool: "true or false", int: "an integer", float: "a number", str: "a string", dict: "a table"}
+    origin = typing.get_origin(ann)
+    if origin in (typing.Union, types.UnionType):
+        parts = [_describe(a) for a in typing.get_args(ann)]
+        return " or ".join(dict.fromkeys(p for p in parts if p))
+    if ann in names:
+        return names[ann]
+    if origin is dict:
+        return "a table"
+    if origin is tuple:
+        return (
+            "a list ["
+            + ", ".join(_describe(a).removeprefix("an ").removeprefix("a ") for a in typing.get_args(ann))
+            + "]"
+        )
+    return ""  # None, callables, classes: not written in TOML
+
+
+def _range_problem(algo: str, key: str, v: Any) -> str | None:
+    """What is wrong with the value ``v`` (of the right type) of ``key``, or None."""
+    if _is_number(v) and not math.isfinite(float(v)):
+        return "must be finite"
+    positive = ("learning_rate", "clip_range", "clip_range_vf", "max_grad_norm", "target_kl")
+    nonnegative = ("vf_coef", "target_policy_noise", "target_noise_clip")
+    unit = ("gamma", "gae_lambda")
+    at_least_1 = (
+        "buffer_size",
+        "batch_size",
+        "n_epochs",
+        "policy_delay",
+        "target_update_interval",
+        "stats_window_size",
+    )
+    if key in positive and _is_number(v) and v <= 0:
+        return "must be > 0"
+    if key in nonnegative and _is_number(v) and v < 0:
+        return "must be >= 0"
+    if key in unit and _is_number(v) and not 0 <= v <= 1:
+        return "must be in [0, 1]"
+    if key == "tau" and _is_number(v) and not 0 < v <= 1:
+        return "must be in (0, 1]"
+    if key in at_least_1 and _is_int(v) and v < 1:
+        return "must be >= 1"
+    if key == "learning_starts" and _is_int(v) and v < 0:
+        return "must be >= 0"
+    if key == "n_steps" and _is_int(v) and v < (2 if algo == "ppo" else 1):
+        # PPO normalises the advantages over a rollout: it needs at least 2 steps
+        return "must be >= 2 (PPO's rollout)" if algo == "ppo" else "must be >= 1"
+    if key == "batch_size" and algo == "ppo" and _is_int(v) and v < 2:
+        return "must be >= 2 (PPO normalises the advantages over a mini-batch)"
+    if key == "gradient_steps" and _is_int(v) and v < 1 and v != -1:
+        return "must be >= 1 (or -1: as many as steps collected)"
+    if key == "train_freq":
+        n, unit_name = (v, "step") if _is_int(v) else (v[0], v[1])
+        if n < 1:
+            return "must be >= 1"
+        if unit_name not in ("step", "episode"):
+            return "unit must be 'step' or 'episode'"
+    if key in ("ent_coef", "target_entropy") and isinstance(v, str):
+        if not v.startswith("auto"):
+            return "must be a number or 'auto'" + (" / 'auto_<initial value>'" if key == "ent_coef" else "")
+        if key == "ent_coef" and v != "auto":
+            try:
+                float(v.removeprefix("auto_"))
+            except ValueError:
+                return "must be 'auto' or 'auto_<initial value>', e.g. 'auto_0.1'"
+    if key == "ent_coef" and algo == "sac" and _is_number(v) and v < 0:
+        return "must be >= 0"
+    return None
+
+
+def _check_policy_kwargs(pk: Any) -> None:
+    if not isinstance(pk, Mapping):
+        raise ValueError(f"hyperparameter policy_kwargs = {pk!r}: expected a table, e.g. {{ net_arch = [64, 64] }}")
+    arch = pk.get("net_arch")
+
+    def layers(x: Any) -> bool:
+        return isinstance(x, (list, tuple)) and all(_is_int(n) and n >= 1 for n in x)
+
+    if arch is not None and not (
+        layers(arch) or (isinstance(arch, Mapping) and arch and all(layers(x) for x in arch.values()))
+    ):
+        raise ValueError(
+            f"hyperparameter policy_kwargs.net_arch = {arch!r}: expected a list of layer sizes (integers >= 1), "
+            f"e.g. [64, 64], or a table of them, e.g. {{ pi = [64, 64], vf = [64, 64] }}"
+        )
+    if "log_std_init" in pk and not (_is_number(pk["log_std_init"]) and math.isfinite(pk["log_std_init"])):
+        raise ValueError(f"hyperparameter policy_kwargs.log_std_init = {pk['log_std_init']!r}: expected a number")
+    from policies.hybrid import policy_kwargs_from_json
+
+    try:
+        policy_kwargs_from_json(pk)  # activation_fn names, unsupported classes
+    except ValueError as exc:
+        raise ValueError(f"hyperparameter {exc}") from None
+
+
+def check_model_hyperparams(algo: str, model: Mapping[str, Any]) -> None:
+    """Check the types and ranges of an algorithm's keywords (the ``"model"`` part of :func:`load_hyperparams`).
+
+    Types come from the SB3 constructor's annotations (an ``int`` keyword takes an integer, ``float`` a number,
+    ...); the common keywords also have their ranges checked (``learning_rate > 0``, ``gamma`` in [0, 1], ...).
+
+    Raises:
+        ValueError: naming the key, the value given and what it should be.
+    """
+    from policies.hybrid import algo_class
+
+    params = inspect.signature(algo_class(algo)).parameters
+    for key, value in model.items():
+        if key == "action_noise":
+            try:
+                action_noise(value)
+            except ValueError as exc:
+                raise ValueError(f"hyperparameter {key}: {exc}") from None
+            continue
+        if key == "policy_kwargs":
+            _check_policy_kwargs(value)
+            continue
+        param = params.get(key)
+        if param is None:
+            continue  # unknown keys are reported by load_hyperparams
+        if key == "policy":
+            ok: bool | None = isinstance(value, str)
+        else:
+            ok = _matches(value, param.annotation)
+        if ok is False:
+            want = _describe(param.annotation) or "another kind of value"
+            default = param.default
+            example = (
+                f" (SB3's default: {default!r})"
+                if isinstance(default, (bool, int, float, str)) and default is not inspect.Parameter.empty
+                else ""
+            )
+            raise ValueError(
+                f"hyperparameter {key} = {value!r} ({type(value).__name__}): {algo} expects {want}{example}"
+            )
+        problem = _range_problem(algo, key, value)
+        if problem:
+            raise ValueError(f"hyperparameter {key} = {value!r}: {problem}")
+
+
+def _check_init(algo: str, init: Mapping[str, Any]) -> None:
+    zi = init.get("zero_init", True)
+    if not isinstance(zi, bool):
+        raise ValueError(f"hyperparameter init.zero_init = {zi!r}: expected true or false")
+    lsb = init.get("log_std_bias")
+    if lsb is not None:
+        if not (_is_number(lsb) and math.isfinite(lsb)):
+            raise ValueError(f"hyperparameter init.log_std_bias = {lsb!r}: expected a number")
+        if algo != "sac":
+            raise ValueError("hyperparameter init.log_std_bias applies to SAC only (PPO: policy_kwargs.log_std_init)")
+
+
+# -- the step budget ---------------------------------------------------------------------------------
+def _default(algo: str, key: str) -> Any:
+    from policies.hybrid import algo_class
+
+    return inspect.signature(algo_class(algo)).parameters[key].default
+
+
+def _divisors(n: int) -> list[int]:
+    small = [d for d in range(1, math.isqrt(n) + 1) if n % d == 0]
+    return sorted(set(small + [n // d for d in small]))
+
+
+def _closest(options: Sequence[int], target: int) -> int:
+    return min(options, key=lambda d: (abs(math.log(d / target)), -d))
+
+
+def check_budget(algo: str, model: Mapping[str, Any], timesteps: int, done: int = 0) -> list[str]:
+    """Check that ``algo`` with the keywords ``model`` trains exactly ``timesteps - done`` more steps.
+
+    Args:
+        algo: ``"sac"``, ``"td3"`` or ``"ppo"``.
+        model: the algorithm's keywords (the ``"model"`` part of :func:`load_hyperparams`).
+        timesteps: the total budget (``--timesteps``).
+        done: steps already trained (a resumed run).
+
+    Returns:
+        Warnings (strings): SAC/TD3 that would never take a gradient step (``learning_starts >= timesteps``),
+        or a ``train_freq`` counted in episodes (the budget then ends with a whole episode).
+
+    Raises:
+        ValueError: PPO's rollout (``n_steps * n_envs``) or SAC/TD3's ``train_freq`` steps do not divide the
+            steps to train; the message names ``--timesteps``, the rollout size and values that fit.
+    """
+    remaining = int(timesteps) - int(done)
+    if remaining <= 0:
+        return []
+    if done:  # a resumed run: only --timesteps may change
+        what = f"--timesteps {timesteps} leaves {remaining} steps to train after the {done} already trained, which is"
+    else:
+        what = f"--timesteps {timesteps} is"
+    if algo == "ppo":
+        n_steps = int(model.get("n_steps", _default(algo, "n_steps")))
+        rollout = n_steps * N_ENVS
+        if remaining % rollout:
+            k = remaining // rollout
+            totals = " or ".join(str(done + m * rollout) for m in (k, k + 1) if m > 0)
+            hint = f"use --timesteps {totals}"
+            if not done:
+                fit = _closest([d for d in _divisors(remaining) if d >= 2] or [remaining], n_steps)
+                batch = int(model.get("batch_size", _default(algo, "batch_size")))
+                hint += f", or a rollout size that divides {remaining}, e.g. --hp n_steps={fit}"
+                if fit % batch:  # SB3 warns about a truncated mini-batch otherwise
+                    hint += f" --hp batch_size={_closest([d for d in _divisors(fit) if d >= 2], batch)}"
+            raise ValueError(
+                f"{what} not a whole number of PPO rollouts: PPO collects n_steps * n_envs = {n_steps} * {N_ENVS} "
+                f"= {rollout} steps per update, so it would train {(k + 1) * rollout} steps; {hint}"
+            )
+        return []
+    warns: list[str] = []
+    tf = model.get("train_freq", _default(algo, "train_freq"))
+    n, unit = (int(tf), "step") if _is_int(tf) else (int(tf[0]), str(tf[1]))
+    if unit == "step" and remaining % n:
+        k = remaining // n
+        totals = " or ".join(str(done + m * n) for m in (k, k + 1) if m > 0)
+        hint = f"use --timesteps {totals}" + ("" if done else f", or --hp train_freq=N with N dividing {remaining}")
+        raise ValueError(
+            f"{what} not a whole number of {algo.upper()} collection rounds: with train_freq = {n} it collects "
+            f"{n} steps between updates, so it would train {(k + 1) * n} steps; {hint}"
+        )
+    if unit == "episode":
+        warns.append(
+            f"{algo}: train_freq = [{n}, 'episode'] collects whole episodes, so training ends at the end of an "
+            f"episode, possibly after --timesteps {timesteps}"
+        )
+    ls = int(model.get("learning_starts", _default(algo, "learning_starts")))
+    if ls >= int(timesteps):
+        warns.append(
+            f"{algo}: learning_starts = {ls} >= --timesteps {timesteps}: SB3 takes its first gradient step after "
+            f"learning_starts steps, so this run never learns (the agent stays as initialised: with a base "
+            f"controller, the base alone); "
+            + (
+                f"lower it, e.g. --hp learning_starts={max(int(timesteps) // 10, 0)}"
+                if not done
+                else f"resume with --timesteps above {ls}"
+            )
+        )
+    return warns
 
 
 def action_noise(spec: Any) -> Any:

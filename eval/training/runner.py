@@ -2,10 +2,15 @@
 
 A new run resolves everything into ``config.json`` first (algorithm, hyperparameters from
 :mod:`.hyperparams`, residual settings, base keywords, the fully expanded scenario, seed, versions); a resumed
-run reads it back and only the step budget may change. :func:`_run_training` then builds the training env
-(:mod:`.envs`) and the model, restores it (:mod:`.checkpoints`) or initialises the residual to zero, sets up
-SB3's logger (``logs/runK/``, K counting the sessions), learns with the callbacks of :mod:`.callbacks`, runs the
-final evaluation and, whatever happens (Ctrl-C, SIGTERM, an error), saves ``last.zip`` and the status.
+run reads it back and only the step budget may change. Everything is checked before the first step, and for a
+new run before anything is written: the hyperparameters' keys, types and ranges, the step budget
+(:func:`.hyperparams.check_budget`: PPO's rollouts and SAC/TD3's ``train_freq`` must divide it, so exactly
+``timesteps`` steps are trained and SB3's progress bar total is the steps trained), and that the training env
+(:mod:`.envs`) and the model can be built. The run folder is locked (:func:`eval.runs.lock_output_dir`) from
+then until the run ends, so two ``train`` processes never write into one folder. :func:`_run_training`
+restores the model (:mod:`.checkpoints`) or initialises the residual to zero, sets up SB3's logger
+(``logs/runK/``, K counting the sessions), learns with the callbacks of :mod:`.callbacks`, runs the final
+evaluation and, whatever happens (Ctrl-C, SIGTERM, an error), saves ``last.zip`` and the status.
 """
 
 from __future__ import annotations
@@ -19,6 +24,7 @@ import signal
 import sys
 import threading
 import time
+import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -26,13 +32,14 @@ from typing import Any
 
 import numpy as np
 
+from ..runs import check_output_dir, lock_output_dir
 from ..scenarios import Scenario, load_scenario
 from .callbacks import make_callbacks as _callbacks
 from .checkpoints import clean, save_checkpoint, write_config
 from .checkpoints import resume as resume_run
 from .envs import base_kwargs_for, make_residual_env
 from .evaluation import BEST_METRIC, evaluate, finite
-from .hyperparams import ALGOS, hyperparams_path, load_hyperparams
+from .hyperparams import ALGOS, check_budget, hyperparams_path, load_hyperparams
 from .hyperparams import action_noise as _action_noise
 from .state import RunState
 
@@ -108,9 +115,11 @@ def train(
             (learn the whole action: the from-scratch baseline). Model-based bases get the scenario's nominal model
             unless ``base_kwargs`` has ``model``.
         scenario: a scenario name, file, dict or :class:`~eval.scenarios.Scenario` (default ``"unmodeled"``).
-        timesteps: total training env steps (residual decisions); with ``resume`` the new total.
+        timesteps: total training env steps (residual decisions); with ``resume`` the new total. Exactly this
+            many are trained: PPO's rollout ``n_steps`` (SAC/TD3's ``train_freq`` steps) must divide the steps
+            still to train (:func:`~.hyperparams.check_budget`).
         seed: seed of the model and the training env (default 0).
-        out: run folder. It must not hold a run unless ``resume``.
+        out: run folder. It must not hold a run unless ``resume``; it is locked while the run lasts.
         scenario_overrides: dotted scenario overrides (``["env.duration=2"]``).
         hyperparams: overrides of the hyperparameter file (dotted keys, see :func:`load_hyperparams`).
         hyperparams_file: another TOML file instead of ``eval/hyperparams/<algo>.toml``.
@@ -129,8 +138,18 @@ def train(
         :class:`TrainResult` (also when interrupted: ``interrupted=True``, the checkpoint saved).
 
     Raises:
-        ValueError: bad settings (unknown algorithm, base, hyperparameter; a run folder that already holds a run
-            without ``resume``; ``resume`` with conflicting settings or nothing to resume).
+        ValueError: bad settings, all found before the first training step (for a new run, before anything is
+            written): unknown algorithm or base; a hyperparameter unknown, of the wrong type or out of range (the
+            message names the key); a step budget that is not a whole number of PPO rollouts or SAC/TD3
+            collection rounds; a run folder that already holds a run without ``resume``; ``resume`` with
+            conflicting settings or nothing to resume. :class:`eval.runs.RunFolderError` (a ValueError): the run
+            folder is not a folder, not writable, or in use by another process.
+
+    Warns:
+        UserWarning: SAC/TD3 with ``learning_starts >= timesteps`` (the agent would never learn), or a
+            ``train_freq`` counted in episodes (the budget ends with a whole episode).
+        RuntimeWarning: the scenario's after-transient window is empty (every evaluation's ``ee_rms_mm`` is NaN,
+            so no ``best.zip`` is written).
     """
     import torch
 
@@ -141,42 +160,84 @@ def train(
     for name, val, lo in (("eval_freq", eval_freq, 0), ("eval_episodes", eval_episodes, 1)):
         if isinstance(val, bool) or not isinstance(val, (int, np.integer)) or val < lo:
             raise ValueError(f"{name} must be an integer >= {lo}, got {val!r}")
+    extra = list(callbacks)
     if resume:
-        cfg, scen = _resumed_config(
-            out, algo, base, scenario, timesteps, seed, bool(hyperparams or scenario_overrides or base_kwargs)
-        )
-    else:
-        cfg, scen = _new_config(
-            out,
-            algo,
-            base,
-            scenario,
-            timesteps,
-            seed,
-            scenario_overrides,
-            hyperparams,
-            hyperparams_file,
-            base_kwargs,
-            eval_freq,
-            eval_episodes,
-            eval_seed,
-            device,
-        )
-        out.mkdir(parents=True, exist_ok=True)
+        _require_checkpoint(out)
+        with lock_output_dir(out):  # read the saved run only once no other process writes it
+            cfg, scen, done = _resumed_config(
+                out, algo, base, scenario, timesteps, seed, bool(hyperparams or scenario_overrides or base_kwargs)
+            )
+            run = RunState(cfg, scen, out, device, verbose)
+            _warn_settings(run, done)
+            built = _build(run)
+            with contextlib.closing(built[1]):
+                return _run_training(run, built, True, progress_bar, tensorboard, extra)
+    cfg, scen = _new_config(
+        out,
+        algo,
+        base,
+        scenario,
+        timesteps,
+        seed,
+        scenario_overrides,
+        hyperparams,
+        hyperparams_file,
+        base_kwargs,
+        eval_freq,
+        eval_episodes,
+        eval_seed,
+        device,
+    )
     run = RunState(cfg, scen, out, device, verbose)
-    return _run_training(run, resume, progress_bar, tensorboard, list(callbacks))
+    _warn_settings(run, 0)
+    built = _build(run)  # before the folder is created: a setting that cannot be built leaves nothing behind
+    with contextlib.ExitStack() as stack:
+        stack.callback(built[1].close)
+        check_output_dir(out, resume=False, marker="config.json")  # creates it (or: not a folder, not writable)
+        stack.enter_context(lock_output_dir(out))
+        _refuse_existing_run(out)  # another process may have started a run here since _new_config looked
+        return _run_training(run, built, False, progress_bar, tensorboard, extra)
+
+
+def _refuse_existing_run(out: Path) -> None:
+    """A new run never goes into a folder that already holds one (``config.json``)."""
+    if (out / "config.json").exists():
+        raise ValueError(
+            f"{str(out)!r} already holds a training run (config.json); continue it with "
+            f"`rfac-bench train --out {out} --resume --timesteps N` (Python: train(out=..., resume=True, "
+            f"timesteps=N); N the new total), or choose another --out"
+        )
+
+
+def _require_checkpoint(out: Path) -> None:
+    if not (out / "config.json").is_file() or not (out / "last.zip").is_file():
+        raise ValueError(
+            f"--resume: {str(out)!r} holds no checkpoint (config.json and last.zip); start a new run without --resume"
+        )
+
+
+def _warn_settings(run: RunState, done: int) -> None:
+    """Warn about settings that train but not usefully (:func:`check_budget`'s warnings; an empty metric window)."""
+    cfg, scen = run.cfg, run.scen
+    for msg in check_budget(cfg["algo"], cfg["hyperparams"]["model"], int(cfg["timesteps"]), done):
+        warnings.warn(msg, UserWarning, stacklevel=3)
+    if scen.transient >= scen.duration:
+        warnings.warn(
+            f"scenario {scen.name!r}: the after-transient window is empty (transient {scen.transient:.4g} s >= "
+            f"duration {scen.duration:.4g} s): every evaluation's {BEST_METRIC} is NaN, so no best.zip will be "
+            f"written; set --set metrics.transient=SECONDS",
+            RuntimeWarning,
+            stacklevel=3,
+        )
 
 
 def _resumed_config(
     out: Path, algo: str | None, base: str | None, scenario: Any, timesteps: int, seed: int | None, changes: bool
-) -> tuple[dict[str, Any], Scenario]:
-    """The saved configuration of the run in ``out`` with the new ``timesteps``; anything else given must match."""
-    cfg_path = out / "config.json"
-    if not cfg_path.is_file() or not (out / "last.zip").is_file():
-        raise ValueError(
-            f"--resume: {str(out)!r} holds no checkpoint (config.json and last.zip); start a new run without --resume"
-        )
-    cfg = json.loads(cfg_path.read_text(encoding="utf-8"))
+) -> tuple[dict[str, Any], Scenario, int]:
+    """The saved configuration of the run in ``out`` with the new ``timesteps`` and the steps already trained;
+    anything else given must match, and the budget must fit (:func:`check_budget`)."""
+    _require_checkpoint(out)
+    cfg = json.loads((out / "config.json").read_text(encoding="utf-8"))
     given = {"algo": algo, "base": base, "seed": seed}
     conflicts = {k: (v, cfg.get(k)) for k, v in given.items() if v is not None and v != cfg.get(k)}
     if scenario is not None and (scenario if isinstance(scenario, str) else getattr(scenario, "name", None)) not in (
@@ -191,8 +252,12 @@ def _resumed_config(
             f"change ({detail or 'drop --hp/--set/--base-arg'})"
         )
     scen = load_scenario(cfg["scenario"])
+    state_path = out / "trainer_state.json"
+    state = json.loads(state_path.read_text(encoding="utf-8")) if state_path.is_file() else {}
+    done = int(state.get("num_timesteps", cfg.get("num_timesteps", 0)) or 0)
+    check_budget(cfg["algo"], cfg["hyperparams"]["model"], int(timesteps), done)
     cfg["timesteps"] = int(timesteps)
-    return cfg, scen
+    return cfg, scen, done
 
 
 def _new_config(
@@ -211,12 +276,8 @@ def _new_config(
     eval_seed: int,
     device: str,
 ) -> tuple[dict[str, Any], Scenario]:
-    """The resolved configuration of a new run in ``out`` (``config.json``, status ``"created"``)."""
-    if (out / "config.json").exists():
-        raise ValueError(
-            f"{str(out)!r} already holds a training run (config.json); continue it with --resume or "
-            f"choose another --out"
-        )
+    """The resolved and checked configuration of a new run in ``out`` (``config.json``, status ``"created"``)."""
+    _refuse_existing_run(out)
     algo = algo or "sac"
     base = base or "rfac"
     seed = 0 if seed is None else seed
@@ -231,6 +292,7 @@ def _new_config(
     spec = "unmodeled" if scenario is None else scenario
     scen = load_scenario(spec, scenario_overrides) if scenario_overrides or not isinstance(spec, Scenario) else spec
     hp = load_hyperparams(algo, scen.name, hyperparams, hyperparams_file)
+    check_budget(algo, hp["model"], int(timesteps))
     residual = hp["scratch"] if base == "none" else hp["residual"]
     cfg = {
         "algo": algo,
@@ -257,26 +319,53 @@ def _new_config(
     return clean(cfg), scen
 
 
-def _run_training(
-    run: RunState, resume: bool, progress_bar: bool, tensorboard: bool, extra_callbacks: list[Any]
-) -> TrainResult:
-    from stable_baselines3.common.logger import configure
+def _build(run: RunState) -> tuple[Any, Any, Any]:
+    """``(residual env, vec env, model)`` of ``run``; a setting that cannot be built raises ``ValueError``."""
     from stable_baselines3.common.monitor import Monitor
     from stable_baselines3.common.vec_env import DummyVecEnv
 
     from policies.hybrid import build_model
 
-    cfg, out = run.cfg, run.out
-    algo, seed = cfg["algo"], int(cfg["seed"])
-    hp = cfg["hyperparams"]
-    renv = make_residual_env(run.scen, run.base, run.residual_kwargs, run.base_kwargs)
+    cfg = run.cfg
+    section = "scratch" if cfg["base"] == "none" else "residual"
+    try:
+        renv = make_residual_env(run.scen, run.base, run.residual_kwargs, run.base_kwargs)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"hyperparameters [{section}] (ResidualEnv keywords) or --base-arg: {exc}") from exc
     run.settings = renv.settings()
     venv = DummyVecEnv([lambda: Monitor(renv)])
-    model_kw = dict(hp["model"])
+    model_kw = dict(cfg["hyperparams"]["model"])
     policy = model_kw.pop("policy", "MlpPolicy")
-    if "action_noise" in model_kw:
-        model_kw["action_noise"] = _action_noise(model_kw["action_noise"])
-    model = build_model(algo, venv, policy=policy, seed=seed, device=run.device, **model_kw)
+    try:
+        if "action_noise" in model_kw:
+            model_kw["action_noise"] = _action_noise(model_kw["action_noise"])
+        if isinstance(model_kw.get("train_freq"), list):  # TOML [1, "episode"]: SB3 takes only a tuple
+            model_kw["train_freq"] = tuple(model_kw["train_freq"])
+        model = build_model(cfg["algo"], venv, policy=policy, seed=int(cfg["seed"]), device=run.device, **model_kw)
+    except (TypeError, ValueError, AssertionError, KeyError) as exc:
+        venv.close()
+        raise ValueError(
+            f"cannot build the {cfg['algo']} model from its hyperparameters ({type(exc).__name__}: {exc})"
+        ) from exc
+    return renv, venv, model
+
+
+def _run_training(
+    run: RunState,
+    built: tuple[Any, Any, Any],
+    resume: bool,
+    progress_bar: bool,
+    tensorboard: bool,
+    extra_callbacks: list[Any],
+) -> TrainResult:
+    """Restore or initialise the built model, learn, evaluate, save (the caller holds the folder's lock and
+    closes the env)."""
+    from stable_baselines3.common.logger import configure
+
+    cfg, out = run.cfg, run.out
+    algo = cfg["algo"]
+    hp = cfg["hyperparams"]
+    model = built[2]
     run.model = model
     if resume:
         resume_run(run)
@@ -319,7 +408,6 @@ def _run_training(
         )
         with contextlib.suppress(Exception):
             model.logger.close()
-        venv.close()
     best = out / "best.zip"
     return TrainResult(
         out_dir=out,

@@ -1,0 +1,50 @@
+#!/usr/bin/env bash
+# Regenerate every generated table of README.md and docs/ from fresh runs, then copy the README's figures.
+# Run from the repository root (about 15 minutes on two cores):
+#
+#     bash docs/regenerate.sh                 # runs into runs/ (git-ignored)
+#     RUNS=/tmp/docruns bash docs/regenerate.sh
+#     PARTS="compare perf" bash docs/regenerate.sh    # only some parts: compare perf soak identification
+#
+# The run folders must not exist yet (compare, identify and soak refuse a folder that already holds a run): remove
+# them, or choose another RUNS. RFAC_BENCH selects the command (default: rfac-bench on the PATH, else the
+# repository's .venv/bin/rfac-bench). `rfac-bench report ... --check` afterwards exits 0 when every page is current.
+set -euo pipefail
+
+RUNS="${RUNS:-runs}"
+PARTS="${PARTS:-compare perf soak identification}"
+if [ -n "${RFAC_BENCH:-}" ]; then
+    BENCH="$RFAC_BENCH"
+elif command -v rfac-bench >/dev/null 2>&1; then
+    BENCH=rfac-bench
+else
+    BENCH=.venv/bin/rfac-bench
+fi
+run() { echo "+ $*" >&2; "$@" >/dev/null; }
+has() { case " $PARTS " in *" $1 "*) return 0 ;; *) return 1 ;; esac; }
+
+if has compare; then
+    for f in paper unmodeled paper-noisy anti-windup; do
+        if [ -e "$RUNS/$f" ]; then echo "regenerate: $RUNS/$f exists; remove it or set RUNS" >&2; exit 2; fi
+    done
+    run $BENCH compare --quiet --out "$RUNS/paper"
+    run $BENCH compare --quiet --scenario unmodeled --no-plots --out "$RUNS/unmodeled"
+    run $BENCH compare --quiet --scenario paper-noisy --seeds 3 --jobs 2 --no-plots --out "$RUNS/paper-noisy"
+    run $BENCH compare --quiet --policies rfac rfac:anti_windup=false --no-plots --out "$RUNS/anti-windup"
+    $BENCH report "$RUNS/paper" "$RUNS/unmodeled" "$RUNS/paper-noisy" anti-windup="$RUNS/anti-windup" --docs docs
+    for fig in fig9_paths fig8_phi_tilde_joint1 rfac_fig4-7; do
+        cp "$RUNS/paper/figures/$fig.png" docs/img/
+    done
+fi
+if has perf; then
+    mkdir -p "$RUNS/perf"
+    run $BENCH perf --json "$RUNS/perf/perf.json"
+    $BENCH report "$RUNS/perf" --docs docs
+fi
+if has soak; then
+    run $BENCH soak --quiet --out "$RUNS/soak"
+    $BENCH report "$RUNS/soak" --docs docs/controllers.md
+fi
+if has identification; then
+    RUNS="$RUNS" RFAC_BENCH="$BENCH" bash docs/regenerate-identification.sh
+fi

@@ -1,0 +1,754 @@
+"""``RFACArm2VectorEnv``: N ``RFAC-Arm2-v0`` arms stepping in lockstep, as one native Gymnasium vector env.
+
+``gymnasium.make_vec("RFAC-Arm2-v0", num_envs=N, vectorization_mode="vector_entry_point", **kwargs)`` builds it
+(after ``import rfac_gym``); :func:`to_sb3` adapts it to Stable-Baselines3's ``VecEnv`` API.
+
+Design: :class:`~rfac_gym.env.RFACArm2Env` stays the only place the task is defined. The vector env builds
+one ``RFACArm2Env`` per arm (so every keyword is validated, and every trajectory table, pymunk simulation,
+disturbance function and noise generator is built, by the single env's own code), resets arms with the
+single env's own ``reset`` and steps all arms in one loop: the pymunk simulation (``ArmSimulation.step``) and
+the per-arm noise draws are called per arm, everything else (action clipping, divergence test, rewards,
+observation and info assembly) is computed for the whole batch with numpy. That batched part mirrors
+``RFACArm2Env.step`` line by line and ``tests/test_vector.py`` checks it bitwise against single-env runs.
+"""
+
+from __future__ import annotations
+
+import functools
+import inspect
+import warnings
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium.vector import AutoresetMode, VectorEnv
+from gymnasium.vector.utils import batch_differing_spaces, batch_space
+from numpy.typing import NDArray
+
+from .env import OBSERVATION_BOUNDS, ResetNeededError, RFACArm2Env
+
+__all__ = ["RFACArm2VectorEnv", "to_sb3", "COMMON_KEYWORDS"]
+
+#: ``RFACArm2Env`` keywords that must be the same for every arm (the arms step in lockstep).
+COMMON_KEYWORDS: tuple[str, ...] = ("dt", "render_mode")
+
+_F64 = np.float64
+#: Angle bound [rad] of the single env: measured angles saturate at it, an arm winding past it has diverged.
+_Q_MAX = float(OBSERVATION_BOUNDS["q"])
+
+
+def _env_keywords() -> tuple[str, ...]:
+    """The keywords ``RFACArm2Env`` accepts (read from its signature, so new keywords work here unchanged)."""
+    return tuple(p for p in inspect.signature(RFACArm2Env.__init__).parameters if p != "self")
+
+
+def _per_env_configs(
+    num_envs: int | None, per_env: Sequence[Mapping[str, Any] | None] | Mapping[str, Sequence[Any]] | None, common: dict
+) -> list[dict[str, Any]]:
+    """One ``RFACArm2Env`` keyword dict per arm: ``common`` overridden by the arm's ``per_env`` entries."""
+    valid = _env_keywords()
+    rows: list[dict[str, Any]]
+    if per_env is None:
+        n = 1 if num_envs is None else num_envs
+        rows = [{} for _ in range(n)]
+    elif isinstance(per_env, Mapping):  # columnar: {keyword: [value of arm 0, value of arm 1, ...]}
+        lengths = {}
+        for key, values in per_env.items():
+            if isinstance(values, (str, bytes)) or not isinstance(values, (Sequence, np.ndarray)):
+                raise ValueError(f"per_env[{key!r}] must be a list with one value per env, got {type(values).__name__}")
+            lengths[key] = len(values)
+        n = num_envs if num_envs is not None else (next(iter(lengths.values())) if lengths else 1)
+        bad = {k: v for k, v in lengths.items() if v != n}
+        if bad:
+            raise ValueError(f"per_env lists must have one value per env (num_envs={n}); got lengths {bad}")
+        rows = [{k: per_env[k][i] for k in per_env} for i in range(n)]
+    elif isinstance(per_env, Sequence) and not isinstance(per_env, (str, bytes)):  # rows: [{...}, {...}]
+        rows = []
+        for i, row in enumerate(per_env):
+            if row is None:
+                row = {}
+            if not isinstance(row, Mapping):
+                raise ValueError(f"per_env[{i}] must be a dict of RFACArm2Env keywords, got {type(row).__name__}")
+            rows.append(dict(row))
+        if num_envs is not None and len(rows) != num_envs:
+            raise ValueError(f"per_env has {len(rows)} entries but num_envs={num_envs}; pass num_envs={len(rows)}")
+    else:
+        raise ValueError(
+            "per_env must be a list of dicts (one per env) or a dict of lists (keyword -> one value per env), "
+            f"got {type(per_env).__name__}"
+        )
+    if not rows:
+        raise ValueError("num_envs must be >= 1")
+    for where, keys in [("", common)] + [(f"per_env[{i}]", r) for i, r in enumerate(rows)]:
+        unknown = sorted(set(keys) - set(valid))
+        if unknown:
+            raise TypeError(f"{where or 'RFACArm2VectorEnv'}: unknown keyword(s) {unknown}; valid: {list(valid)}")
+        if where:
+            fixed = sorted(set(keys) & set(COMMON_KEYWORDS))
+            if fixed:
+                raise ValueError(f"{where}: {fixed} must be common to all envs (lockstep); pass it once as a keyword")
+    return [{**common, **row} for row in rows]
+
+
+class RFACArm2VectorEnv(VectorEnv[NDArray[np.float32], NDArray[np.float32], NDArray[Any]]):
+    """
+    ## Description
+
+    ``num_envs`` independent ``RFAC-Arm2-v0`` arms (see :class:`~rfac_gym.env.RFACArm2Env` for the plant, the
+    task and every unit) stepping in lockstep with one common control step ``dt``. Each arm has its own scenario:
+    trajectory, arm parameters, noise, disturbance, initial state, episode length, reward weights. Arm ``k`` of a
+    lockstep run equals a single ``RFACArm2Env`` built with arm ``k``'s keywords and reset with seed ``s + k``
+    (the vector env reuses that single env's tables, simulation and generator, and mirrors its ``step``).
+
+    ## Action Space
+
+    ``Box(-1, 1, (num_envs, 2), float32)``: each row is one arm's normalised current command (as the single env;
+    clipped, flagged in ``info["saturated"]``; a non-finite entry raises ``ValueError`` before any arm moves).
+
+    ## Observation Space
+
+    ``(num_envs, 13)`` float32, row ``k`` laid out as ``observation_layout`` (q [rad], qd [rad/s], q_d [rad],
+    qd_d [rad/s], qdd_d [rad/s^2], t [s], phase [-]). ``single_observation_space`` is the single env's
+    (``Box`` of shape (13,)); the batched space is ``batch_space`` of it, or ``batch_differing_spaces`` of the arms'
+    spaces when the arms' bounds differ (``duration`` and ``max_speed`` set the bounds), in which case
+    ``single_observation_space`` is arm 0's.
+
+    ## Rewards
+
+    Per arm, as the single env: ``r = -(w_ee |x - x_d|^2 + w_q |q - q_d|^2 + w_current |action|^2)``, float64
+    array of shape (num_envs,).
+
+    ## Starting State
+
+    ``reset(seed=s)`` resets arm ``k`` exactly as ``RFACArm2Env.reset(seed=s + k)`` (a list of seeds gives one
+    per arm; ``None`` continues each arm's generator). ``options={"reset_mask": mask}`` resets only the arms
+    where the boolean ``mask`` (shape (num_envs,)) is true; the other rows of the returned observation are the
+    last observations. Other options are passed to every reset arm.
+
+    ## Episode End and Autoreset
+
+    An arm is truncated as the single env truncates it (after its ``duration``, or early on divergence with
+    ``info["diverged"]``), or after ``max_episode_steps`` steps if given (as ``gymnasium.wrappers.TimeLimit``);
+    it never terminates. ``autoreset_mode`` (``metadata["autoreset_mode"]``) follows Gymnasium 1.x
+    ``AutoresetMode``, exactly as ``SyncVectorEnv`` does:
+
+    * ``NEXT_STEP`` (default): the step after an arm's episode ends resets that arm and ignores its action;
+      that arm's row is the reset observation with reward 0, terminated and truncated False.
+    * ``SAME_STEP``: the ending step resets the arm at once; the returned row is the reset observation and the
+      last one is in ``info["final_obs"]`` (object array) with the last info in ``info["final_info"]``.
+    * ``DISABLED``: no autoreset; call ``reset(options={"reset_mask": terminated | truncated})``.
+
+    ## Info
+
+    A dict of arrays with a leading env axis (Gymnasium's vector convention, as ``SyncVectorEnv`` builds it with
+    ``VectorEnv._add_info``): every key of the single env's ``info`` (``t`` [s], ``q`` [rad], ``qd`` [rad/s],
+    ``tau`` [N m], ``current`` [A], ``saturated``, ``ee`` [m], ``ee_d`` [m], ``ee_error`` [m], ``q_error`` [rad],
+    ``phi`` [N m], ``tau_disturbance`` [N m], ``reward_ee``, ``reward_q``, ``reward_current``, ``diverged``),
+    shape (num_envs,) or (num_envs, 2), and beside each key ``_key``, a boolean mask of the arms that have it (all
+    true except on autoreset: a resetting arm has only the reset-info keys ``t, q, qd, ee, ee_d``).
+
+    ## Arguments
+
+    ``RFACArm2VectorEnv(num_envs=None, per_env=None, *, autoreset_mode=NEXT_STEP, max_episode_steps=None,
+    **kwargs)``, or ``gymnasium.make_vec("RFAC-Arm2-v0", num_envs=N, vectorization_mode="vector_entry_point",
+    per_env=..., **kwargs)``:
+
+    * ``num_envs``: number of arms (default: ``len(per_env)``, or 1). ``make_vec`` always passes it (default
+      1), so give it there whenever ``per_env`` is used.
+    * ``**kwargs``: any ``RFACArm2Env`` keyword, common to every arm (``arm``, ``trajectory``, ``omega``,
+      ``circle_center``, ``circle_radius``, ``elbow``, ``substeps``, ``duration``, ``start_xy``, ``initial_q``,
+      ``initial_qd``, ``initial_noise``, ``q_noise_std``, ``qd_noise_std``, ``encoder_resolution``,
+      ``disturbance``, ``w_ee``, ``w_q``, ``w_current``, ``max_speed``, ``max_joint_separation``, ``dt``,
+      ``render_mode``), same units and defaults as the single env.
+    * ``per_env``: per-arm keywords overriding the common ones, either a list of ``num_envs`` dicts
+      (``[{"omega": 2.0}, {"trajectory": "fourier", "arm": {"payload": 0.1}}]``; ``None`` or ``{}`` entries keep
+      the common values), or a dict of lists, one value per arm (``{"omega": [2.0, 4.0], "q_noise_std": [0,
+      1e-4]}``). Every key except ``dt`` and ``render_mode`` (:data:`COMMON_KEYWORDS`) may vary per arm,
+      including callables (trajectory, disturbance) and ``substeps``.
+    * ``autoreset_mode``: an ``AutoresetMode`` or its value (``"NextStep"``, ``"SameStep"``, ``"Disabled"``).
+    * ``max_episode_steps``: optional ``TimeLimit``-style step limit for every arm (None: the arm's duration).
+
+    ``render_mode`` may be None or ``"rgb_array"`` (``render()`` returns one frame per arm).
+
+    ## Attributes (what controllers and oracles read)
+
+    ``dt`` [s] (common), ``observation_layout`` (common), ``tau_max`` [N m] and ``i_max`` [A], arrays of shape
+    (num_envs, 2), ``period`` [s] and ``model`` (``ArmModel``), ``arm`` (``ArmParams``), tuples with one entry per
+    arm, ``n_steps`` and ``duration`` [s], arrays of shape (num_envs,). ``get_attr(name)`` / ``set_attr(name,
+    values)`` / ``call(name)`` reach the per-arm ``RFACArm2Env`` objects as ``SyncVectorEnv``'s do (after
+    ``set_attr`` the batch re-reads the arms' parameters), and ``step_async`` / ``step_wait`` exist as in
+    ``AsyncVectorEnv``, so ``policies.make(name, vec_env)`` reads the per-arm values like an SB3 VecEnv's.
+    ``envs`` is the tuple of per-arm ``RFACArm2Env`` objects (their state is synchronised on access); they hold
+    the configuration and must not be stepped or reset directly.
+
+    ## Version History
+
+    * v0: initial version.
+    """
+
+    metadata: dict[str, Any] = {
+        "render_modes": ["rgb_array"],
+        "render_fps": RFACArm2Env.metadata["render_fps"],
+        "autoreset_mode": AutoresetMode.NEXT_STEP,
+    }
+
+    def __init__(
+        self,
+        num_envs: int | None = None,
+        per_env: Sequence[Mapping[str, Any] | None] | Mapping[str, Sequence[Any]] | None = None,
+        *,
+        autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP,
+        max_episode_steps: int | None = None,
+        **kwargs: Any,
+    ) -> None:
+        if num_envs is not None and not (isinstance(num_envs, (int, np.integer)) and num_envs >= 1):
+            raise ValueError(f"num_envs must be an integer >= 1, got {num_envs!r}")
+        mode = autoreset_mode if isinstance(autoreset_mode, AutoresetMode) else AutoresetMode(autoreset_mode)
+        if max_episode_steps is not None and not (
+            isinstance(max_episode_steps, (int, np.integer)) and max_episode_steps >= 1
+        ):
+            raise ValueError(f"max_episode_steps must be None or an integer >= 1, got {max_episode_steps!r}")
+        if kwargs.get("render_mode") not in (None, "rgb_array"):
+            raise ValueError(f"render_mode must be None or 'rgb_array' for a vector env, got {kwargs['render_mode']!r}")
+        configs = _per_env_configs(None if num_envs is None else int(num_envs), per_env, dict(kwargs))
+        envs = []
+        for i, cfg in enumerate(configs):
+            try:
+                envs.append(RFACArm2Env(**cfg))
+            except (ValueError, TypeError) as exc:
+                raise type(exc)(f"env {i}: {exc}") from exc
+        self._envs: tuple[RFACArm2Env, ...] = tuple(envs)
+        self.configs: tuple[dict[str, Any], ...] = tuple(configs)
+        self.num_envs = len(envs)
+        self.autoreset_mode = mode
+        self.max_episode_steps = None if max_episode_steps is None else int(max_episode_steps)
+        self.metadata = {**type(self).metadata, "autoreset_mode": mode}
+        self.render_mode = envs[0].render_mode
+        self.observation_layout: dict[str, slice] = dict(envs[0].observation_layout)
+        self.single_action_space = envs[0].action_space
+        self.action_space = batch_space(self.single_action_space, self.num_envs)
+        self.single_observation_space = envs[0].observation_space
+        spaces_ = [e.observation_space for e in envs]
+        if all(s == spaces_[0] for s in spaces_):
+            self.observation_space = batch_space(self.single_observation_space, self.num_envs)
+        else:
+            self.observation_space = batch_differing_spaces(spaces_)
+        n = self.num_envs
+        self._arange = np.arange(n)
+        self._all = list(range(n))
+        self._state = np.zeros((n, 4))  # true (q1, q2, qd1, qd2) of every arm [rad, rad/s]
+        self._k = np.zeros(n, dtype=np.int64)  # control steps since each arm's reset
+        self._last_tau = np.zeros((n, 2))
+        self._obs = np.zeros((n, gym.spaces.flatdim(envs[0].observation_space)), dtype=np.float32)
+        self._autoreset = np.zeros(n, dtype=bool)
+        self._needs_reset = True
+        self._dirty = False  # per-arm RFACArm2Env objects lag behind the batch state
+        self._actions: Any = None
+        self._collect()
+
+    # -- per-arm configuration, read from the single envs ----------------------------------------------
+    def _collect(self) -> None:
+        """(Re)read every per-arm parameter, table and object from the arms' ``RFACArm2Env`` objects."""
+        envs = self._envs
+        dts = {e.dt for e in envs}
+        if len(dts) != 1:
+            raise ValueError(f"all envs must share the control step dt (lockstep); got {sorted(dts)}")
+        self.dt: float = envs[0].dt
+        self.tau_max: NDArray[np.float64] = np.array([e.tau_max for e in envs], dtype=_F64)
+        self.i_max: NDArray[np.float64] = np.array([e.i_max for e in envs], dtype=_F64)
+        self.period: tuple[float | None, ...] = tuple(e.period for e in envs)
+        self.model = tuple(e.model for e in envs)
+        self.arm = tuple(e.arm for e in envs)
+        self.n_steps: NDArray[np.int64] = np.array([e.n_steps for e in envs], dtype=np.int64)
+        self.duration: NDArray[np.float64] = np.array([e.duration for e in envs], dtype=_F64)
+
+        def col(name: str) -> NDArray[np.float64]:
+            return np.array([float(getattr(e, name)) for e in envs], dtype=_F64)
+
+        max_speed, q_std, qd_std = col("max_speed"), col("q_noise_std"), col("qd_noise_std")
+        limit = self.n_steps if self.max_episode_steps is None else np.minimum(self.n_steps, self.max_episode_steps)
+        bounds = np.stack([np.full(len(envs), _Q_MAX), np.full(len(envs), _Q_MAX), max_speed, max_speed], axis=1)
+        #: per-arm parameters, one row per arm (``_step_arms`` takes the rows of the arms it steps)
+        self._p: dict[str, NDArray[Any]] = {
+            "tau_max": self.tau_max,
+            "i_max": self.i_max,
+            "links": np.array([[e.arm.l1, e.arm.l2] for e in envs], dtype=_F64),
+            # reward weights, negated: r = (-w) * squared error, as RFACArm2Env's ``-self.w * err2``
+            "neg_w": -np.stack([col("w_ee"), col("w_q"), col("w_current")], axis=1),
+            "bounds": bounds,  # |q| <= angle bound, |qd| <= max_speed (divergence test, measurement clamp)
+            "neg_bounds": -bounds,
+            "max_joint_separation": col("max_joint_separation"),
+            "noise_std": np.stack([q_std, q_std, qd_std, qd_std], axis=1),
+            "encoder_resolution": col("encoder_resolution"),
+            "limit": limit,  # truncation step: the episode's n_steps (or max_episode_steps, as TimeLimit)
+        }
+        self._noisy = (q_std > 0.0) | (qd_std > 0.0)
+        self._noisy_pos = np.flatnonzero(self._noisy)
+        self._encoded = self._p["encoder_resolution"] > 0.0
+        self._encoded_pos = np.flatnonzero(self._encoded)
+        # Per-step table, one row per control step k of every arm: the observation's reference columns where
+        # observation_layout puts them (q_d, qd_d, qdd_d, t = k dt, phase; the measured q, qd columns are
+        # filled per step) and ee_d in the last two columns. Built from the single env's own tables
+        # (_ref, _phase, _ee_d); arms with shorter episodes are padded with NaN, never read.
+        lay = self.observation_layout
+        n_obs = gym.spaces.flatdim(envs[0].observation_space)
+        length = int(self.n_steps.max()) + 1
+        table = np.full((self.num_envs, length, n_obs + 2), np.nan)
+        for i, e in enumerate(envs):
+            m = e.n_steps + 1
+            ref = e._ref  # (m, 6): q_d, qd_d, qdd_d
+            table[i, :m, lay["q_d"]] = ref[:, 0:2]
+            table[i, :m, lay["qd_d"]] = ref[:, 2:4]
+            table[i, :m, lay["qdd_d"]] = ref[:, 4:6]
+            table[i, :m, lay["t"]] = (np.arange(m) * e.dt)[:, None]  # k * dt, as the single env computes it
+            table[i, :m, lay["phase"]] = np.asarray(e._phase, dtype=_F64)
+            table[i, :m, n_obs : n_obs + 2] = np.asarray(e._ee_d, dtype=_F64)
+        self._table = table
+        self._n_obs = n_obs
+        meas = np.r_[np.arange(*lay["q"].indices(n_obs)), np.arange(*lay["qd"].indices(n_obs))]
+        self._c_meas: slice | NDArray[np.intp] = (
+            slice(int(meas[0]), int(meas[-1]) + 1) if np.all(np.diff(meas) == 1) else meas
+        )
+        self._c_qdes, self._c_t = lay["q_d"], int(lay["t"].indices(n_obs)[0])
+        #: per arm: (ArmSimulation.step, ArmSimulation.joint_state, substeps, disturbance function or None)
+        self._arms = [(e.sim.step, e.sim.joint_state, e.substeps, e._disturbance) for e in envs]
+        self._disturbed = np.array([e._disturbance is not None for e in envs])
+        self._any_disturbed = bool(self._disturbed.any())
+
+    def _sync(self) -> None:
+        """Write the batch state back into the arms' ``RFACArm2Env`` objects (for render, get_attr, call)."""
+        if not self._dirty:
+            return
+        for i, e in enumerate(self._envs):
+            e._k = int(self._k[i])
+            e._state = tuple(self._state[i].tolist())
+            e._last_tau = tuple(self._last_tau[i].tolist())
+            e._needs_reset = bool(self._autoreset[i])  # an ended, not yet reset arm
+        self._dirty = False
+
+    @property
+    def envs(self) -> tuple[RFACArm2Env, ...]:
+        """The per-arm ``RFACArm2Env`` objects (synchronised with the batch; do not step or reset them)."""
+        self._sync()
+        return self._envs
+
+    # -- Gymnasium API -------------------------------------------------------------------------------
+    def reset(
+        self,
+        *,
+        seed: int | Sequence[int | None] | None = None,
+        options: dict[str, Any] | None = None,
+    ) -> tuple[NDArray[np.float32], dict[str, Any]]:
+        """Reset every arm (or those of ``options["reset_mask"]``); arm ``k`` gets seed ``seed + k``."""
+        n = self.num_envs
+        if seed is None:
+            seeds: list[int | None] = [None] * n
+        elif isinstance(seed, (int, np.integer)):
+            super().reset(seed=int(seed))
+            seeds = [int(seed) + i for i in range(n)]
+        else:
+            seeds = list(seed)
+            if len(seeds) != n:
+                raise ValueError(f"a list of seeds must have one seed per env (num_envs={n}), got {len(seeds)}")
+        options = dict(options) if options is not None else {}
+        if "reset_mask" in options:
+            mask = options.pop("reset_mask")
+            if not isinstance(mask, np.ndarray) or mask.dtype != np.bool_ or mask.shape != (n,):
+                raise ValueError(f"options['reset_mask'] must be a bool numpy array of shape ({n},), got {mask!r}")
+            if not mask.any():
+                raise ValueError("options['reset_mask'] must contain at least one True value")
+            arms = np.flatnonzero(mask).tolist()
+        else:
+            arms = self._all
+        if self._needs_reset and len(arms) != n:
+            raise ResetNeededError("the first reset must reset every env (no reset_mask)")
+        self._sync()
+        infos: dict[str, Any] = {}
+        obs = self._obs.copy()
+        for i in arms:
+            infos = self._reset_arm(i, obs, infos, seed=seeds[i], options=options or None)
+        self._obs = obs
+        self._needs_reset = False
+        return obs.copy(), infos
+
+    def _reset_arm(
+        self, i: int, obs: NDArray[np.float32], infos: dict[str, Any], seed: int | None, options: Any = None
+    ) -> dict[str, Any]:
+        """Reset arm ``i`` with the single env's own ``reset``; writes its row of ``obs`` and adds its info."""
+        e = self._envs[i]
+        o, info = e.reset(seed=seed, options=options)
+        obs[i] = o
+        self._state[i, 0:2] = info["q"]
+        self._state[i, 2:4] = info["qd"]
+        self._k[i] = 0
+        self._last_tau[i] = 0.0
+        self._autoreset[i] = False
+        return self._add_info(infos, info, i)
+
+    def step(
+        self, actions: Any
+    ) -> tuple[NDArray[np.float32], NDArray[np.float64], NDArray[np.bool_], NDArray[np.bool_], dict[str, Any]]:
+        """Step every arm with its row of ``actions`` (shape (num_envs, 2)); see the class docstring."""
+        if self._needs_reset:
+            raise ResetNeededError("cannot call step() before reset(): call reset() first")
+        n = self.num_envs
+        arr = np.asarray(actions)
+        if arr.shape != (n, 2) or arr.dtype.kind not in "fiu":  # as RFACArm2Env.step: real numbers only
+            raise ValueError(
+                f"actions must be real numbers of shape ({n}, 2) (one row per env), got shape {arr.shape} "
+                f"and dtype {arr.dtype}"
+            )
+        a = arr.astype(_F64)  # a private copy
+        if not np.isfinite(a).all():
+            bad = np.argwhere(~np.isfinite(a))[0]
+            raise ValueError(f"actions must be finite; env {bad[0]} has {a[bad[0]]!r}")
+        mode = self.autoreset_mode
+        resetting = self._autoreset if mode == AutoresetMode.NEXT_STEP else None
+        if mode == AutoresetMode.DISABLED and self._autoreset.any():
+            raise ResetNeededError(
+                f"envs {np.flatnonzero(self._autoreset).tolist()} ended their episode and autoreset is disabled; "
+                "call reset(options={'reset_mask': terminated | truncated}) first"
+            )
+        self._dirty = True
+        if resetting is None or not resetting.any():
+            obs, reward, truncated, info = self._step_arms(None, a)
+            terminated = np.zeros(n, dtype=bool)
+            keys = list(info)
+            for key, mask in zip(keys, np.ones((len(keys), n), dtype=bool)):
+                info["_" + key] = mask
+        else:  # NEXT_STEP with some arms ending last step: those reset, the others step
+            stepping = ~resetting
+            obs = self._obs.copy()
+            reward = np.zeros(n)
+            truncated = np.zeros(n, dtype=bool)
+            terminated = np.zeros(n, dtype=bool)
+            info = {}
+            if stepping.any():
+                idx = np.flatnonzero(stepping)
+                o, r, tr, inf = self._step_arms(idx, a[idx])
+                obs[idx], reward[idx], truncated[idx] = o, r, tr
+                for key, v in inf.items():
+                    full = np.zeros((n,) + v.shape[1:], dtype=v.dtype)
+                    full[idx] = v
+                    info[key], info["_" + key] = full, stepping.copy()
+            for i in np.flatnonzero(resetting).tolist():
+                info = self._reset_arm(i, obs, info, seed=None)
+        if mode == AutoresetMode.SAME_STEP:
+            done = terminated | truncated
+            if done.any():
+                step_keys = [key for key in info if not key.startswith("_")]
+                for i in np.flatnonzero(done).tolist():
+                    arm_info = {key: _item(info[key], i) for key in step_keys}
+                    # As SyncVectorEnv: the final observation and info, then the reset arm's own reset info only.
+                    info = self._add_info(info, {"final_obs": obs[i].copy(), "final_info": arm_info}, i)
+                    for key in step_keys:
+                        info[key][i] = 0
+                        info["_" + key][i] = False
+                    info = self._reset_arm(i, obs, info, seed=None)
+                for key in step_keys:  # a key no arm has any more is absent, as in SyncVectorEnv
+                    if not info["_" + key].any():
+                        del info[key], info["_" + key]
+        else:
+            self._autoreset = terminated | truncated
+        self._obs = obs
+        return obs.copy(), reward, terminated, truncated, info
+
+    def _step_arms(
+        self, idx: NDArray[np.intp] | None, a: NDArray[np.float64]
+    ) -> tuple[NDArray[np.float32], NDArray[np.float64], NDArray[np.bool_], dict[str, Any]]:
+        """One control step of the arms ``idx`` (None: all), mirroring ``RFACArm2Env.step`` for a batch.
+
+        Every float operation is the single env's, in the same order (so the results are bitwise equal where
+        numpy's cos/sin are libm's). ``a`` is a private float64 copy of the actions. Returns the observations,
+        rewards, truncations and the info arrays of those arms.
+        """
+        if idx is None:
+            p, k, old, rows, arms = self._p, self._k, self._state, self._arange, self._arms
+            noisy, encoded, disturbed = self._noisy_pos, self._encoded_pos, self._any_disturbed
+        else:
+            p = {key: v[idx] for key, v in self._p.items()}
+            k, old, rows, arms = self._k[idx], self._state[idx], idx, [self._arms[i] for i in idx.tolist()]
+            noisy, encoded = np.flatnonzero(self._noisy[idx]), np.flatnonzero(self._encoded[idx])
+            disturbed = bool(self._disturbed[idx].any())
+        n, dt = len(arms), self.dt
+        # action: saturation flag, clip to [-1, 1], torque
+        saturated = np.abs(a) >= 1.0
+        np.maximum(a, -1.0, out=a)
+        np.minimum(a, 1.0, out=a)
+        tau = a * p["tau_max"]
+        # physics, per arm (the floor): the single env's disturbance function and ArmSimulation at t = k dt
+        states = []
+        if disturbed:
+            dists = []
+            for (step, state, substeps, fn), (t1, t2), t in zip(arms, tau.tolist(), (k * dt).tolist()):
+                d1, d2 = fn(t) if fn is not None else (0.0, 0.0)
+                step(t1, t2, dt, substeps, d1, d2)
+                states.append(state())
+                dists.append((d1, d2))
+            dist = np.array(dists, dtype=_F64)
+        else:
+            for (step, state, substeps, _), (t1, t2) in zip(arms, tau.tolist()):
+                step(t1, t2, dt, substeps, 0.0, 0.0)
+                states.append(state())
+            dist = np.zeros((n, 2))
+        new = np.array(states, dtype=_F64)  # (n, 4): q1, q2, qd1, qd2
+        k1 = k + 1
+        # divergence: a non-finite state, a speed beyond max_speed, an angle beyond the bound, and every 50 steps
+        # the pivot separation; a diverged arm keeps its last good state. Fast path: every |value| within its
+        # bound (so finite, and so is their sum).
+        any_div = not bool((np.abs(new) <= p["bounds"]).all())
+        if any_div:
+            with np.errstate(invalid="ignore", over="ignore"):
+                diverged = ~np.isfinite(new[:, 0] + new[:, 1] + new[:, 2] + new[:, 3])
+                diverged |= (np.abs(new) > p["bounds"]).any(axis=1)
+        else:
+            diverged = np.zeros(n, dtype=bool)
+        check = k1 % 50 == 0
+        if check.any():
+            for j in np.flatnonzero(check & ~diverged).tolist():
+                if self._envs[int(rows[j])].sim.joint_separation() > p["max_joint_separation"][j]:
+                    diverged[j] = any_div = True
+        if any_div:
+            new[diverged] = old[diverged]
+        phi = tau - (new[:, 2:4] - old[:, 2:4]) * (1.0 / dt)
+        ref = self._table[rows, k1]  # (n, n_obs + 2): the observation's reference columns and ee_d
+        n_obs = self._n_obs
+        ee_d = ref[:, n_obs:]
+        q_error = new[:, 0:2] - ref[:, self._c_qdes]
+        # end effector: l1 cos q1 + l2 cos(q1 + q2), l1 sin q1 + l2 sin(q1 + q2)
+        ang = new[:, 0:2].copy()
+        ang[:, 1] += ang[:, 0]
+        trig = np.empty((n, 2, 2))
+        np.cos(ang, out=trig[:, 0])
+        np.sin(ang, out=trig[:, 1])
+        trig *= p["links"][:, None, :]
+        ee = trig[:, :, 0] + trig[:, :, 1]
+        # squared errors |x - x_d|^2, |q - q_d|^2, |action|^2 and the reward terms
+        sq = np.empty((n, 3, 2))
+        np.subtract(ee, ee_d, out=sq[:, 0])
+        sq[:, 1] = q_error
+        sq[:, 2] = a
+        sq *= sq
+        err2 = sq[:, :, 0] + sq[:, :, 1]
+        terms = err2 * p["neg_w"]  # reward_ee, reward_q, reward_current
+        reward = terms[:, 0] + terms[:, 1] + terms[:, 2]
+        truncated = k1 >= p["limit"]
+        if any_div:
+            truncated |= diverged
+        # batch state (copied in: the arrays returned below are the caller's)
+        if idx is None:
+            self._state[...] = new
+            self._k = k1
+            self._last_tau[...] = tau
+        else:
+            self._state[idx] = new
+            self._k[idx] = k1
+            self._last_tau[idx] = tau
+        info = {
+            "t": ref[:, self._c_t].copy(),
+            "q": new[:, 0:2],
+            "qd": new[:, 2:4],
+            "tau": tau,
+            "current": a * p["i_max"],
+            "saturated": saturated,
+            "ee": ee,
+            "ee_d": ee_d,
+            "ee_error": np.sqrt(err2[:, 0]),
+            "q_error": q_error,
+            "phi": phi,
+            "tau_disturbance": dist,
+            "reward_ee": terms[:, 0],
+            "reward_q": terms[:, 1],
+            "reward_current": terms[:, 2],
+            "diverged": diverged,
+        }
+        # observation (RFACArm2Env._observe): the arm's own noise draws, quantisation, then the measurements
+        # saturate at the observation bounds
+        x = new.copy()
+        if noisy.size:
+            envs = self._envs  # each arm's own generator (read each time: a seeded reset replaces it)
+            draws = np.array([envs[int(rows[j])].np_random.normal(size=4) for j in noisy.tolist()])
+            x[noisy] += p["noise_std"][noisy] * draws
+        if encoded.size:
+            res = p["encoder_resolution"][encoded, None]
+            x[encoded, 0:2] = res * np.floor(x[encoded, 0:2] / res + 0.5)
+        np.minimum(x, p["bounds"], out=x)
+        np.maximum(x, p["neg_bounds"], out=x)
+        ref[:, self._c_meas] = x
+        return ref[:, :n_obs].astype(np.float32), reward, truncated, info
+
+    # -- SB3-style asynchronous API (as AsyncVectorEnv; synchronous here) ---------------------------------
+    def step_async(self, actions: Any) -> None:
+        """Store ``actions`` for :meth:`step_wait` (the step itself runs in ``step_wait``)."""
+        self._actions = actions
+
+    def step_wait(
+        self, **kwargs: Any
+    ) -> tuple[NDArray[np.float32], NDArray[np.float64], NDArray[np.bool_], NDArray[np.bool_], dict[str, Any]]:
+        """:meth:`step` with the actions given to :meth:`step_async`."""
+        if self._actions is None:
+            raise gym.error.NoAsyncCallError("call step_async(actions) before step_wait()", "step")
+        actions, self._actions = self._actions, None
+        return self.step(actions)
+
+    # -- per-arm access (as SyncVectorEnv) -----------------------------------------------------------
+    def get_attr(self, name: str) -> tuple[Any, ...]:
+        """Attribute ``name`` of every arm's ``RFACArm2Env`` (e.g. ``tau_max``, ``period``, ``model``)."""
+        return tuple(getattr(e, name) for e in self.envs)
+
+    def set_attr(self, name: str, values: list[Any] | tuple[Any, ...] | Any) -> None:
+        """Set ``name`` on every arm (a list/tuple: one value per arm); the batch then re-reads the arms."""
+        if not isinstance(values, (list, tuple)):
+            values = [values] * self.num_envs
+        if len(values) != self.num_envs:
+            raise ValueError(f"values must have one entry per env (num_envs={self.num_envs}), got {len(values)}")
+        for e, v in zip(self.envs, values):
+            setattr(e, name, v)
+        self._collect()
+
+    def call(self, name: str, *args: Any, **kwargs: Any) -> tuple[Any, ...]:
+        """Call method ``name`` of every arm (or read the attribute); ``reset`` and ``step`` are refused."""
+        if name in ("reset", "step"):
+            raise ValueError(f"call({name!r}) would break the lockstep; use the vector env's own {name}()")
+        results = []
+        for e in self.envs:
+            fn = getattr(e, name)
+            results.append(fn(*args, **kwargs) if callable(fn) else fn)
+        return tuple(results)
+
+    def render(self) -> tuple[Any, ...] | None:
+        """One frame per arm (``render_mode="rgb_array"``: 400x400x3 uint8 arrays)."""
+        return tuple(e.render() for e in self.envs)
+
+    def close_extras(self, **kwargs: Any) -> None:
+        for e in self._envs:
+            e.close()
+
+
+def _item(value: Any, i: int) -> Any:
+    """Entry ``i`` of a batched info value, typed as the single env's (Python scalar or array copy)."""
+    if isinstance(value, dict):
+        return {k: _item(v, i) for k, v in value.items() if not k.startswith("_")}
+    v = value[i]
+    if isinstance(v, np.ndarray):
+        return v.copy()
+    return v.item() if isinstance(v, np.generic) else v
+
+
+def _info_list(info: dict[str, Any], n: int, skip: tuple[str, ...] = ()) -> list[dict[str, Any]]:
+    """Gymnasium's dict-of-arrays info -> one dict per env (only the keys each env has, per the ``_key`` masks)."""
+    out: list[dict[str, Any]] = [{} for _ in range(n)]
+    for key, value in info.items():
+        if key.startswith("_") or key in skip:
+            continue
+        mask = info.get("_" + key)
+        for i in range(n) if mask is None else np.flatnonzero(mask).tolist():
+            out[i][key] = _item(value, i)
+    return out
+
+
+def to_sb3(venv: VectorEnv) -> Any:
+    """A Stable-Baselines3 ``VecEnv`` view of a Gymnasium vector env (e.g. :class:`RFACArm2VectorEnv`).
+
+    The adapter follows SB3's conventions as ``DummyVecEnv`` does with single envs: ``reset()`` returns the
+    observations (seeds from ``seed()``, options from ``set_options()``), ``step_wait`` returns float32 rewards,
+    ``dones = terminated | truncated`` and one info dict per env with ``"TimeLimit.truncated"``, and an ended env
+    is reset at once, its last observation in ``info["terminal_observation"]`` and its reset info in
+    ``reset_infos``. A NEXT_STEP or DISABLED vector env is reset with ``options={"reset_mask": dones}``; a
+    SAME_STEP one has already reset (its ``final_obs`` / ``final_info`` are used).
+    ``get_attr`` / ``set_attr`` / ``env_method`` reach the per-arm envs, so ``policies.make(name, adapter)`` works.
+    Stable-Baselines3 is imported on the first call.
+    """
+    return _sb3_adapter_class()(venv)
+
+
+@functools.cache
+def _sb3_adapter_class() -> type[Any]:
+    from stable_baselines3.common.env_util import is_wrapped
+    from stable_baselines3.common.vec_env import VecEnv
+
+    class RFACArm2SB3VecEnv(VecEnv):
+        """SB3 ``VecEnv`` adapter of a Gymnasium vector env (see :func:`rfac_gym.vector.to_sb3`)."""
+
+        def __init__(self, venv: VectorEnv) -> None:
+            self.venv: Any = venv  # a Gymnasium VectorEnv with get_attr / set_attr (and envs for env_method)
+            self._actions: Any = None
+            super().__init__(venv.num_envs, venv.single_observation_space, venv.single_action_space)
+
+        def _sub_envs(self, indices: Any) -> list[Any]:
+            envs = self.venv.unwrapped.envs
+            return [envs[i] for i in self._get_indices(indices)]
+
+        def reset(self) -> NDArray[np.float32]:
+            seeds = self._seeds
+            opts = self._options
+            options: dict[str, Any] | None = None
+            if any(opts):
+                if any(o != opts[0] for o in opts):
+                    raise ValueError("this adapter passes one options dict to every env; got different ones")
+                options = dict(opts[0])
+            seed = None if all(s is None for s in seeds) else list(seeds)
+            obs, info = self.venv.reset(seed=seed, options=options)
+            self.reset_infos = _info_list(info, self.num_envs)
+            self._reset_seeds()
+            self._reset_options()
+            return obs
+
+        def step_async(self, actions: NDArray[Any]) -> None:
+            self._actions = actions
+
+        def step_wait(self) -> tuple[NDArray[np.float32], NDArray[np.float32], NDArray[np.bool_], list[dict]]:
+            obs, rew, term, trunc, info = self.venv.step(self._actions)
+            n = self.num_envs
+            dones = np.logical_or(term, trunc)
+            same_step = self.venv.metadata.get("autoreset_mode") == AutoresetMode.SAME_STEP
+            infos = _info_list(info, n, skip=("final_obs", "final_info"))
+            done_idx = np.flatnonzero(dones).tolist()
+            if same_step:
+                for i in done_idx:
+                    self.reset_infos[i] = infos[i]
+                    infos[i] = _item(info["final_info"], i)
+                    infos[i]["terminal_observation"] = info["final_obs"][i]
+            elif done_idx:
+                for i in done_idx:
+                    infos[i]["terminal_observation"] = obs[i].copy()
+                obs, reset_info = self.venv.reset(options={"reset_mask": dones})
+                reset_list = _info_list(reset_info, n)
+                for i in done_idx:
+                    self.reset_infos[i] = reset_list[i]
+            for i in range(n):
+                infos[i]["TimeLimit.truncated"] = bool(trunc[i] and not term[i])
+            return obs, rew.astype(np.float32), dones, infos
+
+        def close(self) -> None:
+            self.venv.close()
+
+        def get_attr(self, attr_name: str, indices: Any = None) -> list[Any]:
+            values = self.venv.get_attr(attr_name)
+            return [values[i] for i in self._get_indices(indices)]
+
+        def set_attr(self, attr_name: str, value: Any, indices: Any = None) -> None:
+            values = list(self.venv.get_attr(attr_name))
+            for i in self._get_indices(indices):
+                values[i] = value
+            self.venv.set_attr(attr_name, values)
+
+        def env_method(self, method_name: str, *method_args: Any, indices: Any = None, **method_kwargs: Any) -> list:
+            if method_name in ("reset", "step"):
+                raise ValueError(f"env_method({method_name!r}) would break the lockstep of the vector env")
+            return [getattr(e, method_name)(*method_args, **method_kwargs) for e in self._sub_envs(indices)]
+
+        def env_is_wrapped(self, wrapper_class: type[gym.Wrapper], indices: Any = None) -> list[bool]:
+            return [is_wrapped(e, wrapper_class) for e in self._sub_envs(indices)]
+
+        def get_images(self) -> Sequence[NDArray[Any] | None]:
+            if self.render_mode != "rgb_array":
+                warnings.warn(
+                    f"The render mode is {self.render_mode}, but this method assumes it is `rgb_array` to obtain images.",
+                    stacklevel=2,
+                )
+                return [None] * self.num_envs
+            return list(self.venv.render() or [])
+
+    return RFACArm2SB3VecEnv
