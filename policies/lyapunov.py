@@ -82,25 +82,24 @@ def _solve_guarded(inv: tuple[NDArray, NDArray, NDArray], r: NDArray) -> NDArray
 
 def _gamma(name: str, p2: Any, size: int) -> NDArray:
     """Adaptation gain ``P2^-1`` from ``P2``: a positive scalar or ``size`` positive diagonal entries."""
-    arr = np.asarray(p2, dtype=np.float64).reshape(-1)
-    if arr.size == 1:
-        arr = np.repeat(arr, size)
-    if arr.shape != (size,) or not np.all(np.isfinite(arr)) or np.any(arr <= 0):
-        raise ValueError(f"{name} must be a positive number or {size} positive numbers (diagonal), got {p2!r}")
-    return 1.0 / arr
+    return 1.0 / _radius(name, p2, size, what="(diagonal)")
 
 
 def _initial_parameters(model: NominalModel | None) -> NDArray:
     return np.zeros(12) if model is None else model.coefficients.copy()
 
 
-def _radius(name: str, value: Any, size: int) -> NDArray:
-    """A projection radius: a positive number or ``size`` positive numbers."""
-    arr = np.asarray(value, dtype=np.float64).reshape(-1)
+def _radius(name: str, value: Any, size: int, what: str = "") -> NDArray:
+    """A projection radius (or any per-coefficient positive value): a positive number or ``size`` positive numbers."""
+    try:
+        arr = np.asarray(value, dtype=np.float64).reshape(-1)
+    except (TypeError, ValueError):
+        arr = np.array([np.nan])
     if arr.size == 1:
         arr = np.repeat(arr, size)
     if arr.shape != (size,) or not np.all(np.isfinite(arr)) or np.any(arr <= 0):
-        raise ValueError(f"{name} must be a positive number or {size} positive numbers, got {value!r}")
+        suffix = f" {what}" if what else ""
+        raise ValueError(f"{name} must be a positive number or {size} positive numbers{suffix}, got {value!r}")
     return arr
 
 
