@@ -458,9 +458,10 @@ def run_list(args: argparse.Namespace) -> int:
         for name, text in list_scenarios().items():
             print(f"  {name:<12} {text}")
     if args.what in ("all", "metrics"):
-        print("metrics (JSON keys; per joint: shape (2,)):")
+        print("metrics (JSON keys; per joint: shape (2,); per coefficient: shape (12,), order of COEFFICIENTS):")
         for key, (shape, unit, text) in METRICS.items():
-            print(f"  {key:<20} [{unit}]{' per joint' if shape else ''}: {text}")
+            where = "" if not shape else (" per joint" if shape[0] == 2 else " per coefficient")
+            print(f"  {key:<20} [{unit}]{where}: {text}")
     return 0
 
 

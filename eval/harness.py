@@ -12,7 +12,11 @@ bad name, keyword, value, ``model=`` file or agent file is reported at once (all
 Per control step the harness records the true state, the reference, the applied torque and current, the
 saturation flags, the env's true ``phi = tau - qdd`` (paper eq. 19), the policy's estimate ``phi_hat`` and
 model term (when it has them: ``policy.phi_hat`` / ``policy.model_term`` read after each ``predict``) and the
-wall time of ``predict``; :func:`eval.metrics.episode_metrics` turns that into metrics.
+wall time of ``predict``; :func:`eval.metrics.episode_metrics` turns that into metrics. Laws that identify the
+model are also scored online on their identification accuracy (:mod:`eval.identification.online`): their own
+coefficient estimates (``regressor``, ``slotine-li``) or a streaming least squares on their ``phi_hat`` (paper
+eq. 25; ``rfac``, ``tdc``, ``adrc``, hybrids), recorded every :data:`IDENT_RECORD_S` in ``Trace.ident_rel_err``
+and summarised in the ``ident_*`` metrics.
 
 With an output folder every finished episode is written at once, atomically (``episodes/<policy>.s<seed>
 .npz`` then ``.json``), so an interrupted or crashed run loses nothing already computed, and ``resume=True``
@@ -39,6 +43,7 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 
 from . import runs
+from .identification.online import EpisodeIdentification
 from .metrics import episode_metrics
 from .results import EpisodeResult, PolicyResult, Results, Trace
 from .scenarios import Scenario, load_scenario
@@ -61,6 +66,8 @@ __all__ = [
 
 #: Values of ``evaluate(save_traces=...)`` (``rfac-bench compare --save-traces``).
 SAVE_TRACES: tuple[str, ...] = ("figures", "all", "none")
+#: Decimation of the recorded identification estimate [s] (``Trace.ident_rel_err``).
+IDENT_RECORD_S = 0.01
 #: Largest seed accepted (``env.reset(seed=...)`` takes any non-negative integer; this keeps seeds int64-safe).
 MAX_SEED = 2**63 - 1
 
@@ -375,6 +382,45 @@ def _estimate(policy: Any, attr: str) -> Any:
     return a[:2] if a.size >= 2 else None
 
 
+def _coefficient_law(pol: Any) -> Any:
+    """The law (the policy or a hybrid's ``base``) that estimates the 12 coefficients itself, or None."""
+    for obj in (pol, getattr(pol, "base", None)):
+        if obj is not None and getattr(obj, "identifies_coefficients", False):
+            return obj
+    return None
+
+
+def _episode_identification(
+    pol: Any, u: Any, scen: Scenario, n: int, phi_hat0: Any, no_reference_term: bool
+) -> EpisodeIdentification | None:
+    """The online identification of this episode (:mod:`eval.identification.online`), or None.
+
+    ``"params"`` for laws with their own coefficient estimates (``identifies_coefficients``); ``"phi"`` for laws
+    whose ``phi_hat`` is an estimate of ``phi`` itself (finite ``phi_hat`` and no ``reference_model_term``: rfac,
+    tdc, adrc, hybrids on them), with the estimator lag of a regressor-free law (``acoef``, rfac) when known.
+    Everything else (pd, ctc's fixed model, fat's time-domain Fourier weights) identifies nothing.
+    """
+    true = u.model.coefficients()
+    dt = float(u.dt)
+    every = max(1, int(round(IDENT_RECORD_S / dt)))
+    law = _coefficient_law(pol)
+    if law is not None:
+        from rfac_gym.lumped import COEFFICIENTS
+
+        def param_fn() -> Any:
+            est = law.param_estimate()
+            return np.array([np.reshape(est[c], -1)[0] for c in COEFFICIENTS])
+
+        return EpisodeIdentification(n, dt, true, scen.transient, "params", param_fn=param_fn, record_every=every)
+    if no_reference_term and np.all(np.isfinite(phi_hat0)):
+        from .identification.experiment import lag_filter_for
+
+        base = pol if getattr(pol, "acoef", None) is not None else getattr(pol, "base", None)
+        lag = lag_filter_for(base, dt) if base is not None else None
+        return EpisodeIdentification(n, dt, true, scen.transient, "phi", lag=lag, record_every=every)
+    return None
+
+
 def run_episode(
     policy: Any,
     scenario: Any = "paper",
@@ -455,6 +501,11 @@ def run_episode(
         state = None
         first = np.array([True])
         later = np.array([False])
+        # online identification (eval.identification.online): the mode is known after the first predict
+        layout = u.observation_layout
+        lq, lqd = layout["q"], layout["qd"]
+        ident: EpisodeIdentification | None = None
+        obs0 = np.asarray(obs, dtype=np.float64)
         perf = time.perf_counter
         step = env.step
         predict = pol.predict
@@ -481,7 +532,13 @@ def run_episode(
                 else:
                     mtr_a[k] = np.reshape(v, -1)[:2]
             act_a[k] = np.reshape(action, -1)[:2]
+            if k == 0:
+                ident = _episode_identification(pol, u, scen, n, phih_a[0], ref_fn is None)
+                if ident is not None:
+                    ident.start(obs0[lq], obs0[lqd])
             obs, reward, terminated, truncated, info = step(action)
+            if ident is not None:
+                ident.push(k, obs[lq], obs[lqd], info["tau"], phih_a[k])
             t_a[k] = info["t"]
             q_a[k] = info["q"]
             qd_a[k] = info["qd"]
@@ -500,6 +557,10 @@ def run_episode(
                 break
         steps = k + 1
         data = {key: arr[:steps] for key, arr in rec.items()}
+        ident_summary = None
+        if ident is not None:
+            ident_summary = ident.finish(steps, data["t"])
+            data["ident_rel_err"] = ident.rel_err[:steps]
         from rfac_gym.trajectories import evaluate_trajectory
 
         q_d, qd_d, _ = evaluate_trajectory(u.trajectory, data["t"])
@@ -527,6 +588,7 @@ def run_episode(
             diverged=diverged,
             model_term=data["model_term"],
             model_term_ref=data["model_term_ref"],
+            identification=ident_summary,
         )
         meta = {
             "i_max": u.i_max,
@@ -542,6 +604,9 @@ def run_episode(
             "seed": int(seed),
             "scenario": scen.name,
             "has_phi_hat": bool(np.any(np.isfinite(data["phi_hat"]))),
+            "ident_mode": None if ident is None else ident.mode,
+            "ident_true": None if ident is None else ident.true.tolist(),
+            "ident_identifiable": None if ident_summary is None else ident_summary["identifiable"].tolist(),
         }
         trace = Trace(data=data, meta=meta) if keep_trace else None
     finally:

@@ -9,30 +9,65 @@ controller's estimate output by the ``predict`` call of step ``k``, compared wit
 
 Metric keys (units in the name; "after the transient" = samples with ``t > transient``):
 
-======================  =======  ===============================================================
-key                     shape    meaning
-======================  =======  ===============================================================
-ee_rms_mm               scalar   RMS Cartesian end-effector error after the transient [mm]
-ee_max_mm               scalar   max Cartesian error after the transient [mm]
-ee_rms_mm_total         scalar   RMS Cartesian error over the whole episode [mm]
-ee_max_mm_total         scalar   max Cartesian error over the whole episode [mm]
-q_rms_rad               (2,)     RMS joint error ``q - q_d`` after the transient [rad]
-q_max_rad               (2,)     max ``|q - q_d|`` after the transient [rad]
-q_rms_rad_total         (2,)     RMS joint error over the whole episode [rad]
-q_max_rad_total         (2,)     max joint error over the whole episode [rad]
-phi_tilde_rms           (2,)     RMS of ``phi_hat - phi`` after the transient [N m] (NaN: no estimate)
-phi_tilde_rel           (2,)     ``phi_tilde_rms / RMS(phi)`` after the transient [-]
-phi_tilde_rms_final     (2,)     RMS of ``phi_hat - phi`` over the final trajectory period [N m]
-model_tilde_rms         (2,)     RMS of the law's own model-term mismatch after the transient [N m]:
-                                 ``model_term - model_term_ref`` (``Y p_tilde``, ``W^T Z`` error, ...; the
-                                 quantity of the paper's Fig. 8), or ``phi_hat - phi`` for laws whose model
-                                 term has no true counterpart (NaN: no model term)
-current_peak_a          (2,)     peak ``|i|`` over the whole episode [A]
-current_rms_a           (2,)     RMS current over the whole episode [A]
-saturation_fraction     scalar   fraction of steps with at least one saturated motor [-]
-compute_us              scalar   mean wall time of one ``predict`` call [us]
-diverged                scalar   1.0 if the simulation diverged (episode cut short), else 0.0
-======================  =======  ===============================================================
+===============================  =======  ===============================================================
+key                              shape    meaning
+===============================  =======  ===============================================================
+ee_rms_mm                        scalar   RMS Cartesian end-effector error after the transient [mm]
+ee_max_mm                        scalar   max Cartesian error after the transient [mm]
+ee_rms_mm_total                  scalar   RMS Cartesian error over the whole episode [mm]
+ee_max_mm_total                  scalar   max Cartesian error over the whole episode [mm]
+q_rms_rad                        (2,)     RMS joint error ``q - q_d`` after the transient [rad]
+q_max_rad                        (2,)     max ``|q - q_d|`` after the transient [rad]
+q_rms_rad_total                  (2,)     RMS joint error over the whole episode [rad]
+q_max_rad_total                  (2,)     max joint error over the whole episode [rad]
+phi_tilde_rms                    (2,)     RMS of ``phi_hat - phi`` after the transient [N m] (NaN: no estimate)
+phi_tilde_rel                    (2,)     ``phi_tilde_rms / RMS(phi)`` after the transient [-]
+phi_tilde_rms_final              (2,)     RMS of ``phi_hat - phi`` over the final trajectory period [N m]
+model_tilde_rms                  (2,)     RMS of the law's own model-term mismatch after the transient [N m]:
+                                          ``model_term - model_term_ref`` (``Y p_tilde``, ``W^T Z`` error, ...; the
+                                          quantity of the paper's Fig. 8), or ``phi_hat - phi`` for laws whose model
+                                          term has no true counterpart (NaN: no model term)
+current_peak_a                   (2,)     peak ``|i|`` over the whole episode [A]
+current_rms_a                    (2,)     RMS current over the whole episode [A]
+saturation_fraction              scalar   fraction of steps with at least one saturated motor [-]
+compute_us                       scalar   mean wall time of one ``predict`` call [us]
+diverged                         scalar   1.0 if the simulation diverged (episode cut short), else 0.0
+ident_inertial_rel_err           scalar   identification: worst ``|p_hat - p| / |p|`` over the identifiable inertial
+                                          coefficients (``INERTIAL`` of :mod:`eval.identification.estimators`) at the
+                                          end of the episode [-] (NaN: the law identifies nothing, see below)
+ident_viscous_rel_err            scalar   the same over the identifiable viscous coefficients f11, f22 [-]
+ident_inertial_rel_err_mean      scalar   mean over the recording instants (every 10 ms) after the transient of the
+                                          worst inertial error [-]
+ident_viscous_rel_err_mean       scalar   the same for the viscous group [-]
+ident_condition                  (2,)     condition number of each joint row's column-normalised regressor over the
+                                          episode's samples [-] (inf: rank deficient, NaN: no samples)
+ident_n_identifiable             scalar   number of the 12 coefficients the episode identifies
+ident_inertial_rel_err_phi_lag   scalar   worst inertial error of the lag-modelled regression (``phi_lag``, rfac only)
+                                          on the same episode [-] (NaN for the other laws)
+ident_viscous_rel_err_phi_lag    scalar   the same for the viscous group [-]
+ident_inertial_rel_err_torque    scalar   worst inertial error of the torque regression (IDIM-LS, the anchor) on the
+                                          same episode [-] (laws that estimate ``phi`` only)
+ident_viscous_rel_err_torque     scalar   the same for the viscous group [-]
+ident_estimate                   (12,)    the final estimate of each coefficient (order of ``rfac_gym.COEFFICIENTS``;
+                                          kg m^2, N m s/rad; NaN: not identifiable) [#coefficient]_
+ident_true                       (12,)    the true coefficients of the simulated arm
+ident_rel_err                    (12,)    signed relative error ``(p_hat - p) / |p|`` of each coefficient [-]
+ident_identifiable               (12,)    1 if the episode identifies the coefficient, 0 if not, NaN: no estimate
+===============================  =======  ===============================================================
+
+.. [#coefficient] In the tidy CSV (``episodes.csv``) the ``joint`` column of a ``(12,)`` metric is the
+   coefficient's position 1-12 in ``rfac_gym.COEFFICIENTS``.
+
+Identification (the ``ident_*`` keys) follows the law: laws with their own coefficient estimates
+(``regressor``, ``slotine-li``: ``param_estimate()``) are scored on those; laws that estimate ``phi`` (``rfac``,
+``tdc``, ``adrc``, and hybrids through their base) on the online least squares of their ``phi_hat`` along the
+episode (paper eq. 25, :mod:`eval.identification.online`), with the lag-modelled and the torque regressions
+beside it. ``pd`` (no model), ``ctc`` (a fixed nominal model, nothing is estimated) and ``fat`` (its Fourier
+weights approximate ``M(q(t))``, ``F`` and ``N`` as functions of *time*, with no map to the 12 coefficients
+short of a second regression along the trajectory) identify nothing: every ``ident_*`` value is NaN (null in
+JSON). A coefficient the episode does not excite (a singular value of the column-normalised regressor below
+``IDENT_RCOND`` = 1e-3 of the largest, see :mod:`eval.identification.online`) is not identifiable: its
+estimate and error are NaN and it is left out of the group errors.
 
 Over seeds (:func:`aggregate`): the mean, a 95 % confidence interval of the mean (Student t, ``n - 1``
 degrees of freedom; ``None`` for a single seed) and the worst case (the maximum: every metric here is
@@ -58,6 +93,8 @@ __all__ = [
     "t_quantile",
     "mean_interval",
     "resolve_transient",
+    "identification_metrics",
+    "IDENT_KEYS",
 ]
 
 #: Metric key -> (shape, unit, one-line description). The single source of truth for the metric names.
@@ -79,7 +116,24 @@ METRICS: dict[str, tuple[tuple[int, ...], str, str]] = {
     "saturation_fraction": ((), "-", "fraction of steps with a saturated motor"),
     "compute_us": ((), "us", "mean wall time of one predict call"),
     "diverged": ((), "-", "1 if the simulation diverged, else 0"),
+    "ident_inertial_rel_err": ((), "-", "worst relative error of the identifiable inertial coefficients, end"),
+    "ident_viscous_rel_err": ((), "-", "worst relative error of the identifiable viscous coefficients, end"),
+    "ident_inertial_rel_err_mean": ((), "-", "worst inertial relative error, mean after the transient"),
+    "ident_viscous_rel_err_mean": ((), "-", "worst viscous relative error, mean after the transient"),
+    "ident_condition": ((2,), "-", "condition number of each row's column-normalised regressor"),
+    "ident_n_identifiable": ((), "-", "number of coefficients the episode identifies"),
+    "ident_inertial_rel_err_phi_lag": ((), "-", "worst inertial relative error, lag-modelled regression"),
+    "ident_viscous_rel_err_phi_lag": ((), "-", "worst viscous relative error, lag-modelled regression"),
+    "ident_inertial_rel_err_torque": ((), "-", "worst inertial relative error, torque regression (IDIM-LS)"),
+    "ident_viscous_rel_err_torque": ((), "-", "worst viscous relative error, torque regression (IDIM-LS)"),
+    "ident_estimate": ((12,), "kg m^2 | N m s/rad", "final estimate of each lumped coefficient"),
+    "ident_true": ((12,), "kg m^2 | N m s/rad", "true value of each lumped coefficient"),
+    "ident_rel_err": ((12,), "-", "signed relative error of each coefficient"),
+    "ident_identifiable": ((12,), "-", "1 if the episode identifies the coefficient, else 0"),
 }
+
+#: The ``ident_*`` metric keys (:func:`identification_metrics`).
+IDENT_KEYS: tuple[str, ...] = tuple(k for k in METRICS if k.startswith("ident_"))
 
 #: Metric key -> unit string, for labels and table headers.
 METRIC_UNITS: dict[str, str] = {k: v[1] for k, v in METRICS.items()}
@@ -145,6 +199,7 @@ def episode_metrics(
     diverged: bool = False,
     model_term: ArrayLike | None = None,
     model_term_ref: ArrayLike | None = None,
+    identification: Mapping[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Metrics of one episode (see the module docstring for the keys and units).
 
@@ -166,6 +221,8 @@ def episode_metrics(
         model_term_ref: the same term evaluated with the true model [N m], ``(T, 2)``; where it is NaN (laws
             whose model term has no true counterpart, e.g. it estimates ``phi`` itself) the mismatch is
             ``phi_hat - phi``.
+        identification: the summary of :meth:`eval.identification.online.EpisodeIdentification.finish`, or
+            None (the law identifies nothing: every ``ident_*`` key is NaN); see :func:`identification_metrics`.
 
     Returns:
         dict metric key -> float (scalars) or list of 2 floats (per joint); NaN where undefined.
@@ -237,6 +294,48 @@ def episode_metrics(
         "saturation_fraction": float(np.mean(np.any(sat, axis=1))) if n else math.nan,
         "compute_us": float(1e6 * np.mean(cs)) if n else math.nan,
         "diverged": 1.0 if diverged else 0.0,
+        **identification_metrics(identification),
+    }
+
+
+def identification_metrics(summary: Mapping[str, Any] | None) -> dict[str, Any]:
+    """The ``ident_*`` metrics (module docstring) from an identification summary (None: all NaN).
+
+    ``summary`` has ``estimate``, ``true``, ``rel_err``, ``identifiable`` (12 each), ``condition`` (2),
+    ``group_final``, ``group_mean``, ``group_phi_lag``, ``group_torque`` (each ``(inertial, viscous)`` worst
+    ``|relative error|``), as :meth:`eval.identification.online.EpisodeIdentification.finish` returns.
+    """
+    nan12 = [math.nan] * 12
+    if summary is None:
+        out: dict[str, Any] = {}
+        for key in IDENT_KEYS:
+            shape = METRICS[key][0]
+            out[key] = [math.nan] * shape[0] if shape else math.nan
+        return out
+
+    def vec(x: Any) -> list[float]:
+        return [float(v) for v in np.asarray(x, dtype=np.float64).reshape(-1)]
+
+    ident = np.asarray(summary["identifiable"], dtype=bool).reshape(12)
+    fi, fv = summary["group_final"]
+    mi, mv = summary["group_mean"]
+    li, lv = summary["group_phi_lag"]
+    ti, tv = summary["group_torque"]
+    return {
+        "ident_inertial_rel_err": float(fi),
+        "ident_viscous_rel_err": float(fv),
+        "ident_inertial_rel_err_mean": float(mi),
+        "ident_viscous_rel_err_mean": float(mv),
+        "ident_condition": vec(summary["condition"]),
+        "ident_n_identifiable": float(ident.sum()),
+        "ident_inertial_rel_err_phi_lag": float(li),
+        "ident_viscous_rel_err_phi_lag": float(lv),
+        "ident_inertial_rel_err_torque": float(ti),
+        "ident_viscous_rel_err_torque": float(tv),
+        "ident_estimate": vec(summary.get("estimate", nan12)),
+        "ident_true": vec(summary.get("true", nan12)),
+        "ident_rel_err": vec(summary.get("rel_err", nan12)),
+        "ident_identifiable": vec(ident.astype(float)),
     }
 
 

@@ -343,6 +343,61 @@ def plot_errors(
     return fig
 
 
+def plot_identification(
+    traces: Sequence[tuple[str, Any]],
+    scenario_name: str = "",
+    path: Path | None = None,
+    dpi: int = 110,
+    colors: dict[str, Any] | None = None,
+) -> Any:
+    """Convergence of the identified coefficients per law: the worst ``|relative error|`` over the inertial
+    (solid) and the viscous (dashed) coefficients over time (log scale), from ``Trace.ident_rel_err`` (recorded
+    every 10 ms by the harness, :mod:`eval.identification.online`; coefficients the episode does not identify,
+    ``meta["ident_identifiable"]`` when present, are left out). Laws that identify nothing are not drawn."""
+    from eval.identification.estimators import INERTIAL, VISCOUS
+    from rfac_gym.lumped import COEFFICIENTS
+
+    fig = _figure((11.0, 4.8), left=0.08, right=0.98, bottom=0.11, top=0.92)
+    ax = fig.subplots()
+    gi = [COEFFICIENTS.index(c) for c in INERTIAL]
+    gv = [COEFFICIENTS.index(c) for c in VISCOUS]
+    drawn = 0
+    for i, (label, tr) in enumerate(traces):
+        rel = tr.data.get("ident_rel_err")
+        if rel is None:
+            continue
+        rel = np.abs(np.asarray(rel, dtype=np.float64))
+        keep = np.flatnonzero(np.any(np.isfinite(rel), axis=1))
+        if not keep.size:
+            continue
+        ok = tr.meta.get("ident_identifiable")
+        if ok is not None:
+            rel = np.where(np.asarray(ok, dtype=bool)[None, :], rel, np.nan)
+        t = np.asarray(tr.t)[keep]
+        color = (colors or {}).get(label, _color(i))
+        for idx, style, suffix in ((gi, "-", "inertial"), (gv, "--", "viscous")):
+            block = rel[keep][:, idx]
+            worst = np.fmax.reduce(block, axis=1)  # NaN only where no coefficient of the group is identified
+            ax.semilogy(t, np.maximum(worst, 1e-6), style, color=color, lw=0.9, label=f"{label} ({suffix})")
+        drawn += 1
+    if traces:
+        _transient_line(ax, traces[0][1])
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel("worst |relative error| of the estimate [-]")
+    ax.set_title(
+        "Identification: estimate convergence (inertial solid, viscous dashed)"
+        + (f" on '{scenario_name}'" if scenario_name else ""),
+        fontsize=11,
+        y=1.0,
+    )
+    ax.grid(alpha=0.3, which="both")
+    if drawn:
+        ax.legend(loc="upper right", fontsize=7, ncol=2)
+    if path is not None:
+        _save(fig, path, dpi)
+    return fig
+
+
 def _policy_figure(trace: Any, label: str, scenario_name: str, path: Path, dpi: int) -> str:
     return _save(plot_policy(trace, label, scenario_name), path, dpi)
 
@@ -352,7 +407,8 @@ def plot_results(
 ) -> list[str]:
     """Draw the whole figure set for ``results`` into ``folder``; returns the file paths.
 
-    Files: ``fig8_phi_tilde_joint1.<fmt>``, ``fig9_paths.<fmt>``, ``ee_error.<fmt>`` and, per policy,
+    Files: ``fig8_phi_tilde_joint1.<fmt>``, ``fig9_paths.<fmt>``, ``ee_error.<fmt>``, ``identification.<fmt>``
+    (when a law identifies, :func:`plot_identification`) and, per policy,
     ``<policy>_fig4-7.<fmt>``. The first seed of every policy is drawn (the first seed that has a trace, when
     only some episodes kept theirs). With ``jobs > 1`` the per-policy
     figures are drawn in parallel processes.
@@ -378,6 +434,8 @@ def plot_results(
         _save(plot_paths(traces, name, colors=colors), folder / f"fig9_paths.{fmt}", dpi),
         _save(plot_errors(traces, name, colors=colors), folder / f"ee_error.{fmt}", dpi),
     ]
+    if any("ident_rel_err" in tr.data for _, tr in traces):
+        written.append(_save(plot_identification(traces, name, colors=colors), folder / f"identification.{fmt}", dpi))
     jobs_ = [(tr, label, name, folder / f"{_fname(label)}_fig4-7.{fmt}", dpi) for label, tr in traces]
     if jobs > 1 and len(jobs_) > 1:
         import concurrent.futures as cf

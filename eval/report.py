@@ -361,6 +361,40 @@ def _compare_mismatch(run: Run) -> str:
     return _caption(run) + " Joint 1 / joint 2.\n\n" + _table(head, rows)
 
 
+def _compare_identification(run: Run) -> str:
+    """Per law: worst relative error of the identifiable inertial / viscous coefficients at the end of the episode
+    (the law's own estimate, or eq. 25 on its phi_hat), the lag-modelled and torque (IDIM-LS) regressions beside
+    it, the row condition numbers and how many of the 12 coefficients the episode identifies."""
+    rows = [
+        [
+            f"`{r['policy']}`{_flags(r)}",
+            _cell(r, "ident_inertial_rel_err", None, "{:.2f}", 100.0),
+            _cell(r, "ident_viscous_rel_err", None, "{:.1f}", 100.0),
+            _cell(r, "ident_inertial_rel_err_mean", None, "{:.2f}", 100.0),
+            _cell(r, "ident_inertial_rel_err_phi_lag", None, "{:.2f}", 100.0),
+            _cell(r, "ident_inertial_rel_err_torque", None, "{:.3f}", 100.0),
+            _pair(r, "ident_condition", "{:.3g}"),
+            _cell(r, "ident_n_identifiable", None, "{:.0f}"),
+        ]
+        for r in _results(run)
+    ]
+    head = [
+        "policy",
+        "inertial err, end [%]",
+        "viscous err, end [%]",
+        "inertial err, mean after transient [%]",
+        "inertial err, phi_lag [%]",
+        "inertial err, torque IDIM-LS [%]",
+        "condition, row 1 / 2",
+        "identified of 12",
+    ]
+    note = (
+        " Worst relative error over the identifiable coefficients of each group; n/a: the law identifies nothing "
+        "(pd, ctc's fixed model, fat's time-domain weights)."
+    )
+    return _caption(run) + note + "\n\n" + _table(head, rows)
+
+
 def _compare_episode(run: Run) -> str:
     rows = [
         [
@@ -741,6 +775,12 @@ TABLES: dict[str, tuple[str, bool, Callable[[Any], str], str]] = {
     "summary": ("compare", False, _compare_summary, "the run's results.md table (every column)"),
     "headline": ("compare", False, _compare_headline, "tracking error, phi-tilde, saturation and cost"),
     "mismatch": ("compare", False, _compare_mismatch, "phi-tilde and each law's own model-term mismatch (Fig. 8)"),
+    "identification": (
+        "compare",
+        False,
+        _compare_identification,
+        "online identification accuracy and identifiability of every law (eval.identification.online)",
+    ),
     "episode": ("compare", False, _compare_episode, "whole-episode errors and currents (transient included)"),
     "ee_rms": ("compare", True, _compare_ee_rms, "RMS error after the transient of every policy across runs"),
     "table1": ("identify", False, _identify_table1, "the paper's Table I with every method's estimates"),

@@ -84,6 +84,12 @@ TRACE_FIELDS: dict[str, tuple[tuple[int, ...], str, str]] = {
     "tau_disturbance": ((2,), "N m", "external disturbance torque"),
     "reward": ((), "-", "env reward"),
     "compute_s": ((), "s", "wall time of the predict call"),
+    "ident_rel_err": (
+        (12,),
+        "-",
+        "signed relative error of the identified coefficients (order of rfac_gym.COEFFICIENTS), recorded every "
+        "10 ms (NaN between, and where not identifiable); only for laws that identify (eval.identification.online)",
+    ),
 }
 
 
@@ -104,6 +110,7 @@ FIGURE_FIELDS: tuple[str, ...] = (
     "phi_hat",
     "model_term",
     "model_term_ref",
+    "ident_rel_err",
 )
 
 
@@ -213,7 +220,7 @@ class PolicyResult:
     @property
     def aggregate(self) -> dict[str, dict[str, Any]]:
         if not self.episodes:
-            nan = {k: (math.nan if not METRICS[k][0] else [math.nan, math.nan]) for k in METRICS}
+            nan = {k: (math.nan if not METRICS[k][0] else [math.nan] * METRICS[k][0][0]) for k in METRICS}
             return {"mean": nan, "interval95": {k: None for k in METRICS}, "worst": dict(nan)}
         return aggregate([e.metrics for e in sorted(self.episodes, key=lambda e: e.seed)])
 
@@ -251,6 +258,8 @@ _COLUMNS: tuple[tuple[str, str, int | None, float, str], ...] = (
     ("I2 peak [A]", "current_peak_a", 1, 1.0, "{:.2f}"),
     ("sat [%]", "saturation_fraction", None, 100.0, "{:.1f}"),
     ("compute [us]", "compute_us", None, 1.0, "{:.1f}"),
+    ("ident inertial [%]", "ident_inertial_rel_err", None, 100.0, "{:.2f}"),
+    ("ident viscous [%]", "ident_viscous_rel_err", None, 100.0, "{:.2f}"),
 )
 
 

@@ -123,6 +123,9 @@ def _kd_problems(kd: NDArray, lam: NDArray, dt: float, model: NominalModel | Non
 class _ParametricAdaptive(Controller):
     """Shared state of the two regressor laws: ``p_hat`` per env (n, 12), its leakage and projection box."""
 
+    #: the law estimates the 12 lumped coefficients itself (``param_estimate()``), scored by the harness
+    identifies_coefficients = True
+
     #: initial estimate ``p_hat(0)`` (12,); set by the subclass's ``__init__``
     _p0: NDArray[np.float64]
     #: ``dt P2^-1`` (12,); set by the subclass's ``__init__``

@@ -66,7 +66,7 @@ from .estimators import (
     weighted_ls,
 )
 from .excitation import ExcitationDesign, ExcitationLimits, default_omega_f, design_excitation, excitation_period
-from .experiment import collect_data, lag_filter_for, load_arm_file, run_identification
+from .experiment import collect_data, identify_scenario, lag_filter_for, load_arm_file, run_identification
 from .regression import SOURCES, Regression, build_regression
 from .report import (
     COND_WARN,
@@ -125,6 +125,7 @@ __all__ = [
     "IdentificationResult",
     "identify",
     "run_identification",
+    "identify_scenario",
     "ExcitationLimits",
     "ExcitationDesign",
     "design_excitation",

@@ -5,6 +5,9 @@
   :class:`~eval.identification.data.ExperimentData`.
 * :func:`lag_filter_for`: the estimator lag ``phi -> phi_hat`` of a regressor-free adaptive controller.
 * :func:`load_arm_file`: ``ArmParams`` from a TOML or JSON file.
+* :func:`identify_scenario`: the motion of an identification experiment as an evaluation
+  :class:`~eval.scenarios.Scenario`, so the harness (``rfac-bench compare``) runs it and logs its online
+  identification (:mod:`eval.identification.online`) on exactly identify's samples.
 * :func:`run_identification`: excitation design (eq. 24), experiment, and :func:`identify
   <eval.identification.report.identify>` with every method (eq. 25, Table I).
 
@@ -31,7 +34,7 @@ from .excitation import KINDS, ExcitationDesign, ExcitationLimits, design_excita
 from .report import DEFAULT_METHODS, METHODS, IdentificationResult, identify, parse_method
 from .signals import DiscreteFilter, LowPass, estimator_lag_filter
 
-__all__ = ["collect_data", "lag_filter_for", "load_arm_file", "run_identification"]
+__all__ = ["collect_data", "lag_filter_for", "load_arm_file", "run_identification", "identify_scenario"]
 
 #: A design may exceed its limits by this much on the run's own samples (it is fitted to 0.999 on a grid at most
 #: 1 ms apart; another grid sees a slightly different peak).
@@ -385,3 +388,39 @@ def run_identification(
     result.design = design
     env.close()
     return result
+
+
+def identify_scenario(
+    design: ExcitationDesign | None = None,
+    duration: float = 12.0,
+    transient: float = 2.0,
+    arm: ArmParams | Mapping[str, Any] | str | os.PathLike[str] | None = None,
+    env_kwargs: Mapping[str, Any] | None = None,
+    **design_kwargs: Any,
+) -> Any:
+    """The experiment of :func:`run_identification` as an evaluation scenario (``eval.scenarios.Scenario``).
+
+    The same environment (the true ``arm``, ``trajectory=`` the excitation's dict spec, ``initial_q="reference"``,
+    ``duration`` [s], ``env_kwargs``) with ``[metrics] transient = transient`` [s], so that the harness's online
+    identification (:class:`~eval.identification.online.EpisodeIdentification`, causal 20 Hz filter, ``|X| <=
+    0.5`` N m) selects the samples ``run_identification(..., lowpass=LowPass(20.0, causal=True))`` does.
+
+    Args:
+        design: the excitation (default: :func:`design_excitation` with identify's defaults and
+            ``design_kwargs``, e.g. ``optimize_coefficients=False`` for a quick one; ``duration`` is passed on).
+    """
+    from eval.scenarios import load_scenario
+
+    true_arm = _parse_arm(arm)
+    if design is None:
+        kw = {"kind": "circle+fourier", "harmonics": 5, "nominal": true_arm, "seed": 0, **design_kwargs}
+        design = design_excitation(duration=duration, **kw)
+    env = {"initial_q": "reference", **dict(env_kwargs or {})}
+    env.update({"trajectory": design.trajectory_spec(), "duration": float(duration), "arm": true_arm.to_dict()})
+    raw = {
+        "name": "identify",
+        "description": f"the excitation of rfac-bench identify ({design.kind}), {duration:g} s from the reference",
+        "env": env,
+        "metrics": {"transient": float(transient)},
+    }
+    return load_scenario(raw)
