@@ -1,4 +1,4 @@
-"""The residual-RL target experiment: train, evaluate with the harness, print the numbers.
+"""The residual-RL benchmark: train, evaluate with the harness, print the numbers.
 
 ``python -m eval.residual_bench --out DIR [--seeds 0 1 2] [--timesteps 100000] [--jobs 2]`` trains, for every
 seed, ``rfac-bench train --algo ALGO --base rfac`` (the residual on the regressor-free adaptive controller) and
@@ -8,7 +8,8 @@ alone with the benchmark harness (:func:`eval.harness.evaluate`) on the scenario
 
 * the after-transient RMS Cartesian error [mm] per training seed, its mean and 95 % interval (Student t over the
   training seeds; the scenario itself is deterministic, so one evaluation episode per agent);
-* the reduction against ``rfac`` alone (target: >= 30 % for the residual, issue 6);
+* the reduction against ``rfac`` alone [%] (mean and interval over the training seeds);
+* the first periodic evaluation at which the residual is 30 % below ``rfac`` alone (steps, wall time);
 * the training wall time and steps of every run.
 
 Runs already finished in ``DIR`` are reused (an interrupted one is resumed), so the command can be repeated.
