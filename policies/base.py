@@ -131,7 +131,13 @@ class EnvSpec:
 
 
 def _is_vec_env(env: Any) -> bool:
-    return hasattr(env, "get_attr") and hasattr(env, "num_envs") and hasattr(env, "step_async")
+    """An SB3 ``VecEnv`` or a Gymnasium vector env with per-env attribute access (``get_attr``, as
+    ``SyncVectorEnv``, ``AsyncVectorEnv`` and :class:`rfac_gym.vector.RFACArm2VectorEnv` have)."""
+    if not (hasattr(env, "get_attr") and hasattr(env, "num_envs")):
+        return False
+    import gymnasium
+
+    return hasattr(env, "step_async") or isinstance(env, gymnasium.vector.VectorEnv)
 
 
 def _get(env: Any, name: str, vec: bool, required: bool = True) -> list[Any]:

@@ -177,8 +177,8 @@ class RFACArm2VectorEnv(VectorEnv[NDArray[np.float32], NDArray[np.float32], NDAr
     (num_envs, 2), ``period`` [s] and ``model`` (``ArmModel``), ``arm`` (``ArmParams``), tuples with one entry per
     arm, ``n_steps`` and ``duration`` [s], arrays of shape (num_envs,). ``get_attr(name)`` / ``set_attr(name,
     values)`` / ``call(name)`` reach the per-arm ``RFACArm2Env`` objects as ``SyncVectorEnv``'s do (after
-    ``set_attr`` the batch re-reads the arms' parameters), and ``step_async`` / ``step_wait`` exist as in
-    ``AsyncVectorEnv``, so ``policies.make(name, vec_env)`` reads the per-arm values like an SB3 VecEnv's.
+    ``set_attr`` the batch re-reads the arms' parameters), so ``policies.make(name, vec_env)`` reads the per-arm
+    values as it reads an SB3 VecEnv's.
     ``envs`` is the tuple of per-arm ``RFACArm2Env`` objects (their state is synchronised on access); they hold
     the configuration and must not be stepped or reset directly.
 
@@ -244,7 +244,6 @@ class RFACArm2VectorEnv(VectorEnv[NDArray[np.float32], NDArray[np.float32], NDAr
         self._autoreset = np.zeros(n, dtype=bool)
         self._needs_reset = True
         self._dirty = False  # per-arm RFACArm2Env objects lag behind the batch state
-        self._actions: Any = None
         self._collect()
 
     # -- per-arm configuration, read from the single envs ----------------------------------------------
@@ -577,20 +576,6 @@ class RFACArm2VectorEnv(VectorEnv[NDArray[np.float32], NDArray[np.float32], NDAr
         np.maximum(x, p["neg_bounds"], out=x)
         ref[:, self._c_meas] = x
         return ref[:, :n_obs].astype(np.float32), reward, truncated, info
-
-    # -- SB3-style asynchronous API (as AsyncVectorEnv; synchronous here) ---------------------------------
-    def step_async(self, actions: Any) -> None:
-        """Store ``actions`` for :meth:`step_wait` (the step itself runs in ``step_wait``)."""
-        self._actions = actions
-
-    def step_wait(
-        self, **kwargs: Any
-    ) -> tuple[NDArray[np.float32], NDArray[np.float64], NDArray[np.bool_], NDArray[np.bool_], dict[str, Any]]:
-        """:meth:`step` with the actions given to :meth:`step_async`."""
-        if self._actions is None:
-            raise gym.error.NoAsyncCallError("call step_async(actions) before step_wait()", "step")
-        actions, self._actions = self._actions, None
-        return self.step(actions)
 
     # -- per-arm access (as SyncVectorEnv) -----------------------------------------------------------
     def get_attr(self, name: str) -> tuple[Any, ...]:

@@ -360,9 +360,9 @@ def test_controllers_read_the_vector_env_and_drive_it_like_single_envs():
     for name in ("rfac", "pd"):
         vec = RFACArm2VectorEnv(per_env=cfgs)
         sync = SyncVectorEnv([partial(RFACArm2Env, **c) for c in cfgs], observation_mode="different")
-        # the reference controller reads an SB3 DummyVecEnv of the same arms (policies.read_env does not
-        # recognise a SyncVectorEnv: it has no step_async)
+        # the reference controller reads an SB3 DummyVecEnv of the same arms; a SyncVectorEnv reads the same
         cv, cs = policies.make(name, vec), policies.make(name, DummyVecEnv([partial(RFACArm2Env, **c) for c in cfgs]))
+        assert np.array_equal(policies.make(name, sync).spec.tau_max, cs.spec.tau_max)
         assert cv.spec.tau_max.shape == (3, 2) and np.array_equal(cv.spec.tau_max, cs.spec.tau_max)
         assert cv.spec.num_envs == 3 and cv.dt == sync.get_attr("dt")[0]
         ov, _ = vec.reset(seed=0)
