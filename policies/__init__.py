@@ -22,7 +22,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from .base import Controller, NominalModel, resolve_model
+from .base import Controller, NominalModel, PerEnv, per_env_size, resolve_model
 from .classic import CTC, PD
 from .lyapunov import FAT, RegressorAdaptive, SlotineLi
 from .peers import ADRC, TDC
@@ -35,6 +35,7 @@ __all__ = [
     "Controller",
     "NominalModel",
     "resolve_model",
+    "PerEnv",
     "PD",
     "CTC",
     "RegressorAdaptive",
@@ -61,7 +62,8 @@ def make(name: str, env: Any, **kwargs: Any) -> Controller:
         name: one of :data:`NAMES`.
         env: the environment the controller will drive (only dt, tau_max, observation_layout, period are read,
             and the true model for ``model="true"``).
-        **kwargs: the controller's gains and options (see its class); unknown keywords raise ``TypeError``.
+        **kwargs: the controller's gains and options (see its class); unknown keywords raise ``TypeError``. A
+            keyword of the class's ``per_env_keywords`` may be a :class:`PerEnv` value, one per env.
 
     Raises:
         ValueError: unknown name (the message lists the valid ones) or a bad gain value.
@@ -72,6 +74,7 @@ def make(name: str, env: Any, **kwargs: Any) -> Controller:
     cls = CONTROLLERS.get(name)
     if cls is None:
         raise ValueError(f"unknown controller {name!r}; valid names: {', '.join(NAMES)}")
+    per_env_size(name, cls.per_env_keywords, kwargs, None)  # a PerEnv value for a structural keyword: named error
     try:
         return cls(env, **kwargs)
     except TypeError as exc:

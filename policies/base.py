@@ -59,6 +59,15 @@ observation, (n_envs, 2) for a batch):
 * ``model_term``: the estimated model term the paper plots in Figs. 4-7 a/c (``Y p_hat``,
   ``Y(q, qd, v, vd) p_hat``, ``W^T Z``, ``phi_hat``; see each law) [N m];
 * ``tau_cmd``: the torque command before saturation [N m].
+
+Per-env keyword values
+----------------------
+One controller can serve N configurations at once: a keyword given as :class:`PerEnv` (``kp=PerEnv([100, 400,
+1600])``) has one value per env, in env order, each value anything the keyword accepts alone. Which keywords may
+be per env is each law's ``per_env_keywords`` (gains, poles, nominal models; not structural choices such as
+``order`` or ``realisation``: run one controller per structure, as :class:`policies.batch.PolicyBatch` does). A
+controller with per-env values serves batches of exactly that many observations (a VecEnv's ``num_envs`` must
+match), and env ``i`` behaves as the controller built with the ``i``-th values alone (tested to 1e-12).
 """
 
 from __future__ import annotations
@@ -83,6 +92,7 @@ __all__ = [
     "NominalModel",
     "read_env",
     "resolve_model",
+    "resolve_models",
     "gain_vector",
     "positive_scalar",
     "guarded_inverse",
@@ -97,6 +107,11 @@ __all__ = [
     "velocity_loop_ratio",
     "leak_factor",
     "check_cutoff",
+    "PerEnv",
+    "per_env_size",
+    "per_env_split",
+    "gain_array",
+    "scalar_array",
 ]
 
 #: Observation entries every controller needs.
@@ -227,13 +242,35 @@ class NominalModel(LumpedModel):
         c = np.asarray(coefficients, dtype=_F64)
         if c.size == 12:
             c = c.reshape(12)
-        if c.shape != (12,) or not np.all(np.isfinite(c)):
+        if not (c.shape == (12,) or (c.ndim == 2 and c.shape[1] == 12 and c.shape[0] > 0)) or not np.all(
+            np.isfinite(c)
+        ):
             raise ValueError(f"a nominal model needs 12 finite coefficients {COEFFICIENTS}, got {coefficients!r}")
         super().__init__(c, coulomb)
         self.source = source
 
     def __repr__(self) -> str:
+        if self.coefficients.ndim == 2:
+            return f"NominalModel(<{self.coefficients.shape[0]} per-env coefficient sets>, source={self.source!r})"
         return f"NominalModel({dict(zip(COEFFICIENTS, np.round(self.coefficients, 6)))}, source={self.source!r})"
+
+    @property
+    def per_env(self) -> bool:
+        """True when the model holds one coefficient set per env (:meth:`stack`)."""
+        return self.coefficients.ndim == 2
+
+    @classmethod
+    def stack(cls, models: Sequence[NominalModel]) -> NominalModel:
+        """One model per env: coefficients ``(n, 12)``, Coulomb levels ``(n, 2)`` (env ``i`` is ``models[i]``)."""
+        if not models or any(m.coefficients.ndim != 1 for m in models):
+            raise ValueError("NominalModel.stack needs a non-empty list of single (12-coefficient) models")
+        coulomb = np.array([np.broadcast_to(m.coulomb, (2,)) for m in models])
+        sources = sorted({m.source for m in models})
+        return cls(
+            np.array([m.coefficients for m in models]),
+            coulomb if np.any(coulomb) else (0.0, 0.0),
+            source=sources[0] if len(sources) == 1 else "per-env",
+        )
 
     @classmethod
     def from_arm_model(cls, model: ArmModel, source: str = "ArmModel") -> NominalModel:
@@ -304,6 +341,99 @@ def resolve_model(model: Any, env: Any, name: str, required: bool = False) -> No
         f"model must be None, an ArmModel, an ArmParams, a path to a JSON coefficient file or 'true'; "
         f"got {type(model).__name__}"
     )
+
+
+# ---------------------------------------------------------------------------------------------------------
+# per-env keyword values
+# ---------------------------------------------------------------------------------------------------------
+class PerEnv(tuple):  # type: ignore[type-arg]
+    """One value of a controller keyword per env (module docstring, "Per-env keyword values").
+
+    ``PerEnv([v0, v1, ...])``: env ``i`` gets ``v_i`` (any value the keyword accepts alone: a number, two numbers
+    per joint, a nominal model, ...). A plain list is not per env (``kp=[100, 200]`` is one gain per joint).
+
+    Raises:
+        ValueError: an empty sequence, or a string.
+    """
+
+    def __new__(cls, values: Sequence[Any]) -> PerEnv:
+        if isinstance(values, (str, bytes)) or not isinstance(values, (Sequence, np.ndarray)):
+            raise ValueError(f"PerEnv needs a sequence of values, one per env; got {values!r}")
+        if len(values) == 0:
+            raise ValueError("PerEnv needs at least one value (one per env)")
+        return super().__new__(cls, tuple(values))
+
+    def __repr__(self) -> str:
+        return f"PerEnv({list(self)!r})"
+
+
+def per_env_size(law: str, allowed: Sequence[str], values: Mapping[str, Any], num_envs: int | None) -> int | None:
+    """The number of envs of the :class:`PerEnv` values among ``values`` (keyword -> value), or None if none.
+
+    Raises:
+        ValueError: a per-env value for a keyword not in ``allowed`` (the message lists them), per-env values of
+            different lengths, or a length different from the VecEnv's ``num_envs``.
+    """
+    per = {k: v for k, v in values.items() if isinstance(v, PerEnv)}
+    if not per:
+        return None
+    bad = [k for k in per if k not in allowed]
+    if bad:
+        ok = ", ".join(allowed) if allowed else "none"
+        raise ValueError(f"{law}: keyword {bad[0]!r} cannot take per-env values (PerEnv); per-env keywords: {ok}")
+    sizes = {k: len(v) for k, v in per.items()}
+    n = next(iter(sizes.values()))
+    if any(s != n for s in sizes.values()):
+        raise ValueError(f"{law}: per-env values must all have one value per env; got lengths {sizes}")
+    if num_envs is not None and n != num_envs:
+        raise ValueError(f"{law}: per-env values have {n} entries {sizes} but the VecEnv has num_envs = {num_envs}")
+    return n
+
+
+def per_env_split(values: Mapping[str, Any], n: int) -> list[dict[str, Any]]:
+    """``values`` for each of ``n`` envs: a :class:`PerEnv` value gives its ``i``-th entry, the rest repeat."""
+    return [{k: (v[i] if isinstance(v, PerEnv) else v) for k, v in values.items()} for i in range(n)]
+
+
+def gain_array(name: str, value: Any, positive: bool = True, allow_zero: bool = False) -> NDArray[np.float64]:
+    """:func:`gain_vector` of a value or of each entry of a :class:`PerEnv` value: shape (2,) or (n, 2)."""
+    if isinstance(value, PerEnv):
+        return np.array([gain_vector(name, v, positive, allow_zero) for v in value])
+    return gain_vector(name, value, positive, allow_zero)
+
+
+def scalar_array(name: str, value: Any, allow_zero: bool = False) -> float | NDArray[np.float64]:
+    """:func:`positive_scalar` of a value, or of each entry of a :class:`PerEnv` value: a float or shape (n, 1)
+    (a column that broadcasts over the per-env rows of the laws' state arrays)."""
+    if isinstance(value, PerEnv):
+        return np.array([[positive_scalar(name, v, allow_zero)] for v in value])
+    return positive_scalar(name, value, allow_zero)
+
+
+def resolve_models(model: Any, env: Any, name: str, required: bool = False) -> NominalModel | None:
+    """:func:`resolve_model`, also for a :class:`PerEnv` value: each entry resolved alone (``"true"`` is that
+    env's own true arm, read with ``get_attr("model")`` on a VecEnv) and stacked with :meth:`NominalModel.stack`."""
+    if not isinstance(model, PerEnv):
+        return resolve_model(model, env, name, required)
+    vec = _is_vec_env(env)
+    trues: list[Any] | None = None
+    out = []
+    for i, m in enumerate(model):
+        if isinstance(m, str) and m == "true":
+            if trues is None:
+                trues = _get(env, "model", vec)
+            true = trues[i] if vec else trues[0]
+            if not isinstance(true, ArmModel):
+                raise TypeError(f"env.unwrapped.model must be an ArmModel for model='true', got {type(true).__name__}")
+            out.append(NominalModel.from_arm_model(true, source="true"))
+        else:
+            r = resolve_model(m, env, name, required)
+            if r is None:
+                raise ValueError(f"{name}: model=PerEnv([...]) entry {i} is None; every env needs a model")
+            if r.per_env:
+                raise ValueError(f"{name}: model=PerEnv([...]) entry {i} is itself a per-env model")
+            out.append(r)
+    return NominalModel.stack(out)
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -453,6 +583,8 @@ class Controller:
 
     #: name used by :func:`policies.make`.
     name: ClassVar[str] = "controller"
+    #: keywords that accept :class:`PerEnv` values (one per env).
+    per_env_keywords: ClassVar[tuple[str, ...]] = ()
 
     def __init__(self, env: Any) -> None:
         spec = read_env(env)
@@ -485,6 +617,18 @@ class Controller:
         self._tau_cmd: NDArray = nan
         #: problems found by the construction-time stability check (see the module docstring); empty if none
         self.stability_problems: list[str] = []
+        #: number of envs fixed by per-env keyword values (:meth:`_bind_per_env`), or None
+        self.per_env_n: int | None = None
+
+    def _bind_per_env(self, **values: Any) -> int | None:
+        """Check the :class:`PerEnv` values among this construction's keywords (:func:`per_env_size`) and fix the
+        batch size to their length; returns it (None without per-env values). Call it before using the values."""
+        n = per_env_size(self.name, self.per_env_keywords, values, self.spec.num_envs)
+        tm = self.spec.tau_max
+        if n is not None and tm.ndim == 2 and tm.shape[0] != n:
+            raise ValueError(f"{self.name}: per-env values have {n} entries but tau_max has {tm.shape[0]} rows")
+        self.per_env_n = n
+        return n
 
     # -- public API -------------------------------------------------------------------------------
     def __repr__(self) -> str:
@@ -534,6 +678,11 @@ class Controller:
         n = self._n if n_envs is None else int(n_envs)
         if n < 0:
             raise ValueError(f"n_envs must be >= 0, got {n_envs!r}")
+        if self.per_env_n is not None and n not in (0, self.per_env_n):
+            raise ValueError(
+                f"this controller was built with per-env keyword values for {self.per_env_n} envs; it cannot control "
+                f"a batch of {n}"
+            )
         tm = self.spec.tau_max
         if tm.ndim == 2 and n not in (0, tm.shape[0]):
             raise ValueError(

@@ -169,7 +169,8 @@ class LumpedModel:
         coefficients: ``(12,)`` or ``(n, 12)`` values in the order of :data:`COEFFICIENTS` [kg m^2, N m s/rad]. A
             float64 array is kept by reference (not copied) when ``copy=False``, so an adaptive law can update its
             per-env estimates in place and evaluate them through this object.
-        coulomb: Coulomb friction levels per joint [N m] (default zero: the paper's model), applied as
+        coulomb: Coulomb friction levels per joint [N m], (2,) or (n, 2) with ``(n, 12)`` coefficients (default
+            zero: the paper's model), applied as
             ``coulomb * tanh(qd / COULOMB_SMOOTHING)``.
         copy: copy ``coefficients`` (default True).
 
@@ -189,14 +190,19 @@ class LumpedModel:
                 f"shape {p.shape}: {coefficients!r}"
             )
         try:
-            fc = np.asarray(coulomb, dtype=np.float64).reshape(-1)
+            fc = np.array(coulomb, dtype=np.float64)
+            fc = fc.reshape(-1) if fc.ndim < 2 else fc
         except (TypeError, ValueError):
             fc = np.array([np.nan])
-        if fc.shape != (2,) or not np.all(np.isfinite(fc)) or np.any(fc < 0):
-            raise ValueError(f"coulomb must be two finite non-negative levels [N m], got {coulomb!r}")
+        shape_ok = fc.shape == (2,) or (p.ndim == 2 and fc.shape == (p.shape[0], 2))
+        if not shape_ok or not np.all(np.isfinite(fc)) or np.any(fc < 0):
+            raise ValueError(
+                f"coulomb must be two finite non-negative levels [N m] (or (n, 2), one pair per coefficient set), "
+                f"got {coulomb!r}"
+            )
         self.coefficients: NDArray[np.float64] = p
         self.coulomb: NDArray[np.float64] = fc
-        self._has_coulomb = bool(fc[0] or fc[1])
+        self._has_coulomb = bool(np.any(fc))
 
     def __repr__(self) -> str:
         if self.coefficients.ndim == 1:
