@@ -39,6 +39,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "train": ("eval.training", "train a residual RL agent on top of a controller"),
     "report": ("eval.cli:REPORT", "rewrite the generated tables of the docs from run folders"),
     "soak": ("eval.soak", "long run of every controller on every scenario: bounded, finite, error not growing"),
+    "sweep": ("eval.cli:SWEEP", "run a sweep spec (grids/draws of gains, scenario keys, seeds) in chunks on Ray"),
 }
 
 #: Most seeds per policy ``compare`` accepts (a typo such as --seeds 1000000 would otherwise run for days).
@@ -508,6 +509,106 @@ def run_report(args: argparse.Namespace) -> int:
 
 
 REPORT = SimpleNamespace(add_arguments=_report_arguments, run=run_report)
+
+
+# -- sweep -----------------------------------------------------------------------------------------
+#: Choices of ``sweep --engine`` (``eval.sweep.engine.ENGINES``; repeated here to keep imports lazy).
+SWEEP_ENGINES: tuple[str, ...] = ("ray", "process", "serial")
+
+
+def _sweep_arguments(p: argparse.ArgumentParser) -> None:
+    p.description = (
+        "Run a sweep spec (TOML: grids and random draws over controller keywords, scenario keys and seeds; the "
+        "format is described in the docstring of eval.sweep.spec) as chunks of lockstep batches, on an embedded "
+        "Ray (default), an existing Ray cluster (--address), local processes or in this process. Writes "
+        "DIR/results.parquet and results.csv (one row per episode: configuration columns, every metric), "
+        "summary.csv/.md, figures/ and sweep.json; finished chunks (DIR/chunks/) are kept across Ctrl-C and "
+        "failures and never recomputed by --resume. Needs pandas and pyarrow, and Ray for the default engine: "
+        'pip install -e ".[sweep]".'
+    )
+    p.add_argument("spec", metavar="SPEC", help="the sweep spec: a .toml or .json file")
+    p.add_argument(
+        "--out",
+        required=True,
+        metavar="DIR",
+        help="output folder; one that already holds a sweep (sweep.json) is refused unless --resume, one another "
+        "rfac-bench process is writing to is refused (locked)",
+    )
+    p.add_argument(
+        "--jobs",
+        type=int,
+        default=None,
+        metavar="N",
+        help="CPUs of the embedded Ray or processes of the pool (default: all CPUs); with --address the most "
+        "chunks in flight (default: the cluster's CPUs)",
+    )
+    p.add_argument(
+        "--address",
+        default=None,
+        metavar="ADDR",
+        help="run on an existing Ray cluster: HOST:PORT (the head's address, as 'ray start --head' prints), "
+        "ray://HOST:PORT (Ray Client) or auto; every node needs the same rfac-gym installed",
+    )
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue the sweep in --out (same spec: its digest must match): only configurations without a "
+        "finished chunk run",
+    )
+    p.add_argument(
+        "--engine",
+        choices=SWEEP_ENGINES,
+        default=None,
+        help="ray (default when installed), process (a local process pool; the default without Ray) or serial "
+        "(in this process)",
+    )
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def run_sweep_command(args: argparse.Namespace) -> int:
+    """``rfac-bench sweep``: :func:`eval.sweep.engine.run_sweep`, then one line per output and the exit code."""
+    if args.jobs is not None and args.jobs < 1:
+        raise UsageError(f"--jobs must be an integer >= 1 (CPUs / parallel chunks), got {args.jobs}")
+    from .sweep.engine import run_sweep
+
+    try:
+        result = run_sweep(
+            args.spec,
+            args.out,
+            jobs=args.jobs,
+            address=args.address,
+            resume=args.resume,
+            engine=args.engine,
+            progress=not args.no_progress,
+        )
+    except KeyboardInterrupt:
+        print(
+            f"\ninterrupted: finished chunks are saved in {args.out}/chunks; rerun the same command with --resume "
+            "to continue",
+            file=sys.stderr,
+        )
+        return 130
+    c = result.info.get("counts", {})
+    print(
+        f"rfac-bench sweep: {result.info.get('name')}: {c.get('rows', 0)} of {c.get('configs', 0)} episodes in "
+        f"{result.path} ({c.get('resumed', 0)} from earlier runs, {c.get('computed', 0)} now; engine "
+        f"{result.info.get('engine')}, {result.info.get('wall_s', 0.0):.1f} s)"
+    )
+    print("wrote " + ", ".join(str(result.path / f) for f in result.info.get("files", [])))
+    if len(result.failed):
+        print(
+            f"{len(result.failed)} episode(s) FAILED (their traceback is in the error column of results.csv)",
+            file=sys.stderr,
+        )
+    if result.missing:
+        print(
+            f"{len(result.missing)} episode(s) have no result (their chunk failed); rerun with --resume to run them",
+            file=sys.stderr,
+        )
+    return result.exit_code
+
+
+SWEEP = SimpleNamespace(add_arguments=_sweep_arguments, run=run_sweep_command)
 
 
 # -- main ------------------------------------------------------------------------------------------

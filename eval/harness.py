@@ -382,14 +382,6 @@ def _estimate(policy: Any, attr: str) -> Any:
     return a[:2] if a.size >= 2 else None
 
 
-def _coefficient_law(pol: Any) -> Any:
-    """The law (the policy or a hybrid's ``base``) that estimates the 12 coefficients itself, or None."""
-    for obj in (pol, getattr(pol, "base", None)):
-        if obj is not None and getattr(obj, "identifies_coefficients", False):
-            return obj
-    return None
-
-
 def _episode_identification(
     pol: Any, u: Any, scen: Scenario, n: int, phi_hat0: Any, no_reference_term: bool
 ) -> EpisodeIdentification | None:
@@ -403,7 +395,9 @@ def _episode_identification(
     true = u.model.coefficients()
     dt = float(u.dt)
     every = max(1, int(round(IDENT_RECORD_S / dt)))
-    law = _coefficient_law(pol)
+    from policies.batch import coefficient_law
+
+    law = coefficient_law(pol)
     if law is not None:
         from rfac_gym.lumped import COEFFICIENTS
 
@@ -454,34 +448,11 @@ def run_episode(
             except TypeError:
                 pass
         n = int(getattr(u, "n_steps", round(u.duration / u.dt)))
-        nan2 = np.full((n, 2), np.nan)
         rec = {
-            k: (
-                np.full(n, np.nan)
-                if k in ("t", "ee_error", "reward", "compute_s")
-                else (np.zeros((n, 2), dtype=bool) if k == "saturated" else nan2.copy())
-            )
-            for k in (
-                "t",
-                "q",
-                "qd",
-                "ee",
-                "ee_d",
-                "ee_error",
-                "q_error",
-                "action",
-                "tau",
-                "current",
-                "saturated",
-                "phi",
-                "phi_hat",
-                "model_term",
-                "model_term_ref",
-                "tau_cmd",
-                "tau_disturbance",
-                "reward",
-                "compute_s",
-            )
+            k: np.full(n, np.nan)
+            if k in SCALAR_STEP_FIELDS
+            else (np.zeros((n, 2), dtype=bool) if k == "saturated" else np.full((n, 2), np.nan))
+            for k in STEP_FIELDS
         }
         t_a, q_a, qd_a, ee_a, eed_a = rec["t"], rec["q"], rec["qd"], rec["ee"], rec["ee_d"]
         eee_a, qe_a, act_a, tau_a, cur_a = rec["ee_error"], rec["q_error"], rec["action"], rec["tau"], rec["current"]
@@ -557,63 +528,115 @@ def run_episode(
                 break
         steps = k + 1
         data = {key: arr[:steps] for key, arr in rec.items()}
-        ident_summary = None
-        if ident is not None:
-            ident_summary = ident.finish(steps, data["t"])
-            data["ident_rel_err"] = ident.rel_err[:steps]
-        from rfac_gym.trajectories import evaluate_trajectory
-
-        q_d, qd_d, _ = evaluate_trajectory(u.trajectory, data["t"])
-        data["q_d"], data["qd_d"] = q_d, qd_d
-        transient = scen.transient
-        if transient >= scen.duration:
-            warnings.warn(
-                f"scenario {scen.name!r}: the after-transient window is empty (transient {transient:.4g} s >= "
-                f"duration {scen.duration:.4g} s); after-transient metrics are NaN. Set [metrics] transient.",
-                RuntimeWarning,
-                stacklevel=2,
-            )
-        final = scen.period if scen.period is not None else 1.0
-        metrics = episode_metrics(
-            data["t"],
-            data["ee_error"],
-            data["q_error"],
-            data["phi"],
-            data["phi_hat"],
-            data["current"],
-            data["saturated"],
-            data["compute_s"],
-            transient=transient,
-            final_window=final,
-            diverged=diverged,
-            model_term=data["model_term"],
-            model_term_ref=data["model_term_ref"],
-            identification=ident_summary,
-        )
-        meta = {
-            "i_max": u.i_max,
-            "tau_max": u.tau_max,
-            "dt": u.dt,
-            "period": u.period,
-            "q0": info0["q"],
-            "ee0": info0["ee"],
-            "ee_d0": info0["ee_d"],
-            "diverged": diverged,
-            "transient": transient,
-            "policy": label,
-            "seed": int(seed),
-            "scenario": scen.name,
-            "has_phi_hat": bool(np.any(np.isfinite(data["phi_hat"]))),
-            "ident_mode": None if ident is None else ident.mode,
-            "ident_true": None if ident is None else ident.true.tolist(),
-            "ident_identifiable": None if ident_summary is None else ident_summary["identifiable"].tolist(),
-        }
-        trace = Trace(data=data, meta=meta) if keep_trace else None
+        info0_single = {key: info0[key] for key in ("q", "ee", "ee_d")}
+        result = finish_episode(data, scen, u, info0_single, ident, diverged, label, int(seed), keep_trace)
     finally:
         env.close()
-    return EpisodeResult(
-        policy=label, seed=int(seed), metrics=metrics, steps=steps, wall_s=time.perf_counter() - start, trace=trace
+    result.wall_s = time.perf_counter() - start
+    return result
+
+
+#: Per-step fields every episode records (shape (steps,) or (steps, 2)); the trace adds ``q_d``, ``qd_d`` and
+#: ``ident_rel_err``.
+STEP_FIELDS: tuple[str, ...] = (
+    "t",
+    "q",
+    "qd",
+    "ee",
+    "ee_d",
+    "ee_error",
+    "q_error",
+    "action",
+    "tau",
+    "current",
+    "saturated",
+    "phi",
+    "phi_hat",
+    "model_term",
+    "model_term_ref",
+    "tau_cmd",
+    "tau_disturbance",
+    "reward",
+    "compute_s",
+)
+#: The fields of :data:`STEP_FIELDS` that are one number per step (the rest are per joint).
+SCALAR_STEP_FIELDS: tuple[str, ...] = ("t", "ee_error", "reward", "compute_s")
+
+
+def finish_episode(
+    data: dict[str, Any],
+    scen: Scenario,
+    arm_env: Any,
+    info0: Mapping[str, Any],
+    ident: EpisodeIdentification | None,
+    diverged: bool,
+    label: str,
+    seed: int,
+    keep_trace: bool,
+) -> EpisodeResult:
+    """Metrics and trace of one recorded episode (shared by :func:`run_episode` and :mod:`eval.lockstep`).
+
+    Args:
+        data: every field of :data:`STEP_FIELDS` for the steps run (arrays of length ``steps``).
+        scen: the episode's scenario; arm_env: its ``RFACArm2Env`` (reads ``dt``, ``i_max``, ``tau_max``,
+            ``period``, ``trajectory``); info0: the reset info (``q``, ``ee``, ``ee_d``); ident: the online
+            identification fed during the episode, or None; diverged: the episode ended on divergence.
+    """
+    u = arm_env
+    steps = int(len(data["t"]))
+    ident_summary = None
+    if ident is not None:
+        ident_summary = ident.finish(steps, data["t"])
+        data["ident_rel_err"] = ident.rel_err[:steps]
+    from rfac_gym.trajectories import evaluate_trajectory
+
+    q_d, qd_d, _ = evaluate_trajectory(u.trajectory, data["t"])
+    data["q_d"], data["qd_d"] = q_d, qd_d
+    transient = scen.transient
+    if transient >= scen.duration:
+        warnings.warn(
+            f"scenario {scen.name!r}: the after-transient window is empty (transient {transient:.4g} s >= "
+            f"duration {scen.duration:.4g} s); after-transient metrics are NaN. Set [metrics] transient.",
+            RuntimeWarning,
+            stacklevel=2,
+        )
+    final = scen.period if scen.period is not None else 1.0
+    metrics = episode_metrics(
+        data["t"],
+        data["ee_error"],
+        data["q_error"],
+        data["phi"],
+        data["phi_hat"],
+        data["current"],
+        data["saturated"],
+        data["compute_s"],
+        transient=transient,
+        final_window=final,
+        diverged=diverged,
+        model_term=data["model_term"],
+        model_term_ref=data["model_term_ref"],
+        identification=ident_summary,
     )
+    meta = {
+        "i_max": u.i_max,
+        "tau_max": u.tau_max,
+        "dt": u.dt,
+        "period": u.period,
+        "q0": info0["q"],
+        "ee0": info0["ee"],
+        "ee_d0": info0["ee_d"],
+        "diverged": diverged,
+        "transient": transient,
+        "policy": label,
+        "seed": seed,
+        "scenario": scen.name,
+        "has_phi_hat": bool(np.any(np.isfinite(data["phi_hat"]))),
+        "ident_mode": None if ident is None else ident.mode,
+        "ident_true": None if ident is None else ident.true.tolist(),
+        "ident_identifiable": None if ident_summary is None else ident_summary["identifiable"].tolist(),
+    }
+    trace = Trace(data=data, meta=meta) if keep_trace else None
+    return EpisodeResult(policy=label, seed=seed, metrics=metrics, steps=steps, wall_s=0.0, trace=trace)
 
 
 def _label(policy: Any) -> str:

@@ -29,6 +29,9 @@ model_tilde_rms                  (2,)     RMS of the law's own model-term mismat
                                           term has no true counterpart (NaN: no model term)
 current_peak_a                   (2,)     peak ``|i|`` over the whole episode [A]
 current_rms_a                    (2,)     RMS current over the whole episode [A]
+current_chatter_a                scalar   current chatter after the transient: RMS over the steps of the norm of the
+                                          change of the current vector from one control step to the next,
+                                          ``sqrt(mean_k |i_k - i_(k-1)|^2)`` [A] (the control effort noise excites)
 saturation_fraction              scalar   fraction of steps with at least one saturated motor [-]
 compute_us                       scalar   mean wall time of one ``predict`` call [us]
 diverged                         scalar   1.0 if the simulation diverged (episode cut short), else 0.0
@@ -90,6 +93,7 @@ __all__ = [
     "episode_metrics",
     "aggregate",
     "rms",
+    "current_chatter",
     "t_quantile",
     "mean_interval",
     "resolve_transient",
@@ -113,6 +117,7 @@ METRICS: dict[str, tuple[tuple[int, ...], str, str]] = {
     "model_tilde_rms": ((2,), "N m", "RMS of the law's own model-term mismatch after the transient (Fig. 8)"),
     "current_peak_a": ((2,), "A", "peak |current| over the whole episode"),
     "current_rms_a": ((2,), "A", "RMS current over the whole episode"),
+    "current_chatter_a": ((), "A", "RMS step-to-step change of the current vector after the transient"),
     "saturation_fraction": ((), "-", "fraction of steps with a saturated motor"),
     "compute_us": ((), "us", "mean wall time of one predict call"),
     "diverged": ((), "-", "1 if the simulation diverged, else 0"),
@@ -183,6 +188,19 @@ def resolve_transient(transient: float | str | None, period: float | None, durat
             stacklevel=2,
         )
     return value
+
+
+def current_chatter(current: ArrayLike, mask: ArrayLike | None = None) -> float:
+    """``sqrt(mean_k |i_k - i_(k-1)|^2)`` [A] over the steps ``k >= 1`` where ``mask[k]`` is true (default all):
+    the RMS of the step-to-step change of the current vector (``current`` ``(T, 2)`` [A]); NaN without two samples."""
+    cur = np.asarray(current, dtype=np.float64).reshape(-1, 2)
+    if cur.shape[0] < 2:
+        return math.nan
+    d = np.diff(cur, axis=0)
+    sel = d if mask is None else d[np.asarray(mask, dtype=bool).reshape(-1)[1:]]
+    if sel.shape[0] == 0:
+        return math.nan
+    return float(np.sqrt(np.mean(np.sum(sel * sel, axis=1))))
 
 
 def episode_metrics(
@@ -291,6 +309,7 @@ def episode_metrics(
         "model_tilde_rms": model_rms,
         "current_peak_a": vec(_max_abs(cur)),
         "current_rms_a": vec(rms(cur)),
+        "current_chatter_a": current_chatter(cur, w),
         "saturation_fraction": float(np.mean(np.any(sat, axis=1))) if n else math.nan,
         "compute_us": float(1e6 * np.mean(cs)) if n else math.nan,
         "diverged": 1.0 if diverged else 0.0,

@@ -150,6 +150,8 @@ def _is_vec_env(env: Any) -> bool:
     ``SyncVectorEnv``, ``AsyncVectorEnv`` and :class:`rfac_gym.vector.RFACArm2VectorEnv` have)."""
     if not (hasattr(env, "get_attr") and hasattr(env, "num_envs")):
         return False
+    if getattr(env, "is_vector_env", False) is True:  # a view of some envs (policies.batch)
+        return True
     import gymnasium
 
     return hasattr(env, "step_async") or isinstance(env, gymnasium.vector.VectorEnv)
@@ -346,7 +348,7 @@ def resolve_model(model: Any, env: Any, name: str, required: bool = False) -> No
 # ---------------------------------------------------------------------------------------------------------
 # per-env keyword values
 # ---------------------------------------------------------------------------------------------------------
-class PerEnv(tuple):  # type: ignore[type-arg]
+class PerEnv(tuple[Any, ...]):
     """One value of a controller keyword per env (module docstring, "Per-env keyword values").
 
     ``PerEnv([v0, v1, ...])``: env ``i`` gets ``v_i`` (any value the keyword accepts alone: a number, two numbers

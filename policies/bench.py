@@ -15,7 +15,7 @@ import argparse
 import json
 import math
 import time
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from typing import Any
 
 import numpy as np
@@ -254,6 +254,44 @@ def _print_tracking(rows: list[dict[str, Any]]) -> None:
         )
 
 
+def step_floors(m: int = 20000, **env_kwargs: Any) -> tuple[Callable[[], float], Callable[[], float]]:
+    """Two timers of ``m`` control steps of one arm built with ``env_kwargs`` [s]: ``sim_step`` (``ArmSimulation.step``
+    + ``joint_state``, what the envs call per arm and step) and ``space_step`` (``substeps`` pymunk ``Space.step``
+    calls per control step, the physics alone). ``m / timer()`` is a per-arm floor in arm steps per second."""
+    from rfac_gym import RFACArm2Env
+    from rfac_gym.sim import ArmSimulation
+    from rfac_gym.sim import _lib as cp_lib
+
+    probe = RFACArm2Env(**env_kwargs)
+    sim = ArmSimulation(probe.arm)
+    dt, substeps = probe.dt, probe.substeps
+
+    def sim_step() -> float:
+        sim.reset()
+        t0 = time.perf_counter()
+        for _ in range(m):
+            sim.step(0.1, 0.1, dt, substeps, 0.0, 0.0)
+            sim.joint_state()
+        return time.perf_counter() - t0
+
+    def space_step() -> float:
+        sim.reset()
+        h = dt / substeps
+        if getattr(sim, "_fast", False):
+            step, space = cp_lib.cpSpaceStep, sim._cspace
+            t0 = time.perf_counter()
+            for _ in range(m):
+                step(space, h)
+        else:  # pragma: no cover - pymunk without the cffi fast path
+            step_py = sim.space.step
+            t0 = time.perf_counter()
+            for _ in range(m):
+                step_py(h)
+        return (time.perf_counter() - t0) * substeps
+
+    return sim_step, space_step
+
+
 def vector_steps_per_second(
     num_envs: tuple[int, ...] | list[int] = (1, 8, 64),
     controllers: tuple[str, ...] | list[str] = ("zero", "pd", "rfac"),
@@ -279,37 +317,10 @@ def vector_steps_per_second(
     import gymnasium as gym
 
     from rfac_gym import RFACArm2Env
-    from rfac_gym.sim import ArmSimulation
-    from rfac_gym.sim import _lib as cp_lib
     from rfac_gym.vector import RFACArm2VectorEnv
 
-    # floors, per arm and control step
-    probe = RFACArm2Env(**env_kwargs)
-    sim = ArmSimulation(probe.arm)
-    dt, substeps, m = probe.dt, probe.substeps, 20000
-
-    def sim_step() -> float:
-        sim.reset()
-        t0 = time.perf_counter()
-        for _ in range(m):
-            sim.step(0.1, 0.1, dt, substeps, 0.0, 0.0)
-            sim.joint_state()
-        return time.perf_counter() - t0
-
-    def space_step() -> float:
-        sim.reset()
-        h = dt / substeps
-        if getattr(sim, "_fast", False):
-            step, space = cp_lib.cpSpaceStep, sim._cspace
-            t0 = time.perf_counter()
-            for _ in range(m):
-                step(space, h)
-        else:  # pragma: no cover - pymunk without the cffi fast path
-            step_py = sim.space.step
-            t0 = time.perf_counter()
-            for _ in range(m):
-                step_py(h)
-        return (time.perf_counter() - t0) * substeps
+    m = 20000
+    sim_step, space_step = step_floors(m, **env_kwargs)
 
     rows: list[dict[str, Any]] = []
     for n in num_envs:

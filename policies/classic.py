@@ -6,32 +6,104 @@ Construction-time stability check (``check_stability``, :mod:`policies.base`): `
 ``Kv dt < 2 lambda_min(M)`` with ``lambda_min(M) = inertia_min`` (it has no model; default 0.08 kg m^2, the default
 arm's); ``ctc``'s velocity gain is ``M_hat Kv``, and with ``M = M_hat`` (all it knows) the bound
 ``eig(M^-1 M_hat Kv dt) < 2`` reduces to ``Kv dt < 2``.
+
+Per-env keyword values (:class:`policies.base.PerEnv`) are handled by the helpers here, shared with
+:mod:`policies.peers`: :func:`feedback_gains` / :func:`feedback` evaluate the PD term ``-Kp e - Kv e'`` with one gain
+set or one per env, :func:`env_value` / :func:`per_env_problems` run a law's single-configuration stability check
+for every env.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
-from rfac_gym.lumped import COEFFICIENTS
+from rfac_gym.lumped import COEFFICIENTS, LumpedModel
 from rfac_gym.model import ArmModel
 
 from .base import (
     DEFAULT_INERTIA_MIN,
     Controller,
     NominalModel,
-    gain_vector,
+    gain_array,
     guarded_inverse,
-    positive_scalar,
     report_stability,
-    resolve_model,
+    resolve_models,
+    scalar_array,
     stability_mode,
     velocity_loop_ratio,
 )
 
-__all__ = ["PD", "CTC"]
+__all__ = ["PD", "CTC", "feedback_gains", "feedback", "env_value", "per_env_problems"]
+
+
+# ---------------------------------------------------------------------------------------------------------
+# per-env helpers (shared with policies.peers)
+# ---------------------------------------------------------------------------------------------------------
+def feedback_gains(kp: NDArray, kv: NDArray, n: int | None) -> NDArray[np.float64]:
+    """The matrix ``K`` of the error feedback ``[e1, e2, e1', e2'] @ K = -Kp e - Kv e'`` (:func:`feedback`).
+
+    Args:
+        kp, kv: per-joint gains, (2,) or (n, 2) (one row per env).
+        n: None for one gain set (then ``kp``, ``kv`` must be (2,)), else the number of envs.
+
+    Returns:
+        ``K``, (4, 2), or one per env, (n, 4, 2).
+    """
+    K = np.zeros((4, 2) if n is None else (n, 4, 2))
+    K[..., [0, 1], [0, 1]] = -kp
+    K[..., [2, 3], [0, 1]] = -kv
+    return K
+
+
+def feedback(E: NDArray, K: NDArray) -> NDArray[np.float64]:
+    """``E @ K`` for the errors ``E = [e1, e2, e1', e2']`` (n, 4) and a matrix ``K`` (4, m), or per env (n, 4, m)
+    (env ``i``'s row times its own matrix): (n, m).
+
+    The per-env product is numpy's stacked matmul, which evaluates each env's row with the same kernel as a single
+    row times one matrix; so env ``i`` gets bit for bit what the controller built with its values alone computes (an
+    elementwise ``-kp e - kv e'`` rounds differently, and a last-bit difference flips float32 actions at ties).
+    """
+    if K.ndim == 2:
+        return E @ K
+    return np.matmul(E[:, None, :], K)[:, 0]
+
+
+def env_value(value: Any, i: int) -> Any:
+    """Env ``i``'s entry of a validated keyword value: row ``i`` of per-env gains (n, 2), the float of per-env scalars
+    (n, 1) (:func:`policies.base.scalar_array`), env ``i``'s model of a per-env :class:`NominalModel`; any other value
+    (one for every env) unchanged."""
+    if isinstance(value, NominalModel) and value.per_env:
+        coulomb = value.coulomb[i] if value.coulomb.ndim == 2 else value.coulomb
+        return NominalModel(value.coefficients[i], coulomb, value.source)
+    if isinstance(value, np.ndarray) and value.ndim == 2:
+        return float(value[i, 0]) if value.shape[1] == 1 else value[i]
+    return value
+
+
+def per_env_problems(n: int | None, check: Callable[..., list[str]], **values: Any) -> list[str]:
+    """``check(**values)`` (a law's stability check of one configuration); with ``n`` envs, ``check`` of every env's
+    values (:func:`env_value`), each problem prefixed with ``env i: ``."""
+    if n is None:
+        return check(**values)
+    return [f"env {i}: {p}" for i in range(n) for p in check(**{k: env_value(v, i) for k, v in values.items()})]
+
+
+# ---------------------------------------------------------------------------------------------------------
+# the laws
+# ---------------------------------------------------------------------------------------------------------
+def _pd_problems(kv: NDArray, dt: float, inertia_min: float) -> list[str]:
+    """``Kv dt / inertia_min < 2`` (the sampled velocity loop with ``M = inertia_min I``)."""
+    ratio = velocity_loop_ratio(kv, dt, None, inertia_min)
+    if ratio < 2.0:
+        return []
+    return [
+        f"Kv = {kv.tolist()} N m s/rad at dt = {dt:g} s with lambda_min(M) = inertia_min = {inertia_min:g} kg m^2: "
+        f"Kv dt / lambda_min(M) = {ratio:.3f}, the sampled velocity loop needs < 2"
+    ]
 
 
 class PD(Controller):
@@ -45,10 +117,13 @@ class PD(Controller):
             controller is made (module docstring).
         inertia_min: ``lambda_min(M)`` that check assumes [kg m^2] (default 0.08, the default arm's).
 
+    Per-env keywords: ``kp`` [N m/rad], ``kv`` [N m s/rad], ``inertia_min`` [kg m^2].
+
     Needs to know: nothing about the arm. ``phi_hat`` and ``model_term`` are NaN (no model).
     """
 
     name = "pd"
+    per_env_keywords = ("kp", "kv", "inertia_min")
 
     def __init__(
         self,
@@ -57,43 +132,51 @@ class PD(Controller):
         kp: Any = 100.0,
         kv: Any = 10.0,
         check_stability: Any = "warn",
-        inertia_min: float = DEFAULT_INERTIA_MIN,
+        inertia_min: Any = DEFAULT_INERTIA_MIN,
     ) -> None:
         super().__init__(env)
-        self.kp = gain_vector("kp", kp)
-        self.kv = gain_vector("kv", kv, allow_zero=True)
+        n = self._bind_per_env(kp=kp, kv=kv, check_stability=check_stability, inertia_min=inertia_min)
+        self.kp = gain_array("kp", kp)
+        self.kv = gain_array("kv", kv, allow_zero=True)
         self.check_stability = stability_mode(check_stability)
-        self.inertia_min = positive_scalar("inertia_min", inertia_min)
+        self.inertia_min = scalar_array("inertia_min", inertia_min)
         if self.check_stability != "off":
-            ratio = velocity_loop_ratio(self.kv, self.dt, None, self.inertia_min)
-            if ratio >= 2.0:
-                self.stability_problems = [
-                    f"Kv = {self.kv.tolist()} N m s/rad at dt = {self.dt:g} s with lambda_min(M) = inertia_min = "
-                    f"{self.inertia_min:g} kg m^2: Kv dt / lambda_min(M) = {ratio:.3f}, the sampled velocity loop "
-                    f"needs < 2"
-                ]
+            self.stability_problems = per_env_problems(
+                n, _pd_problems, kv=self.kv, dt=self.dt, inertia_min=self.inertia_min
+            )
             report_stability(self.name, self.stability_problems, self.check_stability)
-        # [e1, e2, e1', e2'] @ K = -Kp e - Kv e'; with one tau_max, [e, e'] @ [K, K / tau_max] = [tau, tau / tau_max]
-        self._K = np.zeros((4, 2))
-        self._K[[0, 1], [0, 1]] = -self.kp
-        self._K[[2, 3], [0, 1]] = -self.kv
-        self._KU = np.hstack([self._K, self._K * self._inv_tau_max]) if self._uniform_tau else None
+        # [e, e'] @ [K, K / tau_max] = [tau, tau / tau_max] in one product; with per-env gains or tau_max one (4, 4)
+        # matrix per env, applied as feedback() applies them (each env bit for bit its single-env product)
+        n_rows = n if n is not None or self._uniform_tau else self.tau_max.shape[0]
+        K = feedback_gains(self.kp, self.kv, n_rows)
+        inv = self._inv_tau_max if n_rows is None else np.broadcast_to(self._inv_tau_max, (n_rows, 2))[:, None, :]
+        self._KU = np.concatenate([K, K * inv], axis=-1)
 
     def _allocate(self, n: int) -> None:
         self._nan = np.full((n, 2), np.nan)
         self._phi_hat = self._model_term = self._nan
         self._E = np.zeros((n, 4))
         self._Y = np.zeros((n, 4))
+        self._E_rows, self._Y_rows = self._E[:, None, :], self._Y[:, None, :]  # (n, 1, 4) views for a per-env product
 
     def _act(self, obs: NDArray) -> NDArray[np.float32]:
-        if self._KU is None:
-            tau = self._error(obs) @ self._K
-            self._tau_cmd = tau
-            return self._action(tau)
         self._error(obs, out=self._E)
-        np.matmul(self._E, self._KU, out=self._Y)
+        if self._KU.ndim == 2:
+            np.matmul(self._E, self._KU, out=self._Y)
+        else:  # feedback()'s per-env product, into the buffer
+            np.matmul(self._E_rows, self._KU, out=self._Y_rows)
         self._tau_cmd = self._Y[:, 0:2]
         return self._clip_inplace(self._Y[:, 2:4])
+
+
+def _ctc_problems(kv: NDArray, dt: float) -> list[str]:
+    """``Kv dt < 2`` (the sampled velocity loop with ``M = M_hat``)."""
+    if np.max(kv) * dt < 2.0:
+        return []
+    return [
+        f"Kv = {kv.tolist()} 1/s at dt = {dt:g} s: Kv dt = {np.max(kv) * dt:.3g}, the sampled velocity loop needs "
+        f"eig(M^-1 M_hat Kv dt) < 2, i.e. Kv dt < 2 with M = M_hat"
+    ]
 
 
 class CTC(Controller):
@@ -112,12 +195,16 @@ class CTC(Controller):
         check_stability: ``"warn"`` (default), ``"raise"`` or ``"off"``: checks ``Kv dt < 2`` when the controller is
             made (module docstring).
 
+    Per-env keywords: ``model`` (one nominal model per env; ``"true"`` is that env's own arm), ``kp`` [1/s^2],
+    ``kv`` [1/s], ``m_min`` [kg m^2].
+
     Outputs: ``model_term = M_hat a_ref + N_hat + F_hat qd`` (the nominal inverse-dynamics torque);
     ``phi_hat = tau_applied - qdd_pred`` with ``qdd_pred = a_ref + M_hat^-1 (tau_applied - tau_cmd)`` the
     acceleration the nominal model predicts.
     """
 
     name = "ctc"
+    per_env_keywords = ("model", "kp", "kv", "m_min")
 
     def __init__(
         self,
@@ -126,40 +213,38 @@ class CTC(Controller):
         model: Any = None,
         kp: Any = 100.0,
         kv: Any = 10.0,
-        m_min: float = 1e-3,
+        m_min: Any = 1e-3,
         check_stability: Any = "warn",
     ) -> None:
         super().__init__(env)
-        self.model: NominalModel = resolve_model(model, env, "ctc", required=True)  # type: ignore[assignment]
-        self.kp = gain_vector("kp", kp)
-        self.kv = gain_vector("kv", kv, allow_zero=True)
-        self.m_min = positive_scalar("m_min", m_min)
+        n = self._bind_per_env(model=model, kp=kp, kv=kv, m_min=m_min, check_stability=check_stability)
+        self.model: NominalModel = resolve_models(model, env, "ctc", required=True)  # type: ignore[assignment]
+        self.kp = gain_array("kp", kp)
+        self.kv = gain_array("kv", kv, allow_zero=True)
+        self.m_min = scalar_array("m_min", m_min)
+        self._m_min = self.m_min if isinstance(self.m_min, float) else self.m_min[:, 0]  # against (n,) inertias
         self.check_stability = stability_mode(check_stability)
-        if self.check_stability != "off" and np.max(self.kv) * self.dt >= 2.0:
-            self.stability_problems = [
-                f"Kv = {self.kv.tolist()} 1/s at dt = {self.dt:g} s: Kv dt = {np.max(self.kv) * self.dt:.3g}, the "
-                f"sampled velocity loop needs eig(M^-1 M_hat Kv dt) < 2, i.e. Kv dt < 2 with M = M_hat"
-            ]
+        if self.check_stability != "off":
+            self.stability_problems = per_env_problems(n, _ctc_problems, kv=self.kv, dt=self.dt)
         report_stability(self.name, self.stability_problems, self.check_stability)
-        self._K = np.zeros((4, 2))
-        self._K[[0, 1], [0, 1]] = -self.kp
-        self._K[[2, 3], [0, 1]] = -self.kv
+        self._K = feedback_gains(self.kp, self.kv, n)
 
     def param_estimate(self) -> dict[str, NDArray] | None:
         if self._n == 0:
             return None
-        shape = () if self._single else (self._n,)
-        return {k: np.full(shape, v) for k, v in zip(COEFFICIENTS, self.model.coefficients)}
+        p = np.broadcast_to(self.model.coefficients, (self._n, len(COEFFICIENTS)))
+        return {k: np.array(p[0, j]) if self._single else p[:, j].copy() for j, k in enumerate(COEFFICIENTS)}
 
     def _act(self, obs: NDArray) -> NDArray[np.float32]:
         q, qd = obs[:, self._cq], obs[:, self._cqd]
-        a_ref = self._error(obs) @ self._K
+        a_ref = feedback(self._error(obs), self._K)
         a_ref += obs[:, self._cqdd_des]
         c, s = np.cos(q[:, 1]), np.sin(q[:, 1])
         tau = self.model.torque(q, qd, a_ref, (c, s))
         action, applied, delta = self._saturate(tau)
         if delta.any():
-            i11, i12, i22 = guarded_inverse(*self.model.mass_elements(c), self.m_min)
+            # (guarded_inverse broadcasts a per-env floor (n,) as it does the inertias; its annotation says float)
+            i11, i12, i22 = guarded_inverse(*self.model.mass_elements(c), self._m_min)  # type: ignore[arg-type]
             qdd_pred = a_ref.copy()
             qdd_pred[:, 0] += i11 * delta[:, 0] + i12 * delta[:, 1]
             qdd_pred[:, 1] += i12 * delta[:, 0] + i22 * delta[:, 1]
@@ -170,8 +255,15 @@ class CTC(Controller):
         self._last = (q, qd, a_ref)
         return action
 
-    def reference_model_term(self, model: ArmModel) -> NDArray | None:
+    def reference_model_term(self, model: ArmModel | LumpedModel) -> NDArray | None:
+        """``model_term`` re-evaluated with ``model``: an ``ArmModel``, or a ``LumpedModel`` with coefficients (12,) or
+        (n_envs, 12) (one true arm per env)."""
         if self._n == 0:
             return None
+        lumped = model.lumped if isinstance(model, ArmModel) else model
+        if lumped.coefficients.ndim == 2 and lumped.coefficients.shape[0] != self._n:
+            raise ValueError(
+                f"reference_model_term: {lumped.coefficients.shape[0]} coefficient sets for a batch of {self._n} envs"
+            )
         q, qd, a_ref = self._last
-        return self._view(model.lumped.torque(q, qd, a_ref))
+        return self._view(lumped.torque(q, qd, a_ref))

@@ -31,11 +31,19 @@ Christoffel-form regressor ``Y(q, qd, v, vd) p = M vd + C(q, qd) v + F v`` of :m
 (:func:`~rfac_gym.lumped.packed_regressor`; with ``v = qd, vd = qdd`` it is the regressor of eq. 8). The per-env
 estimates ``p_hat`` (n, 12) are evaluated through a :class:`~rfac_gym.lumped.LumpedModel` that holds them by
 reference.
+
+Per-env keyword values (:class:`policies.PerEnv`, :mod:`policies.base`). Each class lists its per-env keywords. A
+validated keyword is stored uniform (a float or a 1-D array: ``(2,)`` gains, ``(12,)`` coefficients) or per env with
+one row per env (``(n, 2)``, ``(n, 1)`` columns for scalars, ``(n, 12)``), so the step code is the same for both and
+broadcasting does the rest; gain matrices are ``(4, m)`` or ``(n, 4, m)`` (:func:`_times`). The nominal ``model`` is
+one model or a stacked one (:func:`policies.base.resolve_models`: ``"true"`` is each env's own arm), and ``p_hat(0)``
+is its row per env. Stability checks run per env (problems prefixed ``env i: ``).
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -51,13 +59,16 @@ from .base import (
     Controller,
     FiniteDifference,
     NominalModel,
+    PerEnv,
     check_cutoff,
+    gain_array,
     gain_vector,
     guarded_inverse,
     leak_factor,
-    positive_scalar,
+    per_env_split,
     report_stability,
-    resolve_model,
+    resolve_models,
+    scalar_array,
     stability_mode,
     velocity_loop_ratio,
 )
@@ -80,17 +91,106 @@ def _solve_guarded(inv: tuple[NDArray, NDArray, NDArray], r: NDArray) -> NDArray
     return out
 
 
-def _gamma(name: str, p2: Any, size: int) -> NDArray:
-    """Adaptation gain ``P2^-1`` from ``P2``: a positive scalar or ``size`` positive diagonal entries."""
-    return 1.0 / _radius(name, p2, size, what="(diagonal)")
+# ---------------------------------------------------------------------------------------------------------
+# per-env values: a validated keyword is uniform (a float or a 1-D array) or per env (2-D, one row per env:
+# (n, 2) gains, (n, 1) scalars, (n, 12) coefficients); gain matrices are (4, m) or (n, 4, m)
+# ---------------------------------------------------------------------------------------------------------
+def _row(x: Any, i: int) -> Any:
+    """Env ``i``'s value of a validated keyword (a uniform value is every env's)."""
+    return x[i] if np.ndim(x) == 2 else x
 
 
-def _initial_parameters(model: NominalModel | None) -> NDArray:
-    return np.zeros(12) if model is None else model.coefficients.copy()
+def _scalar(x: Any, i: int) -> float:
+    """Env ``i``'s value of a validated scalar keyword (a float, or per env an (n, 1) column)."""
+    return float(x[i, 0]) if np.ndim(x) == 2 else float(x)
+
+
+def _at(x: Any, mask: NDArray[np.bool_]) -> Any:
+    """The rows of the envs in ``mask`` of a per-env value (a uniform value unchanged)."""
+    return x[mask] if np.ndim(x) == 2 else x
+
+
+def _times(E: NDArray, K: NDArray) -> NDArray:
+    """``E @ K`` row by row: ``E`` (n, 4), ``K`` one matrix (4, m) or one per env (n, 4, m) -> (n, m)."""
+    if K.ndim == 2:
+        return E @ K
+    return np.matmul(E[:, None, :], K)[:, 0, :]
+
+
+def _pd_matrix(kp: NDArray, kv: NDArray) -> NDArray:
+    """``K`` with ``[e, e'] @ K = -Kp e - Kv e'``: (4, 2), or (n, 4, 2) if a gain is per env (n, 2)."""
+    K = np.zeros(np.broadcast_shapes(kp.shape, kv.shape)[:-1] + (4, 2))
+    K[..., [0, 1], [0, 1]] = -kp
+    K[..., [2, 3], [0, 1]] = -kv
+    return K
+
+
+def _sliding_matrix(lam: NDArray) -> NDArray:
+    """``S`` with ``[e, e'] @ S = s = e' + Lambda e``: (4, 2), or (n, 4, 2) for a per-env ``Lambda`` (n, 2)."""
+    S = np.zeros(lam.shape[:-1] + (4, 2))
+    S[..., [0, 1], [0, 1]] = lam
+    S[..., [2, 3], [0, 1]] = 1.0
+    return S
+
+
+def _lyapunov_p(kp: NDArray, kv: NDArray) -> NDArray:
+    """``P`` solving ``A^T P + P A = -I`` for the PD error dynamics ``A = [[0, I], [-Kp, -Kv]]`` (state ``[e, e']``):
+    (4, 4), or (n, 4, 4) if a gain is per env."""
+    if kp.ndim == 1 and kv.ndim == 1:
+        A = np.block([[np.zeros((2, 2)), np.eye(2)], [-np.diag(kp), -np.diag(kv)]])
+        return np.asarray(scipy.linalg.solve_continuous_lyapunov(A.T, -np.eye(4)))
+    n = np.broadcast_shapes(kp.shape, kv.shape)[0]
+    return np.array([_lyapunov_p(_row(kp, i), _row(kv, i)) for i in range(n)])
+
+
+def _row_values(*parts: tuple[Any, int]) -> NDArray:
+    """One value per row of a weight or gain table: each ``(value, count)`` gives ``count`` entries (a float or an
+    (n, 1) column repeated, or ``count`` values (count,) / (n, count)); (rows,), or (n, rows) if any part is per env."""
+    lead = next((np.shape(v)[:1] for v, _ in parts if np.ndim(v) == 2), ())
+    return np.concatenate([np.broadcast_to(np.asarray(v, dtype=np.float64), lead + (k,)) for v, k in parts], axis=-1)
+
+
+def _bound_array(name: str, value: Any, default: NDArray) -> NDArray:
+    """A per-joint bound (:func:`policies.base.gain_vector`), ``default`` (2,) or per env (n, 2) where None (for a
+    :class:`~policies.base.PerEnv` value: in the entries that are None, env ``i`` getting row ``i``)."""
+    if isinstance(value, PerEnv):
+        return np.array([_row(default, i) if v is None else gain_vector(name, v) for i, v in enumerate(value)])
+    return default.copy() if value is None else gain_vector(name, value)
+
+
+def _leak_factors(rate: Any, dt: float) -> Any:
+    """:func:`policies.base.leak_factor` of a rate (float) or of per-env rates ((n, 1) column)."""
+    if np.ndim(rate) == 0:
+        return leak_factor(float(rate), dt)
+    return np.array([[leak_factor(float(r), dt)] for r in np.ravel(rate)])
+
+
+def _env_model(model: NominalModel | None, i: int) -> NominalModel | None:
+    """Env ``i``'s nominal model (one model, or row ``i`` of a per-env stacked one)."""
+    if model is None or not model.per_env:
+        return model
+    coulomb = model.coulomb[i] if model.coulomb.ndim == 2 else model.coulomb
+    return NominalModel(model.coefficients[i], coulomb, model.source)
+
+
+def _env_problems(n: int | None, problems: Callable[[int], list[str]]) -> list[str]:
+    """The stability problems ``problems(i)`` of every env ``i`` prefixed ``env i: `` (per-env values), or those of
+    the one set of values (``problems(0)``, every value uniform) when ``n`` is None."""
+    if n is None:
+        return problems(0)
+    return [f"env {i}: {p}" for i in range(n) for p in problems(i)]
+
+
+def _as_lumped(model: ArmModel | LumpedModel) -> LumpedModel:
+    """The lumped model of an ``ArmModel``, or a ``LumpedModel`` ((12,) or (n, 12) coefficients: one arm per env)."""
+    return model.lumped if isinstance(model, ArmModel) else model
 
 
 def _radius(name: str, value: Any, size: int, what: str = "") -> NDArray:
-    """A projection radius (or any per-coefficient positive value): a positive number or ``size`` positive numbers."""
+    """A projection radius (or any per-coefficient positive value): a positive number or ``size`` positive numbers;
+    for a :class:`~policies.base.PerEnv` value one row per env, (n, size)."""
+    if isinstance(value, PerEnv):
+        return np.array([_radius(name, v, size, what) for v in value])
     try:
         arr = np.asarray(value, dtype=np.float64).reshape(-1)
     except (TypeError, ValueError):
@@ -103,9 +203,19 @@ def _radius(name: str, value: Any, size: int, what: str = "") -> NDArray:
     return arr
 
 
+def _gamma(name: str, p2: Any, size: int) -> NDArray:
+    """Adaptation gain ``P2^-1`` from ``P2``: a positive scalar or ``size`` positive diagonal entries (per env: rows)."""
+    return 1.0 / _radius(name, p2, size, what="(diagonal)")
+
+
+def _initial_parameters(model: NominalModel | None) -> NDArray:
+    return np.zeros(12) if model is None else model.coefficients.copy()
+
+
 def _kd_problems(kd: NDArray, lam: NDArray, dt: float, model: NominalModel | None, inertia_min: float) -> list[str]:
     """Slotine-Li / FAT: the velocity loop has gain ``K_D + M Lambda``; stable at ``dt`` only if every eigenvalue of
-    ``M^-1 K_D dt`` plus ``Lambda dt`` stays below 2 (module :mod:`policies.base`, ``docs/environment.md``)."""
+    ``M^-1 K_D dt`` plus ``Lambda dt`` stays below 2 (module :mod:`policies.base`, ``docs/environment.md``).
+    One env's values."""
     ratio = velocity_loop_ratio(kd, dt, model, inertia_min) + float(np.max(lam)) * dt
     if ratio < 2.0:
         return []
@@ -120,33 +230,63 @@ def _kd_problems(kd: NDArray, lam: NDArray, dt: float, model: NominalModel | Non
     ]
 
 
+def _p1_matrix(p1: Any, kp: NDArray, kv: NDArray) -> NDArray:
+    """The regressor law's ``P1`` (4, 4) for one env: ``"paper"``, ``"lyapunov"`` (for that env's gains) or an array."""
+    if isinstance(p1, str):
+        if p1 == "paper":
+            return PAPER_P1.copy()
+        if p1 == "lyapunov":
+            return _lyapunov_p(kp, kv)
+        raise ValueError(f"p1 must be 'paper', 'lyapunov' or a 4x4 array, got {p1!r}")
+    P1 = np.asarray(p1, dtype=np.float64)
+    if (
+        P1.shape != (4, 4)
+        or not np.all(np.isfinite(P1))
+        or not np.allclose(P1, P1.T)
+        or np.min(np.linalg.eigvalsh(P1)) <= 0
+    ):
+        raise ValueError(f"p1 must be a symmetric positive definite 4x4 array, got {p1!r}")
+    return P1
+
+
 class _ParametricAdaptive(Controller):
     """Shared state of the two regressor laws: ``p_hat`` per env (n, 12), its leakage and projection box."""
 
     #: the law estimates the 12 lumped coefficients itself (``param_estimate()``), scored by the harness
     identifies_coefficients = True
 
-    #: initial estimate ``p_hat(0)`` (12,); set by the subclass's ``__init__``
+    #: initial estimate ``p_hat(0)``, (12,) or per env (n, 12); set by the subclass's ``__init__``
     _p0: NDArray[np.float64]
-    #: ``dt P2^-1`` (12,); set by the subclass's ``__init__``
+    #: ``dt P2^-1``, (12,) or per env (n, 12); set by the subclass's ``__init__``
     _dt_gamma: NDArray[np.float64]
-    #: fraction of ``p_hat - p_0`` removed per saturated step (leakage); set by :meth:`_robust`
-    _leak: float = 0.0
+    #: fraction of ``p_hat - p_0`` removed per saturated step (leakage), a float or per env (n, 1); set by
+    #: :meth:`_robust`
+    _leak: Any = 0.0
+    #: some env leaks (``_leak > 0``)
+    _leaking: bool = False
 
     def _robust(self, p_radius: Any, leakage: Any) -> None:
         """Store the projection box ``p_0 +- p_radius`` and the leakage rate [1/s] (module docstring)."""
         self.p_radius = _radius("p_radius", p_radius, 12)
-        self.leakage = positive_scalar("leakage", leakage, allow_zero=True)
-        self._leak = leak_factor(self.leakage, self.dt)
+        self.leakage = scalar_array("leakage", leakage, allow_zero=True)
+        self._leak = _leak_factors(self.leakage, self.dt)
+        self._leaking = bool(np.any(self._leak > 0.0))
         self._lo = self._p0 - self.p_radius
         self._hi = self._p0 + self.p_radius
+
+    def _model_and_guard(self, env: Any, model: Any, m_min: Any, required: bool) -> None:
+        """The nominal model (one, or stacked per env), ``p_hat(0)`` from it, and the ``M_hat`` eigenvalue floor."""
+        self.model = resolve_models(model, env, self.name, required=required)
+        self._p0 = _initial_parameters(self.model)
+        self.m_min = scalar_array("m_min", m_min)
+        self._m_min: Any = self.m_min if np.ndim(self.m_min) == 0 else np.ravel(self.m_min)  # (n,) for the inverse
 
     def _allocate(self, n: int) -> None:
         self._p = np.zeros((n, 12))
         self._lm = LumpedModel(self._p, copy=False)  # evaluates the estimates in place
 
     def _start(self, obs: NDArray, mask: NDArray[np.bool_]) -> None:
-        self._p[mask] = self._p0
+        self._p[mask] = _at(self._p0, mask)
 
     def param_estimate(self) -> dict[str, NDArray] | None:
         if self._n == 0:
@@ -167,8 +307,8 @@ class _ParametricAdaptive(Controller):
             step[frozen] = 0.0
         p = self._p
         p -= step
-        if self._leak > 0.0 and sat.any():
-            p[sat] -= self._leak * (p[sat] - self._p0)
+        if self._leaking and sat.any():
+            p[sat] -= _at(self._leak, sat) * (p[sat] - _at(self._p0, sat))
         np.clip(p, self._lo, self._hi, out=p)
 
 
@@ -213,11 +353,17 @@ class RegressorAdaptive(_ParametricAdaptive):
 
     Anti-windup: conditional integration, leakage while saturated, projection (module docstring).
 
+    Per-env keywords: ``model`` (``p_hat(0)``; ``"true"`` is each env's own arm), ``kp`` [1/s^2], ``kv`` [1/s], ``p1``
+    [-] (``"lyapunov"`` solved for that env's gains), ``p2`` [-], ``m_min`` [kg m^2], ``p_radius`` [kg m^2, N m s/rad],
+    ``leakage`` [1/s]. Not per env: ``accel_cutoff`` (None or a cutoff changes the filter's structure),
+    ``check_stability``.
+
     Outputs: ``model_term = Y(q, qd, qdd) p_hat`` with the measured ``qdd`` (Figs. 4 a/c);
     ``phi_hat = tau_applied - qdd_pred``, ``qdd_pred = M_hat^-1 (tau_applied - N_hat - F_hat qd)``.
     """
 
     name = "regressor"
+    per_env_keywords = ("model", "kp", "kv", "p1", "p2", "m_min", "p_radius", "leakage")
     _freeze_fresh = True
 
     def __init__(
@@ -229,51 +375,56 @@ class RegressorAdaptive(_ParametricAdaptive):
         kv: Any = 10.0,
         p1: Any = "paper",
         p2: Any = 100.0,
-        m_min: float = 0.02,
+        m_min: Any = 0.02,
         accel_cutoff: float | None = None,
         p_radius: Any = 1.0,
-        leakage: float = 1.0,
+        leakage: Any = 1.0,
         check_stability: Any = "warn",
     ) -> None:
         super().__init__(env)
-        self.model = resolve_model(model, env, self.name, required=True)
-        self._p0 = _initial_parameters(self.model)
+        n = self._bind_per_env(
+            model=model,
+            kp=kp,
+            kv=kv,
+            p1=p1,
+            p2=p2,
+            m_min=m_min,
+            accel_cutoff=accel_cutoff,
+            p_radius=p_radius,
+            leakage=leakage,
+            check_stability=check_stability,
+        )
+        self._model_and_guard(env, model, m_min, required=True)
         self._robust(p_radius, leakage)
         self.check_stability = stability_mode(check_stability)
-        self.kp = gain_vector("kp", kp)
-        self.kv = gain_vector("kv", kv)
-        if isinstance(p1, str):
-            if p1 == "paper":
-                P1 = PAPER_P1.copy()
-            elif p1 == "lyapunov":
-                A = np.block([[np.zeros((2, 2)), np.eye(2)], [-np.diag(self.kp), -np.diag(self.kv)]])
-                P1 = scipy.linalg.solve_continuous_lyapunov(A.T, -np.eye(4))
-            else:
-                raise ValueError(f"p1 must be 'paper', 'lyapunov' or a 4x4 array, got {p1!r}")
+        self.kp = gain_array("kp", kp)
+        self.kv = gain_array("kv", kv)
+        if n is None:
+            self.P1 = _p1_matrix(p1, self.kp, self.kv)
         else:
-            P1 = np.asarray(p1, dtype=np.float64)
-            if (
-                P1.shape != (4, 4)
-                or not np.all(np.isfinite(P1))
-                or not np.allclose(P1, P1.T)
-                or np.min(np.linalg.eigvalsh(P1)) <= 0
-            ):
-                raise ValueError(f"p1 must be a symmetric positive definite 4x4 array, got {p1!r}")
-        self.P1 = P1
-        self._BtP1T = P1[2:4, :].T.copy()  # x @ this = (B^T P1 x)^T, shape (4, 2)
+            self.P1 = np.array(
+                [
+                    _p1_matrix(v["p1"], _row(self.kp, i), _row(self.kv, i))
+                    for i, v in enumerate(per_env_split({"p1": p1}, n))
+                ]
+            )
+        self._BtP1T = np.swapaxes(self.P1[..., 2:4, :], -1, -2).copy()  # x @ this = (B^T P1 x)^T, (4, 2) or (n, 4, 2)
         self.gamma = _gamma("p2", p2, 12)
         self._dt_gamma = self.dt * self.gamma
-        self.m_min = positive_scalar("m_min", m_min)
         self._fd = FiniteDifference(self.dt, accel_cutoff)
-        self._K = np.zeros((4, 2))
-        self._K[[0, 1], [0, 1]] = -self.kp
-        self._K[[2, 3], [0, 1]] = -self.kv
+        self._K = _pd_matrix(self.kp, self.kv)
         if self.check_stability != "off":
-            if np.max(self.kv) * self.dt >= 2.0:
-                self.stability_problems = [
-                    f"Kv = {self.kv.tolist()} 1/s at dt = {self.dt:g} s: Kv dt = {np.max(self.kv) * self.dt:.3g}, the "
+
+            def problems(i: int) -> list[str]:
+                kv_i = _row(self.kv, i)
+                if np.max(kv_i) * self.dt < 2.0:
+                    return []
+                return [
+                    f"Kv = {kv_i.tolist()} 1/s at dt = {self.dt:g} s: Kv dt = {np.max(kv_i) * self.dt:.3g}, the "
                     f"sampled velocity loop needs eig(M^-1 M_hat Kv dt) < 2, i.e. Kv dt < 2 with M = M_hat"
                 ]
+
+            self.stability_problems = _env_problems(n, problems)
             report_stability(self.name, self.stability_problems, self.check_stability)
 
     def _allocate(self, n: int) -> None:
@@ -287,7 +438,7 @@ class RegressorAdaptive(_ParametricAdaptive):
     def _act(self, obs: NDArray) -> NDArray[np.float32]:
         q, qd = obs[:, self._cq], obs[:, self._cqd]
         E = self._error(obs)
-        a_ref = E @ self._K
+        a_ref = _times(E, self._K)
         a_ref += obs[:, self._cqdd_des]
         c, s = np.cos(q[:, 1]), np.sin(q[:, 1])
         p = self._p
@@ -297,7 +448,7 @@ class RegressorAdaptive(_ParametricAdaptive):
         qdd = self._fd.update(qd)
         F = packed_regressor(c, s, qd, qd, qdd)
         m11, m12, m21, m22 = self._lm.mass_elements(c)
-        inv = guarded_inverse(m11, m12, m21, m22, self.m_min)
+        inv = guarded_inverse(m11, m12, m21, m22, self._m_min)
         # phi_hat from the model's acceleration prediction for the applied torque
         bias = tau.copy()
         bias[:, 0] -= m11 * a_ref[:, 0] + m12 * a_ref[:, 1]
@@ -306,16 +457,16 @@ class RegressorAdaptive(_ParametricAdaptive):
         self._model_term = apply_packed(F, p)
         self._tau_cmd = tau
         # eq. 13: p_hat' = -P2^-1 Y^T M_hat^-T B^T P1 x
-        w = _solve_guarded(inv, E @ self._BtP1T)
+        w = _solve_guarded(inv, _times(E, self._BtP1T))
         self._update(F * w[:, _ROW], delta)
         self._last = (c, s, qd, qdd if self._fd.beta == 1.0 else qdd.copy())  # obs is a private copy
         return action
 
-    def reference_model_term(self, model: ArmModel) -> NDArray | None:
+    def reference_model_term(self, model: ArmModel | LumpedModel) -> NDArray | None:
         if self._n == 0:
             return None
         c, s, qd, qdd = self._last
-        return self._view(apply_packed(packed_regressor(c, s, qd, qd, qdd), model.coefficients()))
+        return self._view(apply_packed(packed_regressor(c, s, qd, qd, qdd), _as_lumped(model).coefficients))
 
 
 class SlotineLi(_ParametricAdaptive):
@@ -356,11 +507,16 @@ class SlotineLi(_ParametricAdaptive):
 
     Anti-windup: conditional integration and projection (module docstring; leakage only if ``leakage > 0``).
 
+    Per-env keywords: ``model`` (``p_hat(0)``; ``"true"`` is each env's own arm; every entry needs a model), ``lam``
+    [1/s], ``kd`` [N m s/rad], ``p2`` [-], ``m_min`` [kg m^2], ``p_radius`` [kg m^2, N m s/rad], ``leakage`` [1/s],
+    ``inertia_min`` [kg m^2]. Not per env: ``check_stability``.
+
     Outputs: ``model_term = Y(q, qd, v, vd) p_hat`` (Fig. 5 a/c); ``phi_hat = tau_applied - qdd_pred`` with
     ``qdd_pred = M_hat^-1 (tau_applied - C_hat qd - F_hat qd)``.
     """
 
     name = "slotine-li"
+    per_env_keywords = ("model", "lam", "kd", "p2", "m_min", "p_radius", "leakage", "inertia_min")
 
     def __init__(
         self,
@@ -370,35 +526,50 @@ class SlotineLi(_ParametricAdaptive):
         lam: Any = 10.0,
         kd: Any = (200.0, 150.0),
         p2: Any = 1.0,
-        m_min: float = 0.02,
+        m_min: Any = 0.02,
         p_radius: Any = 1.0,
-        leakage: float = 0.0,
+        leakage: Any = 0.0,
         check_stability: Any = "warn",
-        inertia_min: float = DEFAULT_INERTIA_MIN,
+        inertia_min: Any = DEFAULT_INERTIA_MIN,
     ) -> None:
         super().__init__(env)
-        self.model = resolve_model(model, env, self.name)
-        self._p0 = _initial_parameters(self.model)
+        n = self._bind_per_env(
+            model=model,
+            lam=lam,
+            kd=kd,
+            p2=p2,
+            m_min=m_min,
+            p_radius=p_radius,
+            leakage=leakage,
+            check_stability=check_stability,
+            inertia_min=inertia_min,
+        )
+        self._model_and_guard(env, model, m_min, required=False)
         self._robust(p_radius, leakage)
-        self.lam = gain_vector("lam", lam)
-        self.kd = gain_vector("kd", kd)
+        self.lam = gain_array("lam", lam)
+        self.kd = gain_array("kd", kd)
         self.check_stability = stability_mode(check_stability)
-        self.inertia_min = positive_scalar("inertia_min", inertia_min)
+        self.inertia_min = scalar_array("inertia_min", inertia_min)
         if self.check_stability != "off":
-            self.stability_problems = _kd_problems(self.kd, self.lam, self.dt, self.model, self.inertia_min)
+            self.stability_problems = _env_problems(
+                n,
+                lambda i: _kd_problems(
+                    _row(self.kd, i),
+                    _row(self.lam, i),
+                    self.dt,
+                    _env_model(self.model, i),
+                    _scalar(self.inertia_min, i),
+                ),
+            )
             report_stability(self.name, self.stability_problems, self.check_stability)
         self.gamma = _gamma("p2", p2, 12)
         self._dt_gamma = self.dt * self.gamma
-        self.m_min = positive_scalar("m_min", m_min)
-        # [e, e'] @ _S = s ; @ _L = Lambda e ; @ _Ld = Lambda e'
-        self._S = np.zeros((4, 2))
-        self._S[[0, 1], [0, 1]] = self.lam
-        self._S[[2, 3], [0, 1]] = 1.0
+        self._S = _sliding_matrix(self.lam)  # [e, e'] @ _S = s
 
     def _act(self, obs: NDArray) -> NDArray[np.float32]:
         q, qd = obs[:, self._cq], obs[:, self._cqd]
         E = self._error(obs)
-        s_err = E @ self._S
+        s_err = _times(E, self._S)
         v = obs[:, self._cqd_des] - self.lam * E[:, 0:2]
         vd = obs[:, self._cqdd_des] - self.lam * E[:, 2:4]
         c, s = np.cos(q[:, 1]), np.sin(q[:, 1])
@@ -409,7 +580,7 @@ class SlotineLi(_ParametricAdaptive):
         action, applied, delta = self._saturate(tau)
         # phi_hat: qdd_pred = M_hat^-1 (tau_applied - N_hat - F_hat qd), N_hat = C_hat qd
         bias = self._lm.bias(q, qd, (c, s))
-        inv = guarded_inverse(*self._lm.mass_elements(c), self.m_min)
+        inv = guarded_inverse(*self._lm.mass_elements(c), self._m_min)
         self._phi_hat = applied - _solve_guarded(inv, applied - bias)
         self._model_term = model_term
         self._tau_cmd = tau
@@ -417,10 +588,10 @@ class SlotineLi(_ParametricAdaptive):
         self._last = F
         return action
 
-    def reference_model_term(self, model: ArmModel) -> NDArray | None:
+    def reference_model_term(self, model: ArmModel | LumpedModel) -> NDArray | None:
         if self._n == 0:
             return None
-        return self._view(apply_packed(self._last, model.coefficients()))
+        return self._view(apply_packed(self._last, _as_lumped(model).coefficients))
 
 
 FAT_VARIANTS: tuple[str, ...] = ("huang", "kai")
@@ -452,7 +623,9 @@ class FAT(Controller):
         env: the environment (reads ``period`` unless given).
         variant: ``"huang"`` or ``"kai"``.
         harmonics: H >= 0, the basis has ``2 H + 1`` functions (default 5).
-        period: basis period [s] (default: the env's trajectory period; required if the env has none).
+        period: basis period [s] (default: the env's trajectory period, each env's own for a VecEnv whose arms have
+            different periods, in which case the controller serves exactly that VecEnv's envs; required if the env
+            has none).
         lam, kd: ``Lambda`` [1/s] and ``K_D`` [N m s/rad] (huang; default 10 and (100, 75): half the paper's Slotine-Li
             ``K_D``, which exceeds the 1 kHz sampled-loop limit on this arm, see :class:`SlotineLi`).
         gamma_m, gamma_f, gamma_n: ``Q_M^-1, Q_F^-1, Q_N^-1`` (huang).
@@ -480,12 +653,36 @@ class FAT(Controller):
 
     Anti-windup: conditional integration, leakage while saturated, projection (module docstring).
 
+    Per-env keywords: ``period`` [s] (a None entry: that env's own), ``lam`` [1/s], ``kd`` [N m s/rad], ``gamma_m``,
+    ``gamma_f``, ``gamma_n``, ``gamma`` (the adaptation gains ``Q^-1`` of eqs. 17, 18), ``kp`` [1/s^2], ``kv`` [1/s], ``m_min`` [kg m^2], ``m_max`` [kg m^2], ``f_max`` [N m s/rad], ``n_max``
+    and ``psi_max`` [N m] (a None entry: that env's default from its ``tau_max``), ``leakage`` [1/s], ``inertia_min``
+    [kg m^2]. Not per env: ``variant``, ``harmonics`` (the basis size), ``check_stability``. With per-env periods
+    :meth:`basis` takes one time per env.
+
     Outputs: ``model_term = M_hat vd + F_hat v + N_hat`` (huang, Fig. 6 a/c) or ``psi_hat`` (kai);
     ``phi_hat = tau_applied - M_hat^-1 (tau_applied - N_hat - F_hat qd)`` (huang) or ``psi_hat`` (kai).
     ``param_estimate()`` gives the weights.
     """
 
     name = "fat"
+    per_env_keywords = (
+        "period",
+        "lam",
+        "kd",
+        "gamma_m",
+        "gamma_f",
+        "gamma_n",
+        "kp",
+        "kv",
+        "gamma",
+        "m_min",
+        "m_max",
+        "f_max",
+        "n_max",
+        "psi_max",
+        "leakage",
+        "inertia_min",
+    )
 
     def __init__(
         self,
@@ -493,25 +690,46 @@ class FAT(Controller):
         *,
         variant: str = "huang",
         harmonics: int = 5,
-        period: float | None = None,
+        period: Any = None,
         lam: Any = 10.0,
         kd: Any = (100.0, 75.0),
-        gamma_m: float = 5.0,
-        gamma_f: float = 5.0,
-        gamma_n: float = 100.0,
+        gamma_m: Any = 5.0,
+        gamma_f: Any = 5.0,
+        gamma_n: Any = 100.0,
         kp: Any = 100.0,
         kv: Any = 10.0,
-        gamma: float = 200.0,
-        m_min: float = 0.02,
-        m_max: float = 2.0,
-        f_max: float = 1.0,
+        gamma: Any = 200.0,
+        m_min: Any = 0.02,
+        m_max: Any = 2.0,
+        f_max: Any = 1.0,
         n_max: Any = None,
         psi_max: Any = None,
-        leakage: float = 1.0,
+        leakage: Any = 1.0,
         check_stability: Any = "warn",
-        inertia_min: float = DEFAULT_INERTIA_MIN,
+        inertia_min: Any = DEFAULT_INERTIA_MIN,
     ) -> None:
         super().__init__(env)
+        n = self._bind_per_env(
+            variant=variant,
+            harmonics=harmonics,
+            period=period,
+            lam=lam,
+            kd=kd,
+            gamma_m=gamma_m,
+            gamma_f=gamma_f,
+            gamma_n=gamma_n,
+            kp=kp,
+            kv=kv,
+            gamma=gamma,
+            m_min=m_min,
+            m_max=m_max,
+            f_max=f_max,
+            n_max=n_max,
+            psi_max=psi_max,
+            leakage=leakage,
+            check_stability=check_stability,
+            inertia_min=inertia_min,
+        )
         if variant not in FAT_VARIANTS:
             raise ValueError(f"variant must be one of {FAT_VARIANTS}, got {variant!r}")
         self.variant = variant
@@ -519,72 +737,91 @@ class FAT(Controller):
             raise ValueError(f"harmonics must be an integer >= 0, got {harmonics!r}")
         self.harmonics = int(harmonics)
         self.n_basis = 2 * self.harmonics + 1
-        if period is None:
-            period = self.period
-            if period is None:
-                raise ValueError(
-                    "fat needs the trajectory period for its Fourier basis: the env has none, pass period="
-                )
-        self.basis_period = positive_scalar("period", period)
+        self.basis_period = scalar_array("period", self._periods(env, period))
         if self.harmonics > 0:
-            check_cutoff("the highest basis frequency harmonics / period", self.harmonics / self.basis_period, self.dt)
+            for p in np.ravel(self.basis_period):
+                check_cutoff("the highest basis frequency harmonics / period", self.harmonics / p, self.dt)
         if self._ct is None:
             raise ValueError("fat needs the time 't' in the observation_layout")
-        self._omega = 2.0 * math.pi / self.basis_period
+        omega = 2.0 * math.pi / self.basis_period
+        self._omega: Any = omega if np.ndim(omega) == 0 else np.ravel(omega)  # (n,) per env
         self._k = np.arange(1, self.harmonics + 1, dtype=np.float64)
-        self.lam = gain_vector("lam", lam)
-        self.kd = gain_vector("kd", kd)
-        self.kp = gain_vector("kp", kp)
-        self.kv = gain_vector("kv", kv)
-        self.gamma_m = positive_scalar("gamma_m", gamma_m)
-        self.gamma_f = positive_scalar("gamma_f", gamma_f)
-        self.gamma_n = positive_scalar("gamma_n", gamma_n)
-        self.gamma = positive_scalar("gamma", gamma)
-        self.m_min = positive_scalar("m_min", m_min)
-        tau_max = np.max(np.atleast_2d(self.tau_max), axis=0)  # (2,): the largest over the envs of a VecEnv
-        self.m_max = positive_scalar("m_max", m_max)
-        self.f_max = positive_scalar("f_max", f_max)
-        self.n_max = tau_max.copy() if n_max is None else gain_vector("n_max", n_max)
-        self.psi_max = 10.0 * tau_max if psi_max is None else gain_vector("psi_max", psi_max)
-        self.leakage = positive_scalar("leakage", leakage, allow_zero=True)
-        self._leak = leak_factor(self.leakage, self.dt)
+        self.lam = gain_array("lam", lam)
+        self.kd = gain_array("kd", kd)
+        self.kp = gain_array("kp", kp)
+        self.kv = gain_array("kv", kv)
+        self.gamma_m = scalar_array("gamma_m", gamma_m)
+        self.gamma_f = scalar_array("gamma_f", gamma_f)
+        self.gamma_n = scalar_array("gamma_n", gamma_n)
+        self.gamma = scalar_array("gamma", gamma)
+        self.m_min = scalar_array("m_min", m_min)
+        self._m_min: Any = self.m_min if np.ndim(self.m_min) == 0 else np.ravel(self.m_min)  # (n,) for the inverse
+        self.m_max = scalar_array("m_max", m_max)
+        self.f_max = scalar_array("f_max", f_max)
+        # defaults from each env's own torque limit (tau_max is (n, 2) when the arms of a VecEnv differ)
+        self.n_max = _bound_array("n_max", n_max, self.tau_max)
+        self.psi_max = _bound_array("psi_max", psi_max, 10.0 * self.tau_max)
+        self.leakage = scalar_array("leakage", leakage, allow_zero=True)
+        self._keep = 1.0 - _leak_factors(self.leakage, self.dt)  # factor of the weights per saturated step
+        self._leaking = bool(np.any(self._keep < 1.0))
         self.check_stability = stability_mode(check_stability)
-        self.inertia_min = positive_scalar("inertia_min", inertia_min)
+        self.inertia_min = scalar_array("inertia_min", inertia_min)
+        problems: Callable[[int], list[str]]
         if variant == "huang":
             self._rows = 8  # M11, M12, M21, M22, F1, F2, N1, N2
-            self._dt_g = self.dt * np.array([self.gamma_m] * 4 + [self.gamma_f] * 2 + [self.gamma_n] * 2)
-            bounds = np.r_[np.full(4, self.m_max), np.full(2, self.f_max), self.n_max]
-            self._S = np.zeros((4, 2))
-            self._S[[0, 1], [0, 1]] = self.lam
-            self._S[[2, 3], [0, 1]] = 1.0
-            problems = _kd_problems(self.kd, self.lam, self.dt, None, self.inertia_min)
+            self._dt_g = self.dt * _row_values((self.gamma_m, 4), (self.gamma_f, 2), (self.gamma_n, 2))
+            bounds = _row_values((self.m_max, 4), (self.f_max, 2), (self.n_max, 2))
+            self._S = _sliding_matrix(self.lam)
+
+            def problems(i: int) -> list[str]:
+                return _kd_problems(_row(self.kd, i), _row(self.lam, i), self.dt, None, _scalar(self.inertia_min, i))
+
         else:
             self._rows = 2
-            self._dt_g = self.dt * np.full(2, self.gamma)
+            self._dt_g = self.dt * _row_values((self.gamma, 2))
             bounds = self.psi_max.copy()
-            ratio = float(np.max(self.kv)) * self.dt / self.inertia_min
-            problems = (
-                []
-                if ratio < 2.0
-                else [
-                    f"Kv = {self.kv.tolist()} at dt = {self.dt:g} s with M = inertia_min I = {self.inertia_min:g} kg m^2: "
+            self.P = _lyapunov_p(self.kp, self.kv)
+            self._PB = self.P[..., :, 2:4].copy()  # x @ PB = x^T P B
+            self._K = _pd_matrix(self.kp, self.kv)
+
+            def problems(i: int) -> list[str]:
+                kv_i, inertia_min_i = _row(self.kv, i), _scalar(self.inertia_min, i)
+                ratio = velocity_loop_ratio(kv_i, self.dt, None, inertia_min_i)
+                if ratio < 2.0:
+                    return []
+                return [
+                    f"Kv = {kv_i.tolist()} at dt = {self.dt:g} s with M = inertia_min I = {inertia_min_i:g} kg m^2: "
                     f"Kv dt / lambda_min(M) = {ratio:.3f}, the sampled velocity loop needs < 2"
                 ]
-            )
-            A = np.block([[np.zeros((2, 2)), np.eye(2)], [-np.diag(self.kp), -np.diag(self.kv)]])
-            self.P = scipy.linalg.solve_continuous_lyapunov(A.T, -np.eye(4))
-            self._PB = self.P[:, 2:4].copy()  # x @ PB = x^T P B
-            self._K = np.zeros((4, 2))
-            self._K[[0, 1], [0, 1]] = -self.kp
-            self._K[[2, 3], [0, 1]] = -self.kv
-        #: radius of the projection ball of each row's weights: ``bound / sqrt(1 + H)`` (``||z(t)|| = sqrt(1 + H)``)
+
+        #: radius of the projection ball of each row's weights: ``bound / sqrt(1 + H)`` (``||z(t)|| = sqrt(1 + H)``),
+        #: (rows,) or per env (n, rows)
         self.weight_radius = bounds / math.sqrt(1.0 + self.harmonics)
         if self.check_stability != "off":
-            self.stability_problems = problems
-            report_stability(self.name, problems, self.check_stability)
+            self.stability_problems = _env_problems(n, problems)
+            report_stability(self.name, self.stability_problems, self.check_stability)
+
+    def _periods(self, env: Any, period: Any) -> Any:
+        """``period`` with None (the default) replaced by the env's own trajectory period (every env's, for a VecEnv,
+        or per entry of a :class:`~policies.base.PerEnv`). Envs of a VecEnv with different periods give a ``PerEnv``
+        of them, and the controller then serves exactly that VecEnv's envs."""
+        if not (period is None or isinstance(period, PerEnv)):
+            return period
+        own = [self.period] if self.spec.num_envs is None else list(env.get_attr("period"))
+        if period is None:
+            values = own
+        else:
+            values = [(own[i] if len(own) > 1 else own[0]) if p is None else p for i, p in enumerate(period)]
+        if any(p is None for p in values):
+            raise ValueError("fat needs the trajectory period for its Fourier basis: the env has none, pass period=")
+        if period is None and all(p == values[0] for p in values):
+            return values[0]
+        if self.per_env_n is None:
+            self.per_env_n = len(values)
+        return PerEnv(values)
 
     def basis(self, t: NDArray) -> NDArray:
-        """``z(t)`` of shape (n, 2 H + 1) for times ``t`` (n,) [s]."""
+        """``z(t)`` of shape (n, 2 H + 1) for times ``t`` (n,) [s] (with per-env periods: env ``i``'s basis at ``t[i]``)."""
         ang = (self._omega * t)[:, None] * self._k
         z = np.empty((t.shape[0], self.n_basis))
         z[:, 0] = 1.0
@@ -619,7 +856,7 @@ class FAT(Controller):
         est = np.matmul(W, z[:, :, None])[:, :, 0]  # (n, rows)
         E = self._error(obs)
         if self.variant == "huang":
-            s_err = E @ self._S
+            s_err = _times(E, self._S)
             v = obs[:, self._cqd_des] - self.lam * E[:, 0:2]
             vd = obs[:, self._cqdd_des] - self.lam * E[:, 2:4]
             m11, m12, m21, m22 = est[:, 0], est[:, 1], est[:, 2], est[:, 3]
@@ -630,7 +867,7 @@ class FAT(Controller):
             mt[:, 1] += m21 * vd[:, 0] + m22 * vd[:, 1]
             tau = mt - self.kd * s_err
             action, applied, delta = self._saturate(tau)
-            inv = guarded_inverse(m11, m12, m21, m22, self.m_min)
+            inv = guarded_inverse(m11, m12, m21, m22, self._m_min)
             self._phi_hat = applied - _solve_guarded(inv, applied - nn - f * obs[:, self._cqd])
             self._model_term = mt
             g = np.empty((E.shape[0], 8))
@@ -640,18 +877,18 @@ class FAT(Controller):
             g[:, 6:8] = s_err
             self._last = (obs[:, self._cq], obs[:, self._cqd], v, vd)
         else:
-            tau = est + obs[:, self._cqdd_des] + E @ self._K
+            tau = est + obs[:, self._cqdd_des] + _times(E, self._K)
             action, applied, delta = self._saturate(tau)
             self._phi_hat = self._model_term = est
-            g = E @ self._PB  # x^T P B
+            g = _times(E, self._PB)  # x^T P B
         self._tau_cmd = tau
         step = (g * self._dt_g)[:, :, None] * z[:, None, :]
         sat = np.any(delta != 0.0, axis=1)
         if sat.any():
             step[sat] = 0.0  # conditional integration of the gradient ...
         W -= step
-        if self._leak > 0.0 and sat.any():
-            W[sat] *= 1.0 - self._leak  # ... and leakage towards zero while saturated
+        if self._leaking and sat.any():
+            W[sat] *= np.reshape(_at(self._keep, sat), (-1, 1, 1))  # ... and leakage towards zero while saturated
         # projection of every row onto the ball ||w|| <= radius
         norm = np.sqrt(np.einsum("nrb,nrb->nr", W, W))
         over = norm > self.weight_radius
@@ -659,10 +896,11 @@ class FAT(Controller):
             W *= np.where(over, self.weight_radius / np.where(over, norm, 1.0), 1.0)[:, :, None]
         return action
 
-    def reference_model_term(self, model: ArmModel) -> NDArray | None:
+    def reference_model_term(self, model: ArmModel | LumpedModel) -> NDArray | None:
         if self._n == 0 or self.variant != "huang":
             return None
         q, qd, v, vd = self._last
-        M = model.mass_matrix(q)
-        out = np.einsum("nij,nj->ni", M, vd) + model.nonlinear(q, qd) + model.viscous(v)
+        lm = _as_lumped(model)
+        M = lm.mass_matrix(q)
+        out = np.einsum("nij,nj->ni", M, vd) + lm.nonlinear(q, qd) + lm.viscous(v)
         return self._view(out)

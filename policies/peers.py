@@ -10,6 +10,9 @@ Construction-time stability check (``check_stability``, :mod:`policies.base`): `
 with its nominal model (over every elbow angle) or, without one, ``max(M_bar) / inertia_min < 2`` (default
 ``inertia_min`` 0.08 kg m^2, the default arm's; the default ``M_bar`` gives 1.5). ``adrc`` has no comparably simple
 bound (its stability depends on ``b0 / b``, ``omega_c``, ``omega_o`` and ``dt`` together) and is not checked.
+
+Per-env keyword values (:class:`policies.base.PerEnv`): every numeric keyword of both laws; ``M_bar`` is then
+designed and checked per env, and each env's actions equal those of the law built with its values alone.
 """
 
 from __future__ import annotations
@@ -24,13 +27,14 @@ from .base import (
     DEFAULT_INERTIA_MIN,
     Controller,
     NominalModel,
-    gain_vector,
+    gain_array,
     inertia_matrices,
-    positive_scalar,
     report_stability,
-    resolve_model,
+    resolve_models,
+    scalar_array,
     stability_mode,
 )
+from .classic import env_value, feedback, feedback_gains, per_env_problems
 
 __all__ = ["TDC", "ADRC", "design_m_bar", "DEFAULT_M_BAR", "eso_gain"]
 
@@ -45,8 +49,11 @@ def design_m_bar(model: NominalModel, scale: float = 1.0) -> NDArray[np.float64]
     (eigenvalues of ``M^-1 M_bar`` below 2) tolerates inertia errors up to a factor 2.
 
     Raises:
-        ValueError: if the nominal inertia matrix is not positive definite for some ``q2``.
+        ValueError: if the nominal inertia matrix is not positive definite for some ``q2``, or ``model`` holds one
+            coefficient set per env (design each env's alone).
     """
+    if model.per_env:
+        raise ValueError("design_m_bar needs one nominal model, not a per-env one (design each env's model alone)")
     c2 = np.cos(np.linspace(-math.pi, math.pi, 73))
     m11, m12, m21, m22 = model.mass_elements(c2)
     M = np.stack([np.stack([m11, m12], -1), np.stack([m21, m22], -1)], -2)
@@ -59,11 +66,40 @@ def design_m_bar(model: NominalModel, scale: float = 1.0) -> NDArray[np.float64]
 
 
 def _m_bar(m_bar: Any, model: NominalModel | None) -> NDArray[np.float64]:
+    """``m_bar`` validated, else designed from the nominal model (per env for a per-env model), else the default:
+    (2,) or (n, 2) [kg m^2]."""
     if m_bar is not None:
-        return gain_vector("m_bar", m_bar)
-    if model is not None:
+        return gain_array("m_bar", m_bar)
+    if model is None:
+        return np.array(DEFAULT_M_BAR, dtype=np.float64)
+    if not model.per_env:
         return design_m_bar(model)
-    return np.array(DEFAULT_M_BAR, dtype=np.float64)
+    rows = []
+    for i in range(model.coefficients.shape[0]):
+        try:
+            rows.append(design_m_bar(env_value(model, i)))
+        except ValueError as exc:
+            raise ValueError(f"env {i}: {exc}") from None
+    return np.array(rows)
+
+
+def _tdc_problems(model: NominalModel | None, m_bar: NDArray, inertia_min: float) -> list[str]:
+    """``eig(M^-1 M_bar) < 2`` with the nominal model over every elbow angle, else ``max(M_bar) / inertia_min < 2``."""
+    if model is not None:
+        M = inertia_matrices(model)
+        if np.min(np.linalg.eigvalsh(M)) <= 0:
+            return ["its nominal inertia matrix is not positive definite at every elbow angle"]
+        ratio = float(np.max(np.linalg.eigvals(np.linalg.solve(M, np.diag(m_bar)[None])).real))
+        where = "with the nominal model's inertia over every elbow angle"
+    else:
+        ratio = float(np.max(m_bar)) / inertia_min
+        where = f"with M = inertia_min I = {inertia_min:g} kg m^2 (no nominal model)"
+    if ratio < 2.0:
+        return []
+    return [
+        f"M_bar = {m_bar.tolist()} kg m^2 {where}: largest eigenvalue of M^-1 M_bar = {ratio:.3f}, the "
+        f"time-delay estimate needs 0 < eig(M^-1 M_bar) < 2"
+    ]
 
 
 class TDC(Controller):
@@ -85,10 +121,14 @@ class TDC(Controller):
             controller is made (module docstring).
         inertia_min: ``lambda_min(M)`` that check assumes without a nominal model [kg m^2] (default 0.08).
 
+    Per-env keywords: ``model`` (one nominal model per env, ``"true"`` that env's own arm; ``M_bar`` is then designed
+    and checked per env), ``m_bar`` [kg m^2], ``kp`` [1/s^2], ``kv`` [1/s], ``inertia_min`` [kg m^2].
+
     Outputs: ``model_term = h_hat``; ``phi_hat = tau_applied - (tau_applied - h_hat) / M_bar``.
     """
 
     name = "tdc"
+    per_env_keywords = ("model", "m_bar", "kp", "kv", "inertia_min")
 
     def __init__(
         self,
@@ -99,41 +139,26 @@ class TDC(Controller):
         kp: Any = 100.0,
         kv: Any = 10.0,
         check_stability: Any = "warn",
-        inertia_min: float = DEFAULT_INERTIA_MIN,
+        inertia_min: Any = DEFAULT_INERTIA_MIN,
     ) -> None:
         super().__init__(env)
-        self.model = resolve_model(model, env, self.name)
+        n = self._bind_per_env(
+            model=model, m_bar=m_bar, kp=kp, kv=kv, check_stability=check_stability, inertia_min=inertia_min
+        )
+        self.model = resolve_models(model, env, self.name)
         self.m_bar = _m_bar(m_bar, self.model)
         self.check_stability = stability_mode(check_stability)
-        self.inertia_min = positive_scalar("inertia_min", inertia_min)
+        self.inertia_min = scalar_array("inertia_min", inertia_min)
         if self.check_stability != "off":
-            self.stability_problems = self._stability_problems()
+            self.stability_problems = per_env_problems(
+                n, _tdc_problems, model=self.model, m_bar=self.m_bar, inertia_min=self.inertia_min
+            )
             report_stability(self.name, self.stability_problems, self.check_stability)
-        self.kp = gain_vector("kp", kp)
-        self.kv = gain_vector("kv", kv)
-        self._K = np.zeros((4, 2))
-        self._K[[0, 1], [0, 1]] = -self.kp
-        self._K[[2, 3], [0, 1]] = -self.kv
+        self.kp = gain_array("kp", kp)
+        self.kv = gain_array("kv", kv)
+        self._K = feedback_gains(self.kp, self.kv, n)
         self._inv_dt = 1.0 / self.dt
         self._inv_m = 1.0 / self.m_bar
-
-    def _stability_problems(self) -> list[str]:
-        """``eig(M^-1 M_bar) < 2`` with the nominal model over every elbow angle, else ``max(M_bar) / inertia_min < 2``."""
-        if self.model is not None:
-            M = inertia_matrices(self.model)
-            if np.min(np.linalg.eigvalsh(M)) <= 0:
-                return ["its nominal inertia matrix is not positive definite at every elbow angle"]
-            ratio = float(np.max(np.linalg.eigvals(np.linalg.solve(M, np.diag(self.m_bar)[None])).real))
-            where = "with the nominal model's inertia over every elbow angle"
-        else:
-            ratio = float(np.max(self.m_bar)) / self.inertia_min
-            where = f"with M = inertia_min I = {self.inertia_min:g} kg m^2 (no nominal model)"
-        if ratio < 2.0:
-            return []
-        return [
-            f"M_bar = {self.m_bar.tolist()} kg m^2 {where}: largest eigenvalue of M^-1 M_bar = {ratio:.3f}, the "
-            f"time-delay estimate needs 0 < eig(M^-1 M_bar) < 2"
-        ]
 
     def _allocate(self, n: int) -> None:
         self._qd_prev = np.zeros((n, 2))
@@ -145,8 +170,7 @@ class TDC(Controller):
 
     def _act(self, obs: NDArray) -> NDArray[np.float32]:
         qd = obs[:, self._cqd]
-        E = self._error(obs)
-        a_ref = E @ self._K
+        a_ref = feedback(self._error(obs), self._K)
         a_ref += obs[:, self._cqdd_des]
         h_hat = self._tau_prev - self.m_bar * (qd - self._qd_prev) * self._inv_dt
         tau = self.m_bar * a_ref + h_hat
@@ -197,29 +221,43 @@ class ADRC(Controller):
         omega_o: observer bandwidth [rad/s] (default 1000, i.e. ``omega_o dt = 1`` at 1 kHz; tracking improves with
             it: 37.8 / 6.3 / 1.6 mm RMS at 100 / 300 / 1000 rad/s on the paper's circle).
 
+    Per-env keywords: ``model`` (``M_bar`` designed per env), ``m_bar`` [kg m^2], ``omega_c`` [rad/s], ``omega_o``
+    [rad/s] (one observer gain per env).
+
     Outputs: ``model_term = -z3 / b0`` [N m] (the torque spent cancelling the estimated total disturbance);
     ``phi_hat = tau_applied - (b0 tau_applied + z3)``.
     """
 
     name = "adrc"
+    per_env_keywords = ("model", "m_bar", "omega_c", "omega_o")
 
     def __init__(
-        self, env: Any, *, model: Any = None, m_bar: Any = None, omega_c: Any = 10.0, omega_o: float = 1000.0
+        self, env: Any, *, model: Any = None, m_bar: Any = None, omega_c: Any = 10.0, omega_o: Any = 1000.0
     ) -> None:
         super().__init__(env)
-        self.model = resolve_model(model, env, self.name)
+        n = self._bind_per_env(model=model, m_bar=m_bar, omega_c=omega_c, omega_o=omega_o)
+        self.model = resolve_models(model, env, self.name)
         self.m_bar = _m_bar(m_bar, self.model)
         self.b0 = 1.0 / self.m_bar
-        self.omega_c = gain_vector("omega_c", omega_c)
-        self.omega_o = positive_scalar("omega_o", omega_o)
-        if self.omega_o * self.dt > 2.0:
-            raise ValueError(f"omega_o * dt must be <= 2 for a usable discrete observer, got {self.omega_o * self.dt}")
+        self.omega_c = gain_array("omega_c", omega_c)
+        self.omega_o = scalar_array("omega_o", omega_o)
+        omegas = np.ravel(self.omega_o)
+        bad = np.flatnonzero(omegas * self.dt > 2.0)
+        if bad.size:
+            i = int(bad[0])
+            where = "" if n is None else f" (env {i})"
+            raise ValueError(
+                f"omega_o * dt must be <= 2 for a usable discrete observer{where}, got {omegas[i] * self.dt}"
+            )
         self.kp = self.omega_c**2
         self.kd = 2.0 * self.omega_c
-        self._Phi, self._L = eso_gain(self.dt, self.omega_o)
+        gains = [eso_gain(self.dt, float(w)) for w in omegas]
+        self._Phi = gains[0][0]  # the same for every env (depends on dt only)
+        # one observer gain (3,); per env (n, 1, 3), broadcast over the joints
+        self._L = gains[0][1] if n is None else np.stack([L for _, L in gains])[:, None, :]
         self._PhiT = self._Phi.T.copy()
         T = self.dt
-        self._Gam = np.stack([np.array([0.5 * T * T, T, 0.0]) * b for b in self.b0])  # (2, 3)
+        self._Gam = self.b0[..., None] * np.array([0.5 * T * T, T, 0.0])  # (2, 3) or per env (n, 2, 3)
 
     def _allocate(self, n: int) -> None:
         self._z = np.zeros((n, 2, 3))

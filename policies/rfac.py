@@ -100,8 +100,10 @@ from rfac_gym.model import ArmModel
 from .base import (
     DEFAULT_INERTIA_MIN,
     Controller,
+    PerEnv,
     check_cutoff,
     gain_vector,
+    per_env_split,
     positive_scalar,
     report_stability,
     stability_mode,
@@ -314,6 +316,137 @@ def _probe(law: Callable, init: Callable, p: _JointLaw, ns: int) -> dict[str, ND
     return {"A": A, "B": B, "C": C, "D": D, "Bd": Bd, "N0": N0}
 
 
+@dataclass(frozen=True)
+class _Config:
+    """One configuration of the law (the keyword values of one env), validated: the per-joint Lyapunov designs, scalar
+    laws and their exact matrices, and the blocks of the vectorised law over ``[e, e', xi]`` (:meth:`RFAC._build`)."""
+
+    kp: NDArray[np.float64]
+    kv: NDArray[np.float64]
+    acoef: NDArray[np.float64]
+    poles: NDArray[np.float64]
+    accel_cutoff: float | None
+    q1: float
+    q2: float
+    inertia_min: float
+    designs: list[LyapunovDesign]
+    f_gain: NDArray[np.float64]
+    laws: list[_JointLaw]
+    matrices: list[dict[str, NDArray]]
+    g_tau: NDArray[np.float64]  # (4 + nx, 2): tau - qdd_d = [e, e', xi] @ g_tau
+    g_phi: NDArray[np.float64]  # (4 + nx, 2): phi_hat = [e, e', xi] @ g_phi
+    g_x: NDArray[np.float64]  # (4 + nx, nx): xi_next = [e, e', xi] @ g_x + delta @ Bd
+    Bd: NDArray[np.float64]  # (2, nx)
+    N0: NDArray[np.float64]  # (4, nx): xi at an episode start = [e, e'] @ N0
+
+
+def _configure(
+    dt: float,
+    order: int,
+    realisation: str,
+    anti_windup: bool,
+    *,
+    a: float | Sequence[float] | None,
+    kp: Any,
+    kv: Any,
+    accel_cutoff: float | None,
+    f_gain: Any,
+    q1: float,
+    q2: float,
+    inertia_min: float,
+) -> _Config:
+    """Validate one env's keyword values (see :class:`RFAC`) and derive its laws and their matrices."""
+    kp_ = gain_vector("kp", kp)
+    kv_ = gain_vector("kv", kv)
+    if a is None:
+        a = 80.0 if order == 1 else 5.0 * math.sqrt(float(np.max(kp_)))
+    acoef = pole_coefficients(order, a)
+    poles = np.broadcast_to(np.asarray(a, dtype=np.float64).reshape(-1), (order,)).copy()
+    cutoff = None if accel_cutoff is None else positive_scalar("accel_cutoff", accel_cutoff)
+    if cutoff is not None:
+        check_cutoff("accel_cutoff", cutoff, dt)
+    inertia = positive_scalar("inertia_min", inertia_min)
+    w1 = positive_scalar("q1", q1)
+    w2 = positive_scalar("q2", q2)
+    designs = [lyapunov_design(kp_[j], kv_[j], acoef, w1, w2) for j in range(2)]
+    for j, d in enumerate(designs):
+        res = max(
+            float(np.abs(X.T @ P + P @ X + Q).max() / np.abs(Q).max())
+            for P, Q, X in ((d.P1, d.Q1, d.A), (d.P2, d.Q2, d.H))
+        )
+        if not res <= LYAPUNOV_TOLERANCE:
+            raise ValueError(
+                f"order={order} with poles at -{poles.tolist()} rad/s: "
+                f"the Lyapunov design of eq. 23 (joint {j + 1}) cannot be solved accurately in double precision "
+                f"(relative residual {res:.2g} > {LYAPUNOV_TOLERANCE:g}); use a lower order or slower poles a"
+            )
+    if isinstance(f_gain, str):
+        if f_gain == "lyapunov":
+            K = np.array([d.K for d in designs])
+        elif f_gain == "zero":
+            K = np.zeros((2, 2))
+        else:
+            raise ValueError(f"f_gain must be 'lyapunov', 'zero' or a (2, 2) array, got {f_gain!r}")
+    else:
+        K = np.asarray(f_gain, dtype=np.float64)
+        if K.shape != (2, 2) or not np.all(np.isfinite(K)):
+            raise ValueError(f"f_gain must be 'lyapunov', 'zero' or a finite (2, 2) array, got {f_gain!r}")
+    beta = 1.0 if cutoff is None else 1.0 - math.exp(-2.0 * math.pi * cutoff * dt)
+    aw = 1.0 if anti_windup else 0.0
+    laws = [
+        _JointLaw(dt, float(kp_[j]), float(kv_[j]), tuple(acoef), float(K[j, 0]), float(K[j, 1]), aw, beta)
+        for j in range(2)
+    ]
+    law, init, ns = _REALISATIONS[realisation](order)
+    matrices = [_probe(law, init, p, ns) for p in laws]
+    nx = 2 * ns
+    g_phi = np.zeros((4 + nx, 2))  # over [e, e', xi]
+    g_x = np.zeros((4 + nx, nx))
+    Bd = np.zeros((2, nx))
+    N0 = np.zeros((4, nx))
+    for j, mat in enumerate(matrices):
+        rin = np.array([j, 2 + j])
+        rx = 4 + j * ns + np.arange(ns)
+        cx = j * ns + np.arange(ns)
+        g_phi[rx, j] = mat["C"]
+        g_phi[rin, j] = mat["D"]
+        g_x[np.ix_(rx, cx)] = mat["A"].T
+        g_x[np.ix_(rin, cx)] = mat["B"].T
+        Bd[j, cx] = mat["Bd"]
+        N0[np.ix_(rin, cx)] = mat["N0"].T
+    g_tau = g_phi.copy()
+    g_tau[[0, 1], [0, 1]] -= kp_
+    g_tau[[2, 3], [0, 1]] -= kv_
+    return _Config(
+        kp_, kv_, acoef, poles, cutoff, w1, w2, inertia, designs, K, laws, matrices, g_tau, g_phi, g_x, Bd, N0
+    )
+
+
+#: realisation -> (order -> (scalar law, its initialisation, number of states per joint))
+_REALISATIONS: dict[str, Callable[[int], tuple[Callable, Callable, int]]] = {
+    "integrator": lambda m: (_integrator_law, _integrator_init, m),
+    "acceleration": lambda m: (_acceleration_law, _acceleration_init, m + 3),
+}
+
+
+def _stability_problems(c: _Config, order: int, dt: float) -> list[str]:
+    """The construction-time check of one configuration (module docstring): the sampled loop on
+    ``inertia_min qdd = tau``."""
+    rho = inertia_loop_radius(c.g_tau.T, c.g_x.T, c.inertia_min, dt)
+    if rho < 1.0:
+        return []
+    vel = (c.acoef[-1] + c.kv) * dt
+    j = int(np.argmax(vel))
+    bound = 2.0 * c.inertia_min
+    verdict = ">=" if vel[j] >= bound else "<"
+    return [
+        f"order={order}, a_{{m-1}} = {c.acoef[-1]:g}, Kv = {c.kv[j]:g}, dt = {dt:g} s on an arm with "
+        f"lambda_min(M) = inertia_min = {c.inertia_min:g} kg m^2: largest eigenvalue modulus of the sampled closed "
+        f"loop {rho:.4f} (must be < 1); the bound (a_{{m-1}} + Kv) dt < 2 lambda_min(M) gives "
+        f"({c.acoef[-1]:g} + {c.kv[j]:g}) * {dt:g} = {vel[j]:.4g} {verdict} {bound:.4g}"
+    ]
+
+
 class RFAC(Controller):
     """Regressor-free adaptive control, paper eqs. 19-23 (see the module docstring for the derivation).
 
@@ -338,16 +471,26 @@ class RFAC(Controller):
         inertia_min: ``lambda_min(M)`` the stability check assumes [kg m^2] (default 0.08, the default arm's smallest
             inertia eigenvalue over the paper's circle; the law itself never uses it).
 
+    Per-env keywords (:class:`policies.PerEnv`, one value per env): ``kp`` [1/s^2], ``kv`` [1/s], ``a`` [rad/s] (a
+    pole or ``order`` poles per env; None entries take the default from that env's ``kp``), ``f_gain`` ((2, 2)
+    arrays [1/s^3, 1/s^2]; the choices ``"lyapunov"`` and ``"zero"`` are common to every env), ``q1``, ``q2`` [-],
+    ``inertia_min`` [kg m^2], ``accel_cutoff`` [Hz] (or None). ``order``, ``realisation``, ``anti_windup`` and
+    ``check_stability`` are structural and common. Each env's Lyapunov design and stability check are computed from
+    its own values; the attributes ``kp``, ``kv``, ``acoef``, ``poles``, ``f_gain`` then get a leading env axis, ``q1``,
+    ``q2``, ``inertia_min`` are (n, 1) columns, ``accel_cutoff`` a tuple, ``designs`` and ``matrices`` lists per env.
+
     Raises:
         ValueError: ``order`` outside ``1 .. MAX_ORDER`` (6), a Lyapunov design that cannot be solved accurately
             (relative residual above :data:`LYAPUNOV_TOLERANCE`), an ``accel_cutoff`` at or above the Nyquist
-            frequency ``1 / (2 dt)``, or (``check_stability="raise"``) a predictably unstable sampled loop.
+            frequency ``1 / (2 dt)``, or (``check_stability="raise"``) a predictably unstable sampled loop; with
+            per-env values the message names the env.
 
     Needs to know: nothing about the arm (dt and the torque per unit action only). ``phi_hat`` is the estimate of
     eq. 19; ``model_term = phi_hat``; no parameter estimates.
     """
 
     name = "rfac"
+    per_env_keywords = ("a", "kp", "kv", "accel_cutoff", "f_gain", "q1", "q2", "inertia_min")
 
     def __init__(
         self,
@@ -367,145 +510,119 @@ class RFAC(Controller):
         inertia_min: float = DEFAULT_INERTIA_MIN,
     ) -> None:
         super().__init__(env)
+        values: dict[str, Any] = dict(
+            a=a, kp=kp, kv=kv, accel_cutoff=accel_cutoff, f_gain=f_gain, q1=q1, q2=q2, inertia_min=inertia_min
+        )
+        n = self._bind_per_env(
+            order=order, realisation=realisation, anti_windup=anti_windup, check_stability=check_stability, **values
+        )
         if isinstance(order, bool) or not isinstance(order, (int, np.integer)) or not 1 <= order <= MAX_ORDER:
             raise ValueError(
                 f"order must be an integer in 1 .. {MAX_ORDER} (the order m of eq. 21; above {MAX_ORDER} the Lyapunov "
                 f"design of eq. 23 is not accurate in double precision for poles faster than the PD poles), got {order!r}"
             )
-        self.kp = gain_vector("kp", kp)
-        self.kv = gain_vector("kv", kv)
-        if a is None:
-            a = 80.0 if order == 1 else 5.0 * math.sqrt(float(np.max(self.kp)))
-        self.acoef = pole_coefficients(order, a)
         self.order = int(order)
-        #: the poles of eq. 21 [rad/s] (positive numbers: the roots are at ``-poles``)
-        self.poles = np.broadcast_to(np.asarray(a, dtype=np.float64).reshape(-1), (self.order,)).copy()
         if realisation not in REALISATIONS:
             raise ValueError(f"realisation must be one of {REALISATIONS}, got {realisation!r}")
         self.realisation = realisation
-        self.accel_cutoff = None if accel_cutoff is None else positive_scalar("accel_cutoff", accel_cutoff)
-        if self.accel_cutoff is not None:
-            check_cutoff("accel_cutoff", self.accel_cutoff, self.dt)
         self.check_stability = stability_mode(check_stability)
-        self.inertia_min = positive_scalar("inertia_min", inertia_min)
-        self.q1 = positive_scalar("q1", q1)
-        self.q2 = positive_scalar("q2", q2)
         if not isinstance(anti_windup, (bool, np.bool_)):
             raise ValueError(f"anti_windup must be True or False, got {anti_windup!r}")
         self.anti_windup = bool(anti_windup)
-        self.designs: list[LyapunovDesign] = [
-            lyapunov_design(self.kp[j], self.kv[j], self.acoef, self.q1, self.q2) for j in range(2)
-        ]
-        for j, d in enumerate(self.designs):
-            res = max(
-                float(np.abs(X.T @ P + P @ X + Q).max() / np.abs(Q).max())
-                for P, Q, X in ((d.P1, d.Q1, d.A), (d.P2, d.Q2, d.H))
+        if isinstance(f_gain, PerEnv) and any(isinstance(v, str) for v in f_gain):
+            raise ValueError(
+                f"{self.name}: f_gain='lyapunov' or 'zero' is a choice common to every env; per-env f_gain values must "
+                f"be (2, 2) arrays, got {f_gain!r}"
             )
-            if not res <= LYAPUNOV_TOLERANCE:
-                raise ValueError(
-                    f"order={self.order} with poles at -{self.poles.tolist()} rad/s: "
-                    f"the Lyapunov design of eq. 23 (joint {j + 1}) cannot be solved accurately in double precision "
-                    f"(relative residual {res:.2g} > {LYAPUNOV_TOLERANCE:g}); use a lower order or slower poles a"
-                )
-        if isinstance(f_gain, str):
-            if f_gain == "lyapunov":
-                K = np.array([d.K for d in self.designs])
-            elif f_gain == "zero":
-                K = np.zeros((2, 2))
-            else:
-                raise ValueError(f"f_gain must be 'lyapunov', 'zero' or a (2, 2) array, got {f_gain!r}")
-        else:
-            K = np.asarray(f_gain, dtype=np.float64)
-            if K.shape != (2, 2) or not np.all(np.isfinite(K)):
-                raise ValueError(f"f_gain must be 'lyapunov', 'zero' or a finite (2, 2) array, got {f_gain!r}")
-        self.f_gain = K
-        beta = 1.0 if self.accel_cutoff is None else 1.0 - math.exp(-2.0 * math.pi * self.accel_cutoff * self.dt)
-        self._laws = [
-            _JointLaw(
-                self.dt,
-                float(self.kp[j]),
-                float(self.kv[j]),
-                tuple(self.acoef),
-                float(K[j, 0]),
-                float(K[j, 1]),
-                1.0 if self.anti_windup else 0.0,
-                beta,
-            )
-            for j in range(2)
-        ]
-        if realisation == "integrator":
-            self._law, self._init, ns = _integrator_law, _integrator_init, self.order
-        else:
-            self._law, self._init, ns = _acceleration_law, _acceleration_init, self.order + 3
+        self._law, self._init, ns = _REALISATIONS[realisation](self.order)
         self.n_states = ns
-        self.matrices = [_probe(self._law, self._init, p, ns) for p in self._laws]
+        structure = (self.dt, self.order, realisation, self.anti_windup)
+        if n is None:
+            self._configs = [_configure(*structure, **values)]
+        else:
+            self._configs = []
+            for i, v in enumerate(per_env_split(values, n)):
+                try:
+                    self._configs.append(_configure(*structure, **v))
+                except ValueError as exc:
+                    raise ValueError(f"{self.name}: env {i}: {exc}") from None
+        cs = self._configs
+        c0 = cs[0]
+        self.kp: NDArray = c0.kp if n is None else np.array([c.kp for c in cs])
+        self.kv: NDArray = c0.kv if n is None else np.array([c.kv for c in cs])
+        self.acoef: NDArray = c0.acoef if n is None else np.array([c.acoef for c in cs])
+        #: the poles of eq. 21 [rad/s] (positive numbers: the roots are at ``-poles``)
+        self.poles: NDArray = c0.poles if n is None else np.array([c.poles for c in cs])
+        self.f_gain: NDArray = c0.f_gain if n is None else np.array([c.f_gain for c in cs])
+        self.q1: float | NDArray = c0.q1 if n is None else np.array([[c.q1] for c in cs])
+        self.q2: float | NDArray = c0.q2 if n is None else np.array([[c.q2] for c in cs])
+        self.inertia_min: float | NDArray = c0.inertia_min if n is None else np.array([[c.inertia_min] for c in cs])
+        self.accel_cutoff: float | None | tuple[float | None, ...] = (
+            c0.accel_cutoff if n is None else tuple(c.accel_cutoff for c in cs)
+        )
+        self.designs: list[Any] = c0.designs if n is None else [c.designs for c in cs]
+        self.matrices: list[Any] = c0.matrices if n is None else [c.matrices for c in cs]
         self._build(ns)
         if self.check_stability != "off":
-            self.stability_problems = self._stability_problems()
+            self.stability_problems = [
+                p if n is None else f"env {i}: {p}"
+                for i, c in enumerate(cs)
+                for p in _stability_problems(c, self.order, self.dt)
+            ]
             report_stability(self.name, self.stability_problems, self.check_stability)
 
-    def _stability_problems(self) -> list[str]:
-        """The construction-time check (module docstring): the sampled loop on ``inertia_min qdd = tau``."""
-        g_tau, g_state = self.feedback_matrices()
-        rho = inertia_loop_radius(g_tau, g_state, self.inertia_min, self.dt)
-        if rho < 1.0:
-            return []
-        vel = (self.acoef[-1] + self.kv) * self.dt
-        j = int(np.argmax(vel))
-        bound = 2.0 * self.inertia_min
-        verdict = ">=" if vel[j] >= bound else "<"
-        return [
-            f"order={self.order}, a_{{m-1}} = {self.acoef[-1]:g}, Kv = {self.kv[j]:g}, dt = {self.dt:g} s on an arm with "
-            f"lambda_min(M) = inertia_min = {self.inertia_min:g} kg m^2: largest eigenvalue modulus of the sampled closed "
-            f"loop {rho:.4f} (must be < 1); the bound (a_{{m-1}} + Kv) dt < 2 lambda_min(M) gives "
-            f"({self.acoef[-1]:g} + {self.kv[j]:g}) * {self.dt:g} = {vel[j]:.4g} {verdict} {bound:.4g}"
-        ]
-
     def _build(self, ns: int) -> None:
-        """Assemble the vectorised law from the per-joint matrices.
+        """Assemble the vectorised law from the per-joint matrices (one matrix per env with per-env values).
 
         Buffer layout per env (width ``W = 6 + 2 ns + 6``): ``[e1, e2, e1', e2' | qdd_d | xi (joint 1, joint 2) | tau |
         tau / tau_max | phi_hat]``. One matrix product ``Y = Z @ G`` gives the next buffer: torque, normalised command,
         ``phi_hat`` and the next state (its first 6 columns are refilled from the next observation). With anti-windup
         the deficit term ``(tau_applied - tau) @ Bd`` is split into ``-tau @ Bd`` (folded into ``G``) and
-        ``u_clipped @ (tau_max Bd)``, so saturation costs one clip and one small product.
+        ``u_clipped @ (tau_max Bd)``, so saturation costs one clip and one small product. A uniform law with per-env
+        ``tau_max`` saturates explicitly instead (``_G_slow``).
+
+        With per-env values ``G`` is (n, W, W), with ``tau_max`` folded per env (also when it differs between envs), and
+        the product a batched one restricted to the live block (``_G_live``: rows ``[e, e', qdd_d, xi]``, columns ``[xi,
+        tau, u, phi_hat]``; the other rows and columns of ``G`` are zero); the deficit term is an elementwise product
+        (``_bu``, (n, 2, ns): each state is fed by its own joint's deficit only, so ``u @ Bu`` has one non-zero term).
         """
         nx = 2 * ns
-        g_tau = np.zeros((4 + nx, 2))  # over [e, e', xi]
-        g_phi = np.zeros((4 + nx, 2))
-        g_x = np.zeros((4 + nx, nx))
-        Bd = np.zeros((2, nx))
-        N0 = np.zeros((4, nx))
-        for j, mat in enumerate(self.matrices):
-            rin = np.array([j, 2 + j])
-            rx = 4 + j * ns + np.arange(ns)
-            cx = j * ns + np.arange(ns)
-            g_phi[rx, j] = mat["C"]
-            g_phi[rin, j] = mat["D"]
-            g_x[np.ix_(rx, cx)] = mat["A"].T
-            g_x[np.ix_(rin, cx)] = mat["B"].T
-            Bd[j, cx] = mat["Bd"]
-            N0[np.ix_(rin, cx)] = mat["N0"].T
-        g_tau[:] = g_phi
-        g_tau[[0, 1], [0, 1]] -= self.kp
-        g_tau[[2, 3], [0, 1]] -= self.kv
-        self._g_tau, self._g_phi, self._g_x, self._Bd, self._N0 = g_tau, g_phi, g_x, Bd, N0
         W = 6 + nx + 6
-        iE, iQ, iX = np.arange(4), np.arange(4, 6), 6 + np.arange(nx)
+        iQ, iX = np.arange(4, 6), 6 + np.arange(nx)
         iT, iU, iP = 6 + nx + np.arange(2), 8 + nx + np.arange(2), 10 + nx + np.arange(2)
-        rows = np.concatenate([iE, iX])
-        G = np.zeros((W, W))
-        G[np.ix_(rows, iT)] = g_tau
-        G[iQ, iT] = 1.0
-        G[np.ix_(rows, iP)] = g_phi
-        G[np.ix_(rows, iX)] = g_x
+        rows = np.concatenate([np.arange(4), iX])
+
+        def law_matrix(c: _Config) -> NDArray:
+            G = np.zeros((W, W))
+            G[np.ix_(rows, iT)] = c.g_tau
+            G[iQ, iT] = 1.0
+            G[np.ix_(rows, iP)] = c.g_phi
+            G[np.ix_(rows, iX)] = c.g_x
+            return G
+
+        blocks = ("g_tau", "g_phi", "g_x", "Bd", "N0")
+        if self.per_env_n is None:
+            c = self._configs[0]
+            G = law_matrix(c)
+            self._g_tau, self._g_phi, self._g_x, self._Bd, self._N0 = (getattr(c, b) for b in blocks)
+        else:
+            G = np.array([law_matrix(c) for c in self._configs])
+            self._g_tau, self._g_phi, self._g_x, self._Bd, self._N0 = (
+                np.array([getattr(c, b) for c in self._configs]) for b in blocks
+            )
         self._G_slow = G.copy()
-        if self._uniform_tau:
-            G[:, iU] = G[:, iT] * self._inv_tau_max
+        #: the uniform law with one tau_max (the fast path, unchanged by per-env support)
+        self._fast = self._uniform_tau and self.per_env_n is None
+        self._batched = self.per_env_n is not None
+        if self._uniform_tau or self._batched:
+            G[..., iU] = G[..., iT] * self._inv_tau_max[..., None, :]
             if self.anti_windup:
-                G[:, iX] -= G[:, iT] @ Bd
-            self._Bu = self.tau_max[:, None] * Bd
+                G[..., iX] -= G[..., iT] @ self._Bd
+            self._Bu = self.tau_max[..., :, None] * self._Bd
         self._G = G
+        if self._batched:
+            self._G_live = np.ascontiguousarray(G[:, : 6 + nx, 6:])
+            self._bu = np.stack([self._Bu[:, j, j * ns : (j + 1) * ns] for j in range(2)], axis=1)
         self._W = W
         self._sl = (
             slice(0, 4),
@@ -521,9 +638,19 @@ class RFAC(Controller):
         self._buf = (np.zeros((n, self._W)), np.zeros((n, self._W)))
         self._views = tuple(tuple(b[:, s] for s in self._sl) for b in self._buf)
         self._cur = 0
+        if self._batched:  # views of the batched product: (n, 1, .) inputs and outputs, (n, 2, ns) states, (n, 2, 1) u
+            ns = self.n_states
+            nl = 6 + 2 * ns
+            self._live = tuple(
+                (b[:, None, :nl], b[:, None, 6:], b[:, 6:nl].reshape(n, 2, ns), b[:, nl + 2 : nl + 4, None])
+                for b in self._buf
+            )
+            self._aw_tmp = np.zeros((n, 2, ns))
 
     def _start(self, obs: NDArray, mask: NDArray[np.bool_]) -> None:
-        self._buf[self._cur][mask, self._sl[2]] = self._error(obs[mask]) @ self._N0
+        err = self._error(obs[mask])
+        xi = err @ self._N0 if self.per_env_n is None else np.matmul(err[:, None, :], self._N0[mask])[:, 0]
+        self._buf[self._cur][mask, self._sl[2]] = xi
 
     def _act(self, obs: NDArray) -> NDArray[np.float32]:
         cur = self._cur
@@ -535,12 +662,20 @@ class RFAC(Controller):
         self._cur = 1 - cur
         self._tau_cmd = yT
         self._phi_hat = self._model_term = yP
-        if self._uniform_tau:
+        if self._fast:
             np.matmul(Z, self._G, out=Y)
             np.maximum(yU, -1.0, out=yU)
             np.minimum(yU, 1.0, out=yU)
             if self.anti_windup:
                 yX += yU @ self._Bu
+            return yU.astype(np.float32)
+        if self._batched:  # per-env values: one law matrix per env, tau_max folded per env
+            _, yL, yX3, yU3 = self._live[1 - cur]
+            np.matmul(self._live[cur][0], self._G_live, out=yL)
+            np.maximum(yU, -1.0, out=yU)
+            np.minimum(yU, 1.0, out=yU)
+            if self.anti_windup:
+                yX3 += np.multiply(yU3, self._bu, out=self._aw_tmp)
             return yU.astype(np.float32)
         np.matmul(Z, self._G_slow, out=Y)  # per-env tau_max: plain saturation and deficit
         action, _, delta = self._saturate(yT)
@@ -554,15 +689,20 @@ class RFAC(Controller):
 
     # -- analysis ----------------------------------------------------------------------------------
     def scalar_step(
-        self, joint: int, xi: Sequence[float], e: float, de: float, delta: float = 0.0
+        self, joint: int, xi: Sequence[float], e: float, de: float, delta: float = 0.0, env: int = 0
     ) -> tuple[float, list[float]]:
-        """The readable scalar law of one joint: returns ``(phi_hat - 0, xi_next)`` (for tests and documentation)."""
-        return self._law(self._laws[joint], xi, e, de, delta)
+        """The readable scalar law of one joint (of env ``env`` with per-env values): returns ``(phi_hat - 0,
+        xi_next)`` (for tests and documentation)."""
+        return self._law(self._configs[env].laws[joint], xi, e, de, delta)
+
+    def scalar_init(self, joint: int, e: float, de: float, env: int = 0) -> list[float]:
+        """The states of :meth:`scalar_step` at an episode start with error ``e``, ``e' = de``."""
+        return self._init(self._configs[env].laws[joint], e, de)
 
     def feedback_matrices(self) -> tuple[NDArray, NDArray]:
         """``(G_tau, G_state)``: ``tau - qdd_d = G_tau @ [e, e', xi]``, ``xi_next = G_state @ [e, e', xi]`` (no
-        saturation)."""
-        return self._g_tau.T.copy(), self._g_x.T.copy()
+        saturation); with per-env values one pair per env (a leading env axis)."""
+        return np.swapaxes(self._g_tau, -1, -2).copy(), np.swapaxes(self._g_x, -1, -2).copy()
 
 
 def closed_loop_matrix(

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any
@@ -17,6 +18,7 @@ from .sim import ArmSimulation
 from .trajectories import (
     CircleTrajectory,
     SumTrajectory,
+    TimeScaled,
     check_pair,
     check_real,
     check_sign,
@@ -194,6 +196,9 @@ class RFACArm2Env(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
     * ``arm``: :class:`~rfac_gym.model.ArmParams` or a dict of its fields (default: the paper-like arm).
     * ``trajectory``: ``"circle"`` (default), ``"fourier"``, ``"circle+fourier"``, a dict spec or any
       callable ``t -> (q_d, qd_d, qdd_d)`` (see :func:`rfac_gym.trajectories.make_trajectory`).
+    * ``trajectory_speed`` [-] = 1, in (0, 1e6]: the reference is played at this pace, ``q_d(t) = q_ref(speed t)``
+      (:class:`~rfac_gym.trajectories.TimeScaled`: the same path, its period divided by the speed; 0.25 is four
+      times slower).
     * ``omega`` [rad/s] = 4 (non-zero), ``circle_center`` [m] = (0.24, 0.24), ``circle_radius`` [m] = 0.15
       (> 0), ``elbow`` = +1 (+1 or -1): circle options. They apply only to a circle (``"circle"``,
       ``"circle+fourier"`` or their dict specs): a non-default value with another trajectory, or one the dict spec
@@ -258,6 +263,7 @@ class RFACArm2Env(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         w_current: float = 1e-3,
         max_speed: float = 200.0,
         max_joint_separation: float = 1e-3,
+        trajectory_speed: float = 1.0,
         render_mode: str | None = None,
     ) -> None:
         # -- scalars: real numbers only (numpy scalars fine, bool/str not), finite, in range -----------------
@@ -298,6 +304,7 @@ class RFACArm2Env(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
                 f"{MAX_EPISODE_STEPS:,} steps per episode are allowed (the reference is precomputed per step)"
             )
         max_speed_v = check_real("max_speed", max_speed, low=0.0, high=_F32_MAX, low_open=True, unit="rad/s")
+        speed_v = check_real("trajectory_speed", trajectory_speed, low=0.0, high=1e6, low_open=True, unit="-")
         check_real("max_joint_separation", max_joint_separation, low=0.0, low_open=True, unit="m")
         for name, val, unit in (("initial_noise", initial_noise, "rad"), ("q_noise_std", q_noise_std, "rad")):
             check_real(name, val, low=0.0, unit=unit)
@@ -399,6 +406,10 @@ class RFACArm2Env(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
             self.trajectory = make_trajectory(trajectory, self.model, **given)
         except (TypeError, ValueError) as exc:
             raise ValueError(f"invalid reference ({context}): {exc}") from None
+        self.trajectory_speed = speed_v
+        if speed_v != 1.0:
+            self.trajectory = TimeScaled(self.trajectory, speed_v)
+            context += f", trajectory_speed={speed_v:g}"
         period = getattr(self.trajectory, "period", None)
         if period is not None and not (is_real(period) and 0.0 < float(period) < math.inf):
             raise ValueError(f"trajectory.period must be None or a finite period > 0 [s], got {period!r} ({context})")
@@ -417,10 +428,9 @@ class RFACArm2Env(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
             raise ValueError(f"invalid reference ({context}): {exc}") from None
         self._check_reference_bounds(context, q_d, qd_d, qdd_d)
         self._ref = np.concatenate([q_d, qd_d, qdd_d], axis=1)  # (n+1, 6)
-        self._ref_rows = self._ref.tolist()
-        self._ee_d = self.model.forward_kinematics(q_d).tolist()
+        self._ee_d_table = self.model.forward_kinematics(q_d)  # (n+1, 2) [m]
         w = 2 * math.pi / self.period if self.period else 0.0
-        self._phase = np.stack([np.sin(w * t_grid), np.cos(w * t_grid)], axis=1).tolist()
+        self._phase_table = np.stack([np.sin(w * t_grid), np.cos(w * t_grid)], axis=1)  # (n+1, 2)
 
         if q0 is None:  # initial_q="reference": on the reference, at its velocity
             q0 = q_d[0].copy()
@@ -515,8 +525,10 @@ class RFACArm2Env(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         w1 = wm if w1 > wm else (-wm if w1 < -wm else w1)
         w2 = wm if w2 > wm else (-wm if w2 < -wm else w2)
         k = self._k
-        r = self._ref_rows[k]
-        ph = self._phase[k]
+        if k:
+            r, ph = self._ref_rows[k], self._phase[k]
+        else:  # at reset (the vector env resets its arms through here and never needs the lists)
+            r, ph = self._ref[0].tolist(), self._phase_table[0].tolist()
         return np.array(
             [q1, q2, w1, w2, r[0], r[1], r[2], r[3], r[4], r[5], k * self.dt, ph[0], ph[1]], dtype=np.float32
         )
@@ -534,8 +546,22 @@ class RFACArm2Env(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
             "q": np.array([q1, q2]),
             "qd": np.array([w1, w2]),
             "ee": np.array([ex, ey]),
-            "ee_d": np.array(self._ee_d[self._k]),
+            "ee_d": self._ee_d_table[self._k].copy(),
         }
+
+    # Python lists of the per-step tables for the scalar step (list indexing is faster than numpy's for one row),
+    # built on first use only: RFACArm2VectorEnv reads the arrays and never steps the single env.
+    @functools.cached_property
+    def _ref_rows(self) -> list[list[float]]:
+        return self._ref.tolist()
+
+    @functools.cached_property
+    def _ee_d(self) -> list[list[float]]:
+        return self._ee_d_table.tolist()
+
+    @functools.cached_property
+    def _phase(self) -> list[list[float]]:
+        return self._phase_table.tolist()
 
     # -- Gymnasium API -------------------------------------------------------------------------------
     def reset(

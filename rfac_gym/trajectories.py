@@ -21,6 +21,7 @@ __all__ = [
     "CircleTrajectory",
     "FourierTrajectory",
     "SumTrajectory",
+    "TimeScaled",
     "evaluate_trajectory",
     "make_trajectory",
     "DEFAULT_FOURIER",
@@ -327,6 +328,35 @@ class SumTrajectory:
         return q, qd, qdd
 
 
+class TimeScaled:
+    """A trajectory played at ``speed`` times its own pace: ``q_d(t) = q(speed t)``, ``qd_d = speed q'(speed t)``,
+    ``qdd_d = speed^2 q''(speed t)`` (same path, period divided by ``speed``; ``speed < 1`` is slower).
+
+    Args:
+        traj: any trajectory ``t -> (q, qd, qdd)`` [rad, rad/s, rad/s^2].
+        speed: the time scale [-], finite and > 0.
+    """
+
+    def __init__(self, traj: Callable[[Any], Any], speed: float) -> None:
+        if not (is_real(speed) and 0.0 < float(speed) < math.inf):
+            raise ValueError(f"speed must be a finite number > 0, got {speed!r}")
+        self.traj = traj
+        self.speed = float(speed)
+
+    @property
+    def period(self) -> float | None:
+        p: Any = getattr(self.traj, "period", None)
+        return float(p) / self.speed if is_real(p) else None
+
+    def __call__(self, t: ArrayLike) -> Triple:
+        s = self.speed
+        q, qd, qdd = evaluate_trajectory(self.traj, np.atleast_1d(np.asarray(t, dtype=np.float64)) * s)
+        qd, qdd = qd * s, qdd * (s * s)
+        if np.ndim(t) == 0:
+            return q[0], qd[0], qdd[0]
+        return q, qd, qdd
+
+
 def shortest_period(traj: Any) -> float | None:
     """Period [s] of the fastest periodic component of ``traj`` (``None`` if it declares none).
 
@@ -338,6 +368,9 @@ def shortest_period(traj: Any) -> float | None:
     if isinstance(traj, SumTrajectory):
         periods = [p for p in (shortest_period(part) for part in traj.parts) if p is not None]
         return min(periods) if periods else None
+    if isinstance(traj, TimeScaled):
+        inner = shortest_period(traj.traj)
+        return None if inner is None else inner / traj.speed
     period: Any = getattr(traj, "period", None)
     return float(period) if is_real(period) else None
 

@@ -159,8 +159,8 @@ class RFACArm2VectorEnv(VectorEnv[NDArray[np.float32], NDArray[np.float32], NDAr
     * ``**kwargs``: any ``RFACArm2Env`` keyword, common to every arm (``arm``, ``trajectory``, ``omega``,
       ``circle_center``, ``circle_radius``, ``elbow``, ``substeps``, ``duration``, ``start_xy``, ``initial_q``,
       ``initial_qd``, ``initial_noise``, ``q_noise_std``, ``qd_noise_std``, ``encoder_resolution``,
-      ``disturbance``, ``w_ee``, ``w_q``, ``w_current``, ``max_speed``, ``max_joint_separation``, ``dt``,
-      ``render_mode``), same units and defaults as the single env.
+      ``disturbance``, ``w_ee``, ``w_q``, ``w_current``, ``max_speed``, ``max_joint_separation``,
+      ``trajectory_speed``, ``dt``, ``render_mode``), same units and defaults as the single env.
     * ``per_env``: per-arm keywords overriding the common ones, either a list of ``num_envs`` dicts
       (``[{"omega": 2.0}, {"trajectory": "fourier", "arm": {"payload": 0.1}}]``; ``None`` or ``{}`` entries keep
       the common values), or a dict of lists, one value per arm (``{"omega": [2.0, 4.0], "q_noise_std": [0,
@@ -289,7 +289,7 @@ class RFACArm2VectorEnv(VectorEnv[NDArray[np.float32], NDArray[np.float32], NDAr
         # Per-step table, one row per control step k of every arm: the observation's reference columns where
         # observation_layout puts them (q_d, qd_d, qdd_d, t = k dt, phase; the measured q, qd columns are
         # filled per step) and ee_d in the last two columns. Built from the single env's own tables
-        # (_ref, _phase, _ee_d); arms with shorter episodes are padded with NaN, never read.
+        # (_ref, _phase_table, _ee_d_table); arms with shorter episodes are padded with NaN, never read.
         lay = self.observation_layout
         n_obs = gym.spaces.flatdim(envs[0].observation_space)
         length = int(self.n_steps.max()) + 1
@@ -301,8 +301,8 @@ class RFACArm2VectorEnv(VectorEnv[NDArray[np.float32], NDArray[np.float32], NDAr
             table[i, :m, lay["qd_d"]] = ref[:, 2:4]
             table[i, :m, lay["qdd_d"]] = ref[:, 4:6]
             table[i, :m, lay["t"]] = (np.arange(m) * e.dt)[:, None]  # k * dt, as the single env computes it
-            table[i, :m, lay["phase"]] = np.asarray(e._phase, dtype=_F64)
-            table[i, :m, n_obs : n_obs + 2] = np.asarray(e._ee_d, dtype=_F64)
+            table[i, :m, lay["phase"]] = e._phase_table
+            table[i, :m, n_obs : n_obs + 2] = e._ee_d_table
         self._table = table
         self._n_obs = n_obs
         meas = np.r_[np.arange(*lay["q"].indices(n_obs)), np.arange(*lay["qd"].indices(n_obs))]

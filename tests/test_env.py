@@ -291,6 +291,7 @@ REAL_KEYWORDS = {  # keyword -> a valid non-default value
     "w_current": 0.01,
     "max_speed": 150.0,
     "max_joint_separation": 2e-3,
+    "trajectory_speed": 0.5,
 }
 
 
@@ -567,6 +568,7 @@ KEYWORD_VALUES = {
     "w_current": _real,
     "max_speed": st.one_of(_real, st.floats(1e-3, 1e3), st.sampled_from([3.4e38, 3.5e38])),
     "max_joint_separation": _real,
+    "trajectory_speed": st.one_of(_real, st.floats(1e-3, 10.0), st.sampled_from([1e6, 1.1e6])),
     "trajectory": st.one_of(
         st.sampled_from(["circle", "fourier", "circle+fourier", "square", "Circle"]),
         st.fixed_dictionaries(
@@ -646,3 +648,14 @@ def test_any_float_action_works_or_raises_naming_the_action(action):
     assert action.shape == (2,) and np.all(np.isfinite(action))
     assert_valid_step(env, obs, r, info)
     assert info["saturated"].tolist() == [bool(abs(a) >= 1.0) for a in action.astype(np.float64)]
+
+
+def test_trajectory_speed_slows_the_reference_and_is_checked():
+    fast = gym.make("RFAC-Arm2-v0", duration=2.0).unwrapped
+    slow = gym.make("RFAC-Arm2-v0", duration=2.0, trajectory_speed=0.5).unwrapped
+    assert slow.period == pytest.approx(2.0 * fast.period)
+    np.testing.assert_allclose(slow._ref[1000, :2], fast._ref[500, :2], rtol=1e-12)
+    np.testing.assert_allclose(slow._ref[1000, 2:4], 0.5 * fast._ref[500, 2:4], rtol=1e-12)
+    for bad in (0.0, -1.0, float("inf"), True):
+        with pytest.raises(ValueError, match="trajectory_speed"):
+            gym.make("RFAC-Arm2-v0", trajectory_speed=bad)

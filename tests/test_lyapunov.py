@@ -7,10 +7,14 @@ import numpy as np
 import pytest
 
 import rfac_gym
-from policies import make
-from policies.base import guarded_inverse
-from policies.lyapunov import PAPER_P1
+from policies import PerEnv, make
+from policies.base import StabilityWarning, guarded_inverse, per_env_split
+from policies.bench import nominal_arm
+from policies.lyapunov import FAT, PAPER_P1, RegressorAdaptive, SlotineLi
+from rfac_gym.lumped import LumpedModel
 from rfac_gym.lumped import packed_regressor as regressor_features
+from rfac_gym.model import ArmParams
+from rfac_gym.vector import RFACArm2VectorEnv
 
 LAYOUT = rfac_gym.OBSERVATION_LAYOUT
 MODEL = rfac_gym.ArmModel()
@@ -290,8 +294,6 @@ def test_regressor_recovers_after_the_fast_circle():
     """Measured before the fix (conditional integration only): the estimates drift during the few unsaturated steps
     of the fast circle, and 4-6 s after the hand-over the error is 5.71 mm RMS (a fresh controller: 4.59 mm). With the
     leakage while saturated they stay near the nominal model (max |p_hat - p_0| 0.001) and the error is 4.57 mm."""
-    from policies.bench import nominal_arm
-
     c, _, ee, sat = _handover("regressor", model=nominal_arm())
     assert np.abs(_params(c) - c._p0).max() <= 1.0  # inside the projection box
     late = slice(-2000, None)
@@ -300,8 +302,6 @@ def test_regressor_recovers_after_the_fast_circle():
 
 
 def test_sampled_loop_checks_of_slotine_li_fat_and_regressor():
-    from policies.base import StabilityWarning
-
     env = _env()
     with pytest.warns(StabilityWarning, match=r"M\^-1 K_D dt \+ Lambda dt = 2\.07.*needs < 2"):
         c = make("slotine-li", env, model="true")  # the paper's K_D on the true inertia (docs/environment.md: 2.06)
@@ -334,3 +334,207 @@ def test_fat_rejects_basis_frequencies_above_nyquist():
         make("fat", env, harmonics=1000)  # 1000 / 1.571 s = 637 Hz > 500 Hz
     with pytest.raises(ValueError, match="Nyquist"):
         make("regressor", env, model="true", accel_cutoff=500.0)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# per-env keyword values: one controller for N configurations (policies.PerEnv)
+# ---------------------------------------------------------------------------------------------------------------
+#: three arms: the paper's speed, a fast circle the motors cannot follow (saturation: conditional integration, leakage),
+#: a slow circle on an arm with a stronger joint-1 motor (tau_max differs per env)
+VEC_CFGS = [
+    {"omega": 4.0, "duration": 0.5},
+    {"omega": 8.0, "duration": 0.5},
+    {"omega": 3.0, "duration": 0.5, "arm": {"i_max1": 2.5}},
+]
+_MODELS = PerEnv(["true", nominal_arm(), ArmParams(m2=0.5)])
+#: (law, keywords): every per-env keyword distinct per env; each one changes the outputs of at least one env within
+#: the 300 steps (checked by rotating one keyword's values at a time), except ``inertia_min`` (construction-time only)
+PER_ENV_CASES = [
+    (
+        "regressor",
+        dict(
+            model=_MODELS,
+            kp=PerEnv([100.0, (150.0, 80.0), 60.0]),
+            kv=PerEnv([10.0, 12.0, (8.0, 14.0)]),
+            p1=PerEnv(["paper", "lyapunov", np.diag([1.0, 1.0, 0.02, 0.02])]),
+            p2=PerEnv([100.0, 50.0, 200.0]),
+            m_min=PerEnv([0.02, 0.3, 0.1]),
+            p_radius=PerEnv([1.0, 0.5, 1e-3]),
+            leakage=PerEnv([1.0, 5.0, 0.0]),
+        ),
+    ),
+    (
+        "slotine-li",
+        dict(
+            model=_MODELS,
+            lam=PerEnv([10.0, (8.0, 12.0), 5.0]),
+            kd=PerEnv([(100.0, 75.0), (80.0, 60.0), 50.0]),
+            p2=PerEnv([1.0, 0.5, 2.0]),
+            m_min=PerEnv([0.02, 0.3, 0.1]),
+            p_radius=PerEnv([1.0, 0.5, 1e-3]),
+            leakage=PerEnv([0.0, 5.0, 1.0]),
+            inertia_min=PerEnv([0.08, 0.1, 0.05]),
+        ),
+    ),
+    (
+        "fat",
+        dict(
+            lam=PerEnv([10.0, (8.0, 12.0), 5.0]),
+            kd=PerEnv([(100.0, 75.0), (80.0, 60.0), 50.0]),
+            gamma_m=PerEnv([5.0, 2.0, 8.0]),
+            gamma_f=PerEnv([5.0, 1.0, 3.0]),
+            gamma_n=PerEnv([100.0, 50.0, 150.0]),
+            m_min=PerEnv([0.02, 0.3, 0.1]),
+            m_max=PerEnv([2.0, 1e-3, 0.05]),
+            f_max=PerEnv([1.0, 0.5, 1e-3]),
+            n_max=PerEnv([None, 3.0, (5.0, 1e-3)]),  # None: that env's own tau_max
+            leakage=PerEnv([1.0, 5.0, 0.0]),
+            inertia_min=PerEnv([0.08, 0.1, 0.05]),
+        ),
+    ),
+    (
+        "fat",
+        dict(
+            variant="kai",
+            harmonics=3,
+            kp=PerEnv([100.0, (150.0, 80.0), 60.0]),
+            kv=PerEnv([10.0, 12.0, (8.0, 14.0)]),
+            gamma=PerEnv([200.0, 50.0, 400.0]),
+            psi_max=PerEnv([None, 1.0, (5.0, 0.5)]),
+            leakage=PerEnv([1.0, 5.0, 0.0]),
+        ),
+    ),
+]
+
+
+def _outputs(c, model):
+    est = c.param_estimate()
+    return {
+        "phi_hat": c.phi_hat,
+        "model_term": c.model_term,
+        "tau_cmd": c.tau_cmd,
+        "reference_model_term": c.reference_model_term(model),
+        **{f"param_estimate[{k}]": v for k, v in est.items()},
+    }
+
+
+def _lockstep_equals_single(name, kw, cfgs, steps, seed=3):
+    """Run one controller on the vector env of ``cfgs`` and, for every env k, the controller built with the k-th values
+    alone on the single env reset with seed + k; every output agrees to 1e-12 at every step."""
+    vec = RFACArm2VectorEnv(per_env=cfgs)
+    c = make(name, vec, **kw)
+    truth = LumpedModel(np.array([m.coefficients() for m in vec.get_attr("model")]))  # one true arm per env
+    obs, _ = vec.reset(seed=seed)
+    rec = []
+    for _ in range(steps):
+        a, _ = c.predict(obs)
+        rec.append((a, _outputs(c, truth)))
+        obs, *_ = vec.step(a)
+    saturated = []
+    for k, (cfg, kw_k) in enumerate(zip(cfgs, per_env_split(kw, len(cfgs)))):
+        env = _env(**cfg)
+        ck = make(name, env, **kw_k)
+        o, _ = env.reset(seed=seed + k)
+        sat = 0
+        for step, (a_vec, out_vec) in enumerate(rec):
+            a, _ = ck.predict(o)
+            np.testing.assert_allclose(a_vec[k], a, rtol=1e-12, atol=1e-12, err_msg=f"env {k} step {step} action")
+            for key, want in _outputs(ck, env.unwrapped.model).items():
+                got = out_vec[key]
+                if want is None:
+                    assert got is None, key
+                    continue
+                np.testing.assert_allclose(got[k], want, rtol=1e-12, atol=1e-12, err_msg=f"env {k} step {step} {key}")
+            o, _, _, _, info = env.step(a)
+            sat += bool(info["saturated"].any())
+        saturated.append(sat)
+    return c, saturated
+
+
+@pytest.mark.parametrize("name, kw", PER_ENV_CASES, ids=["regressor", "slotine-li", "fat-huang", "fat-kai"])
+def test_per_env_values_equal_separate_single_controllers(name, kw):
+    c, saturated = _lockstep_equals_single(name, kw, VEC_CFGS, steps=300)
+    assert c.per_env_n == 3
+    # every env adapts in some steps; the fast circle saturates (conditional integration, leakage)
+    assert saturated[1] > 0 and max(saturated) < 300
+
+
+def test_fat_default_period_and_bounds_follow_each_env():
+    """Without per-env values FAT still takes each env's own trajectory period (the omegas differ) and torque limit
+    (n_max, psi_max default to it), so env k behaves as FAT alone on env k; the batch size is then fixed."""
+    c, _ = _lockstep_equals_single("fat", {}, VEC_CFGS, steps=300)
+    np.testing.assert_allclose(np.ravel(c.basis_period), [2 * np.pi / cfg["omega"] for cfg in VEC_CFGS], rtol=1e-12)
+    assert c.per_env_n == 3
+    np.testing.assert_allclose(c.weight_radius[:, 6:8], c.tau_max / np.sqrt(6.0))
+    with pytest.raises(ValueError, match="3 envs"):
+        c.predict(np.zeros((2, 13)))
+    same = RFACArm2VectorEnv(per_env=[{"omega": 4.0}, {"omega": 4.0}])
+    assert make("fat", same).per_env_n is None  # one period: no constraint
+
+
+@pytest.mark.parametrize(
+    "cls, kw",
+    [
+        (RegressorAdaptive, {"model": "true", "accel_cutoff": PerEnv([None, 50.0])}),
+        (RegressorAdaptive, {"model": "true", "check_stability": PerEnv(["warn", "off"])}),
+        (SlotineLi, {"check_stability": PerEnv(["warn", "off"])}),
+        (FAT, {"variant": PerEnv(["huang", "kai"])}),
+        (FAT, {"harmonics": PerEnv([2, 3])}),
+    ],
+)
+def test_per_env_value_of_a_structural_keyword_raises(cls, kw):
+    (key,) = (k for k, v in kw.items() if isinstance(v, PerEnv))
+    with pytest.raises(ValueError, match=f"keyword '{key}' cannot take per-env values"):
+        cls(_env(), **kw)
+    with pytest.raises(ValueError, match=f"'{key}'"):
+        make(cls.name, _env(), **kw)
+
+
+def test_per_env_lengths_must_agree():
+    with pytest.raises(ValueError, match="lengths"):
+        make("slotine-li", _env(), lam=PerEnv([10.0, 5.0]), kd=PerEnv([50.0, 60.0, 70.0]))
+    with pytest.raises(ValueError, match="num_envs = 3"):
+        make("regressor", RFACArm2VectorEnv(per_env=VEC_CFGS), model="true", kp=PerEnv([100.0, 50.0]))
+
+
+def test_per_env_controller_refuses_other_batch_sizes():
+    c = make("slotine-li", _env(), kd=PerEnv([50.0, 60.0, 70.0]))
+    obs = np.tile(_obs([0.1, 1.2], [0.0, 0.0], [0.1, 1.2], [0.0, 0.0], [0.0, 0.0]), (3, 1))
+    c.predict(obs)
+    assert c.tau_cmd.shape == (3, 2)
+    with pytest.raises(ValueError, match="per-env keyword values for 3 envs"):
+        c.predict(obs[:2])
+    with pytest.raises(ValueError, match="per-env keyword values for 3 envs"):
+        c.predict(obs[0])
+
+
+def test_per_env_values_are_validated():
+    with pytest.raises(ValueError, match="kp"):
+        make("regressor", _env(), model="true", kp=PerEnv([100.0, -1.0]))
+    with pytest.raises(ValueError, match="p_radius"):
+        make("slotine-li", _env(), p_radius=PerEnv([1.0, 0.0]))
+    with pytest.raises(ValueError, match="p1"):
+        make("regressor", _env(), model="true", p1=PerEnv(["paper", "nope"]))
+    with pytest.raises(ValueError, match="Nyquist"):
+        make("fat", _env(), harmonics=5, period=PerEnv([1.0, 0.005]))
+
+
+@pytest.mark.parametrize(
+    "name, kw, match",
+    [
+        ("slotine-li", {"kd": PerEnv([(100.0, 75.0), (200.0, 150.0)])}, r"inertia_min I = 0\.08.*2\.510"),
+        ("slotine-li", {"model": PerEnv(["true", "true"]), "kd": PerEnv([(100.0, 75.0), (200.0, 150.0)])}, r"2\.07"),
+        ("slotine-li", {"inertia_min": PerEnv([0.08, 0.01]), "kd": (50.0, 40.0)}, r"inertia_min I = 0\.01"),
+        ("regressor", {"model": "true", "kv": PerEnv([10.0, 2500.0])}, r"Kv dt = 2\.5"),
+        ("fat", {"kd": PerEnv([(100.0, 75.0), (200.0, 150.0)])}, r"K_D = \[200\.0, 150\.0\]"),
+        ("fat", {"variant": "kai", "kv": PerEnv([10.0, 200.0])}, r"Kv dt / lambda_min\(M\) = 2\.500"),
+    ],
+)
+def test_per_env_stability_check_names_the_env(name, kw, match):
+    with pytest.warns(StabilityWarning, match=r"env 1: .*" + match) as record:
+        c = make(name, _env(), **kw)
+    assert len(c.stability_problems) == 1 and c.stability_problems[0].startswith("env 1: ")
+    assert "env 0" not in str(record[0].message)
+    with pytest.raises(ValueError, match=r"predictably unstable.*env 1: "):
+        make(name, _env(), check_stability="raise", **kw)
+    assert make(name, _env(), check_stability="off", **kw).stability_problems == []

@@ -197,3 +197,26 @@ def test_every_metric_is_documented_with_its_unit():
     for key, (_, unit, text) in METRICS.items():
         assert key in mod.__doc__, f"{key} missing from the module docstring table"
         assert unit and text
+
+
+def test_current_chatter_known_answer():
+    from eval.metrics import current_chatter
+
+    cur = np.array([[0.0, 0.0], [3.0, 4.0], [3.0, 4.0], [0.0, 0.0]])  # changes of norm 5, 0, 5
+    assert current_chatter(cur) == pytest.approx(np.sqrt((25 + 0 + 25) / 3))
+    mask = np.array([False, False, True, True])  # steps 2 and 3 only: changes 0 and 5
+    assert current_chatter(cur, mask) == pytest.approx(np.sqrt(25 / 2))
+    assert np.isnan(current_chatter(cur[:1]))
+    t = np.arange(1, 5) * 0.1
+    m = episode_metrics(
+        t,
+        np.zeros(4),
+        np.zeros((4, 2)),
+        np.zeros((4, 2)),
+        np.full((4, 2), np.nan),
+        cur,
+        np.zeros((4, 2), bool),
+        np.zeros(4),
+        transient=0.25,
+    )
+    assert m["current_chatter_a"] == pytest.approx(np.sqrt(25 / 2))

@@ -208,7 +208,7 @@ def test_vectorised_law_equals_readable_scalar_law():
             e, d, qdd = rng.normal(0, 0.1, 2), rng.normal(0, 0.5, 2), rng.normal(0, 20, 2)
             c.predict(_obs(e, d, qdd))
             if xi is None:
-                xi = [c._init(c._laws[j], e[j], d[j]) for j in range(2)]
+                xi = [c.scalar_init(j, e[j], d[j]) for j in range(2)]
             tau = c.tau_cmd
             delta = np.clip(tau, -c.tau_max, c.tau_max) - tau
             for j in range(2):
@@ -308,3 +308,174 @@ def test_model_free_check_agrees_with_the_arm(kw):
         c = make("rfac", _env(), **kw)
     g_tau, g_state = c.feedback_matrices()
     assert abs(inertia_loop_radius(g_tau, g_state, 0.08, c.dt) - _spectral_radius_on_circle(c)) < 1e-3
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# per-env keyword values: one controller for a lockstep batch of configurations
+# ---------------------------------------------------------------------------------------------------------------
+#: four arms: different trajectories, one with a lower current limit on joint 1 (tau_max differs between arms)
+PER_ENV_ARMS = [
+    {"omega": 4.0},
+    {"omega": 3.0, "arm": {"i_max1": 1.2}},
+    {"omega": 5.0, "q_noise_std": 1e-4},
+    {"omega": 2.0},
+]
+
+#: (common keywords, per-env keywords): several per-env keywords at once, in two structures
+PER_ENV_CASES = [
+    (
+        {},
+        {
+            "kp": [100.0, (80.0, 120.0), 150.0, 60.0],
+            "kv": [10.0, 12.0, (9.0, 11.0), 8.0],
+            "a": [80.0, 60.0, 70.0, 50.0],
+            "q1": [1.0, 2.0, 0.5, 1.0],
+            "q2": [1.0, 0.5, 3.0, 1.0],
+            "inertia_min": [0.08, 0.1, 0.06, 0.2],
+        },
+    ),
+    (
+        {"order": 2, "realisation": "acceleration"},
+        {
+            "kp": [100.0, 64.0, (90.0, 110.0), 81.0],
+            "a": [50.0, (40.0, 55.0), None, 45.0],  # None: the default 5 sqrt(max Kp) of that env
+            "accel_cutoff": [50.0, None, 100.0, 30.0],
+            "f_gain": [np.zeros((2, 2)), [[-1.0, -2.0], [-3.0, -4.0]], [[-0.5, -1.0], [-0.2, -0.4]], np.zeros((2, 2))],
+        },
+    ),
+]
+
+
+def _run_single(cfg, kw, seed, steps):
+    env = _env(**cfg)
+    c = make("rfac", env, **kw)
+    obs, _ = env.reset(seed=seed)
+    rec = []
+    for _ in range(steps):
+        a, _ = c.predict(obs)
+        rec.append(np.concatenate([a, c.phi_hat, c.model_term, c.tau_cmd, c.state_vector()[0]]))
+        obs, *_ = env.step(a)
+    assert c.param_estimate() is None and c.reference_model_term(env.unwrapped.model) is None
+    return np.array(rec), c
+
+
+@pytest.mark.parametrize("common, per_env", PER_ENV_CASES)
+def test_per_env_values_equal_single_controllers(common, per_env):
+    """Env i of one controller with per-env values on a lockstep vector env behaves as the controller built with the
+    i-th values alone on env i (seed s + i), to 1e-12 over 300 steps (including the saturated start)."""
+    import warnings
+
+    from policies import PerEnv
+    from policies.base import per_env_split
+    from rfac_gym.vector import RFACArm2VectorEnv
+
+    steps, seed, n = 300, 7, len(PER_ENV_ARMS)
+    arms = [{**a, "duration": 0.4} for a in PER_ENV_ARMS]
+    vec = RFACArm2VectorEnv(per_env=arms)
+    values = {k: PerEnv(v) for k, v in per_env.items()}
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", StabilityWarning)
+        c = make("rfac", vec, **common, **values)
+    assert c.per_env_n == n and c.tau_max.shape == (n, 2)  # tau_max folded per env
+    obs, _ = vec.reset(seed=seed)
+    rec = []
+    for _ in range(steps):
+        a, _ = c.predict(obs)
+        rec.append(np.concatenate([a, c.phi_hat, c.model_term, c.tau_cmd, c.state_vector()], axis=1))
+        obs, *_ = vec.step(a)
+    rec = np.array(rec)
+    assert c.param_estimate() is None
+    singles = [_run_single(arms[i], {**common, **kw}, seed + i, steps) for i, kw in enumerate(per_env_split(values, n))]
+    for i, (ref, single) in enumerate(singles):
+        scale = np.abs(ref).max(axis=0)
+        np.testing.assert_allclose(rec[:, i], ref, rtol=1e-12, atol=1e-12 * scale.max(), err_msg=f"env {i}")
+        assert (np.abs(ref[:, :2]) == 1.0).any()  # the saturated start (anti-windup path) is exercised
+        for name in ("kp", "kv", "acoef", "poles", "f_gain"):
+            np.testing.assert_array_equal(getattr(c, name)[i], getattr(single, name), err_msg=name)
+        for got, want in zip(c.feedback_matrices(), single.feedback_matrices()):
+            np.testing.assert_array_equal(got[i], want)
+    # the envs really differ (so swapped values would fail above)
+    for i in range(1, n):
+        assert np.abs(singles[i][0][:, 4:6] - singles[0][0][:, 4:6]).max() > 1e-2
+
+
+def test_per_env_values_on_a_single_env_and_uniform_values_agree():
+    """PerEnv values all equal to the defaults: the batched law equals the uniform (fast path) law on a batch."""
+    from policies import PerEnv
+
+    env = _env()
+    rng = np.random.default_rng(5)
+    obs = np.array([_obs(rng.normal(0, 0.2, 2), rng.normal(0, 1.0, 2), rng.normal(0, 20, 2)) for _ in range(3)])
+    uni, per = make("rfac", env, order=2), make("rfac", env, order=2, kp=PerEnv([100.0] * 3))
+    for k in range(50):
+        o = obs + 1e-3 * k
+        a1, _ = uni.predict(o)
+        a2, _ = per.predict(o)
+        np.testing.assert_array_equal(a1, a2)
+        np.testing.assert_allclose(per.state_vector(), uni.state_vector(), rtol=1e-13, atol=1e-12)
+    with pytest.raises(ValueError, match="per-env keyword values for 3 envs; it cannot control a batch of 2"):
+        per.predict(obs[:2])  # a batch of the wrong size is refused
+    with pytest.raises(ValueError, match="cannot control a batch of 1"):
+        per.predict(obs[0])
+
+
+@pytest.mark.parametrize(
+    "kw, name",
+    [
+        ({"order": [1, 2]}, "order"),
+        ({"realisation": ["integrator", "acceleration"]}, "realisation"),
+        ({"anti_windup": [True, False]}, "anti_windup"),
+        ({"check_stability": ["warn", "off"]}, "check_stability"),
+    ],
+)
+def test_per_env_structural_keywords_are_refused(kw, name):
+    from policies import PerEnv
+    from policies.rfac import RFAC
+
+    values = {k: PerEnv(v) for k, v in kw.items()}
+    for build in (lambda: make("rfac", _env(), **values), lambda: RFAC(_env(), **values)):
+        with pytest.raises(ValueError, match=rf"keyword '{name}' cannot take per-env values"):
+            build()
+
+
+def test_per_env_value_errors_name_the_env():
+    from policies import PerEnv
+    from rfac_gym.vector import RFACArm2VectorEnv
+
+    env = _env()
+    with pytest.raises(ValueError, match=r"f_gain='lyapunov' or 'zero' is a choice common to every env"):
+        make("rfac", env, f_gain=PerEnv(["lyapunov", "zero"]))
+    with pytest.raises(ValueError, match=r"per-env values must all have one value per env"):
+        make("rfac", env, kp=PerEnv([100.0, 200.0, 300.0]), kv=PerEnv([10.0, 12.0]))
+    with pytest.raises(ValueError, match=r"per-env values have 3 entries .* num_envs = 2"):
+        make("rfac", RFACArm2VectorEnv(num_envs=2, duration=0.1), kp=PerEnv([100.0, 200.0, 300.0]))
+    with pytest.raises(ValueError, match=r"rfac: env 1: kv must be > 0"):
+        make("rfac", env, kv=PerEnv([10.0, -1.0]))
+    with pytest.raises(ValueError, match=r"rfac: env 2: a must be a positive pole .* or 2 positive poles"):
+        make("rfac", env, order=2, a=PerEnv([50.0, (40.0, 60.0), (1.0, 2.0, 3.0)]))
+    with pytest.raises(ValueError, match=r"rfac: env 1: accel_cutoff must be below the Nyquist"):
+        make("rfac", env, realisation="acceleration", accel_cutoff=PerEnv([50.0, 600.0]))
+    with pytest.raises(ValueError, match=r"rfac: env 1: order=6 .* Lyapunov design of eq\. 23"):
+        make("rfac", env, order=6, a=PerEnv([20.0, 50.0]))
+
+
+def test_per_env_stability_check_runs_for_every_env():
+    """order = 2 with a double pole at -80 is unstable on inertia_min = 0.08 kg m^2 and stable on 0.2 (the scalar
+    check, test_stability_check_when_the_controller_is_made); per env, only the unstable env is reported, by index."""
+    import warnings
+
+    from policies import PerEnv
+
+    env = _env()
+    with pytest.warns(StabilityWarning, match=r"env 1: order=2, a_\{m-1\} = 160") as rec:
+        c = make("rfac", env, order=2, a=PerEnv([50.0, 80.0, 80.0]), inertia_min=PerEnv([0.08, 0.08, 0.2]))
+    assert len(rec) == 1 and "env 0" not in str(rec[0].message) and "env 2" not in str(rec[0].message)
+    assert len(c.stability_problems) == 1 and c.stability_problems[0].startswith("env 1: ")
+    assert "1.087" in c.stability_problems[0]  # the scalar check's number
+    with pytest.raises(ValueError, match=r"predictably unstable.*env 0: "):
+        make("rfac", env, order=2, a=PerEnv([80.0, 50.0]), check_stability="raise")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", StabilityWarning)
+        c = make("rfac", env, order=2, a=PerEnv([50.0, 80.0]), inertia_min=PerEnv([0.08, 0.2]))
+    assert c.stability_problems == []
+    np.testing.assert_array_equal(c.inertia_min, [[0.08], [0.2]])

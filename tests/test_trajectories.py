@@ -196,3 +196,22 @@ def test_circle_arguments_work_or_raise_naming_one(kwargs):
         return
     q, qd, qdd = traj(np.linspace(0.0, 1.0, 5))
     assert np.all(np.isfinite(q)) and np.all(np.isfinite(qd)) and np.all(np.isfinite(qdd))
+
+
+def test_time_scaled_plays_the_same_path_slower():
+    from rfac_gym.trajectories import CircleTrajectory, TimeScaled, evaluate_trajectory, shortest_period
+
+    base = CircleTrajectory(ArmModel(), omega=4.0)
+    slow = TimeScaled(base, 0.25)
+    t = np.linspace(0.0, 2.0, 41)
+    q, qd, qdd = evaluate_trajectory(slow, 4.0 * t)
+    q0, qd0, qdd0 = evaluate_trajectory(base, t)
+    np.testing.assert_allclose(q, q0, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(qd, 0.25 * qd0, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(qdd, 0.0625 * qdd0, rtol=1e-12, atol=1e-12)
+    assert slow.period == pytest.approx(4.0 * base.period)
+    assert shortest_period(slow) == pytest.approx(4.0 * base.period)
+    assert np.shape(slow(0.5)[0]) == (2,)
+    for bad in (0.0, -1.0, float("nan"), True, "2"):
+        with pytest.raises(ValueError, match="speed"):
+            TimeScaled(base, bad)  # type: ignore[arg-type]

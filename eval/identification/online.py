@@ -287,6 +287,29 @@ class OnlineIdentifier:
         if self._nbuf == self.batch:
             self._flush()
 
+    def room(self) -> int:
+        """Steps :meth:`push_block` accepts before the next flush (``batch`` minus the steps buffered)."""
+        return self.batch - self._nbuf
+
+    def push_block(self, q: ArrayLike, qd: ArrayLike, tau: ArrayLike, phi_hat: ArrayLike) -> None:
+        """``m <= room()`` consecutive steps at once (rows of ``(m, 2)`` arrays): the same as ``m`` calls of
+        :meth:`push` (the lockstep harness feeds recorded blocks this way)."""
+        q = np.asarray(q, dtype=np.float64)
+        m = q.shape[0]
+        if m > self.room():
+            raise ValueError(f"push_block got {m} steps but only {self.room()} fit before the next flush")
+        i = self._nbuf
+        st = self._state[i + 1 : i + 1 + m]
+        st[:, 0:2] = q
+        st[:, 2:4] = qd
+        io = self._inputs[i : i + m]
+        io[:, 0:2] = tau
+        io[:, 2:4] = phi_hat
+        self._nbuf = i + m
+        self._k += m
+        if self._nbuf == self.batch:
+            self._flush()
+
     def _flush(self) -> None:
         m = self._nbuf
         if m == 0:
@@ -429,6 +452,46 @@ class EpisodeIdentification:
         self.ident.push(q, qd, tau, phi_hat)
         if (k + 1) % self.record_every == 0:
             self.rel_err[k] = (self._estimate_now() - self.true) / self._abs_true
+
+    def push_block(
+        self,
+        k0: int,
+        q: ArrayLike,
+        qd: ArrayLike,
+        tau: ArrayLike,
+        phi_hat: ArrayLike,
+        params: ArrayLike | None = None,
+    ) -> None:
+        """Steps ``k0 .. k0 + m - 1`` at once (rows of ``(m, 2)`` arrays), equal to ``m`` calls of :meth:`push`.
+
+        The block may cross flushes of the identifier. In ``"params"`` mode ``params`` holds the law's estimate
+        ``(m, 12)`` recorded at each step (only the rows at recording instants are read); ``param_fn`` is not called.
+        """
+        q = np.asarray(q, dtype=np.float64)
+        qd = np.asarray(qd, dtype=np.float64)
+        tau = np.asarray(tau, dtype=np.float64)
+        phi_hat = np.asarray(phi_hat, dtype=np.float64)
+        m = q.shape[0]
+        every = self.record_every
+        done = 0
+        while done < m:
+            step = min(m - done, self.ident.room())
+            lo, hi = done, done + step
+            rec = [j for j in range(lo, hi) if (k0 + j + 1) % every == 0]
+            if self.mode == "phi" and rec:  # estimates before this block's flush (if any) ...
+                before = self.ident.eqs["phi"].quick_solve()
+            self.ident.push_block(q[lo:hi], qd[lo:hi], tau[lo:hi], phi_hat[lo:hi])
+            for j in rec:
+                if self.mode == "params":
+                    if params is None:
+                        raise ValueError("mode 'params' needs params in push_block")
+                    est = np.asarray(np.asarray(params, dtype=np.float64)[j])
+                elif j == hi - 1 and self.ident.room() == self.ident.batch:
+                    est = self.ident.eqs["phi"].quick_solve()  # ... and after it, for the step that flushed
+                else:
+                    est = before
+                self.rel_err[k0 + j] = (est - self.true) / self._abs_true
+            done = hi
 
     def finish(self, steps: int, t: ArrayLike) -> dict[str, Any]:
         """Final solve; returns the summary :func:`eval.metrics.identification_metrics` turns into metrics.

@@ -1,0 +1,206 @@
+"""``python -m eval.sweep.bench``: the sweep engine's speed, as ratios measured side by side in one run.
+
+Parts (``--parts``, default all):
+
+``lockstep``
+    For each law, control steps per second of the one-episode-at-a-time harness (:func:`eval.harness.run_episode`
+    in a loop, what ``compare`` runs per episode) against one lockstep batch of ``--batch`` (64) episodes
+    (:func:`eval.lockstep.run_batch`) with a different gain point and seed in every episode, as a sweep chunk has.
+    Both record every metric, the online identification and nothing else; they alternate within each repeat and
+    the best repeat counts. Beside them the per-arm floors: ``ArmSimulation.step`` (what every env calls per arm
+    and step) and pymunk's ``Space.step`` alone (:func:`policies.bench.step_floors`).
+``engines``
+    One sweep of ``--episodes`` (256) episodes through :func:`eval.sweep.engine.run_sweep` with Ray on 1 CPU, Ray
+    on ``--jobs`` CPUs and a plain process pool of ``--jobs`` processes running the same chunks.
+``large``
+    A sweep of ``--large`` (2,000) episodes of 5 s on ``--jobs`` CPUs (Ray), timed end to end.
+
+Writes a JSON file (``--out``) with every number and prints Markdown tables.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import tempfile
+import time
+import warnings
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from rfac_gym.io import atomic_write_text, to_jsonable
+
+__all__ = ["lockstep_speed", "engine_speed", "large_sweep", "main"]
+
+#: Gain grids of the lockstep part: 64 distinct points per law (4 x 4 x 4 seeds), around each law's defaults.
+GRIDS: dict[str, tuple[str, Sequence[float], str, Sequence[float]]] = {
+    "rfac": ("kp", (100.0, 200.0, 400.0, 800.0), "kv", (10.0, 15.0, 20.0, 30.0)),
+    "pd": ("kp", (100.0, 200.0, 400.0, 800.0), "kv", (10.0, 15.0, 20.0, 30.0)),
+    "ctc": ("kp", (100.0, 200.0, 400.0, 800.0), "kv", (10.0, 15.0, 20.0, 30.0)),
+    "slotine-li": ("kd", (50.0, 100.0, 150.0, 200.0), "lam", (5.0, 10.0, 15.0, 20.0)),
+    "regressor": ("kp", (100.0, 200.0, 400.0, 800.0), "kv", (10.0, 15.0, 20.0, 30.0)),
+    "fat": ("kd", (50.0, 100.0, 150.0, 200.0), "lam", (5.0, 10.0, 15.0, 20.0)),
+    "tdc": ("kp", (100.0, 200.0, 400.0, 800.0), "kv", (10.0, 15.0, 20.0, 30.0)),
+    "adrc": ("omega_c", (5.0, 10.0, 15.0, 20.0), "omega_o", (40.0, 60.0, 80.0, 100.0)),
+}
+
+
+def _gain_specs(law: str, n: int) -> list[str]:
+    k1, v1, k2, v2 = GRIDS[law]
+    points = [f"{law}:{k1}={a:g}:{k2}={b:g}" for a in v1 for b in v2]
+    return [points[i % len(points)] for i in range(n)]
+
+
+def lockstep_speed(
+    laws: Sequence[str] = ("rfac", "pd", "slotine-li", "fat"),
+    batch: int = 64,
+    duration: float = 1.0,
+    singles: int = 4,
+    repeats: int = 2,
+) -> list[dict[str, Any]]:
+    """Control steps per second [steps/s, one process] of ``singles`` one-at-a-time episodes against one lockstep
+    batch of ``batch`` episodes of ``duration`` [s] on the paper scenario, per law (module docstring)."""
+    from policies.bench import step_floors
+
+    from ..harness import run_episode
+    from ..lockstep import BatchItem, run_batch
+    from ..scenarios import load_scenario
+
+    scen = load_scenario({"base": "paper", "env": {"duration": float(duration)}})
+    sim_step, space_step = step_floors(5000, **{k: v for k, v in scen.env_kwargs().items() if k != "duration"})
+    rows = []
+    for law in laws:
+        specs = _gain_specs(law, batch)
+        items = [BatchItem(s, scen, seed) for seed, s in enumerate(specs)]
+        best = {"single": 0.0, "lockstep": 0.0, "sim_step_floor": 0.0, "space_step_floor": 0.0}
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            for _ in range(repeats):
+                t0 = time.perf_counter()
+                steps = sum(run_episode(it.policy, scen, it.seed, keep_trace=False).steps for it in items[:singles])
+                best["single"] = max(best["single"], steps / (time.perf_counter() - t0))
+                t0 = time.perf_counter()
+                steps = sum(r.steps for r in run_batch(items))
+                best["lockstep"] = max(best["lockstep"], steps / (time.perf_counter() - t0))
+                best["sim_step_floor"] = max(best["sim_step_floor"], 5000 / sim_step())
+                best["space_step_floor"] = max(best["space_step_floor"], 5000 / space_step())
+        rows.append(
+            {"law": law, "batch": batch, "duration_s": duration, **best, "ratio": best["lockstep"] / best["single"]}
+        )
+    return rows
+
+
+def _lockstep_table(rows: Sequence[dict[str, Any]]) -> str:
+    lines = [
+        "| law | one at a time [steps/s] | lockstep 64 [arm steps/s] | ratio | per arm [us] | sim.step floor [us] "
+        "| Space.step floor [us] |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        lines.append(
+            f"| {r['law']} | {r['single']:,.0f} | {r['lockstep']:,.0f} | {r['ratio']:.1f} | {1e6 / r['lockstep']:.2f} "
+            f"| {1e6 / r['sim_step_floor']:.2f} | {1e6 / r['space_step_floor']:.2f} |"
+        )
+    return "\n".join(lines)
+
+
+def _sweep_spec(name: str, episodes: int, duration: float, chunk: int) -> dict[str, Any]:
+    """An rfac gain sweep of exactly ``episodes`` episodes (a kp x kv grid times seeds)."""
+    kp = [100.0, 200.0, 400.0, 800.0]
+    kv = [10.0, 15.0, 20.0, 30.0]
+    seeds = max(1, episodes // (len(kp) * len(kv)))
+    return {
+        "name": name,
+        "description": f"{episodes} rfac episodes of {duration:g} s (speed benchmark)",
+        "scenario": "paper",
+        "seeds": seeds,
+        "chunk": chunk,
+        "policies": [{"name": "rfac", "grid": {"kp": kp, "kv": kv}}],
+        "scenarios": {"grid": {"env.duration": [float(duration)]}},
+    }
+
+
+def engine_speed(episodes: int = 256, duration: float = 1.0, jobs: int = 2, chunk: int = 32) -> dict[str, Any]:
+    """Wall time [s] of one ``episodes``-episode sweep with Ray on 1 CPU, Ray on ``jobs`` CPUs and a process pool
+    of ``jobs`` (module docstring); each engine starts itself inside its timing, as a user's run does."""
+    from .engine import run_sweep
+
+    spec = _sweep_spec("bench-engines", episodes, duration, chunk)
+    out: dict[str, Any] = {"episodes": episodes, "duration_s": duration, "jobs": jobs, "chunk": chunk}
+    for key, engine, n in (("ray_1", "ray", 1), (f"ray_{jobs}", "ray", jobs), (f"process_{jobs}", "process", jobs)):
+        with tempfile.TemporaryDirectory() as tmp:
+            t0 = time.perf_counter()
+            run_sweep(spec, Path(tmp) / "run", jobs=n, engine=engine, progress=False)
+            out[key] = time.perf_counter() - t0
+    out["speedup_ray"] = out["ray_1"] / out[f"ray_{jobs}"]
+    out["ray_overhead"] = out[f"ray_{jobs}"] / out[f"process_{jobs}"] - 1.0
+    return out
+
+
+def large_sweep(episodes: int = 2000, duration: float = 5.0, jobs: int = 2, chunk: int = 64) -> dict[str, Any]:
+    """Wall time [s] of a sweep of ``episodes`` episodes of ``duration`` [s] with Ray on ``jobs`` CPUs."""
+    from .engine import run_sweep
+
+    spec = _sweep_spec("bench-large", episodes, duration, chunk)
+    with tempfile.TemporaryDirectory() as tmp:
+        t0 = time.perf_counter()
+        res = run_sweep(spec, Path(tmp) / "run", jobs=jobs, engine="ray", progress=False)
+        wall = time.perf_counter() - t0
+        rows = len(res.table)
+    return {"episodes": rows, "duration_s": duration, "jobs": jobs, "chunk": chunk, "wall_s": wall}
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m eval.sweep.bench", description=__doc__.split("\n\n")[0])
+    p.add_argument(
+        "--parts", nargs="+", choices=("lockstep", "engines", "large"), default=["lockstep", "engines", "large"]
+    )
+    p.add_argument("--laws", nargs="+", default=["rfac", "pd", "slotine-li", "fat"], choices=sorted(GRIDS))
+    p.add_argument("--batch", type=int, default=64, help="episodes per lockstep batch (default 64)")
+    p.add_argument("--duration", type=float, default=1.0, help="episode length of the lockstep and engine parts [s]")
+    p.add_argument("--repeats", type=int, default=2, help="repeats of the lockstep part, best kept (default 2)")
+    p.add_argument("--episodes", type=int, default=256, help="episodes of the engine part (default 256)")
+    p.add_argument("--large", type=int, default=2000, help="episodes of the large part (default 2000, 5 s each)")
+    p.add_argument("--jobs", type=int, default=2, help="CPUs of the engine and large parts (default 2)")
+    p.add_argument("--out", type=Path, default=None, help="write every number to this JSON file")
+    a = p.parse_args(argv)
+    for name, v, lo in (
+        ("--batch", a.batch, 1),
+        ("--repeats", a.repeats, 1),
+        ("--episodes", a.episodes, 16),
+        ("--large", a.large, 16),
+        ("--jobs", a.jobs, 1),
+    ):
+        if v < lo:
+            p.error(f"{name} must be >= {lo}, got {v}")
+    if not a.duration > 0:
+        p.error(f"--duration must be > 0 s, got {a.duration}")
+    res: dict[str, Any] = {
+        "machine": {"python": sys.version.split()[0], "platform": platform.platform(), "cpus": os.cpu_count()},
+        "command": "python -m eval.sweep.bench " + " ".join(sys.argv[1:] if argv is None else argv),
+    }
+    if "lockstep" in a.parts:
+        res["lockstep"] = lockstep_speed(a.laws, a.batch, a.duration, repeats=a.repeats)
+        print(_lockstep_table(res["lockstep"]), flush=True)
+    if "engines" in a.parts:
+        e = res["engines"] = engine_speed(a.episodes, a.duration, a.jobs)
+        print(
+            f"\n{e['episodes']} episodes of {e['duration_s']:g} s: Ray 1 CPU {e['ray_1']:.1f} s, Ray {a.jobs} CPUs "
+            f"{e[f'ray_{a.jobs}']:.1f} s (x{e['speedup_ray']:.2f}), process pool {a.jobs} {e[f'process_{a.jobs}']:.1f} s "
+            f"(Ray overhead {100 * e['ray_overhead']:+.1f} %)",
+            flush=True,
+        )
+    if "large" in a.parts:
+        g = res["large"] = large_sweep(a.large, 5.0, a.jobs)
+        print(f"\n{g['episodes']} episodes of 5 s on {a.jobs} CPUs (Ray): {g['wall_s']:.0f} s", flush=True)
+    if a.out is not None:
+        atomic_write_text(a.out, json.dumps(to_jsonable(res), indent=2) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

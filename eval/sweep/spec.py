@@ -1,0 +1,1215 @@
+"""Sweep specs: grids and random draws over controller keywords, scenario keys and seeds, as TOML data.
+
+A sweep spec is a TOML file (read with :mod:`tomllib`), a JSON file or a dict. :func:`load_sweep` validates it
+completely before anything runs and :meth:`SweepSpec.configs` expands it into :class:`SweepConfig` s, one per
+episode. Unknown keys at every level raise ``ValueError`` naming the file, the key (with a "did you mean" hint)
+and the valid keys; bad values raise ``ValueError`` naming the file, where the value is and what is allowed.
+
+.. code-block:: toml
+
+    name = "rfac-gains"            # required: a non-empty string (names the sweep's output)
+    description = "rfac over Kp x Kv x a"
+    kind = "episodes"              # default; the only kind: one closed-loop episode per configuration
+    scenario = "paper"             # base scenario: a shipped name or a .toml/.json file (default "paper")
+    seeds = 3                      # env seeds: a count N (seeds 0 .. N-1, 1 <= N <= 10000) or a list [0, 5, 9]
+                                   #   (distinct integers in 0 .. 2**31 - 1); default 1 (seed 0)
+    chunk = 64                     # episodes per lockstep batch (one task of the engine), 1 .. 4096; default 64
+    random_seed = 0                # seed of every random draw below, an integer >= 0; default 0
+
+    [[policies]]                   # one block per law; at least one
+    name = "rfac"                  # a controller of policies.NAMES, or the path of a saved agent (*.zip)
+    fixed = { order = 1 }          # keywords of policies.make held fixed (each one is a column too)
+    grid = { kp = [100, 400, 1600], kv = [10, 20, 40] }   # cartesian product of the lists
+    random = { samples = 20, a = { log_uniform = [20, 200] } }   # 20 joint draws of the random keywords
+
+    [scenarios]                    # applies to every [[policies]] block; dotted keys of the scenario
+    fixed = { "env.duration" = 2.0 }                       # s; set in every configuration (a column too)
+    grid = { "env.omega" = [2.0, 4.0] }                    # rad/s
+    random = { samples = 5, "env.qd_noise_std" = { uniform = [0, 0.02] } }   # rad/s
+
+    [scenarios.linked]             # one column that sets several keys to the same value
+    inertia_error = { values = [-0.5, 0.0, 1.0], keys = ["nominal.relative_error.m1", "nominal.relative_error.m2"] }
+
+    [[figures]]                    # figures the engine draws from the table after the sweep (optional)
+    kind = "heatmap"               # "heatmap": x, y, value (required), facet (optional)
+    x = "kp"                       # "line": x, y (required; y is the metric), hue, facet (optional)
+    y = "kv"
+    value = "ee_rms_mm"            # a metric column (see metric_columns(): e.g. ee_rms_mm, q_rms_rad_2)
+    facet = "a"                    # one panel per value of this column
+    reduce = "mean"                # over seeds and every other column: "mean" (default) or "median"
+    log = true                     # the metric on a logarithmic scale (colours / y axis); default false
+    title = "rfac: RMS error"      # optional (default: the metric and the reduction)
+                                   # line only: hue (one line per value of this column), logx = true (log x axis)
+
+**Policy keywords** are those of the controller's class (``rfac-bench list policies``, docs/controllers.md;
+e.g. ``rfac``: ``kp`` [1/s^2], ``kv`` [1/s], ``a`` [rad/s], ``order``), with TOML values: numbers, booleans,
+strings, lists and tables (an integer where the keyword takes a float is fine). ``model`` is a string (``"true"``
+for the oracle, or a coefficient file) or ``true``. A keyword may appear in only one of fixed, grid and random.
+
+**Scenario keys** are the dotted keys of the scenario format (:mod:`eval.scenarios`, the same as ``rfac-bench
+compare --set``), each one a column named by the key: ``env.<keyword>`` (``env.omega`` [rad/s], ``env.duration``
+[s], ``env.qd_noise_std`` [rad/s], ``env.q_noise_std`` [rad], ``env.circle_radius`` [m], ``env.trajectory``,
+``env.disturbance``, ...), ``env.arm.<field>`` (the true arm: ``env.arm.payload`` [kg], ``env.arm.coulomb1``
+[N m], ``env.arm.m2`` [kg], ...), ``nominal.relative_error.<field>`` (nominal model error as a fraction: nominal =
+true * (1 + error)), ``nominal.arm.<field>``, ``nominal.source`` and ``metrics.transient`` [s]. In TOML write
+them quoted (``"env.omega" = ...``) or as nested tables (``env = { omega = [2.0, 4.0] }``): both mean the key
+``env.omega``. A key may appear in only one axis (fixed, grid, random or linked), and not beside a key it
+contains (``env.arm`` and ``env.arm.m1``). A linked axis is a column named by its table key, whose every value
+sets each of its ``keys``.
+
+**Distributions** (a table with exactly one of these keys; ``samples`` >= 1, an integer, is required beside them):
+``uniform = [lo, hi]`` (lo < hi), ``log_uniform = [lo, hi]`` (0 < lo < hi; uniform in log), ``int_uniform = [lo,
+hi]`` (integers, lo < hi, both ends included) and ``choice = [v1, v2, ...]`` (distinct values, equally likely).
+
+**Expansion.** Per ``[[policies]]`` block the *policy points* are the grid's cartesian product (axes in the order
+written, the last one varying fastest) and, for each grid point, every random draw of the block (the same draws
+for every grid point). The *scenario points* are built the same way from ``[scenarios]``: the product of the grid
+axes then the linked axes, times the random draws. The configurations are, in this order: for each block (file
+order), for each of its policy points, for each scenario point, for each seed. A configuration equal to an earlier
+one (the same :attr:`SweepConfig.key`) is kept once, at its first place. An expansion with no configuration or with
+more than :data:`MAX_CONFIGS` is refused.
+
+**Random draws.** Each section has its own generator, ``np.random.default_rng([random_seed, i])`` with ``i = 0``
+for ``[scenarios]`` and ``i = 1 + n`` for the ``n``-th ``[[policies]]`` block (0-based), so editing one section
+does not change the draws of the others, and raising ``samples`` keeps the earlier draws. A section draws sample by
+sample and, within a sample, one ``u = rng.random()`` (uniform in [0, 1)) per random axis in the order written:
+``uniform``: ``lo + (hi - lo) u``; ``log_uniform``: ``exp(log lo + (log hi - log lo) u)``; ``int_uniform``:
+``lo + floor((hi - lo + 1) u)``; ``choice``: ``values[floor(n u)]``. Continuous draws are rounded to
+:data:`SIGNIFICANT_DIGITS` (6) significant digits (``float(f"{x:.6g}")``, then clipped to [lo, hi]), so the
+values, the table's columns and the configuration keys are the same on every platform.
+
+**Configuration key.** :attr:`SweepConfig.key` is the first 16 hex digits of the SHA-256 of the canonical JSON
+(sorted keys, no spaces, floats as ``repr``) of ``{"overrides", "policy", "policy_kwargs", "scenario_digest",
+"seed"}``, where ``scenario_digest`` is the base scenario's :meth:`~eval.scenarios.Scenario.digest`: it is the same
+in every process and run, and changing the base scenario changes every key. Values are keyed as written (``100``
+and ``100.0`` are different keys). Relative paths in the spec (the base scenario, agent files, ``model=`` files)
+are relative to the spec file's folder.
+
+**Checked at load.** Besides keys, types and ranges, :func:`load_sweep` builds what the sweep will build. Scenarios:
+every value of every axis alone (on the base scenario with the ``fixed`` keys; a random axis at its bounds or each
+choice), so an out-of-range value such as a too-fast ``env.omega`` is refused and every bad value is listed at
+once; then, when each value is fine alone, the full scenario points (up to :data:`CHECK_LIMIT_SCENARIOS`), which
+catches combinations (``metrics.transient`` against ``env.duration``). Policies, the same way per block on the env
+of the first scenario point: each keyword value alone on the ``fixed`` keywords, then the full policy points (up to
+:data:`CHECK_LIMIT_POLICIES`), so a wrong keyword or value fails at load, all of them listed together; warnings of
+these builds (e.g. gains beyond the sampled-loop bound, which a sweep may explore on purpose) are summarised in one
+``UserWarning``. Figure columns must be configuration columns and figure values metric columns.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import difflib
+import hashlib
+import inspect
+import itertools
+import json
+import math
+import os
+import re
+import tomllib
+import warnings
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from eval.metrics import METRICS
+from eval.scenarios import METRICS_KEYS, NOMINAL_KEYS, Scenario, env_keywords, load_scenario
+from rfac_gym.model import ArmParams
+
+__all__ = [
+    "SweepConfig",
+    "SweepSpec",
+    "load_sweep",
+    "metric_columns",
+    "config_key",
+    "format_policy_spec",
+    "TOP_LEVEL_KEYS",
+    "POLICY_KEYS",
+    "SCENARIO_KEYS",
+    "LINKED_KEYS",
+    "DISTRIBUTIONS",
+    "FIGURE_KINDS",
+    "FIGURE_REDUCE",
+    "KINDS",
+    "RESERVED_COLUMNS",
+    "MAX_CONFIGS",
+    "MAX_SEEDS",
+    "MAX_SEED_VALUE",
+    "MAX_CHUNK",
+    "SIGNIFICANT_DIGITS",
+    "CHECK_LIMIT_POLICIES",
+    "CHECK_LIMIT_SCENARIOS",
+]
+
+TOP_LEVEL_KEYS: tuple[str, ...] = (
+    "name",
+    "description",
+    "kind",
+    "scenario",
+    "seeds",
+    "chunk",
+    "random_seed",
+    "policies",
+    "scenarios",
+    "figures",
+)
+POLICY_KEYS: tuple[str, ...] = ("name", "fixed", "grid", "random")
+SCENARIO_KEYS: tuple[str, ...] = ("fixed", "grid", "linked", "random")
+LINKED_KEYS: tuple[str, ...] = ("values", "keys")
+DISTRIBUTIONS: tuple[str, ...] = ("uniform", "log_uniform", "int_uniform", "choice")
+#: Sweep kinds (the engine's task functions, ``eval.sweep.tasks.TASKS``).
+KINDS: tuple[str, ...] = ("episodes",)
+#: Figure kind -> (required fields, optional fields) besides ``kind``.
+FIGURE_KINDS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
+    "heatmap": (("x", "y", "value"), ("facet", "reduce", "log", "title")),
+    "line": (("x", "y"), ("hue", "facet", "reduce", "log", "logx", "title")),
+}
+FIGURE_REDUCE: tuple[str, ...] = ("mean", "median")
+#: Columns of the engine's rows besides the configuration and metric columns (no axis may be named so).
+RESERVED_COLUMNS: tuple[str, ...] = ("policy", "seed", "key", "error", "steps", "wall_s")
+#: Largest number of configurations of one sweep.
+MAX_CONFIGS = 1_000_000
+#: Largest seed count of ``seeds = N``.
+MAX_SEEDS = 10_000
+#: Largest seed of a ``seeds = [...]`` list.
+MAX_SEED_VALUE = 2**31 - 1
+#: Largest ``chunk``.
+MAX_CHUNK = 4096
+#: Significant digits of the continuous random draws.
+SIGNIFICANT_DIGITS = 6
+#: At most this many full policy points are built at load (after every keyword value alone).
+CHECK_LIMIT_POLICIES = 500
+#: At most this many full scenario points are built at load (after every axis value alone).
+CHECK_LIMIT_SCENARIOS = 500
+
+_SEED_STREAM_SCENARIOS = 0
+#: Scenario paths that hold tables of fields: a table value there is read as nested keys.
+_CONTAINERS = ("env", "nominal", "metrics", "env.arm", "nominal.relative_error", "nominal.arm")
+_ARM_FIELDS = tuple(f.name for f in dataclasses.fields(ArmParams))
+_BARE_KEY = re.compile(r"^[A-Za-z0-9_-]+$")
+
+
+def metric_columns() -> tuple[str, ...]:
+    """The metric columns of a sweep table: every metric of :data:`eval.metrics.METRICS` (the canonical list)
+    flattened to scalars as the engine's rows are (:func:`eval.sweep.tasks.metric_columns`).
+
+    A scalar metric is one column named by its key; a per-joint metric of shape ``(2,)`` gives ``KEY_1`` and
+    ``KEY_2`` (e.g. ``q_rms_rad_2``); a per-coefficient metric of shape ``(12,)`` gives ``KEY_<coefficient>`` in the
+    order of ``rfac_gym.COEFFICIENTS`` (e.g. ``ident_rel_err_m11``).
+    """
+    try:
+        from .tasks import metric_columns as row_columns
+    except ImportError:  # the engine is not installed: the same rule
+        from rfac_gym.lumped import COEFFICIENTS
+
+        out: list[str] = []
+        for k, (shape, _, _) in METRICS.items():
+            if not shape:
+                out.append(k)
+            elif shape == (len(COEFFICIENTS),):
+                out.extend(f"{k}_{c}" for c in COEFFICIENTS)
+            else:
+                out.extend(f"{k}_{j}" for j in range(1, int(np.prod(shape)) + 1))
+        return tuple(out)
+    return tuple(row_columns())
+
+
+def _figure_values() -> tuple[str, ...]:
+    return (*metric_columns(), "steps", "wall_s")
+
+
+# -- canonical values ------------------------------------------------------------------------------
+def _canonical(obj: Any) -> str:
+    """Canonical JSON: sorted keys, no spaces, ASCII, floats as repr, no NaN."""
+    return json.dumps(obj, sort_keys=True, separators=(",", ":"), ensure_ascii=True, allow_nan=False)
+
+
+def config_key(
+    scenario_digest: str, policy: str, policy_kwargs: Mapping[str, Any], overrides: Mapping[str, Any], seed: int
+) -> str:
+    """The configuration key: 16 hex digits of the SHA-256 of the canonical JSON of the configuration."""
+    payload = {
+        "overrides": dict(overrides),
+        "policy": policy,
+        "policy_kwargs": dict(policy_kwargs),
+        "scenario_digest": scenario_digest,
+        "seed": int(seed),
+    }
+    return hashlib.sha256(_canonical(payload).encode("ascii")).hexdigest()[:16]
+
+
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, float):
+        return repr(v)
+    if isinstance(v, str):
+        return json.dumps(v)  # a TOML basic string (JSON escapes are TOML escapes)
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    if isinstance(v, Mapping):
+        items = [(k if _BARE_KEY.match(str(k)) else json.dumps(str(k))) + " = " + _toml_value(x) for k, x in v.items()]
+        return "{" + ", ".join(items) + "}"
+    raise TypeError(f"cannot write {v!r} ({type(v).__name__}) as a TOML value")
+
+
+def format_policy_spec(policy: str, kwargs: Mapping[str, Any]) -> str:
+    """``"name:key=value:..."`` with TOML values (``model`` written as is), read back by
+    :func:`eval.harness.parse_policy_spec` into ``(policy, kwargs)``."""
+    parts = [policy]
+    for k, v in kwargs.items():
+        parts.append(f"{k}={v if k == 'model' else _toml_value(v)}")
+    return ":".join(parts)
+
+
+# -- the configuration -----------------------------------------------------------------------------
+@dataclass(frozen=True)
+class SweepConfig:
+    """One episode of a sweep (plain, picklable data; treat the mappings as read-only).
+
+    Attributes:
+        policy: controller name from ``policies.NAMES`` (or a saved agent's path).
+        policy_kwargs: keywords for ``policies.make`` (TOML values; may be empty).
+        overrides: dotted scenario key -> value (``{"env.omega": 6.0, "nominal.relative_error.m2": 0.5}``).
+        seed: env seed of the episode.
+        columns: configuration columns of the table, in order: ``policy``, each fixed/grid/random policy keyword
+            of the block, each scenario axis (fixed, grid, linked, random), ``seed``.
+        key: 16 hex digits, see :func:`config_key` (stable across processes and runs).
+    """
+
+    policy: str
+    policy_kwargs: Mapping[str, Any]
+    overrides: Mapping[str, Any]
+    seed: int
+    columns: Mapping[str, Any]
+    key: str
+
+    def __hash__(self) -> int:
+        return hash(self.key)
+
+    def policy_spec(self) -> str:
+        """The policy as a spec string, ``"rfac:kp=400:kv=20"`` (:func:`eval.harness.parse_policy_spec` reads
+        it back into ``(policy, policy_kwargs)``)."""
+        return format_policy_spec(self.policy, self.policy_kwargs)
+
+    def scenario(self, base: Scenario) -> Scenario:
+        """The episode's scenario: ``base.with_overrides(self.overrides)`` (``base`` itself without overrides)."""
+        if not self.overrides:
+            return base
+        return base.with_overrides(dict(self.overrides))
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain data (for a task payload); :meth:`from_dict` builds the config again."""
+        return {
+            "policy": self.policy,
+            "policy_kwargs": copy.deepcopy(dict(self.policy_kwargs)),
+            "overrides": copy.deepcopy(dict(self.overrides)),
+            "seed": self.seed,
+            "columns": copy.deepcopy(dict(self.columns)),
+            "key": self.key,
+        }
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> SweepConfig:
+        """The config of :meth:`to_dict` (or of ``dataclasses.asdict``)."""
+        return cls(
+            policy=str(data["policy"]),
+            policy_kwargs=dict(data.get("policy_kwargs", {})),
+            overrides=dict(data.get("overrides", {})),
+            seed=int(data["seed"]),
+            columns=dict(data.get("columns", {})),
+            key=str(data["key"]),
+        )
+
+
+# -- the spec --------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class SweepSpec:
+    """A validated sweep spec. Build with :func:`load_sweep`.
+
+    Attributes:
+        name, description: from the file.
+        kind: ``"episodes"`` (the only kind now).
+        scenario: the base scenario: a shipped name or a path.
+        seeds: the env seeds of every configuration.
+        chunk: episodes per lockstep batch.
+        random_seed: seed of the random draws.
+        policies: the ``[[policies]]`` blocks, normalised (``name``, ``fixed``, ``grid``, ``random``).
+        scenarios: the ``[scenarios]`` section, normalised (flat dotted keys).
+        figures: the figure specs with their defaults filled in (``facet``, ``hue``, ``title`` None, ``reduce``
+            ``"mean"``, ``log`` and ``logx`` False).
+        origin: where it came from (a file path or ``<dict>``).
+    """
+
+    name: str
+    description: str = ""
+    kind: str = "episodes"
+    scenario: str = "paper"
+    seeds: tuple[int, ...] = (0,)
+    chunk: int = 64
+    random_seed: int = 0
+    figures: tuple[Mapping[str, Any], ...] = ()
+    origin: str = "<dict>"
+    policies: tuple[Mapping[str, Any], ...] = ()
+    scenarios: Mapping[str, Any] = field(default_factory=dict)
+    _base: Scenario | None = field(default=None, repr=False, compare=False)
+    _configs: tuple[SweepConfig, ...] | None = field(default=None, repr=False, compare=False)
+
+    def base_scenario(self) -> Scenario:
+        """The base scenario (loaded once, at :func:`load_sweep`)."""
+        if self._base is None:
+            object.__setattr__(self, "_base", load_scenario(self.scenario))
+        assert self._base is not None
+        return self._base
+
+    def configs(self) -> list[SweepConfig]:
+        """Every configuration, in the documented order (validated at :func:`load_sweep`)."""
+        if self._configs is None:
+            object.__setattr__(self, "_configs", load_sweep(self.to_dict())._configs)
+        assert self._configs is not None
+        return list(self._configs)
+
+    def to_dict(self) -> dict[str, Any]:
+        """The spec as plain JSON-able data (loads again with :func:`load_sweep` into the same configs)."""
+        return {
+            "name": self.name,
+            "description": self.description,
+            "kind": self.kind,
+            "scenario": self.scenario,
+            "seeds": list(self.seeds),
+            "chunk": self.chunk,
+            "random_seed": self.random_seed,
+            "policies": copy.deepcopy([dict(p) for p in self.policies]),
+            "scenarios": copy.deepcopy(dict(self.scenarios)),
+            "figures": [{k: v for k, v in f.items() if v is not None} for f in self.figures],
+        }
+
+    def digest(self) -> str:
+        """16 hex digits of the kind, the base scenario's digest and the ordered configuration keys: equal for
+        two specs that run the same episodes (name, description, chunk and figures do not count)."""
+        payload = {
+            "kind": self.kind,
+            "scenario_digest": self.base_scenario().digest(),
+            "keys": [c.key for c in self.configs()],
+        }
+        return hashlib.sha256(_canonical(payload).encode("ascii")).hexdigest()[:16]
+
+
+# -- loading ---------------------------------------------------------------------------------------
+class _Ctx:
+    """The spec's origin (for messages) and folder (for relative paths)."""
+
+    def __init__(self, origin: str, folder: Path | None) -> None:
+        self.origin, self.folder = origin, folder
+
+    def error(self, text: str) -> ValueError:
+        return ValueError(f"sweep {self.origin!r}: {text}")
+
+    def unknown(self, keys: Iterable[Any], valid: Sequence[str], where: str, what: str = "key") -> None:
+        for key in keys:
+            if key not in valid:
+                close = difflib.get_close_matches(str(key), list(valid), n=1)
+                hint = f" (did you mean {close[0]!r}?)" if close else ""
+                raise self.error(f"unknown {what} {key!r} in {where}{hint}; valid {what}s: {', '.join(valid)}")
+
+    def path(self, text: str) -> str:
+        p = Path(text)
+        if self.folder is not None and not p.is_absolute():
+            return str(self.folder / p)
+        return text
+
+
+def _read(source: Any) -> tuple[dict[str, Any], _Ctx]:
+    if isinstance(source, SweepSpec):
+        return source.to_dict(), _Ctx(source.origin, None)
+    if isinstance(source, Mapping):
+        return copy.deepcopy(dict(source)), _Ctx("<dict>", None)
+    if not isinstance(source, (str, os.PathLike)):
+        raise TypeError(f"a sweep spec must be a path or a dict; got {type(source).__name__}")
+    text = os.fspath(source)
+    path = Path(text)
+    kind = "JSON" if path.suffix.lower() == ".json" else "TOML"
+    try:
+        if path.is_dir():
+            raise ValueError(f"sweep spec {text!r} is a directory, not a .toml/.json file")
+        if not path.is_file():
+            raise ValueError(f"sweep spec {text!r} does not exist")
+        data = path.read_bytes()
+    except OSError as exc:
+        raise ValueError(f"cannot read sweep spec {text!r}: {exc.strerror or exc}") from None
+    try:
+        body = data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ValueError(
+            f"sweep spec {text!r} is not UTF-8 text (at byte offset {exc.start}); save it as UTF-8"
+        ) from None
+    try:
+        raw = json.loads(body) if kind == "JSON" else tomllib.loads(body)
+    except (tomllib.TOMLDecodeError, json.JSONDecodeError) as exc:
+        raise ValueError(f"sweep spec {text!r} is not valid {kind}: {exc}") from None
+    except RecursionError:
+        raise ValueError(f"sweep spec {text!r} is not valid {kind}: nested too deeply") from None
+    if not isinstance(raw, dict):
+        raise ValueError(f"sweep spec {text!r} must hold a table/object at the top level")
+    return raw, _Ctx(text, path.parent)
+
+
+def _is_int(v: Any) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _is_number(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _plain(v: Any, where: str, ctx: _Ctx) -> Any:
+    """A plain, finite JSON-able copy of a TOML/JSON value (tuples become lists)."""
+    if v is None or isinstance(v, (bool, int, str)):
+        if v is None:
+            raise ctx.error(f"{where}: a value is null/None; give a TOML value")
+        return v
+    if isinstance(v, float):
+        if not math.isfinite(v):
+            raise ctx.error(f"{where}: {v!r} is not a finite number")
+        return v
+    if isinstance(v, (list, tuple)):
+        return [_plain(x, where, ctx) for x in v]
+    if isinstance(v, Mapping):
+        return {str(k): _plain(x, where, ctx) for k, x in v.items()}
+    raise ctx.error(f"{where}: {v!r} ({type(v).__name__}) is not a number, boolean, string, list or table")
+
+
+def _table(raw: Any, where: str, ctx: _Ctx) -> dict[str, Any]:
+    if raw is None:
+        return {}
+    if not isinstance(raw, Mapping):
+        raise ctx.error(f"{where} must be a table, got {raw!r}")
+    return dict(raw)
+
+
+def _same(a: Any, b: Any) -> bool:
+    """Equal as configuration values (``1`` and ``1.0`` and ``True`` differ, as in the key)."""
+    return _canonical(a) == _canonical(b)
+
+
+def _distinct(values: Sequence[Any], where: str, ctx: _Ctx) -> None:
+    seen: set[str] = set()
+    for v in values:
+        c = _canonical(v)
+        if c in seen:
+            raise ctx.error(f"{where}: the value {v!r} is given twice (values must be distinct)")
+        seen.add(c)
+
+
+@dataclass(frozen=True)
+class _Axis:
+    """One column: a fixed value, a list of values (grid/linked) or a distribution (random)."""
+
+    section: str  # "fixed", "grid", "linked", "random"
+    column: str
+    keys: tuple[str, ...]  # what it sets: one policy keyword, or dotted scenario keys
+    values: tuple[Any, ...] = ()
+    dist: str | None = None
+    args: tuple[Any, ...] = ()
+
+    def label(self) -> str:
+        return f"{self.section} {self.column!r}"
+
+    def check_values(self) -> tuple[Any, ...]:
+        """The values tried alone at load: every listed value; a distribution's bounds or choices."""
+        if self.dist is None:
+            return self.values
+        if self.dist in ("choice",):
+            return self.args
+        return (self.args[0], self.args[1])
+
+
+@dataclass(frozen=True)
+class _Section:
+    where: str
+    axes: tuple[_Axis, ...]
+    samples: int  # 0: no random axes
+
+    def fixed(self) -> list[_Axis]:
+        return [a for a in self.axes if a.section == "fixed"]
+
+    def listed(self) -> list[_Axis]:
+        return [a for a in self.axes if a.section in ("grid", "linked")]
+
+    def random(self) -> list[_Axis]:
+        return [a for a in self.axes if a.section == "random"]
+
+    def size(self) -> int:
+        n = 1
+        for a in self.listed():
+            n *= len(a.values)
+        return n * max(1, self.samples)
+
+    def columns(self) -> list[str]:
+        return [a.column for a in self.axes]
+
+    def points(self, rng: np.random.Generator) -> list[tuple[dict[str, Any], dict[str, Any]]]:
+        """(assignments key -> value, columns column -> value) of every point, in the documented order."""
+        random_axes = self.random()
+        draws: list[list[Any]] = [[]]
+        if random_axes:
+            draws = [[_draw(a, float(rng.random())) for a in random_axes] for _ in range(self.samples)]
+        fixed = self.fixed()
+        listed = self.listed()
+        out = []
+        for combo in itertools.product(*(a.values for a in listed)):
+            for draw in draws:
+                assign: dict[str, Any] = {}
+                cols: dict[str, Any] = {}
+                for a, v in itertools.chain(
+                    ((a, a.values[0]) for a in fixed), zip(listed, combo), zip(random_axes, draw)
+                ):
+                    cols[a.column] = v
+                    for k in a.keys:
+                        assign[k] = v
+                # columns in the order written (fixed, grid, linked, random)
+                cols = {c: cols[c] for c in self.columns()}
+                out.append((assign, cols))
+        return out
+
+
+def _round(x: float, lo: float, hi: float) -> float:
+    r = float(f"{x:.{SIGNIFICANT_DIGITS}g}")
+    return float(lo) if r < lo else float(hi) if r > hi else r
+
+
+def _draw(axis: _Axis, u: float) -> Any:
+    """One draw of a random axis from ``u`` uniform in [0, 1)."""
+    args = axis.args
+    if axis.dist == "uniform":
+        lo, hi = float(args[0]), float(args[1])
+        return _round(lo + (hi - lo) * u, lo, hi)
+    if axis.dist == "log_uniform":
+        lo, hi = float(args[0]), float(args[1])
+        return _round(math.exp(math.log(lo) + (math.log(hi) - math.log(lo)) * u), lo, hi)
+    if axis.dist == "int_uniform":
+        lo_i, hi_i = int(args[0]), int(args[1])
+        return min(hi_i, lo_i + math.floor((hi_i - lo_i + 1) * u))
+    if axis.dist == "choice":
+        return copy.deepcopy(args[min(len(args) - 1, math.floor(len(args) * u))])
+    raise AssertionError(axis.dist)
+
+
+def _distribution(raw: Any, where: str, ctx: _Ctx) -> tuple[str, tuple[Any, ...]]:
+    if not isinstance(raw, Mapping) or len(raw) != 1:
+        raise ctx.error(
+            f"{where} must be a distribution, a table with one of {', '.join(DISTRIBUTIONS)} "
+            f"(e.g. {{ uniform = [0, 1] }}), got {raw!r}"
+        )
+    ((dist, args),) = raw.items()
+    ctx.unknown([dist], DISTRIBUTIONS, where, "distribution")
+    if not isinstance(args, list) or not args:
+        raise ctx.error(f"{where}: {dist} needs a non-empty list, got {args!r}")
+    if dist == "choice":
+        vals = [_plain(v, where, ctx) for v in args]
+        _distinct(vals, f"{where} choice", ctx)
+        return dist, tuple(vals)
+    if len(args) != 2:
+        raise ctx.error(f"{where}: {dist} needs [lo, hi], got {args!r}")
+    lo, hi = args
+    if dist == "int_uniform":
+        if not (_is_int(lo) and _is_int(hi)):
+            raise ctx.error(f"{where}: int_uniform bounds must be integers, got {args!r}")
+    elif not (_is_number(lo) and _is_number(hi)):
+        raise ctx.error(f"{where}: {dist} bounds must be finite numbers, got {args!r}")
+    if not lo < hi:
+        raise ctx.error(f"{where}: {dist} needs lo < hi, got [{lo!r}, {hi!r}]")
+    if dist == "log_uniform" and not lo > 0:
+        raise ctx.error(f"{where}: log_uniform needs 0 < lo, got [{lo!r}, {hi!r}]")
+    return dist, (lo, hi)
+
+
+def _samples(raw: Mapping[str, Any], where: str, ctx: _Ctx, has_axes: bool) -> int:
+    if "samples" not in raw:
+        raise ctx.error(f"{where} needs samples = N (the number of draws, an integer >= 1)")
+    n = raw["samples"]
+    if not _is_int(n) or n < 1:
+        raise ctx.error(f"{where}: samples must be an integer >= 1, got {n!r}")
+    if not has_axes:
+        raise ctx.error(f"{where} has samples but no distribution (e.g. kp = {{ uniform = [100, 400] }})")
+    return int(n)
+
+
+# -- policies --------------------------------------------------------------------------------------
+def _keyword_names(name: str) -> list[str] | None:
+    """The keywords of controller ``name`` (None: unknown, e.g. an agent or a class taking **kwargs)."""
+    import policies
+
+    cls = policies.CONTROLLERS.get(name)
+    if cls is None:
+        return None
+    params = inspect.signature(cls.__init__).parameters
+    if any(p.kind is p.VAR_KEYWORD for p in params.values()):
+        return None
+    return [p for p in params if p not in ("self", "env")]
+
+
+def _policy_name(raw: Any, where: str, ctx: _Ctx) -> str:
+    import policies
+    from eval.harness import _is_agent_path
+
+    if not isinstance(raw, str) or not raw.strip():
+        raise ctx.error(f"{where}: name must be a controller name ({', '.join(policies.NAMES)}) or an agent path")
+    name = raw.strip()
+    if _is_agent_path(name):
+        if ":" in name:
+            raise ctx.error(f"{where}: agent path {name!r} must not contain ':'")
+        path = ctx.path(name)
+        if not Path(path).is_file():
+            raise ctx.error(f"{where}: saved agent {path!r} does not exist")
+        return path
+    if ":" in name and name.split(":", 1)[0] in policies.NAMES:
+        raise ctx.error(
+            f"{where}: name = {name!r}: give the controller's name alone and its keywords in fixed, e.g. "
+            f"name = {name.split(':', 1)[0]!r} and fixed = {{ {', '.join(p.replace('=', ' = ') for p in name.split(':')[1:])} }}"
+        )
+    if name not in policies.NAMES:
+        close = difflib.get_close_matches(name, policies.NAMES, n=1)
+        hint = f" (did you mean {close[0]!r}?)" if close else ""
+        raise ctx.error(
+            f"{where}: unknown policy {name!r}{hint}; valid names: {', '.join(policies.NAMES)} "
+            f"(or the path of a saved agent, *.zip)"
+        )
+    return name
+
+
+def _keyword_value(k: str, v: Any, where: str, ctx: _Ctx) -> Any:
+    if k == "model":
+        if v is True:
+            return "true"
+        if not isinstance(v, str) or not v:
+            raise ctx.error(f'{where}: model must be "true" (the oracle) or a coefficient file, got {v!r}')
+        if v == "true":
+            return v
+        return ctx.path(v)
+    return _plain(v, where, ctx)
+
+
+def _policy_section(raw: Any, n: int, ctx: _Ctx) -> tuple[str, _Section, dict[str, Any]]:
+    where = f"[[policies]] #{n + 1}"
+    if not isinstance(raw, Mapping):
+        raise ctx.error(f"{where} must be a table, got {raw!r}")
+    ctx.unknown(raw, POLICY_KEYS, where)
+    if "name" not in raw:
+        raise ctx.error(f'{where} needs name = "CONTROLLER" (e.g. name = "rfac")')
+    name = _policy_name(raw["name"], where, ctx)
+    where = f"[[policies]] #{n + 1} ({raw['name']})"
+    valid_kw = _keyword_names(name)
+    axes: list[_Axis] = []
+    seen: dict[str, str] = {}
+    norm: dict[str, Any] = {"name": name}
+
+    def keyword(k: Any, part: str) -> str:
+        if not isinstance(k, str) or not k.isidentifier():
+            raise ctx.error(f"{where} {part}: {k!r} is not a keyword name")
+        if valid_kw is not None:
+            ctx.unknown([k], valid_kw, f"{where} {part} (keywords of {name})", "keyword")
+        if k in seen:
+            raise ctx.error(f"{where}: keyword {k!r} is in both {seen[k]} and {part}; give it in one of them")
+        if k in RESERVED_COLUMNS or k in metric_columns():
+            raise ctx.error(
+                f"{where} {part}: {k!r} is a column of the table ({', '.join(RESERVED_COLUMNS)} or a metric)"
+            )
+        seen[k] = part
+        return k
+
+    fixed = _table(raw.get("fixed"), f"{where} fixed", ctx)
+    for k, v in fixed.items():
+        keyword(k, "fixed")
+        axes.append(_Axis("fixed", k, (k,), (_keyword_value(k, v, f"{where} fixed {k}", ctx),)))
+    grid = _table(raw.get("grid"), f"{where} grid", ctx)
+    for k, v in grid.items():
+        keyword(k, "grid")
+        if not isinstance(v, list) or not v:
+            raise ctx.error(f"{where} grid {k}: must be a non-empty list of values, got {v!r}")
+        vals = tuple(_keyword_value(k, x, f"{where} grid {k}", ctx) for x in v)
+        _distinct(vals, f"{where} grid {k}", ctx)
+        axes.append(_Axis("grid", k, (k,), vals))
+    rnd = _table(raw.get("random"), f"{where} random", ctx)
+    samples = 0
+    if rnd:
+        for k, v in rnd.items():
+            if k == "samples":
+                continue
+            keyword(k, "random")
+            if k == "model":
+                raise ctx.error(f"{where} random: model cannot be drawn; use grid or fixed")
+            dist, args = _distribution(v, f"{where} random {k}", ctx)
+            axes.append(_Axis("random", k, (k,), dist=dist, args=args))
+        samples = _samples(rnd, f"{where} random", ctx, any(a.section == "random" for a in axes))
+    norm["fixed"] = {a.column: a.values[0] for a in axes if a.section == "fixed"}
+    norm["grid"] = {a.column: list(a.values) for a in axes if a.section == "grid"}
+    if samples:
+        norm["random"] = {
+            "samples": samples,
+            **{a.column: {str(a.dist): list(a.args)} for a in axes if a.section == "random"},
+        }
+    return name, _Section(where, tuple(axes), samples), norm
+
+
+# -- scenarios -------------------------------------------------------------------------------------
+def _flatten(raw: Mapping[str, Any], prefix: str = "") -> list[tuple[str, Any]]:
+    """Nested tables of scenario keys -> ``(dotted key, value)`` (a table at a container path is read as keys)."""
+    out = []
+    for k, v in raw.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, Mapping) and key in _CONTAINERS and not (set(v) & set(DISTRIBUTIONS) and len(v) == 1):
+            out.extend(_flatten(v, key + "."))
+        else:
+            out.append((key, v))
+    return out
+
+
+def _check_dotted(key: str, where: str, ctx: _Ctx) -> None:
+    """A dotted scenario key against the scenario schema (:mod:`eval.scenarios`)."""
+    parts = key.split(".")
+    if len(parts) < 2 or not all(parts):
+        raise ctx.error(
+            f"{where}: {key!r} is not a dotted scenario key; give SECTION.KEY, e.g. env.omega, env.arm.payload, "
+            f"nominal.relative_error.m2, metrics.transient"
+        )
+    sections = ("env", "nominal", "metrics")
+    ctx.unknown([parts[0]], sections, f"{where} ({key!r})", "scenario section")
+    if parts[0] == "env":
+        ctx.unknown([parts[1]], list(env_keywords()), f"{where} ({key!r})", "env keyword")
+        if parts[1] == "arm" and len(parts) > 2:
+            ctx.unknown([parts[2]], _ARM_FIELDS, f"{where} ({key!r})", "arm field")
+        depth = 3 if parts[1] in ("arm", "disturbance") else 2
+    elif parts[0] == "nominal":
+        ctx.unknown([parts[1]], NOMINAL_KEYS, f"{where} ({key!r})", "nominal key")
+        if parts[1] in ("relative_error", "arm") and len(parts) > 2:
+            ctx.unknown([parts[2]], _ARM_FIELDS, f"{where} ({key!r})", "arm field")
+        depth = 3 if parts[1] in ("relative_error", "arm") else 2
+    else:
+        ctx.unknown([parts[1]], METRICS_KEYS, f"{where} ({key!r})", "metrics key")
+        depth = 2
+    if len(parts) > depth:
+        raise ctx.error(f"{where}: {key!r} goes deeper than the scenario format ({'.'.join(parts[:depth])} is a value)")
+
+
+def _scenario_section(raw: Any, ctx: _Ctx, policy_columns: set[str]) -> tuple[_Section, dict[str, Any]]:
+    where = "[scenarios]"
+    raw = _table(raw, where, ctx)
+    ctx.unknown(raw, SCENARIO_KEYS, where)
+    axes: list[_Axis] = []
+    seen: dict[str, str] = {}
+    norm: dict[str, Any] = {}
+
+    def claim(key: str, part: str) -> None:
+        _check_dotted(key, f"{where} {part}", ctx)
+        for other, p in seen.items():
+            if other == key or other.startswith(key + ".") or key.startswith(other + "."):
+                what = "is in both" if other == key else f"overlaps {other!r} in"
+                raise ctx.error(f"{where}: scenario key {key!r} {what} {p} and {part}; set each key in one axis")
+        seen[key] = part
+
+    fixed = _table(raw.get("fixed"), f"{where} fixed", ctx)
+    for key, v in _flatten(fixed):
+        claim(key, "fixed")
+        axes.append(_Axis("fixed", key, (key,), (_plain(v, f"{where} fixed {key!r}", ctx),)))
+    grid = _table(raw.get("grid"), f"{where} grid", ctx)
+    for key, v in _flatten(grid):
+        claim(key, "grid")
+        if not isinstance(v, list) or not v:
+            raise ctx.error(f"{where} grid {key!r}: must be a non-empty list of values, got {v!r}")
+        vals = tuple(_plain(x, f"{where} grid {key!r}", ctx) for x in v)
+        _distinct(vals, f"{where} grid {key!r}", ctx)
+        axes.append(_Axis("grid", key, (key,), vals))
+    linked = _table(raw.get("linked"), f"{where} linked", ctx)
+    for col, spec in linked.items():
+        w = f"[scenarios.linked] {col}"
+        if not isinstance(spec, Mapping):
+            raise ctx.error(f"{w} must be a table {{ values = [...], keys = [...] }}, got {spec!r}")
+        ctx.unknown(spec, LINKED_KEYS, w)
+        if not isinstance(col, str) or not col or "." in col:
+            raise ctx.error(f"{w}: the column name must be a non-empty name without '.' (dotted names are keys)")
+        if col in RESERVED_COLUMNS or col in policy_columns or col in metric_columns():
+            raise ctx.error(
+                f"{w}: the column name {col!r} is taken (reserved: {', '.join(RESERVED_COLUMNS)}; a metric column; or "
+                f"a policy keyword column); rename it"
+            )
+        vals_raw, keys_raw = spec.get("values"), spec.get("keys")
+        if not isinstance(vals_raw, list) or not vals_raw:
+            raise ctx.error(f"{w}: values must be a non-empty list, got {vals_raw!r}")
+        if not isinstance(keys_raw, list) or not keys_raw or not all(isinstance(k, str) for k in keys_raw):
+            raise ctx.error(f"{w}: keys must be a non-empty list of dotted scenario keys, got {keys_raw!r}")
+        for key in keys_raw:
+            claim(key, f"linked {col}")
+        vals = tuple(_plain(x, f"{w} values", ctx) for x in vals_raw)
+        _distinct(vals, f"{w} values", ctx)
+        axes.append(_Axis("linked", col, tuple(keys_raw), vals))
+    rnd = _table(raw.get("random"), f"{where} random", ctx)
+    samples = 0
+    if rnd:
+        for key, v in _flatten({k: x for k, x in rnd.items() if k != "samples"}):
+            claim(key, "random")
+            dist, args = _distribution(v, f"{where} random {key!r}", ctx)
+            axes.append(_Axis("random", key, (key,), dist=dist, args=args))
+        samples = _samples(rnd, f"{where} random", ctx, any(a.section == "random" for a in axes))
+    # order the axes as the section is expanded and documented: fixed, grid, linked, random
+    order = {"fixed": 0, "grid": 1, "linked": 2, "random": 3}
+    axes.sort(key=lambda a: order[a.section])
+    if any(a.section == "fixed" for a in axes):
+        norm["fixed"] = {a.column: a.values[0] for a in axes if a.section == "fixed"}
+    if any(a.section == "grid" for a in axes):
+        norm["grid"] = {a.column: list(a.values) for a in axes if a.section == "grid"}
+    if any(a.section == "linked" for a in axes):
+        norm["linked"] = {
+            a.column: {"values": list(a.values), "keys": list(a.keys)} for a in axes if a.section == "linked"
+        }
+    if samples:
+        norm["random"] = {
+            "samples": samples,
+            **{a.column: {str(a.dist): list(a.args)} for a in axes if a.section == "random"},
+        }
+    return _Section(where, tuple(axes), samples), norm
+
+
+# -- checks by building ----------------------------------------------------------------------------
+_MAX_LISTED = 20
+
+
+def _trials(
+    section: _Section, points: Sequence[Mapping[str, Any]], limit: int
+) -> tuple[list[tuple[str, dict[str, Any]]], list[tuple[str, dict[str, Any]]]]:
+    """What to build at load, distinct: ``alone``, the fixed values (first, label "") then every value of every
+    other axis alone on top of them; ``full``, the first ``limit`` points. Each a list of (label, assignments)."""
+    seen: set[str] = set()
+
+    def distinct(items: Iterable[tuple[str, dict[str, Any]]]) -> list[tuple[str, dict[str, Any]]]:
+        out = []
+        for label, assign in items:
+            c = _canonical(assign)
+            if c not in seen:
+                seen.add(c)
+                out.append((label, assign))
+        return out
+
+    fixed = {k: a.values[0] for a in section.fixed() for k in a.keys}
+    alone = distinct(
+        [("", fixed)]
+        + [
+            (f"{a.label()} = {_toml_value(v)}", {**fixed, **{k: v for k in a.keys}})
+            for a in section.axes
+            if a.section != "fixed"
+            for v in a.check_values()
+        ]
+    )
+    full = distinct((f"point {i + 1}", dict(p)) for i, p in enumerate(points[:limit]))
+    return alone, full
+
+
+def _listing(problems: Sequence[str], what: str, ctx: _Ctx) -> ValueError:
+    if len(problems) == 1:
+        return ctx.error(problems[0])
+    shown = list(problems[:_MAX_LISTED])
+    if len(problems) > _MAX_LISTED:
+        shown.append(f"... and {len(problems) - _MAX_LISTED} more")
+    return ctx.error(f"{len(problems)} {what}:\n  " + "\n  ".join(shown))
+
+
+def _why(exc: BaseException) -> str:
+    return str(exc) if isinstance(exc, ValueError) else f"{type(exc).__name__}: {exc}"
+
+
+def _shown(assign: Mapping[str, Any]) -> str:
+    return ", ".join(f"{k} = {_toml_value(v)}" for k, v in assign.items())
+
+
+def _check_scenarios(base: Scenario, section: _Section, points: Sequence[Mapping[str, Any]], ctx: _Ctx) -> Scenario:
+    """Build the scenario of every trial (see :func:`_trials`); return the first point's scenario; raise listing
+    every bad value (every value alone first; the full points only when each value is fine alone)."""
+    alone, full = _trials(section, points, CHECK_LIMIT_SCENARIOS)
+    built: dict[str, Scenario] = {}
+    for phase in (alone, full):
+        problems: list[str] = []
+        for label, assign in phase:
+            try:
+                built[_canonical(assign)] = base.with_overrides(assign) if assign else base
+            except Exception as exc:
+                if not label:
+                    raise ctx.error(f"[scenarios] fixed ({_shown(assign)}): {_why(exc)}") from None
+                head = f"[scenarios] {label}"
+                if label.startswith("point "):
+                    head += f" ({_shown(assign)})"
+                problems.append(f"{head}: {_why(exc)}")
+        if problems:
+            raise _listing(problems, "bad scenario values", ctx)
+    return built[_canonical(points[0])]
+
+
+def _check_policies(
+    blocks: Sequence[tuple[str, _Section, list[tuple[dict[str, Any], dict[str, Any]]]]], scen: Scenario, ctx: _Ctx
+) -> None:
+    """Build every trial policy once on the env of ``scen`` (see :func:`_trials`); raise listing every bad one."""
+    from eval.harness import check_policy_specs, parse_policy_spec
+
+    problems: list[str] = []
+    built = 0
+    env = scen.make_env()
+    try:
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            for name, section, points in blocks:
+                alone, full = _trials(section, [p for p, _ in points], CHECK_LIMIT_POLICIES)
+                for phase in (alone, full):
+                    before = len(problems)
+                    for label, kwargs in phase:
+                        where = section.where + (f" {label}" if label else "")
+                        spec = format_policy_spec(name, kwargs)
+                        try:
+                            back: Any = parse_policy_spec(spec)
+                        except ValueError as exc:
+                            back = str(exc)
+                        if not isinstance(back, tuple) or back[0] != name or not _same(back[1], kwargs):
+                            problems.append(
+                                f"{where}: the keywords cannot be written as a policy spec ({spec!r} reads back as "
+                                f"{back!r}; a ':' inside a value?)"
+                            )
+                            continue
+                        try:
+                            built += 1
+                            check_policy_specs([spec], scen, env=env)
+                        except ValueError as exc:
+                            problems.append(f"{where}: {exc}")
+                    if len(problems) > before:
+                        break  # a value bad alone fails every point that holds it: list it once
+    finally:
+        env.close()
+    if problems:
+        raise _listing(problems, "bad policies", ctx)
+    texts = list(dict.fromkeys(str(w.message) for w in caught))
+    if texts:  # e.g. gains beyond the sampled-loop bound, which a sweep may explore on purpose: said once
+        warnings.warn(
+            f"sweep {ctx.origin!r}: building the policies at load gave {len(texts)} warning(s) (of {built} policies "
+            f"built; the episodes will warn too), the first: {texts[0]}",
+            UserWarning,
+            stacklevel=3,
+        )
+
+
+# -- figures ---------------------------------------------------------------------------------------
+def _figure(raw: Any, n: int, columns: Sequence[str], ctx: _Ctx) -> dict[str, Any]:
+    where = f"[[figures]] #{n + 1}"
+    if not isinstance(raw, Mapping):
+        raise ctx.error(f"{where} must be a table, got {raw!r}")
+    kind = raw.get("kind")
+    if kind is None:
+        raise ctx.error(f"{where} needs kind = one of {', '.join(FIGURE_KINDS)}")
+    ctx.unknown([kind], list(FIGURE_KINDS), f"{where} kind", "figure kind")
+    required, optional = FIGURE_KINDS[kind]
+    ctx.unknown(raw, ["kind", *required, *optional], f"{where} ({kind})", "field")
+    for f in required:
+        if f not in raw:
+            raise ctx.error(
+                f"{where} ({kind}) needs {f}; fields: {', '.join(required)} (required), {', '.join(optional)}"
+            )
+    metric_field = "value" if kind == "heatmap" else "y"
+    fig: dict[str, Any] = {"kind": kind}
+    for f in (*required, "hue", "facet"):
+        if f not in required and f not in optional:
+            continue
+        v = raw.get(f)
+        if v is None:
+            fig[f] = None
+            continue
+        if not isinstance(v, str):
+            raise ctx.error(f"{where} {f} must be a column name (a string), got {v!r}")
+        if f == metric_field:
+            values = _figure_values()
+            if v not in values:
+                shape = METRICS.get(v, ((), "", ""))[0]
+                if shape:
+                    cols = [c for c in values if c.startswith(v + "_") and c[len(v) + 1 :] and c not in METRICS]
+                    hint = f" ({v} has {len(cols)} values, one column each: {', '.join(cols)})"
+                else:
+                    close = difflib.get_close_matches(v, values, n=1)
+                    hint = f" (did you mean {close[0]!r}?)" if close else ""
+                raise ctx.error(f"{where} {f}: {v!r} is not a metric column{hint}; metric columns: {', '.join(values)}")
+        else:
+            if v not in columns:
+                close = difflib.get_close_matches(v, list(columns), n=1)
+                hint = f" (did you mean {close[0]!r}?)" if close else ""
+                raise ctx.error(
+                    f"{where} {f}: {v!r} is not a configuration column{hint}; columns: {', '.join(columns)}"
+                )
+        fig[f] = v
+    if kind == "heatmap" and fig["x"] == fig["y"]:
+        raise ctx.error(f"{where}: x and y are both {fig['x']!r}; give two different columns")
+    reduce = raw.get("reduce", "mean")
+    if reduce not in FIGURE_REDUCE:
+        raise ctx.error(f"{where} reduce must be one of {', '.join(FIGURE_REDUCE)}, got {reduce!r}")
+    fig["reduce"] = reduce
+    for f in ("log", "logx"):
+        if f not in required and f not in optional:
+            continue
+        flag = raw.get(f, False)
+        if not isinstance(flag, bool):
+            raise ctx.error(f"{where} {f} must be true or false, got {flag!r}")
+        fig[f] = flag
+    title = raw.get("title")
+    if title is not None and not isinstance(title, str):
+        raise ctx.error(f"{where} title must be a string, got {title!r}")
+    fig["title"] = title
+    return fig
+
+
+# -- the top level ---------------------------------------------------------------------------------
+def _seeds(raw: Any, ctx: _Ctx) -> tuple[int, ...]:
+    if _is_int(raw):
+        if not 1 <= raw <= MAX_SEEDS:
+            raise ctx.error(f"seeds = {raw!r}: a seed count must be 1 .. {MAX_SEEDS}")
+        return tuple(range(raw))
+    if isinstance(raw, list):
+        if not raw:
+            raise ctx.error("seeds = []: give a count (seeds = 3) or a non-empty list of seeds")
+        if len(raw) > MAX_SEEDS:
+            raise ctx.error(f"seeds: at most {MAX_SEEDS} seeds, got {len(raw)}")
+        for s in raw:
+            if not _is_int(s) or not 0 <= s <= MAX_SEED_VALUE:
+                raise ctx.error(f"seeds: {s!r} is not an integer in 0 .. 2**31 - 1 ({MAX_SEED_VALUE})")
+        if len(set(raw)) != len(raw):
+            dup = next(s for s in raw if raw.count(s) > 1)
+            raise ctx.error(f"seeds: seed {dup} is given twice")
+        return tuple(int(s) for s in raw)
+    raise ctx.error(f"seeds must be a count (1 .. {MAX_SEEDS}) or a list of seeds, got {raw!r}")
+
+
+def _int_in(raw: Any, name: str, lo: int, hi: int, ctx: _Ctx) -> int:
+    if not _is_int(raw) or not lo <= raw <= hi:
+        raise ctx.error(f"{name} must be an integer in {lo} .. {hi}, got {raw!r}")
+    return int(raw)
+
+
+def load_sweep(source: str | os.PathLike[str] | Mapping[str, Any]) -> SweepSpec:
+    """Load, validate and expand a sweep spec (the format is in the module docstring).
+
+    Args:
+        source: a ``.toml``/``.json`` file, a dict of the same content (e.g. :meth:`SweepSpec.to_dict`) or a
+            :class:`SweepSpec`.
+
+    Raises:
+        ValueError: an unknown key (named, with a "did you mean" hint and the valid keys), a bad value (named,
+            with what is allowed), a scenario value the scenario refuses, policy keywords ``policies.make``
+            refuses (all of them listed), an empty or too large expansion, a missing or malformed file; every
+            message names the file.
+        TypeError: ``source`` of the wrong type.
+    """
+    raw, ctx = _read(source)
+    # the top level
+    ctx.unknown(raw, TOP_LEVEL_KEYS, "the top level")
+    name = raw.get("name")
+    if not isinstance(name, str) or not name.strip():
+        raise ctx.error(f"name must be a non-empty string (required), got {name!r}")
+    description = raw.get("description", "")
+    if not isinstance(description, str):
+        raise ctx.error(f"description must be a string, got {description!r}")
+    kind = raw.get("kind", "episodes")
+    ctx.unknown([kind], KINDS, "kind", "sweep kind")
+    scenario_name = raw.get("scenario", "paper")
+    if not isinstance(scenario_name, str) or not scenario_name:
+        raise ctx.error(f"scenario must be a shipped scenario name or a .toml/.json file, got {scenario_name!r}")
+    if scenario_name.lower().endswith((".toml", ".json")) or "/" in scenario_name or os.sep in scenario_name:
+        scenario_name = ctx.path(scenario_name)
+    seeds = _seeds(raw.get("seeds", 1), ctx)
+    chunk = _int_in(raw.get("chunk", 64), "chunk", 1, MAX_CHUNK, ctx)
+    random_seed = _int_in(raw.get("random_seed", 0), "random_seed", 0, 2**63 - 1, ctx)
+
+    try:
+        base = load_scenario(scenario_name)
+    except ValueError as exc:
+        raise ctx.error(f"scenario = {raw.get('scenario', 'paper')!r}: {exc}") from None
+
+    # policies
+    blocks_raw = raw.get("policies")
+    if isinstance(blocks_raw, Mapping):
+        blocks_raw = [blocks_raw]
+    if not isinstance(blocks_raw, list) or not blocks_raw:
+        raise ctx.error('needs at least one [[policies]] block (e.g. [[policies]] name = "rfac")')
+    sections = [_policy_section(b, i, ctx) for i, b in enumerate(blocks_raw)]
+    policy_columns = {c for _, s, _ in sections for c in s.columns()}
+    scen_section, scen_norm = _scenario_section(raw.get("scenarios"), ctx, policy_columns)
+
+    # size, before expanding anything
+    total = sum(s.size() for _, s, _ in sections) * scen_section.size() * len(seeds)
+    if total > MAX_CONFIGS:
+        raise ctx.error(
+            f"the sweep expands to {total:,} configurations, more than {MAX_CONFIGS:,}; shrink a grid, the samples "
+            f"or the seeds"
+        )
+    if total < 1:
+        raise ctx.error("the sweep expands to no configuration")
+
+    # figures (columns known from the sections alone)
+    columns = [
+        "policy",
+        *dict.fromkeys(c for _, s, _ in sections for c in s.columns()),
+        *scen_section.columns(),
+        "seed",
+    ]
+    figs_raw = raw.get("figures", [])
+    if isinstance(figs_raw, Mapping):
+        figs_raw = [figs_raw]
+    if not isinstance(figs_raw, list):
+        raise ctx.error(f"figures must be a list of [[figures]] tables, got {figs_raw!r}")
+    figures = tuple(_figure(f, i, columns, ctx) for i, f in enumerate(figs_raw))
+
+    # expand
+    scen_points = scen_section.points(np.random.default_rng([random_seed, _SEED_STREAM_SCENARIOS]))
+    blocks = [
+        (pname, section, section.points(np.random.default_rng([random_seed, 1 + i])))
+        for i, (pname, section, _) in enumerate(sections)
+    ]
+    first_scen = _check_scenarios(base, scen_section, [p for p, _ in scen_points], ctx)
+    _check_policies(blocks, first_scen, ctx)
+
+    digest = base.digest()
+    scen_json = [_canonical(o) for o, _ in scen_points]
+    configs: list[SweepConfig] = []
+    seen: set[str] = set()
+    for pname, _, points in blocks:
+        pname_json = _canonical(pname)
+        for kwargs, pcols in points:
+            kw_json = _canonical(kwargs)
+            for (overrides, scols), o_json in zip(scen_points, scen_json):
+                for seed in seeds:
+                    # the canonical JSON of config_key(), assembled from its parts (keys in sorted order)
+                    text = (
+                        f'{{"overrides":{o_json},"policy":{pname_json},"policy_kwargs":{kw_json},'
+                        f'"scenario_digest":"{digest}","seed":{seed}}}'
+                    )
+                    key = hashlib.sha256(text.encode("ascii")).hexdigest()[:16]
+                    if key in seen:
+                        continue
+                    seen.add(key)
+                    cols = {"policy": pname, **pcols, **scols, "seed": seed}
+                    configs.append(SweepConfig(pname, kwargs, overrides, seed, cols, key))
+
+    norm_policies = tuple(n for _, _, n in sections)
+    return SweepSpec(
+        name=name.strip(),
+        description=description,
+        kind=kind,
+        scenario=scenario_name,
+        seeds=seeds,
+        chunk=chunk,
+        random_seed=random_seed,
+        figures=figures,
+        origin=ctx.origin,
+        policies=norm_policies,
+        scenarios=scen_norm,
+        _base=base,
+        _configs=tuple(configs),
+    )

@@ -1,0 +1,268 @@
+"""Many policy configurations behind one ``predict``: the lockstep form of N separate controllers.
+
+:class:`PolicyBatch` serves the N envs of a vector env, env ``i`` with its own configuration (controller name and
+keywords, or a factory for any other predictor). Configurations of the same law that differ only in its
+``per_env_keywords`` (gains, poles, nominal model, ...) share one controller with :class:`~policies.base.PerEnv`
+values; a different law or a different structural keyword (``order``, ``realisation``, ...) is another group.
+Each group's controller sees only its envs (an index view of the vector env), so env ``i`` behaves exactly as
+the controller built for it alone (tested to 1e-12).
+
+For speed, put the envs of one group next to each other (:func:`group_keys` gives the grouping before the vector
+env is built): a contiguous group is served through slices, without copies.
+
+Outputs after every ``predict`` (shape (n_envs, 2), NaN where a group's policy has no such attribute):
+``phi_hat``, ``model_term``, ``tau_cmd`` [N m]; :meth:`PolicyBatch.reference_model_term` and
+:meth:`PolicyBatch.param_estimates` per env.
+"""
+
+from __future__ import annotations
+
+import inspect
+import json
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from rfac_gym.lumped import COEFFICIENTS, LumpedModel
+
+from .base import Controller, PerEnv
+
+__all__ = ["PolicyBatch", "BatchGroup", "group_keys"]
+
+#: A configuration: ``(name, keywords)`` for :func:`policies.make`, or a factory ``env -> predictor``.
+Config = tuple[str, Mapping[str, Any]] | Callable[[Any], Any]
+
+
+def _canonical(value: Any) -> str:
+    """A hashable text of a keyword value (for grouping equal values)."""
+    if isinstance(value, np.ndarray):
+        value = value.tolist()
+    try:
+        return json.dumps(value, sort_keys=True, default=repr)
+    except (TypeError, ValueError):
+        return repr(value)
+
+
+def _defaults(cls: type[Controller]) -> dict[str, Any]:
+    sig = inspect.signature(cls.__init__)
+    return {n: p.default for n, p in sig.parameters.items() if p.default is not inspect.Parameter.empty}
+
+
+def _class(name: str) -> type[Controller]:
+    from . import CONTROLLERS, NAMES
+
+    cls = CONTROLLERS.get(name)
+    if cls is None:
+        raise ValueError(f"unknown controller {name!r}; valid names: {', '.join(NAMES)}")
+    return cls
+
+
+def group_keys(configs: Sequence[Config]) -> list[Any]:
+    """The group of each configuration: equal keys share one controller in a :class:`PolicyBatch`.
+
+    A law's configurations share a group when they agree on every keyword outside its ``per_env_keywords``
+    (a per-env keyword whose default is None, such as ``rfac``'s derived poles ``a``, must be given in all or
+    none of them). Factories are each their own group.
+    """
+    keys: list[Any] = []
+    for i, cfg in enumerate(configs):
+        if callable(cfg):
+            keys.append(("factory", i))
+            continue
+        name, kw = cfg
+        cls = _class(name)
+        per = set(cls.per_env_keywords)
+        defaults = _defaults(cls)
+        fixed = tuple(sorted((k, _canonical(v)) for k, v in kw.items() if k not in per))
+        given_none = tuple(sorted(k for k in per if k not in kw and defaults.get(k) is None))
+        keys.append((name, fixed, given_none))
+    return keys
+
+
+class _EnvView:
+    """The envs ``idx`` of a vector env, as a controller reads them (``get_attr``, ``num_envs``)."""
+
+    is_vector_env = True
+
+    def __init__(self, env: Any, idx: Sequence[int]) -> None:
+        self._env = env
+        self._idx = list(idx)
+        self.num_envs = len(self._idx)
+        self.observation_space = getattr(env, "single_observation_space", None)
+        self.action_space = getattr(env, "single_action_space", None)
+
+    def get_attr(self, name: str) -> tuple[Any, ...]:
+        values = self._env.get_attr(name)
+        return tuple(values[i] for i in self._idx)
+
+
+@dataclass
+class BatchGroup:
+    """One controller (or predictor) of a :class:`PolicyBatch` and the envs it serves."""
+
+    policy: Any
+    envs: NDArray[np.intp]
+    rows: slice | NDArray[np.intp]
+    labels: list[str] = field(default_factory=list)
+
+
+def _as_rows(idx: NDArray[np.intp]) -> slice | NDArray[np.intp]:
+    if idx.size and np.all(np.diff(idx) == 1):
+        return slice(int(idx[0]), int(idx[-1]) + 1)
+    return idx
+
+
+class PolicyBatch:
+    """N configurations, one per env of ``env``, behind one SB3-style ``predict``.
+
+    Args:
+        env: a vector env with ``get_attr`` and ``num_envs`` (:class:`rfac_gym.vector.RFACArm2VectorEnv`, an SB3
+            VecEnv, a Gymnasium ``SyncVectorEnv``).
+        configs: one per env: ``(name, keywords)`` (keywords as :func:`policies.make` takes them; ``model="true"``
+            is each env's own true arm) or a factory ``env -> predictor`` called with a one-env view.
+
+    Raises:
+        ValueError: ``len(configs) != env.num_envs``, an unknown name, or a bad keyword value (the message names
+            the env).
+    """
+
+    def __init__(self, env: Any, configs: Sequence[Config]) -> None:
+        n = int(env.num_envs)
+        if len(configs) != n:
+            raise ValueError(f"PolicyBatch needs one configuration per env: {len(configs)} for num_envs = {n}")
+        from . import make
+
+        keys = group_keys(configs)
+        order: dict[Any, list[int]] = {}
+        for i, k in enumerate(keys):
+            order.setdefault(k, []).append(i)
+        self.num_envs = n
+        self.groups: list[BatchGroup] = []
+        for key, members in order.items():
+            idx = np.array(members, dtype=np.intp)
+            view = _EnvView(env, members)
+            if key[0] == "factory":
+                factory = configs[members[0]]
+                assert callable(factory)
+                pol = factory(view)
+            else:
+                name = key[0]
+                per = set(_class(name).per_env_keywords)
+                kws = [dict(configs[i][1]) for i in members]  # type: ignore[index]
+                defaults = _defaults(_class(name))
+                merged: dict[str, Any] = {}
+                for kname in sorted({k for kw in kws for k in kw}):
+                    values = [kw.get(kname, defaults.get(kname)) for kw in kws]
+                    if kname in per and len({_canonical(v) for v in values}) > 1:
+                        merged[kname] = PerEnv(values)
+                    elif kname in per and kname == "model" and values[0] == "true" and len(members) > 1:
+                        merged[kname] = PerEnv(values)  # each env's own true arm
+                    else:
+                        merged[kname] = values[0]
+                try:
+                    pol = make(name, view, **merged)
+                except (ValueError, TypeError) as exc:
+                    raise type(exc)(f"envs {members}: {exc}") from exc
+            self.groups.append(BatchGroup(pol, idx, _as_rows(idx)))
+        self._single_group = len(self.groups) == 1 and isinstance(self.groups[0].rows, slice)
+        nan = np.full((n, 2), np.nan)
+        self._phi_hat, self._model_term, self._tau_cmd = nan.copy(), nan.copy(), nan.copy()
+
+    def __repr__(self) -> str:
+        parts = [f"{type(g.policy).__name__} x {len(g.envs)}" for g in self.groups]
+        return f"PolicyBatch(num_envs={self.num_envs}, groups=[{', '.join(parts)}])"
+
+    def reset(self) -> None:
+        """Forget every group's state (the next predict starts fresh episodes)."""
+        for g in self.groups:
+            r = getattr(g.policy, "reset", None)
+            if callable(r):
+                try:
+                    r()
+                except TypeError:
+                    pass
+
+    def predict(
+        self,
+        observation: ArrayLike,
+        state: Any = None,
+        episode_start: ArrayLike | None = None,
+        deterministic: bool = True,
+    ) -> tuple[NDArray[np.float32], Any]:
+        """One step of every env (SB3 signature); ``observation`` is ``(num_envs, obs_dim)``."""
+        obs = np.asarray(observation)
+        if obs.ndim != 2 or obs.shape[0] != self.num_envs:
+            raise ValueError(f"observation must have shape ({self.num_envs}, obs_dim), got {obs.shape}")
+        es = None if episode_start is None else np.broadcast_to(np.asarray(episode_start), (self.num_envs,))
+        if self._single_group:
+            g = self.groups[0]
+            action, _ = g.policy.predict(obs, state=None, episode_start=es, deterministic=True)
+            self._collect(g, slice(None))
+            return np.asarray(action, dtype=np.float32), state
+        out = np.empty((self.num_envs, 2), dtype=np.float32)
+        for g in self.groups:
+            a, _ = g.policy.predict(
+                obs[g.rows], state=None, episode_start=None if es is None else es[g.rows], deterministic=True
+            )
+            out[g.rows] = np.reshape(a, (-1, 2))
+            self._collect(g, g.rows)
+        return out, state
+
+    def _collect(self, g: BatchGroup, rows: slice | NDArray[np.intp]) -> None:
+        m = len(g.envs)
+        for attr, buf in (("phi_hat", self._phi_hat), ("model_term", self._model_term), ("tau_cmd", self._tau_cmd)):
+            v = getattr(g.policy, attr, None)
+            buf[rows] = np.nan if v is None else np.reshape(v, (m, 2))
+
+    @property
+    def phi_hat(self) -> NDArray[np.float64]:
+        """Each env's ``phi_hat`` of the last step [N m], (num_envs, 2) (NaN: the policy has none)."""
+        return self._phi_hat.copy()
+
+    @property
+    def model_term(self) -> NDArray[np.float64]:
+        """Each env's estimated model term of the last step [N m], (num_envs, 2)."""
+        return self._model_term.copy()
+
+    @property
+    def tau_cmd(self) -> NDArray[np.float64]:
+        """Each env's torque command before saturation [N m], (num_envs, 2)."""
+        return self._tau_cmd.copy()
+
+    def reference_model_term(self, true_coefficients: ArrayLike) -> NDArray[np.float64]:
+        """Each env's model term re-evaluated with its true coefficients ``(num_envs, 12)`` [N m]; NaN rows for
+        policies without one (see :meth:`policies.base.Controller.reference_model_term`)."""
+        p = np.asarray(true_coefficients, dtype=np.float64)
+        out = np.full((self.num_envs, 2), np.nan)
+        for g in self.groups:
+            fn = getattr(g.policy, "reference_model_term", None)
+            if fn is None:
+                continue
+            v = fn(LumpedModel(p[g.envs]))
+            if v is not None:
+                out[g.rows] = np.reshape(v, (len(g.envs), 2))
+        return out
+
+    def param_estimates(self) -> NDArray[np.float64]:
+        """Each env's current estimate of the 12 coefficients ``(num_envs, 12)`` for laws that estimate them
+        (``identifies_coefficients``: the law's ``param_estimate()``), NaN rows for the others."""
+        out = np.full((self.num_envs, 12), np.nan)
+        for g in self.groups:
+            law = coefficient_law(g.policy)
+            if law is None:
+                continue
+            est = law.param_estimate()
+            m = len(g.envs)
+            out[g.rows] = np.column_stack([np.reshape(est[c], (m, -1))[:, 0] for c in COEFFICIENTS])
+        return out
+
+
+def coefficient_law(policy: Any) -> Any:
+    """The law (the policy or a hybrid's ``base``) that estimates the 12 coefficients itself, or None."""
+    for obj in (policy, getattr(policy, "base", None)):
+        if obj is not None and getattr(obj, "identifies_coefficients", False):
+            return obj
+    return None

@@ -1,0 +1,75 @@
+"""policies.batch: one PolicyBatch over a vector env equals one controller per env."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import policies
+import rfac_gym  # noqa: F401
+from policies.batch import PolicyBatch, group_keys
+from rfac_gym.vector import RFACArm2VectorEnv
+
+CFGS = [
+    ("pd", {"kp": 400.0}),
+    ("rfac", {}),
+    ("pd", {"kp": 100.0, "kv": 5.0}),
+    ("rfac", {"kp": 400.0, "kv": 20.0}),
+    ("rfac", {"order": 2}),
+    ("ctc", {"model": "true"}),
+]
+ARMS = [
+    {"omega": 4.0},
+    {"omega": 3.0},
+    {"omega": 2.0},
+    {"omega": 4.0, "arm": {"payload": 0.1}},
+    {},
+    {"arm": {"m2": 0.5}},
+]
+
+
+def test_group_keys_share_a_controller_only_across_per_env_keywords():
+    keys = group_keys(CFGS)
+    assert keys[0] == keys[2]  # pd gains are per-env keywords
+    assert keys[1] == keys[3]  # rfac gains too
+    assert keys[1] != keys[4]  # order is structural
+    assert len(set(keys)) == 4
+
+
+def test_batch_equals_one_controller_per_env():
+    n, steps = len(CFGS), 200
+    vec = RFACArm2VectorEnv(per_env=ARMS)
+    pb = PolicyBatch(vec, CFGS)
+    assert len(pb.groups) == 4
+    singles = [gym.make("RFAC-Arm2-v0", **cfg) for cfg in ARMS]
+    ctrls = [policies.make(name, env, **kw) for (name, kw), env in zip(CFGS, singles)]
+    obs, _ = vec.reset(seed=7)
+    sobs = [env.reset(seed=7 + i)[0] for i, env in enumerate(singles)]
+    for k in range(steps):
+        act, _ = pb.predict(obs, episode_start=np.full(n, k == 0))
+        for i, (c, env) in enumerate(zip(ctrls, singles)):
+            a, _ = c.predict(sobs[i], episode_start=np.array([k == 0]))
+            np.testing.assert_allclose(act[i], a, rtol=0, atol=1e-6)  # float32 actions
+            np.testing.assert_allclose(pb.tau_cmd[i], c.tau_cmd, rtol=1e-12, atol=1e-12)
+            np.testing.assert_allclose(pb.phi_hat[i], c.phi_hat, rtol=1e-12, atol=1e-12, equal_nan=True)
+            sobs[i] = env.step(a)[0]
+        obs = vec.step(act)[0]
+        np.testing.assert_array_equal(obs, np.array(sobs))
+    assert np.isnan(pb.phi_hat[0]).all()  # pd has no model
+    ref = pb.reference_model_term(np.array([e.unwrapped.model.coefficients() for e in singles]))
+    np.testing.assert_allclose(ref[5], ctrls[5].reference_model_term(singles[5].unwrapped.model), rtol=1e-12)
+    assert np.isnan(ref[1]).all()  # rfac's model term estimates phi itself
+
+
+def test_factories_and_errors():
+    vec = RFACArm2VectorEnv(num_envs=2)
+    pb = PolicyBatch(vec, [lambda env: policies.make("pd", env), ("rfac", {})])
+    act, _ = pb.predict(vec.reset(seed=0)[0])
+    assert act.shape == (2, 2) and len(pb.groups) == 2
+    with pytest.raises(ValueError, match="one configuration per env"):
+        PolicyBatch(vec, [("pd", {})])
+    with pytest.raises(ValueError, match="unknown controller 'nope'"):
+        PolicyBatch(vec, [("nope", {}), ("pd", {})])
+    with pytest.raises(ValueError, match=r"envs \[0, 1\].*kp"):
+        PolicyBatch(vec, [("pd", {"kp": -1.0}), ("pd", {"kp": -2.0})])
