@@ -559,6 +559,21 @@ STEP_FIELDS: tuple[str, ...] = (
     "reward",
     "compute_s",
 )
+#: The fields of :data:`STEP_FIELDS` the metrics and the online identification read (a run that keeps no trace
+#: needs only these).
+METRIC_FIELDS: tuple[str, ...] = (
+    "t",
+    "ee_error",
+    "q_error",
+    "tau",
+    "current",
+    "saturated",
+    "phi",
+    "phi_hat",
+    "model_term",
+    "model_term_ref",
+    "compute_s",
+)
 #: The fields of :data:`STEP_FIELDS` that are one number per step (the rest are per joint).
 SCALAR_STEP_FIELDS: tuple[str, ...] = ("t", "ee_error", "reward", "compute_s")
 
@@ -577,7 +592,8 @@ def finish_episode(
     """Metrics and trace of one recorded episode (shared by :func:`run_episode` and :mod:`eval.lockstep`).
 
     Args:
-        data: every field of :data:`STEP_FIELDS` for the steps run (arrays of length ``steps``).
+        data: the fields of :data:`STEP_FIELDS` for the steps run (arrays of length ``steps``; with
+            ``keep_trace=False`` those of :data:`METRIC_FIELDS` suffice).
         scen: the episode's scenario; arm_env: its ``RFACArm2Env`` (reads ``dt``, ``i_max``, ``tau_max``,
             ``period``, ``trajectory``); info0: the reset info (``q``, ``ee``, ``ee_d``); ident: the online
             identification fed during the episode, or None; diverged: the episode ended on divergence.
@@ -590,8 +606,9 @@ def finish_episode(
         data["ident_rel_err"] = ident.rel_err[:steps]
     from rfac_gym.trajectories import evaluate_trajectory
 
-    q_d, qd_d, _ = evaluate_trajectory(u.trajectory, data["t"])
-    data["q_d"], data["qd_d"] = q_d, qd_d
+    if keep_trace:
+        q_d, qd_d, _ = evaluate_trajectory(u.trajectory, data["t"])
+        data["q_d"], data["qd_d"] = q_d, qd_d
     transient = scen.transient
     if transient >= scen.duration:
         warnings.warn(

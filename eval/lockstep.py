@@ -26,6 +26,7 @@ from numpy.typing import NDArray
 
 from .harness import (
     IDENT_RECORD_S,
+    METRIC_FIELDS,
     SCALAR_STEP_FIELDS,
     STEP_FIELDS,
     EpisodeResult,
@@ -39,6 +40,21 @@ from .scenarios import Scenario, load_scenario
 
 __all__ = ["BatchItem", "run_batch"]
 
+#: Per-step fields read from the vector env's info (the rest come from the policy, the reward and the clock).
+_INFO_FIELDS: tuple[str, ...] = (
+    "t",
+    "q",
+    "qd",
+    "ee",
+    "ee_d",
+    "ee_error",
+    "q_error",
+    "tau",
+    "current",
+    "saturated",
+    "phi",
+    "tau_disturbance",
+)
 #: Steps recorded between two feeds of the online identification (its buffers take any block).
 _IDENT_BLOCK = 100
 
@@ -163,8 +179,10 @@ def _run_lockstep(
             k: np.full((T, n), np.nan)
             if k in SCALAR_STEP_FIELDS
             else (np.zeros((T, n, 2), dtype=bool) if k == "saturated" else np.full((T, n, 2), np.nan))
-            for k in STEP_FIELDS
+            for k in (STEP_FIELDS if keep_trace else METRIC_FIELDS)
         }
+        keep = set(rec)
+        full = keep_trace
         layout = venv.observation_layout
         lq, lqd = layout["q"], layout["qd"]
         obs_q = np.empty((T, n, 2))
@@ -195,13 +213,14 @@ def _run_lockstep(
             rec["compute_s"][k] = (perf() - t0) / n
             rec["phi_hat"][k] = pb.phi_hat
             rec["model_term"][k] = pb.model_term
-            rec["tau_cmd"][k] = pb.tau_cmd
+            if full:
+                rec["tau_cmd"][k] = pb.tau_cmd
+                rec["action"][k] = action
             if has_ref:
                 ref = pb.reference_model_term(true_p)
                 rec["model_term_ref"][k] = ref
                 if k == 0:
                     has_ref = bool(np.isfinite(ref).any())
-            rec["action"][k] = action
             if param_groups and (k + 1) % every == 0:
                 if params_rec is None:
                     params_rec = np.full((T, n, 12), np.nan)
@@ -237,19 +256,11 @@ def _run_lockstep(
                     if idents[i] is not None:
                         idents[i].start(obs0[i, lq], obs0[i, lqd])  # type: ignore[union-attr]
             obs, reward, _, truncated, info = venv.step(action)
-            rec["t"][k] = info["t"]
-            rec["q"][k] = info["q"]
-            rec["qd"][k] = info["qd"]
-            rec["ee"][k] = info["ee"]
-            rec["ee_d"][k] = info["ee_d"]
-            rec["ee_error"][k] = info["ee_error"]
-            rec["q_error"][k] = info["q_error"]
-            rec["tau"][k] = info["tau"]
-            rec["current"][k] = info["current"]
-            rec["saturated"][k] = info["saturated"]
-            rec["phi"][k] = info["phi"]
-            rec["tau_disturbance"][k] = info["tau_disturbance"]
-            rec["reward"][k] = reward
+            for key in _INFO_FIELDS:
+                if key in keep:
+                    rec[key][k] = info[key]
+            if full:
+                rec["reward"][k] = reward
             obs_q[k] = obs[:, lq]
             obs_qd[k] = obs[:, lqd]
             ended = truncated & alive

@@ -650,3 +650,19 @@ def test_int_values_where_floats_are_expected_are_fine():
     )
     assert s.configs()[0].policy_spec() == "rfac:a=60:kp=100"
     assert s.configs()[0].scenario(s.base_scenario()).make_env().unwrapped.trajectory.omega == 2.0
+
+
+def test_figure_where_filter_is_checked():
+    base = {
+        "name": "w",
+        "scenario": "paper",
+        "policies": [{"name": "rfac", "grid": {"kp": [100, 400]}, "fixed": {"order": 1}}],
+        "scenarios": {"fixed": {"env.duration": 0.2}},
+    }
+    fig = {"kind": "line", "x": "kp", "y": "ee_rms_mm", "where": {"order": 1}, "name": "o1"}
+    spec = load_sweep({**base, "figures": [fig]})
+    assert spec.figures[0]["where"] == {"order": 1} and spec.figures[0]["name"] == "o1"
+    with pytest.raises(ValueError, match="'ordr' is not a configuration column.*did you mean 'order'"):
+        load_sweep({**base, "figures": [{**fig, "where": {"ordr": 1}}]})
+    with pytest.raises(ValueError, match="where order"):
+        load_sweep({**base, "figures": [{**fig, "where": {"order": []}}]})

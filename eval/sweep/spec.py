@@ -39,6 +39,8 @@ and the valid keys; bad values raise ``ValueError`` naming the file, where the v
     reduce = "mean"                # over seeds and every other column: "mean" (default) or "median"
     log = true                     # the metric on a logarithmic scale (colours / y axis); default false
     title = "rfac: RMS error"      # optional (default: the metric and the reduction)
+    name = "rfac-error"            # optional: the file is figures/<n>-<name>.png (default <n>-<kind>.png)
+    where = { order = 1 }          # optional: only the rows with these column values (a value or a list)
                                    # line only: hue (one line per value of this column), logx = true (log x axis)
 
 **Policy keywords** are those of the controller's class (``rfac-bench list policies``, docs/controllers.md;
@@ -166,8 +168,8 @@ DISTRIBUTIONS: tuple[str, ...] = ("uniform", "log_uniform", "int_uniform", "choi
 KINDS: tuple[str, ...] = ("episodes",)
 #: Figure kind -> (required fields, optional fields) besides ``kind``.
 FIGURE_KINDS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
-    "heatmap": (("x", "y", "value"), ("facet", "reduce", "log", "title")),
-    "line": (("x", "y"), ("hue", "facet", "reduce", "log", "logx", "title")),
+    "heatmap": (("x", "y", "value"), ("facet", "reduce", "log", "title", "name", "where")),
+    "line": (("x", "y"), ("hue", "facet", "reduce", "log", "logx", "title", "name", "where")),
 }
 FIGURE_REDUCE: tuple[str, ...] = ("mean", "median")
 #: Columns of the engine's rows besides the configuration and metric columns (no axis may be named so).
@@ -1059,11 +1061,29 @@ def _figure(raw: Any, n: int, columns: Sequence[str], ctx: _Ctx) -> dict[str, An
         if not isinstance(flag, bool):
             raise ctx.error(f"{where} {f} must be true or false, got {flag!r}")
         fig[f] = flag
-    title = raw.get("title")
-    if title is not None and not isinstance(title, str):
-        raise ctx.error(f"{where} title must be a string, got {title!r}")
-    fig["title"] = title
+    for f in ("title", "name"):
+        text = raw.get(f)
+        if text is not None and not isinstance(text, str):
+            raise ctx.error(f"{where} {f} must be a string, got {text!r}")
+        fig[f] = text
+    rows = raw.get("where", {})
+    if not isinstance(rows, Mapping):
+        raise ctx.error(f"{where} where must be a table of column = value (or [values]), got {rows!r}")
+    for col, val in rows.items():
+        if col not in columns:
+            close = difflib.get_close_matches(str(col), list(columns), n=1)
+            hint = f" (did you mean {close[0]!r}?)" if close else ""
+            raise ctx.error(
+                f"{where} where: {col!r} is not a configuration column{hint}; columns: {', '.join(columns)}"
+            )
+        if not (_is_scalar_value(val) or (isinstance(val, list) and val and all(_is_scalar_value(v) for v in val))):
+            raise ctx.error(f"{where} where {col}: give a value or a non-empty list of values, got {val!r}")
+    fig["where"] = {str(k): v for k, v in rows.items()}
     return fig
+
+
+def _is_scalar_value(v: Any) -> bool:
+    return isinstance(v, (bool, int, float, str))
 
 
 # -- the top level ---------------------------------------------------------------------------------

@@ -308,6 +308,16 @@ def _select(df: Any, column: str, value: Any) -> Any:
     return df[df[column] == value]
 
 
+def _where(df: Any, rows: Mapping[str, Any]) -> Any:
+    """The rows of ``df`` whose column equals the value (or one of the listed values) for every ``rows`` entry."""
+    for column, value in rows.items():
+        values = value if isinstance(value, list) else [value]
+        df = df[df[column].isin(values)]
+    if df.empty:
+        raise ValueError(f"no finished row matches where = {dict(rows)}")
+    return df
+
+
 def _reduce(values: Any, how: str) -> float:
     import numpy as np
 
@@ -416,6 +426,8 @@ def _line(table: Any, fig_spec: Mapping[str, Any]) -> Any:
     facets = _levels(table[facet]) if facet else [None]
     rows, cols = _panels(len(facets))
     fig = _figure((1.0 + 4.6 * cols, 0.8 + 3.4 * rows), left=0.1, right=0.97, bottom=0.13, top=0.88, wspace=0.3)
+    if rows > 1:
+        fig.subplots_adjust(hspace=0.45, bottom=0.08, top=0.92)
     for k, f in enumerate(facets):
         ax = fig.add_subplot(rows, cols, k + 1)
         part = _select(table, facet, f) if facet else table
@@ -470,10 +482,10 @@ def draw_figures(
             if draw is None:
                 raise ValueError(f"unknown figure kind {kind!r}; valid kinds: {', '.join(_DRAW)}")
             need = [fig_spec.get(k) for k in ("x", "y", "value", "hue", "facet") if fig_spec.get(k)]
-            missing = [c for c in need if c not in table.columns]
+            missing = [c for c in need + list(fig_spec.get("where") or {}) if c not in table.columns]
             if missing:
                 raise ValueError(f"no column(s) {missing} in the table")
-            _save(draw(ok, fig_spec), path, dpi)
+            _save(draw(_where(ok, fig_spec.get("where") or {}), fig_spec), path, dpi)
             paths.append(path)
         except Exception as exc:
             problems.append(f"figure {n} ({kind}): {type(exc).__name__}: {exc}")
