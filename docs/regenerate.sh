@@ -4,7 +4,9 @@
 #
 #     bash docs/regenerate.sh                 # runs into runs/ (git-ignored)
 #     RUNS=/tmp/docruns bash docs/regenerate.sh
-#     PARTS="compare perf" bash docs/regenerate.sh    # only some parts: compare perf soak identification
+#     PARTS="compare perf" bash docs/regenerate.sh    # only some parts: compare perf soak identification sweeps
+#
+# The sweeps part needs the sweep extra (pip install -e ".[sweep]", included in ".[test]").
 #
 # The run folders must not exist yet (compare, identify and soak refuse a folder that already holds a run): remove
 # them, or choose another RUNS. RFAC_BENCH selects the command (default: rfac-bench on the PATH, else the
@@ -12,7 +14,7 @@
 set -euo pipefail
 
 RUNS="${RUNS:-runs}"
-PARTS="${PARTS:-compare perf soak identification}"
+PARTS="${PARTS:-compare perf soak identification sweeps}"
 if [ -n "${RFAC_BENCH:-}" ]; then
     BENCH="$RFAC_BENCH"
 elif command -v rfac-bench >/dev/null 2>&1; then
@@ -20,6 +22,7 @@ elif command -v rfac-bench >/dev/null 2>&1; then
 else
     BENCH=.venv/bin/rfac-bench
 fi
+PYTHON="${PYTHON:-$(dirname "$(command -v "$BENCH")")/python}"
 run() { echo "+ $*" >&2; "$@" >/dev/null; }
 has() { case " $PARTS " in *" $1 "*) return 0 ;; *) return 1 ;; esac; }
 
@@ -47,4 +50,17 @@ if has soak; then
 fi
 if has identification; then
     RUNS="$RUNS" RFAC_BENCH="$BENCH" bash docs/regenerate-identification.sh
+fi
+if has sweeps; then
+    for f in sweep-rfac-gains sweep-nominal-robustness sweep-identification; do
+        if [ -e "$RUNS/$f" ]; then echo "regenerate: $RUNS/$f exists; remove it or set RUNS" >&2; exit 2; fi
+        run $BENCH sweep "examples/$f.toml" --out "$RUNS/$f" --jobs 2 --no-progress
+        for fig in "$RUNS/$f"/figures/*.png; do
+            cp "$fig" "docs/img/$f-$(basename "$fig" | sed 's/^[0-9]*-//')"
+        done
+    done
+    mkdir -p "$RUNS/sweep-bench"
+    run "$PYTHON" -m eval.sweep.bench --jobs 2 --duration 10 --out "$RUNS/sweep-bench/sweep-bench.json"
+    $BENCH report "$RUNS/sweep-rfac-gains" "$RUNS/sweep-nominal-robustness" "$RUNS/sweep-identification" \
+        "$RUNS/sweep-bench" --docs docs/sweeps.md
 fi

@@ -24,6 +24,8 @@ kind              file                         written by                       
 ``perf``          ``perf.json`` (or the file)  ``rfac-bench perf --json FILE``        ``perf``
 ``residual``      ``bench.json``               ``python -m eval.residual_bench``      ``residual-<scenario>``
 ``soak``          ``soak.json``                ``rfac-bench soak --out DIR``          ``soak``
+``sweep``         ``sweep.json``               ``rfac-bench sweep SPEC --out DIR``    ``sweep-<spec name>``
+``sweep-bench``   ``sweep-bench.json``         ``python -m eval.sweep.bench --out F`` ``sweep-bench``
 ================  ===========================  =====================================  ============================
 
 ``NAME=PATH`` gives a run another name (two runs of the same scenario, or one page block per variant).
@@ -73,6 +75,8 @@ RUN_FILES: dict[str, str] = {
     "perf": "perf.json",
     "residual": "bench.json",
     "soak": "soak.json",
+    "sweep": "sweep.json",
+    "sweep-bench": "sweep-bench.json",
 }
 
 _NAME = re.compile(r"^[A-Za-z0-9_.-]+$")
@@ -88,7 +92,7 @@ class Run:
 
     Attributes:
         name: the name blocks refer to it by.
-        kind: ``compare``, ``identify``, ``perf``, ``residual`` or ``soak`` (see :data:`RUN_FILES`).
+        kind: ``compare``, ``identify``, ``perf``, ``residual``, ``soak`` or ``sweep`` (see :data:`RUN_FILES`).
         path: the results file that was read.
         data: its parsed JSON.
     """
@@ -165,6 +169,10 @@ def _kind_of(data: Any) -> str | None:
         return "perf"
     if data.get("schema") == "rfac-bench-soak/1" and isinstance(data.get("cases"), list):
         return "soak"
+    if isinstance(data.get("spec"), Mapping) and isinstance(data.get("keys"), list) and "digest" in data:
+        return "sweep"
+    if "machine" in data and any(k in data for k in ("lockstep", "engines", "large")):
+        return "sweep-bench"
     return None
 
 
@@ -177,6 +185,10 @@ def _default_name(kind: str, data: Mapping[str, Any]) -> str:
         return "residual-" + str(data.get("scenario") or "bench")
     if kind == "soak":
         return "soak"
+    if kind == "sweep":
+        return "sweep-" + str(data.get("name") or "sweep")
+    if kind == "sweep-bench":
+        return "sweep-bench"
     return "perf"
 
 
@@ -207,7 +219,7 @@ def load_run(path: str | os.PathLike[str], name: str | None = None) -> Run:
     kind = _kind_of(data)
     if kind is None:
         raise ReportError(
-            f"{str(file)!r} is not a results file of rfac-bench compare, identify, perf, soak or eval.residual_bench"
+            f"{str(file)!r} is not a results file of rfac-bench compare, identify, perf, soak, sweep or eval.residual_bench"
         )
     run_name = name if name is not None else _default_name(kind, data)
     if not _NAME.match(run_name):
@@ -768,6 +780,161 @@ def _soak_table(run: Run) -> str:
     return res.to_markdown()
 
 
+# -- sweep ---------------------------------------------------------------------------------------------------
+def _sweep_best(run: Run, metric: str, n: int = 10) -> str:
+    """The ``n`` configurations of a sweep with the lowest mean ``metric`` (its ``summary.csv``)."""
+    import csv
+
+    path = run.path.parent / "summary.csv"
+    try:
+        with path.open(encoding="utf-8", newline="") as fh:
+            rows = list(csv.DictReader(fh))
+    except OSError as exc:
+        raise ReportError(f"sweep folder {str(run.path.parent)!r} has no readable summary.csv ({exc})") from exc
+    config = (
+        [c for c in run.data.get("columns", {}) if c != "seed"] if isinstance(run.data.get("columns"), Mapping) else []
+    )
+    if not rows:
+        raise ReportError(f"{str(path)!r} has no rows")
+    config = [c for c in config if c in rows[0]] or [c for c in rows[0] if c not in ("n", "failed") and "[" not in c]
+    shown = ("ee_rms_mm", "ee_max_mm", "current_chatter_a", "saturation_fraction", "ident_inertial_rel_err")
+    if f"{metric}_mean" not in rows[0]:
+        raise ReportError(f"{str(path)!r} has no column {metric}_mean")
+    good = [r for r in rows if math.isfinite(_num(r.get(f"{metric}_mean")))]
+    good.sort(key=lambda r: _num(r[f"{metric}_mean"]))
+    units = {"ee_rms_mm": "mm", "ee_max_mm": "mm", "current_chatter_a": "A"}
+    cols = [m for m in shown if f"{m}_mean" in rows[0]]
+    head = [*config, "seeds", *(f"{m} [{units.get(m, '-')}]" for m in cols)]
+    body = [
+        [*(r.get(c, "") for c in config), r.get("n", ""), *(_f(r.get(f"{m}_mean"), "{:.3g}") for m in cols)]
+        for r in good[:n]
+    ]
+    title = f"Sweep `{run.data.get('name')}`: the {min(n, len(good))} of {len(rows)} configurations with the lowest mean {metric}.\n\n"
+    return title + _table(head, body, ["---"] * len(config) + ["---:"] * (1 + len(cols)))
+
+
+def _bench_lockstep(run: Run) -> str:
+    rows = run.data.get("lockstep")
+    if not isinstance(rows, list) or not rows:
+        raise ReportError(f"{str(run.path)!r} has no lockstep part (python -m eval.sweep.bench --parts lockstep)")
+    r0 = rows[0]
+    head = [
+        "law",
+        "one at a time [steps/s]",
+        f"lockstep {r0.get('batch')} [arm steps/s]",
+        "ratio",
+        "per arm [us]",
+        "ArmSimulation.step floor [us]",
+        "Space.step floor [us]",
+    ]
+    body = [
+        [
+            f"`{r.get('law')}`",
+            _f(r.get("single"), "{:,.0f}"),
+            _f(r.get("lockstep"), "{:,.0f}"),
+            _f(r.get("ratio"), "{:.1f}"),
+            _f(1e6 / _num(r.get("lockstep")), "{:.2f}"),
+            _f(1e6 / _num(r.get("sim_step_floor")), "{:.2f}"),
+            _f(1e6 / _num(r.get("space_step_floor")), "{:.2f}"),
+        ]
+        for r in rows
+    ]
+    command = re.sub(r"\s--out\s+\S+", "", str(run.data.get("command")))
+    cap = (
+        f"`{command}`: episodes of {_f(r0.get('duration_s'), '{:g}')} s on the paper scenario, one "
+        f"process, best of the repeats.\n\n"
+    )
+    return cap + _table(head, body, ["---"] + ["---:"] * 6)
+
+
+def _bench_engines(run: Run) -> str:
+    e, g = run.data.get("engines"), run.data.get("large")
+    if not isinstance(e, Mapping) and not isinstance(g, Mapping):
+        raise ReportError(f"{str(run.path)!r} has no engines or large part (python -m eval.sweep.bench)")
+    head = ["sweep", "engine", "wall [s]", "of which engine start-up [s]"]
+    body = []
+    if isinstance(e, Mapping):
+        j = e.get("jobs")
+        what = f"{e.get('episodes')} x {_f(e.get('duration_s'), '{:g}')} s"
+        for key, label in (
+            ("ray_1", "Ray, 1 CPU"),
+            (f"ray_{j}", f"Ray, {j} CPUs"),
+            (f"process_{j}", f"process pool, {j}"),
+        ):
+            body.append([what, label, _f(e.get(key), "{:.1f}"), _f(e.get(key + "_start"), "{:.1f}")])
+    if isinstance(g, Mapping):
+        body.append(
+            [
+                f"{g.get('episodes')} x {_f(g.get('duration_s'), '{:g}')} s",
+                f"Ray, {g.get('jobs')} CPUs",
+                _f(g.get("wall_s"), "{:.0f}"),
+                "",
+            ]
+        )
+    text = _table(head, body, ["---", "---", "---:", "---:"])
+    if isinstance(e, Mapping):
+        text += (
+            f"\nRay {e.get('jobs')} CPUs against 1: x{_f(e.get('speedup_ray'), '{:.2f}')} end to end, "
+            f"x{_f(e.get('speedup_ray_after_start'), '{:.2f}')} after start-up; Ray against the process pool: "
+            f"{_f(100 * _num(e.get('ray_overhead')), '{:+.0f}')} % end to end, "
+            f"{_f(100 * _num(e.get('ray_overhead_after_start')), '{:+.0f}')} % after start-up.\n"
+        )
+    return text
+
+
+def _sweep_by_policy(run: Run) -> str:
+    """Per policy of a sweep: the spread of its mean RMS error over its configurations, and its median effort."""
+    import csv
+    import statistics
+
+    path = run.path.parent / "summary.csv"
+    try:
+        with path.open(encoding="utf-8", newline="") as fh:
+            rows = list(csv.DictReader(fh))
+    except OSError as exc:
+        raise ReportError(f"sweep folder {str(run.path.parent)!r} has no readable summary.csv ({exc})") from exc
+    groups: dict[str, list[Mapping[str, str]]] = {}
+    for r in rows:
+        groups.setdefault(str(r.get("policy")), []).append(r)
+
+    def col(rs: Sequence[Mapping[str, str]], key: str) -> list[float]:
+        return [v for v in (_num(r.get(key)) for r in rs) if math.isfinite(v)]
+
+    head = [
+        "policy",
+        "configurations",
+        "ee_rms_mm min [mm]",
+        "median [mm]",
+        "max [mm]",
+        "current_chatter_a median [A]",
+        "saturation_fraction median [-]",
+    ]
+    body = []
+    for pol, rs in groups.items():
+        e, c, sat = col(rs, "ee_rms_mm_mean"), col(rs, "current_chatter_a_mean"), col(rs, "saturation_fraction_mean")
+        body.append(
+            [
+                f"`{pol}`",
+                str(len(rs)),
+                _f(min(e) if e else math.nan, "{:.3g}"),
+                _f(statistics.median(e) if e else math.nan, "{:.3g}"),
+                _f(max(e) if e else math.nan, "{:.3g}"),
+                _f(statistics.median(c) if c else math.nan, "{:.3g}"),
+                _f(statistics.median(sat) if sat else math.nan, "{:.3g}"),
+            ]
+        )
+    title = f"Sweep `{run.data.get('name')}`: each policy over its {len(rows) // max(1, len(groups))} configurations (means over seeds).\n\n"
+    return title + _table(head, body, ["---"] + ["---:"] * 6)
+
+
+def _sweep_best_error(run: Run) -> str:
+    return _sweep_best(run, "ee_rms_mm")
+
+
+def _sweep_best_ident(run: Run) -> str:
+    return _sweep_best(run, "ident_inertial_rel_err")
+
+
 # -- registry ------------------------------------------------------------------------------------------------
 #: table -> (run kind, takes several runs, renderer, description). A renderer of a single-run table gets a
 #: :class:`Run`, one of a multi-run table a list of them.
@@ -792,6 +959,16 @@ TABLES: dict[str, tuple[str, bool, Callable[[Any], str], str]] = {
     "errors": ("residual", False, _residual_errors, "residual RL bench: errors per scenario and agent"),
     "training": ("residual", False, _residual_training, "residual RL bench: training runs"),
     "soak": ("soak", False, _soak_table, "soak test: per-window error, peak command, saturation and verdict"),
+    "best": ("sweep", False, _sweep_best_error, "sweep: the 10 configurations with the lowest RMS error"),
+    "best-ident": ("sweep", False, _sweep_best_ident, "sweep: the 10 with the lowest inertial identification error"),
+    "by-policy": (
+        "sweep",
+        False,
+        _sweep_by_policy,
+        "sweep: per policy, min / median / max RMS error and median effort",
+    ),
+    "lockstep": ("sweep-bench", False, _bench_lockstep, "lockstep batch against one episode at a time, per law"),
+    "engines": ("sweep-bench", False, _bench_engines, "sweep wall time on Ray (1 and 2 CPUs) and a process pool"),
 }
 
 

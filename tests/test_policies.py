@@ -568,3 +568,16 @@ def test_fig8_claim_what_holds_and_what_does_not():
 
     assert rel_err("slotine-li") > 0.3
     assert rel_err("regressor") > 0.8 * np.linalg.norm(p0 - true) / np.linalg.norm(true)
+
+
+def test_docs_list_every_per_env_keyword():
+    import re
+    from pathlib import Path
+
+    page = (Path(__file__).resolve().parents[1] / "docs" / "controllers.md").read_text(encoding="utf-8")
+    section = page.split("### Per-env keyword values", 1)[1].split("\n## ", 1)[0]
+    for name, cls in policies.CONTROLLERS.items():
+        row = re.search(rf"^\| `{re.escape(name)}` \| (.*) \|$", section, flags=re.M)
+        assert row is not None, f"docs/controllers.md has no per-env row for {name}"
+        listed = set(re.findall(r"`([a-z_0-9]+)`", row.group(1)))
+        assert listed == set(cls.per_env_keywords), (name, listed ^ set(cls.per_env_keywords))

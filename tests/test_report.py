@@ -281,3 +281,51 @@ def test_markers_in_code_and_running_text_are_not_blocks(compare_run, tmp_path):
     new = page.read_text()
     assert new.startswith(text.split("\n\n<!-- report:short/headline -->")[0])  # the example is untouched
     assert new.count("| `rfac` |") == 1
+
+
+def test_sweep_and_sweep_bench_tables(tmp_path):
+    from eval.sweep.engine import run_sweep
+
+    spec = {
+        "name": "tiny",
+        "scenario": "paper",
+        "seeds": 2,
+        "policies": [{"name": "pd", "grid": {"kp": [100.0, 400.0]}}, {"name": "rfac"}],
+        "scenarios": {"fixed": {"env.duration": 0.3, "metrics.transient": 0.1}},
+    }
+    run_sweep(spec, tmp_path / "sw", engine="serial", progress=False)
+    run = load_run(tmp_path / "sw")
+    assert (run.kind, run.name) == ("sweep", "sweep-tiny")
+    best = render("best", [run])
+    assert "the 3 of 3 configurations" in best and best.count("\n| pd |") == 2 and "| rfac |" in best
+    lines = [ln for ln in best.splitlines() if ln.startswith("| pd") or ln.startswith("| rfac")]
+    errs = [float(ln.split("|")[5]) for ln in lines]  # the ee_rms_mm column, sorted ascending
+    assert errs == sorted(errs)
+    by = render("by-policy", [run])
+    assert "| `pd` | 2 |" in by and "| `rfac` | 1 |" in by
+    bench = {
+        "machine": {"cpus": 2},
+        "command": "python -m eval.sweep.bench --parts lockstep --out /somewhere/x.json",
+        "lockstep": [
+            {
+                "law": "pd",
+                "batch": 64,
+                "duration_s": 1.0,
+                "single": 1e4,
+                "lockstep": 5e4,
+                "ratio": 5.0,
+                "sim_step_floor": 4e5,
+                "space_step_floor": 1e6,
+            }
+        ],
+    }
+    path = tmp_path / "b" / "sweep-bench.json"
+    path.parent.mkdir()
+    path.write_text(json.dumps(bench))
+    brun = load_run(path.parent)
+    assert brun.kind == "sweep-bench"
+    table = render("lockstep", [brun])
+    assert "| `pd` | 10,000 | 50,000 | 5.0 | 20.00 | 2.50 | 1.00 |" in table
+    assert "--out" not in table
+    with pytest.raises(ReportError, match="no engines or large part"):
+        render("engines", [brun])

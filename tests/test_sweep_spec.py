@@ -410,6 +410,8 @@ def test_toml_file_with_relative_scenario_and_figures(tmp_path: Path):
         "reduce": "mean",
         "log": True,
         "title": None,
+        "name": None,
+        "where": {},
     }
     assert s.figures[1]["hue"] == "kv" and s.figures[1]["reduce"] == "median" and s.figures[1]["logx"] is False
 

@@ -134,10 +134,15 @@ def engine_speed(episodes: int = 256, duration: float = 1.0, jobs: int = 2, chun
     for key, engine, n in (("ray_1", "ray", 1), (f"ray_{jobs}", "ray", jobs), (f"process_{jobs}", "process", jobs)):
         with tempfile.TemporaryDirectory() as tmp:
             t0 = time.perf_counter()
-            run_sweep(spec, Path(tmp) / "run", jobs=n, engine=engine, progress=False)
+            res = run_sweep(spec, Path(tmp) / "run", jobs=n, engine=engine, progress=False)
             out[key] = time.perf_counter() - t0
+            out[key + "_start"] = float(res.info.get("wall_s_engine_start", 0.0))
     out["speedup_ray"] = out["ray_1"] / out[f"ray_{jobs}"]
     out["ray_overhead"] = out[f"ray_{jobs}"] / out[f"process_{jobs}"] - 1.0
+    # the same without Ray's start-up (ray.init, about 5 s here; a process pool starts its workers lazily)
+    run = {k: out[k] - out[k + "_start"] for k in ("ray_1", f"ray_{jobs}", f"process_{jobs}")}
+    out["speedup_ray_after_start"] = run["ray_1"] / run[f"ray_{jobs}"]
+    out["ray_overhead_after_start"] = run[f"ray_{jobs}"] / run[f"process_{jobs}"] - 1.0
     return out
 
 
@@ -191,7 +196,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(
             f"\n{e['episodes']} episodes of {e['duration_s']:g} s: Ray 1 CPU {e['ray_1']:.1f} s, Ray {a.jobs} CPUs "
             f"{e[f'ray_{a.jobs}']:.1f} s (x{e['speedup_ray']:.2f}), process pool {a.jobs} {e[f'process_{a.jobs}']:.1f} s "
-            f"(Ray overhead {100 * e['ray_overhead']:+.1f} %)",
+            f"(Ray overhead {100 * e['ray_overhead']:+.1f} %); without Ray's start-up ({e['ray_1_start']:.1f} / "
+            f"{e[f'ray_{a.jobs}_start']:.1f} s): x{e['speedup_ray_after_start']:.2f}, overhead "
+            f"{100 * e['ray_overhead_after_start']:+.1f} %",
             flush=True,
         )
     if "large" in a.parts:

@@ -564,6 +564,7 @@ def _run_in(
     try:
         if todo:
             runner.start()
+            info["wall_s_engine_start"] = time.perf_counter() - t_run  # Ray start-up or nothing (pools start lazily)
             info["workers"] = runner.workers
             chunks = make_chunks(todo, base, spec.chunk, runner.workers)
             info["counts"]["chunks"] = len(chunks)
