@@ -4,7 +4,7 @@
 #
 #     bash docs/regenerate.sh                 # runs into runs/ (git-ignored)
 #     RUNS=/tmp/docruns bash docs/regenerate.sh
-#     PARTS="compare perf" bash docs/regenerate.sh    # only some parts: compare perf soak identification sweeps
+#     PARTS="compare perf" bash docs/regenerate.sh    # only some parts: compare perf soak identification sweeps verdict
 #
 # The sweeps part needs the sweep extra (pip install -e ".[sweep]", included in ".[test]").
 #
@@ -14,7 +14,7 @@
 set -euo pipefail
 
 RUNS="${RUNS:-runs}"
-PARTS="${PARTS:-compare perf soak identification sweeps}"
+PARTS="${PARTS:-compare perf soak identification sweeps verdict}"
 if [ -n "${RFAC_BENCH:-}" ]; then
     BENCH="$RFAC_BENCH"
 elif command -v rfac-bench >/dev/null 2>&1; then
@@ -63,4 +63,13 @@ if has sweeps; then
     run "$PYTHON" -m eval.sweep.bench --jobs 2 --duration 10 --out "$RUNS/sweep-bench/sweep-bench.json"
     $BENCH report "$RUNS/sweep-rfac-gains" "$RUNS/sweep-nominal-robustness" "$RUNS/sweep-identification" \
         "$RUNS/sweep-bench" --docs docs/sweeps.md
+fi
+if has verdict; then
+    for f in tune verdict; do
+        if [ -e "$RUNS/$f" ]; then echo "regenerate: $RUNS/$f exists; remove it or set RUNS" >&2; exit 2; fi
+    done
+    run $BENCH tune all --suite tune --budget 100 --out "$RUNS/tune" --jobs 2 --no-progress
+    run $BENCH verdict --tuned "$RUNS/tune" --suite test --out "$RUNS/verdict" --jobs 2 --no-progress
+    cp "$RUNS/verdict/pareto-chatter.png" "$RUNS/verdict/pareto-peak.png" docs/img/
+    $BENCH report "$RUNS/tune" "$RUNS/verdict" --docs docs
 fi

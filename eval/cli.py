@@ -40,6 +40,8 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "report": ("eval.cli:REPORT", "rewrite the generated tables of the docs from run folders"),
     "soak": ("eval.soak", "long run of every controller on every scenario: bounded, finite, error not growing"),
     "sweep": ("eval.cli:SWEEP", "run a sweep spec (grids/draws of gains, scenario keys, seeds) in chunks on Ray"),
+    "tune": ("eval.cli:TUNE", "tune laws' gains with the same Optuna budget on a scenario suite"),
+    "verdict": ("eval.cli:VERDICT", "every law at paper, matched and tuned gains on a held-out suite; Pareto fronts"),
 }
 
 #: Most seeds per policy ``compare`` accepts (a typo such as --seeds 1000000 would otherwise run for days).
@@ -109,9 +111,18 @@ def _compare_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--scenario",
-        default="paper",
+        default=None,
         metavar="NAME|FILE",
         help="a shipped scenario name (see 'rfac-bench list scenarios') or a .toml/.json file (default: paper)",
+    )
+    p.add_argument(
+        "--suite",
+        default=None,
+        metavar="NAME|FILE",
+        help="run every policy on every member of a scenario suite instead (a shipped suite: tune, test; or a "
+        ".toml/.json suite file; see eval.suites) through the sweep engine, each member with its own seed; prints "
+        "per policy the mean over the members and its 95 %% interval, also written to DIR/suite-table.md (the "
+        "per-member rows are in DIR/results.csv). Not with --scenario, --seeds or --first-seed",
     )
     p.add_argument(
         "--set",
@@ -125,11 +136,11 @@ def _compare_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--seeds",
         type=int,
-        default=1,
+        default=None,
         metavar="N",
         help=f"number of seeds per policy, 1 .. {MAX_SEEDS} (default: 1)",
     )
-    p.add_argument("--first-seed", type=int, default=0, metavar="S", help="first seed, an integer >= 0 (default: 0)")
+    p.add_argument("--first-seed", type=int, default=None, metavar="S", help="first seed, an integer >= 0 (default: 0)")
     p.add_argument("--jobs", type=int, default=1, metavar="N", help="parallel episodes across processes (default: 1)")
     p.add_argument(
         "--out",
@@ -221,6 +232,11 @@ def run_compare(args: argparse.Namespace) -> int:
     from .runs import check_output_dir, lock_output_dir
     from .scenarios import load_scenario
 
+    if args.suite is not None:
+        return _compare_suite(args)
+    args.scenario = "paper" if args.scenario is None else args.scenario
+    args.seeds = 1 if args.seeds is None else args.seeds
+    args.first_seed = 0 if args.first_seed is None else args.first_seed
     # Every check of the command line runs here, before any folder is created or any episode starts.
     try:
         if not 1 <= args.seeds <= MAX_SEEDS:
@@ -236,18 +252,7 @@ def run_compare(args: argparse.Namespace) -> int:
             raise UsageError(f"--jobs must be >= 1, got {args.jobs}")
         _check_json_target(args.json)
         scenario = load_scenario(args.scenario, overrides=args.overrides or None)
-        specs = _split_list(args.policies)
-        if args.policies is not None and not specs:
-            raise UsageError(
-                "--policies got no policy (an empty value); name controllers, e.g. --policies rfac,pd, or 'all'"
-            )
-        specs = specs or ["all"]
-        if "all" in specs:
-            i = specs.index("all")
-            specs[i : i + 1] = [n for n in _default_policies() if n not in specs]
-        twice = sorted({x for x in specs if specs.count(x) > 1})
-        if twice:
-            raise UsageError(f"--policies lists {', '.join(map(repr, twice))} twice")
+        specs = _policy_specs(args.policies)
         if args.unsafe_pickle:
             print(
                 "rfac-bench compare: WARNING: --unsafe-pickle: ALGO:PATH agents are loaded with ALGO.load, which "
@@ -276,6 +281,102 @@ def run_compare(args: argparse.Namespace) -> int:
     with lock_output_dir(out):  # a second writer on the same folder is refused (exit 2) instead of mixing files
         check_output_dir(out, resume=args.resume)  # again under the lock: a run may have finished meanwhile
         return _compare_in(args, scenario, specs, out)
+
+
+def _policy_specs(policies: Sequence[str] | None) -> list[str]:
+    """The policy specs of ``--policies`` (default and ``all``: :func:`_default_policies`), each once."""
+    specs = _split_list(policies)
+    if policies is not None and not specs:
+        raise UsageError(
+            "--policies got no policy (an empty value, or '--', which ends the options); name controllers, e.g. "
+            "--policies rfac,pd, or 'all'"
+        )
+    specs = specs or ["all"]
+    if "all" in specs:
+        i = specs.index("all")
+        specs[i : i + 1] = [n for n in _default_policies() if n not in specs]
+    twice = sorted({x for x in specs if specs.count(x) > 1})
+    if twice:
+        raise UsageError(f"--policies lists {', '.join(map(repr, twice))} twice")
+    return specs
+
+
+def _compare_suite(args: argparse.Namespace) -> int:
+    """``rfac-bench compare --suite``: every policy on every member (:func:`eval.sweep.suite_runs.run_suite`), one table."""
+    from .scenarios import parse_override
+    from .suites import load_suite
+    from .sweep.suite_runs import run_suite, suite_sweep
+
+    given = [
+        o
+        for o, v in (("--scenario", args.scenario), ("--seeds", args.seeds), ("--first-seed", args.first_seed))
+        if v is not None
+    ]
+    if given:
+        raise UsageError(
+            f"--suite and {' and '.join(given)} cannot be used together: a suite sets the scenario and the seed of "
+            "each of its members"
+        )
+    unused = [
+        o
+        for o, used in (
+            ("--json", args.json is not None),
+            ("--save-traces", args.save_traces != "figures"),
+            ("--unsafe-pickle", args.unsafe_pickle),
+        )
+        if used
+    ]
+    if unused:
+        raise UsageError(
+            f"{' and '.join(unused)} do(es) not apply with --suite (its results are a sweep table, DIR/results.csv)"
+        )
+    if args.jobs < 1:
+        raise UsageError(f"--jobs must be >= 1, got {args.jobs}")
+    if args.resume and args.out is None:
+        raise UsageError("--resume with --suite needs --out DIR (the folder of the run to continue)")
+    try:
+        suite = load_suite(args.suite)
+        specs = _policy_specs(args.policies)
+        overrides = {".".join(path): value for path, value in map(parse_override, args.overrides)}
+        sweep = suite_sweep(suite, specs, overrides)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from exc
+    out = Path(args.out) if args.out is not None else _new_run_dir(f"suite-{suite.name}")
+    human = sys.stdout
+    print(
+        f"rfac-bench compare: suite '{suite.name}' ({suite.origin}), {len(specs)} policies x {len(suite.members)} "
+        f"members; output folder {out}",
+        file=human,
+        flush=True,
+    )
+    try:
+        result, table = run_suite(
+            suite,
+            specs,
+            out,
+            jobs=args.jobs,
+            engine="serial" if args.jobs == 1 else None,
+            resume=args.resume,
+            progress=not args.quiet,
+            sweep=sweep,
+        )
+    except KeyboardInterrupt:
+        print(
+            f"\ninterrupted: finished chunks are saved in {out}/chunks; rerun the same command with --out {out} "
+            "--resume to continue",
+            file=sys.stderr,
+        )
+        return 130
+    print(file=human)
+    print(table, file=human)
+    print("wrote " + ", ".join(str(out / f) for f in [*result.info.get("files", []), "suite-table.md"]), file=human)
+    if len(result.failed) or result.missing:
+        print(
+            f"{len(result.failed)} episode(s) FAILED, {len(result.missing)} without a result (the error column of "
+            f"{out}/results.csv); rerun with --out {out} --resume",
+            file=sys.stderr,
+        )
+    return result.exit_code
 
 
 def _check_json_target(target: str | None) -> None:
@@ -416,7 +517,7 @@ def _list_arguments(p: argparse.ArgumentParser) -> None:
         "what",
         nargs="?",
         default="all",
-        choices=("all", "policies", "scenarios", "metrics"),
+        choices=("all", "policies", "scenarios", "suites", "metrics"),
         help="what to list (default: all)",
     )
 
@@ -442,7 +543,7 @@ def _policy_descriptions() -> dict[str, str]:
 
 
 def run_list(args: argparse.Namespace) -> int:
-    """``rfac-bench list``: controllers, scenarios, metric keys."""
+    """``rfac-bench list``: controllers, scenarios, suites, metric keys."""
     from .harness import takes_model
     from .metrics import METRICS
     from .scenarios import list_scenarios
@@ -458,6 +559,17 @@ def run_list(args: argparse.Namespace) -> int:
         print("scenarios (--scenario NAME, or a .toml/.json file):")
         for name, text in list_scenarios().items():
             print(f"  {name:<12} {text}")
+    if args.what in ("all", "suites"):
+        from .suites import list_suites, load_suite
+
+        print("suites (--suite NAME, or a .toml file; members as name: trajectory overrides):")
+        for name, text in list_suites().items():
+            print(f"  {name:<12} {text}")
+            for m in load_suite(name).members:
+                over = ", ".join(
+                    f"{k}={v}" for k, v in m.overrides.items() if k not in ("env.duration", "metrics.transient")
+                )
+                print(f"    {m.name:<20} {over}")
     if args.what in ("all", "metrics"):
         print("metrics (JSON keys; per joint: shape (2,); per coefficient: shape (12,), order of COEFFICIENTS):")
         for key, (shape, unit, text) in METRICS.items():
@@ -609,6 +721,174 @@ def run_sweep_command(args: argparse.Namespace) -> int:
 
 
 SWEEP = SimpleNamespace(add_arguments=_sweep_arguments, run=run_sweep_command)
+
+
+# -- tune and verdict -------------------------------------------------------------------------------
+def _engine_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--jobs",
+        type=int,
+        default=None,
+        metavar="N",
+        help="CPUs of the embedded Ray or processes of the pool (default: all CPUs)",
+    )
+    p.add_argument(
+        "--address",
+        default=None,
+        metavar="ADDR",
+        help="run on an existing Ray cluster (HOST:PORT, ray://HOST:PORT or auto)",
+    )
+    p.add_argument(
+        "--engine", choices=SWEEP_ENGINES, default=None, help="ray (default when installed), process or serial"
+    )
+    p.add_argument("--resume", action="store_true", help="reuse the finished batches / episodes in --out")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def _tune_arguments(p: argparse.ArgumentParser) -> None:
+    p.description = (
+        "Tune each law's keywords (eval.tuning.SPACES) with Optuna's TPE sampler on a scenario suite, the same budget "
+        "and effort constraints for every law: minimise the mean RMS Cartesian error after the transient over the "
+        "suite's members subject to the mean current chatter and the largest saturated fraction. Writes "
+        "tuned-<law>.toml (a policy file compare accepts), trials.csv, tune.json and history-<law>.png into --out."
+    )
+    p.add_argument("laws", nargs="+", metavar="LAW", help="laws to tune (policies.NAMES), or all")
+    p.add_argument(
+        "--suite", default="tune", help="the suite to tune on: a shipped name (tune, test) or a file (default: tune)"
+    )
+    p.add_argument("--budget", type=int, default=100, help="trials per law (default: 100)")
+    p.add_argument("--batch", type=int, default=10, help="trials asked at once and run as one sweep (default: 10)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the sampler (default: 0)")
+    p.add_argument(
+        "--chatter-max", type=float, default=0.3, metavar="A", help="largest mean current chatter [A] (default: 0.3)"
+    )
+    p.add_argument(
+        "--saturation-max",
+        type=float,
+        default=0.1,
+        metavar="F",
+        help="largest saturated fraction of steps of a member (default: 0.1)",
+    )
+    p.add_argument(
+        "--out", required=True, metavar="DIR", help="output folder (one holding tune.json is refused unless --resume)"
+    )
+    _engine_arguments(p)
+
+
+def run_tune(args: argparse.Namespace) -> int:
+    """``rfac-bench tune``: :func:`eval.tuning.tune_all`, then one line per law."""
+    from .tuning import SPACES, Constraints, tune_all
+
+    laws = list(SPACES) if args.laws == ["all"] else _split_list(args.laws)
+    bad = [law for law in laws if law not in SPACES]
+    if bad:
+        raise UsageError(f"unknown law(s) {bad}; valid: {', '.join(SPACES)} or all")
+    for name, v, lo in (("--budget", args.budget, 1), ("--batch", args.batch, 1), ("--seed", args.seed, 0)):
+        if v < lo:
+            raise UsageError(f"{name} must be an integer >= {lo}, got {v}")
+    if args.jobs is not None and args.jobs < 1:
+        raise UsageError(f"--jobs must be an integer >= 1, got {args.jobs}")
+    cons = Constraints(args.chatter_max, args.saturation_max)
+    out = Path(args.out)
+    if (out / "tune.json").exists() and not args.resume:
+        raise UsageError(f"--out {str(out)!r} already holds a tuning run (tune.json); give --resume or another --out")
+    results = tune_all(
+        laws,
+        args.suite,
+        args.budget,
+        out,
+        batch=args.batch,
+        seed=args.seed,
+        constraints=cons,
+        jobs=args.jobs,
+        address=args.address,
+        engine=args.engine,
+        resume=args.resume,
+        progress=not args.no_progress,
+    )
+    print("| law | best mean RMS error [mm] | chatter [A] | saturated | feasible trials | wall [s] | tuned file |")
+    print("|---|---:|---:|---:|---:|---:|---|")
+    for law, r in results.items():
+        best = [t for t in r.trials if t["feasible"] and t["ee_rms_mm"] == r.value]
+        b = best[0] if best else None
+        n_ok = sum(1 for t in r.trials if t["feasible"])
+        cells = (
+            ("n/a", "", "")
+            if b is None
+            else (f"{r.value:.4g}", f"{b['current_chatter_a']:.3g}", f"{100 * b['saturation_fraction']:.1f} %")
+        )
+        print(
+            f"| {law} | {' | '.join(cells)} | {n_ok} of {len(r.trials)} | {r.wall_s:.0f} | {r.path or 'none (no feasible trial)'} |"
+        )
+    return 0 if all(r.best is not None for r in results.values()) else 1
+
+
+TUNE = SimpleNamespace(add_arguments=_tune_arguments, run=run_tune)
+
+
+def _verdict_arguments(p: argparse.ArgumentParser) -> None:
+    p.description = (
+        "The fair verdict: every law at the paper's gains, at matched error-dynamics bandwidth and at its tuned "
+        "gains (--tuned: the --out of rfac-bench tune) on a held-out suite, with 95 % intervals over its members; "
+        "and each law's Pareto front of error against effort over its tuning trials. Writes verdict.md, "
+        "verdict.json, pareto-*.png and pareto.md into --out."
+    )
+    p.add_argument(
+        "--tuned", default=None, metavar="DIR", help="the folder of rfac-bench tune (tuned-<law>.toml, trials.csv)"
+    )
+    p.add_argument(
+        "--suite", default="test", help="the held-out suite (default: test); refused if it overlaps the tuning suite"
+    )
+    p.add_argument("--laws", nargs="+", default=None, metavar="LAW", help="laws to compare (default: all)")
+    p.add_argument("--omega", type=float, default=20.0, help="matched natural frequency [rad/s] (default: 20)")
+    p.add_argument("--zeta", type=float, default=1.0, help="matched damping [-] (default: 1)")
+    p.add_argument("--out", required=True, metavar="DIR", help="output folder")
+    _engine_arguments(p)
+
+
+def run_verdict(args: argparse.Namespace) -> int:
+    """``rfac-bench verdict``: :func:`eval.verdict.verdict` and :func:`eval.verdict.pareto_fronts`."""
+    from .suites import check_disjoint, load_suite
+    from .verdict import pareto_fronts, verdict
+
+    held_out = load_suite(args.suite)
+    trials = None
+    if args.tuned is not None:
+        tdir = Path(args.tuned)
+        info_path = tdir / "tune.json"
+        if not info_path.is_file():
+            raise UsageError(
+                f"--tuned {args.tuned!r} holds no tuning run (tune.json); give the --out of rfac-bench tune"
+            )
+        import json as _json
+
+        tuned_suite = _json.loads(info_path.read_text(encoding="utf-8")).get("suite")
+        try:
+            check_disjoint(load_suite(tuned_suite), held_out)
+        except ValueError as exc:
+            raise UsageError(f"the verdict must use a suite the tuning never saw: {exc}") from None
+        trials = tdir / "trials.csv"
+    res = verdict(
+        args.tuned,
+        args.suite,
+        args.out,
+        laws=_split_list(args.laws) if args.laws else None,
+        omega=args.omega,
+        zeta=args.zeta,
+        jobs=args.jobs,
+        address=args.address,
+        engine=args.engine,
+        resume=args.resume,
+        progress=not args.no_progress,
+    )
+    print(res.markdown())
+    if trials is not None and trials.is_file():
+        pareto_fronts(trials, args.out)
+        print(f"wrote {res.path}, {Path(args.out) / 'pareto.md'}, pareto-chatter.png, pareto-peak.png")
+    return 0
+
+
+VERDICT = SimpleNamespace(add_arguments=_verdict_arguments, run=run_verdict)
 
 
 # -- main ------------------------------------------------------------------------------------------

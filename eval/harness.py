@@ -45,6 +45,7 @@ import numpy as np
 from . import runs
 from .identification.online import EpisodeIdentification
 from .metrics import episode_metrics
+from .policy_files import is_tuned_file, load_tuned
 from .results import EpisodeResult, PolicyResult, Results, Trace
 from .scenarios import Scenario, load_scenario
 
@@ -245,6 +246,11 @@ def _check_name(name: str) -> None:
 
 def _check_syntax(spec: str) -> None:
     """The cheap checks of one spec string: syntax, a known name, an existing agent file with a loader."""
+    if spec.strip().endswith(".toml"):  # a tuned policy file (eval.policy_files)
+        if not Path(spec.strip()).is_file():
+            raise ValueError(f"tuned policy file {spec.strip()!r} does not exist")
+        load_tuned(spec.strip())
+        return
     agent = parse_agent_spec(spec)
     if agent is not None:
         if not Path(agent[1]).is_file():
@@ -332,6 +338,7 @@ def resolve_policy(
     * ``"name"`` / ``"name:key=value:..."``: ``policies.make(name, env, **kwargs)``, with
       ``model=scenario.nominal_model()`` added for model-based controllers unless ``model`` is given;
     * a path to a saved agent (``*.zip``): the registered loader (see :func:`register_agent_loader`);
+    * a path to a tuned policy file (``*.toml``, :mod:`eval.policy_files`): its controller and keywords;
     * ``"ALGO:PATH[:key=value...]"``: a plain SB3 zip, :func:`policies.hybrid.load_sb3_agent` (tensors only;
       ``unsafe_pickle=True`` unpickles the file with ``ALGO.load`` instead: only for files you trust).
 
@@ -349,6 +356,9 @@ def resolve_policy(
         raise TypeError(
             f"a policy must be a name, a path, an object with predict() or a factory; got {type(spec).__name__}"
         )
+    if is_tuned_file(spec.strip()):
+        name, kwargs = load_tuned(spec.strip())
+        return _make_controller(name, kwargs, env, scenario)
     agent = parse_agent_spec(spec)
     if agent is not None:
         from policies.hybrid import load_sb3_agent
@@ -366,6 +376,11 @@ def resolve_policy(
         _check_name(name)
     except _UnknownName as exc:
         raise ValueError(f"{exc}; {_valid_names_text()}") from None
+    return _make_controller(name, kwargs, env, scenario)
+
+
+def _make_controller(name: str, kwargs: dict[str, Any], env: Any, scenario: Scenario | None) -> PolicyPredictor:
+    """``policies.make(name, env, **kwargs)`` with the scenario's nominal model for model-based laws."""
     import policies
 
     if scenario is not None and "model" not in kwargs and takes_model(name):

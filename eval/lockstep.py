@@ -36,6 +36,7 @@ from .harness import (
     takes_model,
 )
 from .identification.online import EpisodeIdentification
+from .policy_files import is_tuned_file, load_tuned
 from .scenarios import Scenario, load_scenario
 
 __all__ = ["BatchItem", "run_batch"]
@@ -91,6 +92,8 @@ def _controller_config(item: BatchItem, scen: Scenario) -> tuple[str, dict[str, 
 
     if isinstance(item.policy, tuple):
         name, kw = item.policy[0], dict(item.policy[1])
+    elif is_tuned_file(item.policy.strip()):
+        name, kw = load_tuned(item.policy.strip())
     else:
         name, kw = parse_policy_spec(item.policy)
     if name not in policies.NAMES:

@@ -26,6 +26,8 @@ kind              file                         written by                       
 ``soak``          ``soak.json``                ``rfac-bench soak --out DIR``          ``soak``
 ``sweep``         ``sweep.json``               ``rfac-bench sweep SPEC --out DIR``    ``sweep-<spec name>``
 ``sweep-bench``   ``sweep-bench.json``         ``python -m eval.sweep.bench --out F`` ``sweep-bench``
+``tune``          ``tune.json``                ``rfac-bench tune ... --out DIR``      ``tune``
+``verdict``       ``verdict.json``             ``rfac-bench verdict ... --out DIR``   ``verdict``
 ================  ===========================  =====================================  ============================
 
 ``NAME=PATH`` gives a run another name (two runs of the same scenario, or one page block per variant).
@@ -77,6 +79,8 @@ RUN_FILES: dict[str, str] = {
     "soak": "soak.json",
     "sweep": "sweep.json",
     "sweep-bench": "sweep-bench.json",
+    "tune": "tune.json",
+    "verdict": "verdict.json",
 }
 
 _NAME = re.compile(r"^[A-Za-z0-9_.-]+$")
@@ -173,6 +177,10 @@ def _kind_of(data: Any) -> str | None:
         return "sweep"
     if "machine" in data and any(k in data for k in ("lockstep", "engines", "large")):
         return "sweep-bench"
+    if isinstance(data.get("laws"), Mapping) and "budget" in data and "suite_digest" in data:
+        return "tune"
+    if isinstance(data.get("rows"), list) and "matched_mapping" in data:
+        return "verdict"
     return None
 
 
@@ -187,8 +195,8 @@ def _default_name(kind: str, data: Mapping[str, Any]) -> str:
         return "soak"
     if kind == "sweep":
         return "sweep-" + str(data.get("name") or "sweep")
-    if kind == "sweep-bench":
-        return "sweep-bench"
+    if kind in ("sweep-bench", "tune", "verdict"):
+        return kind
     return "perf"
 
 
@@ -927,6 +935,60 @@ def _sweep_by_policy(run: Run) -> str:
     return title + _table(head, body, ["---"] + ["---:"] * 6)
 
 
+def _tune_table(run: Run) -> str:
+    d = run.data
+    head = ["law", "tuned keywords", "mean RMS error [mm]", "feasible trials", "wall [s]"]
+    body = []
+    for law, r in d.get("laws", {}).items():
+        best = r.get("best")
+        kw = "none feasible" if not best else ", ".join(f"{k}={_kw(v)}" for k, v in best.items())
+        body.append(
+            [
+                f"`{law}`",
+                kw,
+                _f(r.get("ee_rms_mm"), "{:.3g}"),
+                f"{r.get('feasible_trials')} of {d.get('budget')}",
+                _f(r.get("wall_s"), "{:.0f}"),
+            ]
+        )
+    c = d.get("constraints", {})
+    cap = (
+        f"Suite `{d.get('suite')}` ({d.get('members')} members), {d.get('budget')} trials per law in batches of "
+        f"{d.get('batch')}, sampler seed {d.get('seed')}; constraints: mean current chatter <= "
+        f"{c.get('chatter_max')} A, saturated steps <= {100 * _num(c.get('saturation_max')):g} % on every member; "
+        f"{_f(d.get('wall_s'), '{:.0f}')} s in all.\n\n"
+    )
+    return cap + _table(head, body, ["---", "---", "---:", "---:", "---:"])
+
+
+def _kw(v: Any) -> str:
+    if isinstance(v, list):
+        return "[" + ", ".join(_kw(x) for x in v) + "]"
+    if isinstance(v, float):
+        return f"{v:.4g}"
+    return str(v)
+
+
+def _verdict_table(run: Run) -> str:
+    from .verdict import VerdictResult
+
+    d = run.data
+    res = VerdictResult(
+        str(d.get("suite")), float(d.get("omega", math.nan)), float(d.get("zeta", math.nan)), list(d.get("rows", []))
+    )
+    return res.markdown()
+
+
+def _verdict_pareto(run: Run) -> str:
+    path = run.path.parent / "pareto.md"
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ReportError(f"verdict folder {str(run.path.parent)!r} has no pareto.md (run it with --tuned)") from exc
+    lines = [f"**{ln[3:]}**" if ln.startswith("## ") else ln for ln in text.splitlines() if not ln.startswith("# ")]
+    return "\n".join(lines).strip() + "\n"
+
+
 def _sweep_best_error(run: Run) -> str:
     return _sweep_best(run, "ee_rms_mm")
 
@@ -967,6 +1029,14 @@ TABLES: dict[str, tuple[str, bool, Callable[[Any], str], str]] = {
         _sweep_by_policy,
         "sweep: per policy, min / median / max RMS error and median effort",
     ),
+    "tuned": ("tune", False, _tune_table, "rfac-bench tune: each law's tuned keywords, error, feasible trials"),
+    "three-way": (
+        "verdict",
+        False,
+        _verdict_table,
+        "every law at paper, matched and tuned gains on the held-out suite",
+    ),
+    "pareto": ("verdict", False, _verdict_pareto, "each law's Pareto front of error against effort, dominance"),
     "lockstep": ("sweep-bench", False, _bench_lockstep, "lockstep batch against one episode at a time, per law"),
     "engines": ("sweep-bench", False, _bench_engines, "sweep wall time on Ray (1 and 2 CPUs) and a process pool"),
 }

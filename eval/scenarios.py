@@ -278,7 +278,7 @@ def _raw_from(spec: Any) -> tuple[dict[str, Any], str, Path | None]:
         raw = {
             "name": spec.name,
             "description": spec.description,
-            "env": dict(spec.env),
+            "env": _deep_merge({}, spec.env),  # nested tables copied too: overrides never reach the original
             "nominal": copy.deepcopy(dict(spec.nominal)),
             "metrics": dict(spec.metrics),
         }

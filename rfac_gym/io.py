@@ -27,6 +27,7 @@ __all__ = [
     "coefficients_dict",
     "read_coefficients",
     "read_json_file",
+    "read_table_file",
     "load_coefficients",
     "save_coefficients",
 ]
@@ -240,3 +241,42 @@ def save_coefficients(
     path = Path(path)
     atomic_write_text(path, json.dumps(doc, indent=2) + "\n")
     return path
+
+
+def read_table_file(path: str | os.PathLike[str], what: str) -> dict[str, Any]:
+    """The top-level table of a TOML (``tomllib``) or, for a ``.json`` name, JSON file.
+
+    Args:
+        path: the file; what: its kind for messages (``"sweep spec"``, ``"suite file"``).
+
+    Raises:
+        ValueError: the path is a directory or missing, unreadable, not UTF-8 (the byte offset is named), not valid
+            TOML/JSON (with the parser's line and column), nested too deeply, or not a table at the top level.
+    """
+    import json
+    import tomllib
+
+    text = os.fspath(path)
+    p = Path(text)
+    kind = "JSON" if p.suffix.lower() == ".json" else "TOML"
+    if p.is_dir():
+        raise ValueError(f"{what} {text!r} is a directory, not a .toml/.json file")
+    if not p.is_file():
+        raise ValueError(f"{what} {text!r} does not exist")
+    try:
+        data = p.read_bytes()
+    except OSError as exc:
+        raise ValueError(f"cannot read {what} {text!r}: {exc.strerror or exc}") from None
+    try:
+        body = data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ValueError(f"{what} {text!r} is not UTF-8 text (at byte offset {exc.start}); save it as UTF-8") from None
+    try:
+        raw = json.loads(body) if kind == "JSON" else tomllib.loads(body)
+    except (tomllib.TOMLDecodeError, json.JSONDecodeError) as exc:
+        raise ValueError(f"{what} {text!r} is not valid {kind}: {exc}") from None
+    except RecursionError:
+        raise ValueError(f"{what} {text!r} is not valid {kind}: nested too deeply") from None
+    if not isinstance(raw, dict):
+        raise ValueError(f"{what} {text!r} must hold a table/object at the top level")
+    return raw

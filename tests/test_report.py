@@ -329,3 +329,57 @@ def test_sweep_and_sweep_bench_tables(tmp_path):
     assert "--out" not in table
     with pytest.raises(ReportError, match="no engines or large part"):
         render("engines", [brun])
+
+
+def test_tune_and_verdict_tables(tmp_path):
+    tune = {
+        "suite": "tune",
+        "suite_digest": "x",
+        "members": 8,
+        "budget": 100,
+        "batch": 10,
+        "seed": 0,
+        "constraints": {"chatter_max": 0.3, "saturation_max": 0.1},
+        "wall_s": 12.0,
+        "laws": {
+            "pd": {
+                "best": {"kp": 1234.5678, "kv": [10.0, 20.0]},
+                "ee_rms_mm": 1.5,
+                "wall_s": 3.0,
+                "feasible_trials": 40,
+            },
+            "rfac": {"best": None, "ee_rms_mm": float("nan"), "wall_s": 4.0, "feasible_trials": 0},
+        },
+    }
+    (tmp_path / "t").mkdir()
+    (tmp_path / "t" / "tune.json").write_text(json.dumps(tune))
+    run = load_run(tmp_path / "t")
+    assert run.kind == "tune"
+    text = render("tuned", [run])
+    assert "| `pd` | kp=1235, kv=[10, 20] | 1.5 | 40 of 100 | 3 |" in text and "none feasible" in text
+    rows = [
+        {
+            "law": "pd",
+            "gains": g,
+            "keywords": {},
+            "members": 8,
+            "broken": 0,
+            "ee_rms_mm": 2.0,
+            "ee_rms_mm_low": 1.0,
+            "ee_rms_mm_high": 3.0,
+            "ee_max_mm": 5.0,
+            "current_chatter_a": 0.1,
+            "current_peak_a": 2.0,
+            "saturation_fraction": 0.02,
+        }
+        for g in ("paper", "matched", "tuned")
+    ]
+    (tmp_path / "v").mkdir()
+    (tmp_path / "v" / "verdict.json").write_text(
+        json.dumps({"suite": "test", "omega": 20.0, "zeta": 1.0, "rows": rows, "matched_mapping": {}})
+    )
+    (tmp_path / "v" / "pareto.md").write_text("# Pareto\n\n## Error against chatter\n\n| a |\n")
+    vrun = load_run(tmp_path / "v")
+    assert vrun.kind == "verdict"
+    assert "| `pd` | 2 (1 .. 3) | 0.1 | 2.0 | 2 (1 .. 3) |" in render("three-way", [vrun])
+    assert render("pareto", [vrun]).startswith("**Error against chatter**")

@@ -336,3 +336,11 @@ def test_any_override_works_or_raises_value_error(key, value):
         load_scenario({"env": {"duration": 0.3}, "metrics": {"transient": 0.1}}, overrides=[f"{key}={value}"])
     except ValueError as exc:
         assert str(exc)
+
+
+def test_with_overrides_leaves_the_original_untouched():
+    base = load_scenario("paper")
+    before = base.digest()
+    base.with_overrides({"env.arm.payload": 0.2, "env.disturbance": {"constant": [0.1, 0.1]}})
+    assert base.env.get("arm") in ({}, None) and "disturbance" not in base.env
+    assert base.digest() == before

@@ -668,3 +668,90 @@ def test_figure_where_filter_is_checked():
         load_sweep({**base, "figures": [{**fig, "where": {"ordr": 1}}]})
     with pytest.raises(ValueError, match="where order"):
         load_sweep({**base, "figures": [{**fig, "where": {"order": []}}]})
+
+
+# -- suite = "..." (eval.suites) -----------------------------------------------------------------------
+TINY_SUITE = """\
+name = "tiny"
+seed = 5
+duration = 0.3        # s
+transient = 0.1       # s
+[[members]]
+name = "paper"
+[[families]]
+name = "circle"
+count = 1
+ranges = { "env.omega" = { uniform = [2.0, 3.0] }, "env.arm.payload" = { uniform = [0.05, 0.2] } }
+"""
+
+
+def test_suite_runs_every_policy_point_on_every_member(tmp_path):
+    from eval.suites import load_suite
+
+    (tmp_path / "suites").mkdir()
+    write(tmp_path / "suites", TINY_SUITE, "tiny.toml")
+    p = write(
+        tmp_path,
+        """\
+        name = "on-suite"
+        suite = "suites/tiny.toml"     # relative to this file
+        [[policies]]
+        name = "rfac"
+        grid = { kp = [100, 400] }
+        [scenarios]
+        grid = { "env.arm.payload" = [0.0, 0.3] }
+        """,
+    )
+    s = load_sweep(p)
+    suite = load_suite(tmp_path / "suites" / "tiny.toml")
+    members = suite.members
+    assert s.suite == str(tmp_path / "suites" / "tiny.toml") and s.scenario == "paper"
+    assert s.seeds == tuple(m.seed for m in members)
+    cfgs = s.configs()
+    assert len(cfgs) == 2 * len(members) * 2  # policy points x members x scenario points
+    assert list(cfgs[0].columns) == ["policy", "kp", "member", "family", "env.arm.payload", "seed"]
+    order = [(c.columns["kp"], c.columns["member"], c.columns["env.arm.payload"]) for c in cfgs]
+    assert order == [(kp, m.name, w) for kp in (100, 400) for m in members for w in (0.0, 0.3)]
+    base = s.base_scenario()
+    for c in cfgs:
+        m = suite.member(c.columns["member"])
+        assert c.seed == m.seed == c.columns["seed"] and c.columns["family"] == m.family
+        # the member's scenario with the sweep's value on top (its own drawn payload replaced)
+        scen = c.scenario(base)
+        assert scen.true_arm().payload == c.columns["env.arm.payload"]
+        on_top = {**m.overrides, "env.arm.payload": c.columns["env.arm.payload"]}
+        assert scen.digest() == load_scenario("paper", overrides=on_top).digest()
+        assert c.key == config_key(m.scenario.digest(), "rfac", c.policy_kwargs, c.overrides, c.seed)
+    assert dict(base.env["arm"]) == {}  # the checks and the expansion leave the base as it was
+    # without sweep axes a configuration's scenario is the member's
+    plain = load_sweep({"name": "p", "suite": str(tmp_path / "suites" / "tiny.toml"), "policies": [{"name": "pd"}]})
+    assert [c.scenario(plain.base_scenario()).digest() for c in plain.configs()] == [
+        m.scenario.digest() for m in members
+    ]
+    # to_dict loads back into the same sweep
+    again = load_sweep(s.to_dict())
+    assert [c.key for c in again.configs()] == [c.key for c in cfgs] and again.digest() == s.digest()
+    assert "scenario" not in s.to_dict() and "seeds" not in s.to_dict()
+
+
+def test_suite_replaces_scenario_and_seeds_and_is_checked(tmp_path):
+    write(tmp_path, TINY_SUITE, "tiny.toml")
+    on = {"name": "x", "policies": [{"name": "pd"}], "suite": str(tmp_path / "tiny.toml")}
+    for extra in ({"scenario": "paper"}, {"seeds": 2}):
+        with pytest.raises(ValueError, match=f"suite and {next(iter(extra))} cannot both be given"):
+            load_sweep({**on, **extra})
+    with pytest.raises(ValueError, match=r"suite = 'tun'.*did you mean 'tune'"):
+        load_sweep({**on, "suite": "tun"})
+    with pytest.raises(ValueError, match="suite must be a shipped suite name"):
+        load_sweep({**on, "suite": 3})
+    # a scenario value is built on every member: env.omega is refused on a Fourier member, named
+    fourier = TINY_SUITE + '[[members]]\nname = "f"\noverrides = { "env.trajectory" = "fourier" }\n'
+    write(tmp_path, fourier, "f.toml")
+    with pytest.raises(ValueError, match=r"suite member 'f': \[scenarios\] grid 'env.omega' = 2.5: .*omega"):
+        load_sweep({**on, "suite": str(tmp_path / "f.toml"), "scenarios": {"grid": {"env.omega": [2.5, 3.0]}}})
+    # member and family are column names of a suite sweep
+    with pytest.raises(ValueError, match="'member' is taken"):
+        load_sweep({**on, "scenarios": {"linked": {"member": {"values": [0.1], "keys": ["env.arm.payload"]}}}})
+    # the shipped suites by name
+    s = load_sweep({**on, "suite": "tune"})
+    assert s.suite == "tune" and len(s.configs()) == len(s.seeds) >= 6

@@ -13,6 +13,7 @@ and the valid keys; bad values raise ``ValueError`` naming the file, where the v
     scenario = "paper"             # base scenario: a shipped name or a .toml/.json file (default "paper")
     seeds = 3                      # env seeds: a count N (seeds 0 .. N-1, 1 <= N <= 10000) or a list [0, 5, 9]
                                    #   (distinct integers in 0 .. 2**31 - 1); default 1 (seed 0)
+    # suite = "tune"               # instead of scenario and seeds: a scenario suite (see "Suites" below)
     chunk = 64                     # episodes per lockstep batch (one task of the engine), 1 .. 4096; default 64
     random_seed = 0                # seed of every random draw below, an integer >= 0; default 0
 
@@ -80,6 +81,17 @@ sample and, within a sample, one ``u = rng.random()`` (uniform in [0, 1)) per ra
 :data:`SIGNIFICANT_DIGITS` (6) significant digits (``float(f"{x:.6g}")``, then clipped to [lo, hi]), so the
 values, the table's columns and the configuration keys are the same on every platform.
 
+**Suites.** ``suite = NAME|FILE`` (a shipped suite of :mod:`eval.suites`, ``"tune"`` or ``"test"``, or a suite
+file, relative to the spec's folder) replaces ``scenario`` and ``seeds`` (giving either beside it is refused):
+every policy point runs on every member of the suite, with the member's scenario and its env seed. The base
+scenario is the suite's ``base``; a configuration's ``overrides`` are the member's overrides (those that make the
+member from that base: its duration, transient and drawn values) with the spec's ``[scenarios]`` values on top (a
+``[scenarios]`` key replaces the member's value of that key and every key under it), so the ``[scenarios]`` axes
+apply to every member. The configuration columns gain ``member`` and ``family`` (after the policy keywords, before
+the scenario axes); ``seed`` is the member's seed. The order is: for each block, for each policy point, for each
+member (suite order), for each scenario point. The key (below) hashes the member's scenario digest in place of the
+base's. At load, each ``[scenarios]`` value alone is built on every member, the full points on the first member.
+
 **Configuration key.** :attr:`SweepConfig.key` is the first 16 hex digits of the SHA-256 of the canonical JSON
 (sorted keys, no spaces, floats as ``repr``) of ``{"overrides", "policy", "policy_kwargs", "scenario_digest",
 "seed"}``, where ``scenario_digest`` is the base scenario's :meth:`~eval.scenarios.Scenario.digest`: it is the same
@@ -101,16 +113,11 @@ these builds (e.g. gains beyond the sampled-loop bound, which a sweep may explor
 from __future__ import annotations
 
 import copy
-import dataclasses
 import difflib
 import hashlib
 import inspect
 import itertools
-import json
-import math
 import os
-import re
-import tomllib
 import warnings
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -119,9 +126,26 @@ from typing import Any
 
 import numpy as np
 
+from eval.axes import (
+    DISTRIBUTIONS,
+    SIGNIFICANT_DIGITS,
+    _Axis,
+    _canonical,
+    _check_dotted,
+    _Ctx,
+    _distinct,
+    _distribution,
+    _draw,
+    _flatten,
+    _is_int,
+    _plain,
+    _same,
+    _table,
+    _toml_value,
+)
 from eval.metrics import METRICS
-from eval.scenarios import METRICS_KEYS, NOMINAL_KEYS, Scenario, env_keywords, load_scenario
-from rfac_gym.model import ArmParams
+from eval.scenarios import Scenario, load_scenario
+from rfac_gym.io import read_table_file
 
 __all__ = [
     "SweepConfig",
@@ -159,11 +183,11 @@ TOP_LEVEL_KEYS: tuple[str, ...] = (
     "policies",
     "scenarios",
     "figures",
+    "suite",
 )
 POLICY_KEYS: tuple[str, ...] = ("name", "fixed", "grid", "random")
 SCENARIO_KEYS: tuple[str, ...] = ("fixed", "grid", "linked", "random")
 LINKED_KEYS: tuple[str, ...] = ("values", "keys")
-DISTRIBUTIONS: tuple[str, ...] = ("uniform", "log_uniform", "int_uniform", "choice")
 #: Sweep kinds (the engine's task functions, ``eval.sweep.tasks.TASKS``).
 KINDS: tuple[str, ...] = ("episodes",)
 #: Figure kind -> (required fields, optional fields) besides ``kind``.
@@ -173,7 +197,7 @@ FIGURE_KINDS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
 }
 FIGURE_REDUCE: tuple[str, ...] = ("mean", "median")
 #: Columns of the engine's rows besides the configuration and metric columns (no axis may be named so).
-RESERVED_COLUMNS: tuple[str, ...] = ("policy", "seed", "key", "error", "steps", "wall_s")
+RESERVED_COLUMNS: tuple[str, ...] = ("policy", "seed", "key", "error", "steps", "wall_s", "member", "family")
 #: Largest number of configurations of one sweep.
 MAX_CONFIGS = 1_000_000
 #: Largest seed count of ``seeds = N``.
@@ -182,18 +206,12 @@ MAX_SEEDS = 10_000
 MAX_SEED_VALUE = 2**31 - 1
 #: Largest ``chunk``.
 MAX_CHUNK = 4096
-#: Significant digits of the continuous random draws.
-SIGNIFICANT_DIGITS = 6
 #: At most this many full policy points are built at load (after every keyword value alone).
 CHECK_LIMIT_POLICIES = 500
 #: At most this many full scenario points are built at load (after every axis value alone).
 CHECK_LIMIT_SCENARIOS = 500
 
 _SEED_STREAM_SCENARIOS = 0
-#: Scenario paths that hold tables of fields: a table value there is read as nested keys.
-_CONTAINERS = ("env", "nominal", "metrics", "env.arm", "nominal.relative_error", "nominal.arm")
-_ARM_FIELDS = tuple(f.name for f in dataclasses.fields(ArmParams))
-_BARE_KEY = re.compile(r"^[A-Za-z0-9_-]+$")
 
 
 def metric_columns() -> tuple[str, ...]:
@@ -226,9 +244,6 @@ def _figure_values() -> tuple[str, ...]:
 
 
 # -- canonical values ------------------------------------------------------------------------------
-def _canonical(obj: Any) -> str:
-    """Canonical JSON: sorted keys, no spaces, ASCII, floats as repr, no NaN."""
-    return json.dumps(obj, sort_keys=True, separators=(",", ":"), ensure_ascii=True, allow_nan=False)
 
 
 def config_key(
@@ -243,23 +258,6 @@ def config_key(
         "seed": int(seed),
     }
     return hashlib.sha256(_canonical(payload).encode("ascii")).hexdigest()[:16]
-
-
-def _toml_value(v: Any) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, int):
-        return str(v)
-    if isinstance(v, float):
-        return repr(v)
-    if isinstance(v, str):
-        return json.dumps(v)  # a TOML basic string (JSON escapes are TOML escapes)
-    if isinstance(v, (list, tuple)):
-        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
-    if isinstance(v, Mapping):
-        items = [(k if _BARE_KEY.match(str(k)) else json.dumps(str(k))) + " = " + _toml_value(x) for k, x in v.items()]
-        return "{" + ", ".join(items) + "}"
-    raise TypeError(f"cannot write {v!r} ({type(v).__name__}) as a TOML value")
 
 
 def format_policy_spec(policy: str, kwargs: Mapping[str, Any]) -> str:
@@ -339,8 +337,8 @@ class SweepSpec:
     Attributes:
         name, description: from the file.
         kind: ``"episodes"`` (the only kind now).
-        scenario: the base scenario: a shipped name or a path.
-        seeds: the env seeds of every configuration.
+        scenario: the base scenario: a shipped name or a path (with a suite: the suite's base).
+        seeds: the env seeds of every configuration (with a suite: the member seeds, in member order).
         chunk: episodes per lockstep batch.
         random_seed: seed of the random draws.
         policies: the ``[[policies]]`` blocks, normalised (``name``, ``fixed``, ``grid``, ``random``).
@@ -348,6 +346,7 @@ class SweepSpec:
         figures: the figure specs with their defaults filled in (``facet``, ``hue``, ``title`` None, ``reduce``
             ``"mean"``, ``log`` and ``logx`` False).
         origin: where it came from (a file path or ``<dict>``).
+        suite: the scenario suite (a shipped name, a resolved path or a suite dict) or None.
     """
 
     name: str
@@ -361,6 +360,7 @@ class SweepSpec:
     origin: str = "<dict>"
     policies: tuple[Mapping[str, Any], ...] = ()
     scenarios: Mapping[str, Any] = field(default_factory=dict)
+    suite: str | Mapping[str, Any] | None = None
     _base: Scenario | None = field(default=None, repr=False, compare=False)
     _configs: tuple[SweepConfig, ...] | None = field(default=None, repr=False, compare=False)
 
@@ -380,12 +380,16 @@ class SweepSpec:
 
     def to_dict(self) -> dict[str, Any]:
         """The spec as plain JSON-able data (loads again with :func:`load_sweep` into the same configs)."""
+        where: dict[str, Any] = (
+            {"suite": copy.deepcopy(self.suite)}
+            if self.suite is not None
+            else {"scenario": self.scenario, "seeds": list(self.seeds)}
+        )
         return {
             "name": self.name,
             "description": self.description,
             "kind": self.kind,
-            "scenario": self.scenario,
-            "seeds": list(self.seeds),
+            **where,
             "chunk": self.chunk,
             "random_seed": self.random_seed,
             "policies": copy.deepcopy([dict(p) for p in self.policies]),
@@ -405,27 +409,6 @@ class SweepSpec:
 
 
 # -- loading ---------------------------------------------------------------------------------------
-class _Ctx:
-    """The spec's origin (for messages) and folder (for relative paths)."""
-
-    def __init__(self, origin: str, folder: Path | None) -> None:
-        self.origin, self.folder = origin, folder
-
-    def error(self, text: str) -> ValueError:
-        return ValueError(f"sweep {self.origin!r}: {text}")
-
-    def unknown(self, keys: Iterable[Any], valid: Sequence[str], where: str, what: str = "key") -> None:
-        for key in keys:
-            if key not in valid:
-                close = difflib.get_close_matches(str(key), list(valid), n=1)
-                hint = f" (did you mean {close[0]!r}?)" if close else ""
-                raise self.error(f"unknown {what} {key!r} in {where}{hint}; valid {what}s: {', '.join(valid)}")
-
-    def path(self, text: str) -> str:
-        p = Path(text)
-        if self.folder is not None and not p.is_absolute():
-            return str(self.folder / p)
-        return text
 
 
 def _read(source: Any) -> tuple[dict[str, Any], _Ctx]:
@@ -437,100 +420,8 @@ def _read(source: Any) -> tuple[dict[str, Any], _Ctx]:
         raise TypeError(f"a sweep spec must be a path or a dict; got {type(source).__name__}")
     text = os.fspath(source)
     path = Path(text)
-    kind = "JSON" if path.suffix.lower() == ".json" else "TOML"
-    try:
-        if path.is_dir():
-            raise ValueError(f"sweep spec {text!r} is a directory, not a .toml/.json file")
-        if not path.is_file():
-            raise ValueError(f"sweep spec {text!r} does not exist")
-        data = path.read_bytes()
-    except OSError as exc:
-        raise ValueError(f"cannot read sweep spec {text!r}: {exc.strerror or exc}") from None
-    try:
-        body = data.decode("utf-8")
-    except UnicodeDecodeError as exc:
-        raise ValueError(
-            f"sweep spec {text!r} is not UTF-8 text (at byte offset {exc.start}); save it as UTF-8"
-        ) from None
-    try:
-        raw = json.loads(body) if kind == "JSON" else tomllib.loads(body)
-    except (tomllib.TOMLDecodeError, json.JSONDecodeError) as exc:
-        raise ValueError(f"sweep spec {text!r} is not valid {kind}: {exc}") from None
-    except RecursionError:
-        raise ValueError(f"sweep spec {text!r} is not valid {kind}: nested too deeply") from None
-    if not isinstance(raw, dict):
-        raise ValueError(f"sweep spec {text!r} must hold a table/object at the top level")
+    raw = read_table_file(path, "sweep spec")
     return raw, _Ctx(text, path.parent)
-
-
-def _is_int(v: Any) -> bool:
-    return isinstance(v, int) and not isinstance(v, bool)
-
-
-def _is_number(v: Any) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
-
-
-def _plain(v: Any, where: str, ctx: _Ctx) -> Any:
-    """A plain, finite JSON-able copy of a TOML/JSON value (tuples become lists)."""
-    if v is None or isinstance(v, (bool, int, str)):
-        if v is None:
-            raise ctx.error(f"{where}: a value is null/None; give a TOML value")
-        return v
-    if isinstance(v, float):
-        if not math.isfinite(v):
-            raise ctx.error(f"{where}: {v!r} is not a finite number")
-        return v
-    if isinstance(v, (list, tuple)):
-        return [_plain(x, where, ctx) for x in v]
-    if isinstance(v, Mapping):
-        return {str(k): _plain(x, where, ctx) for k, x in v.items()}
-    raise ctx.error(f"{where}: {v!r} ({type(v).__name__}) is not a number, boolean, string, list or table")
-
-
-def _table(raw: Any, where: str, ctx: _Ctx) -> dict[str, Any]:
-    if raw is None:
-        return {}
-    if not isinstance(raw, Mapping):
-        raise ctx.error(f"{where} must be a table, got {raw!r}")
-    return dict(raw)
-
-
-def _same(a: Any, b: Any) -> bool:
-    """Equal as configuration values (``1`` and ``1.0`` and ``True`` differ, as in the key)."""
-    return _canonical(a) == _canonical(b)
-
-
-def _distinct(values: Sequence[Any], where: str, ctx: _Ctx) -> None:
-    seen: set[str] = set()
-    for v in values:
-        c = _canonical(v)
-        if c in seen:
-            raise ctx.error(f"{where}: the value {v!r} is given twice (values must be distinct)")
-        seen.add(c)
-
-
-@dataclass(frozen=True)
-class _Axis:
-    """One column: a fixed value, a list of values (grid/linked) or a distribution (random)."""
-
-    section: str  # "fixed", "grid", "linked", "random"
-    column: str
-    keys: tuple[str, ...]  # what it sets: one policy keyword, or dotted scenario keys
-    values: tuple[Any, ...] = ()
-    dist: str | None = None
-    args: tuple[Any, ...] = ()
-
-    def label(self) -> str:
-        return f"{self.section} {self.column!r}"
-
-    def check_values(self) -> tuple[Any, ...]:
-        """The values tried alone at load: every listed value; a distribution's bounds or choices."""
-        if self.dist is None:
-            return self.values
-        if self.dist in ("choice",):
-            return self.args
-        return (self.args[0], self.args[1])
 
 
 @dataclass(frozen=True)
@@ -580,57 +471,6 @@ class _Section:
                 cols = {c: cols[c] for c in self.columns()}
                 out.append((assign, cols))
         return out
-
-
-def _round(x: float, lo: float, hi: float) -> float:
-    r = float(f"{x:.{SIGNIFICANT_DIGITS}g}")
-    return float(lo) if r < lo else float(hi) if r > hi else r
-
-
-def _draw(axis: _Axis, u: float) -> Any:
-    """One draw of a random axis from ``u`` uniform in [0, 1)."""
-    args = axis.args
-    if axis.dist == "uniform":
-        lo, hi = float(args[0]), float(args[1])
-        return _round(lo + (hi - lo) * u, lo, hi)
-    if axis.dist == "log_uniform":
-        lo, hi = float(args[0]), float(args[1])
-        return _round(math.exp(math.log(lo) + (math.log(hi) - math.log(lo)) * u), lo, hi)
-    if axis.dist == "int_uniform":
-        lo_i, hi_i = int(args[0]), int(args[1])
-        return min(hi_i, lo_i + math.floor((hi_i - lo_i + 1) * u))
-    if axis.dist == "choice":
-        return copy.deepcopy(args[min(len(args) - 1, math.floor(len(args) * u))])
-    raise AssertionError(axis.dist)
-
-
-def _distribution(raw: Any, where: str, ctx: _Ctx) -> tuple[str, tuple[Any, ...]]:
-    if not isinstance(raw, Mapping) or len(raw) != 1:
-        raise ctx.error(
-            f"{where} must be a distribution, a table with one of {', '.join(DISTRIBUTIONS)} "
-            f"(e.g. {{ uniform = [0, 1] }}), got {raw!r}"
-        )
-    ((dist, args),) = raw.items()
-    ctx.unknown([dist], DISTRIBUTIONS, where, "distribution")
-    if not isinstance(args, list) or not args:
-        raise ctx.error(f"{where}: {dist} needs a non-empty list, got {args!r}")
-    if dist == "choice":
-        vals = [_plain(v, where, ctx) for v in args]
-        _distinct(vals, f"{where} choice", ctx)
-        return dist, tuple(vals)
-    if len(args) != 2:
-        raise ctx.error(f"{where}: {dist} needs [lo, hi], got {args!r}")
-    lo, hi = args
-    if dist == "int_uniform":
-        if not (_is_int(lo) and _is_int(hi)):
-            raise ctx.error(f"{where}: int_uniform bounds must be integers, got {args!r}")
-    elif not (_is_number(lo) and _is_number(hi)):
-        raise ctx.error(f"{where}: {dist} bounds must be finite numbers, got {args!r}")
-    if not lo < hi:
-        raise ctx.error(f"{where}: {dist} needs lo < hi, got [{lo!r}, {hi!r}]")
-    if dist == "log_uniform" and not lo > 0:
-        raise ctx.error(f"{where}: log_uniform needs 0 < lo, got [{lo!r}, {hi!r}]")
-    return dist, (lo, hi)
 
 
 def _samples(raw: Mapping[str, Any], where: str, ctx: _Ctx, has_axes: bool) -> int:
@@ -762,43 +602,6 @@ def _policy_section(raw: Any, n: int, ctx: _Ctx) -> tuple[str, _Section, dict[st
 
 
 # -- scenarios -------------------------------------------------------------------------------------
-def _flatten(raw: Mapping[str, Any], prefix: str = "") -> list[tuple[str, Any]]:
-    """Nested tables of scenario keys -> ``(dotted key, value)`` (a table at a container path is read as keys)."""
-    out = []
-    for k, v in raw.items():
-        key = f"{prefix}{k}"
-        if isinstance(v, Mapping) and key in _CONTAINERS and not (set(v) & set(DISTRIBUTIONS) and len(v) == 1):
-            out.extend(_flatten(v, key + "."))
-        else:
-            out.append((key, v))
-    return out
-
-
-def _check_dotted(key: str, where: str, ctx: _Ctx) -> None:
-    """A dotted scenario key against the scenario schema (:mod:`eval.scenarios`)."""
-    parts = key.split(".")
-    if len(parts) < 2 or not all(parts):
-        raise ctx.error(
-            f"{where}: {key!r} is not a dotted scenario key; give SECTION.KEY, e.g. env.omega, env.arm.payload, "
-            f"nominal.relative_error.m2, metrics.transient"
-        )
-    sections = ("env", "nominal", "metrics")
-    ctx.unknown([parts[0]], sections, f"{where} ({key!r})", "scenario section")
-    if parts[0] == "env":
-        ctx.unknown([parts[1]], list(env_keywords()), f"{where} ({key!r})", "env keyword")
-        if parts[1] == "arm" and len(parts) > 2:
-            ctx.unknown([parts[2]], _ARM_FIELDS, f"{where} ({key!r})", "arm field")
-        depth = 3 if parts[1] in ("arm", "disturbance") else 2
-    elif parts[0] == "nominal":
-        ctx.unknown([parts[1]], NOMINAL_KEYS, f"{where} ({key!r})", "nominal key")
-        if parts[1] in ("relative_error", "arm") and len(parts) > 2:
-            ctx.unknown([parts[2]], _ARM_FIELDS, f"{where} ({key!r})", "arm field")
-        depth = 3 if parts[1] in ("relative_error", "arm") else 2
-    else:
-        ctx.unknown([parts[1]], METRICS_KEYS, f"{where} ({key!r})", "metrics key")
-        depth = 2
-    if len(parts) > depth:
-        raise ctx.error(f"{where}: {key!r} goes deeper than the scenario format ({'.'.join(parts[:depth])} is a value)")
 
 
 def _scenario_section(raw: Any, ctx: _Ctx, policy_columns: set[str]) -> tuple[_Section, dict[str, Any]]:
@@ -930,26 +733,39 @@ def _shown(assign: Mapping[str, Any]) -> str:
     return ", ".join(f"{k} = {_toml_value(v)}" for k, v in assign.items())
 
 
-def _check_scenarios(base: Scenario, section: _Section, points: Sequence[Mapping[str, Any]], ctx: _Ctx) -> Scenario:
-    """Build the scenario of every trial (see :func:`_trials`); return the first point's scenario; raise listing
-    every bad value (every value alone first; the full points only when each value is fine alone)."""
+def _check_scenarios(
+    base: Scenario,
+    section: _Section,
+    points: Sequence[Mapping[str, Any]],
+    ctx: _Ctx,
+    full_points: bool = True,
+    prefix: str = "",
+) -> Scenario:
+    """Build the scenario of every trial (see :func:`_trials`) on ``base``; return the first point's scenario;
+    raise listing every bad value (every value alone first; the full points only when each value is fine alone,
+    and only with ``full_points``). ``prefix`` starts every problem (e.g. the suite member)."""
+    from eval.suites import fold_overrides  # with_overrides on folded keys leaves ``base`` as it is
+
     alone, full = _trials(section, points, CHECK_LIMIT_SCENARIOS)
     built: dict[str, Scenario] = {}
-    for phase in (alone, full):
+    for phase in (alone, full) if full_points else (alone,):
         problems: list[str] = []
         for label, assign in phase:
             try:
-                built[_canonical(assign)] = base.with_overrides(assign) if assign else base
+                built[_canonical(assign)] = base.with_overrides(fold_overrides(base, assign)) if assign else base
             except Exception as exc:
                 if not label:
-                    raise ctx.error(f"[scenarios] fixed ({_shown(assign)}): {_why(exc)}") from None
-                head = f"[scenarios] {label}"
+                    raise ctx.error(f"{prefix}[scenarios] fixed ({_shown(assign)}): {_why(exc)}") from None
+                head = f"{prefix}[scenarios] {label}"
                 if label.startswith("point "):
                     head += f" ({_shown(assign)})"
                 problems.append(f"{head}: {_why(exc)}")
         if problems:
             raise _listing(problems, "bad scenario values", ctx)
-    return built[_canonical(points[0])]
+    first = _canonical(points[0])
+    return (
+        built[first] if first in built else base.with_overrides(fold_overrides(base, points[0])) if points[0] else base
+    )
 
 
 def _check_policies(
@@ -1107,6 +923,34 @@ def _seeds(raw: Any, ctx: _Ctx) -> tuple[int, ...]:
     raise ctx.error(f"seeds must be a count (1 .. {MAX_SEEDS}) or a list of seeds, got {raw!r}")
 
 
+def _suite(raw: Mapping[str, Any], ctx: _Ctx) -> tuple[Any, str | dict[str, Any] | None]:
+    """The spec's suite (an :class:`eval.suites.Suite`) and its source as the spec keeps it (a shipped name, a
+    resolved path or a suite dict), or ``(None, None)`` without ``suite``."""
+    source = raw.get("suite")
+    if source is None:
+        return None, None
+    both = [k for k in ("scenario", "seeds") if k in raw]
+    if both:
+        raise ctx.error(
+            f"suite and {' and '.join(both)} cannot both be given: a suite sets the scenario and the seed of each of "
+            "its members; remove " + " and ".join(both)
+        )
+    from eval.suites import load_suite
+
+    if isinstance(source, str) and source:
+        if source.lower().endswith((".toml", ".json")) or "/" in source or os.sep in source:
+            source = ctx.path(source)
+    elif isinstance(source, Mapping):
+        source = copy.deepcopy(dict(source))
+    else:
+        raise ctx.error(f"suite must be a shipped suite name (tune, test) or a .toml/.json file, got {source!r}")
+    try:
+        suite = load_suite(source)
+    except ValueError as exc:
+        raise ctx.error(f"suite = {raw.get('suite')!r}: {exc}") from None
+    return suite, source
+
+
 def _int_in(raw: Any, name: str, lo: int, hi: int, ctx: _Ctx) -> int:
     if not _is_int(raw) or not lo <= raw <= hi:
         raise ctx.error(f"{name} must be an integer in {lo} .. {hi}, got {raw!r}")
@@ -1138,19 +982,26 @@ def load_sweep(source: str | os.PathLike[str] | Mapping[str, Any]) -> SweepSpec:
         raise ctx.error(f"description must be a string, got {description!r}")
     kind = raw.get("kind", "episodes")
     ctx.unknown([kind], KINDS, "kind", "sweep kind")
-    scenario_name = raw.get("scenario", "paper")
-    if not isinstance(scenario_name, str) or not scenario_name:
-        raise ctx.error(f"scenario must be a shipped scenario name or a .toml/.json file, got {scenario_name!r}")
-    if scenario_name.lower().endswith((".toml", ".json")) or "/" in scenario_name or os.sep in scenario_name:
-        scenario_name = ctx.path(scenario_name)
-    seeds = _seeds(raw.get("seeds", 1), ctx)
+    suite, suite_source = _suite(raw, ctx)
+    if suite is not None:
+        scenario_name = suite.base
+        seeds = tuple(m.seed for m in suite.members)
+        base = suite.base_scenario()
+    else:
+        scenario_name = raw.get("scenario", "paper")
+        if not isinstance(scenario_name, str) or not scenario_name:
+            raise ctx.error(f"scenario must be a shipped scenario name or a .toml/.json file, got {scenario_name!r}")
+        if scenario_name.lower().endswith((".toml", ".json")) or "/" in scenario_name or os.sep in scenario_name:
+            scenario_name = ctx.path(scenario_name)
+        seeds = _seeds(raw.get("seeds", 1), ctx)
     chunk = _int_in(raw.get("chunk", 64), "chunk", 1, MAX_CHUNK, ctx)
     random_seed = _int_in(raw.get("random_seed", 0), "random_seed", 0, 2**63 - 1, ctx)
 
-    try:
-        base = load_scenario(scenario_name)
-    except ValueError as exc:
-        raise ctx.error(f"scenario = {raw.get('scenario', 'paper')!r}: {exc}") from None
+    if suite is None:
+        try:
+            base = load_scenario(scenario_name)
+        except ValueError as exc:
+            raise ctx.error(f"scenario = {raw.get('scenario', 'paper')!r}: {exc}") from None
 
     # policies
     blocks_raw = raw.get("policies")
@@ -1176,6 +1027,7 @@ def load_sweep(source: str | os.PathLike[str] | Mapping[str, Any]) -> SweepSpec:
     columns = [
         "policy",
         *dict.fromkeys(c for _, s, _ in sections for c in s.columns()),
+        *(("member", "family") if suite is not None else ()),
         *scen_section.columns(),
         "seed",
     ]
@@ -1192,19 +1044,43 @@ def load_sweep(source: str | os.PathLike[str] | Mapping[str, Any]) -> SweepSpec:
         (pname, section, section.points(np.random.default_rng([random_seed, 1 + i])))
         for i, (pname, section, _) in enumerate(sections)
     ]
-    first_scen = _check_scenarios(base, scen_section, [p for p, _ in scen_points], ctx)
+    point_assigns = [p for p, _ in scen_points]
+    # (overrides, columns, scenario digest, seeds) of every scenario entry: the scenario points, or with a suite
+    # every member x scenario point (the member's overrides with the point's on top, the member's digest and seed)
+    entries: list[tuple[dict[str, Any], dict[str, Any], str, tuple[int, ...]]]
+    if suite is None:
+        first_scen = _check_scenarios(base, scen_section, point_assigns, ctx)
+        entries = [(o, c, base.digest(), seeds) for o, c in scen_points]
+    else:
+        from eval.suites import fold_overrides, layer_overrides
+
+        first_scen = [
+            _check_scenarios(
+                m.scenario, scen_section, point_assigns, ctx, full_points=i == 0, prefix=f"suite member {m.name!r}: "
+            )
+            for i, m in enumerate(suite.members)
+        ][0]
+        entries = [
+            (
+                fold_overrides(base, layer_overrides(m.overrides, o)),
+                {"member": m.name, "family": m.family, **c},
+                m.scenario.digest(),
+                (m.seed,),
+            )
+            for m in suite.members
+            for o, c in scen_points
+        ]
     _check_policies(blocks, first_scen, ctx)
 
-    digest = base.digest()
-    scen_json = [_canonical(o) for o, _ in scen_points]
+    entry_json = [_canonical(o) for o, _, _, _ in entries]
     configs: list[SweepConfig] = []
     seen: set[str] = set()
     for pname, _, points in blocks:
         pname_json = _canonical(pname)
         for kwargs, pcols in points:
             kw_json = _canonical(kwargs)
-            for (overrides, scols), o_json in zip(scen_points, scen_json):
-                for seed in seeds:
+            for (overrides, scols, digest, entry_seeds), o_json in zip(entries, entry_json):
+                for seed in entry_seeds:
                     # the canonical JSON of config_key(), assembled from its parts (keys in sorted order)
                     text = (
                         f'{{"overrides":{o_json},"policy":{pname_json},"policy_kwargs":{kw_json},'
@@ -1230,6 +1106,7 @@ def load_sweep(source: str | os.PathLike[str] | Mapping[str, Any]) -> SweepSpec:
         origin=ctx.origin,
         policies=norm_policies,
         scenarios=scen_norm,
+        suite=suite_source,
         _base=base,
         _configs=tuple(configs),
     )

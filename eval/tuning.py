@@ -1,0 +1,514 @@
+"""Equal-budget tuning of every law's gains (``rfac-bench tune``), and the gains it is compared against.
+
+A fair verdict scores every law at its best gains, found the same way with the same budget, on scenarios it was not
+tuned on. :func:`tune` searches a law's keywords (:data:`SPACES`) with Optuna's TPE sampler on a scenario suite
+(:mod:`eval.suites`, default ``tune``), ``budget`` trials for every law. Each trial runs the law with the trial's
+gains on every member of the suite; trials are asked from Optuna ``batch`` at a time (TPE's constant liar keeps a
+batch diverse) and each batch runs as one sweep (:func:`eval.sweep.engine.run_sweep`: lockstep batches, Ray or a
+process pool), so tuning costs what the episodes cost.
+
+Objective and constraints, the same for every law:
+
+* minimise the mean over the suite's members of the RMS Cartesian error after the transient (``ee_rms_mm``) [mm];
+* subject to the mean current chatter (``current_chatter_a``, the RMS step-to-step change of the current, under the
+  suite's noisy sensors) at most ``chatter_max`` [A] and the largest saturated fraction of steps
+  (``saturation_fraction``) at most ``saturation_max`` [-] (Optuna's ``Trial.set_constraint``: TPE never prefers an
+  infeasible trial to a feasible one);
+* a trial whose episode diverges, fails or leaves NaN is infeasible with the error :data:`PENALTY_MM`.
+
+Outputs in ``out``: ``tuned-<law>.toml`` (the best feasible trial's keywords, a policy file that ``compare``, sweeps
+and :func:`load_tuned` accept), ``trials.csv`` (every trial of every law: keywords, the objective, the mean chatter,
+the largest peak current, the saturation, feasibility), ``tune.json`` and one sweep folder per batch under
+``<law>/`` (what ``--resume`` reuses: the sampler is seeded, so a resumed run asks the same trials again and finds
+their episodes done).
+
+The other two gain points of the verdict: :func:`paper_gains` (each law's defaults, the paper's where it gives
+them) and :func:`matched_gains` (each law's feedback set to the same error-dynamics natural frequency and damping
+where its structure allows; the mapping per law is in :data:`MATCHED_MAPPING`).
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import json
+import math
+import os
+import warnings
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from rfac_gym.io import atomic_write_text, to_jsonable
+
+from .policy_files import is_tuned_file, load_tuned, write_tuned
+
+__all__ = [
+    "SPACES",
+    "PENALTY_MM",
+    "MATCHED_MAPPING",
+    "Param",
+    "Constraints",
+    "TuneResult",
+    "tune",
+    "paper_gains",
+    "matched_gains",
+    "write_tuned",
+    "load_tuned",
+    "is_tuned_file",
+]
+
+#: Objective of a trial that diverged, failed or gave NaN [mm] (far above any working gain point's error).
+PENALTY_MM: float = 1e3
+
+
+@dataclass(frozen=True)
+class Param:
+    """One searched keyword: a float in ``[low, high]`` (log-uniform when ``log``) or one of ``choices``."""
+
+    low: float = 0.0
+    high: float = 0.0
+    log: bool = True
+    choices: tuple[Any, ...] = ()
+
+
+#: law -> keyword -> range. Units: ``pd`` gains N m/rad and N m s/rad; ``ctc``, ``regressor``, ``rfac``, ``tdc``
+#: ``kp`` 1/s^2 and ``kv`` 1/s; ``lam`` 1/s, ``kd`` N m s/rad; poles ``a`` and bandwidths ``omega_*`` rad/s; the
+#: adaptation gains (``p2``, ``gamma_*``) in the law's own units (docs/controllers.md). Scalars apply to both joints.
+#: The ranges span a decade or more on each side of the defaults; the ``check_stability`` warnings are silenced
+#: during the search (an unstable trial shows as a large error or chatter).
+SPACES: dict[str, dict[str, Param]] = {
+    "pd": {"kp": Param(10.0, 20000.0), "kv": Param(1.0, 500.0)},
+    "ctc": {"kp": Param(10.0, 20000.0), "kv": Param(1.0, 300.0)},
+    "regressor": {"kp": Param(10.0, 20000.0), "kv": Param(1.0, 300.0), "p2": Param(1.0, 1e4)},
+    "slotine-li": {"lam": Param(1.0, 200.0), "kd": Param(5.0, 2000.0), "p2": Param(0.01, 100.0)},
+    "fat": {
+        "lam": Param(1.0, 200.0),
+        "kd": Param(5.0, 2000.0),
+        "gamma_m": Param(0.1, 100.0),
+        "gamma_n": Param(1.0, 1000.0),
+    },
+    "rfac": {
+        "order": Param(choices=(1, 2)),
+        "kp": Param(10.0, 20000.0),
+        "kv": Param(1.0, 300.0),
+        "a": Param(5.0, 300.0),
+    },
+    "tdc": {"kp": Param(10.0, 20000.0), "kv": Param(1.0, 300.0)},
+    "adrc": {"omega_c": Param(1.0, 150.0), "omega_o": Param(10.0, 2000.0)},
+}
+
+
+@dataclass(frozen=True)
+class Constraints:
+    """The effort limits every law is tuned under.
+
+    The defaults admit the paper's gains of every law but Slotine-Li on the ``tune`` suite (mean chatter 0.008 A for
+    ``ctc`` .. 0.27 A for ``adrc``, ``rfac`` 0.19 A; at most 6.6 % saturated steps on a member; Slotine-Li at
+    K_D = 200 / 150: 1.27 A and 12 %).
+
+    Attributes:
+        chatter_max: largest mean current chatter over the suite [A] (``current_chatter_a``), default 0.3.
+        saturation_max: largest saturated fraction of steps of any member [-], default 0.1.
+    """
+
+    chatter_max: float = 0.3
+    saturation_max: float = 0.1
+
+    def __post_init__(self) -> None:
+        for name, v, hi in (("chatter_max", self.chatter_max, math.inf), ("saturation_max", self.saturation_max, 1.0)):
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not (0.0 < float(v) <= hi):
+                raise ValueError(f"{name} must be a number in (0, {hi:g}], got {v!r}")
+
+
+def _check_law(law: str) -> None:
+    if law not in SPACES:
+        raise ValueError(f"unknown law {law!r} to tune; valid laws: {', '.join(SPACES)}")
+
+
+# -- the gain points of the verdict ------------------------------------------------------------------------------
+def paper_gains(law: str) -> dict[str, Any]:
+    """The law at its defaults (the paper's gains where the paper gives them: Kp = 100, Kv = 10, a = 80, Slotine-Li
+    K_D = 200 / 150, Lambda = 10): no keywords."""
+    _check_law(law)
+    return {}
+
+
+#: law -> how its feedback is set for a target error dynamics ``s^2 + 2 zeta omega s + omega^2`` (omega [rad/s]).
+MATCHED_MAPPING: dict[str, str] = {
+    "pd": "Kp = M_jj omega^2, Kv = 2 zeta omega M_jj with M_jj the nominal inertia's diagonal averaged over the elbow "
+    "angle (PD acts on torque, so the closed loop per joint is M_jj e'' + Kv e' + Kp e = 0)",
+    "ctc": "Kp = omega^2, Kv = 2 zeta omega (the exact error dynamics with the true model)",
+    "regressor": "Kp = omega^2, Kv = 2 zeta omega (its computed-torque structure)",
+    "rfac": "Kp = omega^2, Kv = 2 zeta omega (eq. 20: X = e'' + Kv e' + Kp e -> 0); the estimator poles a stay at the "
+    "default 80 rad/s",
+    "tdc": "Kp = omega^2, Kv = 2 zeta omega (its time-delay estimate cancels the dynamics as computed torque does)",
+    "slotine-li": "Lambda = omega, K_D = M_jj omega: (s + Lambda)(M_jj s + K_D) puts both poles at -omega (zeta = 1 "
+    "only: the structure has two real poles)",
+    "fat": "Lambda = omega, K_D = M_jj omega, as Slotine-Li (zeta = 1 only)",
+    "adrc": "omega_c = omega (its PD on the estimated double integrator has a double pole at -omega_c; zeta = 1 only); "
+    "the observer bandwidth stays at its default",
+}
+
+
+def matched_gains(law: str, omega: float = 20.0, zeta: float = 1.0, nominal: Any = None) -> dict[str, Any]:
+    """The law's feedback for the error dynamics ``s^2 + 2 zeta omega s + omega^2`` (:data:`MATCHED_MAPPING`).
+
+    Args:
+        law: a name of :data:`SPACES`.
+        omega: natural frequency [rad/s]; zeta: damping [-] (laws with two real poles need ``zeta = 1``).
+        nominal: the nominal arm (an ``ArmParams``, default the paper scenario's nominal arm) for the inertia of the
+            laws whose gains are torques (``pd``, ``slotine-li``, ``fat``).
+
+    Raises:
+        ValueError: an unknown law, a non-positive omega or zeta, or ``zeta != 1`` for a law that cannot realise it.
+    """
+    _check_law(law)
+    if not (math.isfinite(omega) and omega > 0 and math.isfinite(zeta) and zeta > 0):
+        raise ValueError(f"omega [rad/s] and zeta must be finite and > 0, got omega={omega!r}, zeta={zeta!r}")
+    if law in ("ctc", "regressor", "rfac", "tdc"):
+        return {"kp": omega**2, "kv": 2.0 * zeta * omega}
+    if zeta != 1.0 and law in ("slotine-li", "fat", "adrc"):
+        raise ValueError(f"{law} has two real closed-loop poles: only zeta = 1 can be matched, got zeta={zeta!r}")
+    if law == "adrc":
+        return {"omega_c": omega}
+    m = _inertia_diagonal(nominal)
+    if law == "pd":
+        return {"kp": [float(v) for v in m * omega**2], "kv": [float(v) for v in 2.0 * zeta * omega * m]}
+    return {"lam": omega, "kd": [float(v) for v in m * omega]}
+
+
+def _inertia_diagonal(nominal: Any) -> np.ndarray:
+    """The diagonal of the nominal inertia matrix averaged over the elbow angle [kg m^2], shape (2,)."""
+    from policies.base import NominalModel, inertia_matrices, resolve_model
+
+    if nominal is None:
+        from .scenarios import load_scenario
+
+        nominal = load_scenario("paper").nominal_model()
+    model = resolve_model(nominal, None, "matched gains")
+    assert isinstance(model, NominalModel)
+    M = inertia_matrices(model)
+    return np.asarray(np.mean(np.diagonal(M, axis1=1, axis2=2), axis=0), dtype=np.float64)
+
+
+# -- tuning -----------------------------------------------------------------------------------------------------
+@dataclass
+class TuneResult:
+    """What :func:`tune` found for one law.
+
+    Attributes:
+        law: the law; best: the best feasible trial's keywords (None if no trial was feasible); value: its
+            objective [mm]; trials: one row per trial (a list of dicts, ``trials.csv``'s rows); path: the tuned file.
+    """
+
+    law: str
+    best: dict[str, Any] | None
+    value: float
+    trials: list[dict[str, Any]] = field(default_factory=list)
+    path: Path | None = None
+    wall_s: float = math.nan
+
+    def plot(self, path: str | os.PathLike[str]) -> Path:
+        """The tuning history: every trial's objective [mm] in order, feasible and infeasible, and the running best."""
+        from .plots import _figure, _save
+
+        fig = _figure((6.4, 3.8))
+        ax = fig.add_subplot(1, 1, 1)
+        xs = [t["trial"] for t in self.trials]
+        ys = [t["ee_rms_mm"] for t in self.trials]
+        ok = [bool(t["feasible"]) for t in self.trials]
+        ax.scatter([x for x, o in zip(xs, ok) if o], [y for y, o in zip(ys, ok) if o], s=12, label="feasible")
+        ax.scatter(
+            [x for x, o in zip(xs, ok) if not o],
+            [y for y, o in zip(ys, ok) if not o],
+            s=12,
+            marker="x",
+            label="infeasible",
+        )
+        best, run = math.inf, []
+        for y, o in zip(ys, ok):
+            best = min(best, y) if o else best
+            run.append(best)
+        ax.step(xs, run, where="post", color="k", label="best feasible")
+        ax.set_yscale("log")
+        ax.set_xlabel("trial")
+        ax.set_ylabel("mean RMS error [mm]")
+        ax.set_title(f"tuning {self.law}")
+        ax.legend(fontsize=8)
+        return Path(_save(fig, Path(path), 110))
+
+
+def _suggest(trial: Any, space: Mapping[str, Param]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for k, p in space.items():
+        if p.choices:
+            out[k] = trial.suggest_categorical(k, list(p.choices))
+        else:
+            out[k] = float(f"{trial.suggest_float(k, p.low, p.high, log=p.log):.6g}")
+    return out
+
+
+def _quiet(law: str) -> dict[str, Any]:
+    """``check_stability="off"`` for laws that have the check (the search visits unstable points on purpose)."""
+    import inspect
+
+    import policies
+
+    params = inspect.signature(policies.CONTROLLERS[law].__init__).parameters
+    return {"check_stability": "off"} if "check_stability" in params else {}
+
+
+def _failed(row: Mapping[str, Any]) -> bool:
+    """Whether a sweep row is a failed episode (its ``error`` holds the traceback text; NaN/None: it ran)."""
+    err = row.get("error")
+    return isinstance(err, str) and bool(err)
+
+
+def _same(a: Any, b: Any) -> bool:
+    try:
+        return bool(float(a) == float(b))
+    except (TypeError, ValueError):
+        return bool(a == b)
+
+
+def _trial_row(
+    law: str, number: int, params: Mapping[str, Any], rows: Sequence[Mapping[str, Any]], constraints: Constraints
+) -> dict[str, Any]:
+    """A trial's objective, effort and feasibility from its episodes' rows (one per suite member)."""
+
+    def col(key: str) -> np.ndarray:
+        return np.array([float(r.get(key, math.nan)) if r.get(key) is not None else math.nan for r in rows])
+
+    err, chat, sat = col("ee_rms_mm"), col("current_chatter_a"), col("saturation_fraction")
+    peak = np.fmax(col("current_peak_a_1"), col("current_peak_a_2"))
+    div = col("diverged")
+    failed = any(_failed(r) for r in rows) or not rows
+    broken = failed or bool(np.any(div > 0)) or not np.all(np.isfinite(err)) or not np.all(np.isfinite(chat))
+    value = PENALTY_MM if broken else float(np.mean(err))
+    chatter = float(np.mean(chat)) if np.all(np.isfinite(chat)) else math.inf
+    saturation = float(np.max(sat)) if np.all(np.isfinite(sat)) else 1.0
+    feasible = (not broken) and chatter <= constraints.chatter_max and saturation <= constraints.saturation_max
+    return {
+        "law": law,
+        "trial": number,
+        **{f"kw.{k}": v for k, v in params.items()},
+        "ee_rms_mm": value,
+        "ee_rms_mm_worst": float(np.max(err)) if not broken else PENALTY_MM,
+        "current_chatter_a": chatter,
+        "current_peak_a": float(np.max(peak)) if np.all(np.isfinite(peak)) else math.inf,
+        "saturation_fraction": saturation,
+        "broken": broken,
+        "feasible": feasible,
+    }
+
+
+def tune(
+    law: str,
+    suite: Any = "tune",
+    budget: int = 100,
+    out: str | os.PathLike[str] = "rfac-bench-runs/tune",
+    *,
+    batch: int = 10,
+    seed: int = 0,
+    constraints: Constraints | None = None,
+    jobs: int | None = None,
+    address: str | None = None,
+    engine: str | None = None,
+    resume: bool = False,
+    progress: bool = False,
+) -> TuneResult:
+    """Tune ``law``'s keywords (:data:`SPACES`) on ``suite`` with ``budget`` Optuna TPE trials (module docstring).
+
+    Args:
+        law: a name of :data:`SPACES`; suite: a suite name or file (:func:`eval.suites.load_suite`).
+        budget: trials, >= 1 (the same for every law of a comparison); batch: trials per sweep (>= 1).
+        out: the tuning folder (``tuned-<law>.toml``, ``<law>/``); seed: the sampler's seed.
+        constraints: the shared effort limits (default :class:`Constraints`).
+        jobs, address, engine: as :func:`eval.sweep.engine.run_sweep`.
+        resume: reuse the finished batches in ``out/<law>/`` (same suite, seed, budget and batch).
+
+    Raises:
+        ValueError: an unknown law, a bad budget / batch / seed, a bad suite.
+    """
+    import optuna
+
+    from .suites import load_suite
+    from .sweep.engine import run_sweep
+
+    _check_law(law)
+    for name, v, lo in (("budget", budget, 1), ("batch", batch, 1), ("seed", seed, 0)):
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo:
+            raise ValueError(f"{name} must be an integer >= {lo}, got {v!r}")
+    cons = constraints or Constraints()
+    the_suite = load_suite(suite)
+    folder = Path(out)
+    law_dir = folder / law
+    start = _dt.datetime.now()
+    t0 = _dt.datetime.now().timestamp()
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    sampler = optuna.samplers.TPESampler(
+        seed=int(seed),
+        multivariate=True,
+        constant_liar=True,
+        n_startup_trials=min(20, max(1, budget // 5)),
+    )
+    study = optuna.create_study(direction="minimize", sampler=sampler)
+    space = SPACES[law]
+    trials: list[dict[str, Any]] = []
+    number = 0
+    b = 0
+    while number < budget:
+        k = min(batch, budget - number)
+        asked = [study.ask() for _ in range(k)]
+        params = [_suggest(t, space) for t in asked]
+        spec = {
+            "name": f"tune-{law}-{b:03d}",
+            "description": f"rfac-bench tune {law}: trials {number} .. {number + k - 1}",
+            "suite": the_suite.origin if the_suite.origin.endswith(".toml") else the_suite.name,
+            "policies": [{"name": law, "fixed": {**p, **_quiet(law)}} for p in params],
+        }
+        sub = law_dir / f"batch-{b:03d}"
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            res = run_sweep(
+                spec, sub, jobs=jobs, address=address, engine=engine, resume=resume and sub.exists(), progress=progress
+            )
+        records = res.table.to_dict("records")
+        for i, (t, p) in enumerate(zip(asked, params)):
+            # a trial's episodes: the rows with its keyword values (identical trials share their rows)
+            rows = [r for r in records if all(_same(r.get(kname), v) for kname, v in p.items())]
+            row = _trial_row(law, number + i, p, rows, cons)
+            t.set_constraint("chatter", row["current_chatter_a"] - cons.chatter_max)
+            t.set_constraint("saturation", row["saturation_fraction"] - cons.saturation_max)
+            study.tell(t, row["ee_rms_mm"])
+            trials.append(row)
+        number += k
+        b += 1
+    feasible = [r for r in trials if r["feasible"]]
+    best_row = min(feasible, key=lambda r: r["ee_rms_mm"]) if feasible else None
+    best = None if best_row is None else {k[3:]: v for k, v in best_row.items() if k.startswith("kw.")}
+    wall = _dt.datetime.now().timestamp() - t0
+    result = TuneResult(law, best, math.nan if best_row is None else float(best_row["ee_rms_mm"]), trials, None, wall)
+    if best is not None:
+        info = {
+            "suite": the_suite.name,
+            "suite_digest": the_suite.digest(),
+            "budget": int(budget),
+            "batch": int(batch),
+            "seed": int(seed),
+            "sampler": f"optuna {optuna.__version__} TPESampler(multivariate, constant_liar)",
+            "objective": "mean ee_rms_mm over the suite's members",
+            "ee_rms_mm": float(best_row["ee_rms_mm"]),  # type: ignore[index]
+            "current_chatter_a": float(best_row["current_chatter_a"]),  # type: ignore[index]
+            "saturation_fraction": float(best_row["saturation_fraction"]),  # type: ignore[index]
+            "chatter_max": cons.chatter_max,
+            "saturation_max": cons.saturation_max,
+            "trial": int(best_row["trial"]),  # type: ignore[index]
+            "started": start.isoformat(timespec="seconds"),
+        }
+        result.path = write_tuned(folder / f"tuned-{law}.toml", law, best, info)
+    atomic_write_text(law_dir / "trials.json", json.dumps(to_jsonable(trials), indent=1) + "\n")
+    return result
+
+
+def tune_all(
+    laws: Sequence[str],
+    suite: Any = "tune",
+    budget: int = 100,
+    out: str | os.PathLike[str] = "rfac-bench-runs/tune",
+    *,
+    batch: int = 10,
+    seed: int = 0,
+    constraints: Constraints | None = None,
+    jobs: int | None = None,
+    address: str | None = None,
+    engine: str | None = None,
+    resume: bool = False,
+    progress: bool = False,
+) -> dict[str, TuneResult]:
+    """:func:`tune` every law of ``laws`` with the same budget, suite, seed and constraints (one engine start for
+    all), then write ``out/trials.csv`` (every trial of every law), ``out/tune.json`` and ``out/history-<law>.png``.
+
+    Raises:
+        ValueError: an unknown law (all names are checked before anything runs), or as :func:`tune`.
+    """
+    if not laws:
+        raise ValueError(f"give at least one law to tune; valid laws: {', '.join(SPACES)}")
+    for law in laws:
+        _check_law(law)
+    from .suites import load_suite
+
+    the_suite = load_suite(suite)  # a bad suite fails here, before any engine starts
+    cons = constraints or Constraints()
+    folder = Path(out)
+    folder.mkdir(parents=True, exist_ok=True)
+    started_ray = False
+    if engine in (None, "ray") and address is None:
+        import importlib.util
+
+        if importlib.util.find_spec("ray") is not None:  # else the sweep engine falls back to processes, says so
+            import ray
+
+        if importlib.util.find_spec("ray") is not None and not ray.is_initialized():
+            import logging
+
+            ray.init(
+                num_cpus=jobs or os.cpu_count() or 1,
+                include_dashboard=False,
+                logging_level=logging.WARNING,
+                log_to_driver=False,
+            )
+            started_ray = True
+    results: dict[str, TuneResult] = {}
+    t0 = _dt.datetime.now().timestamp()
+    try:
+        for law in laws:
+            results[law] = tune(
+                law,
+                the_suite.origin if the_suite.origin.endswith(".toml") else the_suite.name,
+                budget,
+                folder,
+                batch=batch,
+                seed=seed,
+                constraints=cons,
+                jobs=jobs,
+                address=address,
+                engine=engine,
+                resume=resume,
+                progress=progress,
+            )
+            results[law].plot(folder / f"history-{law}.png")
+    finally:
+        if started_ray:
+            import ray
+
+            ray.shutdown()
+    import pandas as pd
+
+    rows = [t for r in results.values() for t in r.trials]
+    atomic_write_text(folder / "trials.csv", pd.DataFrame(rows).to_csv(index=False))
+    info = {
+        "suite": the_suite.name,
+        "suite_digest": the_suite.digest(),
+        "members": len(the_suite.members),
+        "budget": budget,
+        "batch": batch,
+        "seed": seed,
+        "constraints": {"chatter_max": cons.chatter_max, "saturation_max": cons.saturation_max},
+        "wall_s": _dt.datetime.now().timestamp() - t0,
+        "laws": {
+            law: {
+                "best": r.best,
+                "ee_rms_mm": r.value,
+                "wall_s": r.wall_s,
+                "tuned": None if r.path is None else r.path.name,
+                "feasible_trials": sum(1 for t in r.trials if t["feasible"]),
+            }
+            for law, r in results.items()
+        },
+    }
+    atomic_write_text(folder / "tune.json", json.dumps(to_jsonable(info), indent=1) + "\n")
+    return results
