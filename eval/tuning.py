@@ -123,6 +123,17 @@ class Constraints:
                 raise ValueError(f"{name} must be a number in (0, {hi:g}], got {v!r}")
 
 
+def require_sweep_extra(*modules: str) -> None:
+    """Raise ``ValueError`` naming the missing modules and the extra that installs them (before any work)."""
+    import importlib.util
+
+    missing = [m for m in modules if importlib.util.find_spec(m) is None]
+    if missing:
+        raise ValueError(
+            f'{", ".join(missing)} not installed: pip install -e ".[sweep]" (Optuna, Ray, pandas, pyarrow)'
+        )
+
+
 def _check_law(law: str) -> None:
     if law not in SPACES:
         raise ValueError(f"unknown law {law!r} to tune; valid laws: {', '.join(SPACES)}")
@@ -333,6 +344,7 @@ def tune(
     Raises:
         ValueError: an unknown law, a bad budget / batch / seed, a bad suite.
     """
+    require_sweep_extra("optuna", "pandas", "pyarrow")
     import optuna
 
     from .suites import load_suite
@@ -439,6 +451,7 @@ def tune_all(
         raise ValueError(f"give at least one law to tune; valid laws: {', '.join(SPACES)}")
     for law in laws:
         _check_law(law)
+    require_sweep_extra("optuna", "pandas", "pyarrow")
     from .suites import load_suite
 
     the_suite = load_suite(suite)  # a bad suite fails here, before any engine starts

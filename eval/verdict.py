@@ -142,7 +142,9 @@ def verdict(
     from .suites import load_suite
     from .sweep.engine import run_sweep
     from .sweep.spec import load_sweep
+    from .tuning import require_sweep_extra
 
+    require_sweep_extra("pandas", "pyarrow")
     the_suite = load_suite(suite)
     names = list(laws) if laws is not None else list(SPACES)
     for law in names:

@@ -123,3 +123,13 @@ def test_tuned_file_round_trip_and_errors(tmp_path):
     bad.write_text("policy = [")
     with pytest.raises(ValueError, match="bad.toml"):
         load_tuned(bad)
+
+
+def test_a_missing_extra_is_named_before_any_work(monkeypatch, suite_file, tmp_path):
+    import importlib.util
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "optuna" else real(name, *a))
+    with pytest.raises(ValueError, match=r'optuna not installed: pip install -e "\.\[sweep\]"'):
+        tune("pd", suite_file, 4, tmp_path / "x")
+    assert not (tmp_path / "x").exists()
