@@ -11,6 +11,7 @@ from __future__ import annotations
 import inspect
 import json
 import re
+import warnings
 
 import gymnasium
 import numpy as np
@@ -581,3 +582,56 @@ def test_docs_list_every_per_env_keyword():
         assert row is not None, f"docs/controllers.md has no per-env row for {name}"
         listed = set(re.findall(r"`([a-z_0-9]+)`", row.group(1)))
         assert listed == set(cls.per_env_keywords), (name, listed ^ set(cls.per_env_keywords))
+
+
+def _per_env_variants(name: str, n: int = 3) -> dict:
+    """Per-env values of every per-env keyword of a law: its default scaled by 0.8, 1, 1.25 (numbers and number
+    pairs), each env's own true arm and a perturbed arm (``model``); keywords whose default is None are left out."""
+    cls = policies.CONTROLLERS[name]
+    sig = inspect.signature(cls.__init__).parameters
+    out = {}
+    for k in cls.per_env_keywords:
+        d = sig[k].default
+        if k == "model":
+            out[k] = policies.PerEnv(["true", rfac_gym.ArmParams(m2=0.5), "true"][:n])
+        elif isinstance(d, bool) or d is None or isinstance(d, str):
+            continue
+        elif isinstance(d, (int, float)):
+            out[k] = policies.PerEnv([type(d)(d * f) if isinstance(d, float) else d for f in (0.8, 1.0, 1.25)][:n])
+        elif isinstance(d, tuple) and all(isinstance(x, (int, float)) for x in d):
+            out[k] = policies.PerEnv([[x * f for x in d] for f in (0.8, 1.0, 1.25)][:n])
+    return out
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_per_env_keywords_equal_single_controllers(name):
+    """The contract of policies.PerEnv for every law (a new controller must pass it too): env i of a controller built
+    with per-env values behaves as the controller built with the i-th values alone, on actions, phi_hat and tau_cmd."""
+    from rfac_gym.vector import RFACArm2VectorEnv
+
+    variants = _per_env_variants(name)
+    if not variants:
+        pytest.skip(f"{name} has no numeric per-env keyword")
+    arms = [{"omega": 4.0}, {"omega": 3.0}, {"omega": 4.0, "arm": {"payload": 0.1}}]
+    vec = RFACArm2VectorEnv(per_env=arms)
+    base = {k: v for k, v in NEEDS.get(name, {}).items() if k not in variants}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        batched = make(name, vec, **base, **variants)
+        singles = [_env(**a) for a in arms]
+        ctrls = [make(name, e, **base, **{k: v[i] for k, v in variants.items()}) for i, e in enumerate(singles)]
+    assert batched.per_env_n == 3
+    obs, _ = vec.reset(seed=5)
+    sobs = [e.reset(seed=5 + i)[0] for i, e in enumerate(singles)]
+    differs = False
+    for k in range(150):
+        act, _ = batched.predict(obs, episode_start=np.full(3, k == 0))
+        for i, c in enumerate(ctrls):
+            a, _ = c.predict(sobs[i], episode_start=np.array([k == 0]))
+            np.testing.assert_allclose(act[i], a, rtol=0, atol=2e-7, err_msg=f"{name} env {i} step {k}")
+            np.testing.assert_allclose(batched.tau_cmd[i], c.tau_cmd, rtol=1e-12, atol=1e-12)
+            np.testing.assert_allclose(batched.phi_hat[i], c.phi_hat, rtol=1e-12, atol=1e-12, equal_nan=True)
+            sobs[i] = singles[i].step(a)[0]
+        differs |= not np.allclose(batched.tau_cmd[0], batched.tau_cmd[1])
+        obs = vec.step(act)[0]
+    assert differs  # the envs really run different configurations
