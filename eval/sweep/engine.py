@@ -15,7 +15,8 @@ episodes and at most ``ceil(n / workers)``, so that every worker gets work even 
 Engines:
 
 * ``"ray"`` (the default when Ray is installed: ``pip install -e ".[sweep]"``): without ``address`` an embedded
-  local Ray with ``jobs`` CPUs (default: all) is started and shut down; with ``address`` (``HOST:PORT``,
+  local Ray with ``jobs`` CPUs (default: all) is started (its workers warmed: started and the task's modules
+  imported, once per worker) and shut down; with ``address`` (``HOST:PORT``,
   ``ray://HOST:PORT`` or ``auto``) the sweep runs on that existing cluster, and ``jobs`` (default: its CPUs) bounds
   the tasks in flight. Tasks are ``ray.remote(max_retries=3)``: a worker or node that dies is retried elsewhere;
   a chunk that still fails is reported and its configurations are left for ``resume``. Every node must have the
@@ -300,6 +301,14 @@ def _versions(engine: str) -> dict[str, str]:
     return out
 
 
+def _warm_worker() -> int:
+    """Import what a chunk's task needs (a Ray worker starts empty); returns the worker's process id."""
+    import eval.lockstep
+    import eval.sweep.tasks  # noqa: F401
+
+    return os.getpid()
+
+
 def _worker_init() -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent handles Ctrl-C
     os.environ.setdefault("MPLBACKEND", "Agg")
@@ -339,6 +348,10 @@ class _Runner:
                 self._started_ray = True
             cpus = int(ray.cluster_resources().get("CPU", 1)) or 1
             self.workers = self.jobs if self.jobs is not None and self.address is not None else cpus
+            # warm the workers: start them and import the task's modules now (part of the engine's start-up), as a
+            # forked process pool inherits them from this process
+            warm = ray.remote(_warm_worker)
+            ray.get([warm.remote() for _ in range(self.workers)])
 
     def stop(self) -> None:
         if self._started_ray and self._ray is not None:
