@@ -37,7 +37,7 @@ from .harness import (
 )
 from .identification.online import EpisodeIdentification
 from .policy_files import is_tuned_file, load_tuned
-from .scenarios import Scenario, load_scenario
+from .scenarios import Scenario, env_keywords, load_scenario
 
 __all__ = ["BatchItem", "run_batch"]
 
@@ -115,6 +115,7 @@ def run_batch(items: Sequence[BatchItem], keep_trace: bool = False) -> list[Epis
     """
     scens = [it.scenario if isinstance(it.scenario, Scenario) else load_scenario(it.scenario) for it in items]
     results: list[EpisodeResult | None] = [None] * len(items)
+    default_dt = env_keywords()["dt"]
     batches: dict[float, list[int]] = {}
     cfgs: dict[int, tuple[str, dict[str, Any]]] = {}
     for i, (it, scen) in enumerate(zip(items, scens)):
@@ -123,7 +124,7 @@ def run_batch(items: Sequence[BatchItem], keep_trace: bool = False) -> list[Epis
             results[i] = run_episode(_spec_string(it.policy), scen, it.seed, label=it.label, keep_trace=keep_trace)
             continue
         cfgs[i] = cfg
-        batches.setdefault(float(scen.env_kwargs().get("dt", 0.001)), []).append(i)
+        batches.setdefault(float(scen.env_kwargs().get("dt", default_dt)), []).append(i)
     from policies.batch import group_keys
 
     for members in batches.values():
