@@ -675,6 +675,13 @@ def _sweep_arguments(p: argparse.ArgumentParser) -> None:
         "(in this process)",
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument(
+        "--suite",
+        default=None,
+        metavar="NAME|FILE",
+        help="run the spec's policies on every member of this scenario suite (tune, test or a suite file) instead "
+        "of its scenario and seeds",
+    )
 
 
 def run_sweep_command(args: argparse.Namespace) -> int:
@@ -683,9 +690,18 @@ def run_sweep_command(args: argparse.Namespace) -> int:
         raise UsageError(f"--jobs must be an integer >= 1 (CPUs / parallel chunks), got {args.jobs}")
     from .sweep.engine import run_sweep
 
+    spec: Any = args.spec
+    if args.suite is not None:  # the spec's policies and [scenarios] on the suite's members (load_sweep checks all)
+        from .sweep.spec import load_sweep
+
+        raw = load_sweep(args.spec).to_dict()
+        raw.pop("scenario", None)
+        raw.pop("seeds", None)
+        raw["suite"] = args.suite
+        spec = load_sweep(raw)
     try:
         result = run_sweep(
-            args.spec,
+            spec,
             args.out,
             jobs=args.jobs,
             address=args.address,

@@ -381,3 +381,25 @@ def test_compare_suite_bad_names_exit_2_before_any_folder(tmp_path, capsys, monk
     code, _, err = run(["compare", "--suite", "tiny.toml", "--policies", "rfac:kp=-1", "--out", "x"], capsys)
     assert code == 2 and "kp" in err
     assert not (tmp_path / "x").exists() and not (tmp_path / "rfac-bench-runs").exists()
+
+
+def test_sweep_cli_suite_runs_the_spec_on_every_member(tmp_path, capsys):
+    import pandas as pd
+
+    from eval import cli
+
+    suite = tmp_path / "s.toml"
+    suite.write_text(
+        'name = "s"\nseed = 1\nbase = "paper"\nduration = 0.2\ntransient = 0.1\n'
+        '[[members]]\nname = "a"\noverrides = { }\n[[members]]\nname = "b"\noverrides = { "env.omega" = 3.0 }\n'
+    )
+    spec = tmp_path / "sw.toml"
+    spec.write_text('name = "sw"\nseeds = 3\n[[policies]]\nname = "pd"\ngrid = { kp = [100, 200] }\n')
+    code = cli.main(
+        ["sweep", str(spec), "--suite", str(suite), "--out", str(tmp_path / "o"), "--engine", "serial", "--no-progress"]
+    )
+    assert code == 0, capsys.readouterr().err
+    t = pd.read_csv(tmp_path / "o" / "results.csv")
+    assert len(t) == 4 and sorted(set(t["member"])) == ["a", "b"] and sorted(set(t["kp"])) == [100, 200]
+    code = cli.main(["sweep", str(spec), "--suite", "nope", "--out", str(tmp_path / "o2"), "--engine", "serial"])
+    assert code == 2 and "nope" in capsys.readouterr().err
