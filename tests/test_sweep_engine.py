@@ -365,9 +365,9 @@ def test_without_ray_the_engine_falls_back_to_processes(monkeypatch, capsys, tmp
     from eval.sweep import engine
 
     monkeypatch.setattr(engine, "_ray_installed", lambda: False)
-    assert engine._choose_engine(None, None, None) == "process"
+    assert engine.choose_engine(None, None, None) == "process"
     assert '.[sweep]"' in capsys.readouterr().err  # one line saying how to get Ray
-    assert engine._choose_engine(None, None, 1) == "serial"
+    assert engine.choose_engine(None, None, 1) == "serial"
     for kwargs in ({"address": "localhost:6379"}, {"engine": "ray"}):
         with pytest.raises(ValueError, match=r"\.\[sweep\]"):
             run_sweep(_spec(), tmp_path / "never", progress=False, **kwargs)

@@ -489,3 +489,73 @@ def test_run_folder_locked_by_another_process(tmp_path, capsys):
         holder.stdout.close()
     with lock_output_dir(out):  # released when the holder exits
         pass
+
+
+def _seed_kwargs():
+    return dict(algo="sac", base="rfac", scenario=SCEN, timesteps=60, hyperparams=FAST, eval_freq=30, tensorboard=False)
+
+
+def test_training_seeds_aggregate_and_resume(tmp_path):
+    from eval.training.seeds import train_seeds
+
+    info = train_seeds([0, 1], tmp_path / "seeds", engine="serial", **_seed_kwargs())
+    assert [r["seed"] for r in info["rows"]] == [0, 1] and not any(r["error"] for r in info["rows"])
+    for s in (0, 1):
+        assert (tmp_path / "seeds" / f"seed-{s}" / "config.json").is_file()
+    last = [r["last.ee_rms_mm"] for r in info["rows"]]
+    agg = info["aggregate"]["last.ee_rms_mm"]
+    assert agg["n"] == 2 and agg["mean"] == pytest.approx(sum(last) / 2)
+    assert agg["low"] <= agg["mean"] <= agg["high"]
+    assert "95 %" in (tmp_path / "seeds" / "seeds.md").read_text()
+    again = train_seeds([0, 1], tmp_path / "seeds", engine="serial", **_seed_kwargs())  # resumes: nothing to train
+    assert [r["last.ee_rms_mm"] for r in again["rows"]] == last
+    with pytest.raises(ValueError, match="distinct integers"):
+        train_seeds([0, 0], tmp_path / "x", engine="serial", **_seed_kwargs())
+    with pytest.raises(ValueError, match="sets \\['seed'\\] itself"):
+        train_seeds([0], tmp_path / "x", engine="serial", seed=3, **_seed_kwargs())
+
+
+def test_training_seeds_on_ray_equal_serial(tmp_path):
+    pytest.importorskip("ray")
+    from eval.training.seeds import train_seeds
+
+    serial = train_seeds([3, 4], tmp_path / "serial", engine="serial", **_seed_kwargs())
+    on_ray = train_seeds([3, 4], tmp_path / "ray", engine="ray", jobs=2, **_seed_kwargs())
+    assert on_ray["engine"] == "ray"
+    for a, b in zip(serial["rows"], on_ray["rows"]):
+        assert a["last.ee_rms_mm"] == pytest.approx(b["last.ee_rms_mm"], rel=1e-9)
+
+
+def test_cli_train_seeds(tmp_path, capsys):
+    from eval.cli import main
+
+    base = [
+        "train",
+        "--base",
+        "rfac",
+        "--scenario",
+        "unmodeled",
+        "--set",
+        "env.duration=0.3",
+        "--set",
+        "metrics.transient=0.1",
+        "--timesteps",
+        "60",
+        "--eval-freq",
+        "30",
+        "--no-tensorboard",
+        "--hp",
+        "learning_starts=30",
+        "--hp",
+        "batch_size=32",
+        "--hp",
+        "buffer_size=2000",
+    ]
+    code = main([*base, "--seeds", "0", "1", "--engine", "serial", "--out", str(tmp_path / "c")])
+    out = capsys.readouterr()
+    assert code == 0, out.err
+    assert "Training seeds 0, 1" in out.out and "| last |" in out.out
+    assert main([*base, "--seeds", "0", "--seed", "1", "--out", str(tmp_path / "d")]) == 2
+    assert "not both" in capsys.readouterr().err
+    assert main([*base, "--jobs", "2", "--out", str(tmp_path / "e")]) == 2
+    assert "apply to --seeds" in capsys.readouterr().err

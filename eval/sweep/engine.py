@@ -119,7 +119,7 @@ def _check_jobs(jobs: Any) -> int | None:
     return int(jobs)
 
 
-def _choose_engine(engine: str | None, address: str | None, jobs: int | None) -> str:
+def choose_engine(engine: str | None, address: str | None, jobs: int | None) -> str:
     """The engine to use; an error for a combination that cannot work (before anything runs)."""
     if engine is not None and engine not in ENGINES:
         raise ValueError(f"--engine {engine!r} is not an engine; valid engines: {', '.join(ENGINES)}")
@@ -314,7 +314,7 @@ def _worker_init() -> None:
     os.environ.setdefault("MPLBACKEND", "Agg")
 
 
-class _Runner:
+class Runner:
     """Runs chunks on one engine; ``on_rows(chunk, rows)`` and ``on_fail(chunk, text)`` are called in this process
     as chunks finish."""
 
@@ -499,7 +499,7 @@ def run_sweep(
     jobs = _check_jobs(jobs)
     if address is not None:
         address = check_address(address)
-    engine = _choose_engine(engine, address, jobs)
+    engine = choose_engine(engine, address, jobs)
     _check_table_packages()
     spec = _load_spec(spec)
     if spec.kind not in TASKS:
@@ -569,7 +569,7 @@ def _run_in(
         atomic_write_text(folder / SWEEP_FILE, json.dumps(to_jsonable(info), indent=1) + "\n")
 
     write_info()
-    runner = _Runner(engine, jobs, address)
+    runner = Runner(engine, jobs, address)
     computed = failed_eps = 0
     failed_chunks: list[dict[str, Any]] = []
     bar = None

@@ -49,7 +49,7 @@ steps of the 1 kHz simulation.
 
 Modules (within the package each imports only modules listed before it; of the project's other modules only
 :mod:`eval.harness`, :mod:`eval.runs`, :mod:`eval.scenarios`, :mod:`policies` and :mod:`rfac_gym.io`, none of which
-imports :mod:`eval.training`):
+imports :mod:`eval.training`; :mod:`.seeds` also uses :mod:`eval.sweep.engine` and :mod:`eval.metrics`):
 
 * :mod:`.hyperparams`: the TOML files, overrides and validation (:func:`load_hyperparams`), the step budget
   (:func:`~.hyperparams.check_budget`);
@@ -59,6 +59,7 @@ imports :mod:`eval.training`):
 * :mod:`.evaluation`: harness evaluations and ``evaluations.csv``;
 * :mod:`.callbacks`: the SB3 callbacks (per-episode logging, periodic evaluation);
 * :mod:`.runner`: :func:`train` and :class:`TrainResult`;
+* :mod:`.seeds`: :func:`~.seeds.train_seeds`, several seeds as tasks of the sweep engine, aggregated;
 * :mod:`.cli`: ``rfac-bench train`` (:func:`add_arguments`, :func:`run`).
 
 Heavy dependencies (torch, Stable-Baselines3) are imported only when a run starts. :func:`train` looks up the

@@ -11,6 +11,7 @@ import contextlib
 import sys
 import warnings
 from collections.abc import Iterator, Sequence
+from pathlib import Path
 from typing import Any
 
 from ..scenarios import parse_override
@@ -70,6 +71,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="run folder (created; must be new unless --resume; locked while training)",
     )
     parser.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
+    m = parser.add_argument_group("several seeds (eval.training.seeds, on the sweep engine)")
+    m.add_argument(
+        "--seeds",
+        type=int,
+        nargs="+",
+        default=None,
+        metavar="S",
+        help="train once per seed into --out/seed-<S> as tasks of Ray (or --engine), then aggregate the final and "
+        "best evaluations with 95 %% intervals into --out/seeds.md (instead of --seed; a seed folder that holds a run "
+        "is resumed)",
+    )
+    m.add_argument("--jobs", type=int, default=None, metavar="N", help="with --seeds: CPUs / parallel seeds")
+    m.add_argument("--address", default=None, metavar="ADDR", help="with --seeds: an existing Ray cluster")
+    m.add_argument("--engine", choices=("ray", "process", "serial"), default=None, help="with --seeds: the engine")
     h = parser.add_argument_group("hyperparameters (eval/hyperparams/<algo>.toml)")
     h.add_argument(
         "--hp",
@@ -156,9 +171,49 @@ def _plain_warnings() -> Iterator[None]:
 def run(args: argparse.Namespace) -> int:
     """Run ``rfac-bench train``; returns the exit code (0 done, 130 interrupted with the checkpoint saved)."""
     hp = _hyperparam_overrides(args)
+    if args.seeds is not None:
+        return _train_seeds(args, hp)
+    if args.jobs is not None or args.address is not None or args.engine is not None:
+        raise ValueError("--jobs, --address and --engine apply to --seeds (several training seeds); give --seeds")
     with _plain_warnings():
         result = _train(args, hp)
     return _report(result)
+
+
+def _train_seeds(args: argparse.Namespace, hp: dict[str, Any]) -> int:
+    from .seeds import train_seeds
+
+    if args.seed is not None:
+        raise ValueError("give --seed (one run) or --seeds (several), not both")
+    if args.resume:
+        raise ValueError("--seeds resumes every seed folder that holds a run by itself; drop --resume")
+    if args.jobs is not None and args.jobs < 1:
+        raise ValueError(f"--jobs must be an integer >= 1, got {args.jobs}")
+    with _plain_warnings():
+        info = train_seeds(
+            args.seeds,
+            args.out,
+            jobs=args.jobs,
+            address=args.address,
+            engine=args.engine,
+            algo=args.algo,
+            base=args.base,
+            scenario=args.scenario,
+            timesteps=args.timesteps,
+            scenario_overrides=args.overrides or None,
+            hyperparams=hp or None,
+            hyperparams_file=args.hyperparams,
+            base_kwargs=_kv(args.base_args, "--base-arg") or None,
+            eval_freq=args.eval_freq,
+            eval_episodes=args.eval_episodes,
+            eval_seed=args.eval_seed,
+            progress_bar=False,
+            tensorboard=not args.no_tensorboard,
+            device=args.device,
+        )
+    text = (Path(args.out) / "seeds.md").read_text(encoding="utf-8")
+    print(text, end="")
+    return 1 if any(r.get("error") for r in info["rows"]) or len(info["rows"]) < len(args.seeds) else 0
 
 
 def _train(args: argparse.Namespace, hp: dict[str, Any]) -> Any:

@@ -1,0 +1,161 @@
+"""Several training seeds of one configuration as tasks of the sweep engine (``rfac-bench train --seeds``).
+
+:func:`train_seeds` runs :func:`eval.training.runner.train` once per seed, each into its own run folder
+``out/seed-<s>`` (locked, resumable, as a single run), as tasks of :class:`eval.sweep.engine.Runner`: embedded Ray
+by default, an existing cluster with ``address``, a local process pool or in-process. A seed whose worker dies is
+retried by Ray (its run folder resumes from its last checkpoint). When every seed is done the final and best
+evaluations are aggregated over the seeds (mean and 95 % Student-t interval, :func:`eval.metrics.mean_interval`)
+into ``out/seeds.json`` and ``out/seeds.md``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+from rfac_gym.io import atomic_write_text, to_jsonable
+
+__all__ = ["train_seeds", "SEED_METRICS", "seed_task"]
+
+#: Evaluation metrics aggregated over the seeds (after-transient RMS and max error, chatter, saturation).
+SEED_METRICS: tuple[str, ...] = ("ee_rms_mm", "ee_max_mm", "current_chatter_a", "saturation_fraction")
+
+
+def seed_task(payload: Mapping[str, Any]) -> list[dict[str, Any]]:
+    """One seed's training run (a task of the engine): ``payload`` = ``{"seed": s, "out": folder, "kwargs": {...}}``
+    for :func:`~eval.training.runner.train`; returns one row (``key`` = the seed) with the final and best
+    evaluations. Never raises for a failed run: the row has ``error`` set."""
+    import traceback
+    import warnings
+
+    from .runner import train
+
+    seed = int(payload["seed"])
+    row: dict[str, Any] = {"key": str(seed), "seed": seed, "out": str(payload["out"]), "error": None}
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            kwargs = dict(payload["kwargs"])
+            if Path(payload["out"], "config.json").exists():  # a resumed seed continues its saved configuration
+                keep = {k: kwargs[k] for k in ("timesteps", "device", "progress_bar") if k in kwargs}
+                res = train(out=payload["out"], resume=True, **keep)
+            else:
+                res = train(seed=seed, out=payload["out"], **kwargs)
+        row.update(num_timesteps=res.num_timesteps, wall_s=res.wall_s, interrupted=res.interrupted)
+        for which, ev in (("last", res.last), ("best", res.best)):
+            for m in SEED_METRICS:
+                row[f"{which}.{m}"] = math.nan if ev is None else float(ev.get(m, math.nan))
+    except KeyboardInterrupt:
+        raise
+    except Exception:
+        row["error"] = traceback.format_exc()
+    return [row]
+
+
+def train_seeds(
+    seeds: Sequence[int],
+    out: str | os.PathLike[str],
+    *,
+    jobs: int | None = None,
+    address: str | None = None,
+    engine: str | None = None,
+    **train_kwargs: Any,
+) -> dict[str, Any]:
+    """Train one configuration for every seed of ``seeds`` and aggregate (module docstring).
+
+    Args:
+        seeds: distinct integer seeds (>= 0); out: the folder of the seed runs.
+        jobs, address, engine: as :func:`eval.sweep.engine.run_sweep` (``"serial"`` trains in this process).
+        **train_kwargs: every other keyword of :func:`~eval.training.runner.train` (not ``seed``, ``out``, ``resume``:
+            a seed's folder that holds a run is resumed).
+
+    Returns:
+        The content of ``seeds.json``: the per-seed rows and, per metric, ``mean``, ``low``, ``high`` over the seeds
+        of the final (``last.*``) and best (``best.*``) evaluation.
+
+    Raises:
+        ValueError: no seeds, repeated or negative seeds, ``seed``/``out``/``resume`` in ``train_kwargs``, a bad
+            engine or address.
+    """
+    from ..metrics import mean_interval
+    from ..sweep.engine import Chunk, Runner, check_address, choose_engine
+
+    s_list = [int(s) for s in seeds]
+    if not s_list or len(set(s_list)) != len(s_list) or min(s_list) < 0:
+        raise ValueError(f"seeds must be distinct integers >= 0, at least one; got {list(seeds)!r}")
+    bad = sorted(set(train_kwargs) & {"seed", "out", "resume"})
+    if bad:
+        raise ValueError(f"train_seeds sets {bad} itself (one folder per seed, resumed when it holds a run)")
+    if address is not None:
+        check_address(address)
+    eng = choose_engine(engine, address, jobs)
+    folder = Path(out)
+    folder.mkdir(parents=True, exist_ok=True)
+    chunks = [
+        Chunk(f"seed-{s}", (str(s),), {"seed": s, "out": str(folder / f"seed-{s}"), "kwargs": dict(train_kwargs)})
+        for s in s_list
+    ]
+    rows: dict[int, dict[str, Any]] = {}
+    failures: list[str] = []
+
+    def on_rows(ch: Chunk, got: list[dict[str, Any]]) -> None:
+        for r in got:
+            rows[int(r["seed"])] = r
+
+    def on_fail(ch: Chunk, text: str) -> None:
+        failures.append(f"{ch.id}: {text}")
+
+    runner = Runner(eng, jobs, address)
+    try:
+        runner.start()
+        runner.run(seed_task, chunks, on_rows, on_fail)
+    finally:
+        runner.stop()
+    ordered = [rows[s] for s in s_list if s in rows]
+    agg: dict[str, Any] = {}
+    for which in ("last", "best"):
+        for m in SEED_METRICS:
+            vals = [float(r.get(f"{which}.{m}", math.nan)) for r in ordered if not r.get("error")]
+            mean, ci, _ = mean_interval(vals)
+            agg[f"{which}.{m}"] = {
+                "mean": mean,
+                "low": ci[0] if ci else math.nan,
+                "high": ci[1] if ci else math.nan,
+                "n": sum(1 for v in vals if math.isfinite(v)),
+            }
+    info = {
+        "seeds": s_list,
+        "engine": eng,
+        "rows": ordered,
+        "aggregate": agg,
+        "failures": failures,
+        "train": {k: v for k, v in train_kwargs.items() if isinstance(v, (str, int, float, bool, type(None)))},
+    }
+    atomic_write_text(folder / "seeds.json", json.dumps(to_jsonable(info), indent=1) + "\n")
+    atomic_write_text(folder / "seeds.md", _markdown(info))
+    return info
+
+
+def _markdown(info: Mapping[str, Any]) -> str:
+    lines = [
+        f"Training seeds {', '.join(map(str, info['seeds']))} ({info['engine']}): mean over the seeds and its 95 % "
+        "Student-t interval.",
+        "",
+        "| evaluation | " + " | ".join(SEED_METRICS) + " |",
+        "|---|" + "---:|" * len(SEED_METRICS),
+    ]
+    for which in ("last", "best"):
+        cells = []
+        for m in SEED_METRICS:
+            a = info["aggregate"][f"{which}.{m}"]
+            ci = "" if not math.isfinite(a["low"]) else f" ({a['low']:.4g} .. {a['high']:.4g})"
+            cells.append("n/a" if not math.isfinite(a["mean"]) else f"{a['mean']:.4g}{ci}")
+        lines.append(f"| {which} | " + " | ".join(cells) + " |")
+    for r in info["rows"]:
+        if r.get("error"):
+            lines.append(f"\nseed {r['seed']} FAILED: {str(r['error']).strip().splitlines()[-1]}")
+    return "\n".join(lines) + "\n"
