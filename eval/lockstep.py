@@ -42,19 +42,10 @@ from .scenarios import Scenario, env_keywords, load_scenario
 __all__ = ["BatchItem", "run_batch"]
 
 #: Per-step fields read from the vector env's info (the rest come from the policy, the reward and the clock).
-_INFO_FIELDS: tuple[str, ...] = (
-    "t",
-    "q",
-    "qd",
-    "ee",
-    "ee_d",
-    "ee_error",
-    "q_error",
-    "tau",
-    "current",
-    "saturated",
-    "phi",
-    "tau_disturbance",
+_INFO_FIELDS: tuple[str, ...] = tuple(
+    f
+    for f in STEP_FIELDS
+    if f not in ("action", "phi_hat", "model_term", "model_term_ref", "tau_cmd", "reward", "compute_s")
 )
 #: Steps recorded between two feeds of the online identification (its buffers take any block).
 _IDENT_BLOCK = 100
