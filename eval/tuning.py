@@ -134,6 +134,16 @@ def require_sweep_extra(*modules: str) -> None:
         )
 
 
+def suite_reference(suite: Any) -> Any:
+    """What a sweep spec's ``suite`` key takes for a loaded suite: its shipped name, its file, or its data."""
+    origin = str(suite.origin)
+    if origin.startswith("builtin:"):
+        return suite.name
+    if Path(origin).is_file():
+        return origin
+    return suite.to_dict()
+
+
 def _check_law(law: str) -> None:
     if law not in SPACES:
         raise ValueError(f"unknown law {law!r} to tune; valid laws: {', '.join(SPACES)}")
@@ -379,7 +389,7 @@ def tune(
         spec = {
             "name": f"tune-{law}-{b:03d}",
             "description": f"rfac-bench tune {law}: trials {number} .. {number + k - 1}",
-            "suite": the_suite.origin if the_suite.origin.endswith(".toml") else the_suite.name,
+            "suite": suite_reference(the_suite),
             "policies": [{"name": law, "fixed": {**p, **_quiet(law)}} for p in params],
         }
         sub = law_dir / f"batch-{b:03d}"
@@ -481,7 +491,7 @@ def tune_all(
         for law in laws:
             results[law] = tune(
                 law,
-                the_suite.origin if the_suite.origin.endswith(".toml") else the_suite.name,
+                the_suite,
                 budget,
                 folder,
                 batch=batch,

@@ -34,7 +34,7 @@ import numpy as np
 from rfac_gym.io import atomic_write_text, to_jsonable
 
 from .policy_files import load_tuned
-from .tuning import MATCHED_MAPPING, SPACES, _failed, _quiet, matched_gains, paper_gains
+from .tuning import MATCHED_MAPPING, SPACES, _failed, _quiet, matched_gains, paper_gains, suite_reference
 
 __all__ = ["GAIN_POINTS", "VerdictResult", "verdict", "pareto_fronts", "interval"]
 
@@ -150,7 +150,7 @@ def verdict(
     for law in names:
         if law not in SPACES:
             raise ValueError(f"unknown law {law!r}; valid laws: {', '.join(SPACES)}")
-    suite_ref = the_suite.origin if the_suite.origin.endswith(".toml") else the_suite.name
+    suite_ref = suite_reference(the_suite)
     blocks: list[tuple[str, str, dict[str, Any]]] = []
     skipped: dict[str, str] = {}
     for law in names:

@@ -133,3 +133,12 @@ def test_a_missing_extra_is_named_before_any_work(monkeypatch, suite_file, tmp_p
     with pytest.raises(ValueError, match=r'optuna not installed: pip install -e "\.\[sweep\]"'):
         tune("pd", suite_file, 4, tmp_path / "x")
     assert not (tmp_path / "x").exists()
+
+
+def test_a_suite_given_as_data_tunes_too(tmp_path):
+    import tomllib
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        res = tune("pd", tomllib.loads(SUITE), 2, tmp_path / "d", batch=2, engine="serial", constraints=LOOSE)
+    assert len(res.trials) == 2 and res.path is not None
