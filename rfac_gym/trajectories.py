@@ -164,6 +164,10 @@ def evaluate_trajectory(traj: Callable[[Any], Any], t: NDArray[np.float64]) -> T
     return arrs[0], arrs[1], arrs[2]
 
 
+#: Largest ``|omega|`` of a circle [rad/s] (far beyond any samplable reference: the env needs ``|omega| <= pi / dt``).
+OMEGA_MAX: float = 1e9
+
+
 class CircleTrajectory:
     """End-effector circle mapped to joint space by analytic inverse kinematics (paper Section V).
 
@@ -174,7 +178,8 @@ class CircleTrajectory:
         arm: arm whose link lengths define the kinematics (``ArmParams``, ``ArmModel`` or None = default).
         center: circle centre [m]; paper: (0.24, 0.24).
         radius: circle radius [m]; paper: 0.15.
-        omega: angular rate of the reference on the circle [rad/s]; paper: 4. Negative runs clockwise.
+        omega: angular rate of the reference on the circle [rad/s], ``0 < |omega| <= OMEGA_MAX`` (1e9); paper: 4.
+            Negative runs clockwise.
         phase: angle of the reference point at ``t = 0`` [rad].
         elbow: +1 (``q2 >= 0``) or -1 branch of the inverse kinematics.
         margin: minimum distance [m] (> 0) the circle must keep from the workspace boundary (singularities).
@@ -197,7 +202,8 @@ class CircleTrajectory:
         self.model = arm if isinstance(arm, ArmModel) else ArmModel(arm)
         c = np.array(check_pair("center", center, "m"), dtype=np.float64)
         radius = check_real("radius", radius, low=0.0, low_open=True, unit="m")
-        omega = check_real("omega", omega, nonzero=True, unit="rad/s")
+        # |omega| <= OMEGA_MAX keeps the accelerations (~ omega^2 radius / margin) finite in double precision
+        omega = check_real("omega", omega, low=-OMEGA_MAX, high=OMEGA_MAX, nonzero=True, unit="rad/s")
         phase = check_real("phase", phase, unit="rad")
         margin = check_real("margin", margin, low=0.0, low_open=True, unit="m")  # 0 admits a singular point
         elbow = check_sign("elbow", elbow)
