@@ -424,8 +424,7 @@ def _episode_identification(
     if no_reference_term and np.all(np.isfinite(phi_hat0)):
         from .identification.experiment import lag_filter_for
 
-        base = pol if getattr(pol, "acoef", None) is not None else getattr(pol, "base", None)
-        lag = lag_filter_for(base, dt) if base is not None else None
+        lag = lag_filter_for(pol, dt)
         return EpisodeIdentification(n, dt, true, scen.transient, "phi", lag=lag, record_every=every)
     return None
 

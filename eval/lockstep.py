@@ -35,6 +35,7 @@ from .harness import (
     run_episode,
     takes_model,
 )
+from .identification.experiment import lag_filter_for
 from .identification.online import EpisodeIdentification
 from .policy_files import is_tuned_file, load_tuned
 from .scenarios import Scenario, env_keywords, load_scenario
@@ -128,21 +129,6 @@ def run_batch(items: Sequence[BatchItem], keep_trace: bool = False) -> list[Epis
         for i, res in zip(ordered, out):
             results[i] = res
     return [r for r in results if r is not None]
-
-
-def _lag_filter(policy: Any, row: int, dt: float) -> Any:
-    """The estimator lag of env ``row`` of a regressor-free law (``acoef``: (m,) or per env (n, m)), or None."""
-    from .identification.experiment import lag_filter_for
-
-    base = policy if getattr(policy, "acoef", None) is not None else getattr(policy, "base", None)
-    if base is None or getattr(base, "acoef", None) is None:
-        return None
-    coeffs = np.asarray(base.acoef, dtype=np.float64)
-
-    class _Row:
-        acoef = coeffs[row] if coeffs.ndim == 2 else coeffs
-
-    return lag_filter_for(_Row(), dt)
 
 
 def _run_lockstep(
@@ -245,7 +231,7 @@ def _run_lockstep(
                             true_p[i],
                             scen.transient,
                             "phi",
-                            lag=_lag_filter(g.policy, row, dt),
+                            lag=lag_filter_for(g.policy, dt, row),
                             record_every=every,
                         )
                     if idents[i] is not None:

@@ -75,7 +75,7 @@ from __future__ import annotations
 import math
 import os
 import warnings
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
@@ -112,6 +112,10 @@ __all__ = [
     "per_env_split",
     "gain_array",
     "scalar_array",
+    "feedback_gains",
+    "feedback",
+    "env_value",
+    "per_env_problems",
 ]
 
 #: Observation entries every controller needs.
@@ -436,6 +440,60 @@ def resolve_models(model: Any, env: Any, name: str, required: bool = False) -> N
                 raise ValueError(f"{name}: model=PerEnv([...]) entry {i} is itself a per-env model")
             out.append(r)
     return NominalModel.stack(out)
+
+
+# ---------------------------------------------------------------------------------------------------------
+# per-env helpers of the laws
+# ---------------------------------------------------------------------------------------------------------
+def feedback_gains(kp: NDArray, kv: NDArray, n: int | None = None) -> NDArray[np.float64]:
+    """The matrix ``K`` of the error feedback ``[e1, e2, e1', e2'] @ K = -Kp e - Kv e'`` (:func:`feedback`).
+
+    Args:
+        kp, kv: per-joint gains, (2,) or (n, 2) (one row per env).
+        n: the number of envs, to get one matrix per env even from uniform gains (default: per env exactly when a
+            gain is).
+
+    Returns:
+        ``K``, (4, 2), or one per env, (n, 4, 2).
+    """
+    lead = np.broadcast_shapes(kp.shape, kv.shape)[:-1] if n is None else (n,)
+    K = np.zeros(lead + (4, 2))
+    K[..., [0, 1], [0, 1]] = -kp
+    K[..., [2, 3], [0, 1]] = -kv
+    return K
+
+
+def feedback(E: NDArray, K: NDArray) -> NDArray[np.float64]:
+    """``E @ K`` for the errors ``E = [e1, e2, e1', e2']`` (n, 4) and a matrix ``K`` (4, m), or per env (n, 4, m)
+    (env ``i``'s row times its own matrix): (n, m).
+
+    The per-env product is numpy's stacked matmul, which evaluates each env's row with the same kernel as a single
+    row times one matrix; so env ``i`` gets bit for bit what the controller built with its values alone computes (an
+    elementwise ``-kp e - kv e'`` rounds differently, and a last-bit difference flips float32 actions at ties).
+    """
+    if K.ndim == 2:
+        return E @ K
+    return np.matmul(E[:, None, :], K)[:, 0]
+
+
+def env_value(value: Any, i: int) -> Any:
+    """Env ``i``'s entry of a validated keyword value: row ``i`` of per-env gains (n, 2), the float of per-env scalars
+    (n, 1) (:func:`policies.base.scalar_array`), env ``i``'s model of a per-env :class:`NominalModel`; any other value
+    (one for every env) unchanged."""
+    if isinstance(value, NominalModel) and value.per_env:
+        coulomb = value.coulomb[i] if value.coulomb.ndim == 2 else value.coulomb
+        return NominalModel(value.coefficients[i], coulomb, value.source)
+    if isinstance(value, np.ndarray) and value.ndim == 2:
+        return float(value[i, 0]) if value.shape[1] == 1 else value[i]
+    return value
+
+
+def per_env_problems(n: int | None, check: Callable[..., list[str]], **values: Any) -> list[str]:
+    """``check(**values)`` (a law's stability check of one configuration); with ``n`` envs, ``check`` of every env's
+    values (:func:`env_value`), each problem prefixed with ``env i: ``."""
+    if n is None:
+        return check(**values)
+    return [f"env {i}: {p}" for i in range(n) for p in check(**{k: env_value(v, i) for k, v in values.items()})]
 
 
 # ---------------------------------------------------------------------------------------------------------

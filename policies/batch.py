@@ -170,6 +170,8 @@ class PolicyBatch:
         self._single_group = len(self.groups) == 1 and isinstance(self.groups[0].rows, slice)
         nan = np.full((n, 2), np.nan)
         self._phi_hat, self._model_term, self._tau_cmd = nan.copy(), nan.copy(), nan.copy()
+        self._ref_key: tuple[Any, NDArray[np.float64]] | None = None
+        self._ref_models: list[LumpedModel] = []
 
     def __repr__(self) -> str:
         parts = [f"{type(g.policy).__name__} x {len(g.envs)}" for g in self.groups]
@@ -236,12 +238,20 @@ class PolicyBatch:
         """Each env's model term re-evaluated with its true coefficients ``(num_envs, 12)`` [N m]; NaN rows for
         policies without one (see :meth:`policies.base.Controller.reference_model_term`)."""
         p = np.asarray(true_coefficients, dtype=np.float64)
+        if (
+            self._ref_key is None
+            or self._ref_key[0] is not true_coefficients
+            or not np.array_equal(self._ref_key[1], p)
+        ):
+            # one model per group, built once per coefficient table (the lockstep harness asks every step)
+            self._ref_models = [LumpedModel(p[g.envs]) for g in self.groups]
+            self._ref_key = (true_coefficients, p.copy())
         out = np.full((self.num_envs, 2), np.nan)
-        for g in self.groups:
+        for g, model in zip(self.groups, self._ref_models):
             fn = getattr(g.policy, "reference_model_term", None)
             if fn is None:
                 continue
-            v = fn(LumpedModel(p[g.envs]))
+            v = fn(model)
             if v is not None:
                 out[g.rows] = np.reshape(v, (len(g.envs), 2))
         return out

@@ -35,7 +35,7 @@ reference.
 Per-env keyword values (:class:`policies.PerEnv`, :mod:`policies.base`). Each class lists its per-env keywords. A
 validated keyword is stored uniform (a float or a 1-D array: ``(2,)`` gains, ``(12,)`` coefficients) or per env with
 one row per env (``(n, 2)``, ``(n, 1)`` columns for scalars, ``(n, 12)``), so the step code is the same for both and
-broadcasting does the rest; gain matrices are ``(4, m)`` or ``(n, 4, m)`` (:func:`_times`). The nominal ``model`` is
+broadcasting does the rest; gain matrices are ``(4, m)`` or ``(n, 4, m)`` (:func:`policies.base.feedback`). The nominal ``model`` is
 one model or a stacked one (:func:`policies.base.resolve_models`: ``"true"`` is each env's own arm), and ``p_hat(0)``
 is its row per env. Stability checks run per env (problems prefixed ``env i: ``).
 """
@@ -61,6 +61,9 @@ from .base import (
     NominalModel,
     PerEnv,
     check_cutoff,
+    env_value,
+    feedback,
+    feedback_gains,
     gain_array,
     gain_vector,
     guarded_inverse,
@@ -95,34 +98,9 @@ def _solve_guarded(inv: tuple[NDArray, NDArray, NDArray], r: NDArray) -> NDArray
 # per-env values: a validated keyword is uniform (a float or a 1-D array) or per env (2-D, one row per env:
 # (n, 2) gains, (n, 1) scalars, (n, 12) coefficients); gain matrices are (4, m) or (n, 4, m)
 # ---------------------------------------------------------------------------------------------------------
-def _row(x: Any, i: int) -> Any:
-    """Env ``i``'s value of a validated keyword (a uniform value is every env's)."""
-    return x[i] if np.ndim(x) == 2 else x
-
-
-def _scalar(x: Any, i: int) -> float:
-    """Env ``i``'s value of a validated scalar keyword (a float, or per env an (n, 1) column)."""
-    return float(x[i, 0]) if np.ndim(x) == 2 else float(x)
-
-
 def _at(x: Any, mask: NDArray[np.bool_]) -> Any:
     """The rows of the envs in ``mask`` of a per-env value (a uniform value unchanged)."""
     return x[mask] if np.ndim(x) == 2 else x
-
-
-def _times(E: NDArray, K: NDArray) -> NDArray:
-    """``E @ K`` row by row: ``E`` (n, 4), ``K`` one matrix (4, m) or one per env (n, 4, m) -> (n, m)."""
-    if K.ndim == 2:
-        return E @ K
-    return np.matmul(E[:, None, :], K)[:, 0, :]
-
-
-def _pd_matrix(kp: NDArray, kv: NDArray) -> NDArray:
-    """``K`` with ``[e, e'] @ K = -Kp e - Kv e'``: (4, 2), or (n, 4, 2) if a gain is per env (n, 2)."""
-    K = np.zeros(np.broadcast_shapes(kp.shape, kv.shape)[:-1] + (4, 2))
-    K[..., [0, 1], [0, 1]] = -kp
-    K[..., [2, 3], [0, 1]] = -kv
-    return K
 
 
 def _sliding_matrix(lam: NDArray) -> NDArray:
@@ -140,7 +118,7 @@ def _lyapunov_p(kp: NDArray, kv: NDArray) -> NDArray:
         A = np.block([[np.zeros((2, 2)), np.eye(2)], [-np.diag(kp), -np.diag(kv)]])
         return np.asarray(scipy.linalg.solve_continuous_lyapunov(A.T, -np.eye(4)))
     n = np.broadcast_shapes(kp.shape, kv.shape)[0]
-    return np.array([_lyapunov_p(_row(kp, i), _row(kv, i)) for i in range(n)])
+    return np.array([_lyapunov_p(env_value(kp, i), env_value(kv, i)) for i in range(n)])
 
 
 def _row_values(*parts: tuple[Any, int]) -> NDArray:
@@ -154,7 +132,7 @@ def _bound_array(name: str, value: Any, default: NDArray) -> NDArray:
     """A per-joint bound (:func:`policies.base.gain_vector`), ``default`` (2,) or per env (n, 2) where None (for a
     :class:`~policies.base.PerEnv` value: in the entries that are None, env ``i`` getting row ``i``)."""
     if isinstance(value, PerEnv):
-        return np.array([_row(default, i) if v is None else gain_vector(name, v) for i, v in enumerate(value)])
+        return np.array([env_value(default, i) if v is None else gain_vector(name, v) for i, v in enumerate(value)])
     return default.copy() if value is None else gain_vector(name, value)
 
 
@@ -404,7 +382,7 @@ class RegressorAdaptive(_ParametricAdaptive):
         else:
             self.P1 = np.array(
                 [
-                    _p1_matrix(v["p1"], _row(self.kp, i), _row(self.kv, i))
+                    _p1_matrix(v["p1"], env_value(self.kp, i), env_value(self.kv, i))
                     for i, v in enumerate(per_env_split({"p1": p1}, n))
                 ]
             )
@@ -412,11 +390,11 @@ class RegressorAdaptive(_ParametricAdaptive):
         self.gamma = _gamma("p2", p2, 12)
         self._dt_gamma = self.dt * self.gamma
         self._fd = FiniteDifference(self.dt, accel_cutoff)
-        self._K = _pd_matrix(self.kp, self.kv)
+        self._K = feedback_gains(self.kp, self.kv)
         if self.check_stability != "off":
 
             def problems(i: int) -> list[str]:
-                kv_i = _row(self.kv, i)
+                kv_i = env_value(self.kv, i)
                 if np.max(kv_i) * self.dt < 2.0:
                     return []
                 return [
@@ -438,7 +416,7 @@ class RegressorAdaptive(_ParametricAdaptive):
     def _act(self, obs: NDArray) -> NDArray[np.float32]:
         q, qd = obs[:, self._cq], obs[:, self._cqd]
         E = self._error(obs)
-        a_ref = _times(E, self._K)
+        a_ref = feedback(E, self._K)
         a_ref += obs[:, self._cqdd_des]
         c, s = np.cos(q[:, 1]), np.sin(q[:, 1])
         p = self._p
@@ -457,7 +435,7 @@ class RegressorAdaptive(_ParametricAdaptive):
         self._model_term = apply_packed(F, p)
         self._tau_cmd = tau
         # eq. 13: p_hat' = -P2^-1 Y^T M_hat^-T B^T P1 x
-        w = _solve_guarded(inv, _times(E, self._BtP1T))
+        w = _solve_guarded(inv, feedback(E, self._BtP1T))
         self._update(F * w[:, _ROW], delta)
         self._last = (c, s, qd, qdd if self._fd.beta == 1.0 else qdd.copy())  # obs is a private copy
         return action
@@ -554,11 +532,11 @@ class SlotineLi(_ParametricAdaptive):
             self.stability_problems = _env_problems(
                 n,
                 lambda i: _kd_problems(
-                    _row(self.kd, i),
-                    _row(self.lam, i),
+                    env_value(self.kd, i),
+                    env_value(self.lam, i),
                     self.dt,
                     _env_model(self.model, i),
-                    _scalar(self.inertia_min, i),
+                    float(env_value(self.inertia_min, i)),
                 ),
             )
             report_stability(self.name, self.stability_problems, self.check_stability)
@@ -569,7 +547,7 @@ class SlotineLi(_ParametricAdaptive):
     def _act(self, obs: NDArray) -> NDArray[np.float32]:
         q, qd = obs[:, self._cq], obs[:, self._cqd]
         E = self._error(obs)
-        s_err = _times(E, self._S)
+        s_err = feedback(E, self._S)
         v = obs[:, self._cqd_des] - self.lam * E[:, 0:2]
         vd = obs[:, self._cqdd_des] - self.lam * E[:, 2:4]
         c, s = np.cos(q[:, 1]), np.sin(q[:, 1])
@@ -774,7 +752,9 @@ class FAT(Controller):
             self._S = _sliding_matrix(self.lam)
 
             def problems(i: int) -> list[str]:
-                return _kd_problems(_row(self.kd, i), _row(self.lam, i), self.dt, None, _scalar(self.inertia_min, i))
+                return _kd_problems(
+                    env_value(self.kd, i), env_value(self.lam, i), self.dt, None, float(env_value(self.inertia_min, i))
+                )
 
         else:
             self._rows = 2
@@ -782,10 +762,10 @@ class FAT(Controller):
             bounds = self.psi_max.copy()
             self.P = _lyapunov_p(self.kp, self.kv)
             self._PB = self.P[..., :, 2:4].copy()  # x @ PB = x^T P B
-            self._K = _pd_matrix(self.kp, self.kv)
+            self._K = feedback_gains(self.kp, self.kv)
 
             def problems(i: int) -> list[str]:
-                kv_i, inertia_min_i = _row(self.kv, i), _scalar(self.inertia_min, i)
+                kv_i, inertia_min_i = env_value(self.kv, i), float(env_value(self.inertia_min, i))
                 ratio = velocity_loop_ratio(kv_i, self.dt, None, inertia_min_i)
                 if ratio < 2.0:
                     return []
@@ -856,7 +836,7 @@ class FAT(Controller):
         est = np.matmul(W, z[:, :, None])[:, :, 0]  # (n, rows)
         E = self._error(obs)
         if self.variant == "huang":
-            s_err = _times(E, self._S)
+            s_err = feedback(E, self._S)
             v = obs[:, self._cqd_des] - self.lam * E[:, 0:2]
             vd = obs[:, self._cqdd_des] - self.lam * E[:, 2:4]
             m11, m12, m21, m22 = est[:, 0], est[:, 1], est[:, 2], est[:, 3]
@@ -877,10 +857,10 @@ class FAT(Controller):
             g[:, 6:8] = s_err
             self._last = (obs[:, self._cq], obs[:, self._cqd], v, vd)
         else:
-            tau = est + obs[:, self._cqdd_des] + _times(E, self._K)
+            tau = est + obs[:, self._cqdd_des] + feedback(E, self._K)
             action, applied, delta = self._saturate(tau)
             self._phi_hat = self._model_term = est
-            g = _times(E, self._PB)  # x^T P B
+            g = feedback(E, self._PB)  # x^T P B
         self._tau_cmd = tau
         step = (g * self._dt_g)[:, :, None] * z[:, None, :]
         sat = np.any(delta != 0.0, axis=1)

@@ -27,14 +27,17 @@ from .base import (
     DEFAULT_INERTIA_MIN,
     Controller,
     NominalModel,
+    env_value,
+    feedback,
+    feedback_gains,
     gain_array,
     inertia_matrices,
+    per_env_problems,
     report_stability,
     resolve_models,
     scalar_array,
     stability_mode,
 )
-from .classic import env_value, feedback, feedback_gains, per_env_problems
 
 __all__ = ["TDC", "ADRC", "design_m_bar", "DEFAULT_M_BAR", "eso_gain"]
 

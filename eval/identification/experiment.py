@@ -101,19 +101,21 @@ def collect_data(env: Any, controller: Any, seed: int | None = 0, steps: int | N
     )
 
 
-def lag_filter_for(controller: Any, dt: float) -> DiscreteFilter | None:
+def lag_filter_for(controller: Any, dt: float, env: int = 0) -> DiscreteFilter | None:
     """The estimator's transfer function ``phi -> phi_hat`` of a regressor-free adaptive controller.
 
     Reads the update-law coefficients ``a_0..a_{m-1}`` of eq. 21-22 from the controller (attribute
-    ``acoef`` of ``policies.rfac.RFAC``) and discretises
-    ``H(s) = 1 - s^m / A(s)`` (:func:`estimator_lag_filter`) with forward Euler, the discretisation of a
-    sampled integrator chain. Returns None for a controller without such a law.
+    ``acoef`` of ``policies.rfac.RFAC``, or of a hybrid agent's ``base``; with per-env poles, shape (n, m), row
+    ``env``) and discretises ``H(s) = 1 - s^m / A(s)`` (:func:`estimator_lag_filter`) with forward Euler, the
+    discretisation of a sampled integrator chain. Returns None for a controller without such a law.
     """
-    coeffs = getattr(controller, "acoef", None)
-    if coeffs is None:
-        return None
-    c = np.asarray(coeffs, dtype=np.float64).reshape(-1)
-    return estimator_lag_filter(c.tolist(), dt, "euler")
+    for obj in (controller, getattr(controller, "base", None)):
+        coeffs = getattr(obj, "acoef", None)
+        if coeffs is not None:
+            c = np.asarray(coeffs, dtype=np.float64)
+            c = c[env] if c.ndim == 2 else c.reshape(-1)
+            return estimator_lag_filter(c.tolist(), dt, "euler")
+    return None
 
 
 def _parse_arm(arm: ArmParams | Mapping[str, Any] | str | os.PathLike[str] | None) -> ArmParams:
