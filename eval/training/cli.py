@@ -196,34 +196,21 @@ def _train_seeds(args: argparse.Namespace, hp: dict[str, Any]) -> int:
             jobs=args.jobs,
             address=args.address,
             engine=args.engine,
-            algo=args.algo,
-            base=args.base,
-            scenario=args.scenario,
-            timesteps=args.timesteps,
-            scenario_overrides=args.overrides or None,
-            hyperparams=hp or None,
-            hyperparams_file=args.hyperparams,
-            base_kwargs=_kv(args.base_args, "--base-arg") or None,
-            eval_freq=args.eval_freq,
-            eval_episodes=args.eval_episodes,
-            eval_seed=args.eval_seed,
+            **_run_kwargs(args, hp),
             progress_bar=False,
-            tensorboard=not args.no_tensorboard,
-            device=args.device,
         )
     text = (Path(args.out) / "seeds.md").read_text(encoding="utf-8")
     print(text, end="")
     return 1 if any(r.get("error") for r in info["rows"]) or len(info["rows"]) < len(args.seeds) else 0
 
 
-def _train(args: argparse.Namespace, hp: dict[str, Any]) -> Any:
-    return train(
-        args.algo,
-        args.base,
-        args.scenario,
-        args.timesteps,
-        args.seed,
-        args.out,
+def _run_kwargs(args: argparse.Namespace, hp: dict[str, Any]) -> dict[str, Any]:
+    """The keywords of :func:`train` a run takes from the options (all but the seed, the folder and the display)."""
+    return dict(
+        algo=args.algo,
+        base=args.base,
+        scenario=args.scenario,
+        timesteps=args.timesteps,
         scenario_overrides=args.overrides or None,
         hyperparams=hp or None,
         hyperparams_file=args.hyperparams,
@@ -231,11 +218,19 @@ def _train(args: argparse.Namespace, hp: dict[str, Any]) -> Any:
         eval_freq=args.eval_freq,
         eval_episodes=args.eval_episodes,
         eval_seed=args.eval_seed,
+        tensorboard=not args.no_tensorboard,
+        device=args.device,
+    )
+
+
+def _train(args: argparse.Namespace, hp: dict[str, Any]) -> Any:
+    return train(
+        seed=args.seed,
+        out=args.out,
         resume=args.resume,
         progress_bar=not args.no_progress,
-        tensorboard=not args.no_tensorboard,
         verbose=args.verbose,
-        device=args.device,
+        **_run_kwargs(args, hp),
     )
 
 
