@@ -42,6 +42,10 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "sweep": ("eval.cli:SWEEP", "run a sweep spec (grids/draws of gains, scenario keys, seeds) in chunks on Ray"),
     "tune": ("eval.cli:TUNE", "tune laws' gains with the same Optuna budget on a scenario suite"),
     "verdict": ("eval.cli:VERDICT", "every law at paper, matched and tuned gains on a held-out suite; Pareto fronts"),
+    "residual-verdict": (
+        "eval.cli:RESIDUAL_VERDICT",
+        "residual RL against tuned baselines: train on a suite, score on held-out suites, safety near the limits",
+    ),
 }
 
 #: Most seeds per policy ``compare`` accepts (a typo such as --seeds 1000000 would otherwise run for days).
@@ -905,6 +909,72 @@ def run_verdict(args: argparse.Namespace) -> int:
 
 
 VERDICT = SimpleNamespace(add_arguments=_verdict_arguments, run=run_verdict)
+
+
+def _residual_verdict_arguments(p: argparse.ArgumentParser) -> None:
+    p.description = (
+        "Residual RL against tuned baselines (eval.training.baselines): trains the residual on the base law at its "
+        "tuned gains and RL from scratch at 100 Hz and 1 kHz, every seed with the same budget on --suite (a member "
+        "per episode, checkpoints chosen on held-out validation members), as Ray tasks; scores them beside the base "
+        "at paper and tuned gains, the oracle ctc and the best tuned law on --test-suite, and checks the hybrid's "
+        "max error against the base's on --test-suite and --limits-suite. Writes verdict.md and verdict.json into "
+        "--out (training runs in --out/runs, resumed when repeated)."
+    )
+    p.add_argument("--tuned", required=True, metavar="DIR", help="the --out of rfac-bench tune all on --suite")
+    p.add_argument("--base", default="rfac", help="the law under the residual (default: rfac)")
+    p.add_argument("--algo", choices=("sac", "td3", "ppo"), default="sac", help="RL algorithm (default: sac)")
+    p.add_argument("--suite", default="tune", help="training suite (default: tune, the tuning suite)")
+    p.add_argument("--test-suite", default="test", help="held-out suite of the reported numbers (default: test)")
+    p.add_argument(
+        "--limits-suite", default="limits", help="references beyond the current limits, for safety (default: limits)"
+    )
+    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], metavar="S", help="training seeds (0 1 2)")
+    p.add_argument("--timesteps", type=int, default=50_000, metavar="N", help="agent steps per run (default 50000)")
+    p.add_argument("--validation", type=int, default=2, metavar="K", help="validation members (default 2)")
+    p.add_argument("--eval-freq", type=int, default=10_000, metavar="N", help="validate every N steps (10000)")
+    p.add_argument(
+        "--hp", action="append", default=[], metavar="KEY=VALUE", help="hyperparameter override for every learner"
+    )
+    p.add_argument("--out", required=True, metavar="DIR", help="output folder")
+    p.add_argument("--jobs", type=int, default=None, metavar="N", help="CPUs of the embedded Ray (default: all)")
+    p.add_argument("--address", default=None, metavar="ADDR", help="an existing Ray cluster")
+    p.add_argument("--engine", choices=SWEEP_ENGINES, default=None, help="ray (default), process or serial")
+
+
+def run_residual_verdict(args: argparse.Namespace) -> int:
+    """``rfac-bench residual-verdict``: :func:`eval.training.baselines.residual_verdict`."""
+    from .scenarios import parse_override
+    from .training.baselines import residual_verdict
+
+    if args.jobs is not None and args.jobs < 1:
+        raise UsageError(f"--jobs must be an integer >= 1, got {args.jobs}")
+    hp = {}
+    for item in args.hp:
+        keys, value = parse_override(item)
+        hp[".".join(keys)] = value
+    res = residual_verdict(
+        args.tuned,
+        args.out,
+        base=args.base,
+        algo=args.algo,
+        suite=args.suite,
+        test_suite=args.test_suite,
+        limits_suite=args.limits_suite,
+        seeds=args.seeds,
+        timesteps=args.timesteps,
+        validation=args.validation,
+        hyperparams=hp or None,
+        eval_freq=args.eval_freq,
+        jobs=args.jobs,
+        address=args.address,
+        engine=args.engine,
+    )
+    print(res.markdown(), end="")
+    print(f"wrote {Path(args.out) / 'verdict.md'} and verdict.json")
+    return 0
+
+
+RESIDUAL_VERDICT = SimpleNamespace(add_arguments=_residual_verdict_arguments, run=run_residual_verdict)
 
 
 # -- main ------------------------------------------------------------------------------------------

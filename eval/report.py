@@ -28,6 +28,8 @@ kind              file                         written by                       
 ``sweep-bench``   ``sweep-bench.json``         ``python -m eval.sweep.bench --out F`` ``sweep-bench``
 ``tune``          ``tune.json``                ``rfac-bench tune ... --out DIR``      ``tune``
 ``verdict``       ``verdict.json``             ``rfac-bench verdict ... --out DIR``   ``verdict``
+``residual-``     ``verdict.json`` (schema     ``rfac-bench residual-verdict ...``    ``residual-verdict``
+``verdict``       ``rfac-bench-residual-...``)
 ================  ===========================  =====================================  ============================
 
 ``NAME=PATH`` gives a run another name (two runs of the same scenario, or one page block per variant).
@@ -181,6 +183,8 @@ def _kind_of(data: Any) -> str | None:
         return "tune"
     if isinstance(data.get("rows"), list) and "matched_mapping" in data:
         return "verdict"
+    if data.get("schema") == "rfac-bench-residual-verdict/1":
+        return "residual-verdict"
     return None
 
 
@@ -195,7 +199,7 @@ def _default_name(kind: str, data: Mapping[str, Any]) -> str:
         return "soak"
     if kind == "sweep":
         return "sweep-" + str(data.get("name") or "sweep")
-    if kind in ("sweep-bench", "tune", "verdict"):
+    if kind in ("sweep-bench", "tune", "verdict", "residual-verdict"):
         return kind
     return "perf"
 
@@ -989,6 +993,18 @@ def _verdict_pareto(run: Run) -> str:
     return "\n".join(lines).strip() + "\n"
 
 
+def _residual_baselines(run: Run) -> str:
+    from .training.baselines import baseline_table
+
+    return baseline_table(run.data)
+
+
+def _residual_safety(run: Run) -> str:
+    from .training.baselines import safety_table
+
+    return safety_table(run.data)
+
+
 def _sweep_best_error(run: Run) -> str:
     return _sweep_best(run, "ee_rms_mm")
 
@@ -1037,6 +1053,18 @@ TABLES: dict[str, tuple[str, bool, Callable[[Any], str], str]] = {
         "every law at paper, matched and tuned gains on the held-out suite",
     ),
     "pareto": ("verdict", False, _verdict_pareto, "each law's Pareto front of error against effort, dominance"),
+    "residual-baselines": (
+        "residual-verdict",
+        False,
+        _residual_baselines,
+        "residual RL against the base at paper and tuned gains, oracle ctc, best tuned law, RL from scratch",
+    ),
+    "residual-safety": (
+        "residual-verdict",
+        False,
+        _residual_safety,
+        "residual RL: hybrid max error against the tuned base's on the test and beyond-the-limits suites",
+    ),
     "lockstep": ("sweep-bench", False, _bench_lockstep, "lockstep batch against one episode at a time, per law"),
     "engines": ("sweep-bench", False, _bench_engines, "sweep wall time on Ray (1 and 2 CPUs) and a process pool"),
 }

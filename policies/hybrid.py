@@ -12,8 +12,9 @@ Agent files
 -----------
 :func:`save_agent` writes SB3's usual zip (``model.save``) plus one JSON member, ``rfac_agent.json``, with everything
 needed to rebuild the agent: the algorithm, the policy architecture (``policy_kwargs``), the residual composition
-(base name and keywords, scale, units, injection, rate, features, filter gains), the observation size and the
-env keywords it was trained on. Writes are atomic (temporary file, then ``os.replace``).
+(base name and keywords, scale, units, injection, rate, features, filter gains, the guards ``saturation_guard`` and
+``error_guard``), the observation size and the env keywords it was trained on. Files written before the guards
+existed lack those two keys and load with the guards off. Writes are atomic (temporary file, then ``os.replace``).
 
 :func:`load_agent` never unpickles anything from the file: it reads ``rfac_agent.json``, builds a fresh model of the
 saved architecture, and calls ``model.set_parameters(path)``, which reads only the ``*.pth`` tensors with
@@ -44,6 +45,7 @@ untrained hybrid *is* its base controller (deterministic action ``tanh(0) = 0`` 
 from __future__ import annotations
 
 import json
+import math
 import os
 import zipfile
 from collections.abc import Mapping, Sequence
@@ -85,7 +87,19 @@ AGENT_FORMAT_VERSION = 1
 
 _ACTIVATIONS = ("ReLU", "Tanh", "ELU", "LeakyReLU", "GELU", "SiLU", "Sigmoid")
 #: Residual settings stored in an agent file (the keywords of ResidualComposer plus base and rate).
-_RESIDUAL_KEYS = ("base", "base_kwargs", "scale", "units", "injection", "rate", "features", "filter_kp", "filter_kv")
+_RESIDUAL_KEYS = (
+    "base",
+    "base_kwargs",
+    "scale",
+    "units",
+    "injection",
+    "rate",
+    "features",
+    "filter_kp",
+    "filter_kv",
+    "saturation_guard",
+    "error_guard",
+)
 
 
 def algo_class(algo: str) -> type:
@@ -245,13 +259,18 @@ class HybridAgent:
         base: controller name, controller object or None (``"none"``): the residual commands the whole action.
         base_kwargs: keywords for :func:`policies.make`.
         scale, units, injection, features, filter_kp, filter_kv: as :class:`~policies.residual.ResidualComposer`.
+        saturation_guard, error_guard: the composer's guards (off by default): no residual on a joint whose previous
+            command was at the current limit; fade the residual out from a joint error of ``error_guard`` [rad]
+            (none from twice it). See :class:`~policies.residual.ResidualComposer`.
         rate: residual decisions per second [Hz].
         name: label in benchmark tables (default ``"<algo>+<base>"``).
         config: the agent file's configuration (kept for reference, :attr:`config`).
 
     After each ``predict`` the base controller's ``phi_hat``, ``model_term`` and ``tau_cmd`` are available as
     attributes (NaN without a base), so the harness records them as for any controller; ``residual`` holds the
-    residual torque applied [N m].
+    residual torque held [N m] (``composer.r_eff`` what was injected after the guards). ``residual_bound_fraction``
+    and ``guarded_fraction`` are the fractions of control steps since the episode start with the residual action
+    at its bound, resp. reduced by a guard (a float for one env, one per env otherwise).
     """
 
     def __init__(
@@ -268,6 +287,8 @@ class HybridAgent:
         features: Sequence[str] | None = None,
         filter_kp: Any = None,
         filter_kv: Any = None,
+        saturation_guard: bool = False,
+        error_guard: float | None = None,
         name: str | None = None,
         config: Mapping[str, Any] | None = None,
     ) -> None:
@@ -289,6 +310,8 @@ class HybridAgent:
             features=features,
             filter_kp=filter_kp,
             filter_kv=filter_kv,
+            saturation_guard=saturation_guard,
+            error_guard=error_guard,
         )
         self.rate = float(rate)
         self.decimation = rate_to_decimation(rate, self.composer.dt)
@@ -387,9 +410,9 @@ class HybridAgent:
     @property
     def tau_cmd(self) -> NDArray:
         """The torque command before saturation [N m]: the base's (it includes a reference-injected residual);
-        without a base, the residual itself."""
+        without a base, the residual injected (after the guards)."""
         if self.base is None:
-            r = self.composer.r
+            r = self.composer.r_eff
             return r[0].copy() if self._single else r.copy()
         return self._base_attr("tau_cmd")
 
@@ -398,6 +421,21 @@ class HybridAgent:
         """The residual torque held now [N m] (reference acceleration for ``ctc``)."""
         r = self.composer.r
         return r[0].copy() if self._single else r.copy()
+
+    def _per_env(self, values: NDArray[np.float64]) -> float | NDArray[np.float64]:
+        return float(values[0]) if values.shape == (1,) else values.copy()
+
+    @property
+    def residual_bound_fraction(self) -> float | NDArray[np.float64]:
+        """Fraction of the control steps since the episode start with the residual action at its bound
+        (``|action_j| >= 0.99`` on a joint): a float for one env, an array (n_envs,) otherwise."""
+        return self._per_env(self.composer.bound_fraction)
+
+    @property
+    def guarded_fraction(self) -> float | NDArray[np.float64]:
+        """Fraction of the control steps since the episode start where a guard reduced the residual on a joint:
+        a float for one env, an array (n_envs,) otherwise."""
+        return self._per_env(self.composer.guarded_fraction)
 
     def param_estimate(self) -> Any:
         """The base controller's parameter estimates (or None)."""
@@ -539,6 +577,14 @@ def read_agent_config(path: str | os.PathLike[str]) -> dict[str, Any]:
         raise ValueError(
             f"{str(p)!r}: {AGENT_CONFIG_NAME} lacks the residual settings (base, scale, units, rate, features)"
         )
+    guard = res.get("saturation_guard")
+    if guard is not None and not isinstance(guard, bool):
+        raise ValueError(f"{str(p)!r}: residual.saturation_guard must be true or false, got {guard!r}")
+    limit = res.get("error_guard")
+    if limit is not None and (
+        isinstance(limit, bool) or not isinstance(limit, (int, float)) or not math.isfinite(limit) or limit <= 0
+    ):
+        raise ValueError(f"{str(p)!r}: residual.error_guard must be null or a number > 0 [rad], got {limit!r}")
     dim = cfg.get("observation_dim")
     if isinstance(dim, bool) or not isinstance(dim, int) or dim < 1:
         raise ValueError(f"{str(p)!r}: observation_dim must be a positive integer, got {dim!r}")
@@ -598,6 +644,9 @@ def load_agent(
             features=res["features"],
             filter_kp=res.get("filter_kp"),
             filter_kv=res.get("filter_kv"),
+            # absent in files written before the guards existed: off
+            saturation_guard=bool(res.get("saturation_guard") or False),
+            error_guard=res.get("error_guard"),
             name=name or Path(path).stem,
             config=cfg,
         )

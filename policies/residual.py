@@ -46,6 +46,32 @@ The residual action is a Box in ``[-1, 1]^2``. With ``units="torque"`` ``r = sca
 ``scale`` a number or two); with ``units="current"`` ``r = scale * action * tau_max`` (``scale`` a fraction of
 the current limit ``i_max``, so ``base=None, units="current", scale=1`` is the raw environment action).
 
+Safety near the limits (guards)
+-------------------------------
+A residual trained where the base tracks to sub-millimetre errors has only seen small errors and unsaturated
+motors; when the motors saturate (the start from rest, a large disturbance) or the error is far outside what it
+saw, it extrapolates, and with the reference injection the offset filter integrates a residual the arm cannot
+follow (windup). Two optional guards act on the *effective* residual ``r_eff`` (what is injected) only; the held
+decision ``r`` / ``action`` of the policy, and the ``residual`` and ``offset`` features, are unchanged (the offset
+filter integrates ``r_eff``). Both are off by default (the composition is then unchanged, bit for bit):
+
+``saturation_guard=True`` (conditional integration, the classic anti-windup)
+    Per env and joint: when the env action commanded at the previous control step on joint ``j`` was at the
+    current limit (``|action_j| >= 1 - 1e-6``; the base's action with the reference injection, the composed
+    clipped action with the output injection), ``r_eff_j = 0`` at this control step: the offset filter gets no
+    input (``delta`` decays with the base's own gains instead of winding up), resp. nothing is added to the
+    output. The first control step of an episode applies the residual normally. Without a base the residual is the
+    whole command, so the guard then zeroes it for one step after every saturated step.
+``error_guard=E`` [rad]
+    Fade the residual by ``g = clip(2 - max_j |e_j| / E, 0, 1)`` with ``e = q - q_d`` the joint error to the
+    true reference (from the env observation): the full residual while the error is below ``E``, none at ``2 E``
+    and beyond, linear in between.
+
+``r_eff = g * r`` with the saturated joints set to 0. The composer counts, per env, the control steps, the steps
+where the held residual action is at its bound (``|action_j| >= 0.99`` on a joint, whether or not a guard is on:
+:attr:`ResidualComposer.bound_fraction`) and the steps where a guard reduced the residual (``g < 1`` or a
+saturated joint: :attr:`ResidualComposer.guarded_fraction`).
+
 Observation of the residual policy (``features=``)
 --------------------------------------------------
 Built from the environment's observation (``q``, ``qd``, ``q_d``, ``qd_d``, ``qdd_d``, ``t``, ``phase``) and the
@@ -92,6 +118,8 @@ __all__ = [
     "FEATURE_SIZES",
     "REWARDS",
     "FEATURE_BOUND",
+    "SATURATION_TOL",
+    "BOUND_THRESHOLD",
     "default_features",
 ]
 
@@ -112,6 +140,10 @@ FEATURES: tuple[str, ...] = tuple(FEATURE_SIZES)
 REWARDS: tuple[str, ...] = ("log", "linear", "env")
 #: Every feature is clipped to +-FEATURE_BOUND (finite observation bounds).
 FEATURE_BOUND: float = 50.0
+#: An env action with ``|action_j| >= 1 - SATURATION_TOL`` is at the current limit (``saturation_guard``).
+SATURATION_TOL: float = 1e-6
+#: A held residual action with ``|action_j| >= BOUND_THRESHOLD`` is at its bound (``bound_fraction``).
+BOUND_THRESHOLD: float = 0.99
 
 _E_SCALE = 1e-3  # rad
 _ED_SCALE = 1e-2  # rad/s
@@ -154,6 +186,22 @@ def _pair(name: str, value: Any) -> NDArray[np.float64]:
     return arr
 
 
+def _check_guards(saturation_guard: Any, error_guard: Any) -> tuple[bool, float | None]:
+    """The validated guard settings ``(saturation_guard, error_guard)``; raises ValueError naming the keyword."""
+    if not isinstance(saturation_guard, (bool, np.bool_)):
+        raise ValueError(f"saturation_guard must be True or False, got {saturation_guard!r}")
+    if error_guard is not None:
+        if (
+            isinstance(error_guard, (bool, np.bool_))
+            or not isinstance(error_guard, (int, float, np.integer, np.floating))
+            or not math.isfinite(float(error_guard))
+            or error_guard <= 0
+        ):
+            raise ValueError(f"error_guard must be None or a finite number > 0 [rad], got {error_guard!r}")
+        error_guard = float(error_guard)
+    return bool(saturation_guard), error_guard
+
+
 class ResidualComposer:
     """Combine a base controller and a residual, per env, one control step at a time.
 
@@ -169,9 +217,21 @@ class ResidualComposer:
         features: names from :data:`FEATURES` (None: :func:`default_features`).
         filter_kp, filter_kv: gains [1/s^2], [1/s] of the reference-offset filter; None reads the base's ``kp`` /
             ``kv`` (rfac, ctc, pd have them), falling back to 100 and 10 (the paper's).
+        saturation_guard: per env and joint, do not apply the residual (``r_eff_j = 0``) at a control step whose
+            previous env action was at the current limit on that joint (``|action_j| >= 1 - 1e-6``): conditional
+            integration of the offset filter (anti-windup) with the reference injection, nothing added with the
+            output injection. Off by default. See "Safety near the limits" in the module docstring.
+        error_guard: joint error [rad] above which the residual fades out: ``r_eff = g r`` with
+            ``g = clip(2 - max_j |q_j - q_d,j| / error_guard, 0, 1)`` (full below ``error_guard``, none from twice
+            it). None (default): no fading; else a finite number > 0.
 
     Per env ``k`` the composer holds the residual ``r[k]`` [N m] set by :meth:`set_residual` and, for the
-    reference injection, the offset state ``delta[k], delta'[k]``.
+    reference injection, the offset state ``delta[k], delta'[k]``. After each :meth:`control` step,
+    ``r_eff[k]`` [N m] is the residual actually injected (``r[k]`` when no guard acts), ``guard_gain[k]`` the
+    error guard's ``g`` (1 without it) and ``saturation_mask[k]`` the joints the saturation guard blanked.
+    ``control_steps``, ``bound_steps`` and ``guarded_steps`` (int, per env, since :meth:`reset` or
+    :meth:`start`) count the control steps, those with the held residual action at its bound
+    (``|action_j| >= 0.99`` on a joint) and those where a guard reduced the residual.
     """
 
     def __init__(
@@ -185,6 +245,8 @@ class ResidualComposer:
         features: Sequence[str] | None = None,
         filter_kp: Any = None,
         filter_kv: Any = None,
+        saturation_guard: bool = False,
+        error_guard: float | None = None,
     ) -> None:
         u = getattr(env, "unwrapped", env)
         for attr in ("dt", "tau_max", "observation_layout"):
@@ -223,6 +285,7 @@ class ResidualComposer:
         if "offset" in feats and injection != "reference":
             raise ValueError("the 'offset' feature exists only with injection='reference'")
         self.features = feats
+        self.saturation_guard, self.error_guard = _check_guards(saturation_guard, error_guard)
         self.feature_dim = int(sum(FEATURE_SIZES[f] for f in feats))
         kp = filter_kp if filter_kp is not None else getattr(base, "kp", None)
         kv = filter_kv if filter_kv is not None else getattr(base, "kv", None)
@@ -253,6 +316,8 @@ class ResidualComposer:
             "features": list(self.features),
             "filter_kp": self.filter_kp.tolist(),
             "filter_kv": self.filter_kv.tolist(),
+            "saturation_guard": self.saturation_guard,
+            "error_guard": self.error_guard,
         }
 
     def reset(self, n: int) -> None:
@@ -266,12 +331,47 @@ class ResidualComposer:
         self.last_phi_hat = z.copy()  # base's phi_hat after the last control step [N m] (0 if none)
         self.phi_hat = np.full((self.n, 2), np.nan)  # the same, NaN where the base has no estimate
         self.last_base_action = z.copy()
+        self.r_eff = z.copy()  # residual injected at the last control step [N m] (after the guards)
+        self.last_action = z.copy()  # env action commanded at the last control step (the saturation guard's input)
+        self.guard_gain = np.ones(self.n)  # the error guard's g at the last control step
+        self.saturation_mask = np.zeros((self.n, 2), dtype=bool)  # joints the saturation guard blanked
+        self.control_steps = np.zeros(self.n, dtype=np.int64)
+        self.bound_steps = np.zeros(self.n, dtype=np.int64)
+        self.guarded_steps = np.zeros(self.n, dtype=np.int64)
 
     def start(self, mask: NDArray[np.bool_]) -> None:
-        """Zero the residual and the offset of the envs flagged in ``mask`` (a new episode)."""
-        for arr in (self.r, self.action, self.delta, self.delta_d, self.last_phi_hat, self.last_base_action):
+        """Zero the residual, the offset and the counters of the envs flagged in ``mask`` (a new episode)."""
+        for arr in (
+            self.r,
+            self.action,
+            self.delta,
+            self.delta_d,
+            self.last_phi_hat,
+            self.last_base_action,
+            self.r_eff,
+            self.last_action,
+        ):
             arr[mask] = 0.0
         self.phi_hat[mask] = np.nan
+        self.guard_gain[mask] = 1.0
+        self.saturation_mask[mask] = False
+        for counter in (self.control_steps, self.bound_steps, self.guarded_steps):
+            counter[mask] = 0
+
+    @property
+    def bound_fraction(self) -> NDArray[np.float64]:
+        """Per env (n,): the fraction of control steps with the held residual action at its bound on a joint."""
+        return self.bound_steps / np.maximum(self.control_steps, 1)
+
+    @property
+    def guarded_fraction(self) -> NDArray[np.float64]:
+        """Per env (n,): the fraction of control steps where a guard reduced the residual on a joint."""
+        return self.guarded_steps / np.maximum(self.control_steps, 1)
+
+    @property
+    def guarded(self) -> bool:
+        """Whether a guard is on (``saturation_guard`` or ``error_guard``)."""
+        return self.saturation_guard or self.error_guard is not None
 
     def set_residual(self, action: ArrayLike, mask: NDArray[np.bool_] | None = None) -> None:
         """Hold the residual ``action`` (shape (n, 2), in [-1, 1], clipped) for the envs in ``mask`` (all if None)."""
@@ -319,14 +419,51 @@ class ResidualComposer:
         return out.astype(np.float32)
 
     # -- one control step --------------------------------------------------------------------------
+    def effective_residual(self, obs: NDArray, episode_start: NDArray[np.bool_]) -> NDArray[np.float64]:
+        """The residual to inject at this control step (n, 2) [N m]: the held ``r`` after the guards.
+
+        Sets :attr:`guard_gain` and :attr:`saturation_mask`; does not change any other state. ``episode_start``
+        flags the envs whose episode begins here (no previous command: the saturation guard does not act).
+        """
+        n = self.n
+        if not self.guarded:  # guard_gain and saturation_mask keep their neutral values (1, False) from reset()
+            return self.r.copy()
+        r_eff = self.r.copy()
+        if self.saturation_guard:
+            es = np.asarray(episode_start, dtype=bool).reshape(-1)
+            if es.size == 1 and n != 1:
+                es = np.repeat(es, n)
+            sat = (np.abs(self.last_action) >= 1.0 - SATURATION_TOL) & ~es[:, None]
+            r_eff[sat] = 0.0
+        else:
+            sat = np.zeros((n, 2), dtype=bool)
+        if self.error_guard is not None:
+            lay = self._lay
+            ob = np.asarray(obs, dtype=np.float64)
+            e = ob[:, lay["q"]] - ob[:, lay["q_d"]]  # the error to the true reference [rad]
+            g = np.clip(2.0 - np.max(np.abs(e), axis=1) / self.error_guard, 0.0, 1.0)
+            r_eff *= g[:, None]
+        else:
+            g = np.ones(n)
+        self.guard_gain = g
+        self.saturation_mask = sat
+        return r_eff
+
     def control(self, obs: NDArray, episode_start: NDArray[np.bool_]) -> NDArray[np.float32]:
         """The env action (n, 2) for observations ``obs`` (n, obs_dim), holding the current residual.
 
         ``episode_start`` flags the envs whose episode begins with this observation (the base controller is
-        re-initialised there; call :meth:`start` beforehand to zero the composer's own state).
+        re-initialised there; call :meth:`start` beforehand to zero the composer's own state). The residual
+        injected is :meth:`effective_residual` (the held one when no guard is on), kept in :attr:`r_eff`; the
+        counters advance by one step.
         """
         base = self.base
-        r = self.r
+        r = self.effective_residual(obs, episode_start)
+        self.r_eff = r
+        self.control_steps += 1
+        self.bound_steps += np.any(np.abs(self.action) >= BOUND_THRESHOLD, axis=1)
+        if self.guarded:
+            self.guarded_steps += (self.guard_gain < 1.0) | np.any(self.saturation_mask, axis=1)
         if self.injection == "reference":
             lay = self._lay
             ob = np.array(obs, dtype=np.float64)
@@ -336,7 +473,7 @@ class ResidualComposer:
             ob[:, lay["qd_d"]] += dd
             ob[:, lay["qdd_d"]] += r - kv * dd - kp * d
             act, _ = base.predict(ob, episode_start=episode_start, deterministic=True)
-            # advance the offset filter over this step (r held)
+            # advance the offset filter over this step (r_eff held)
             d_new = self._a00 * d + self._a01 * dd + self._b0 * r
             self.delta_d = self._a10 * d + self._a11 * dd + self._b1 * r
             self.delta = d_new
@@ -350,6 +487,7 @@ class ResidualComposer:
                 ba = np.zeros((self.n, 2))
             self.last_base_action = ba
             out = np.clip(ba + r / self.tau_max, -1.0, 1.0)
+        self.last_action = out.copy()
         if base is not None:
             ph = getattr(base, "phi_hat", None)
             if ph is not None:
@@ -410,7 +548,9 @@ class ResidualEnv(gym.Wrapper, gym.utils.RecordConstructorArgs):
     As the wrapped env (truncation after ``duration``). The last ``info`` of an episode holds
     ``"residual_episode"``: ``ee_rms_mm`` (after ``transient``), ``ee_rms_mm_total``, ``phi_tilde_rms``
     (``phi_hat - phi`` of the base, N m, both joints, after the transient; NaN without an estimate),
-    ``saturation_fraction``, ``residual_rms`` (N m), ``steps``.
+    ``saturation_fraction``, ``residual_rms`` (N m, of the held residual), ``residual_bound_fraction`` (control
+    steps with the residual action at its bound, ``|action_j| >= 0.99`` on a joint), ``guarded_fraction``
+    (control steps where a guard reduced the residual), ``steps``.
 
     ## Arguments
 
@@ -424,6 +564,9 @@ class ResidualEnv(gym.Wrapper, gym.utils.RecordConstructorArgs):
     * ``rate`` = 100.0: residual decisions per second [Hz]; must divide the control rate.
     * ``features`` = None: residual observation (names of :data:`FEATURES`; None = the default).
     * ``filter_kp``, ``filter_kv`` = None: gains of the reference-offset filter (None: the base's own).
+    * ``saturation_guard`` = False: do not apply the residual on a joint whose previous command was at the current
+      limit (anti-windup of the offset filter); see the module docstring ("Safety near the limits").
+    * ``error_guard`` = None: joint error [rad] from which the residual fades out (none from twice it); None: off.
     * ``reward`` = ``"log"``, ``reward_scale`` = 1e-3 (m), ``residual_penalty`` = 0.0,
       ``smoothness_penalty`` = 0.0: see Rewards.
     * ``transient`` = None: start [s] of the after-transient window of the episode summary (None: one
@@ -443,6 +586,8 @@ class ResidualEnv(gym.Wrapper, gym.utils.RecordConstructorArgs):
         features: Sequence[str] | None = None,
         filter_kp: Any = None,
         filter_kv: Any = None,
+        saturation_guard: bool = False,
+        error_guard: float | None = None,
         reward: str = "log",
         reward_scale: float = 1e-3,
         residual_penalty: float = 0.0,
@@ -460,6 +605,8 @@ class ResidualEnv(gym.Wrapper, gym.utils.RecordConstructorArgs):
             features=features,
             filter_kp=filter_kp,
             filter_kv=filter_kv,
+            saturation_guard=saturation_guard,
+            error_guard=error_guard,
             reward=reward,
             reward_scale=reward_scale,
             residual_penalty=residual_penalty,
@@ -480,6 +627,8 @@ class ResidualEnv(gym.Wrapper, gym.utils.RecordConstructorArgs):
             features=features,
             filter_kp=filter_kp,
             filter_kv=filter_kv,
+            saturation_guard=saturation_guard,
+            error_guard=error_guard,
         )
         self.rate = float(rate) if not isinstance(rate, bool) and isinstance(rate, (int, float)) else rate
         self.decimation = rate_to_decimation(rate, self.composer.dt)
@@ -618,6 +767,8 @@ class ResidualEnv(gym.Wrapper, gym.utils.RecordConstructorArgs):
                 "phi_tilde_rms": (np.sqrt(st["phit2"] / st["n_phit"]) if st["n_phit"] else np.full(2, np.nan)),
                 "saturation_fraction": st["sat"] / n,
                 "residual_rms": math.sqrt(st["res2"] / (2 * n)),
+                "residual_bound_fraction": float(comp.bound_fraction[0]),
+                "guarded_fraction": float(comp.guarded_fraction[0]),
                 "steps": st["n"],
             }
         return comp.observe(self._raw)[0], float(reward), bool(terminated), bool(truncated), info

@@ -480,3 +480,133 @@ def test_compare_cli_with_plain_sb3_agents(tmp_path, capsys):
     )
     err = capsys.readouterr().err
     assert code == 0 and "WARNING: --unsafe-pickle" in err
+
+
+# -- guards and the residual-at-bound metric -------------------------------------------------------------------
+class _Constant:
+    """A stand-in for an SB3 model: the same residual action for every env, every decision."""
+
+    def __init__(self, action):
+        self.action = np.asarray(action, dtype=np.float32)
+
+    def predict(self, features, deterministic=True):
+        return np.tile(self.action, (len(features), 1)), None
+
+
+def test_guards_off_by_default_and_passed_through():
+    env = raw_env()
+    agent = HybridAgent(_Constant([0.5, -0.5]), env, "rfac")
+    assert agent.composer.saturation_guard is False and agent.composer.error_guard is None
+    s = agent.settings()
+    assert s["saturation_guard"] is False and s["error_guard"] is None
+    guarded = HybridAgent(_Constant([0.5, -0.5]), env, "rfac", saturation_guard=True, error_guard=0.05)
+    assert guarded.settings()["saturation_guard"] is True and guarded.settings()["error_guard"] == 0.05
+    # from rest the motors saturate: the guarded agent commands something else than the unguarded one
+    assert not np.array_equal(rollout(guarded, env, 100), rollout(agent, env, 100))
+    with pytest.raises(ValueError, match="error_guard"):
+        HybridAgent(_Constant([0.0, 0.0]), env, "rfac", error_guard=-1.0)
+
+
+@pytest.mark.parametrize("base", ["rfac", "none"])
+def test_hybrid_with_guards_reproduces_the_training_wrapper(base):
+    """Guards on: the agent still takes exactly the wrapper's actions (same composer, same settings)."""
+    kw = {"saturation_guard": True, "error_guard": 0.05}
+    kw.update({} if base == "rfac" else {"units": "current", "scale": 1.0})
+    model = _Constant([0.7, -0.4])
+    renv = residual_env(base if base == "rfac" else None, **kw)
+    obs, _ = renv.reset(seed=5)
+    wrapper_q = []
+    truncated = False
+    while not truncated:
+        a, _ = model.predict(obs[None])
+        obs, _, _, truncated, info = renv.step(a[0])
+        wrapper_q.append(info["q"])
+    ep = info["residual_episode"]
+    env = raw_env()
+    agent = agent_for(model, renv, env)
+    obs, _ = env.reset(seed=5)
+    agent_q = []
+    for k in range(200):
+        a, _ = agent.predict(obs, episode_start=np.array([k == 0]))
+        obs, *_, info = env.step(a)
+        agent_q.append(info["q"])
+    np.testing.assert_array_equal(np.array(wrapper_q), np.array(agent_q)[9::10])
+    assert ep["guarded_fraction"] > 0  # the guards acted
+    assert agent.guarded_fraction == ep["guarded_fraction"]
+    assert agent.residual_bound_fraction == ep["residual_bound_fraction"] == 0.0
+
+
+def test_agent_fractions_restart_at_the_episode_start():
+    from eval import harness
+
+    env = raw_env()
+    at_bound = HybridAgent(_Constant([1.0, 0.3]), env, "rfac", saturation_guard=True)
+    rollout(at_bound, env, 50)
+    assert isinstance(at_bound.residual_bound_fraction, float) and at_bound.residual_bound_fraction == 1.0
+    assert 0.0 < at_bound.guarded_fraction < 1.0  # from rest: saturated after the first step
+    inside = HybridAgent(_Constant([0.5, 0.3]), env, "rfac")
+    rollout(inside, env, 50)
+    assert inside.residual_bound_fraction == 0.0 and inside.guarded_fraction == 0.0
+    # counted since the episode start: two episodes through the harness (reset(), then episode_start=True)
+    scen = {"name": "short", "env": {"duration": 0.05}, "metrics": {"transient": 0.01}}
+    agent = HybridAgent(_Constant([0.5, -0.5]), env, "rfac", saturation_guard=True)
+    harness.run_episode(lambda e: agent, scen, seed=0, label="a")
+    first = agent.guarded_fraction
+    assert agent.composer.control_steps.tolist() == [50] and agent.composer.guarded_steps[0] > 0
+    harness.run_episode(lambda e: agent, scen, seed=0, label="a")
+    assert agent.composer.control_steps.tolist() == [50] and agent.guarded_fraction == first
+    # episode_start alone (no reset) restarts the counters too
+    obs, _ = env.reset(seed=0)
+    agent.predict(obs, episode_start=np.array([True]))
+    assert agent.composer.control_steps.tolist() == [1] and agent.guarded_fraction == 0.0
+
+
+def test_agent_fractions_per_env():
+    env = raw_env()
+    agent = HybridAgent(_Constant([-1.0, 0.0]), env, "rfac")
+    e1, e2 = raw_env(), raw_env()
+    o = np.stack([e1.reset(seed=0)[0], e2.reset(seed=1)[0]])
+    for k in range(20):
+        a, _ = agent.predict(o, episode_start=np.array([k == 0, k == 0]))
+        o = np.stack([e1.step(a[0])[0], e2.step(a[1])[0]])
+    frac = agent.residual_bound_fraction
+    assert isinstance(frac, np.ndarray) and frac.shape == (2,)
+    np.testing.assert_array_equal(frac, [1.0, 1.0])
+    np.testing.assert_array_equal(agent.guarded_fraction, [0.0, 0.0])
+    # the second env starts a new episode: only its counters restart
+    a, _ = agent.predict(o, episode_start=np.array([False, True]))
+    np.testing.assert_array_equal(agent.composer.control_steps, [21, 1])
+
+
+def test_save_load_round_trip_with_guards(tmp_path):
+    model, renv = trained("sac", saturation_guard=True, error_guard=0.05)
+    env = raw_env()
+    agent = agent_for(model, renv, env)
+    path = agent.save(tmp_path / "guarded.zip", env_kwargs=KW)
+    res = read_agent_config(path)["residual"]
+    assert res["saturation_guard"] is True and res["error_guard"] == 0.05
+    loaded = load_agent(path, raw_env())
+    assert loaded.settings() == agent.settings() == renv.settings()
+    assert loaded.composer.saturation_guard is True and loaded.composer.error_guard == 0.05
+    np.testing.assert_array_equal(rollout(loaded, raw_env(), 150), rollout(agent, env, 150))
+    # the guards matter here (from rest the motors saturate): the same model without them acts differently
+    settings = {k: v for k, v in renv.settings().items() if k != "base"}
+    off = HybridAgent(model, env, "rfac", **{**settings, "saturation_guard": False, "error_guard": None})
+    assert not np.array_equal(rollout(off, env, 150), rollout(agent, env, 150))
+    # a file written before the guards existed (no such keys): loads with the guards off
+    cfg = json.loads(zipfile.ZipFile(path).read(AGENT_CONFIG_NAME))
+    for key in ("saturation_guard", "error_guard"):
+        del cfg["residual"][key]
+    old = tmp_path / "old.zip"
+    _rewrite(path, old, {AGENT_CONFIG_NAME: json.dumps(cfg).encode()})
+    legacy = load_agent(old, raw_env())
+    assert legacy.composer.saturation_guard is False and legacy.composer.error_guard is None
+    np.testing.assert_array_equal(rollout(legacy, raw_env(), 150), rollout(off, env, 150))
+    # bad values in the file: a ValueError naming the key
+    for key, value in (("error_guard", -0.1), ("error_guard", "big"), ("saturation_guard", "yes")):
+        cfg = json.loads(zipfile.ZipFile(path).read(AGENT_CONFIG_NAME))
+        cfg["residual"][key] = value
+        bad = tmp_path / "bad.zip"
+        _rewrite(path, bad, {AGENT_CONFIG_NAME: json.dumps(cfg).encode()})
+        with pytest.raises(ValueError, match=key):
+            load_agent(bad, raw_env())

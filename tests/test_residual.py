@@ -248,3 +248,211 @@ def test_every_keyword_is_documented():
     for name in inspect.signature(ResidualComposer.__init__).parameters:
         if name != "self":
             assert name in cdoc, f"ResidualComposer keyword {name!r} is not documented"
+
+
+# -- guards (saturation_guard, error_guard) and the residual-at-bound metric ---------------------------------------
+def _filter_step(comp, d, dd, r):
+    """One exact ZOH step of the reference-offset filter, done by hand (per joint, r held)."""
+    return comp._a00 * d + comp._a01 * dd + comp._b0 * r, comp._a10 * d + comp._a11 * dd + comp._b1 * r
+
+
+def _guarded_run(injection, saturation_guard, steps=300, r=(0.5, -0.5)):
+    """rfac from rest (the default start saturates both motors at first), a constant residual action; returns the
+    composer and per step: saturation mask, r_eff, delta, env action, base action."""
+    env = raw_env(duration=steps * 1e-3)
+    comp = ResidualComposer(
+        env, policies.make("rfac", env), scale=1.0, injection=injection, saturation_guard=saturation_guard
+    )
+    obs, _ = env.reset(seed=0)
+    comp.reset(1)
+    comp.set_residual(np.asarray([r], float))
+    rec = {k: [] for k in ("mask", "r_eff", "delta", "delta_d", "action", "base")}
+    for k in range(steps):
+        a = comp.control(obs[None].astype(np.float64), np.array([k == 0]))
+        rec["mask"].append(comp.saturation_mask[0].copy())
+        rec["r_eff"].append(comp.r_eff[0].copy())
+        rec["delta"].append(comp.delta[0].copy())
+        rec["delta_d"].append(comp.delta_d[0].copy())
+        rec["action"].append(np.asarray(a[0], np.float64))
+        rec["base"].append(comp.last_base_action[0].copy())
+        obs, *_ = env.step(a[0])
+    return comp, {k: np.array(v) for k, v in rec.items()}
+
+
+def test_saturation_guard_reference_injection_is_conditional_integration():
+    r = np.array([0.5, -0.5])
+    comp, g = _guarded_run("reference", True)
+    _, free = _guarded_run("reference", False)
+    mask = g["mask"]
+    # the start from rest saturates both joints (joint 1 longer), then both come off the limit
+    assert not mask[0].any()  # the first step of an episode applies the residual normally
+    assert mask[1:50].all() and not mask[-50:].any() and not free["mask"].any()  # unguarded: never masked
+    # the mask is exactly "the previous env action was at the current limit"
+    np.testing.assert_array_equal(mask[1:], np.abs(g["action"][:-1]) >= 1.0 - 1e-6)
+    np.testing.assert_array_equal(mask[1:], np.abs(g["base"][:-1]) >= 1.0 - 1e-6)
+    # r_eff: 0 where masked, r elsewhere; the held decision is untouched
+    np.testing.assert_array_equal(g["r_eff"], np.where(mask, 0.0, r))
+    np.testing.assert_array_equal(comp.r[0], r)
+    np.testing.assert_array_equal(comp.action[0], r)
+    # the offset filter integrates r_eff: replayed by hand, step by step
+    d = dd = np.zeros(2)
+    for k in range(len(mask)):
+        d, dd = _filter_step(comp, d, dd, g["r_eff"][k])
+        np.testing.assert_allclose(g["delta"][k], d, rtol=0, atol=1e-15)
+        np.testing.assert_allclose(g["delta_d"][k], dd, rtol=0, atol=1e-15)
+    # while saturated the offset decays instead of winding up towards r / Kp (the unguarded run)
+    k = 40
+    assert np.all(np.abs(g["delta"][k]) < 0.1 * np.abs(free["delta"][k]))
+    assert np.all(np.diff(np.abs(free["delta"][: k + 1]), axis=0) > 0)  # unguarded: winds up all along
+    # guarded: no input after the first step, so the filter's energy Kp delta^2 + delta'^2 only decreases
+    energy = comp.filter_kp * g["delta"] ** 2 + g["delta_d"] ** 2
+    assert np.all(np.diff(energy[: k + 1], axis=0) <= 0) and np.all(np.diff(energy[:2], axis=0) < 0)
+    # once off the limit the residual is applied again: the filter input is r on the last steps
+    np.testing.assert_array_equal(g["r_eff"][-50:], np.broadcast_to(r, (50, 2)))
+    assert np.all(np.sign(g["delta"][-1]) == np.sign(r))
+
+
+def test_saturation_guard_output_injection_passes_the_base_action():
+    r = np.array([0.5, -0.5])
+    comp, g = _guarded_run("output", True)
+    mask = g["mask"]
+    assert mask[1:50, 0].all() and not mask[0].any() and not mask[-50:].any()
+    np.testing.assert_array_equal(mask[1:], np.abs(g["action"][:-1]) >= 1.0 - 1e-6)
+    # masked joints: the env action is the base's; elsewhere base + r / tau_max (clipped)
+    base32 = g["base"].astype(np.float32).astype(np.float64)
+    composed = np.clip(g["base"] + r / comp.tau_max, -1.0, 1.0).astype(np.float32).astype(np.float64)
+    np.testing.assert_array_equal(g["action"], np.where(mask, base32, composed))
+    assert not np.array_equal(g["action"][-50:], base32[-50:])
+    np.testing.assert_array_equal(g["r_eff"], np.where(mask, 0.0, r))
+
+
+def test_saturation_guard_restarts_at_an_episode_start():
+    comp, g = _guarded_run("reference", True, steps=5)
+    assert comp.saturation_mask[0].all() and np.all(np.abs(comp.last_action[0]) >= 1.0 - 1e-6)
+    env = raw_env()
+    obs, _ = env.reset(seed=0)
+    # flagged as an episode start: not masked even without start() (the previous command is of another episode)
+    comp.control(obs[None].astype(np.float64), np.array([True]))
+    assert not comp.saturation_mask.any() and np.array_equal(comp.r_eff, comp.r)
+    comp.control(obs[None].astype(np.float64), np.array([False]))
+    assert comp.saturation_mask[0].any()  # from rest: saturated again
+    comp.start(np.array([True]))
+    assert not comp.last_action.any() and comp.control_steps[0] == 0
+    comp.set_residual(np.array([[0.5, -0.5]]))
+    comp.control(obs[None].astype(np.float64), np.array([False]))
+    assert not comp.saturation_mask.any() and np.array_equal(comp.r_eff, comp.r)
+
+
+def test_error_guard_fades_the_residual_linearly():
+    env = raw_env()
+    lay = env.unwrapped.observation_layout
+    comp = ResidualComposer(env, None, scale=1.0, error_guard=0.01)
+    errors = [0.0, 0.005, -0.01, 0.0125, 0.015, -0.0175, 0.02, 0.03, 1.0]
+    n = 2 * len(errors)
+    comp.reset(n)
+    obs = np.zeros((n, env.observation_space.shape[0]))
+    obs[:, lay["q_d"]] = [0.0, 0.0]  # e = q exactly (the threshold itself gives g = 1 exactly)
+    obs[:, lay["qd_d"]] = [0.5, -0.25]  # the velocity error is not the guard's business
+    for i, e in enumerate(errors):  # the error on one joint, the other exact; then the other way round
+        obs[2 * i, lay["q"]] = obs[2 * i, lay["q_d"]] + [e, 0.0]
+        obs[2 * i + 1, lay["q"]] = obs[2 * i + 1, lay["q_d"]] + [0.2 * e, e]
+    r = np.tile([0.8, -0.6], (n, 1))
+    comp.set_residual(r)
+    action = comp.control(obs, np.zeros(n, bool))
+    g = np.repeat(np.clip(2.0 - np.abs(errors) / 0.01, 0.0, 1.0), 2)
+    np.testing.assert_allclose(g[::2], [1.0, 1.0, 1.0, 0.75, 0.5, 0.25, 0.0, 0.0, 0.0], atol=1e-12)
+    np.testing.assert_allclose(comp.guard_gain, g, atol=1e-12)
+    np.testing.assert_allclose(comp.r_eff, g[:, None] * r, atol=1e-12)
+    np.testing.assert_allclose(action, np.clip(g[:, None] * r / comp.tau_max, -1, 1), atol=1e-7)
+    np.testing.assert_array_equal(comp.r, r)  # the held decision is untouched
+    np.testing.assert_array_equal(comp.guarded_steps, (g < 1.0).astype(int))
+    # the true reference, not the one shifted by the offset filter: with the reference injection too
+    comp = ResidualComposer(env, policies.make("rfac", env), scale=1.0, error_guard=0.01)
+    o, _ = env.reset(seed=0)
+    comp.reset(1)
+    comp.set_residual(np.array([[1.0, 1.0]]))
+    for k in range(30):
+        comp.control(o[None].astype(np.float64), np.array([k == 0]))
+        e = np.max(np.abs(o[lay["q"]] - o[lay["q_d"]]))
+        assert comp.guard_gain[0] == pytest.approx(np.clip(2.0 - e / 0.01, 0.0, 1.0), abs=1e-12)
+        o, *_ = env.step(comp.last_action[0])
+
+
+@pytest.mark.parametrize("value", [0, 0.0, -0.01, float("nan"), float("inf"), True, "0.01", [0.01, 0.02]])
+def test_bad_guard_values_raise(value):
+    env = raw_env()
+    with pytest.raises(ValueError, match=r"error_guard") as exc:
+        ResidualComposer(env, None, error_guard=value)
+    assert repr(value) in str(exc.value)
+    with pytest.raises(ValueError, match=r"error_guard"):
+        ResidualEnv(raw_env(), "rfac", error_guard=value)
+    with pytest.raises(ValueError, match=r"saturation_guard"):
+        ResidualComposer(env, None, saturation_guard="yes")
+    with pytest.raises(ValueError, match=r"saturation_guard"):
+        ResidualEnv(raw_env(), "rfac", saturation_guard=1)
+    comp = ResidualComposer(env, None, error_guard=1)  # an int is a number
+    assert comp.error_guard == 1.0 and isinstance(comp.error_guard, float)
+
+
+def test_guard_settings_round_trip_and_defaults():
+    env = ResidualEnv(raw_env(), "rfac", saturation_guard=True, error_guard=0.02)
+    s = env.settings()
+    assert s["saturation_guard"] is True and s["error_guard"] == 0.02
+    # RecordConstructorArgs: the keywords are recorded for gymnasium
+    assert env._saved_kwargs["saturation_guard"] is True and env._saved_kwargs["error_guard"] == 0.02
+    again = ResidualEnv(raw_env(), **{k: v for k, v in s.items() if k != "base"}, base=s["base"])
+    assert again.settings() == s
+    off = ResidualEnv(raw_env(), "rfac").settings()
+    assert off["saturation_guard"] is False and off["error_guard"] is None
+
+
+def _episode(action, **kw):
+    env = ResidualEnv(raw_env(duration=0.05), "rfac", rate=100.0, **kw)
+    env.reset(seed=0)
+    truncated = False
+    while not truncated:
+        _, _, _, truncated, info = env.step(np.asarray(action, float))
+    return env, info["residual_episode"]
+
+
+def test_residual_bound_fraction_and_guarded_fraction():
+    env, ep = _episode([1.0, 0.2])
+    assert ep["residual_bound_fraction"] == 1.0 and ep["guarded_fraction"] == 0.0
+    np.testing.assert_array_equal(env.composer.bound_fraction, [1.0])
+    assert env.composer.control_steps[0] == ep["steps"] == 50
+    _, ep = _episode([0.5, -0.5])
+    assert ep["residual_bound_fraction"] == 0.0
+    _, ep = _episode([-0.995, 0.0])  # >= 0.99 in magnitude is at the bound
+    assert ep["residual_bound_fraction"] == 1.0
+    # the start from rest saturates: the saturation guard acts on the first 50 steps but the very first
+    env, ep = _episode([0.5, -0.5], saturation_guard=True)
+    assert ep["guarded_fraction"] == pytest.approx(49 / 50)
+    np.testing.assert_array_equal(env.composer.guarded_steps, [49])
+    # counters restart at the next episode (env.reset)
+    env.reset(seed=0)
+    assert env.composer.control_steps[0] == 0 and env.composer.bound_steps[0] == 0
+    assert env.composer.guarded_fraction[0] == 0.0
+    _, _, _, _, info = env.step(np.array([1.0, 1.0]))
+    assert env.composer.control_steps[0] == 10 and env.composer.bound_steps[0] == 10
+    assert "residual_episode" not in info
+
+
+def test_bound_counters_per_env_and_start():
+    env = raw_env()
+    comp = ResidualComposer(env, None, scale=1.0)
+    comp.reset(3)
+    obs = np.tile(env.reset(seed=0)[0].astype(np.float64), (3, 1))
+    comp.set_residual(np.array([[1.0, 0.0], [0.5, 0.5], [0.0, -1.0]]))
+    for _ in range(4):
+        comp.control(obs, np.zeros(3, bool))
+    np.testing.assert_array_equal(comp.control_steps, [4, 4, 4])
+    np.testing.assert_array_equal(comp.bound_fraction, [1.0, 0.0, 1.0])
+    comp.set_residual(np.zeros((3, 2)), np.array([True, False, False]))
+    comp.control(obs, np.zeros(3, bool))
+    np.testing.assert_allclose(comp.bound_fraction, [0.8, 0.0, 1.0])
+    comp.start(np.array([False, False, True]))
+    np.testing.assert_array_equal(comp.control_steps, [5, 5, 0])
+    np.testing.assert_array_equal(comp.bound_fraction, [0.8, 0.0, 0.0])  # 0 / max(0, 1)
+    np.testing.assert_array_equal(comp.guarded_fraction, [0.0, 0.0, 0.0])
+    comp.reset(2)
+    assert comp.bound_fraction.shape == (2,) and not comp.control_steps.any()

@@ -403,3 +403,25 @@ def test_sweep_cli_suite_runs_the_spec_on_every_member(tmp_path, capsys):
     assert len(t) == 4 and sorted(set(t["member"])) == ["a", "b"] and sorted(set(t["kp"])) == [100, 200]
     code = cli.main(["sweep", str(spec), "--suite", "nope", "--out", str(tmp_path / "o2"), "--engine", "serial"])
     assert code == 2 and "nope" in capsys.readouterr().err
+
+
+# -- the shipped limits suite ----------------------------------------------------------------------------
+def test_the_shipped_limits_suite_is_beyond_the_limits_and_held_out():
+    assert "limits" in suite_names()
+    limits = load_suite("limits")
+    assert limits.name == "limits" and limits.base == "paper" and 1.0 < limits.torque_margin <= 3.0
+    assert limits.names() == ["paper-fast", "small-fast", "fourier-fast", "heavy-disturbed"]
+    for m in limits.members:
+        assert m.scenario.duration == 6.0 and m.scenario.transient == 2.0
+        peak = float(np.max(steady_torque_fraction(m.scenario)))
+        assert 1.0 < peak <= limits.torque_margin, (m.name, peak)  # every steady reference needs more than tau_max
+    # so the same members are refused under the torque check of the other suites
+    strict = {**limits.to_dict(), "torque_margin": 1.0}
+    with pytest.raises(ValueError, match=r"\[\[members\]\] 'paper-fast': .*beyond torque_margin = 1"):
+        load_suite(strict)
+    # held out from tuning and training, and from the test suite too
+    tune, test = load_suite("tune"), load_suite("test")
+    check_disjoint(tune, limits)
+    check_disjoint(limits, tune)
+    check_disjoint(test, limits)
+    assert len({limits.seed, tune.seed, test.seed}) == 3

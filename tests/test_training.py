@@ -559,3 +559,175 @@ def test_cli_train_seeds(tmp_path, capsys):
     assert "not both" in capsys.readouterr().err
     assert main([*base, "--jobs", "2", "--out", str(tmp_path / "e")]) == 2
     assert "apply to --seeds" in capsys.readouterr().err
+
+
+# -- training on a suite: domain randomisation, a validation split, a held-out test suite ----------------------
+def _suite(name, seed, members):
+    return {
+        "name": name,
+        "seed": seed,
+        "base": "paper",
+        "duration": 0.3,
+        "transient": 0.1,
+        "members": [{"name": n, "overrides": o} for n, o in members],
+    }
+
+
+TRAIN_SUITE = _suite(
+    "tiny-train",
+    0,
+    [
+        ("paper", {}),
+        ("slow", {"env.omega": 3.0}),
+        ("payload", {"env.arm.payload": 0.2}),
+        ("noisy", {"env.qd_noise_std": 0.01}),
+    ],
+)
+TEST_SUITE = _suite(
+    "tiny-test",
+    1,
+    [
+        ("small", {"env.omega": 2.0, "env.circle_radius": 0.08, "env.circle_center": [0.3, 0.05]}),
+        ("large", {"env.omega": 1.5, "env.circle_radius": 0.17, "env.circle_center": [0.15, 0.22]}),
+    ],
+)
+
+
+def test_split_suite_is_seeded_disjoint_and_checked():
+    from eval.suites import load_suite
+    from eval.training.envs import split_suite
+
+    suite = load_suite(TRAIN_SUITE)
+    a, b = split_suite(suite, 2, 0), split_suite(suite, 2, 0)
+    assert (a.train, a.validation) == (b.train, b.validation)
+    assert len(a.validation) == 2 and set(a.train).isdisjoint(a.validation)
+    assert sorted(a.train + a.validation) == sorted(suite.names())
+    assert [m.name for m in a.members("validation")] == list(a.validation)
+    splits = {split_suite(suite, 1, s).validation for s in range(20)}
+    assert len(splits) > 1  # the split seed changes the split
+    for bad in (0, 4, 1.5, True):
+        with pytest.raises(ValueError, match="validation must be an integer from 1 to 3"):
+            split_suite(suite, bad)
+
+
+def test_suite_env_draws_a_member_per_episode_from_its_seed():
+    from eval.suites import load_suite
+    from eval.training.envs import SuiteResidualEnv
+
+    scens = [m.scenario for m in load_suite(TRAIN_SUITE).members]
+    residual = load_hyperparams("sac")["residual"]
+
+    def draws(seed):
+        env = SuiteResidualEnv(scens, "rfac", residual, None)
+        names = []
+        obs, info = env.reset(seed=seed)
+        names.append(info["scenario"])
+        for _ in range(11):
+            obs, info = env.reset()
+            names.append(info["scenario"])
+        step = env.step(np.zeros(2, dtype=np.float32))
+        assert step[4]["scenario"] == names[-1]
+        assert env.observation_space.contains(obs)
+        env.close()
+        return names
+
+    first = draws(5)
+    assert first == draws(5)  # the same seed gives the same episodes
+    assert first != draws(6)
+    assert set(first) == {s.name for s in scens}  # every member is drawn (12 episodes, 4 members)
+
+
+def test_train_on_a_suite_selects_on_validation_and_scores_on_the_test_suite(tmp_path):
+    from eval.harness import run_episode
+    from eval.suites import load_suite
+
+    out = tmp_path / "suite-run"
+    res = train(
+        "sac",
+        "rfac",
+        None,
+        60,
+        0,
+        out,
+        hyperparams=FAST,
+        eval_freq=30,
+        tensorboard=False,
+        suite=TRAIN_SUITE,
+        validation=2,
+        test_suite=TEST_SUITE,
+    )
+    cfg = json.loads((out / "config.json").read_text())
+    split = cfg["suite"]
+    assert split["name"] == "tiny-train" and len(split["validation"]) == 2 and len(split["train"]) == 2
+    assert cfg["base_kwargs"] == {} and cfg["status"] == "finished"
+    # the evaluations use the validation members only: before training the residual is zero, so the first
+    # evaluation is the base alone, averaged over the validation members with their own seeds
+    suite = load_suite(TRAIN_SUITE)
+    val = [suite.member(n) for n in split["validation"]]
+    alone = [run_episode("rfac", m.scenario, seed=m.seed, keep_trace=False).metrics["ee_rms_mm"] for m in val]
+    assert res.evaluations[0]["ee_rms_mm"] == pytest.approx(np.mean(alone), rel=1e-12)
+    # the test suite: every member, the agent file and the base alone; nothing from the test suite was trained on
+    test = json.loads((out / "test.json").read_text())
+    assert res.test is not None and test["suite"] == "tiny-test" and test["checkpoint"] == "best.zip"
+    pairs = {(r["policy"], r["member"]) for r in test["rows"]}
+    assert pairs == {(p, m) for p in ("sac+rfac", "rfac alone") for m in ("small", "large")}
+    tests = load_suite(TEST_SUITE)
+    for r in test["rows"]:
+        if r["policy"] == "rfac alone":
+            m = tests.member(r["member"])
+            ref = run_episode("rfac", m.scenario, seed=m.seed, keep_trace=False).metrics
+            assert r["ee_rms_mm"] == pytest.approx(ref["ee_rms_mm"], rel=1e-12)
+        else:
+            assert 0.0 <= r["residual_bound_fraction"] <= 1.0
+    assert "tiny-test" in (out / "test.md").read_text()
+    # a resumed finished run keeps its test result
+    again = train(out=out, resume=True, timesteps=60)
+    assert again.test == res.test
+
+
+def test_suite_run_refuses_bad_combinations_before_writing(tmp_path):
+    out = tmp_path / "x"
+    with pytest.raises(ValueError, match="not both"):
+        train("sac", "rfac", "paper", 60, 0, out, suite=TRAIN_SUITE, test_suite=TEST_SUITE)
+    overlapping = _suite("near", 2, [("paper-like", {"env.omega": 4.1})])
+    with pytest.raises(ValueError, match="overlap"):
+        train("sac", "rfac", None, 60, 0, out, suite=TRAIN_SUITE, test_suite=overlapping)
+    with pytest.raises(ValueError, match="validation must be an integer"):
+        train("sac", "rfac", None, 60, 0, out, suite=TRAIN_SUITE, test_suite=TEST_SUITE, validation=4)
+    with pytest.raises(ValueError, match="does not exist"):
+        train("sac", str(tmp_path / "missing.toml"), "paper", 60, 0, out)
+    assert not out.exists()
+
+
+def test_tuned_policy_file_as_base(tmp_path):
+    from eval.policy_files import write_tuned
+
+    f = write_tuned(tmp_path / "tuned-rfac.toml", "rfac", {"kp": 400.0, "kv": 40.0}, {"suite": "x"})
+    out = tmp_path / "run"
+    res = train("sac", str(f), SCEN, 60, 0, out, hyperparams=FAST, eval_freq=0, base_kwargs={"a": 50.0})
+    cfg = res.config
+    assert cfg["base"] == "rfac" and cfg["base_file"] == str(f)
+    assert {k: cfg["base_kwargs"][k] for k in ("kp", "kv", "a")} == {"kp": 400.0, "kv": 40.0, "a": 50.0}
+    assert np.allclose(np.reshape(load_agent(out / "last.zip").base.kp, -1), 400.0)  # the agent file keeps them
+
+
+def test_cli_train_on_a_suite(tmp_path, capsys):
+    from eval.cli import main
+
+    (tmp_path / "train.json").write_text(json.dumps(TRAIN_SUITE))
+    (tmp_path / "test.json").write_text(json.dumps(TEST_SUITE))
+    common = ["train", "--timesteps", "60", "--eval-freq", "30", "--no-tensorboard", "--no-progress"]
+    hp = ["--hp", "learning_starts=30", "--hp", "batch_size=32", "--hp", "buffer_size=2000"]
+    out = tmp_path / "run"
+    code = main(
+        [*common, *hp, "--suite", str(tmp_path / "train.json"), "--test-suite", str(tmp_path / "test.json")]
+        + ["--validation", "1", "--out", str(out)]
+    )
+    text = capsys.readouterr()
+    assert code == 0, text.err
+    assert "suite tiny-train (3 members; validation:" in text.out and "Test suite 'tiny-test'" in text.out
+    assert (out / "test.md").is_file() and (out / "base.toml").is_file()
+    assert main([*common, "--validation", "1", "--out", str(tmp_path / "x")]) == 2
+    assert "apply to training on a suite" in capsys.readouterr().err
+    bad = [*common, "--suite", str(tmp_path / "train.json"), "--scenario", "paper", "--out", str(tmp_path / "y")]
+    assert main(bad) == 2 and "not both" in capsys.readouterr().err

@@ -19,6 +19,14 @@ the agent learns the residual; ``--base none`` learns the whole action from scra
 ``trainer_state.json``      step and episode counters, evaluations, wall time, for ``--resume``
 ==========================  ===============================================================================
 
+``rfac-bench train --suite tune [--validation 2] [--test-suite test]`` trains on a suite instead of one scenario
+(:mod:`eval.suites`): every training episode runs on a member drawn at random from the training part of a seeded
+split (:func:`~.envs.split_suite`; domain randomisation), the periodic evaluations (and so ``best.zip``) use the
+held-out validation members, and at the end ``best.zip`` and the base alone are scored on every member of the test
+suite, which must be disjoint from the training suite (``test.json``, ``test.md``; the base is also written as the
+policy file ``base.toml``). ``--base FILE.toml`` takes a law at its tuned gains (a file of ``rfac-bench tune``).
+``rfac-bench residual-verdict`` (:mod:`.baselines`) puts such runs beside tuned baselines in one table.
+
 Periodic evaluation runs the *current* policy as a :class:`policies.hybrid.HybridAgent` through the benchmark harness
 (:func:`eval.harness.run_episode`) on a fresh env of the same scenario seeded ``eval_seed, eval_seed + 1, ...``
 (separate from the training env), before training (the base controller alone, since the residual starts at zero)
@@ -48,18 +56,23 @@ use instead.
 steps of the 1 kHz simulation.
 
 Modules (within the package each imports only modules listed before it; of the project's other modules only
-:mod:`eval.harness`, :mod:`eval.runs`, :mod:`eval.scenarios`, :mod:`policies` and :mod:`rfac_gym.io`, none of which
-imports :mod:`eval.training`; :mod:`.seeds` also uses :mod:`eval.sweep.engine` and :mod:`eval.metrics`):
+:mod:`eval.harness`, :mod:`eval.runs`, :mod:`eval.scenarios`, :mod:`eval.suites`, :mod:`eval.metrics`,
+:mod:`eval.policy_files`, :mod:`policies` and :mod:`rfac_gym.io`, none of which imports :mod:`eval.training`;
+:mod:`.seeds` also uses :mod:`eval.sweep.engine`):
 
 * :mod:`.hyperparams`: the TOML files, overrides and validation (:func:`load_hyperparams`), the step budget
   (:func:`~.hyperparams.check_budget`);
-* :mod:`.envs`: the residual training env from a scenario, the evaluation agent;
+* :mod:`.envs`: the residual training env from a scenario, the evaluation agent; a suite's split and the
+  domain-randomised training env (:class:`~.envs.SuiteResidualEnv`);
 * :mod:`.state`: :class:`~.state.RunState`, the bookkeeping of one run;
+* :mod:`.scoring`: policies scored member by member on a suite, the safety check, Markdown tables;
 * :mod:`.checkpoints`: ``last.zip``, ``best.zip``, replay buffer, ``trainer_state.json``, ``config.json``, resume;
-* :mod:`.evaluation`: harness evaluations and ``evaluations.csv``;
+* :mod:`.evaluation`: harness evaluations and ``evaluations.csv``; the test-suite score of a suite run;
 * :mod:`.callbacks`: the SB3 callbacks (per-episode logging, periodic evaluation);
 * :mod:`.runner`: :func:`train` and :class:`TrainResult`;
-* :mod:`.seeds`: :func:`~.seeds.train_seeds`, several seeds as tasks of the sweep engine, aggregated;
+* :mod:`.seeds`: :func:`~.seeds.train_seeds` / :func:`~.seeds.train_many`, several seeds (and configurations) as
+  tasks of the sweep engine, aggregated;
+* :mod:`.baselines`: :func:`~.baselines.residual_verdict`, learners against tuned baselines on held-out suites;
 * :mod:`.cli`: ``rfac-bench train`` (:func:`add_arguments`, :func:`run`).
 
 Heavy dependencies (torch, Stable-Baselines3) are imported only when a run starts. :func:`train` looks up the

@@ -35,8 +35,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--base",
         default=None,
-        metavar="|".join(BASES),
-        help="base controller (any controller name, or none = learn from scratch; default: rfac)",
+        metavar="|".join(BASES) + "|FILE.toml",
+        help="base controller (any controller name, a tuned policy file from rfac-bench tune, or none = learn from "
+        "scratch; default: rfac)",
     )
     parser.add_argument(
         "--base-arg",
@@ -47,6 +48,29 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="keyword of the base controller, e.g. --base-arg order=2 (repeatable; TOML values)",
     )
     parser.add_argument("--scenario", default=None, metavar="NAME|FILE", help="scenario (default: unmodeled)")
+    parser.add_argument(
+        "--suite",
+        default=None,
+        metavar="NAME|FILE",
+        help="train on a suite instead of one scenario (e.g. tune): a member drawn per episode, best.zip chosen on "
+        "--validation held-out members, the result scored on --test-suite (test.md)",
+    )
+    parser.add_argument(
+        "--validation",
+        type=int,
+        default=2,
+        metavar="K",
+        help="with --suite: members held out for checkpoint selection (default 2)",
+    )
+    parser.add_argument(
+        "--split-seed", type=int, default=0, metavar="S", help="with --suite: seed of the split (default 0)"
+    )
+    parser.add_argument(
+        "--test-suite",
+        default=None,
+        metavar="NAME|FILE",
+        help="with --suite: the held-out suite the result is scored on (default: test; must be disjoint)",
+    )
     parser.add_argument(
         "--set",
         dest="overrides",
@@ -170,6 +194,8 @@ def _plain_warnings() -> Iterator[None]:
 
 def run(args: argparse.Namespace) -> int:
     """Run ``rfac-bench train``; returns the exit code (0 done, 130 interrupted with the checkpoint saved)."""
+    if args.suite is None and (args.validation != 2 or args.split_seed != 0):
+        raise ValueError("--validation and --split-seed apply to training on a suite; give --suite")
     hp = _hyperparam_overrides(args)
     if args.seeds is not None:
         return _train_seeds(args, hp)
@@ -215,6 +241,10 @@ def _run_kwargs(args: argparse.Namespace, hp: dict[str, Any]) -> dict[str, Any]:
         hyperparams=hp or None,
         hyperparams_file=args.hyperparams,
         base_kwargs=_kv(args.base_args, "--base-arg") or None,
+        suite=args.suite,
+        validation=args.validation,
+        split_seed=args.split_seed,
+        test_suite=args.test_suite,
         eval_freq=args.eval_freq,
         eval_episodes=args.eval_episodes,
         eval_seed=args.eval_seed,
@@ -236,9 +266,14 @@ def _train(args: argparse.Namespace, hp: dict[str, Any]) -> Any:
 
 def _report(result: Any) -> int:
     cfg = result.config
+    where = (
+        f"suite {cfg['suite']['name']} ({len(cfg['suite']['train'])} members; validation: "
+        f"{', '.join(cfg['suite']['validation'])})"
+        if cfg.get("suite")
+        else f"scenario {cfg['scenario']['name']}"
+    )
     print(
-        f"{cfg['algo']} on base {cfg['base']}, scenario {cfg['scenario']['name']}: {result.num_timesteps} steps "
-        f"in {result.wall_s:.0f} s -> {result.out_dir}"
+        f"{cfg['algo']} on base {cfg['base']}, {where}: {result.num_timesteps} steps in {result.wall_s:.0f} s -> {result.out_dir}"
     )
     first = result.evaluations[0] if result.evaluations else None
     if first is not None and first["timesteps"] == 0:
@@ -256,6 +291,8 @@ def _report(result: Any) -> int:
             f"  best ({result.best['timesteps']} steps): ee_rms_mm = {result.best['ee_rms_mm']:.4f}   "
             f"{result.best_path}"
         )
+    if result.test is not None:
+        print((result.out_dir / "test.md").read_text(encoding="utf-8"), end="")
     if result.interrupted:
         print(
             f"interrupted: checkpoint saved to {result.last_path}; continue with "

@@ -2,28 +2,34 @@
 
 An evaluation runs the current model as a :class:`policies.hybrid.HybridAgent` through
 :func:`eval.harness.run_episode` on fresh envs of the run's scenario seeded ``eval_seed, eval_seed + 1, ...``
-(separate from the training env), averages the metrics in :data:`EVAL_KEYS` over the episodes, logs them as
+(separate from the training env) or, on a suite, on the validation members (:meth:`.state.RunState.eval_items`),
+averages the metrics in :data:`EVAL_KEYS` over the episodes, logs them as
 ``eval/*``, saves ``best.zip`` when the after-transient RMS Cartesian error (:data:`BEST_METRIC`) improves,
 then ``last.zip``, and rewrites ``evaluations.csv`` (one row per evaluation).
+
+A run on a suite ends with :func:`score_test`: the selected checkpoint and the base controller alone on every member
+of the held-out test suite (``test.json``, ``test.md``).
 """
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import io
+import json
 import math
 from typing import Any
 
 import numpy as np
 
-from rfac_gym.io import atomic_write_text
+from rfac_gym.io import atomic_write_text, to_jsonable
 
 from ..harness import run_episode
 from .checkpoints import save_checkpoint
-from .envs import agent_factory
+from .envs import agent_factory, base_kwargs_for
 from .state import RunState
 
-__all__ = ["EVAL_KEYS", "BEST_METRIC", "evaluate", "write_evaluations", "finite"]
+__all__ = ["EVAL_KEYS", "BEST_METRIC", "evaluate", "write_evaluations", "finite", "score_test"]
 
 #: Evaluation metrics logged (means over the evaluation episodes) and written to evaluations.csv.
 EVAL_KEYS: tuple[str, ...] = (
@@ -31,7 +37,9 @@ EVAL_KEYS: tuple[str, ...] = (
     "ee_rms_mm_total",
     "ee_max_mm",
     "phi_tilde_rms",
+    "current_chatter_a",
     "saturation_fraction",
+    "residual_bound_fraction",
     "diverged",
 )
 #: The metric that picks ``best.zip`` (lowest wins).
@@ -45,12 +53,19 @@ def finite(x: Any) -> bool:
 
 def evaluate(run: RunState, logger: Any = None) -> dict[str, Any]:
     """Evaluate the run's current model; record, checkpoint and return the row (see the module docstring)."""
-    ev = run.cfg["eval"]
-    factory = agent_factory(run.model, run.settings, run.label, run.base_kwargs)
     rows = []
-    for i in range(int(ev["episodes"])):
-        ep = run_episode(factory, run.scen, seed=int(ev["seed"]) + i, label=run.label, keep_trace=False)
-        rows.append(ep.metrics)
+    for scen, seed in run.eval_items():
+        made: list[Any] = []
+        factory = agent_factory(run.model, run.settings, run.label, base_kwargs_for(run.base, scen, run.base_kwargs))
+
+        def keep(env: Any, factory: Any = factory, made: list[Any] = made) -> Any:
+            made.append(factory(env))
+            return made[-1]
+
+        ep = run_episode(keep, scen, seed=seed, label=run.label, keep_trace=False)
+        metrics = dict(ep.metrics)
+        metrics["residual_bound_fraction"] = float(getattr(made[0], "residual_bound_fraction", math.nan))
+        rows.append(metrics)
     row: dict[str, Any] = {"timesteps": int(run.model.num_timesteps), "wall_s": round(run.wall_s(), 2)}
     for k in EVAL_KEYS:
         vals = [
@@ -93,3 +108,61 @@ def write_evaluations(run: RunState) -> None:
     for row in run.evaluations:
         w.writerow({k: row.get(k) for k in keys})
     atomic_write_text(run.out / "evaluations.csv", buf.getvalue())
+
+
+def score_test(run: RunState) -> dict[str, Any]:
+    """Score a suite run on its test suite and write ``test.json`` and ``test.md``; returns the ``test.json`` data.
+
+    The agent is ``best.zip`` (chosen on the validation members; ``last.zip`` if no evaluation improved), loaded
+    from its file as a user would (:func:`policies.hybrid.load_agent`). Beside it, the base controller alone with
+    the run's keywords (written as the tuned-policy file ``base.toml``; model-based laws get each member's nominal
+    model), unless the run learns from scratch. Every member runs one episode with its own seed
+    (:func:`.scoring.score_policies`); the summary is the mean over the members with its 95 % interval.
+    """
+    from ..policy_files import write_tuned
+    from .scoring import SCORE_METRICS, markdown_table, score_policies, summarise
+
+    assert run.test_suite is not None
+    best = run.out / "best.zip"
+    agent = best if best.is_file() else run.out / "last.zip"
+    saved = run.out / "test.json"
+    if saved.is_file():  # a finished run resumed again: its test is done (same steps, suite and checkpoint)
+        with contextlib.suppress(OSError, ValueError):
+            old = json.loads(saved.read_text(encoding="utf-8"))
+            if (old.get("timesteps"), old.get("digest"), old.get("checkpoint")) == (
+                int(run.model.num_timesteps),
+                run.test_suite.digest(),
+                agent.name,
+            ):
+                return dict(old)
+    policies: dict[str, Any] = {run.label: str(agent)}
+    if run.base != "none":
+        base_file = write_tuned(
+            run.out / "base.toml",
+            run.base,
+            {k: v for k, v in run.base_kwargs.items() if k != "model"},
+            {"source": run.cfg.get("base_file") or "base_kwargs of this training run"},
+        )
+        policies[f"{run.base} alone"] = str(base_file)
+    rows = score_policies(policies, run.test_suite)
+    summary = summarise(rows)
+    data = {
+        "suite": run.test_suite.name,
+        "digest": run.test_suite.digest(),
+        "checkpoint": agent.name,
+        "timesteps": int(run.model.num_timesteps),
+        "metrics": list(SCORE_METRICS),
+        "rows": rows,
+        "summary": summary,
+    }
+    data = to_jsonable(data)  # as test.json holds it (a resumed run returns the file)
+    atomic_write_text(run.out / "test.json", json.dumps(data, indent=1) + "\n")
+    text = (
+        f"Test suite {run.test_suite.name!r} ({len(run.test_suite.members)} members, held out from training and "
+        f"checkpoint selection): `{agent.name}` after {data['timesteps']} steps; mean over the members (95 % "
+        "Student-t interval).\n\n" + markdown_table(summary)
+    )
+    atomic_write_text(run.out / "test.md", text)
+    if run.verbose:
+        print(text, flush=True)
+    return data

@@ -37,8 +37,8 @@ from ..scenarios import Scenario, load_scenario
 from .callbacks import make_callbacks as _callbacks
 from .checkpoints import clean, save_checkpoint, write_config
 from .checkpoints import resume as resume_run
-from .envs import base_kwargs_for, make_residual_env
-from .evaluation import BEST_METRIC, evaluate, finite
+from .envs import SuiteResidualEnv, SuiteSplit, base_kwargs_for, make_residual_env, split_suite
+from .evaluation import BEST_METRIC, evaluate, finite, score_test
 from .hyperparams import ALGOS, check_budget, hyperparams_path, load_hyperparams
 from .hyperparams import action_noise as _action_noise
 from .state import RunState
@@ -62,6 +62,8 @@ class TrainResult:
         wall_s: wall time of training in total [s] (over resumes).
         interrupted: True if stopped by Ctrl-C / SIGTERM (the checkpoint is saved; resume to continue).
         evaluations: one dict per evaluation (``timesteps``, ``wall_s`` and the metrics).
+        test: on a suite, the scores on the test suite (the content of ``test.json``, :func:`.evaluation.score_test`);
+            None for a single-scenario run or an interrupted one.
     """
 
     out_dir: Path
@@ -72,6 +74,7 @@ class TrainResult:
     wall_s: float
     interrupted: bool
     evaluations: list[dict[str, Any]] = field(default_factory=list)
+    test: dict[str, Any] | None = None
 
     @property
     def best(self) -> dict[str, Any] | None:
@@ -106,14 +109,19 @@ def train(
     verbose: int = 0,
     device: str = "cpu",
     callbacks: Sequence[Any] = (),
+    suite: Any = None,
+    validation: int = 2,
+    split_seed: int = 0,
+    test_suite: Any = None,
 ) -> TrainResult:
     """Train a residual (or from-scratch) agent and save it; :mod:`eval.training` lists the files written.
 
     Args:
         algo: ``"sac"`` (default), ``"td3"`` or ``"ppo"``.
-        base: base controller name (``"rfac"`` default, ``"ctc"``, ``"pd"``, any of ``policies.NAMES``) or ``"none"``
-            (learn the whole action: the from-scratch baseline). Model-based bases get the scenario's nominal model
-            unless ``base_kwargs`` has ``model``.
+        base: base controller name (``"rfac"`` default, ``"ctc"``, ``"pd"``, any of ``policies.NAMES``), a tuned
+            policy file (``*.toml`` written by ``rfac-bench tune``: its law and keywords, under ``base_kwargs``) or
+            ``"none"`` (learn the whole action: the from-scratch baseline). Model-based bases get the scenario's
+            nominal model unless ``base_kwargs`` has ``model``.
         scenario: a scenario name, file, dict or :class:`~eval.scenarios.Scenario` (default ``"unmodeled"``).
         timesteps: total training env steps (residual decisions); with ``resume`` the new total. Exactly this
             many are trained: PPO's rollout ``n_steps`` (SAC/TD3's ``train_freq`` steps) must divide the steps
@@ -133,6 +141,16 @@ def train(
         verbose: 1 prints SB3's log tables and the evaluations.
         device: torch device (default ``"cpu"``).
         callbacks: extra SB3 callbacks.
+        suite: train on a suite instead of one scenario (a name, file, dict or :class:`eval.suites.Suite`;
+            ``scenario`` and ``scenario_overrides`` must then be None): every training episode runs on a member
+            drawn at random from the training part of the split (:func:`~.envs.split_suite`), the periodic
+            evaluations (and so ``best.zip``) use the ``validation`` held-out members, and at the end ``best.zip``
+            (``last.zip`` without one) and the base alone are scored on every member of ``test_suite``
+            (``test.json``, ``test.md``; :mod:`.scoring`).
+        validation: members held out of ``suite`` for checkpoint selection (1 .. members - 1).
+        split_seed: seed of the split (the same for every training seed, so seeds share one split).
+        test_suite: the suite the reported numbers come from (default ``"test"``); it must be disjoint from
+            ``suite`` (:func:`eval.suites.check_disjoint`).
 
     Returns:
         :class:`TrainResult` (also when interrupted: ``interrupted=True``, the checkpoint saved).
@@ -142,8 +160,9 @@ def train(
             written): unknown algorithm or base; a hyperparameter unknown, of the wrong type or out of range (the
             message names the key); a step budget that is not a whole number of PPO rollouts or SAC/TD3
             collection rounds; a run folder that already holds a run without ``resume``; ``resume`` with
-            conflicting settings or nothing to resume. :class:`eval.runs.RunFolderError` (a ValueError): the run
-            folder is not a folder, not writable, or in use by another process.
+            conflicting settings or nothing to resume; a suite with ``scenario`` or overrides, a bad ``validation``,
+            a test suite that overlaps the training suite. :class:`eval.runs.RunFolderError` (a ValueError): the
+            run folder is not a folder, not writable, or in use by another process.
 
     Warns:
         UserWarning: SAC/TD3 with ``learning_starts >= timesteps`` (the agent would never learn), or a
@@ -165,13 +184,21 @@ def train(
         _require_checkpoint(out)
         with lock_output_dir(out):  # read the saved run only once no other process writes it
             cfg, scen, done = _resumed_config(
-                out, algo, base, scenario, timesteps, seed, bool(hyperparams or scenario_overrides or base_kwargs)
+                out,
+                algo,
+                base,
+                scenario,
+                timesteps,
+                seed,
+                bool(hyperparams or scenario_overrides or base_kwargs or suite is not None or test_suite is not None),
             )
-            run = RunState(cfg, scen, out, device, verbose)
+            split, tests = _saved_split(cfg)
+            run = RunState(cfg, scen, out, device, verbose, split, tests)
             _warn_settings(run, done)
             built = _build(run)
             with contextlib.closing(built[1]):
                 return _run_training(run, built, True, progress_bar, tensorboard, extra)
+    split, tests = _new_split(suite, validation, split_seed, test_suite, scenario, scenario_overrides)
     cfg, scen = _new_config(
         out,
         algo,
@@ -187,8 +214,10 @@ def train(
         eval_episodes,
         eval_seed,
         device,
+        split,
+        tests,
     )
-    run = RunState(cfg, scen, out, device, verbose)
+    run = RunState(cfg, scen, out, device, verbose, split, tests)
     _warn_settings(run, 0)
     built = _build(run)  # before the folder is created: a setting that cannot be built leaves nothing behind
     with contextlib.ExitStack() as stack:
@@ -229,6 +258,49 @@ def _warn_settings(run: RunState, done: int) -> None:
             RuntimeWarning,
             stacklevel=3,
         )
+
+
+def _new_split(
+    suite: Any,
+    validation: int,
+    split_seed: int,
+    test_suite: Any,
+    scenario: Any,
+    scenario_overrides: Any,
+) -> tuple[SuiteSplit | None, Any]:
+    """The split of a new suite run and its test suite (None, None for a single-scenario run), all checked."""
+    if suite is None:
+        if test_suite is not None:
+            raise ValueError("test_suite (--test-suite) applies to training on a suite; give suite (--suite) too")
+        return None, None
+    if scenario is not None or scenario_overrides:
+        raise ValueError(
+            "give a scenario (--scenario, --set) or a suite (--suite), not both: on a suite every episode runs on "
+            "one of its members"
+        )
+    from ..suites import check_disjoint, load_suite
+
+    train_suite = load_suite(suite)
+    tests = load_suite("test" if test_suite is None else test_suite)
+    check_disjoint(train_suite, tests)
+    return split_suite(train_suite, validation, split_seed), tests
+
+
+def _saved_split(cfg: Mapping[str, Any]) -> tuple[SuiteSplit | None, Any]:
+    """The split and test suite of a saved suite run, rebuilt from ``config.json`` (same members, checked)."""
+    saved = cfg.get("suite")
+    if not saved:
+        return None, None
+    from ..suites import load_suite
+
+    train_suite, tests = load_suite(saved["spec"]), load_suite(saved["test"]["spec"])
+    for s, digest in ((train_suite, saved["digest"]), (tests, saved["test"]["digest"])):
+        if s.digest() != digest:
+            raise ValueError(
+                f"--resume: suite {s.name!r} rebuilt from config.json has digest {s.digest()}, not the saved {digest}"
+            )
+    split = SuiteSplit(train_suite, tuple(saved["train"]), tuple(saved["validation"]), int(saved["split_seed"]))
+    return split, tests
 
 
 def _resumed_config(
@@ -275,12 +347,23 @@ def _new_config(
     eval_episodes: int,
     eval_seed: int,
     device: str,
+    split: SuiteSplit | None = None,
+    tests: Any = None,
 ) -> tuple[dict[str, Any], Scenario]:
     """The resolved and checked configuration of a new run in ``out`` (``config.json``, status ``"created"``)."""
     _refuse_existing_run(out)
     algo = algo or "sac"
     base = base or "rfac"
     seed = 0 if seed is None else seed
+    base_file = None
+    from ..policy_files import is_tuned_file, load_tuned
+
+    if str(base).endswith(".toml") and not is_tuned_file(base):
+        raise ValueError(f"base: tuned policy file {str(base)!r} does not exist")
+    if is_tuned_file(base):
+        base_file = str(base)
+        law, tuned = load_tuned(base)
+        base, base_kwargs = law, {**tuned, **dict(base_kwargs or {})}
     if algo not in ALGOS:
         raise ValueError(f"unknown algorithm {algo!r}; valid: {', '.join(ALGOS)}")
     import policies
@@ -289,9 +372,14 @@ def _new_config(
         raise ValueError(f"unknown base controller {base!r}; valid: none, {', '.join(policies.NAMES)}")
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
         raise ValueError(f"seed must be an integer >= 0, got {seed!r}")
-    spec = "unmodeled" if scenario is None else scenario
-    scen = load_scenario(spec, scenario_overrides) if scenario_overrides or not isinstance(spec, Scenario) else spec
-    hp = load_hyperparams(algo, scen.name, hyperparams, hyperparams_file)
+    if split is not None:
+        spec: Any = None
+        scen = split.members("train")[0].scenario
+        hp = load_hyperparams(algo, split.suite.name, hyperparams, hyperparams_file)
+    else:
+        spec = "unmodeled" if scenario is None else scenario
+        scen = load_scenario(spec, scenario_overrides) if scenario_overrides or not isinstance(spec, Scenario) else spec
+        hp = load_hyperparams(algo, scen.name, hyperparams, hyperparams_file)
     check_budget(algo, hp["model"], int(timesteps))
     residual = hp["scratch"] if base == "none" else hp["residual"]
     cfg = {
@@ -307,7 +395,20 @@ def _new_config(
         "hyperparams": hp,
         "hyperparams_file": str(hyperparams_file or hyperparams_path(algo)),
         "residual": residual,
-        "base_kwargs": base_kwargs_for(base, scen, base_kwargs),
+        "base_file": base_file,
+        # on a suite every member gets its own nominal model (model-based bases), so none is stored
+        "base_kwargs": dict(base_kwargs or {}) if split is not None else base_kwargs_for(base, scen, base_kwargs),
+        "suite": None
+        if split is None
+        else {
+            "name": split.suite.name,
+            "spec": split.suite.to_dict(),
+            "digest": split.suite.digest(),
+            "train": list(split.train),
+            "validation": list(split.validation),
+            "split_seed": split.seed,
+            "test": {"name": tests.name, "spec": tests.to_dict(), "digest": tests.digest()},
+        },
         "env_kwargs": scen.env_kwargs(),
         "eval": {"freq": int(eval_freq), "episodes": int(eval_episodes), "seed": int(eval_seed)},
         "device": device,
@@ -329,7 +430,10 @@ def _build(run: RunState) -> tuple[Any, Any, Any]:
     cfg = run.cfg
     section = "scratch" if cfg["base"] == "none" else "residual"
     try:
-        renv = make_residual_env(run.scen, run.base, run.residual_kwargs, run.base_kwargs)
+        if run.split is None:
+            renv = make_residual_env(run.scen, run.base, run.residual_kwargs, run.base_kwargs)
+        else:
+            renv = SuiteResidualEnv(run.train_scenarios(), run.base, run.residual_kwargs, run.base_kwargs)
     except (TypeError, ValueError) as exc:
         raise ValueError(f"hyperparameters [{section}] (ResidualEnv keywords) or --base-arg: {exc}") from exc
     run.settings = renv.settings()
@@ -379,6 +483,7 @@ def _run_training(
     remaining = int(cfg["timesteps"]) - int(model.num_timesteps)
     run.t_start = time.perf_counter()
     interrupted = False
+    test: dict[str, Any] | None = None
     callbacks = _callbacks(run, int(cfg["eval"]["freq"])) + extra_callbacks
     try:
         with _sigterm_as_interrupt():
@@ -393,6 +498,9 @@ def _run_training(
             done_evals = [r["timesteps"] for r in run.evaluations]
             if not done_evals or max(done_evals) < model.num_timesteps:
                 evaluate(run, model.logger)
+            if run.split is not None and model.num_timesteps >= int(cfg["timesteps"]):
+                save_checkpoint(run, "last")  # the test scores the saved files
+                test = score_test(run)
     except KeyboardInterrupt:
         interrupted = True
     finally:
@@ -418,6 +526,7 @@ def _run_training(
         wall_s=run.wall_s(),
         interrupted=interrupted,
         evaluations=list(run.evaluations),
+        test=test,
     )
 
 

@@ -4,7 +4,7 @@
 ``out/seed-<s>`` (locked, resumable, as a single run), as tasks of :class:`eval.sweep.engine.Runner`: embedded Ray
 by default, an existing cluster with ``address``, a local process pool or in-process. A seed whose worker dies is
 retried by Ray (its run folder resumes from its last checkpoint). When every seed is done the final and best
-evaluations are aggregated over the seeds (mean and 95 % Student-t interval, :func:`eval.metrics.mean_interval`)
+evaluations (and, for runs on a suite, the test-suite means) are aggregated over the seeds (mean and 95 % Student-t interval, :func:`eval.metrics.mean_interval`)
 into ``out/seeds.json`` and ``out/seeds.md``.
 """
 
@@ -19,10 +19,18 @@ from typing import Any
 
 from rfac_gym.io import atomic_write_text, to_jsonable
 
-__all__ = ["train_seeds", "SEED_METRICS", "seed_task"]
+__all__ = ["train_seeds", "train_many", "SEED_METRICS", "SEED_ROWS", "seed_task"]
 
 #: Evaluation metrics aggregated over the seeds (after-transient RMS and max error, chatter, saturation).
-SEED_METRICS: tuple[str, ...] = ("ee_rms_mm", "ee_max_mm", "current_chatter_a", "saturation_fraction")
+SEED_METRICS: tuple[str, ...] = (
+    "ee_rms_mm",
+    "ee_max_mm",
+    "current_chatter_a",
+    "saturation_fraction",
+    "residual_bound_fraction",
+)
+#: The rows of the aggregate: the final and the best periodic evaluation, and (suite runs) the test suite.
+SEED_ROWS: tuple[str, ...] = ("last", "best", "test")
 
 
 def seed_task(payload: Mapping[str, Any]) -> list[dict[str, Any]]:
@@ -46,7 +54,10 @@ def seed_task(payload: Mapping[str, Any]) -> list[dict[str, Any]]:
             else:
                 res = train(seed=seed, out=payload["out"], **kwargs)
         row.update(num_timesteps=res.num_timesteps, wall_s=res.wall_s, interrupted=res.interrupted)
-        for which, ev in (("last", res.last), ("best", res.best)):
+        test = None
+        if res.test is not None:
+            test = {m: v["mean"] for m, v in res.test["summary"][res.config["algo"] + "+" + res.config["base"]].items()}
+        for which, ev in (("last", res.last), ("best", res.best), ("test", test)):
             for m in SEED_METRICS:
                 row[f"{which}.{m}"] = math.nan if ev is None else float(ev.get(m, math.nan))
     except KeyboardInterrupt:
@@ -75,39 +86,59 @@ def train_seeds(
 
     Returns:
         The content of ``seeds.json``: the per-seed rows and, per metric, ``mean``, ``low``, ``high`` over the seeds
-        of the final (``last.*``) and best (``best.*``) evaluation.
+        of the final (``last.*``), best (``best.*``) and test-suite (``test.*``, suite runs) evaluations.
 
     Raises:
         ValueError: no seeds, repeated or negative seeds, ``seed``/``out``/``resume`` in ``train_kwargs``, a bad
             engine or address.
     """
-    from ..metrics import mean_interval
+    return train_many({"": train_kwargs}, seeds, out, jobs=jobs, address=address, engine=engine)[""]
+
+
+def train_many(
+    configs: Mapping[str, Mapping[str, Any]],
+    seeds: Sequence[int],
+    out: str | os.PathLike[str],
+    *,
+    jobs: int | None = None,
+    address: str | None = None,
+    engine: str | None = None,
+) -> dict[str, dict[str, Any]]:
+    """Train several configurations for every seed, all as tasks of one engine start, and aggregate each.
+
+    ``configs`` maps a name to the keywords of :func:`~eval.training.runner.train`; configuration ``NAME`` trains
+    into ``out/NAME/seed-<s>`` and writes ``out/NAME/seeds.json`` and ``seeds.md`` (the name ``""``: into ``out``
+    itself, as :func:`train_seeds`). Returns ``{name: seeds.json content}``.
+    """
     from ..sweep.engine import Chunk, Runner, check_address, choose_engine
 
     s_list = [int(s) for s in seeds]
     if not s_list or len(set(s_list)) != len(s_list) or min(s_list) < 0:
         raise ValueError(f"seeds must be distinct integers >= 0, at least one; got {list(seeds)!r}")
-    bad = sorted(set(train_kwargs) & {"seed", "out", "resume"})
-    if bad:
-        raise ValueError(f"train_seeds sets {bad} itself (one folder per seed, resumed when it holds a run)")
+    for kwargs in configs.values():
+        bad = sorted(set(kwargs) & {"seed", "out", "resume"})
+        if bad:
+            raise ValueError(f"train_seeds sets {bad} itself (one folder per seed, resumed when it holds a run)")
     if address is not None:
         check_address(address)
     eng = choose_engine(engine, address, jobs)
-    folder = Path(out)
-    folder.mkdir(parents=True, exist_ok=True)
-    chunks = [
-        Chunk(f"seed-{s}", (str(s),), {"seed": s, "out": str(folder / f"seed-{s}"), "kwargs": dict(train_kwargs)})
-        for s in s_list
-    ]
-    rows: dict[int, dict[str, Any]] = {}
-    failures: list[str] = []
+    folders = {name: Path(out) / name if name else Path(out) for name in configs}
+    chunks = []
+    for name, kwargs in configs.items():
+        folders[name].mkdir(parents=True, exist_ok=True)
+        for s in s_list:
+            payload = {"seed": s, "out": str(folders[name] / f"seed-{s}"), "kwargs": dict(kwargs)}
+            chunks.append(Chunk(f"{name}/seed-{s}" if name else f"seed-{s}", (f"{name}/{s}",), payload))
+    rows: dict[str, dict[int, dict[str, Any]]] = {name: {} for name in configs}
+    failures: dict[str, list[str]] = {name: [] for name in configs}
+    owner = {ch.id: name for ch, name in zip(chunks, [n for n in configs for _ in s_list], strict=True)}
 
     def on_rows(ch: Chunk, got: list[dict[str, Any]]) -> None:
         for r in got:
-            rows[int(r["seed"])] = r
+            rows[owner[ch.id]][int(r["seed"])] = r
 
     def on_fail(ch: Chunk, text: str) -> None:
-        failures.append(f"{ch.id}: {text}")
+        failures[owner[ch.id]].append(f"{ch.id}: {text}")
 
     runner = Runner(eng, jobs, address)
     try:
@@ -115,9 +146,23 @@ def train_seeds(
         runner.run(seed_task, chunks, on_rows, on_fail)
     finally:
         runner.stop()
-    ordered = [rows[s] for s in s_list if s in rows]
+    result = {}
+    for name, kwargs in configs.items():
+        info = _aggregate(s_list, eng, [rows[name][s] for s in s_list if s in rows[name]], failures[name], kwargs)
+        atomic_write_text(folders[name] / "seeds.json", json.dumps(to_jsonable(info), indent=1) + "\n")
+        atomic_write_text(folders[name] / "seeds.md", _markdown(info))
+        result[name] = info
+    return result
+
+
+def _aggregate(
+    seeds: list[int], engine: str, ordered: list[dict[str, Any]], failures: list[str], kwargs: Mapping[str, Any]
+) -> dict[str, Any]:
+    """The ``seeds.json`` content: the per-seed rows and the mean and 95 % interval of every metric over them."""
+    from ..metrics import mean_interval
+
     agg: dict[str, Any] = {}
-    for which in ("last", "best"):
+    for which in SEED_ROWS:
         for m in SEED_METRICS:
             vals = [float(r.get(f"{which}.{m}", math.nan)) for r in ordered if not r.get("error")]
             mean, ci, _ = mean_interval(vals)
@@ -127,17 +172,14 @@ def train_seeds(
                 "high": ci[1] if ci else math.nan,
                 "n": sum(1 for v in vals if math.isfinite(v)),
             }
-    info = {
-        "seeds": s_list,
-        "engine": eng,
+    return {
+        "seeds": seeds,
+        "engine": engine,
         "rows": ordered,
         "aggregate": agg,
         "failures": failures,
-        "train": {k: v for k, v in train_kwargs.items() if isinstance(v, (str, int, float, bool, type(None)))},
+        "train": {k: v for k, v in kwargs.items() if isinstance(v, (str, int, float, bool, type(None)))},
     }
-    atomic_write_text(folder / "seeds.json", json.dumps(to_jsonable(info), indent=1) + "\n")
-    atomic_write_text(folder / "seeds.md", _markdown(info))
-    return info
 
 
 def _markdown(info: Mapping[str, Any]) -> str:
@@ -148,7 +190,9 @@ def _markdown(info: Mapping[str, Any]) -> str:
         "| evaluation | " + " | ".join(SEED_METRICS) + " |",
         "|---|" + "---:|" * len(SEED_METRICS),
     ]
-    for which in ("last", "best"):
+    for which in SEED_ROWS:
+        if not info["aggregate"][f"{which}.ee_rms_mm"]["n"]:
+            continue
         cells = []
         for m in SEED_METRICS:
             a = info["aggregate"][f"{which}.{m}"]

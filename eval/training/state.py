@@ -2,7 +2,8 @@
 
 :class:`RunState` is plain data plus the wall clock: the resolved configuration (``config.json``), the scenario,
 the run folder, the SB3 model and the residual wrapper's settings once built, the evaluations so far and the best
-value. Everything that acts on a run (:mod:`.checkpoints`, :mod:`.evaluation`, :mod:`.callbacks`,
+value. A run on a suite also holds its split (:class:`~.envs.SuiteSplit`) and the test suite; ``scen`` is then the
+first training member (its transient and name stand for the run's). Everything that acts on a run (:mod:`.checkpoints`, :mod:`.evaluation`, :mod:`.callbacks`,
 :mod:`.runner`) takes one.
 """
 
@@ -14,6 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from ..scenarios import Scenario
+from .envs import SuiteSplit
 
 __all__ = ["RunState"]
 
@@ -21,8 +23,18 @@ __all__ = ["RunState"]
 class RunState:
     """The configuration, paths, model and bookkeeping of one run (fresh or resumed)."""
 
-    def __init__(self, cfg: dict[str, Any], scen: Scenario, out: Path, device: str, verbose: int) -> None:
+    def __init__(
+        self,
+        cfg: dict[str, Any],
+        scen: Scenario,
+        out: Path,
+        device: str,
+        verbose: int,
+        split: SuiteSplit | None = None,
+        test_suite: Any = None,
+    ) -> None:
         self.cfg, self.scen, self.out, self.device, self.verbose = cfg, scen, out, device, verbose
+        self.split, self.test_suite = split, test_suite
         self.algo: str = cfg["algo"]
         self.base: str = cfg["base"]
         self.residual_kwargs: dict[str, Any] = dict(cfg["residual"])
@@ -33,6 +45,20 @@ class RunState:
         self.t_start = time.perf_counter()
         self.model: Any = None
         self.settings: dict[str, Any] = {}  # ResidualEnv.settings() of the training env
+
+    def train_scenarios(self) -> list[Scenario]:
+        """The scenarios trained on: the run's scenario, or the training members of the suite."""
+        return [self.scen] if self.split is None else [m.scenario for m in self.split.members("train")]
+
+    def eval_items(self) -> list[tuple[Scenario, int]]:
+        """``(scenario, env seed)`` of every evaluation episode: ``eval.episodes`` episodes of the run's scenario
+        seeded ``eval.seed, eval.seed + 1, ...``; on a suite, ``eval.episodes`` per validation member seeded from
+        the member's own seed."""
+        ev = self.cfg["eval"]
+        k = int(ev["episodes"])
+        if self.split is None:
+            return [(self.scen, int(ev["seed"]) + i) for i in range(k)]
+        return [(m.scenario, int(m.seed) + i) for m in self.split.members("validation") for i in range(k)]
 
     @property
     def label(self) -> str:
