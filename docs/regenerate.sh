@@ -5,6 +5,8 @@
 #     bash docs/regenerate.sh                 # runs into runs/ (git-ignored)
 #     RUNS=/tmp/docruns bash docs/regenerate.sh
 #     PARTS="compare perf" bash docs/regenerate.sh    # only some parts: compare perf soak identification sweeps verdict
+#     PARTS=residual bash docs/regenerate.sh          # not by default (about 1 hour): residual RL against the tuned
+#                                                     # baselines; needs $RUNS/tune from the verdict part
 #
 # The sweeps part needs the sweep extra (pip install -e ".[sweep]", included in ".[test]").
 #
@@ -72,4 +74,10 @@ if has verdict; then
     run $BENCH verdict --tuned "$RUNS/tune" --suite test --out "$RUNS/verdict" --jobs 2 --no-progress
     cp "$RUNS/verdict/pareto-chatter.png" "$RUNS/verdict/pareto-peak.png" docs/img/
     $BENCH report "$RUNS/tune" "$RUNS/verdict" --docs docs
+fi
+if has residual; then
+    if [ -e "$RUNS/residual-verdict" ]; then echo "regenerate: $RUNS/residual-verdict exists; remove it or set RUNS" >&2; exit 2; fi
+    if [ ! -f "$RUNS/tune/tune.json" ]; then echo "regenerate: the residual part needs $RUNS/tune (PARTS=verdict)" >&2; exit 2; fi
+    run $BENCH residual-verdict --tuned "$RUNS/tune" --out "$RUNS/residual-verdict" --timesteps 50000 --jobs 2
+    $BENCH report "$RUNS/residual-verdict" --docs docs/residual-rl.md
 fi

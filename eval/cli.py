@@ -943,15 +943,12 @@ def _residual_verdict_arguments(p: argparse.ArgumentParser) -> None:
 
 def run_residual_verdict(args: argparse.Namespace) -> int:
     """``rfac-bench residual-verdict``: :func:`eval.training.baselines.residual_verdict`."""
-    from .scenarios import parse_override
     from .training.baselines import residual_verdict
+    from .training.cli import hp_items
 
     if args.jobs is not None and args.jobs < 1:
         raise UsageError(f"--jobs must be an integer >= 1, got {args.jobs}")
-    hp = {}
-    for item in args.hp:
-        keys, value = parse_override(item)
-        hp[".".join(keys)] = value
+    hp = hp_items(args.hp)
     res = residual_verdict(
         args.tuned,
         args.out,

@@ -60,8 +60,8 @@ filter integrates ``r_eff``). Both are off by default (the composition is then u
     current limit (``|action_j| >= 1 - 1e-6``; the base's action with the reference injection, the composed
     clipped action with the output injection), ``r_eff_j = 0`` at this control step: the offset filter gets no
     input (``delta`` decays with the base's own gains instead of winding up), resp. nothing is added to the
-    output. The first control step of an episode applies the residual normally. Without a base the residual is the
-    whole command, so the guard then zeroes it for one step after every saturated step.
+    output. The first control step of an episode applies the residual normally. It needs a base controller
+    (without one the residual is the whole command, and zeroing it would switch the motors off: ``ValueError``).
 ``error_guard=E`` [rad]
     Fade the residual by ``g = clip(2 - max_j |e_j| / E, 0, 1)`` with ``e = q - q_d`` the joint error to the
     true reference (from the env observation): the full residual while the error is below ``E``, none at ``2 E``
@@ -286,6 +286,11 @@ class ResidualComposer:
             raise ValueError("the 'offset' feature exists only with injection='reference'")
         self.features = feats
         self.saturation_guard, self.error_guard = _check_guards(saturation_guard, error_guard)
+        if self.saturation_guard and base is None:
+            raise ValueError(
+                "saturation_guard=True needs a base controller: without one the residual is the whole command, and "
+                "the guard would switch the motors off for a step after every saturated step"
+            )
         self.feature_dim = int(sum(FEATURE_SIZES[f] for f in feats))
         kp = filter_kp if filter_kp is not None else getattr(base, "kp", None)
         kv = filter_kv if filter_kv is not None else getattr(base, "kv", None)

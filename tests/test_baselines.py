@@ -55,21 +55,20 @@ def test_residual_verdict_end_to_end_on_tiny_suites(tmp_path):
     tuned = _tuned(tmp_path)
     assert best_tuned_law(tuned)[0] == "pd"
     out = tmp_path / "verdict"
+    kw = dict(
+        suite=TRAIN,
+        test_suite=TEST,
+        limits_suite=LIMITS,
+        seeds=[0, 1],
+        timesteps=60,
+        validation=1,
+        hyperparams=FAST,
+        eval_freq=30,
+        engine="serial",
+    )
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        res = residual_verdict(
-            tuned,
-            out,
-            suite=TRAIN,
-            test_suite=TEST,
-            limits_suite=LIMITS,
-            seeds=[0, 1],
-            timesteps=60,
-            validation=1,
-            hyperparams=FAST,
-            eval_freq=30,
-            engine="serial",
-        )
+        res = residual_verdict(tuned, out, **kw)
     data = json.loads((out / "verdict.json").read_text())
     assert data["schema"] == "rfac-bench-residual-verdict/1" and res.data == data
     assert set(data["baselines"]) == {"rfac (paper gains)", "rfac (tuned)", "ctc oracle (tuned)", "best tuned: pd"}
@@ -107,19 +106,7 @@ def test_residual_verdict_end_to_end_on_tiny_suites(tmp_path):
     # repeating the command resumes every run: nothing is trained again and the numbers are the same
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        again = residual_verdict(
-            tuned,
-            out,
-            suite=TRAIN,
-            test_suite=TEST,
-            limits_suite=LIMITS,
-            seeds=[0, 1],
-            timesteps=60,
-            validation=1,
-            hyperparams=FAST,
-            eval_freq=30,
-            engine="serial",
-        )
+        again = residual_verdict(tuned, out, **kw)
     assert again.data["learners"]["hybrid"]["seeds"][0]["ee_rms_mm"] == per_seed[0]
 
 
@@ -138,3 +125,16 @@ def test_residual_verdict_refuses_bad_input_before_training(tmp_path):
     with pytest.raises(ValueError, match="unknown learner"):
         residual_verdict(tuned, out, learners=["hybrid", "magic"], **kw)
     assert not (out / "runs").exists()
+
+
+def test_cli_residual_verdict_bad_input_exits_2(tmp_path, capsys):
+    from eval.cli import main
+
+    assert main(["residual-verdict", "--tuned", str(tmp_path / "nowhere"), "--out", str(tmp_path / "v")]) == 2
+    assert "tune.json" in capsys.readouterr().err
+    tuned = _tuned(tmp_path)
+    args = ["residual-verdict", "--tuned", str(tuned), "--out", str(tmp_path / "v"), "--hp", "nope=1"]
+    assert main([*args, "--jobs", "0"]) == 2 and "--jobs must be" in capsys.readouterr().err
+    assert main(args) == 2  # the shipped suites, but tune.json was tuned on another suite
+    assert "tuned on another suite" in capsys.readouterr().err
+    assert not (tmp_path / "v" / "runs").exists()

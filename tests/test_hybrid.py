@@ -510,8 +510,9 @@ def test_guards_off_by_default_and_passed_through():
 @pytest.mark.parametrize("base", ["rfac", "none"])
 def test_hybrid_with_guards_reproduces_the_training_wrapper(base):
     """Guards on: the agent still takes exactly the wrapper's actions (same composer, same settings)."""
-    kw = {"saturation_guard": True, "error_guard": 0.05}
-    kw.update({} if base == "rfac" else {"units": "current", "scale": 1.0})
+    kw: dict = {"saturation_guard": True, "error_guard": 0.05}
+    if base == "none":  # no saturation guard without a base (it would zero the whole command)
+        kw = {"error_guard": 0.05, "units": "current", "scale": 1.0}
     model = _Constant([0.7, -0.4])
     renv = residual_env(base if base == "rfac" else None, **kw)
     obs, _ = renv.reset(seed=5)

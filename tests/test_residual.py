@@ -388,6 +388,8 @@ def test_bad_guard_values_raise(value):
         ResidualEnv(raw_env(), "rfac", error_guard=value)
     with pytest.raises(ValueError, match=r"saturation_guard"):
         ResidualComposer(env, None, saturation_guard="yes")
+    with pytest.raises(ValueError, match="saturation_guard=True needs a base controller"):
+        ResidualComposer(env, None, saturation_guard=True)
     with pytest.raises(ValueError, match=r"saturation_guard"):
         ResidualEnv(raw_env(), "rfac", saturation_guard=1)
     comp = ResidualComposer(env, None, error_guard=1)  # an int is a number

@@ -18,7 +18,7 @@ from ..scenarios import parse_override
 from .hyperparams import ALGOS
 from .runner import train
 
-__all__ = ["BASES", "add_arguments", "run"]
+__all__ = ["BASES", "add_arguments", "run", "hp_items"]
 
 #: Base controllers offered by the command line (any name of ``policies.NAMES`` works through :func:`train`).
 BASES: tuple[str, ...] = ("rfac", "ctc", "pd", "none")
@@ -153,12 +153,18 @@ def _kv(items: Sequence[str], what: str) -> dict[str, Any]:
     return out
 
 
-def _hyperparam_overrides(args: argparse.Namespace) -> dict[str, Any]:
-    """``--hp`` items and the residual shortcuts as dotted keys -> values."""
+def hp_items(items: Sequence[str]) -> dict[str, Any]:
+    """``--hp KEY=VALUE`` items as dotted keys -> values (TOML values)."""
     hp: dict[str, Any] = {}
-    for item in args.hp:
+    for item in items:
         keys, value = parse_override(item)
         hp[".".join(keys)] = value
+    return hp
+
+
+def _hyperparam_overrides(args: argparse.Namespace) -> dict[str, Any]:
+    """``--hp`` items and the residual shortcuts as dotted keys -> values."""
+    hp = hp_items(args.hp)
     section = "scratch" if args.base == "none" else "residual"
     for flag, key in (
         ("scale", "scale"),
