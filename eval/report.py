@@ -1005,6 +1005,12 @@ def _residual_safety(run: Run) -> str:
     return safety_table(run.data)
 
 
+def _residual_seen(run: Run) -> str:
+    from .training.baselines import seen_table
+
+    return seen_table(run.data)
+
+
 def _sweep_best_error(run: Run) -> str:
     return _sweep_best(run, "ee_rms_mm")
 
@@ -1064,6 +1070,12 @@ TABLES: dict[str, tuple[str, bool, Callable[[Any], str], str]] = {
         False,
         _residual_safety,
         "residual RL: hybrid max error against the tuned base's on the test and beyond-the-limits suites",
+    ),
+    "residual-seen": (
+        "residual-verdict",
+        False,
+        _residual_seen,
+        "residual RL: the tuned base and each hybrid on the training suite's training and validation members",
     ),
     "lockstep": ("sweep-bench", False, _bench_lockstep, "lockstep batch against one episode at a time, per law"),
     "engines": ("sweep-bench", False, _bench_engines, "sweep wall time on Ray (1 and 2 CPUs) and a process pool"),

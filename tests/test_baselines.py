@@ -12,7 +12,7 @@ import pytest
 from eval.harness import run_episode
 from eval.policy_files import write_tuned
 from eval.suites import load_suite
-from eval.training.baselines import baseline_table, best_tuned_law, residual_verdict, safety_table
+from eval.training.baselines import baseline_table, best_tuned_law, residual_verdict, safety_table, seen_table
 
 
 def _suite(name, seed, members):
@@ -96,6 +96,16 @@ def test_residual_verdict_end_to_end_on_tiny_suites(tmp_path):
     for x in members:
         assert x["ok"] == (x["hybrid_max_mm"] <= 1.1 * x["base_max_mm"] * (1 + 1e-12))
     assert "Target" in baseline_table(data) and "within +10 %" in safety_table(data)
+    # the training suite itself: the validation member apart from the two trained on
+    seen = data["seen"]
+    assert set(seen["train"]) == {"rfac (tuned)", "hybrid seed 0", "hybrid seed 1"}
+    assert (
+        seen["validation"]["rfac (tuned)"]["ee_rms_mm"]["n"] == 1
+        and seen["train"]["rfac (tuned)"]["ee_rms_mm"]["n"] == 2
+    )
+    v = load_suite(TRAIN).member(data["validation"][0])
+    ref_v = run_episode(str(tuned / "tuned-rfac.toml"), v.scenario, seed=v.seed, keep_trace=False).metrics
+    assert seen["validation"]["rfac (tuned)"]["ee_rms_mm"]["mean"] == pytest.approx(ref_v["ee_rms_mm"], rel=1e-12)
     assert (out / "verdict.md").read_text() == res.markdown()
     # the report renders its tables from the folder
     from eval.report import load_run, render
@@ -103,6 +113,7 @@ def test_residual_verdict_end_to_end_on_tiny_suites(tmp_path):
     run = load_run(out)
     assert run.kind == "residual-verdict" and math.isfinite(data["target"]["reduction_pct"])
     assert render("residual-safety", [run]) == safety_table(data)
+    assert render("residual-seen", [run]) == seen_table(data) and "validation members" in seen_table(data)
     # repeating the command resumes every run: nothing is trained again and the numbers are the same
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")

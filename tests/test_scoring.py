@@ -206,3 +206,48 @@ def test_importing_the_module_stays_light():
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.strip() == "[]"
+
+
+def test_safety_check_on_a_saturating_scenario_passes_a_zero_residual_and_flags_a_harmful_one():
+    """On a reference beyond the current limits (the shipped limits suite, shortened), a hybrid whose residual is
+    zero has the base's max error exactly; a constant 2 N m residual at its bound makes it 3x worse, and the check
+    says so. Guards on or off do not rescue a residual that is harmful where the motors are not saturated."""
+    import numpy as np
+
+    from policies.hybrid import HybridAgent
+
+    class Constant:
+        def __init__(self, action):
+            self.action = np.asarray(action, dtype=np.float32)
+
+        def predict(self, features, deterministic=True):
+            return np.tile(self.action, (len(features), 1)), None
+
+    spec = load_suite("limits").to_dict()
+    spec = {k: v for k, v in spec.items() if k not in ("origin", "digest", "resolved")}
+    spec.update(duration=2.0, transient=1.0)
+    suite = load_suite(spec)
+    member = suite.member("heavy-disturbed")
+    from eval.suites import steady_torque_fraction
+
+    assert float(np.max(steady_torque_fraction(load_suite("limits").member("heavy-disturbed").scenario))) > 1.0
+
+    def hybrid(action, **guards):
+        return lambda env: HybridAgent(Constant(action), env, "rfac", scale=2.0, **guards)
+
+    rows = score_policies(
+        {
+            "rfac": "rfac",
+            "zero": hybrid([0.0, 0.0], saturation_guard=True, error_guard=0.01),
+            "push": hybrid([1.0, -1.0], saturation_guard=True, error_guard=0.01),
+        },
+        suite,
+        members=[member.name],
+    )
+    by = {r["policy"]: r for r in rows}
+    assert by["rfac"]["saturation_fraction"] > 0.0
+    assert by["push"]["residual_bound_fraction"] == 1.0 and by["zero"]["residual_bound_fraction"] == 0.0
+    (zero,) = safety_check(rows, "zero", "rfac")
+    assert zero["ok"] and zero["ratio"] == pytest.approx(1.0, abs=1e-12)
+    (push,) = safety_check(rows, "push", "rfac")
+    assert not push["ok"] and push["ratio"] > 1.1

@@ -27,7 +27,9 @@
 
 Everything goes to ``OUT``: ``runs/<learner>/seed-<s>/`` (training runs, resumed when repeated), ``verdict.json``
 (every row and aggregate; ``rfac-bench report OUT --docs docs`` renders its tables ``residual-baselines`` and
-``residual-safety``) and ``verdict.md``.
+``residual-safety``, ``residual-seen``) and ``verdict.md``. ``seen`` in ``verdict.json`` also scores the tuned base
+and every hybrid on the training suite itself (training and validation members apart), which separates what the
+residual can do at all from how it generalises.
 """
 
 from __future__ import annotations
@@ -42,7 +44,17 @@ from typing import Any
 
 from rfac_gym.io import atomic_write_text, to_jsonable
 
-__all__ = ["LEARNERS", "SCHEMA", "ResidualVerdict", "residual_verdict", "learner_configs", "best_tuned_law"]
+__all__ = [
+    "LEARNERS",
+    "SCHEMA",
+    "ResidualVerdict",
+    "residual_verdict",
+    "learner_configs",
+    "best_tuned_law",
+    "baseline_table",
+    "safety_table",
+    "seen_table",
+]
 
 #: The learners trained (module docstring).
 LEARNERS: tuple[str, ...] = ("hybrid", "scratch-100hz", "scratch-1khz")
@@ -133,8 +145,8 @@ class ResidualVerdict:
     out: Path = field(default_factory=Path)
 
     def markdown(self) -> str:
-        """``verdict.md``: the baseline table, the target line and the safety table."""
-        return baseline_table(self.data) + "\n" + safety_table(self.data)
+        """``verdict.md``: the baseline table, the target line, the safety table and the training-suite table."""
+        return baseline_table(self.data) + "\n" + safety_table(self.data) + "\n" + seen_table(self.data)
 
 
 def residual_verdict(
@@ -287,6 +299,10 @@ def residual_verdict(
     }
 
     safety = _safety(hyb, str(base_file), tuned_label, tests, limits, tolerance, score_policies, safety_check)
+    validation_names = json.loads((Path(hyb[0]["out"]) / "config.json").read_text(encoding="utf-8"))["suite"][
+        "validation"
+    ]
+    seen = _seen(hyb, str(base_file), tuned_label, train_suite, validation_names, score_policies, summarise)
     data = {
         "schema": SCHEMA,
         "algo": algo,
@@ -297,15 +313,14 @@ def residual_verdict(
         "limits_suite": limits.name,
         "seeds": [int(s) for s in seeds],
         "timesteps": int(timesteps),
-        "validation": json.loads((Path(hyb[0]["out"]) / "config.json").read_text(encoding="utf-8"))["suite"][
-            "validation"
-        ],
+        "validation": validation_names,
         "best_law": {"law": best_law, "file": str(best_file), "tune_objective_mm": best_objective},
         "baselines": baselines,
         "baseline_rows": baseline_rows,
         "learners": learner_data,
         "target": target,
         "safety": safety,
+        "seen": seen,
         "tolerance": float(tolerance),
     }
     data = to_jsonable(data)
@@ -391,6 +406,29 @@ def _safety(
     return out
 
 
+def _seen(
+    hybrids: Sequence[Mapping[str, Any]],
+    base_file: str,
+    base_label: str,
+    train_suite: Any,
+    validation: Sequence[str],
+    score_policies: Any,
+    summarise: Any,
+) -> dict[str, Any]:
+    """The tuned base and every seed's hybrid on the training suite itself: its training members (seen in
+    training) and its validation members (seen only in checkpoint selection), for telling generalisation apart
+    from what the residual can do at all."""
+    specs: dict[str, Any] = {base_label: base_file}
+    for s in hybrids:
+        specs[f"hybrid seed {s['seed']}"] = str(Path(s["out"]) / s["checkpoint"])
+    rows = score_policies(specs, train_suite)
+    out: dict[str, Any] = {}
+    for part, keep in (("train", lambda m: m not in validation), ("validation", lambda m: m in validation)):
+        mine = [r for r in rows if keep(r["member"])]
+        out[part] = summarise(mine) if mine else {}
+    return out
+
+
 def _over_seeds(per_seed: Sequence[Mapping[str, Any]]) -> dict[str, dict[str, float]]:
     from ..metrics import mean_interval
 
@@ -466,6 +504,25 @@ def safety_table(data: Mapping[str, Any]) -> str:
     for p, v in s["summary"].items():
         ok = n[p] - len(v["failures"])
         lines.append(f"| {p} | {ok} / {n[p]} | {v['worst_ratio']:.3f} | {', '.join(v['failures']) or '-'} |")
+    return "\n".join(lines) + "\n"
+
+
+def seen_table(data: Mapping[str, Any]) -> str:
+    """The tuned base and each seed's hybrid on the training suite: training and validation members apart."""
+    seen = data.get("seen") or {}
+    if not seen:
+        return ""
+    lines = [
+        f"On the training suite `{data['suite']}` itself: mean RMS error after the transient [mm] (95 % interval "
+        "over the members) on the members trained on, and on the validation members (only used to choose the "
+        "checkpoint).",
+        "",
+        "| policy | training members | validation members |",
+        "|---|---:|---:|",
+    ]
+    for label in seen.get("train", {}):
+        cells = [_cell(seen.get(part, {}).get(label, {}).get("ee_rms_mm")) for part in ("train", "validation")]
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
 
