@@ -929,6 +929,13 @@ def _residual_verdict_arguments(p: argparse.ArgumentParser) -> None:
         "--limits-suite", default="limits", help="references beyond the current limits, for safety (default: limits)"
     )
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], metavar="S", help="training seeds (0 1 2)")
+    p.add_argument(
+        "--learners",
+        nargs="+",
+        default=None,
+        metavar="NAME",
+        help="learners to train: hybrid (required), scratch-100hz, scratch-1khz (default: all three)",
+    )
     p.add_argument("--timesteps", type=int, default=50_000, metavar="N", help="agent steps per run (default 50000)")
     p.add_argument("--validation", type=int, default=2, metavar="K", help="validation members (default 2)")
     p.add_argument("--eval-freq", type=int, default=10_000, metavar="N", help="validate every N steps (10000)")
@@ -943,7 +950,7 @@ def _residual_verdict_arguments(p: argparse.ArgumentParser) -> None:
 
 def run_residual_verdict(args: argparse.Namespace) -> int:
     """``rfac-bench residual-verdict``: :func:`eval.training.baselines.residual_verdict`."""
-    from .training.baselines import residual_verdict
+    from .training.baselines import LEARNERS, residual_verdict
     from .training.cli import hp_items
 
     if args.jobs is not None and args.jobs < 1:
@@ -962,6 +969,7 @@ def run_residual_verdict(args: argparse.Namespace) -> int:
         validation=args.validation,
         hyperparams=hp or None,
         eval_freq=args.eval_freq,
+        learners=args.learners or LEARNERS,
         jobs=args.jobs,
         address=args.address,
         engine=args.engine,
