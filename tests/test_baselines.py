@@ -149,3 +149,11 @@ def test_cli_residual_verdict_bad_input_exits_2(tmp_path, capsys):
     assert main(args) == 2  # the shipped suites, but tune.json was tuned on another suite
     assert "tuned on another suite" in capsys.readouterr().err
     assert not (tmp_path / "v" / "runs").exists()
+
+
+def test_cli_residual_verdict_learners_are_checked(tmp_path, capsys):
+    from eval.cli import main
+
+    args = ["residual-verdict", "--tuned", str(_tuned(tmp_path)), "--out", str(tmp_path / "v")]
+    assert main([*args, "--learners", "scratch-100hz"]) == 2
+    assert "must include 'hybrid'" in capsys.readouterr().err

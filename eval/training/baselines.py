@@ -197,6 +197,11 @@ def residual_verdict(
     from .scoring import safety_check, score_policies, summarise
     from .seeds import train_many
 
+    if "hybrid" not in learners:
+        raise ValueError(f"learners must include 'hybrid' (the reduction and the safety check need it), got {learners}")
+    bad = [x for x in learners if x not in LEARNERS]
+    if bad:
+        raise ValueError(f"unknown learner {bad[0]!r}; valid: {', '.join(LEARNERS)}")
     tuned_dir = Path(tuned)
     folder = Path(out)
     tune_info = _read_tune(tuned_dir)
@@ -216,8 +221,6 @@ def residual_verdict(
     check_disjoint(train_suite, limits)
     if not 0 <= float(tolerance) < 10:
         raise ValueError(f"tolerance must be a fraction in [0, 10), got {tolerance!r}")
-    if "hybrid" not in learners:
-        raise ValueError(f"learners must include 'hybrid' (the reduction and the safety check need it), got {learners}")
     configs = learner_configs(
         base_file,
         algo=algo,
