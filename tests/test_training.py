@@ -731,3 +731,42 @@ def test_cli_train_on_a_suite(tmp_path, capsys):
     assert "apply to training on a suite" in capsys.readouterr().err
     bad = [*common, "--suite", str(tmp_path / "train.json"), "--scenario", "paper", "--out", str(tmp_path / "y")]
     assert main(bad) == 2 and "not both" in capsys.readouterr().err
+
+
+def test_checkpoint_rule_max_error_within_the_base_on_every_validation_member(tmp_path):
+    from types import SimpleNamespace
+
+    from eval.training.evaluation import _within_base_max
+
+    run = SimpleNamespace(cfg={"eval": {"max_error_tolerance": 0.1}}, base="rfac", base_max_mm=[1.0, 2.0])
+    assert _within_base_max(run, [1.1, 2.2])  # exactly 1.1 x on both
+    assert not _within_base_max(run, [1.0, 2.21])  # one member above
+    assert not _within_base_max(run, [float("nan"), 1.0])
+    run.cfg["eval"]["max_error_tolerance"] = None
+    assert _within_base_max(run, [5.0, 5.0])  # the rule off
+    # in a suite run: the first evaluation is the base alone (zero residual), so its max errors are the reference
+    out = tmp_path / "run"
+    res = train(
+        "sac",
+        "rfac",
+        None,
+        60,
+        0,
+        out,
+        hyperparams=FAST,
+        eval_freq=30,
+        tensorboard=False,
+        suite=TRAIN_SUITE,
+        validation=2,
+        test_suite=TEST_SUITE,
+    )
+    first = res.evaluations[0]
+    assert res.config["eval"]["max_error_tolerance"] == 0.1 and first["safe"] and first["best"]
+    assert len(first["member_max_mm"]) == 2
+    for row in res.evaluations:
+        assert row["best"] <= row["safe"]  # never best without being safe
+    assert "safe" in _rows(out / "evaluations.csv")[0]
+    with pytest.raises(ValueError, match="max_error_tolerance must be"):
+        train(
+            "sac", "rfac", None, 60, 0, tmp_path / "x", suite=TRAIN_SUITE, test_suite=TEST_SUITE, max_error_tolerance=-1
+        )

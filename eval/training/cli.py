@@ -66,6 +66,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--split-seed", type=int, default=0, metavar="S", help="with --suite: seed of the split (default 0)"
     )
     parser.add_argument(
+        "--max-error-tolerance",
+        type=float,
+        default=0.10,
+        metavar="F",
+        help="with --suite and a base: best.zip only from checkpoints whose max error on every validation member is "
+        "at most (1 + F) x the base alone's (default 0.10; a negative value switches the rule off)",
+    )
+    parser.add_argument(
         "--test-suite",
         default=None,
         metavar="NAME|FILE",
@@ -251,6 +259,7 @@ def _run_kwargs(args: argparse.Namespace, hp: dict[str, Any]) -> dict[str, Any]:
         validation=args.validation,
         split_seed=args.split_seed,
         test_suite=args.test_suite,
+        max_error_tolerance=None if args.max_error_tolerance < 0 else args.max_error_tolerance,
         eval_freq=args.eval_freq,
         eval_episodes=args.eval_episodes,
         eval_seed=args.eval_seed,

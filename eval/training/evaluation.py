@@ -4,7 +4,9 @@ An evaluation runs the current model as a :class:`policies.hybrid.HybridAgent` t
 :func:`eval.harness.run_episode` on fresh envs of the run's scenario seeded ``eval_seed, eval_seed + 1, ...``
 (separate from the training env) or, on a suite, on the validation members (:meth:`.state.RunState.eval_items`),
 averages the metrics in :data:`EVAL_KEYS` over the episodes, logs them as
-``eval/*``, saves ``best.zip`` when the after-transient RMS Cartesian error (:data:`BEST_METRIC`) improves,
+``eval/*``, saves ``best.zip`` when the after-transient RMS Cartesian error (:data:`BEST_METRIC`) improves (on a
+suite with a base, only if no evaluation item's max error exceeds the base alone's by more than
+``eval.max_error_tolerance``: :func:`base_max_errors`),
 then ``last.zip``, and rewrites ``evaluations.csv`` (one row per evaluation).
 
 A run on a suite ends with :func:`score_test`: the selected checkpoint and the base controller alone on every member
@@ -29,7 +31,7 @@ from .checkpoints import save_checkpoint
 from .envs import agent_factory, base_kwargs_for
 from .state import RunState
 
-__all__ = ["EVAL_KEYS", "BEST_METRIC", "evaluate", "write_evaluations", "finite", "score_test"]
+__all__ = ["EVAL_KEYS", "BEST_METRIC", "evaluate", "write_evaluations", "finite", "score_test", "base_max_errors"]
 
 #: Evaluation metrics logged (means over the evaluation episodes) and written to evaluations.csv.
 EVAL_KEYS: tuple[str, ...] = (
@@ -67,6 +69,7 @@ def evaluate(run: RunState, logger: Any = None) -> dict[str, Any]:
         metrics["residual_bound_fraction"] = float(getattr(made[0], "residual_bound_fraction", math.nan))
         rows.append(metrics)
     row: dict[str, Any] = {"timesteps": int(run.model.num_timesteps), "wall_s": round(run.wall_s(), 2)}
+    row["member_max_mm"] = [float(m.get("ee_max_mm", math.nan)) for m in rows]
     for k in EVAL_KEYS:
         vals = [
             np.nanmean(np.asarray(m.get(k, np.nan), dtype=float))
@@ -76,7 +79,8 @@ def evaluate(run: RunState, logger: Any = None) -> dict[str, Any]:
         ]
         row[k] = float(np.mean(vals)) if vals else math.nan
     value = row[BEST_METRIC]
-    row["best"] = bool(finite(value) and value < run.best_value)
+    row["safe"] = _within_base_max(run, row["member_max_mm"])
+    row["best"] = bool(finite(value) and value < run.best_value and row["safe"])
     run.evaluations.append(row)
     if logger is not None:
         for k in EVAL_KEYS:
@@ -93,16 +97,48 @@ def evaluate(run: RunState, logger: Any = None) -> dict[str, Any]:
         print(
             f"[eval] {row['timesteps']:>8d} steps  ee_rms_mm={row['ee_rms_mm']:.4f}  "
             f"total={row['ee_rms_mm_total']:.3f}  sat={row['saturation_fraction']:.4f}"
-            f"{'  (best)' if row['best'] else ''}",
+            f"{'' if row['safe'] else '  (max error above the base: not eligible)'}{'  (best)' if row['best'] else ''}",
             flush=True,
         )
     return row
 
 
+def base_max_errors(run: RunState) -> list[float]:
+    """The base controller alone on every evaluation item: its after-transient max error [mm] per item (computed
+    once per session and kept on the run; the reference of the checkpoint rule ``eval.max_error_tolerance``)."""
+    if run.base_max_mm is None:
+        out = []
+        for scen, seed in run.eval_items():
+            kw = base_kwargs_for(run.base, scen, run.base_kwargs)
+
+            def make(env: Any, kw: dict[str, Any] = kw) -> Any:
+                import policies
+
+                return policies.make(run.base, env, **kw)
+
+            out.append(float(run_episode(make, scen, seed=seed, keep_trace=False).metrics.get("ee_max_mm", math.nan)))
+        run.base_max_mm = out
+    return run.base_max_mm
+
+
+def _within_base_max(run: RunState, member_max: list[float]) -> bool:
+    """The checkpoint rule: with ``eval.max_error_tolerance`` = ``tol`` set (suite runs with a base), a checkpoint
+    may become ``best.zip`` only if its max error on every evaluation item is at most ``(1 + tol)`` times the base's
+    alone there; otherwise (or without the setting) every checkpoint is eligible."""
+    tol = run.cfg["eval"].get("max_error_tolerance")
+    if tol is None or run.base == "none":
+        return True
+    ref = base_max_errors(run)
+    return all(
+        finite(h) and finite(b) and h <= (1.0 + float(tol)) * b * (1.0 + 1e-12)
+        for h, b in zip(member_max, ref, strict=True)
+    )
+
+
 def write_evaluations(run: RunState) -> None:
     """Write ``evaluations.csv``: ``timesteps, wall_s``, the :data:`EVAL_KEYS` and ``best`` of every evaluation."""
     buf = io.StringIO()
-    keys = ["timesteps", "wall_s", *EVAL_KEYS, "best"]
+    keys = ["timesteps", "wall_s", *EVAL_KEYS, "safe", "best"]
     w = csv.DictWriter(buf, fieldnames=keys, extrasaction="ignore")
     w.writeheader()
     for row in run.evaluations:

@@ -113,6 +113,7 @@ def train(
     validation: int = 2,
     split_seed: int = 0,
     test_suite: Any = None,
+    max_error_tolerance: float | None = 0.10,
 ) -> TrainResult:
     """Train a residual (or from-scratch) agent and save it; :mod:`eval.training` lists the files written.
 
@@ -151,6 +152,9 @@ def train(
         split_seed: seed of the split (the same for every training seed, so seeds share one split).
         test_suite: the suite the reported numbers come from (default ``"test"``); it must be disjoint from
             ``suite`` (:func:`eval.suites.check_disjoint`).
+        max_error_tolerance: on a suite with a base, a checkpoint becomes ``best.zip`` only if its max error after
+            the transient on every validation member is at most ``1 + max_error_tolerance`` times the base alone's
+            (default 0.10; None: the RMS error alone decides). Without a base or a suite it does not apply.
 
     Returns:
         :class:`TrainResult` (also when interrupted: ``interrupted=True``, the checkpoint saved).
@@ -216,6 +220,7 @@ def train(
         device,
         split,
         tests,
+        max_error_tolerance,
     )
     run = RunState(cfg, scen, out, device, verbose, split, tests)
     _warn_settings(run, 0)
@@ -349,6 +354,7 @@ def _new_config(
     device: str,
     split: SuiteSplit | None = None,
     tests: Any = None,
+    max_error_tolerance: float | None = None,
 ) -> tuple[dict[str, Any], Scenario]:
     """The resolved and checked configuration of a new run in ``out`` (``config.json``, status ``"created"``)."""
     _refuse_existing_run(out)
@@ -372,6 +378,12 @@ def _new_config(
         raise ValueError(f"unknown base controller {base!r}; valid: none, {', '.join(policies.NAMES)}")
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
         raise ValueError(f"seed must be an integer >= 0, got {seed!r}")
+    if max_error_tolerance is not None and (
+        isinstance(max_error_tolerance, bool)
+        or not isinstance(max_error_tolerance, (int, float))
+        or not 0 <= max_error_tolerance < 100
+    ):
+        raise ValueError(f"max_error_tolerance must be None or a fraction in [0, 100), got {max_error_tolerance!r}")
     if split is not None:
         spec: Any = None
         scen = split.members("train")[0].scenario
@@ -410,7 +422,15 @@ def _new_config(
             "test": {"name": tests.name, "spec": tests.to_dict(), "digest": tests.digest()},
         },
         "env_kwargs": scen.env_kwargs(),
-        "eval": {"freq": int(eval_freq), "episodes": int(eval_episodes), "seed": int(eval_seed)},
+        "eval": {
+            "freq": int(eval_freq),
+            "episodes": int(eval_episodes),
+            "seed": int(eval_seed),
+            # the checkpoint rule applies on a suite with a base (None: the RMS error alone picks best.zip)
+            "max_error_tolerance": None
+            if split is None or base == "none" or max_error_tolerance is None
+            else float(max_error_tolerance),
+        },
         "device": device,
         "versions": _versions(),
         "command": list(sys.argv),

@@ -45,6 +45,7 @@ class RunState:
         self.t_start = time.perf_counter()
         self.model: Any = None
         self.settings: dict[str, Any] = {}  # ResidualEnv.settings() of the training env
+        self.base_max_mm: list[float] | None = None  # the base alone's max error per evaluation item [mm]
 
     def train_scenarios(self) -> list[Scenario]:
         """The scenarios trained on: the run's scenario, or the training members of the suite."""
