@@ -770,3 +770,24 @@ def test_checkpoint_rule_max_error_within_the_base_on_every_validation_member(tm
         train(
             "sac", "rfac", None, 60, 0, tmp_path / "x", suite=TRAIN_SUITE, test_suite=TEST_SUITE, max_error_tolerance=-1
         )
+
+
+def test_suite_run_on_a_model_based_base_scores_its_agent_file(tmp_path):
+    out = tmp_path / "ctc"
+    res = train(
+        "sac",
+        "ctc",
+        None,
+        60,
+        0,
+        out,
+        hyperparams=FAST,
+        eval_freq=0,
+        tensorboard=False,
+        suite=TRAIN_SUITE,
+        validation=1,
+        test_suite=TEST_SUITE,
+    )
+    assert "model" not in res.config["base_kwargs"]  # each member gives its own in training
+    assert load_agent(out / "best.zip").config["residual"]["base_kwargs"]["model"]  # the file keeps one
+    assert {r["policy"] for r in res.test["rows"]} == {"sac+ctc", "ctc alone"}

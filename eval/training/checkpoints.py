@@ -23,6 +23,7 @@ import numpy as np
 
 from rfac_gym.io import atomic_write_text
 
+from .envs import base_kwargs_for
 from .state import RunState
 
 __all__ = [
@@ -54,7 +55,9 @@ def agent_config(run: RunState) -> dict[str, Any]:
 
     return _agent_config(
         run.model,
-        {**run.settings, "base_kwargs": run.base_kwargs},
+        # a model-based base of a suite run keeps the nominal model of the first training member (each member gave
+        # its own in training); a single-scenario run has it in base_kwargs already
+        {**run.settings, "base_kwargs": base_kwargs_for(run.base, run.scen, run.base_kwargs)},
         run.model.observation_space.shape[0],
         env_kwargs=run.cfg["env_kwargs"],
         extra={
