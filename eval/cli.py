@@ -940,6 +940,13 @@ def _residual_verdict_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--validation", type=int, default=2, metavar="K", help="validation members (default 2)")
     p.add_argument("--eval-freq", type=int, default=10_000, metavar="N", help="validate every N steps (10000)")
     p.add_argument(
+        "--max-error-tolerance",
+        type=float,
+        default=0.10,
+        metavar="F",
+        help="the checkpoint rule of train --suite (default 0.10; negative: the RMS error alone picks best.zip)",
+    )
+    p.add_argument(
         "--hp", action="append", default=[], metavar="KEY=VALUE", help="hyperparameter override for every learner"
     )
     p.add_argument("--out", required=True, metavar="DIR", help="output folder")
@@ -970,6 +977,7 @@ def run_residual_verdict(args: argparse.Namespace) -> int:
         hyperparams=hp or None,
         eval_freq=args.eval_freq,
         learners=args.learners or LEARNERS,
+        max_error_tolerance=None if args.max_error_tolerance < 0 else args.max_error_tolerance,
         jobs=args.jobs,
         address=args.address,
         engine=args.engine,

@@ -95,6 +95,7 @@ def learner_configs(
     hyperparams: Mapping[str, Any] | None,
     eval_freq: int,
     learners: Sequence[str] = LEARNERS,
+    max_error_tolerance: float | None = 0.10,
 ) -> dict[str, dict[str, Any]]:
     """The :func:`~.runner.train` keywords of every learner (module docstring), sharing suite, split and budget."""
     from .hyperparams import load_hyperparams
@@ -109,6 +110,7 @@ def learner_configs(
         eval_freq=eval_freq,
         tensorboard=False,
         progress_bar=False,
+        max_error_tolerance=max_error_tolerance,
     )
     hp = dict(hyperparams or {})
     gamma = float(hp.get("gamma", load_hyperparams(algo)["model"].get("gamma", 0.99)))
@@ -166,6 +168,7 @@ def residual_verdict(
     eval_freq: int = 10_000,
     learners: Sequence[str] = LEARNERS,
     tolerance: float = 0.10,
+    max_error_tolerance: float | None = 0.10,
     jobs: int | None = None,
     address: str | None = None,
     engine: str | None = None,
@@ -187,6 +190,7 @@ def residual_verdict(
         eval_freq: validation evaluations every this many steps.
         learners: a subset of :data:`LEARNERS` (``hybrid`` is needed for the reduction and the safety check).
         tolerance: the safety check's allowed increase of the max error (0.10 = 10 %).
+        max_error_tolerance: the checkpoint rule of every run (:func:`~.runner.train`; None: RMS error alone).
         jobs, address, engine: as :func:`eval.sweep.engine.run_sweep`.
 
     Raises:
@@ -232,6 +236,7 @@ def residual_verdict(
         hyperparams=hyperparams,
         eval_freq=eval_freq,
         learners=learners,
+        max_error_tolerance=max_error_tolerance,
     )
     _check_configs(configs, folder)
     runs = folder / "runs"
@@ -325,6 +330,7 @@ def residual_verdict(
         "safety": safety,
         "seen": seen,
         "tolerance": float(tolerance),
+        "max_error_tolerance": max_error_tolerance,
     }
     data = to_jsonable(data)
     result = ResidualVerdict(data, folder)
@@ -460,7 +466,13 @@ def baseline_table(data: Mapping[str, Any]) -> str:
         f"validation members {', '.join(data['validation'])}, which chose the checkpoints). Baselines: mean over the "
         "members (95 % interval over the members). Learners: the mean over the members per training seed, then "
         f"the mean over seeds {', '.join(map(str, data['seeds']))} (95 % interval over the seeds); "
-        f"{data['algo']}, {data['timesteps']} agent steps each.",
+        f"{data['algo']}, {data['timesteps']} agent steps each. "
+        + (
+            "Checkpoint rule: the lowest validation RMS error among checkpoints whose max error stays within "
+            f"+{100 * float(data['max_error_tolerance']):.0f} % of the base's on every validation member."
+            if data.get("max_error_tolerance") is not None
+            else "Checkpoint rule: the lowest validation RMS error."
+        ),
         "",
         "| policy | " + " | ".join(h for _, h in _COLUMNS) + " | training wall time [s] |",
         "|---|" + "---:|" * (len(_COLUMNS) + 1),
