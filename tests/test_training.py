@@ -637,11 +637,10 @@ def test_suite_env_draws_a_member_per_episode_from_its_seed():
     assert set(first) == {s.name for s in scens}  # every member is drawn (12 episodes, 4 members)
 
 
-def test_train_on_a_suite_selects_on_validation_and_scores_on_the_test_suite(tmp_path):
-    from eval.harness import run_episode
-    from eval.suites import load_suite
-
-    out = tmp_path / "suite-run"
+@pytest.fixture(scope="module")
+def suite_run(tmp_path_factory):
+    """One tiny SAC run on TRAIN_SUITE (2 training, 2 validation members) scored on TEST_SUITE."""
+    out = tmp_path_factory.mktemp("suite") / "suite-run"
     res = train(
         "sac",
         "rfac",
@@ -656,6 +655,14 @@ def test_train_on_a_suite_selects_on_validation_and_scores_on_the_test_suite(tmp
         validation=2,
         test_suite=TEST_SUITE,
     )
+    return res, out
+
+
+def test_train_on_a_suite_selects_on_validation_and_scores_on_the_test_suite(suite_run):
+    from eval.harness import run_episode
+    from eval.suites import load_suite
+
+    res, out = suite_run
     cfg = json.loads((out / "config.json").read_text())
     split = cfg["suite"]
     assert split["name"] == "tiny-train" and len(split["validation"]) == 2 and len(split["train"]) == 2
@@ -733,7 +740,7 @@ def test_cli_train_on_a_suite(tmp_path, capsys):
     assert main(bad) == 2 and "not both" in capsys.readouterr().err
 
 
-def test_checkpoint_rule_max_error_within_the_base_on_every_validation_member(tmp_path):
+def test_checkpoint_rule_max_error_within_the_base_on_every_validation_member(suite_run, tmp_path):
     from types import SimpleNamespace
 
     from eval.training.evaluation import _within_base_max
@@ -745,21 +752,7 @@ def test_checkpoint_rule_max_error_within_the_base_on_every_validation_member(tm
     run.cfg["eval"]["max_error_tolerance"] = None
     assert _within_base_max(run, [5.0, 5.0])  # the rule off
     # in a suite run: the first evaluation is the base alone (zero residual), so its max errors are the reference
-    out = tmp_path / "run"
-    res = train(
-        "sac",
-        "rfac",
-        None,
-        60,
-        0,
-        out,
-        hyperparams=FAST,
-        eval_freq=30,
-        tensorboard=False,
-        suite=TRAIN_SUITE,
-        validation=2,
-        test_suite=TEST_SUITE,
-    )
+    res, out = suite_run
     first = res.evaluations[0]
     assert res.config["eval"]["max_error_tolerance"] == 0.1 and first["safe"] and first["best"]
     assert len(first["member_max_mm"]) == 2
