@@ -84,6 +84,11 @@ def test_residual_verdict_end_to_end_on_tiny_suites(tmp_path):
     cfg = json.loads((out / "runs" / "scratch-1khz" / "seed-0" / "config.json").read_text())
     assert cfg["residual"]["rate"] == 1000.0 and cfg["hyperparams"]["model"]["gamma"] == pytest.approx(0.98**0.1)
     assert cfg["timesteps"] == 60 and cfg["suite"]["validation"] == data["validation"]
+    # the seeds of each learner are aggregated with their test-suite means (seeds.json's "test" row)
+    seeds = json.loads((out / "runs" / "hybrid" / "seeds.json").read_text())
+    agg = seeds["aggregate"]["test.ee_rms_mm"]
+    assert agg["n"] == 2 and agg["mean"] == pytest.approx(sum(per_seed) / 2)
+    assert "| test |" in (out / "runs" / "hybrid" / "seeds.md").read_text()
     t = data["target"]
     assert t["per_seed_pct"] == pytest.approx(
         [100 * (1 - x / data["baselines"]["rfac (tuned)"]["ee_rms_mm"]["mean"]) for x in per_seed]

@@ -24,7 +24,9 @@ the agent learns the residual; ``--base none`` learns the whole action from scra
 split (:func:`~.envs.split_suite`; domain randomisation), the periodic evaluations (and so ``best.zip``) use the
 held-out validation members, and at the end ``best.zip`` and the base alone are scored on every member of the test
 suite, which must be disjoint from the training suite (``test.json``, ``test.md``; the base is also written as the
-policy file ``base.toml``). ``--base FILE.toml`` takes a law at its tuned gains (a file of ``rfac-bench tune``).
+policy file ``base.toml``). With a base, a checkpoint becomes ``best.zip`` only if its max error on every validation
+member stays within ``--max-error-tolerance`` (default 10 %) of the base alone's. ``--base FILE.toml`` takes a law
+at its tuned gains (a file of ``rfac-bench tune``).
 ``rfac-bench residual-verdict`` (:mod:`.baselines`) puts such runs beside tuned baselines in one table.
 
 Periodic evaluation runs the *current* policy as a :class:`policies.hybrid.HybridAgent` through the benchmark harness

@@ -242,11 +242,19 @@ def residual_verdict(
     runs = folder / "runs"
     trained = train_many(configs, seeds, runs, jobs=jobs, address=address, engine=engine)
     failed = {
-        name: info["failures"] or [r["error"] for r in info["rows"] if r.get("error")] for name, info in trained.items()
+        name: info["failures"]
+        + [r["error"] for r in info["rows"] if r.get("error")]
+        + [
+            f"{r['out']} was interrupted (its checkpoint is saved; run the command again to resume)"
+            for r in info["rows"]
+            if r.get("interrupted")
+        ]
+        + [f"seed {s} has no result" for s in seeds if s not in {r["seed"] for r in info["rows"]}]
+        for name, info in trained.items()
     }
     failed = {k: v for k, v in failed.items() if v}
     if failed:
-        raise RuntimeError(f"training failed: {failed}")
+        raise RuntimeError(f"training did not finish: {failed}")
 
     import policies
 
@@ -494,8 +502,8 @@ def baseline_table(data: Mapping[str, Any]) -> str:
     t = data["target"]
     lines += [
         "",
-        f"Hybrid against `{data['base']}` at its tuned gains, paired per seed: **{t['reduction_pct']:.1f} %** lower RMS "
-        f"error ({t['reduction_low']:.1f} .. {t['reduction_high']:.1f}; seeds: "
+        f"Hybrid against `{data['base']}` at its tuned gains, paired per seed: **{t['reduction_pct']:.1f} %** lower "
+        f"RMS error ({t['reduction_low']:.1f} .. {t['reduction_high']:.1f}; seeds: "
         + ", ".join(f"{x:.1f}" for x in t["per_seed_pct"])
         + f"), chatter {t['hybrid_chatter_a']:.4g} A against {t['base_chatter_a']:.4g} A. Target (at least "
         f"{t['required_pct']:.0f} % lower at no more chatter): **{'met' if t['met'] else 'not met'}**. Longest "

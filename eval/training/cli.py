@@ -288,7 +288,8 @@ def _report(result: Any) -> int:
         else f"scenario {cfg['scenario']['name']}"
     )
     print(
-        f"{cfg['algo']} on base {cfg['base']}, {where}: {result.num_timesteps} steps in {result.wall_s:.0f} s -> {result.out_dir}"
+        f"{cfg['algo']} on base {cfg['base']}, {where}: {result.num_timesteps} steps in {result.wall_s:.0f} s "
+        f"-> {result.out_dir}"
     )
     first = result.evaluations[0] if result.evaluations else None
     if first is not None and first["timesteps"] == 0:

@@ -4,8 +4,9 @@
 ``out/seed-<s>`` (locked, resumable, as a single run), as tasks of :class:`eval.sweep.engine.Runner`: embedded Ray
 by default, an existing cluster with ``address``, a local process pool or in-process. A seed whose worker dies is
 retried by Ray (its run folder resumes from its last checkpoint). When every seed is done the final and best
-evaluations (and, for runs on a suite, the test-suite means) are aggregated over the seeds (mean and 95 % Student-t interval, :func:`eval.metrics.mean_interval`)
-into ``out/seeds.json`` and ``out/seeds.md``.
+evaluations (and, for runs on a suite, the test-suite means) are aggregated over the seeds (mean and 95 % Student-t
+interval, :func:`eval.metrics.mean_interval`) into ``out/seeds.json`` and ``out/seeds.md``. :func:`train_many` does
+the same for several configurations at once (``rfac-bench residual-verdict``).
 """
 
 from __future__ import annotations

@@ -3,8 +3,8 @@
 :class:`RunState` is plain data plus the wall clock: the resolved configuration (``config.json``), the scenario,
 the run folder, the SB3 model and the residual wrapper's settings once built, the evaluations so far and the best
 value. A run on a suite also holds its split (:class:`~.envs.SuiteSplit`) and the test suite; ``scen`` is then the
-first training member (its transient and name stand for the run's). Everything that acts on a run (:mod:`.checkpoints`, :mod:`.evaluation`, :mod:`.callbacks`,
-:mod:`.runner`) takes one.
+first training member (its transient and name stand for the run's). Everything that acts on a run
+(:mod:`.checkpoints`, :mod:`.evaluation`, :mod:`.callbacks`, :mod:`.runner`) takes one.
 """
 
 from __future__ import annotations
