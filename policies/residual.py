@@ -336,8 +336,9 @@ class ResidualComposer:
         self.last_phi_hat = z.copy()  # base's phi_hat after the last control step [N m] (0 if none)
         self.phi_hat = np.full((self.n, 2), np.nan)  # the same, NaN where the base has no estimate
         self.last_base_action = z.copy()
-        self.r_eff = z.copy()  # residual injected at the last control step [N m] (after the guards)
-        self.last_action = z.copy()  # env action commanded at the last control step (the saturation guard's input)
+        self._r_eff = z.copy()  # residual injected at the last control step [N m] (after the guards; see r_eff)
+        self.last_action = z.copy()  # env action commanded at the last control step (kept with a guard on)
+        self._at_bound = np.zeros(self.n, dtype=bool)  # the held action is at its bound on a joint
         self.guard_gain = np.ones(self.n)  # the error guard's g at the last control step
         self.saturation_mask = np.zeros((self.n, 2), dtype=bool)  # joints the saturation guard blanked
         self.control_steps = np.zeros(self.n, dtype=np.int64)
@@ -353,13 +354,14 @@ class ResidualComposer:
             self.delta_d,
             self.last_phi_hat,
             self.last_base_action,
-            self.r_eff,
+            self._r_eff,
             self.last_action,
         ):
             arr[mask] = 0.0
         self.phi_hat[mask] = np.nan
         self.guard_gain[mask] = 1.0
         self.saturation_mask[mask] = False
+        self._at_bound[mask] = False
         for counter in (self.control_steps, self.bound_steps, self.guarded_steps):
             counter[mask] = 0
 
@@ -378,6 +380,12 @@ class ResidualComposer:
         """Whether a guard is on (``saturation_guard`` or ``error_guard``)."""
         return self.saturation_guard or self.error_guard is not None
 
+    @property
+    def r_eff(self) -> NDArray[np.float64]:
+        """The residual injected at the last control step (n, 2) [N m]: after the guards, or the held ``r``
+        itself when no guard is on."""
+        return self._r_eff if self.guarded else self.r
+
     def set_residual(self, action: ArrayLike, mask: NDArray[np.bool_] | None = None) -> None:
         """Hold the residual ``action`` (shape (n, 2), in [-1, 1], clipped) for the envs in ``mask`` (all if None)."""
         a = np.asarray(action, dtype=np.float64).reshape(self.n, 2)
@@ -390,6 +398,8 @@ class ResidualComposer:
         else:
             self.action[mask] = a[mask]
             self.r[mask] = a[mask] * self.scale_torque
+        # counted per control step in control(); the held action changes only here
+        self._at_bound = np.any(np.abs(self.action) >= BOUND_THRESHOLD, axis=1)
 
     # -- features ---------------------------------------------------------------------------------
     def observe(self, obs: NDArray) -> NDArray[np.float32]:
@@ -428,11 +438,12 @@ class ResidualComposer:
         """The residual to inject at this control step (n, 2) [N m]: the held ``r`` after the guards.
 
         Sets :attr:`guard_gain` and :attr:`saturation_mask`; does not change any other state. ``episode_start``
-        flags the envs whose episode begins here (no previous command: the saturation guard does not act).
+        flags the envs whose episode begins here (no previous command: the saturation guard does not act). Without
+        a guard it returns ``r`` itself (not a copy: do not modify it).
         """
         n = self.n
         if not self.guarded:  # guard_gain and saturation_mask keep their neutral values (1, False) from reset()
-            return self.r.copy()
+            return self.r
         r_eff = self.r.copy()
         if self.saturation_guard:
             es = np.asarray(episode_start, dtype=bool).reshape(-1)
@@ -464,10 +475,10 @@ class ResidualComposer:
         """
         base = self.base
         r = self.effective_residual(obs, episode_start)
-        self.r_eff = r
         self.control_steps += 1
-        self.bound_steps += np.any(np.abs(self.action) >= BOUND_THRESHOLD, axis=1)
+        self.bound_steps += self._at_bound
         if self.guarded:
+            self._r_eff = r
             self.guarded_steps += (self.guard_gain < 1.0) | np.any(self.saturation_mask, axis=1)
         if self.injection == "reference":
             lay = self._lay
@@ -492,7 +503,8 @@ class ResidualComposer:
                 ba = np.zeros((self.n, 2))
             self.last_base_action = ba
             out = np.clip(ba + r / self.tau_max, -1.0, 1.0)
-        self.last_action = out.copy()
+        if self.guarded:  # the saturation guard's input (kept with any guard on, for inspection)
+            self.last_action = out.copy()
         if base is not None:
             ph = getattr(base, "phi_hat", None)
             if ph is not None:
