@@ -42,6 +42,10 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "sweep": ("eval.cli:SWEEP", "run a sweep spec (grids/draws of gains, scenario keys, seeds) in chunks on Ray"),
     "tune": ("eval.cli:TUNE", "tune laws' gains with the same Optuna budget on a scenario suite"),
     "verdict": ("eval.cli:VERDICT", "every law at paper, matched and tuned gains on a held-out suite; Pareto fronts"),
+    "check-controller": (
+        "eval.cli:CHECK_CONTROLLER",
+        "check a controller class (a name or module:Class) against the contract every law meets",
+    ),
     "residual-verdict": (
         "eval.cli:RESIDUAL_VERDICT",
         "residual RL against tuned baselines: train on a suite, score on held-out suites, safety near the limits",
@@ -106,12 +110,13 @@ def _compare_arguments(p: argparse.ArgumentParser) -> None:
         nargs="+",
         metavar="POLICY",
         default=None,
-        help="controller names (comma or space separated; 'all' = every controller), with optional "
-        "keywords as NAME:KEY=VALUE (e.g. rfac:order=2, ctc:model=true for the oracle), paths "
+        help="controller names (comma or space separated; 'all' = the default set and every law registered from "
+        "outside the package), with optional keywords as NAME:KEY=VALUE (e.g. rfac:order=2, ctc:model=true for the "
+        "oracle), any controller class as module:Class[:KEY=VALUE] (e.g. mypkg.smc:SMC:lam=30), paths "
         "to agents saved by 'rfac-bench train' (*.zip), or plain Stable-Baselines3 zips as ALGO:PATH "
         "(ALGO = sac, td3, ddpg, ppo, a2c; tensors only; e.g. sac:agent.zip:net_arch=[64,64]). Every spec "
-        "is built once before the run; all bad ones are reported together (exit 2). Default: all "
-        "controllers plus the oracle ctc:model=true and rfac:order=2",
+        "is built once before the run; all bad ones are reported together (exit 2). Default: the "
+        "built-in controllers plus the oracle ctc:model=true and rfac:order=2",
     )
     p.add_argument(
         "--scenario",
@@ -184,15 +189,11 @@ def _compare_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress bar or per-policy lines")
 
 
-#: Added to every controller name in the default comparison: the oracle (computed torque with the true model,
-#: the reference the others are measured against) and the paper's higher-order law (m = 2).
-DEFAULT_EXTRA_POLICIES: tuple[str, ...] = ("ctc:model=true", "rfac:order=2")
-
-
 def _default_policies() -> list[str]:
-    from .harness import policy_names
+    """Every built-in law and its ``default_variants`` (:func:`eval.harness.default_policies`)."""
+    from .harness import default_policies
 
-    return list(policy_names()) + list(DEFAULT_EXTRA_POLICIES)
+    return default_policies()
 
 
 def _folder_name(name: str) -> str:
@@ -288,17 +289,22 @@ def run_compare(args: argparse.Namespace) -> int:
 
 
 def _policy_specs(policies: Sequence[str] | None) -> list[str]:
-    """The policy specs of ``--policies`` (default and ``all``: :func:`_default_policies`), each once."""
+    """The policy specs of ``--policies`` (default: :func:`_default_policies`; ``all``: that and every law registered
+    from outside the package), each once."""
     specs = _split_list(policies)
     if policies is not None and not specs:
         raise UsageError(
             "--policies got no policy (an empty value, or '--', which ends the options); name controllers, e.g. "
             "--policies rfac,pd, or 'all'"
         )
-    specs = specs or ["all"]
-    if "all" in specs:
+    if not specs:
+        specs = _default_policies()
+    if "all" in specs:  # the default set and every law from outside the package (register(), plugins)
+        from policies.registry import builtin_names, names
+
         i = specs.index("all")
-        specs[i : i + 1] = [n for n in _default_policies() if n not in specs]
+        everything = _default_policies() + [n for n in names() if n not in builtin_names()]
+        specs[i : i + 1] = [n for n in everything if n not in specs]
     twice = sorted({x for x in specs if specs.count(x) > 1})
     if twice:
         raise UsageError(f"--policies lists {', '.join(map(repr, twice))} twice")
@@ -526,39 +532,44 @@ def _list_arguments(p: argparse.ArgumentParser) -> None:
     )
 
 
-def _policy_descriptions() -> dict[str, str]:
-    import policies
+def _policy_descriptions() -> dict[str, tuple[str, str, bool]]:
+    """name -> (the first line of its docstring or the plugin's load error, its origin, takes ``model=``)."""
+    import inspect
+
+    from policies.registry import entries, get_class
 
     out = {}
-    describe = getattr(policies, "describe", None)
-    for name in policies.NAMES:
-        text = ""
-        if callable(describe):
+    for e in entries(load=True):
+        if e.cls is None:
+            out[e.name] = (f"BROKEN: {e.error}", f"{e.origin}, {e.target}", False)
+            continue
+        if e.origin != "built-in":
             try:
-                text = str(describe(name))
-            except Exception:
-                text = ""
-        if not text:
-            cls = getattr(policies, "CONTROLLERS", {}).get(name) if hasattr(policies, "CONTROLLERS") else None
-            doc = (getattr(cls, "__doc__", None) or "").strip()
-            text = doc.splitlines()[0] if doc else ""
-        out[name] = text
+                get_class(e.name)  # its declarations (cheap; what every command checks before work)
+            except ValueError as exc:
+                out[e.name] = (f"INVALID: {' '.join(str(exc).split())}", f"{e.origin}, {e.target}", False)
+                continue
+        doc = (e.cls.__doc__ or "").strip()
+        origin = e.origin if e.origin == "built-in" else f"{e.origin}, {e.target}"
+        model = "model" in inspect.signature(e.cls.__init__).parameters
+        out[e.name] = (doc.splitlines()[0] if doc else "", origin, model)
     return out
 
 
 def run_list(args: argparse.Namespace) -> int:
     """``rfac-bench list``: controllers, scenarios, suites, metric keys."""
-    from .harness import takes_model
     from .metrics import METRICS
     from .scenarios import list_scenarios
 
     if args.what in ("all", "policies"):
         print(
-            "policies (controllers; also NAME:KEY=VALUE, saved agents *.zip and plain SB3 zips ALGO:PATH; "
-            "[model] = gets the scenario's nominal model unless model= is given):"
+            "policies (controllers; also NAME:KEY=VALUE, module:Class[:KEY=VALUE], saved agents *.zip and plain SB3 "
+            "zips ALGO:PATH; [model] = gets the scenario's nominal model unless model= is given; plugins with their "
+            "origin):"
         )
-        for name, text in _policy_descriptions().items():
-            print(f"  {name:<12} {'[model] ' if takes_model(name) else ''}{text}")
+        for name, (text, origin, model) in _policy_descriptions().items():
+            where = "" if origin == "built-in" else f" ({origin})"
+            print(f"  {name:<12} {'[model] ' if model else ''}{text}{where}")
     if args.what in ("all", "scenarios"):
         print("scenarios (--scenario NAME, or a .toml/.json file):")
         for name, text in list_scenarios().items():
@@ -583,6 +594,46 @@ def run_list(args: argparse.Namespace) -> int:
 
 
 LIST = SimpleNamespace(add_arguments=_list_arguments, run=run_list)
+
+
+# -- check-controller ------------------------------------------------------------------------------
+def _check_controller_arguments(p: argparse.ArgumentParser) -> None:
+    p.description = (
+        "Run policies.check_controller on controller classes (like Gymnasium's check_env): documented keywords, "
+        "unknown keywords raise, shapes and dtypes, bad observations raise, batched equals separate with per-env "
+        "resets, per-env keywords, SB3 evaluate_policy, the search space and matched gains it declares, its "
+        "identification outputs. Exit 0 if every class passes, 1 if one fails, 2 if a name does not resolve."
+    )
+    p.add_argument(
+        "specs",
+        nargs="+",
+        metavar="SPEC",
+        help="a registered name (rfac, a plugin's name) or module:Class, or all (every registered law)",
+    )
+    p.add_argument("--no-vec-env", action="store_true", help="skip the SB3 evaluate_policy check (the slowest)")
+
+
+def run_check_controller(args: argparse.Namespace) -> int:
+    """``rfac-bench check-controller``: :func:`policies.checks.check_controller` on each class, a report each."""
+    import policies
+    from policies.checks import check_controller
+    from policies.registry import get_class
+
+    specs = list(policies.names()) if args.specs == ["all"] else _split_list(args.specs)
+    classes = []
+    for spec in specs:  # every name resolves before any check runs
+        classes.append(get_class(spec, validate=False))
+    failed = 0
+    for spec, cls in zip(specs, classes):
+        report = check_controller(cls, raise_on_error=False, vec_env=not args.no_vec_env)
+        print(f"{spec}:")
+        print(report)
+        failed += not report.ok
+    print(f"{len(classes) - failed} of {len(classes)} passed")
+    return 1 if failed else 0
+
+
+CHECK_CONTROLLER = SimpleNamespace(add_arguments=_check_controller_arguments, run=run_check_controller)
 
 
 # -- report ----------------------------------------------------------------------------------------
@@ -767,12 +818,18 @@ def _engine_arguments(p: argparse.ArgumentParser) -> None:
 
 def _tune_arguments(p: argparse.ArgumentParser) -> None:
     p.description = (
-        "Tune each law's keywords (eval.tuning.SPACES) with Optuna's TPE sampler on a scenario suite, the same budget "
+        "Tune each law's keywords (its class's search_space) with Optuna's TPE sampler on a scenario suite, the same budget "
         "and effort constraints for every law: minimise the mean RMS Cartesian error after the transient over the "
         "suite's members subject to the mean current chatter and the largest saturated fraction. Writes "
         "tuned-<law>.toml (a policy file compare accepts), trials.csv, tune.json and history-<law>.png into --out."
     )
-    p.add_argument("laws", nargs="+", metavar="LAW", help="laws to tune (policies.NAMES), or all")
+    p.add_argument(
+        "laws",
+        nargs="+",
+        metavar="LAW",
+        help="laws to tune (a name of 'rfac-bench list policies' with a search space, or module:Class), or all (every "
+        "registered law with a search space, plugins included)",
+    )
     p.add_argument(
         "--suite", default="tune", help="the suite to tune on: a shipped name (tune, test) or a file (default: tune)"
     )
@@ -797,12 +854,10 @@ def _tune_arguments(p: argparse.ArgumentParser) -> None:
 
 def run_tune(args: argparse.Namespace) -> int:
     """``rfac-bench tune``: :func:`eval.tuning.tune_all`, then one line per law."""
-    from .tuning import SPACES, Constraints, tune_all
+    from .tuning import Constraints, check_laws, tunable_laws, tune_all
 
-    laws = list(SPACES) if args.laws == ["all"] else _split_list(args.laws)
-    bad = [law for law in laws if law not in SPACES]
-    if bad:
-        raise UsageError(f"unknown law(s) {bad}; valid: {', '.join(SPACES)} or all")
+    laws = tunable_laws() if args.laws == ["all"] else _split_list(args.laws)
+    check_laws(laws)  # unknown names, broken plugins and laws without a search space: ValueError (exit 2)
     for name, v, lo in (("--budget", args.budget, 1), ("--batch", args.batch, 1), ("--seed", args.seed, 0)):
         if v < lo:
             raise UsageError(f"{name} must be an integer >= {lo}, got {v}")
@@ -866,6 +921,32 @@ def _verdict_arguments(p: argparse.ArgumentParser) -> None:
     _engine_arguments(p)
 
 
+def _tuned_suite(info_path: Path) -> Any:
+    """The suite a tuning run was made on, from its ``tune.json``: the suite stored there (checked against its
+    digest), or for older runs the shipped suite of that name. Raises :class:`UsageError` naming the file."""
+    import json as _json
+
+    from .suites import load_suite
+
+    try:
+        info = _json.loads(info_path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, ValueError) as exc:
+        raise UsageError(f"{str(info_path)!r} is not a tuning run's tune.json: {exc}") from None
+    if not isinstance(info, dict) or not isinstance(info.get("suite"), str):
+        raise UsageError(f"{str(info_path)!r} is not a tuning run's tune.json (no suite recorded)")
+    try:
+        suite = load_suite(info["suite_data"] if isinstance(info.get("suite_data"), dict) else info["suite"])
+    except ValueError as exc:
+        raise UsageError(f"{str(info_path)!r}: cannot load the suite the tuning used: {exc}") from None
+    digest = info.get("suite_digest")
+    if digest is not None and suite.digest() != digest:
+        raise UsageError(
+            f"{str(info_path)!r}: the suite {info['suite']!r} found for this tuning run is not the one it was tuned on "
+            f"(digest {suite.digest()} != {digest})"
+        )
+    return suite
+
+
 def run_verdict(args: argparse.Namespace) -> int:
     """``rfac-bench verdict``: :func:`eval.verdict.verdict` and :func:`eval.verdict.pareto_fronts`."""
     from .suites import check_disjoint, load_suite
@@ -880,11 +961,9 @@ def run_verdict(args: argparse.Namespace) -> int:
             raise UsageError(
                 f"--tuned {args.tuned!r} holds no tuning run (tune.json); give the --out of rfac-bench tune"
             )
-        import json as _json
-
-        tuned_suite = _json.loads(info_path.read_text(encoding="utf-8")).get("suite")
+        tuned_suite = _tuned_suite(info_path)
         try:
-            check_disjoint(load_suite(tuned_suite), held_out)
+            check_disjoint(tuned_suite, held_out)
         except ValueError as exc:
             raise UsageError(f"the verdict must use a suite the tuning never saw: {exc}") from None
         trials = tdir / "trials.csv"

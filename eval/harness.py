@@ -57,6 +57,7 @@ __all__ = [
     "parse_policy_spec",
     "parse_agent_spec",
     "policy_names",
+    "default_policies",
     "register_agent_loader",
     "EpisodeError",
     "takes_model",
@@ -132,10 +133,32 @@ def _agent_loader(path: str) -> AgentLoader:
 
 
 def policy_names() -> tuple[str, ...]:
-    """The controller names of :mod:`policies` (``policies.NAMES``)."""
+    """Every controller name of the registry (:func:`policies.names`: built-ins, registered laws, plugins)."""
     import policies
 
-    return tuple(policies.NAMES)
+    return policies.names()
+
+
+def default_policies() -> list[str]:
+    """The policies of ``rfac-bench compare``'s (and ``soak``'s) default comparison: every built-in law at its
+    defaults, then each law's ``default_variants`` (the oracle ``ctc:model=true``, the paper's ``rfac:order=2``)."""
+    import policies
+    from policies.registry import builtin_names
+
+    out = list(builtin_names())
+    for name in builtin_names():
+        for variant in policies.get_class(name).default_variants:
+            out.append(":".join([name, *(f"{k}={_format_value(v)}" for k, v in variant.items())]))
+    return out
+
+
+def _format_value(v: Any) -> str:
+    """A keyword value as :func:`parse_policy_spec` reads it back (TOML for numbers, lists and booleans)."""
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (list, tuple)):
+        return "[" + ",".join(_format_value(x) for x in v) + "]"
+    return str(v)
 
 
 def _parse_value(raw: str) -> Any:
@@ -163,14 +186,17 @@ def _parse_kwargs(spec: str, parts: Sequence[str]) -> dict[str, Any]:
 
 
 def parse_policy_spec(spec: str) -> tuple[str, dict[str, Any]]:
-    """Split ``"name:key=value:key=value"`` into ``(name, {key: value})``; values are read as TOML values
+    """Split ``"name:key=value:key=value"`` (or ``"module:Class:key=value"``, :func:`policies.registry.split_spec`)
+    into ``(name, {key: value})``; values are read as TOML values
     (``2`` -> int, ``0.5`` -> float, ``true`` -> bool, ``[64,64]`` -> list), anything else stays a string
     (``model=true`` is the string ``"true"`` for the ``model`` keyword, which ``policies.make`` reads as the
     oracle)."""
     if not isinstance(spec, str) or not spec.strip():
         raise ValueError(f"a policy must be a non-empty name or path, got {spec!r}")
-    parts = spec.strip().split(":")
-    return parts[0], _parse_kwargs(spec, parts[1:])
+    from policies.registry import split_spec
+
+    name, parts = split_spec(spec)
+    return name, _parse_kwargs(spec, parts)
 
 
 def _sb3_algos() -> tuple[str, ...]:
@@ -204,18 +230,13 @@ def _is_agent_path(name: str) -> bool:
 
 
 def takes_model(name: str) -> bool:
-    """Whether controller ``name`` accepts ``model=`` (model-based)."""
-    import policies
+    """Whether controller ``name`` (a registry name or ``module:Class``) accepts ``model=`` (model-based)."""
+    from policies.registry import takes_model as _takes_model
 
-    mb = getattr(policies, "MODEL_BASED", None)
-    if mb is not None:
-        return name in mb
-    cls = getattr(policies, "CONTROLLERS", {}).get(name) if hasattr(policies, "CONTROLLERS") else None
-    if cls is not None:
-        import inspect
-
-        return "model" in inspect.signature(cls.__init__).parameters
-    return False
+    try:
+        return _takes_model(name)
+    except ValueError:
+        return False
 
 
 class _UnknownName(ValueError):
@@ -225,15 +246,19 @@ class _UnknownName(ValueError):
 def _valid_names_text() -> str:
     algos = _sb3_algos()
     return (
-        f"valid controller names: {', '.join(policy_names())} (or a path to a saved agent, *.zip"
+        f"valid controller names: {', '.join(policy_names())} (or module:Class, or a path to a saved agent, *.zip"
         + (f"; or a plain SB3 agent as ALGO:PATH, ALGO one of {', '.join(algos)}" if algos else "")
         + ")"
     )
 
 
 def _check_name(name: str) -> None:
+    """A known law (a registry name or ``module:Class``, whose declarations are checked), else :class:`_UnknownName`."""
+    from policies.registry import get_class, is_class_path
+
     names = policy_names()
-    if name in names:
+    if name in names or is_class_path(name):
+        get_class(name)  # loads a plugin / imports the class and checks its declarations: ValueError naming it
         return
     import difflib
 
@@ -402,7 +427,7 @@ def _episode_identification(
 ) -> EpisodeIdentification | None:
     """The online identification of this episode (:mod:`eval.identification.online`), or None.
 
-    ``"params"`` for laws with their own coefficient estimates (``identifies_coefficients``); ``"phi"`` for laws
+    ``"params"`` for laws with their own coefficient estimates (``"coefficients"`` in their ``identification``); ``"phi"`` for laws
     whose ``phi_hat`` is an estimate of ``phi`` itself (finite ``phi_hat`` and no ``reference_model_term``: rfac,
     tdc, adrc, hybrids on them), with the estimator lag of a regressor-free law (``acoef``, rfac) when known.
     Everything else (pd, ctc's fixed model, fat's time-domain Fourier weights) identifies nothing.

@@ -11,7 +11,7 @@ only the timing fields ``compute_s`` and ``wall_s`` differ: they are the batch's
 What lockstep needs: items of one batch share the control step ``dt`` (items with other steps run as further
 batches). Episodes may have different lengths: the batch runs until its longest episode ends and each episode
 keeps its own steps (an arm that ends early, for example on divergence, is simply no longer recorded). Policies
-that are not controllers of :data:`policies.NAMES` (saved agents) run one at a time through ``run_episode``.
+that are not controllers (:func:`policies.names`, ``module:Class``; saved agents) run one at a time through ``run_episode``.
 """
 
 from __future__ import annotations
@@ -80,7 +80,7 @@ def _spec_string(policy: str | tuple[str, dict[str, Any]]) -> str:
 
 def _controller_config(item: BatchItem, scen: Scenario) -> tuple[str, dict[str, Any]] | None:
     """``(name, keywords)`` for :class:`policies.batch.PolicyBatch`, or None for a policy that runs alone."""
-    import policies
+    from policies.registry import is_class_path, names
 
     if isinstance(item.policy, tuple):
         name, kw = item.policy[0], dict(item.policy[1])
@@ -88,7 +88,7 @@ def _controller_config(item: BatchItem, scen: Scenario) -> tuple[str, dict[str, 
         name, kw = load_tuned(item.policy.strip())
     else:
         name, kw = parse_policy_spec(item.policy)
-    if name not in policies.NAMES:
+    if name not in names() and not is_class_path(name):  # a saved agent
         return None
     if "model" not in kw and takes_model(name):
         kw["model"] = scen.nominal_model()

@@ -84,7 +84,7 @@ def measure_controllers(names: Sequence[str] | None = None, n_envs: Sequence[int
     import policies
     from policies.bench import benchmark_predict
 
-    names = list(names or policies.NAMES)
+    names = list(names or policies.names())
     raw = benchmark_predict(names, n_envs)
     out: dict[str, Any] = {}
     for n in n_envs:
@@ -167,12 +167,11 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--n-envs must be >= 1, got {args.n_envs}")
     names = None
     if args.policies:
-        from .harness import policy_names
+        from policies.registry import get_class
 
         names = [p.strip() for v in args.policies for p in v.split(",") if p.strip()]  # "a,b c" -> [a, b, c]
-        bad = [n for n in names if n not in policy_names()]
-        if bad:
-            raise ValueError(f"unknown controller(s) {bad}; valid names: {', '.join(policy_names())}")
+        for n in names:
+            get_class(n)  # an unknown name or a bad plugin: ValueError naming it (exit 2)
     report: dict[str, Any] = {
         "created": _dt.datetime.now().isoformat(timespec="seconds"),
         "machine": {"python": platform.python_version(), "platform": platform.platform(), "cpus": os.cpu_count()},

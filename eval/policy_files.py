@@ -84,10 +84,15 @@ def load_tuned(path: str | os.PathLike[str]) -> tuple[str, dict[str, Any]]:
     except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
         raise ValueError(f"tuned policy file {str(p)!r}: {exc}") from None
     law, kw = data.get("policy"), data.get("keywords", {})
-    if not isinstance(law, str) or law not in policies.NAMES:
+    if not isinstance(law, str):
         raise ValueError(
-            f"tuned policy file {str(p)!r}: policy must be one of {', '.join(policies.NAMES)}, got {law!r}"
+            f"tuned policy file {str(p)!r}: policy must be a controller name ({', '.join(policies.names())}) or "
+            f"module:Class, got {law!r}"
         )
+    try:
+        policies.get_class(law)
+    except ValueError as exc:
+        raise ValueError(f"tuned policy file {str(p)!r}: policy = {law!r}: {exc}") from None
     if not isinstance(kw, Mapping):
         raise ValueError(f"tuned policy file {str(p)!r}: [keywords] must be a table, got {kw!r}")
     unknown = set(data) - {"policy", "keywords", "tuning"}

@@ -486,16 +486,11 @@ class SoakResult:
 
 
 # -- running -------------------------------------------------------------------------------------------------
-#: Added to every controller name by :func:`default_policies`: the same as ``eval.cli.DEFAULT_EXTRA_POLICIES`` (the
-#: oracle and the paper's m = 2 law; not imported from there, which would make an import cycle through eval.report).
-DEFAULT_EXTRA_POLICIES: tuple[str, ...] = ("ctc:model=true", "rfac:order=2")
-
-
 def default_policies() -> list[str]:
-    """The policies of ``rfac-bench compare``'s default comparison: every controller, the oracle and ``rfac`` m = 2."""
-    from .harness import policy_names
+    """The policies of ``rfac-bench compare``'s default comparison (:func:`eval.harness.default_policies`)."""
+    from .harness import default_policies as _default
 
-    return list(policy_names()) + [p for p in DEFAULT_EXTRA_POLICIES if p not in policy_names()]
+    return _default()
 
 
 def _construction_problems(spec: Any, scenario: Any) -> list[str]:

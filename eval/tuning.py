@@ -1,7 +1,8 @@
 """Equal-budget tuning of every law's gains (``rfac-bench tune``), and the gains it is compared against.
 
 A fair verdict scores every law at its best gains, found the same way with the same budget, on scenarios it was not
-tuned on. :func:`tune` searches a law's keywords (:data:`SPACES`) with Optuna's TPE sampler on a scenario suite
+tuned on. :func:`tune` searches a law's keywords (its class's ``search_space``, :func:`search_space`) with Optuna's
+TPE sampler on a scenario suite
 (:mod:`eval.suites`, default ``tune``), ``budget`` trials for every law. Each trial runs the law with the trial's
 gains on every member of the suite; trials are asked from Optuna ``batch`` at a time (TPE's constant liar keeps a
 batch diverse) and each batch runs as one sweep (:func:`eval.sweep.engine.run_sweep`: lockstep batches, Ray or a
@@ -24,7 +25,8 @@ their episodes done).
 
 The other two gain points of the verdict: :func:`paper_gains` (each law's defaults, the paper's where it gives
 them) and :func:`matched_gains` (each law's feedback set to the same error-dynamics natural frequency and damping
-where its structure allows; the mapping per law is in :data:`MATCHED_MAPPING`).
+where its structure allows: the law's own classmethod ``matched_gains``, whose docstring states the mapping; a law
+without one has no matched point).
 """
 
 from __future__ import annotations
@@ -46,11 +48,12 @@ from rfac_gym.io import atomic_write_text, to_jsonable
 from .policy_files import is_tuned_file, load_tuned, write_tuned
 
 __all__ = [
-    "SPACES",
     "PENALTY_MM",
-    "MATCHED_MAPPING",
-    "Param",
     "Constraints",
+    "search_space",
+    "tunable_laws",
+    "check_laws",
+    "matched_description",
     "TuneResult",
     "tune",
     "paper_gains",
@@ -62,43 +65,6 @@ __all__ = [
 
 #: Objective of a trial that diverged, failed or gave NaN [mm] (far above any working gain point's error).
 PENALTY_MM: float = 1e3
-
-
-@dataclass(frozen=True)
-class Param:
-    """One searched keyword: a float in ``[low, high]`` (log-uniform when ``log``) or one of ``choices``."""
-
-    low: float = 0.0
-    high: float = 0.0
-    log: bool = True
-    choices: tuple[Any, ...] = ()
-
-
-#: law -> keyword -> range. Units: ``pd`` gains N m/rad and N m s/rad; ``ctc``, ``regressor``, ``rfac``, ``tdc``
-#: ``kp`` 1/s^2 and ``kv`` 1/s; ``lam`` 1/s, ``kd`` N m s/rad; poles ``a`` and bandwidths ``omega_*`` rad/s; the
-#: adaptation gains (``p2``, ``gamma_*``) in the law's own units (docs/controllers.md). Scalars apply to both joints.
-#: The ranges span a decade or more on each side of the defaults; the ``check_stability`` warnings are silenced
-#: during the search (an unstable trial shows as a large error or chatter).
-SPACES: dict[str, dict[str, Param]] = {
-    "pd": {"kp": Param(10.0, 20000.0), "kv": Param(1.0, 500.0)},
-    "ctc": {"kp": Param(10.0, 20000.0), "kv": Param(1.0, 300.0)},
-    "regressor": {"kp": Param(10.0, 20000.0), "kv": Param(1.0, 300.0), "p2": Param(1.0, 1e4)},
-    "slotine-li": {"lam": Param(1.0, 200.0), "kd": Param(5.0, 2000.0), "p2": Param(0.01, 100.0)},
-    "fat": {
-        "lam": Param(1.0, 200.0),
-        "kd": Param(5.0, 2000.0),
-        "gamma_m": Param(0.1, 100.0),
-        "gamma_n": Param(1.0, 1000.0),
-    },
-    "rfac": {
-        "order": Param(choices=(1, 2)),
-        "kp": Param(10.0, 20000.0),
-        "kv": Param(1.0, 300.0),
-        "a": Param(5.0, 300.0),
-    },
-    "tdc": {"kp": Param(10.0, 20000.0), "kv": Param(1.0, 300.0)},
-    "adrc": {"omega_c": Param(1.0, 150.0), "omega_o": Param(10.0, 2000.0)},
-}
 
 
 @dataclass(frozen=True)
@@ -144,41 +110,84 @@ def suite_reference(suite: Any) -> Any:
     return suite.to_dict()
 
 
+def tunable_laws() -> list[str]:
+    """Every registered law that declares a ``search_space`` (built-ins, :func:`policies.register`, plugins that load;
+    a plugin that does not load is warned about by name and left out)."""
+    from policies.registry import plugin_errors, tunable
+
+    laws = tunable(load=True)
+    for name, problem in plugin_errors().items():
+        warnings.warn(f"plugin {name!r} left out: {problem}", stacklevel=2)
+    return laws
+
+
+def search_space(law: str) -> dict[str, dict[str, Any]]:
+    """The law's tuning search space (its class's ``search_space``: keyword -> distribution).
+
+    Raises:
+        ValueError: an unknown law, a plugin that does not load or is malformed, or a law without a search space.
+    """
+    from policies.registry import get_class
+
+    cls = get_class(law)
+    if not cls.search_space:
+        raise ValueError(
+            f"law {law!r} declares no search_space, so it cannot be tuned; laws with one: {', '.join(tunable_laws())}"
+        )
+    return {k: dict(v) for k, v in cls.search_space.items()}
+
+
+def check_laws(laws: Sequence[str]) -> None:
+    """Every law resolves and has a search space (checked before any work); one ``ValueError`` listing each bad one."""
+    if not laws:
+        raise ValueError(f"give at least one law to tune; laws with a search space: {', '.join(tunable_laws())}")
+    problems = []
+    for law in laws:
+        try:
+            search_space(law)
+        except ValueError as exc:
+            problems.append(str(exc))
+    if len(set(laws)) != len(laws):
+        problems.append(f"a law is given twice: {list(laws)}")
+    if problems:
+        raise ValueError(problems[0] if len(problems) == 1 else "\n  ".join([f"{len(problems)} bad laws:", *problems]))
+
+
 def _check_law(law: str) -> None:
-    if law not in SPACES:
-        raise ValueError(f"unknown law {law!r} to tune; valid laws: {', '.join(SPACES)}")
+    search_space(law)
+
+
+def law_file_name(law: str) -> str:
+    """``law`` as one safe path component (``mypkg.smc:SMC`` -> ``mypkg.smc_SMC``)."""
+    import re
+
+    return re.sub(r"[^A-Za-z0-9_.+-]", "_", law)
 
 
 # -- the gain points of the verdict ------------------------------------------------------------------------------
 def paper_gains(law: str) -> dict[str, Any]:
     """The law at its defaults (the paper's gains where the paper gives them: Kp = 100, Kv = 10, a = 80, Slotine-Li
     K_D = 200 / 150, Lambda = 10): no keywords."""
-    _check_law(law)
+    from policies.registry import get_class
+
+    get_class(law)
     return {}
 
 
-#: law -> how its feedback is set for a target error dynamics ``s^2 + 2 zeta omega s + omega^2`` (omega [rad/s]).
-MATCHED_MAPPING: dict[str, str] = {
-    "pd": "Kp = M_jj omega^2, Kv = 2 zeta omega M_jj with M_jj the nominal inertia's diagonal averaged over the elbow "
-    "angle (PD acts on torque, so the closed loop per joint is M_jj e'' + Kv e' + Kp e = 0)",
-    "ctc": "Kp = omega^2, Kv = 2 zeta omega (the exact error dynamics with the true model)",
-    "regressor": "Kp = omega^2, Kv = 2 zeta omega (its computed-torque structure)",
-    "rfac": "Kp = omega^2, Kv = 2 zeta omega (eq. 20: X = e'' + Kv e' + Kp e -> 0); the estimator poles a stay at the "
-    "default 80 rad/s",
-    "tdc": "Kp = omega^2, Kv = 2 zeta omega (its time-delay estimate cancels the dynamics as computed torque does)",
-    "slotine-li": "Lambda = omega, K_D = M_jj omega: (s + Lambda)(M_jj s + K_D) puts both poles at -omega (zeta = 1 "
-    "only: the structure has two real poles)",
-    "fat": "Lambda = omega, K_D = M_jj omega, as Slotine-Li (zeta = 1 only)",
-    "adrc": "omega_c = omega (its PD on the estimated double integrator has a double pole at -omega_c; zeta = 1 only); "
-    "the observer bandwidth stays at its default",
-}
+def matched_description(law: str) -> str | None:
+    """How the law's feedback is set for a target error dynamics (its ``matched_gains`` docstring), or None."""
+    from policies.registry import get_class
+    from policies.registry import matched_description as _describe
+
+    return _describe(get_class(law))
 
 
-def matched_gains(law: str, omega: float = 20.0, zeta: float = 1.0, nominal: Any = None) -> dict[str, Any]:
-    """The law's feedback for the error dynamics ``s^2 + 2 zeta omega s + omega^2`` (:data:`MATCHED_MAPPING`).
+def matched_gains(law: str, omega: float = 20.0, zeta: float = 1.0, nominal: Any = None) -> dict[str, Any] | None:
+    """The law's own ``matched_gains`` for the error dynamics ``s^2 + 2 zeta omega s + omega^2``; None for a law that
+    declares none (the verdict shows "n/a", never another law's mapping).
 
     Args:
-        law: a name of :data:`SPACES`.
+        law: a registered name or ``module:Class``.
         omega: natural frequency [rad/s]; zeta: damping [-] (laws with two real poles need ``zeta = 1``).
         nominal: the nominal arm (an ``ArmParams``, default the paper scenario's nominal arm) for the inertia of the
             laws whose gains are torques (``pd``, ``slotine-li``, ``fat``).
@@ -186,33 +195,17 @@ def matched_gains(law: str, omega: float = 20.0, zeta: float = 1.0, nominal: Any
     Raises:
         ValueError: an unknown law, a non-positive omega or zeta, or ``zeta != 1`` for a law that cannot realise it.
     """
-    _check_law(law)
-    if not (math.isfinite(omega) and omega > 0 and math.isfinite(zeta) and zeta > 0):
-        raise ValueError(f"omega [rad/s] and zeta must be finite and > 0, got omega={omega!r}, zeta={zeta!r}")
-    if law in ("ctc", "regressor", "rfac", "tdc"):
-        return {"kp": omega**2, "kv": 2.0 * zeta * omega}
-    if zeta != 1.0 and law in ("slotine-li", "fat", "adrc"):
-        raise ValueError(f"{law} has two real closed-loop poles: only zeta = 1 can be matched, got zeta={zeta!r}")
-    if law == "adrc":
-        return {"omega_c": omega}
-    m = _inertia_diagonal(nominal)
-    if law == "pd":
-        return {"kp": [float(v) for v in m * omega**2], "kv": [float(v) for v in 2.0 * zeta * omega * m]}
-    return {"lam": omega, "kd": [float(v) for v in m * omega]}
+    from policies.registry import get_class
+    from policies.registry import matched_gains as _matched
 
-
-def _inertia_diagonal(nominal: Any) -> np.ndarray:
-    """The diagonal of the nominal inertia matrix averaged over the elbow angle [kg m^2], shape (2,)."""
-    from policies.base import NominalModel, inertia_matrices, resolve_model
-
+    cls = get_class(law)
+    if getattr(cls, "matched_gains", None) is None:
+        return None
     if nominal is None:
         from .scenarios import load_scenario
 
         nominal = load_scenario("paper").nominal_model()
-    model = resolve_model(nominal, None, "matched gains")
-    assert isinstance(model, NominalModel)
-    M = inertia_matrices(model)
-    return np.asarray(np.mean(np.diagonal(M, axis1=1, axis2=2), axis=0), dtype=np.float64)
+    return _matched(cls, omega, zeta, nominal)
 
 
 # -- tuning -----------------------------------------------------------------------------------------------------
@@ -262,13 +255,18 @@ class TuneResult:
         return Path(_save(fig, Path(path), 110))
 
 
-def _suggest(trial: Any, space: Mapping[str, Param]) -> dict[str, Any]:
+def _suggest(trial: Any, space: Mapping[str, Mapping[str, Any]]) -> dict[str, Any]:
+    """One trial's keywords from a search space in the sweep vocabulary (Optuna's suggest_* per distribution)."""
     out: dict[str, Any] = {}
-    for k, p in space.items():
-        if p.choices:
-            out[k] = trial.suggest_categorical(k, list(p.choices))
+    for k, dist in space.items():
+        ((kind, value),) = dist.items()
+        if kind == "choice":
+            out[k] = trial.suggest_categorical(k, list(value))
+        elif kind == "int_uniform":
+            out[k] = int(trial.suggest_int(k, int(value[0]), int(value[1])))
         else:
-            out[k] = float(f"{trial.suggest_float(k, p.low, p.high, log=p.log):.6g}")
+            lo, hi = float(value[0]), float(value[1])
+            out[k] = float(f"{trial.suggest_float(k, lo, hi, log=kind == 'log_uniform'):.6g}")
     return out
 
 
@@ -276,9 +274,9 @@ def _quiet(law: str) -> dict[str, Any]:
     """``check_stability="off"`` for laws that have the check (the search visits unstable points on purpose)."""
     import inspect
 
-    import policies
+    from policies.registry import get_class
 
-    params = inspect.signature(policies.CONTROLLERS[law].__init__).parameters
+    params = inspect.signature(get_class(law).__init__).parameters
     return {"check_stability": "off"} if "check_stability" in params else {}
 
 
@@ -341,10 +339,10 @@ def tune(
     resume: bool = False,
     progress: bool = False,
 ) -> TuneResult:
-    """Tune ``law``'s keywords (:data:`SPACES`) on ``suite`` with ``budget`` Optuna TPE trials (module docstring).
+    """Tune ``law``'s keywords (:func:`search_space`) on ``suite`` with ``budget`` Optuna TPE trials (module docstring).
 
     Args:
-        law: a name of :data:`SPACES`; suite: a suite name or file (:func:`eval.suites.load_suite`).
+        law: a registered law with a search space, or ``module:Class``; suite: a suite name or file (:func:`eval.suites.load_suite`).
         budget: trials, >= 1 (the same for every law of a comparison); batch: trials per sweep (>= 1).
         out: the tuning folder (``tuned-<law>.toml``, ``<law>/``); seed: the sampler's seed.
         constraints: the shared effort limits (default :class:`Constraints`).
@@ -367,7 +365,7 @@ def tune(
     cons = constraints or Constraints()
     the_suite = load_suite(suite)
     folder = Path(out)
-    law_dir = folder / law
+    law_dir = folder / law_file_name(law)
     start = _dt.datetime.now()
     t0 = _dt.datetime.now().timestamp()
     optuna.logging.set_verbosity(optuna.logging.WARNING)
@@ -378,7 +376,7 @@ def tune(
         n_startup_trials=min(20, max(1, budget // 5)),
     )
     study = optuna.create_study(direction="minimize", sampler=sampler)
-    space = SPACES[law]
+    space = search_space(law)
     trials: list[dict[str, Any]] = []
     number = 0
     b = 0
@@ -387,7 +385,7 @@ def tune(
         asked = [study.ask() for _ in range(k)]
         params = [_suggest(t, space) for t in asked]
         spec = {
-            "name": f"tune-{law}-{b:03d}",
+            "name": f"tune-{law_file_name(law)}-{b:03d}",
             "description": f"rfac-bench tune {law}: trials {number} .. {number + k - 1}",
             "suite": suite_reference(the_suite),
             "policies": [{"name": law, "fixed": {**p, **_quiet(law)}} for p in params],
@@ -431,7 +429,7 @@ def tune(
             "trial": int(best_row["trial"]),  # type: ignore[index]
             "started": start.isoformat(timespec="seconds"),
         }
-        result.path = write_tuned(folder / f"tuned-{law}.toml", law, best, info)
+        result.path = write_tuned(folder / f"tuned-{law_file_name(law)}.toml", law, best, info)
     atomic_write_text(law_dir / "trials.json", json.dumps(to_jsonable(trials), indent=1) + "\n")
     return result
 
@@ -457,10 +455,7 @@ def tune_all(
     Raises:
         ValueError: an unknown law (all names are checked before anything runs), or as :func:`tune`.
     """
-    if not laws:
-        raise ValueError(f"give at least one law to tune; valid laws: {', '.join(SPACES)}")
-    for law in laws:
-        _check_law(law)
+    check_laws(laws)
     require_sweep_extra("optuna", "pandas", "pyarrow")
     from .suites import load_suite
 
@@ -503,7 +498,7 @@ def tune_all(
                 resume=resume,
                 progress=progress,
             )
-            results[law].plot(folder / f"history-{law}.png")
+            results[law].plot(folder / f"history-{law_file_name(law)}.png")
     finally:
         if started_ray:
             import ray
@@ -516,6 +511,7 @@ def tune_all(
     info = {
         "suite": the_suite.name,
         "suite_digest": the_suite.digest(),
+        "suite_data": the_suite.to_dict(),  # the suite itself: verdict checks against it (a file may move)
         "members": len(the_suite.members),
         "budget": budget,
         "batch": batch,

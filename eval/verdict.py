@@ -6,7 +6,7 @@ over the suite's members (one episode per member, each with its own seed):
 1. every law at the paper's gains (its defaults, :func:`eval.tuning.paper_gains`);
 2. at matched error-dynamics bandwidth: each law's feedback set to the same natural frequency ``omega`` and damping
    ``zeta`` where its structure allows (:func:`eval.tuning.matched_gains`, the mapping per law in
-   :data:`eval.tuning.MATCHED_MAPPING`);
+   each law's ``matched_gains`` docstring; "n/a" for a law without one);
 3. at its tuned gains (the ``tuned-<law>.toml`` files of ``rfac-bench tune``, found on the ``tune`` suite under the
    same budget and effort constraints).
 
@@ -34,7 +34,17 @@ import numpy as np
 from rfac_gym.io import atomic_write_text, to_jsonable
 
 from .policy_files import load_tuned
-from .tuning import MATCHED_MAPPING, SPACES, _failed, _quiet, matched_gains, paper_gains, suite_reference
+from .tuning import (
+    _failed,
+    _quiet,
+    check_laws,
+    law_file_name,
+    matched_description,
+    matched_gains,
+    paper_gains,
+    suite_reference,
+    tunable_laws,
+)
 
 __all__ = ["GAIN_POINTS", "VerdictResult", "verdict", "pareto_fronts", "interval"]
 
@@ -104,7 +114,7 @@ class VerdictResult:
 def _tuned(tuned: str | os.PathLike[str] | None, law: str) -> dict[str, Any] | None:
     if tuned is None:
         return None
-    path = Path(tuned) / f"tuned-{law}.toml"
+    path = Path(tuned) / f"tuned-{law_file_name(law)}.toml"
     if not path.is_file():
         return None
     name, kw = load_tuned(path)
@@ -131,7 +141,8 @@ def verdict(
 
     Args:
         tuned: a folder of ``tuned-<law>.toml`` files (``rfac-bench tune --out``), or None (no tuned column).
-        suite: the held-out suite (name or file); laws: which laws (default every law of :data:`eval.tuning.SPACES`).
+        suite: the held-out suite (name or file); laws: which laws (default every registered law with a
+            ``search_space``, :func:`eval.tuning.tunable_laws`: built-ins and plugins).
         omega [rad/s], zeta: the matched error dynamics (laws that cannot realise ``zeta`` are left out of that
             column, with the reason in ``verdict.json``).
         jobs, address, engine, resume, progress: as :func:`eval.sweep.engine.run_sweep`.
@@ -146,24 +157,27 @@ def verdict(
 
     require_sweep_extra("pandas", "pyarrow")
     the_suite = load_suite(suite)
-    names = list(laws) if laws is not None else list(SPACES)
-    for law in names:
-        if law not in SPACES:
-            raise ValueError(f"unknown law {law!r}; valid laws: {', '.join(SPACES)}")
+    names = list(laws) if laws is not None else tunable_laws()
+    check_laws(names)
     suite_ref = suite_reference(the_suite)
     blocks: list[tuple[str, str, dict[str, Any]]] = []
     skipped: dict[str, str] = {}
     for law in names:
         blocks.append((law, "paper", paper_gains(law)))
         try:
-            blocks.append((law, "matched", matched_gains(law, omega, zeta)))
+            matched = matched_gains(law, omega, zeta)
         except ValueError as exc:
             skipped[f"{law}/matched"] = str(exc)
+        else:
+            if matched is None:
+                skipped[f"{law}/matched"] = f"{law} declares no matched_gains"
+            else:
+                blocks.append((law, "matched", matched))
         kw = _tuned(tuned, law)
         if kw is not None:
             blocks.append((law, "tuned", kw))
         elif tuned is not None:
-            skipped[f"{law}/tuned"] = f"no tuned-{law}.toml in {str(tuned)!r}"
+            skipped[f"{law}/tuned"] = f"no tuned-{law_file_name(law)}.toml in {str(tuned)!r}"
     # each block's episodes, found by its configuration keys (a block is its own one-policy spec)
     keys: dict[str, tuple[str, str]] = {}
     policies = []
@@ -222,7 +236,7 @@ def verdict(
         "omega": omega,
         "zeta": zeta,
         "tuned": None if tuned is None else str(tuned),
-        "matched_mapping": {law: MATCHED_MAPPING[law] for law in names},
+        "matched_mapping": {law: matched_description(law) for law in names},
         "skipped": skipped,
         "rows": result.rows,
     }

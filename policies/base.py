@@ -98,12 +98,16 @@ __all__ = [
     "guarded_inverse",
     "FiniteDifference",
     "REQUIRED_LAYOUT",
+    "IDENTIFICATION_OUTPUTS",
+    "DISTRIBUTIONS",
     "StabilityWarning",
     "DEFAULT_INERTIA_MIN",
     "STABILITY_MODES",
     "stability_mode",
     "report_stability",
     "inertia_matrices",
+    "mean_inertia_diagonal",
+    "check_bandwidth",
     "velocity_loop_ratio",
     "leak_factor",
     "check_cutoff",
@@ -117,6 +121,17 @@ __all__ = [
     "env_value",
     "per_env_problems",
 ]
+
+#: The identification outputs a law may declare in ``Controller.identification``.
+IDENTIFICATION_OUTPUTS: frozenset[str] = frozenset({"phi_hat", "coefficients", "estimator_lag"})
+
+#: The distributions of a ``search_space`` entry (the vocabulary of sweep specs), each with its value form.
+DISTRIBUTIONS: dict[str, str] = {
+    "log_uniform": "[lo, hi] with 0 < lo < hi",
+    "uniform": "[lo, hi] with lo < hi",
+    "int_uniform": "[lo, hi], integers with lo < hi",
+    "choice": "[v, ...], one or more values",
+}
 
 #: Observation entries every controller needs.
 REQUIRED_LAYOUT: tuple[str, ...] = ("q", "qd", "q_d", "qd_d", "qdd_d")
@@ -601,6 +616,32 @@ def inertia_matrices(model: LumpedModel, n: int = 73) -> NDArray[np.float64]:
     return np.asarray(0.5 * (M + np.swapaxes(M, -1, -2)), dtype=_F64)
 
 
+def mean_inertia_diagonal(nominal: Any = None) -> NDArray[np.float64]:
+    """The diagonal of a nominal inertia matrix averaged over the elbow angle, ``(M_11, M_22)`` [kg m^2].
+
+    ``nominal``: anything :func:`resolve_model` accepts as a model (an ``ArmParams``, a :class:`NominalModel`, a
+    coefficient file), or None for the default arm ``ArmParams()``. Used by the laws whose feedback gains are torques
+    to match a target error bandwidth (``matched_gains``).
+    """
+    model = resolve_model(ArmParams() if nominal is None else nominal, None, "matched gains")
+    assert isinstance(model, NominalModel)
+    M = inertia_matrices(model)
+    return np.asarray(np.mean(np.diagonal(M, axis1=1, axis2=2), axis=0), dtype=np.float64)
+
+
+def check_bandwidth(law: str, omega: float, zeta: float, real_poles: bool = False) -> None:
+    """Validate a target error dynamics ``s^2 + 2 zeta omega s + omega^2`` for ``law.matched_gains``.
+
+    Raises:
+        ValueError: ``omega`` [rad/s] or ``zeta`` [-] not finite and > 0, or ``zeta != 1`` for a law whose structure
+            has two real closed-loop poles (``real_poles``).
+    """
+    if not (math.isfinite(omega) and omega > 0 and math.isfinite(zeta) and zeta > 0):
+        raise ValueError(f"omega [rad/s] and zeta must be finite and > 0, got omega={omega!r}, zeta={zeta!r}")
+    if real_poles and zeta != 1.0:
+        raise ValueError(f"{law} has two real closed-loop poles: only zeta = 1 can be matched, got zeta={zeta!r}")
+
+
 def velocity_loop_ratio(
     gains: ArrayLike, dt: float, model: LumpedModel | None = None, inertia_min: float = DEFAULT_INERTIA_MIN
 ) -> float:
@@ -641,10 +682,28 @@ class Controller:
             ``observation_layout`` and ``period`` are read (and ``model`` for ``model="true"``).
     """
 
-    #: name used by :func:`policies.make`.
+    #: name used by :func:`policies.make`, the command line and the results (lowercase, no ``:`` or ``=``).
     name: ClassVar[str] = "controller"
     #: keywords that accept :class:`PerEnv` values (one per env).
     per_env_keywords: ClassVar[tuple[str, ...]] = ()
+    #: the tuning search space (``rfac-bench tune``): keyword -> distribution, in the vocabulary of sweep specs,
+    #: ``{"log_uniform": [lo, hi]}``, ``{"uniform": [lo, hi]}``, ``{"int_uniform": [lo, hi]}`` or
+    #: ``{"choice": [v, ...]}`` (plain data; a scalar applies to both joints). Empty: the law is not tuned.
+    search_space: ClassVar[Mapping[str, Mapping[str, Any]]] = {}
+    #: keywords the speed benchmark (``policies.bench``, ``rfac-bench perf``) and the conformance checks build the
+    #: law with, e.g. ``{"model": "true"}`` for a law whose ``model=`` is required (the cost does not depend on it).
+    bench_kwargs: ClassVar[Mapping[str, Any]] = {}
+    #: identification outputs the law offers (:data:`IDENTIFICATION_OUTPUTS`): ``"phi_hat"`` (a finite estimate of
+    #: ``phi`` every step), ``"coefficients"`` (:meth:`param_estimate` returns the 12 lumped coefficients of
+    #: ``rfac_gym.lumped.COEFFICIENTS``), ``"estimator_lag"`` (:meth:`estimator_lag` returns the coefficients of
+    #: its ``phi -> phi_hat`` filter, eqs. 21-22).
+    identification: ClassVar[frozenset[str]] = frozenset()
+    #: keyword sets that ``rfac-bench compare``'s default comparison runs beside the law's defaults (a built-in law's
+    #: notable configurations, e.g. ``({"model": "true"},)`` for the oracle computed torque).
+    default_variants: ClassVar[tuple[Mapping[str, Any], ...]] = ()
+    # Optional: ``matched_gains(cls, omega, zeta, nominal) -> dict`` (a classmethod), the law's keywords for the
+    # error dynamics ``s^2 + 2 zeta omega s + omega^2``; its docstring's first paragraph is the mapping the verdict
+    # prints. A law without it has no matched gain point ("n/a"). See :func:`policies.registry.matched_gains`.
 
     def __init__(self, env: Any) -> None:
         spec = read_env(env)
@@ -722,6 +781,12 @@ class Controller:
     def param_estimate(self) -> dict[str, NDArray] | None:
         """Current parameter estimates (name -> array with a leading env axis, dropped after a single-observation
         predict), or None for laws without parameters."""
+        return None
+
+    def estimator_lag(self) -> NDArray[np.float64] | None:
+        """The coefficients ``a_0 .. a_{m-1}`` of the law's ``phi -> phi_hat`` estimator (eqs. 21-22: ``H(s) = 1 -
+        s^m / A(s)``), shape (m,) or per env (n, m), for laws that declare ``"estimator_lag"`` in
+        :attr:`identification`; None for the others."""
         return None
 
     def reference_model_term(self, model: ArmModel) -> NDArray | None:

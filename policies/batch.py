@@ -52,12 +52,9 @@ def _defaults(cls: type[Controller]) -> dict[str, Any]:
 
 
 def _class(name: str) -> type[Controller]:
-    from . import CONTROLLERS, NAMES
+    from .registry import get_class
 
-    cls = CONTROLLERS.get(name)
-    if cls is None:
-        raise ValueError(f"unknown controller {name!r}; valid names: {', '.join(NAMES)}")
-    return cls
+    return get_class(name)
 
 
 def group_keys(configs: Sequence[Config]) -> list[Any]:
@@ -258,7 +255,7 @@ class PolicyBatch:
 
     def param_estimates(self) -> NDArray[np.float64]:
         """Each env's current estimate of the 12 coefficients ``(num_envs, 12)`` for laws that estimate them
-        (``identifies_coefficients``: the law's ``param_estimate()``), NaN rows for the others."""
+        (``"coefficients"`` in its ``identification``: the law's ``param_estimate()``), NaN rows for the others."""
         out = np.full((self.num_envs, 12), np.nan)
         for g in self.groups:
             law = coefficient_law(g.policy)
@@ -271,8 +268,9 @@ class PolicyBatch:
 
 
 def coefficient_law(policy: Any) -> Any:
-    """The law (the policy or a hybrid's ``base``) that estimates the 12 coefficients itself, or None."""
+    """The law (the policy or a hybrid's ``base``) that estimates the 12 coefficients itself (it declares
+    ``"coefficients"`` in its ``identification``), or None."""
     for obj in (policy, getattr(policy, "base", None)):
-        if obj is not None and getattr(obj, "identifies_coefficients", False):
+        if obj is not None and "coefficients" in getattr(obj, "identification", ()):
             return obj
     return None

@@ -22,25 +22,18 @@ import numpy as np
 
 from rfac_gym.model import ArmParams
 
-from . import NAMES, make
+from . import make
+from .registry import get_class
+from .registry import names as registered_names
 
 __all__ = [
     "vector_steps_per_second",
     "benchmark_predict",
     "tracking_table",
-    "BENCH_KWARGS",
     "TRACKING_CONFIGS",
     "nominal_arm",
     "main",
 ]
-
-#: Keywords each controller needs for the timing benchmark (model-based laws need a model; the cost does not
-#: depend on which).
-BENCH_KWARGS: dict[str, dict[str, Any]] = {
-    "ctc": {"model": "true"},
-    "regressor": {"model": "true"},
-    "slotine-li": {"check_stability": "off"},  # the paper's gains warn on this arm; the cost is the same
-}
 
 
 def nominal_arm(arm: ArmParams | None = None) -> ArmParams:
@@ -98,20 +91,18 @@ def benchmark_predict(
     """Microseconds per ``predict`` call per env, for each controller and batch size.
 
     Args:
-        names: controller names (default all of :data:`policies.NAMES`).
+        names: controller names or ``module:Class`` (default every registered law, :func:`policies.names`).
         n_envs: batch sizes.
         steps: predict calls per measurement (each on a new observation).
         repeats: measurements per case; the best (lowest) is reported.
         env: the env the controllers are built for (default ``gymnasium.make("RFAC-Arm2-v0")``).
-        controller_kwargs: name -> keywords, over :data:`BENCH_KWARGS` (e.g. ``{"rfac": {"order": 2}}``).
+        controller_kwargs: name -> keywords, over each class's ``bench_kwargs`` (e.g. ``{"rfac": {"order": 2}}``).
 
     Returns:
         ``{name: {n: us_per_predict_per_env}}``; the cost of one call is ``n * value``.
     """
-    names = list(NAMES if names is None else names)
-    unknown = [n for n in names if n not in NAMES]
-    if unknown:
-        raise ValueError(f"unknown controller(s) {unknown}; valid names: {', '.join(NAMES)}")
+    names = list(registered_names() if names is None else names)
+    classes = {n: get_class(n) for n in names}  # an unknown name: ValueError listing the valid ones
     sizes = [int(n) for n in n_envs]
     if not sizes or min(sizes) < 1:
         raise ValueError(f"n_envs must be positive batch sizes, got {n_envs!r}")
@@ -123,7 +114,8 @@ def benchmark_predict(
     for name in names:
         out[name] = {}
         for n in sizes:
-            ctrl = make(name, env, **{**BENCH_KWARGS.get(name, {}), **(controller_kwargs or {}).get(name, {})})
+            kw = {**classes[name].bench_kwargs, **(controller_kwargs or {}).get(name, {})}
+            ctrl = make(name, env, **kw)
             obs = obs_by_n[n]
             ctrl.predict(obs[0])  # allocate state
             best = math.inf
@@ -399,7 +391,9 @@ def _format_table(rows: list[dict[str, Any]]) -> str:
 def main(argv: Sequence[str] | None = None) -> int:
     """``python -m policies.bench [--names ...] [--n-envs 1 64] [--steps N] [--json] [--tracking]``."""
     ap = argparse.ArgumentParser(prog="python -m policies.bench", description=__doc__.split("\n\n")[0])
-    ap.add_argument("--names", nargs="+", default=None, choices=list(NAMES), help="controllers (default all)")
+    ap.add_argument(
+        "--names", nargs="+", default=None, metavar="NAME", help="controllers, names or module:Class (default all)"
+    )
     ap.add_argument("--n-envs", nargs="+", type=int, default=[1, 64], help="batch sizes (default 1 64)")
     ap.add_argument("--steps", type=int, default=2000, help="predict calls per measurement (default 2000)")
     ap.add_argument("--repeats", type=int, default=3, help="measurements per case, best reported (default 3)")

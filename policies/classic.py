@@ -27,10 +27,12 @@ from .base import (
     DEFAULT_INERTIA_MIN,
     Controller,
     NominalModel,
+    check_bandwidth,
     feedback,
     feedback_gains,
     gain_array,
     guarded_inverse,
+    mean_inertia_diagonal,
     per_env_problems,
     report_stability,
     resolve_models,
@@ -74,6 +76,19 @@ class PD(Controller):
 
     name = "pd"
     per_env_keywords = ("kp", "kv", "inertia_min")
+    search_space = {"kp": {"log_uniform": [10.0, 20000.0]}, "kv": {"log_uniform": [1.0, 500.0]}}  # N m/rad, N m s/rad
+
+    @classmethod
+    def matched_gains(cls, omega: float, zeta: float, nominal: Any = None) -> dict[str, Any]:
+        """Kp = M_jj omega^2, Kv = 2 zeta omega M_jj with M_jj the nominal inertia's diagonal averaged over the elbow
+        angle (PD acts on torque, so the closed loop per joint is M_jj e'' + Kv e' + Kp e = 0).
+
+        Args:
+            omega: natural frequency [rad/s]; zeta: damping [-]; nominal: the nominal arm (default arm if None).
+        """
+        check_bandwidth(cls.name, omega, zeta)
+        m = mean_inertia_diagonal(nominal)
+        return {"kp": [float(v) for v in m * omega**2], "kv": [float(v) for v in 2.0 * zeta * omega * m]}
 
     def __init__(
         self,
@@ -155,6 +170,20 @@ class CTC(Controller):
 
     name = "ctc"
     per_env_keywords = ("model", "kp", "kv", "m_min")
+    search_space = {"kp": {"log_uniform": [10.0, 20000.0]}, "kv": {"log_uniform": [1.0, 300.0]}}  # 1/s^2, 1/s
+    bench_kwargs = {"model": "true"}  # model= is required; the cost does not depend on which
+    default_variants = ({"model": "true"},)  # the oracle: the reference the others are measured against
+    identification = frozenset({"phi_hat"})
+
+    @classmethod
+    def matched_gains(cls, omega: float, zeta: float, nominal: Any = None) -> dict[str, Any]:
+        """Kp = omega^2, Kv = 2 zeta omega: the exact error dynamics with the true model.
+
+        Args:
+            omega: natural frequency of the error dynamics [rad/s]; zeta: its damping [-]; nominal: unused.
+        """
+        check_bandwidth(cls.name, omega, zeta)
+        return {"kp": omega**2, "kv": 2.0 * zeta * omega}
 
     def __init__(
         self,

@@ -60,6 +60,7 @@ from .base import (
     FiniteDifference,
     NominalModel,
     PerEnv,
+    check_bandwidth,
     check_cutoff,
     env_value,
     feedback,
@@ -68,6 +69,7 @@ from .base import (
     gain_vector,
     guarded_inverse,
     leak_factor,
+    mean_inertia_diagonal,
     per_env_split,
     report_stability,
     resolve_models,
@@ -230,9 +232,6 @@ def _p1_matrix(p1: Any, kp: NDArray, kv: NDArray) -> NDArray:
 class _ParametricAdaptive(Controller):
     """Shared state of the two regressor laws: ``p_hat`` per env (n, 12), its leakage and projection box."""
 
-    #: the law estimates the 12 lumped coefficients itself (``param_estimate()``), scored by the harness
-    identifies_coefficients = True
-
     #: initial estimate ``p_hat(0)``, (12,) or per env (n, 12); set by the subclass's ``__init__``
     _p0: NDArray[np.float64]
     #: ``dt P2^-1``, (12,) or per env (n, 12); set by the subclass's ``__init__``
@@ -342,6 +341,24 @@ class RegressorAdaptive(_ParametricAdaptive):
 
     name = "regressor"
     per_env_keywords = ("model", "kp", "kv", "p1", "p2", "m_min", "p_radius", "leakage")
+    search_space = {
+        "kp": {"log_uniform": [10.0, 20000.0]},  # 1/s^2
+        "kv": {"log_uniform": [1.0, 300.0]},  # 1/s
+        "p2": {"log_uniform": [1.0, 1e4]},
+    }
+    bench_kwargs = {"model": "true"}
+    identification = frozenset({"phi_hat", "coefficients"})
+
+    @classmethod
+    def matched_gains(cls, omega: float, zeta: float, nominal: Any = None) -> dict[str, Any]:
+        """Kp = omega^2, Kv = 2 zeta omega: its computed-torque structure.
+
+        Args:
+            omega: natural frequency of the error dynamics [rad/s]; zeta: its damping [-]; nominal: unused.
+        """
+        check_bandwidth(cls.name, omega, zeta)
+        return {"kp": omega**2, "kv": 2.0 * zeta * omega}
+
     _freeze_fresh = True
 
     def __init__(
@@ -495,6 +512,25 @@ class SlotineLi(_ParametricAdaptive):
 
     name = "slotine-li"
     per_env_keywords = ("model", "lam", "kd", "p2", "m_min", "p_radius", "leakage", "inertia_min")
+    search_space = {
+        "lam": {"log_uniform": [1.0, 200.0]},  # 1/s
+        "kd": {"log_uniform": [5.0, 2000.0]},  # N m s/rad
+        "p2": {"log_uniform": [0.01, 100.0]},
+    }
+    bench_kwargs = {"check_stability": "off"}  # the paper's gains warn on this arm; the cost is the same
+    identification = frozenset({"phi_hat", "coefficients"})
+
+    @classmethod
+    def matched_gains(cls, omega: float, zeta: float, nominal: Any = None) -> dict[str, Any]:
+        """Lambda = omega, K_D = M_jj omega with M_jj the nominal inertia's diagonal averaged over the elbow angle:
+        (s + Lambda)(M_jj s + K_D) puts both poles at -omega (zeta = 1 only: the structure has two real poles).
+
+        Args:
+            omega: natural frequency [rad/s]; zeta: damping, 1 only [-]; nominal: the nominal arm (default arm if None).
+        """
+        check_bandwidth(cls.name, omega, zeta, real_poles=True)
+        m = mean_inertia_diagonal(nominal)
+        return {"lam": omega, "kd": [float(v) for v in m * omega]}
 
     def __init__(
         self,
@@ -661,6 +697,24 @@ class FAT(Controller):
         "leakage",
         "inertia_min",
     )
+    search_space = {
+        "lam": {"log_uniform": [1.0, 200.0]},  # 1/s
+        "kd": {"log_uniform": [5.0, 2000.0]},  # N m s/rad
+        "gamma_m": {"log_uniform": [0.1, 100.0]},
+        "gamma_n": {"log_uniform": [1.0, 1000.0]},
+    }
+    identification = frozenset({"phi_hat"})
+
+    @classmethod
+    def matched_gains(cls, omega: float, zeta: float, nominal: Any = None) -> dict[str, Any]:
+        """Lambda = omega, K_D = M_jj omega, as Slotine-Li (zeta = 1 only).
+
+        Args:
+            omega: natural frequency [rad/s]; zeta: damping, 1 only [-]; nominal: the nominal arm (default arm if None).
+        """
+        check_bandwidth(cls.name, omega, zeta, real_poles=True)
+        m = mean_inertia_diagonal(nominal)
+        return {"lam": omega, "kd": [float(v) for v in m * omega]}
 
     def __init__(
         self,

@@ -27,6 +27,7 @@ from .base import (
     DEFAULT_INERTIA_MIN,
     Controller,
     NominalModel,
+    check_bandwidth,
     env_value,
     feedback,
     feedback_gains,
@@ -132,6 +133,18 @@ class TDC(Controller):
 
     name = "tdc"
     per_env_keywords = ("model", "m_bar", "kp", "kv", "inertia_min")
+    search_space = {"kp": {"log_uniform": [10.0, 20000.0]}, "kv": {"log_uniform": [1.0, 300.0]}}  # 1/s^2, 1/s
+    identification = frozenset({"phi_hat"})
+
+    @classmethod
+    def matched_gains(cls, omega: float, zeta: float, nominal: Any = None) -> dict[str, Any]:
+        """Kp = omega^2, Kv = 2 zeta omega (its time-delay estimate cancels the dynamics as computed torque does).
+
+        Args:
+            omega: natural frequency [rad/s]; zeta: damping [-]; nominal: unused.
+        """
+        check_bandwidth(cls.name, omega, zeta)
+        return {"kp": omega**2, "kv": 2.0 * zeta * omega}
 
     def __init__(
         self,
@@ -233,6 +246,19 @@ class ADRC(Controller):
 
     name = "adrc"
     per_env_keywords = ("model", "m_bar", "omega_c", "omega_o")
+    search_space = {"omega_c": {"log_uniform": [1.0, 150.0]}, "omega_o": {"log_uniform": [10.0, 2000.0]}}  # rad/s
+    identification = frozenset({"phi_hat"})
+
+    @classmethod
+    def matched_gains(cls, omega: float, zeta: float, nominal: Any = None) -> dict[str, Any]:
+        """omega_c = omega (its PD on the estimated double integrator has a double pole at -omega_c; zeta = 1 only);
+        the observer bandwidth stays at its default.
+
+        Args:
+            omega: natural frequency [rad/s]; zeta: damping, 1 only [-]; nominal: unused.
+        """
+        check_bandwidth(cls.name, omega, zeta, real_poles=True)
+        return {"omega_c": omega}
 
     def __init__(
         self, env: Any, *, model: Any = None, m_bar: Any = None, omega_c: Any = 10.0, omega_o: Any = 1000.0

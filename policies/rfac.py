@@ -101,6 +101,7 @@ from .base import (
     DEFAULT_INERTIA_MIN,
     Controller,
     PerEnv,
+    check_bandwidth,
     check_cutoff,
     gain_vector,
     per_env_split,
@@ -491,6 +492,29 @@ class RFAC(Controller):
 
     name = "rfac"
     per_env_keywords = ("a", "kp", "kv", "accel_cutoff", "f_gain", "q1", "q2", "inertia_min")
+    search_space = {
+        "order": {"choice": [1, 2]},
+        "kp": {"log_uniform": [10.0, 20000.0]},  # 1/s^2
+        "kv": {"log_uniform": [1.0, 300.0]},  # 1/s
+        "a": {"log_uniform": [5.0, 300.0]},  # rad/s
+    }
+    identification = frozenset({"phi_hat", "estimator_lag"})
+    default_variants = ({"order": 2},)  # the paper's higher-order law (m = 2)
+
+    @classmethod
+    def matched_gains(cls, omega: float, zeta: float, nominal: Any = None) -> dict[str, Any]:
+        """Kp = omega^2, Kv = 2 zeta omega (eq. 20: X = e'' + Kv e' + Kp e -> 0); the estimator poles a stay at the
+        default 80 rad/s.
+
+        Args:
+            omega: natural frequency [rad/s]; zeta: damping [-]; nominal: unused.
+        """
+        check_bandwidth(cls.name, omega, zeta)
+        return {"kp": omega**2, "kv": 2.0 * zeta * omega}
+
+    def estimator_lag(self) -> NDArray[np.float64] | None:
+        """The update law's coefficients ``a_0 .. a_{m-1}`` (eqs. 21-22), (m,) or per env (n, m)."""
+        return np.asarray(self.acoef, dtype=np.float64)
 
     def __init__(
         self,

@@ -170,6 +170,9 @@ def test_parse_policy_spec():
     assert parse_policy_spec("ctc:model=runs/id.json") == ("ctc", {"model": "runs/id.json"})
     with pytest.raises(ValueError, match="key=value"):
         parse_policy_spec("rfac:order")
+    # module:Class[:key=value] names a class by its import path
+    assert parse_policy_spec("mypkg.smc:SMC:lam=30:k=[1,2]") == ("mypkg.smc:SMC", {"lam": 30, "k": [1, 2]})
+    assert parse_policy_spec("policies.classic:PD") == ("policies.classic:PD", {})
     with pytest.raises(ValueError):
         parse_policy_spec("  ")
 

@@ -1,4 +1,5 @@
-"""Controllers as SB3-compatible policies: interface, batching, bad input, SB3, and the paper-scenario behaviour.
+"""Controllers as SB3-compatible policies: the contract (:func:`policies.check_controller`) of every law, the registry,
+model resolution, VecEnvs, and the paper-scenario behaviour.
 
 The closed-loop checks run one 10 s episode (1 kHz) per controller on ``RFAC-Arm2-v0``'s default scenario (the
 paper's circle at 4 rad/s from rest at (0.5, 0) m, the transient saturates the currents) and on the same scenario
@@ -19,12 +20,19 @@ import pytest
 
 import policies
 import rfac_gym
-from policies import NAMES, make
+from policies import check_controller, make
 from policies.base import NominalModel, read_env, resolve_model
 from policies.bench import nominal_arm
 
-#: keywords every controller needs to be built on the default env
-NEEDS = {"ctc": {"model": "true"}, "regressor": {"model": "true"}}
+#: the built-in laws (laws registered by other tests or installed plugins are checked by test_check_controller only)
+BUILTINS = tuple(e.name for e in policies.registry.entries(load=False) if e.origin == "built-in")
+
+
+def needs(name: str) -> dict:
+    """The keywords a law must be built with (its ``bench_kwargs``, without ``check_stability``)."""
+    return {k: v for k, v in policies.get_class(name).bench_kwargs.items() if k != "check_stability"}
+
+
 BIG_CURRENT = rfac_gym.ArmParams(i_max1=40.0, i_max2=40.0)
 
 
@@ -110,29 +118,53 @@ def episode(label, big_current=False):
 
 
 # ---------------------------------------------------------------------------------------------------------------
-# make, NAMES, keywords
+# the contract, the registry, make, keywords
 # ---------------------------------------------------------------------------------------------------------------
-def test_names_and_make():
-    assert NAMES == ("pd", "ctc", "regressor", "slotine-li", "fat", "rfac", "tdc", "adrc")
+@pytest.mark.parametrize("name", policies.names())
+def test_check_controller(name):
+    """Every law meets the contract of policies.check_controller (the checks of policies/checks.py: declarations,
+    predict shapes and copies, bad observations, batched = separate controllers, per-env keywords, SB3's
+    evaluate_policy on a DummyVecEnv, the declared search space, matched gains and identification outputs)."""
+    report = check_controller(name, raise_on_error=False)
+    assert report.ok, str(report)
+    for check in ("build", "predict", "bad observations", "batched = separate", "evaluate_policy"):
+        assert report.status(check) == "ok", (check, str(report))
+
+
+def test_builtins_are_registered_under_their_names_and_make_builds_them():
     env = _env()
-    for name in NAMES:
-        c = make(name, env, **NEEDS.get(name, {}))
-        assert isinstance(c, policies.Controller) and c.name == name
-    with pytest.raises(ValueError, match=re.escape(", ".join(NAMES))):
+    classes = [getattr(policies, n) for n in policies.__all__]
+    classes = [
+        c
+        for c in classes
+        if isinstance(c, type) and issubclass(c, policies.Controller) and c is not policies.Controller
+    ]
+    assert sorted(c.name for c in classes) == sorted(BUILTINS)
+    for cls in classes:
+        assert (
+            policies.get_class(cls.name) is cls
+            and policies.CONTROLLERS[cls.name] is cls
+            and cls.name in policies.names()
+        )
+        c = make(cls.name, env, **needs(cls.name))
+        assert type(c) is cls and c.name == cls.name
+        with pytest.raises(TypeError, match="valid keywords"):  # make() lists them (check_controller checks the class)
+            make(cls.name, env, no_such_gain=1.0, **needs(cls.name))
+    with pytest.raises(ValueError, match=re.escape(", ".join(BUILTINS))):
         make("lqr", env)
     with pytest.raises(TypeError, match="string"):
         make(3, env)
 
 
-def test_every_keyword_is_documented_and_unknown_keywords_raise():
+def test_phi_hat_of_the_builtins():
+    """Every built-in law but pd estimates phi (declares "phi_hat", which check_controller verifies is finite); pd has
+    no model: NaN."""
+    for name in BUILTINS:
+        assert ("phi_hat" in policies.get_class(name).identification) == (name != "pd"), name
     env = _env()
-    for name, cls in policies.CONTROLLERS.items():
-        params = [p for p in inspect.signature(cls.__init__).parameters if p not in ("self", "env")]
-        doc = cls.__doc__ or ""
-        for p in params:
-            assert re.search(rf"\b{p}\b", doc), f"{name}: keyword {p!r} is not documented"
-        with pytest.raises(TypeError, match="valid keywords"):
-            make(name, env, no_such_gain=1.0, **NEEDS.get(name, {}))
+    c = make("pd", env)
+    c.predict(env.reset(seed=0)[0])
+    assert np.all(np.isnan(c.phi_hat))
 
 
 def test_bad_gain_values_raise_clear_errors():
@@ -158,7 +190,6 @@ def test_default_gains_pass_the_construction_time_stability_check():
     nominal model, +20 % inertia) or none, except slotine-li without a model: its default K_D (the paper's) is past the
     1 kHz sampled-loop limit of this arm (2.06 with the true inertia, docs/environment.md), and without a model the check
     assumes lambda_min(M) = 0.08 kg m^2 (2.51)."""
-    import warnings
 
     from eval.scenarios import load_scenario
     from policies.base import StabilityWarning
@@ -167,18 +198,18 @@ def test_default_gains_pass_the_construction_time_stability_check():
     nominal = load_scenario("paper").nominal_model()
     with warnings.catch_warnings():
         warnings.simplefilter("error", StabilityWarning)
-        for name in NAMES:
+        for name in BUILTINS:
             takes_model = "model" in inspect.signature(policies.CONTROLLERS[name].__init__).parameters
             c = make(name, env, **({"model": nominal} if takes_model else {}))
             assert c.stability_problems == [], name
-        for name in NAMES:
+        for name in BUILTINS:
             if name != "slotine-li":
-                make(name, env, **NEEDS.get(name, {}))
+                make(name, env, **needs(name))
     with pytest.warns(StabilityWarning, match="slotine-li"):
         make("slotine-li", env)
     # the check changes nothing else: every law (and the kai variant) works with it off
     obs, _ = env.reset(seed=0)
-    for name, kw in [(n, NEEDS.get(n, {})) for n in NAMES] + [("fat", {"variant": "kai"})]:
+    for name, kw in [(n, needs(n)) for n in BUILTINS] + [("fat", {"variant": "kai"})]:
         if "check_stability" not in inspect.signature(policies.CONTROLLERS[name].__init__).parameters:
             continue
         on, off = make(name, env, check_stability="warn", **kw), make(name, env, check_stability="off", **kw)
@@ -255,46 +286,18 @@ def test_nominal_model_matches_rfac_gym_model():
 # ---------------------------------------------------------------------------------------------------------------
 # predict: shapes, bad input, resets, batching
 # ---------------------------------------------------------------------------------------------------------------
-@pytest.mark.parametrize("name", NAMES)
-def test_predict_shapes_and_outputs(name):
+def test_bad_observation_messages():
+    """The base class's messages name the expected shape and the non-finite entry (check_controller checks every law
+    raises ValueError naming the problem)."""
     env = _env()
-    c = make(name, env, **NEEDS.get(name, {}))
-    obs, _ = env.reset(seed=0)
-    a, state = c.predict(obs)
-    assert a.shape == (2,) and a.dtype == np.float32 and state is None
-    assert np.all(np.abs(a) <= 1.0)
-    for attr in ("phi_hat", "model_term", "tau_cmd"):
-        assert getattr(c, attr).shape == (2,)
-    assert np.all(np.isfinite(c.tau_cmd))
-    assert np.all(np.isnan(c.phi_hat)) == (name == "pd")
-    a2, _ = c.predict(np.stack([obs, obs, obs]), episode_start=np.ones(3, bool))
-    assert a2.shape == (3, 2) and c.phi_hat.shape == (3, 2) and c.n_envs == 3
-    # outputs are copies: holding one does not alias the next step
-    held = c.tau_cmd
-    c.predict(np.stack([obs, obs, obs]) * 0.5)
-    assert not np.shares_memory(held, c.tau_cmd)
-    est = c.param_estimate()
-    assert est is None or all(np.all(np.isfinite(v)) for v in est.values())
-
-
-@pytest.mark.parametrize("name", NAMES)
-def test_bad_observations_raise(name):
-    env = _env()
-    c = make(name, env, **NEEDS.get(name, {}))
+    c = make("rfac", env)
     obs, _ = env.reset(seed=0)
     with pytest.raises(ValueError, match=r"shape \(13,\) or \(n_envs, 13\)"):
         c.predict(obs[:12])
-    with pytest.raises(ValueError, match="shape"):
-        c.predict(obs.reshape(1, 1, 13))
     bad = obs.copy()
     bad[2] = np.nan
     with pytest.raises(ValueError, match=r"non-finite.*'qd'"):
         c.predict(bad)
-    bad[2] = np.inf
-    with pytest.raises(ValueError, match="non-finite"):
-        c.predict(np.stack([obs, bad]))
-    with pytest.raises(ValueError, match="episode_start"):
-        c.predict(np.stack([obs, obs]), episode_start=np.ones(3, bool))
 
 
 def test_env_without_the_interface_is_rejected():
@@ -303,41 +306,6 @@ def test_env_without_the_interface_is_rejected():
 
     with pytest.raises(TypeError, match="dt"):
         make("pd", NoAttrs())
-
-
-def _drive(names_kwargs, n_envs=3, steps=60, reset_at=(30, 1)):
-    """Drive n envs with a batched controller, replay the same observations to n separate controllers."""
-    out = {}
-    for name, kw in names_kwargs:
-        envs = [_env(initial_noise=0.05) for _ in range(n_envs)]
-        obs = np.stack([e.reset(seed=i)[0] for i, e in enumerate(envs)])
-        batched = make(name, envs[0], **kw)
-        singles = [make(name, envs[0], **kw) for _ in range(n_envs)]
-        starts = np.ones(n_envs, bool)
-        for k in range(steps):
-            a, _ = batched.predict(obs, episode_start=starts)
-            phi_b = batched.phi_hat
-            for i, s in enumerate(singles):
-                ai, _ = s.predict(obs[i], episode_start=np.array([starts[i]]))
-                np.testing.assert_allclose(ai, a[i], rtol=0, atol=1e-6, err_msg=f"{name} env {i} step {k}")
-                np.testing.assert_allclose(s.phi_hat, phi_b[i], rtol=1e-9, atol=1e-9)
-            starts = np.zeros(n_envs, bool)
-            new = []
-            for i, e in enumerate(envs):
-                if (k, i) == reset_at:
-                    o, _ = e.reset(seed=10 + i)
-                    starts[i] = True
-                else:
-                    o = e.step(a[i])[0]
-                new.append(o)
-            obs = np.stack(new)
-        out[name] = batched
-    return out
-
-
-@pytest.mark.parametrize("name", NAMES)
-def test_batched_equals_separate_controllers_with_per_env_reset(name):
-    _drive([(name, NEEDS.get(name, {}))])
 
 
 def test_episode_start_resets_only_that_env():
@@ -390,27 +358,14 @@ def test_vecenv_with_different_motor_constants():
 # ---------------------------------------------------------------------------------------------------------------
 # Stable-Baselines3
 # ---------------------------------------------------------------------------------------------------------------
-def test_evaluate_policy_dummy_vec_env_all_controllers():
-    from stable_baselines3.common.evaluation import evaluate_policy
-    from stable_baselines3.common.vec_env import DummyVecEnv
-
-    venv = DummyVecEnv([make_monitored_env] * 3)
-    for name in NAMES:
-        c = make(name, venv, **NEEDS.get(name, {}))
-        mean, std = evaluate_policy(c, venv, n_eval_episodes=6)
-        assert np.isfinite(mean) and np.isfinite(std)
-        assert c.n_envs == 3
-    venv.close()
-
-
 def test_evaluate_policy_subproc_vec_env():
     from stable_baselines3.common.evaluation import evaluate_policy
     from stable_baselines3.common.vec_env import SubprocVecEnv
 
     venv = SubprocVecEnv([make_monitored_env] * 2, start_method="fork")
     try:
-        for name in NAMES:
-            c = make(name, venv, **NEEDS.get(name, {}))  # reads dt, tau_max, layout, period (and model) via get_attr
+        for name in BUILTINS:
+            c = make(name, venv, **needs(name))  # reads dt, tau_max, layout, period (and model) via get_attr
             rewards, lengths = evaluate_policy(c, venv, n_eval_episodes=4, return_episode_rewards=True)
             assert len(rewards) == 4 and all(np.isfinite(rewards)) and all(n == 50 for n in lengths)
     finally:
@@ -577,61 +532,9 @@ def test_docs_list_every_per_env_keyword():
 
     page = (Path(__file__).resolve().parents[1] / "docs" / "controllers.md").read_text(encoding="utf-8")
     section = page.split("### Per-env keyword values", 1)[1].split("\n## ", 1)[0]
-    for name, cls in policies.CONTROLLERS.items():
+    for name in BUILTINS:
+        cls = policies.get_class(name)
         row = re.search(rf"^\| `{re.escape(name)}` \| (.*) \|$", section, flags=re.M)
         assert row is not None, f"docs/controllers.md has no per-env row for {name}"
         listed = set(re.findall(r"`([a-z_0-9]+)`", row.group(1)))
         assert listed == set(cls.per_env_keywords), (name, listed ^ set(cls.per_env_keywords))
-
-
-def _per_env_variants(name: str, n: int = 3) -> dict:
-    """Per-env values of every per-env keyword of a law: its default scaled by 0.8, 1, 1.25 (numbers and number
-    pairs), each env's own true arm and a perturbed arm (``model``); keywords whose default is None are left out."""
-    cls = policies.CONTROLLERS[name]
-    sig = inspect.signature(cls.__init__).parameters
-    out = {}
-    for k in cls.per_env_keywords:
-        d = sig[k].default
-        if k == "model":
-            out[k] = policies.PerEnv(["true", rfac_gym.ArmParams(m2=0.5), "true"][:n])
-        elif isinstance(d, bool) or d is None or isinstance(d, str):
-            continue
-        elif isinstance(d, (int, float)):
-            out[k] = policies.PerEnv([type(d)(d * f) if isinstance(d, float) else d for f in (0.8, 1.0, 1.25)][:n])
-        elif isinstance(d, tuple) and all(isinstance(x, (int, float)) for x in d):
-            out[k] = policies.PerEnv([[x * f for x in d] for f in (0.8, 1.0, 1.25)][:n])
-    return out
-
-
-@pytest.mark.parametrize("name", NAMES)
-def test_per_env_keywords_equal_single_controllers(name):
-    """The contract of policies.PerEnv for every law (a new controller must pass it too): env i of a controller built
-    with per-env values behaves as the controller built with the i-th values alone, on actions, phi_hat and tau_cmd."""
-    from rfac_gym.vector import RFACArm2VectorEnv
-
-    variants = _per_env_variants(name)
-    if not variants:
-        pytest.skip(f"{name} has no numeric per-env keyword")
-    arms = [{"omega": 4.0}, {"omega": 3.0}, {"omega": 4.0, "arm": {"payload": 0.1}}]
-    vec = RFACArm2VectorEnv(per_env=arms)
-    base = {k: v for k, v in NEEDS.get(name, {}).items() if k not in variants}
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        batched = make(name, vec, **base, **variants)
-        singles = [_env(**a) for a in arms]
-        ctrls = [make(name, e, **base, **{k: v[i] for k, v in variants.items()}) for i, e in enumerate(singles)]
-    assert batched.per_env_n == 3
-    obs, _ = vec.reset(seed=5)
-    sobs = [e.reset(seed=5 + i)[0] for i, e in enumerate(singles)]
-    differs = False
-    for k in range(150):
-        act, _ = batched.predict(obs, episode_start=np.full(3, k == 0))
-        for i, c in enumerate(ctrls):
-            a, _ = c.predict(sobs[i], episode_start=np.array([k == 0]))
-            np.testing.assert_allclose(act[i], a, rtol=0, atol=2e-7, err_msg=f"{name} env {i} step {k}")
-            np.testing.assert_allclose(batched.tau_cmd[i], c.tau_cmd, rtol=1e-12, atol=1e-12)
-            np.testing.assert_allclose(batched.phi_hat[i], c.phi_hat, rtol=1e-12, atol=1e-12, equal_nan=True)
-            sobs[i] = singles[i].step(a)[0]
-        differs |= not np.allclose(batched.tau_cmd[0], batched.tau_cmd[1])
-        obs = vec.step(act)[0]
-    assert differs  # the envs really run different configurations

@@ -139,7 +139,6 @@ def test_default_policies_are_those_of_compare():
     from eval import cli
     from eval import soak as soak_module
 
-    assert soak_module.DEFAULT_EXTRA_POLICIES == cli.DEFAULT_EXTRA_POLICIES
     assert soak_module.DEFAULT_RUNS_DIR == cli.DEFAULT_RUNS_DIR
     assert soak_module.default_policies() == cli._default_policies()
 

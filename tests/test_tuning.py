@@ -11,7 +11,7 @@ import pytest
 
 from eval.harness import run_episode
 from eval.policy_files import load_tuned, write_tuned
-from eval.tuning import SPACES, Constraints, matched_gains, tune
+from eval.tuning import Constraints, matched_gains, search_space, tune
 
 SUITE = """
 name = "tiny"
@@ -51,7 +51,8 @@ def _tune(suite_file: Path, out: Path, **kw: object):
 def test_tuner_on_a_tiny_budget_writes_a_tuned_file_compare_accepts(suite_file, tmp_path):
     res = _tune(suite_file, tmp_path / "t1")
     assert len(res.trials) == 4 and [t["trial"] for t in res.trials] == [0, 1, 2, 3]
-    assert all(SPACES["pd"]["kp"].low <= t["kw.kp"] <= SPACES["pd"]["kp"].high for t in res.trials)
+    lo, hi = search_space("pd")["kp"]["log_uniform"]
+    assert all(lo <= t["kw.kp"] <= hi for t in res.trials)
     feasible = [t for t in res.trials if t["feasible"]]
     assert feasible, res.trials
     assert res.value == min(t["ee_rms_mm"] for t in feasible)
@@ -86,7 +87,7 @@ def test_same_seed_same_trials_and_constraints_bind(suite_file, tmp_path):
 
 
 def test_bad_tuning_input_is_named(suite_file, tmp_path):
-    with pytest.raises(ValueError, match="unknown law 'pid'"):
+    with pytest.raises(ValueError, match="unknown controller 'pid'"):
         tune("pid", suite_file, 4, tmp_path)
     with pytest.raises(ValueError, match="budget must be an integer >= 1"):
         tune("pd", suite_file, 0, tmp_path)
@@ -115,7 +116,7 @@ def test_tuned_file_round_trip_and_errors(tmp_path):
     assert load_tuned(p) == ("rfac", {"order": 2, "kp": 400.5, "kv": [20.0, 30.0]})
     bad = tmp_path / "bad.toml"
     bad.write_text('policy = "nope"\n[keywords]\n')
-    with pytest.raises(ValueError, match="policy must be one of"):
+    with pytest.raises(ValueError, match="unknown controller .nope."):
         load_tuned(bad)
     bad.write_text('policy = "pd"\nextra = 1\n')
     with pytest.raises(ValueError, match="unknown key"):

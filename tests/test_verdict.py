@@ -115,4 +115,4 @@ def test_cli_verdict_refuses_a_suite_the_tuning_saw(tuned, capsys):
     assert code == 2
     assert "never saw" in capsys.readouterr().err
     code = cli.main(["tune", "pid", "--out", str(tuned["dir"] / "x")])
-    assert code == 2 and "unknown law" in capsys.readouterr().err
+    assert code == 2 and "unknown controller 'pid'" in capsys.readouterr().err

@@ -104,13 +104,15 @@ def collect_data(env: Any, controller: Any, seed: int | None = 0, steps: int | N
 def lag_filter_for(controller: Any, dt: float, env: int = 0) -> DiscreteFilter | None:
     """The estimator's transfer function ``phi -> phi_hat`` of a regressor-free adaptive controller.
 
-    Reads the update-law coefficients ``a_0..a_{m-1}`` of eq. 21-22 from the controller (attribute
-    ``acoef`` of ``policies.rfac.RFAC``, or of a hybrid agent's ``base``; with per-env poles, shape (n, m), row
-    ``env``) and discretises ``H(s) = 1 - s^m / A(s)`` (:func:`estimator_lag_filter`) with forward Euler, the
+    Reads the update-law coefficients ``a_0..a_{m-1}`` of eq. 21-22 from the controller, or a hybrid agent's
+    ``base``, that declares ``"estimator_lag"`` in its ``identification`` (``Controller.estimator_lag()``; with
+    per-env poles, shape (n, m), row ``env``) and discretises ``H(s) = 1 - s^m / A(s)`` (:func:`estimator_lag_filter`) with forward Euler, the
     discretisation of a sampled integrator chain. Returns None for a controller without such a law.
     """
     for obj in (controller, getattr(controller, "base", None)):
-        coeffs = getattr(obj, "acoef", None)
+        if obj is None or "estimator_lag" not in getattr(obj, "identification", ()):
+            continue
+        coeffs = obj.estimator_lag()
         if coeffs is not None:
             c = np.asarray(coeffs, dtype=np.float64)
             c = c[env] if c.ndim == 2 else c.reshape(-1)
@@ -234,8 +236,11 @@ def _probe_env(true_arm: ArmParams, duration: float, kw: Mapping[str, Any]) -> A
 def _make_controller(controller: str, env: Any, kwargs: Mapping[str, Any]) -> Any:
     import policies
 
-    if not isinstance(controller, str) or controller not in policies.NAMES:
-        raise ValueError(f"unknown controller {controller!r}; valid: {list(policies.NAMES)}")
+    if not isinstance(controller, str):
+        raise ValueError(
+            f"controller must be a name, one of {list(policies.names())} or module:Class; got {controller!r}"
+        )
+    policies.get_class(controller)  # an unknown name: ValueError listing the valid ones
     try:
         return policies.make(controller, env, **kwargs)
     except TypeError as exc:

@@ -36,22 +36,35 @@ from rfac_gym.io import atomic_write_text, to_jsonable
 
 __all__ = ["lockstep_speed", "engine_speed", "large_sweep", "main"]
 
-#: Gain grids of the lockstep part: 64 distinct points per law (4 x 4 x 4 seeds), around each law's defaults.
-GRIDS: dict[str, tuple[str, Sequence[float], str, Sequence[float]]] = {
-    "rfac": ("kp", (100.0, 200.0, 400.0, 800.0), "kv", (10.0, 15.0, 20.0, 30.0)),
-    "pd": ("kp", (100.0, 200.0, 400.0, 800.0), "kv", (10.0, 15.0, 20.0, 30.0)),
-    "ctc": ("kp", (100.0, 200.0, 400.0, 800.0), "kv", (10.0, 15.0, 20.0, 30.0)),
-    "slotine-li": ("kd", (50.0, 100.0, 150.0, 200.0), "lam", (5.0, 10.0, 15.0, 20.0)),
-    "regressor": ("kp", (100.0, 200.0, 400.0, 800.0), "kv", (10.0, 15.0, 20.0, 30.0)),
-    "fat": ("kd", (50.0, 100.0, 150.0, 200.0), "lam", (5.0, 10.0, 15.0, 20.0)),
-    "tdc": ("kp", (100.0, 200.0, 400.0, 800.0), "kv", (10.0, 15.0, 20.0, 30.0)),
-    "adrc": ("omega_c", (5.0, 10.0, 15.0, 20.0), "omega_o", (40.0, 60.0, 80.0, 100.0)),
-}
+#: Where the lockstep part's 4 x 4 gain grid sits in each of the law's first two continuous search-space ranges, as
+#: fractions of the range (log scale for log_uniform): 16 distinct points around the middle of the searched gains.
+GRID_FRACTIONS: tuple[float, ...] = (0.35, 0.45, 0.55, 0.65)
 
 
 def _gain_specs(law: str, n: int) -> list[str]:
-    k1, v1, k2, v2 = GRIDS[law]
-    points = [f"{law}:{k1}={a:g}:{k2}={b:g}" for a in v1 for b in v2]
+    """``n`` policy specs of ``law`` cycling over a 4 x 4 grid in its declared ``search_space`` (one law's knowledge
+    stays in its class)."""
+    import math
+
+    from policies.registry import get_class
+
+    axes = []
+    for k, dist in get_class(law).search_space.items():
+        ((kind, value),) = dist.items()
+        if kind not in ("log_uniform", "uniform"):
+            continue
+        lo, hi = float(value[0]), float(value[1])
+        if kind == "log_uniform":
+            vals = [math.exp(math.log(lo) + f * (math.log(hi) - math.log(lo))) for f in GRID_FRACTIONS]
+        else:
+            vals = [lo + f * (hi - lo) for f in GRID_FRACTIONS]
+        axes.append((k, vals))
+        if len(axes) == 2:
+            break
+    if len(axes) < 2:
+        raise ValueError(f"{law}: the lockstep benchmark needs two continuous keywords in its search_space")
+    (k1, v1), (k2, v2) = axes
+    points = [f"{law}:{k1}={a:.4g}:{k2}={b:.4g}" for a in v1 for b in v2]
     return [points[i % len(points)] for i in range(n)]
 
 
@@ -164,7 +177,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument(
         "--parts", nargs="+", choices=("lockstep", "engines", "large"), default=["lockstep", "engines", "large"]
     )
-    p.add_argument("--laws", nargs="+", default=["rfac", "pd", "slotine-li", "fat"], choices=sorted(GRIDS))
+    p.add_argument(
+        "--laws",
+        nargs="+",
+        default=["rfac", "pd", "slotine-li", "fat"],
+        metavar="LAW",
+        help="laws with two continuous search-space keywords (default: rfac pd slotine-li fat)",
+    )
     p.add_argument("--batch", type=int, default=64, help="episodes per lockstep batch (default 64)")
     p.add_argument("--duration", type=float, default=1.0, help="episode length of the lockstep and engine parts [s]")
     p.add_argument("--repeats", type=int, default=2, help="repeats of the lockstep part, best kept (default 2)")

@@ -309,6 +309,21 @@ def _warm_worker() -> int:
     return os.getpid()
 
 
+def _with_registry(
+    task: Callable[[Mapping[str, Any]], list[dict[str, Any]]],
+    registrations: Mapping[str, str],
+    payload: Mapping[str, Any],
+) -> list[dict[str, Any]]:
+    """Run ``task(payload)`` in a worker after registering the driver's run-time laws there
+    (:func:`policies.registry.restore`: each imported from its module, so a ``policies.register``-ed class reaches a
+    Ray worker; built-ins, plugins and ``module:Class`` names resolve there on their own)."""
+    if registrations:
+        from policies.registry import restore
+
+        restore(registrations)
+    return task(payload)
+
+
 def _worker_init() -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent handles Ctrl-C
     os.environ.setdefault("MPLBACKEND", "Agg")
@@ -366,6 +381,18 @@ class Runner:
         on_rows: Callable[[Chunk, list[dict[str, Any]]], None],
         on_fail: Callable[[Chunk, str], None],
     ) -> None:
+        from policies.registry import snapshot
+
+        registrations = snapshot()
+        if registrations and self.engine != "serial":
+            main = [f"{n} ({t})" for n, t in registrations.items() if t.startswith("__main__:")]
+            if main and self.engine == "ray":
+                raise ValueError(
+                    f"registered controller(s) {', '.join(main)} are defined in __main__, which Ray workers cannot "
+                    "import: define the class in a module (or an installed plugin), or use engine='serial' / 'process'"
+                )
+            if main:  # a forked process pool inherits them
+                registrations = {}
         if self.engine == "serial":
             for ch in chunks:
                 try:
@@ -377,14 +404,16 @@ class Runner:
                     continue
                 on_rows(ch, rows)
         elif self.engine == "process":
-            self._run_process(task, chunks, on_rows, on_fail)
+            self._run_process(task, registrations, chunks, on_rows, on_fail)
         else:
-            self._run_ray(task, chunks, on_rows, on_fail)
+            self._run_ray(task, registrations, chunks, on_rows, on_fail)
 
-    def _run_process(self, task: Any, chunks: Sequence[Chunk], on_rows: Any, on_fail: Any) -> None:
+    def _run_process(
+        self, task: Any, registrations: Mapping[str, str], chunks: Sequence[Chunk], on_rows: Any, on_fail: Any
+    ) -> None:
         pool = cf.ProcessPoolExecutor(max_workers=max(1, min(self.workers, len(chunks))), initializer=_worker_init)
         try:
-            futures = {pool.submit(task, ch.payload): ch for ch in chunks}
+            futures = {pool.submit(_with_registry, task, registrations, ch.payload): ch for ch in chunks}
             for fut in cf.as_completed(futures):
                 ch = futures[fut]
                 try:
@@ -405,9 +434,11 @@ class Runner:
                     p.join(timeout=5)
             raise
 
-    def _run_ray(self, task: Any, chunks: Sequence[Chunk], on_rows: Any, on_fail: Any) -> None:
+    def _run_ray(
+        self, task: Any, registrations: Mapping[str, str], chunks: Sequence[Chunk], on_rows: Any, on_fail: Any
+    ) -> None:
         ray = self._ray
-        remote = ray.remote(max_retries=MAX_RETRIES)(task)
+        remote = ray.remote(max_retries=MAX_RETRIES)(_with_registry)
         limit = self.jobs if self.address is not None and self.jobs is not None else 2 * self.workers
         queue = deque(chunks)
         pending: dict[Any, Chunk] = {}
@@ -415,7 +446,7 @@ class Runner:
             while queue or pending:
                 while queue and len(pending) < limit:
                     ch = queue.popleft()
-                    pending[remote.remote(ch.payload)] = ch
+                    pending[remote.remote(task, registrations, ch.payload)] = ch
                 ready, _ = ray.wait(list(pending), num_returns=1)
                 for ref in ready:
                     ch = pending.pop(ref)

@@ -18,7 +18,7 @@ and the valid keys; bad values raise ``ValueError`` naming the file, where the v
     random_seed = 0                # seed of every random draw below, an integer >= 0; default 0
 
     [[policies]]                   # one block per law; at least one
-    name = "rfac"                  # a controller of policies.NAMES, or the path of a saved agent (*.zip)
+    name = "rfac"                  # a controller name (rfac-bench list), module:Class, or a saved agent (*.zip)
     fixed = { order = 1 }          # keywords of policies.make held fixed (each one is a column too)
     grid = { kp = [100, 400, 1600], kv = [10, 20, 40] }   # cartesian product of the lists
     random = { samples = 20, a = { log_uniform = [20, 200] } }   # 20 joint draws of the random keywords
@@ -275,7 +275,7 @@ class SweepConfig:
     """One episode of a sweep (plain, picklable data; treat the mappings as read-only).
 
     Attributes:
-        policy: controller name from ``policies.NAMES`` (or a saved agent's path).
+        policy: a controller name of :func:`policies.names`, ``module:Class`` (or a saved agent's path).
         policy_kwargs: keywords for ``policies.make`` (TOML values; may be empty).
         overrides: dotted scenario key -> value (``{"env.omega": 6.0, "nominal.relative_error.m2": 0.5}``).
         seed: env seed of the episode.
@@ -487,10 +487,11 @@ def _samples(raw: Mapping[str, Any], where: str, ctx: _Ctx, has_axes: bool) -> i
 # -- policies --------------------------------------------------------------------------------------
 def _keyword_names(name: str) -> list[str] | None:
     """The keywords of controller ``name`` (None: unknown, e.g. an agent or a class taking **kwargs)."""
-    import policies
+    from policies.registry import get_class
 
-    cls = policies.CONTROLLERS.get(name)
-    if cls is None:
+    try:
+        cls = get_class(name, validate=False)
+    except ValueError:
         return None
     params = inspect.signature(cls.__init__).parameters
     if any(p.kind is p.VAR_KEYWORD for p in params.values()):
@@ -501,10 +502,19 @@ def _keyword_names(name: str) -> list[str] | None:
 def _policy_name(raw: Any, where: str, ctx: _Ctx) -> str:
     import policies
     from eval.harness import _is_agent_path
+    from policies.registry import get_class, is_class_path
 
     if not isinstance(raw, str) or not raw.strip():
-        raise ctx.error(f"{where}: name must be a controller name ({', '.join(policies.NAMES)}) or an agent path")
+        raise ctx.error(
+            f"{where}: name must be a controller name ({', '.join(policies.names())}), module:Class or an agent path"
+        )
     name = raw.strip()
+    if is_class_path(name) or name in policies.names():
+        try:
+            get_class(name)  # imports / loads it and checks its declarations
+        except ValueError as exc:
+            raise ctx.error(f"{where}: {exc}") from None
+        return name
     if _is_agent_path(name):
         if ":" in name:
             raise ctx.error(f"{where}: agent path {name!r} must not contain ':'")
@@ -512,19 +522,17 @@ def _policy_name(raw: Any, where: str, ctx: _Ctx) -> str:
         if not Path(path).is_file():
             raise ctx.error(f"{where}: saved agent {path!r} does not exist")
         return path
-    if ":" in name and name.split(":", 1)[0] in policies.NAMES:
+    if ":" in name and name.split(":", 1)[0] in policies.names():
         raise ctx.error(
             f"{where}: name = {name!r}: give the controller's name alone and its keywords in fixed, e.g. "
             f"name = {name.split(':', 1)[0]!r} and fixed = {{ {', '.join(p.replace('=', ' = ') for p in name.split(':')[1:])} }}"
         )
-    if name not in policies.NAMES:
-        close = difflib.get_close_matches(name, policies.NAMES, n=1)
-        hint = f" (did you mean {close[0]!r}?)" if close else ""
-        raise ctx.error(
-            f"{where}: unknown policy {name!r}{hint}; valid names: {', '.join(policies.NAMES)} "
-            f"(or the path of a saved agent, *.zip)"
-        )
-    return name
+    close = difflib.get_close_matches(name, policies.names(), n=1)
+    hint = f" (did you mean {close[0]!r}?)" if close else ""
+    raise ctx.error(
+        f"{where}: unknown policy {name!r}{hint}; valid names: {', '.join(policies.names())} "
+        f"(or module:Class, or the path of a saved agent, *.zip)"
+    )
 
 
 def _keyword_value(k: str, v: Any, where: str, ctx: _Ctx) -> Any:

@@ -20,7 +20,8 @@ from .runner import train
 
 __all__ = ["BASES", "add_arguments", "run", "hp_items"]
 
-#: Base controllers offered by the command line (any name of ``policies.NAMES`` works through :func:`train`).
+#: Base controllers shown by the command line's help
+#: (a metavar: any registered law or ``module:Class`` works).
 BASES: tuple[str, ...] = ("rfac", "ctc", "pd", "none")
 
 

@@ -11,7 +11,6 @@ and :class:`SuiteResidualEnv` trains on the others, one member drawn per episode
 
 from __future__ import annotations
 
-import inspect
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -69,10 +68,12 @@ def agent_factory(
 
 def takes_model(base: str) -> bool:
     """Whether the controller ``base`` takes a ``model`` keyword (model-based: ctc, ...)."""
-    import policies
+    from policies.registry import takes_model as _takes_model
 
-    cls = policies.CONTROLLERS.get(base)
-    return cls is not None and "model" in inspect.signature(cls.__init__).parameters
+    try:
+        return _takes_model(base)
+    except ValueError:
+        return False
 
 
 def base_kwargs_for(base: str, scen: Scenario, base_kwargs: Mapping[str, Any] | None) -> dict[str, Any]:

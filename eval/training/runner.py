@@ -119,7 +119,7 @@ def train(
 
     Args:
         algo: ``"sac"`` (default), ``"td3"`` or ``"ppo"``.
-        base: base controller name (``"rfac"`` default, ``"ctc"``, ``"pd"``, any of ``policies.NAMES``), a tuned
+        base: base controller name (``"rfac"`` default, ``"ctc"``, ``"pd"``, any registered law or ``module:Class``), a tuned
             policy file (``*.toml`` written by ``rfac-bench tune``: its law and keywords, under ``base_kwargs``) or
             ``"none"`` (learn the whole action: the from-scratch baseline). Model-based bases get the scenario's
             nominal model unless ``base_kwargs`` has ``model``.
@@ -374,8 +374,14 @@ def _new_config(
         raise ValueError(f"unknown algorithm {algo!r}; valid: {', '.join(ALGOS)}")
     import policies
 
-    if base != "none" and base not in policies.NAMES:
-        raise ValueError(f"unknown base controller {base!r}; valid: none, {', '.join(policies.NAMES)}")
+    if base != "none":
+        from policies.registry import is_class_path
+
+        if base not in policies.names() and not is_class_path(base):
+            raise ValueError(
+                f"unknown base controller {base!r}; valid: none, {', '.join(policies.names())} or module:Class"
+            )
+        policies.get_class(base)  # a plugin that does not load, a bad module:Class: ValueError naming it
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
         raise ValueError(f"seed must be an integer >= 0, got {seed!r}")
     if max_error_tolerance is not None and (
