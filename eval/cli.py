@@ -42,6 +42,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "sweep": ("eval.cli:SWEEP", "run a sweep spec (grids/draws of gains, scenario keys, seeds) in chunks on Ray"),
     "tune": ("eval.cli:TUNE", "tune laws' gains with the same Optuna budget on a scenario suite"),
     "verdict": ("eval.cli:VERDICT", "every law at paper, matched and tuned gains on a held-out suite; Pareto fronts"),
+    "robustness": ("eval.robustness", "each law's margins to inertia, noise, model error, delay, current lag"),
     "check-controller": (
         "eval.cli:CHECK_CONTROLLER",
         "check a controller class (a name or module:Class) against the contract every law meets",
@@ -234,7 +235,7 @@ def _find_resume_dir(scenario: Any) -> Path:
 def run_compare(args: argparse.Namespace) -> int:
     """``rfac-bench compare``: evaluate, print the table, save JSON/CSV/Markdown/figures."""
     from .harness import MAX_SEED, check_policy_specs
-    from .runs import check_output_dir, lock_output_dir
+    from .runs import claim_output_dir, lock_output_dir
     from .scenarios import load_scenario
 
     if args.suite is not None:
@@ -282,9 +283,12 @@ def run_compare(args: argparse.Namespace) -> int:
         target = _find_resume_dir(scenario)
     else:
         target = _new_run_dir(scenario.name)
-    out = check_output_dir(target, resume=args.resume)  # RunFolderError (a ValueError): exit 2, naming the folder
+    # another command's folder, or a compare run without --resume: RunFolderError (a ValueError), exit 2
+    out = claim_output_dir(target, "compare", resume=args.resume, write=False)
     with lock_output_dir(out):  # a second writer on the same folder is refused (exit 2) instead of mixing files
-        check_output_dir(out, resume=args.resume)  # again under the lock: a run may have finished meanwhile
+        if not args.resume and (out / "run.json").exists():  # another compare finished here meanwhile
+            claim_output_dir(out, "compare", resume=False, write=False)
+        claim_output_dir(out, "compare", resume=True, write=False)  # again under the lock: no other command's run
         return _compare_in(args, scenario, specs, out)
 
 
@@ -352,6 +356,8 @@ def _compare_suite(args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise UsageError(str(exc)) from exc
     out = Path(args.out) if args.out is not None else _new_run_dir(f"suite-{suite.name}")
+    if args.resume:
+        _check_suite_resume(out, specs, suite)
     human = sys.stdout
     print(
         f"rfac-bench compare: suite '{suite.name}' ({suite.origin}), {len(specs)} policies x {len(suite.members)} "
@@ -387,6 +393,29 @@ def _compare_suite(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
     return result.exit_code
+
+
+def _check_suite_resume(out: Path, specs: Sequence[str], suite: Any) -> None:
+    """``compare --suite --resume`` continues the same policies on the same suite: say which differ (the sweep's
+    own check only sees another spec digest)."""
+    from .harness import parse_policy_spec
+
+    def key(name: str, kw: Any) -> str:
+        return json.dumps([name, kw], sort_keys=True, default=repr)
+
+    try:
+        info = json.loads((out / "sweep.json").read_text(encoding="utf-8"))
+        old = {key(p["name"], p.get("fixed", {})): p["name"] for p in info["spec"]["policies"]}
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        return  # no earlier run there, or not readable: the sweep's checks name the problem
+    before = set(old.values())
+    added = [s for s in specs if not s.endswith(".toml") and key(*parse_policy_spec(s)) not in old]
+    if added and before:
+        raise UsageError(
+            f"--resume continues the run in {str(out)!r} with its policies ({', '.join(sorted(before))}); "
+            f"{', '.join(added)} {'is' if len(added) == 1 else 'are'} not among them: run "
+            f"{'it' if len(added) == 1 else 'them'} into another --out (a suite run cannot grow)"
+        )
 
 
 def _check_json_target(target: str | None) -> None:
@@ -852,21 +881,49 @@ def _tune_arguments(p: argparse.ArgumentParser) -> None:
     _engine_arguments(p)
 
 
+def _check_jobs_option(args: argparse.Namespace) -> None:
+    """``--jobs`` >= 1, and without ``--address`` at most this machine's CPUs (else Ray starts a worker per CPU asked
+    for and never finishes starting)."""
+    jobs, address = getattr(args, "jobs", None), getattr(args, "address", None)
+    if jobs is None:
+        return
+    if jobs < 1:
+        raise UsageError(f"--jobs must be an integer >= 1, got {jobs}")
+    cpus = os.cpu_count() or 1
+    if address is None and jobs > cpus:
+        raise UsageError(
+            f"--jobs {jobs} is more than this machine's {cpus} CPUs; without --address (a Ray cluster) give at most "
+            f"--jobs {cpus}"
+        )
+
+
 def run_tune(args: argparse.Namespace) -> int:
     """``rfac-bench tune``: :func:`eval.tuning.tune_all`, then one line per law."""
     from .tuning import Constraints, check_laws, tunable_laws, tune_all
 
     laws = tunable_laws() if args.laws == ["all"] else _split_list(args.laws)
+    if "all" in laws:
+        raise UsageError(f"'all' stands alone (every law with a search space); got {' '.join(args.laws)}")
     check_laws(laws)  # unknown names, broken plugins and laws without a search space: ValueError (exit 2)
     for name, v, lo in (("--budget", args.budget, 1), ("--batch", args.batch, 1), ("--seed", args.seed, 0)):
         if v < lo:
             raise UsageError(f"{name} must be an integer >= {lo}, got {v}")
-    if args.jobs is not None and args.jobs < 1:
-        raise UsageError(f"--jobs must be an integer >= 1, got {args.jobs}")
+    _check_jobs_option(args)
     cons = Constraints(args.chatter_max, args.saturation_max)
-    out = Path(args.out)
-    if (out / "tune.json").exists() and not args.resume:
-        raise UsageError(f"--out {str(out)!r} already holds a tuning run (tune.json); give --resume or another --out")
+    from .runs import claim_output_dir, config_digest
+    from .suites import load_suite
+
+    suite = load_suite(args.suite)
+    config = {
+        "--suite": f"{suite.name} ({suite.digest()})",
+        "--budget": args.budget,
+        "--batch": args.batch,
+        "--seed": args.seed,
+        "--chatter-max": args.chatter_max,
+        "--saturation-max": args.saturation_max,
+        **{f"--{k.replace('_', '-')}": v for k, v in sorted(vars(args).items()) if k in ("objective",)},
+    }
+    out = claim_output_dir(args.out, "tune", resume=args.resume, digest=config_digest(config), config=config)
     results = tune_all(
         laws,
         args.suite,
@@ -949,9 +1006,15 @@ def _tuned_suite(info_path: Path) -> Any:
 
 def run_verdict(args: argparse.Namespace) -> int:
     """``rfac-bench verdict``: :func:`eval.verdict.verdict` and :func:`eval.verdict.pareto_fronts`."""
+    import math as _math
+
     from .suites import check_disjoint, load_suite
     from .verdict import pareto_fronts, verdict
 
+    for name, v in (("--omega", args.omega), ("--zeta", args.zeta)):
+        if not (_math.isfinite(v) and v > 0):
+            raise UsageError(f"{name} must be a finite number > 0 (rad/s for --omega), got {v}")
+    _check_jobs_option(args)
     held_out = load_suite(args.suite)
     trials = None
     if args.tuned is not None:
@@ -967,6 +1030,27 @@ def run_verdict(args: argparse.Namespace) -> int:
         except ValueError as exc:
             raise UsageError(f"the verdict must use a suite the tuning never saw: {exc}") from None
         trials = tdir / "trials.csv"
+    from .policy_files import load_tuned
+    from .runs import claim_output_dir, config_digest
+    from .tuning import check_laws, law_file_name, tunable_laws
+
+    laws = _split_list(args.laws) if args.laws else tunable_laws()
+    check_laws(laws)  # before the folder is claimed: a refused command leaves nothing behind
+    for law in laws if args.tuned is not None else []:
+        f = Path(args.tuned) / f"tuned-{law_file_name(law)}.toml"
+        if f.is_file():
+            load_tuned(f)
+
+    config = {
+        "--suite": f"{held_out.name} ({held_out.digest()})",
+        "--tuned": None if args.tuned is None else str(Path(args.tuned).resolve()),
+        "--laws": args.laws,
+        "--omega": args.omega,
+        "--zeta": args.zeta,
+    }
+    claim_output_dir(
+        args.out, "verdict", resume=args.resume, digest=config_digest(config), config=config, argv=sys.argv
+    )
     res = verdict(
         args.tuned,
         args.suite,
@@ -1039,8 +1123,18 @@ def run_residual_verdict(args: argparse.Namespace) -> int:
     from .training.baselines import LEARNERS, residual_verdict
     from .training.cli import hp_items
 
-    if args.jobs is not None and args.jobs < 1:
-        raise UsageError(f"--jobs must be an integer >= 1, got {args.jobs}")
+    _check_jobs_option(args)
+    import math as _math
+
+    for name, v, lo in (("--timesteps", args.timesteps, 1), ("--eval-freq", args.eval_freq, 1)):
+        if v < lo:
+            raise UsageError(f"{name} must be an integer >= {lo}, got {v}")
+    if not _math.isfinite(args.max_error_tolerance):
+        raise UsageError(
+            f"--max-error-tolerance must be a finite number (negative: off), got {args.max_error_tolerance}"
+        )
+    if any(s < 0 for s in args.seeds) or len(set(args.seeds)) != len(args.seeds):
+        raise UsageError(f"--seeds must be distinct integers >= 0, got {args.seeds}")
     hp = hp_items(args.hp)
     res = residual_verdict(
         args.tuned,
@@ -1122,11 +1216,25 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"rfac-bench {args.command}: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print(f"\nrfac-bench {args.command}: interrupted", file=sys.stderr)
+        print(f"\nrfac-bench {args.command}: interrupted{_resume_hint(args, argv)}", file=sys.stderr)
         return 130
     except Exception:
         traceback.print_exc()
         return 1
+
+
+def _resume_hint(args: argparse.Namespace, argv: Sequence[str]) -> str:
+    """How to continue an interrupted command: what it kept and the command line that resumes it."""
+    out = getattr(args, "out", None)
+    if out is None:
+        return ""
+    import shlex
+
+    line = ["rfac-bench", *argv]
+    repeats = args.command == "train" and getattr(args, "seeds", None) is not None  # train --seeds resumes by itself
+    if hasattr(args, "resume") and not args.resume and not repeats:
+        line.append("--resume")
+    return f"; the finished work is kept in {out}; continue it with: {shlex.join(line)}"
 
 
 def _broken_pipe() -> int:

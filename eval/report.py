@@ -1290,8 +1290,18 @@ def update_docs(
                 details.append(f"no page in {where!r} has a block <!-- report:{n}/TABLE --> for run {n!r}")
         raise ReportError("; ".join(details))
     if not check:
-        for page, (old, new) in new_texts.items():
-            if new != old:
-                atomic_write_text(page, new)
-                summary.pages_written.append(page)
+        changed = [page for page, (old, new) in new_texts.items() if new != old]
+        # every page is checked before the first is written, so a page that cannot be written changes nothing
+        blocked = [str(p) for p in changed if not (os.access(p, os.W_OK) and os.access(p.parent, os.W_OK | os.X_OK))]
+        if blocked:
+            raise ReportError(
+                f"cannot write page(s) {', '.join(map(repr, blocked))} (no write permission on the file or its "
+                "folder); nothing was written"
+            )
+        for page in changed:
+            try:
+                atomic_write_text(page, new_texts[page][1])
+            except OSError as exc:
+                raise ReportError(f"cannot write page {str(page)!r}: {exc.strerror or exc}") from None
+            summary.pages_written.append(page)
     return summary

@@ -61,6 +61,10 @@ __all__ = [
     "LOCK_FILE",
     "RunFolderError",
     "check_output_dir",
+    "claim_output_dir",
+    "folder_kind",
+    "config_digest",
+    "LEGACY_MARKERS",
     "lock_output_dir",
 ]
 
@@ -177,6 +181,7 @@ def start_run(
         json.dumps(
             _to_jsonable(
                 {
+                    "kind": "compare",
                     "scenario": scenario,
                     "scenario_digest": digest,
                     "policies": old_policies + labels,
@@ -338,6 +343,149 @@ def check_output_dir(folder: str | os.PathLike[str], *, resume: bool, marker: st
     except ValueError as exc:  # e.g. an embedded NUL character
         raise RunFolderError(f"output folder {str(path)!r} is not a valid path: {exc}") from None
     return path
+
+
+#: Files that mark a folder written before folders recorded their kind in ``run.json`` (file -> kind).
+LEGACY_MARKERS: dict[str, str] = {
+    "sweep.json": "sweep",
+    "tune.json": "tune",
+    "config.json": "train",
+    "seeds.json": "train-seeds",
+    "identification.json": "identify",
+    "soak.json": "soak",
+    "verdict.json": "verdict",
+    "results.json": "compare",
+}
+
+
+def folder_kind(folder: str | os.PathLike[str]) -> tuple[str | None, str | None]:
+    """``(kind, digest)`` of the run a folder holds: the command that made it (``run.json``'s ``kind``; a
+    ``run.json`` without one is a compare run) and its configuration digest, or ``(None, None)`` for a folder that
+    holds no run. Folders from before kinds were recorded are recognised by their marker file
+    (:data:`LEGACY_MARKERS`)."""
+    path = Path(folder)
+    run = path / RUN_FILE
+    if run.is_file():
+        try:
+            data = json.loads(run.read_text(encoding="utf-8"))
+        except (OSError, UnicodeDecodeError, ValueError):
+            return "unknown", None
+        if not isinstance(data, dict):
+            return "unknown", None
+        kind = data.get("kind", "compare")
+        digest = data.get("digest", data.get("scenario_digest"))
+        return str(kind), None if digest is None else str(digest)
+    for marker, kind in LEGACY_MARKERS.items():
+        if (path / marker).is_file():
+            if kind == "verdict":
+                try:
+                    kind = "residual-verdict" if "learners" in json.loads((path / marker).read_text()) else kind
+                except (OSError, UnicodeDecodeError, ValueError):
+                    pass
+            return kind, None
+    return None, None
+
+
+def claim_output_dir(
+    folder: str | os.PathLike[str],
+    kind: str,
+    *,
+    resume: bool,
+    digest: str | None = None,
+    config: Mapping[str, Any] | None = None,
+    write: bool = True,
+    create: bool = True,
+    argv: Sequence[str] | None = None,
+) -> Path:
+    """The one rule for run folders: a folder belongs to the command that made it.
+
+    Checks (before any work, changing nothing when it refuses) that ``folder`` can receive a ``kind`` run: a folder
+    holding another command's run is refused; one holding a ``kind`` run is refused unless ``resume``; with
+    ``resume`` and a ``digest``, only the same configuration continues. Then creates the folder and (``write``)
+    records ``run.json`` = ``{"kind", "digest", "config", "started", "argv"}`` so that the claim is visible from the
+    first second of the run, also when it is interrupted.
+
+    Args:
+        folder: the output folder (``--out``).
+        kind: the command (``"compare"``, ``"sweep"``, ``"tune"``, ``"verdict"``, ``"train"``, ...).
+        resume: continue a run of the same kind and configuration.
+        digest: the configuration's digest (None: not compared).
+        config: a short description of the configuration, kept in ``run.json`` and named in the messages.
+        write: record the claim now (False for a command that writes its own ``run.json`` right after).
+        create: create the folder and check that it is writable (False: only check; the command creates it once
+            its own checks pass).
+
+    Raises:
+        RunFolderError: naming the folder, the run it holds and what is allowed.
+    """
+    if not str(os.fspath(folder)).strip():
+        raise RunFolderError("the output folder must not be empty (--out '')")
+    path = Path(folder)
+    old_kind, old_digest = (None, None)
+    try:
+        if path.is_dir():
+            old_kind, old_digest = folder_kind(path)
+    except (OSError, ValueError):
+        pass
+    if old_kind is not None and old_kind != kind:
+        raise RunFolderError(
+            f"output folder {str(path)!r} holds a run of 'rfac-bench {old_kind}'; 'rfac-bench {kind}' does not write "
+            f"into another command's folder: choose another --out"
+        )
+    if old_kind == kind and not resume:
+        raise RunFolderError(
+            f"output folder {str(path)!r} already holds a run (of 'rfac-bench {kind}'); pass --resume to continue "
+            f"it (the same configuration), or choose another --out"
+        )
+    if old_kind == kind and digest is not None and old_digest is not None and old_digest != digest:
+        old_config = _recorded_config(path)
+        new_config = dict(config or {})
+        differ = [k for k in dict.fromkeys([*new_config, *old_config]) if old_config.get(k) != new_config.get(k)]
+        what = (
+            "; ".join(f"{k}: {old_config.get(k)!r} there, {new_config.get(k)!r} now" for k in differ)
+            if differ and old_config
+            else f"digest {old_digest} there, {digest} now"
+        )
+        raise RunFolderError(
+            f"output folder {str(path)!r} holds a {kind} run of another configuration ({what}); --resume continues "
+            f"only the same configuration: choose another --out"
+        )
+    if not create:
+        return path
+    path = check_output_dir(folder, resume=True, marker=RUN_FILE)
+    if write and old_kind is None:
+        _atomic_write_text(
+            path / RUN_FILE,
+            json.dumps(
+                _to_jsonable(
+                    {
+                        "kind": kind,
+                        "digest": digest,
+                        "config": dict(config or {}),
+                        "started": _dt.datetime.now().isoformat(timespec="seconds"),
+                        "argv": list(argv) if argv is not None else None,
+                    }
+                ),
+                indent=2,
+            )
+            + "\n",
+        )
+    return path
+
+
+def _recorded_config(folder: Path) -> dict[str, Any]:
+    try:
+        data = json.loads((folder / RUN_FILE).read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, ValueError):
+        return {}
+    config = data.get("config") if isinstance(data, dict) else None
+    return dict(config) if isinstance(config, dict) else {}
+
+
+def config_digest(config: Mapping[str, Any]) -> str:
+    """A short stable digest of a configuration (JSON with sorted keys, SHA-1, 12 hex digits)."""
+    text = json.dumps(_to_jsonable(dict(config)), sort_keys=True, default=repr)
+    return hashlib.sha1(text.encode("utf-8")).hexdigest()[:12]
 
 
 def lock_output_dir(folder: str | os.PathLike[str]) -> Any:

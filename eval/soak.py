@@ -709,6 +709,10 @@ def run(args: argparse.Namespace) -> int:
         out = Path(args.out)
     else:
         out = Path(DEFAULT_RUNS_DIR) / f"soak-{_dt.datetime.now().strftime('%Y%m%d-%H%M%S')}"
+    from .runs import claim_output_dir
+
+    # another command's folder, or an earlier soak (soak does not resume), is refused before any episode
+    claim_output_dir(out, "soak", resume=False, write=False, create=False)
     human = sys.stderr if args.json == "-" else sys.stdout
     command = "rfac-bench soak" + ("" if len(sys.argv) < 3 else " " + " ".join(sys.argv[2:]))
     print(f"rfac-bench soak: output folder {out}", file=human, flush=True)

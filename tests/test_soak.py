@@ -155,9 +155,9 @@ def test_soak_command_line(tmp_path, capsys):
     assert main(["soak", "--policies", "pd", "--duration", "1", "--window", "2", "--out", str(out)]) == 2
     assert main(["soak", "--policies", "nosuch", "--duration", "1", "--out", str(out)]) == 2
     assert "output folder" not in capsys.readouterr().out  # bad usage is found before anything runs
-    code = main(
-        ["soak", "--policies", "rfac:anti_windup=false", "--scenarios", "paper", "--duration", "1.5"]
-        + ["--window", "0.5", "--out", str(out), "--quiet", "--json", "-"]
-    )
+    again = ["soak", "--policies", "rfac:anti_windup=false", "--scenarios", "paper", "--duration", "1.5"]
+    assert main([*again, "--window", "0.5", "--out", str(out), "--quiet"]) == 2  # an earlier soak's folder
+    assert "already holds a run" in capsys.readouterr().err
+    code = main([*again, "--window", "0.5", "--out", str(tmp_path / "run2"), "--quiet", "--json", "-"])
     assert code == 1
     assert json.loads(capsys.readouterr().out)["passed"] is False

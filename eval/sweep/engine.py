@@ -469,13 +469,15 @@ def _load_spec(spec: Any) -> Any:
     return spec if isinstance(spec, SweepSpec) else load_sweep(spec)
 
 
-def _check_folder(out: Any, resume: bool) -> Path:
-    from eval.runs import RUN_FILE, RunFolderError, check_output_dir
+class _EngineStartError(ValueError):
+    """The engine could not start (e.g. an unreachable Ray cluster) before any episode ran."""
 
-    path = check_output_dir(out, resume=resume, marker=SWEEP_FILE)
-    if (path / RUN_FILE).exists():
-        raise RunFolderError(f"output folder {str(path)!r} holds a compare run ({RUN_FILE}); choose another --out")
-    return path
+
+def _check_folder(out: Any, resume: bool, digest: str | None = None) -> Path:
+    """Claim ``out`` for a sweep (:func:`eval.runs.claim_output_dir`: another command's folder is refused)."""
+    from eval.runs import claim_output_dir
+
+    return claim_output_dir(out, "sweep", resume=resume, digest=digest, argv=sys.argv)
 
 
 def _check_same_sweep(folder: Path, spec: Any, digest: str) -> None:
@@ -530,6 +532,11 @@ def run_sweep(
     jobs = _check_jobs(jobs)
     if address is not None:
         address = check_address(address)
+    elif jobs is not None and jobs > (os.cpu_count() or 1):
+        raise ValueError(
+            f"--jobs {jobs} is more than this machine's {os.cpu_count() or 1} CPUs; without --address (a Ray "
+            f"cluster) give at most --jobs {os.cpu_count() or 1}"
+        )
     engine = choose_engine(engine, address, jobs)
     _check_table_packages()
     spec = _load_spec(spec)
@@ -548,14 +555,28 @@ def run_sweep(
     digest = spec.digest()
     base = spec.base_scenario()
 
-    from eval.runs import lock_output_dir
+    from eval.runs import LOCK_FILE, RUN_FILE, folder_kind, lock_output_dir
 
-    folder = _check_folder(out, resume)
-    with lock_output_dir(folder):
-        folder = _check_folder(folder, resume)  # again under the lock: another sweep may have started meanwhile
-        if resume:
-            _check_same_sweep(folder, spec, digest)
-        return _run_in(folder, spec, configs, types, task, digest, base, engine, jobs, address, progress, t_start)
+    existed = Path(out).is_dir()
+    fresh = not existed or folder_kind(out) == (None, None)
+    if resume:
+        _check_same_sweep(Path(out), spec, digest)  # before the folder is claimed: a refused resume changes nothing
+    folder = _check_folder(out, resume, digest)
+    try:
+        with lock_output_dir(folder):
+            folder = _check_folder(folder, True, digest)  # again under the lock: the same sweep, or another command
+            return _run_in(folder, spec, configs, types, task, digest, base, engine, jobs, address, progress, t_start)
+    except _EngineStartError as exc:
+        if fresh:  # nothing ran: leave the folder as it was, so the corrected command needs no --resume
+            for name in (SWEEP_FILE, RUN_FILE, LOCK_FILE):
+                with contextlib.suppress(OSError):
+                    (folder / name).unlink()
+            with contextlib.suppress(OSError):
+                (folder / _table.CHUNKS_DIR).rmdir()
+            if not existed:
+                with contextlib.suppress(OSError):
+                    folder.rmdir()
+        raise ValueError(str(exc)) from None
 
 
 def _run_in(
@@ -575,7 +596,8 @@ def _run_in(
     chunk_dir = folder / _table.CHUNKS_DIR
     keys = [c.key for c in configs]
     wanted = set(keys)
-    frames, unreadable = _table.read_chunks(chunk_dir)
+    required = [*types, *metric_columns(), "key", "error"]
+    frames, unreadable = _table.read_chunks(chunk_dir, required)
     for path, problem in unreadable:
         _say(f"rfac-bench sweep: ignoring unreadable chunk file {path} ({problem}); its episodes run again")
     done = {k for _, df in frames for k in df["key"] if k in wanted}
@@ -607,7 +629,10 @@ def _run_in(
     t_run = time.perf_counter()
     try:
         if todo:
-            runner.start()
+            try:
+                runner.start()
+            except ValueError as exc:
+                raise _EngineStartError(str(exc)) from None
             info["wall_s_engine_start"] = time.perf_counter() - t_run  # Ray start-up or nothing (pools start lazily)
             info["workers"] = runner.workers
             chunks = make_chunks(todo, base, spec.chunk, runner.workers)

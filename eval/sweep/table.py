@@ -152,9 +152,13 @@ def write_chunk(path: str | os.PathLike[str], rows: Sequence[Mapping[str, Any]],
     return path
 
 
-def read_chunks(folder: str | os.PathLike[str]) -> tuple[list[tuple[Path, Any]], list[tuple[Path, str]]]:
+def read_chunks(
+    folder: str | os.PathLike[str], required: Iterable[str] = ()
+) -> tuple[list[tuple[Path, Any]], list[tuple[Path, str]]]:
     """``([(path, DataFrame)], [(path, problem)])``: every readable chunk file of ``folder`` (sorted by name) and
-    the unreadable ones (cannot happen with atomic writes; their configurations are simply run again)."""
+    the unreadable ones (cannot happen with atomic writes; their configurations are simply run again). A chunk that
+    lacks a column of ``required`` (the columns its configurations produce) is not done: it counts as unreadable."""
+    need = list(required)
     import pandas as pd
 
     good: list[tuple[Path, Any]] = []
@@ -169,6 +173,11 @@ def read_chunks(folder: str | os.PathLike[str]) -> tuple[list[tuple[Path, Any]],
             df = pd.read_parquet(path)
             if "key" not in df.columns:
                 raise ValueError("no 'key' column")
+            lacking = [c for c in need if c not in df.columns]
+            if lacking:
+                raise ValueError(
+                    f"incomplete: no column(s) {', '.join(lacking[:5])}{' ...' if len(lacking) > 5 else ''}"
+                )
         except Exception as exc:
             bad.append((path, f"{type(exc).__name__}: {exc}"))
             continue

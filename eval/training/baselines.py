@@ -239,6 +239,11 @@ def residual_verdict(
         max_error_tolerance=max_error_tolerance,
     )
     _check_configs(configs, folder)
+    from ..runs import claim_output_dir, config_digest
+
+    # the folder is this verdict's: a repeated command resumes its training runs, another configuration is refused
+    claim = {name: config_digest(cfg) for name, cfg in sorted(dict(configs).items())}
+    claim_output_dir(folder, "residual-verdict", resume=True, digest=config_digest(claim), config=claim)
     runs = folder / "runs"
     trained = train_many(configs, seeds, runs, jobs=jobs, address=address, engine=engine)
     failed = {

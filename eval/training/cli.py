@@ -216,6 +216,10 @@ def run(args: argparse.Namespace) -> int:
         return _train_seeds(args, hp)
     if args.jobs is not None or args.address is not None or args.engine is not None:
         raise ValueError("--jobs, --address and --engine apply to --seeds (several training seeds); give --seeds")
+    if args.out is not None:  # another command's folder is refused before anything is built
+        from ..runs import claim_output_dir
+
+        claim_output_dir(args.out, "train", resume=args.resume, write=False, create=False)
     with _plain_warnings():
         result = _train(args, hp)
     return _report(result)
@@ -230,6 +234,18 @@ def _train_seeds(args: argparse.Namespace, hp: dict[str, Any]) -> int:
         raise ValueError("--seeds resumes every seed folder that holds a run by itself; drop --resume")
     if args.jobs is not None and args.jobs < 1:
         raise ValueError(f"--jobs must be an integer >= 1, got {args.jobs}")
+    import os
+
+    if args.address is None and args.jobs is not None and args.jobs > (os.cpu_count() or 1):
+        raise ValueError(
+            f"--jobs {args.jobs} is more than this machine's {os.cpu_count() or 1} CPUs; without --address give at "
+            f"most --jobs {os.cpu_count() or 1}"
+        )
+    from ..runs import claim_output_dir, config_digest
+
+    config = {k: (str(v) if isinstance(v, Path) else v) for k, v in _run_kwargs(args, hp).items()}
+    # rerun with the same options: the finished seeds are reused; with other options it is refused, naming them
+    claim_output_dir(args.out, "train-seeds", resume=True, digest=config_digest(config), config=config, argv=sys.argv)
     with _plain_warnings():
         info = train_seeds(
             args.seeds,
