@@ -555,6 +555,13 @@ def test_cli_train_seeds(tmp_path, capsys):
     out = capsys.readouterr()
     assert code == 0, out.err
     assert "Training seeds 0, 1" in out.out and "| last |" in out.out
+    # the same options again: the finished seeds are reused; other options on that folder are refused, named
+    assert main([*base, "--seeds", "0", "1", "--engine", "serial", "--out", str(tmp_path / "c")]) == 0
+    capsys.readouterr()
+    other = [*base, "--seeds", "0", "1", "--engine", "serial", "--out", str(tmp_path / "c"), "--algo", "td3"]
+    assert main(other) == 2
+    err = capsys.readouterr().err
+    assert "another configuration" in err and "algo: None there, 'td3' now" in err, err
     assert main([*base, "--seeds", "0", "--seed", "1", "--out", str(tmp_path / "d")]) == 2
     assert "not both" in capsys.readouterr().err
     assert main([*base, "--jobs", "2", "--out", str(tmp_path / "e")]) == 2
