@@ -53,7 +53,8 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     ),
 }
 
-#: Most seeds per policy ``compare`` accepts (a typo such as --seeds 1000000 would otherwise run for days).
+#: Most seeds per policy ``compare`` accepts: ``eval.harness.MAX_SEEDS``, the bound of sweeps too (repeated here to
+#: keep the command line's imports lazy; a test checks they agree).
 MAX_SEEDS = 10_000
 #: Choices of ``compare --save-traces`` (``eval.harness.SAVE_TRACES``; repeated here to keep imports lazy).
 SAVE_TRACES_CHOICES: tuple[str, ...] = ("figures", "all", "none")

@@ -64,6 +64,7 @@ __all__ = [
     "check_policy_specs",
     "SAVE_TRACES",
     "MAX_SEED",
+    "MAX_SEEDS",
 ]
 
 #: Values of ``evaluate(save_traces=...)`` (``rfac-bench compare --save-traces``).
@@ -72,6 +73,8 @@ SAVE_TRACES: tuple[str, ...] = ("figures", "all", "none")
 IDENT_RECORD_S = 0.01
 #: Largest seed accepted (``env.reset(seed=...)`` takes any non-negative integer; this keeps seeds int64-safe).
 MAX_SEED = 2**63 - 1
+#: Most seeds per policy a comparison or a sweep accepts (a typo such as --seeds 1000000 would run for days).
+MAX_SEEDS = 10_000
 
 
 @runtime_checkable

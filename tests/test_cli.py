@@ -442,3 +442,10 @@ def test_any_seed_range_is_accepted_or_named(seeds, first, capsys, short, tmp_pa
     assert code == 2
     ok = 1 <= seeds <= cli.MAX_SEEDS and 0 <= first and first + seeds - 1 <= 2**63 - 1
     assert ("nope" in err) if ok else ("--seeds" in err or "--first-seed" in err), err
+
+
+def test_seed_bounds_are_one():
+    from eval import harness
+    from eval.sweep import spec
+
+    assert cli.MAX_SEEDS == harness.MAX_SEEDS == spec.MAX_SEEDS and spec.MAX_SEED_VALUE == harness.MAX_SEED

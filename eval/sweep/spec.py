@@ -12,7 +12,7 @@ and the valid keys; bad values raise ``ValueError`` naming the file, where the v
     kind = "episodes"              # default; the only kind: one closed-loop episode per configuration
     scenario = "paper"             # base scenario: a shipped name or a .toml/.json file (default "paper")
     seeds = 3                      # env seeds: a count N (seeds 0 .. N-1, 1 <= N <= 10000) or a list [0, 5, 9]
-                                   #   (distinct integers in 0 .. 2**31 - 1); default 1 (seed 0)
+                                   #   (distinct integers in 0 .. 2**63 - 1); default 1 (seed 0)
     # suite = "tune"               # instead of scenario and seeds: a scenario suite (see "Suites" below)
     chunk = 64                     # episodes per lockstep batch (one task of the engine), 1 .. 4096; default 64
     random_seed = 0                # seed of every random draw below, an integer >= 0; default 0
@@ -143,6 +143,8 @@ from eval.axes import (
     _table,
     _toml_value,
 )
+from eval.harness import MAX_SEED
+from eval.harness import MAX_SEEDS as _MAX_SEEDS
 from eval.metrics import METRICS
 from eval.scenarios import Scenario, load_scenario
 from rfac_gym.io import read_table_file
@@ -201,9 +203,9 @@ RESERVED_COLUMNS: tuple[str, ...] = ("policy", "seed", "key", "error", "steps", 
 #: Largest number of configurations of one sweep.
 MAX_CONFIGS = 1_000_000
 #: Largest seed count of ``seeds = N``.
-MAX_SEEDS = 10_000
+MAX_SEEDS = _MAX_SEEDS
 #: Largest seed of a ``seeds = [...]`` list.
-MAX_SEED_VALUE = 2**31 - 1
+MAX_SEED_VALUE = MAX_SEED
 #: Largest ``chunk``.
 MAX_CHUNK = 4096
 #: At most this many full policy points are built at load (after every keyword value alone).
@@ -923,7 +925,7 @@ def _seeds(raw: Any, ctx: _Ctx) -> tuple[int, ...]:
             raise ctx.error(f"seeds: at most {MAX_SEEDS} seeds, got {len(raw)}")
         for s in raw:
             if not _is_int(s) or not 0 <= s <= MAX_SEED_VALUE:
-                raise ctx.error(f"seeds: {s!r} is not an integer in 0 .. 2**31 - 1 ({MAX_SEED_VALUE})")
+                raise ctx.error(f"seeds: {s!r} is not an integer in 0 .. 2**63 - 1 ({MAX_SEED_VALUE})")
         if len(set(raw)) != len(raw):
             dup = next(s for s in raw if raw.count(s) > 1)
             raise ctx.error(f"seeds: seed {dup} is given twice")
