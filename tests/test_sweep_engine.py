@@ -382,3 +382,21 @@ def test_sweep_options_all_have_help(capsys):
             assert action.help, action.option_strings or action.dest
     assert cli.main(["sweep", "--help"]) == 0
     assert "--address" in capsys.readouterr().out
+
+
+def test_small_work_runs_in_process_without_starting_ray():
+    """Without --engine / --address: Ray only when the work pays for its start (eval.sweep.engine.SMALL_WORK_S)."""
+    import logging
+
+    from eval.sweep import engine as eng
+
+    assert eng.choose_engine(None, None, None, work_s=0.5) == "serial"
+    big = eng.choose_engine(None, None, None, work_s=10 * eng.SMALL_WORK_S)
+    assert big == ("ray" if eng._ray_installed() else "process")
+    assert eng.choose_engine("process", None, None, work_s=0.5) == "process"  # --engine always wins
+    eng.local_ray_auth()
+    lg = logging.getLogger("ray._private.authentication.authentication_token_setup")
+    notice = lg.makeRecord(lg.name, logging.WARNING, __file__, 1, "Token authentication is enabled for this Ray "
+                           "cluster. Set RAY_AUTH_MODE=disabled to opt out.", None, None)  # fmt: skip
+    other = lg.makeRecord(lg.name, logging.WARNING, __file__, 1, "Token authentication is disabled", None, None)
+    assert not lg.filter(notice) and lg.filter(other)

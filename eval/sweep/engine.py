@@ -41,6 +41,7 @@ import datetime as _dt
 import hashlib
 import importlib.util
 import json
+import logging
 import math
 import os
 import platform
@@ -119,8 +120,34 @@ def _check_jobs(jobs: Any) -> int | None:
     return int(jobs)
 
 
-def choose_engine(engine: str | None, address: str | None, jobs: int | None) -> str:
-    """The engine to use; an error for a combination that cannot work (before anything runs)."""
+#: Work below which a sweep without ``--engine`` or ``--address`` runs in this process rather than starting Ray
+#: (whose start costs 10-20 s on a small machine): the estimated serial time of its episodes [s], at
+#: :data:`LOCKSTEP_S_PER_ARM_STEP` per control step of one arm.
+SMALL_WORK_S = 15.0
+#: A conservative lockstep cost of one arm's control step [s] (``python -m eval.sweep.bench --parts lockstep``
+#: measures 21-37 us; the estimate only chooses the engine).
+LOCKSTEP_S_PER_ARM_STEP = 40e-6
+
+
+def estimated_work_s(configs: Sequence[Any], base: Any) -> float:
+    """The estimated serial time [s] of running ``configs`` in lockstep (their control steps x
+    :data:`LOCKSTEP_S_PER_ARM_STEP`); inf if a length is unknown."""
+    from eval.scenarios import env_keywords
+
+    defaults, base_env = env_keywords(), dict(base.env)
+    steps = 0.0
+    for c in configs:
+        dt, duration = _length(c, base_env, defaults)
+        steps += duration / dt if dt > 0 else math.inf
+    return steps * LOCKSTEP_S_PER_ARM_STEP
+
+
+def choose_engine(engine: str | None, address: str | None, jobs: int | None, work_s: float | None = None) -> str:
+    """The engine to use; an error for a combination that cannot work (before anything runs).
+
+    Without ``engine`` and ``address``: Ray when installed, except for work estimated below :data:`SMALL_WORK_S`
+    (``work_s``, :func:`estimated_work_s`), which runs in this process ("serial": Ray's start would cost more
+    than the episodes); ``engine`` always forces one."""
     if engine is not None and engine not in ENGINES:
         raise ValueError(f"--engine {engine!r} is not an engine; valid engines: {', '.join(ENGINES)}")
     have_ray = _ray_installed()
@@ -134,6 +161,10 @@ def choose_engine(engine: str | None, address: str | None, jobs: int | None) -> 
         raise ValueError(f"--engine ray needs Ray, which is not installed: {EXTRA_HINT} (the sweep extra)")
     if engine is not None:
         return engine
+    if have_ray and "ray" in sys.modules and sys.modules["ray"].is_initialized():
+        return "ray"  # already running (started by the caller): no start-up to save
+    if work_s is not None and work_s < SMALL_WORK_S:
+        return "serial"
     if have_ray:
         return "ray"
     if jobs == 1:
@@ -301,6 +332,22 @@ def _versions(engine: str) -> dict[str, str]:
     return out
 
 
+class _TokenNotice(logging.Filter):
+    """Drops Ray's notice that it enabled token authentication for a new local cluster (its default since 2.59,
+    which the embedded engine keeps: the protection stays, the line printed at every start goes)."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return not str(record.getMessage()).startswith("Token authentication is enabled for this Ray cluster")
+
+
+def local_ray_auth() -> None:
+    """Before an embedded (local) ``ray.init()``: keep Ray's default token authentication without its notice. With
+    ``--address`` nothing changes (the cluster's own mode and messages apply)."""
+    lg = logging.getLogger("ray._private.authentication.authentication_token_setup")
+    if not any(isinstance(f, _TokenNotice) for f in lg.filters):
+        lg.addFilter(_TokenNotice())
+
+
 def _warm_worker() -> int:
     """Import what a chunk's task needs (a Ray worker starts empty); returns the worker's process id."""
     import eval.lockstep
@@ -359,6 +406,7 @@ class Runner:
                             f"{type(exc).__name__}: {exc}"
                         ) from None
                 else:
+                    local_ray_auth()
                     ray.init(num_cpus=self.jobs or os.cpu_count() or 1, include_dashboard=False, **kw)
                 self._started_ray = True
             cpus = int(ray.cluster_resources().get("CPU", 1)) or 1
@@ -537,7 +585,8 @@ def run_sweep(
             f"--jobs {jobs} is more than this machine's {os.cpu_count() or 1} CPUs; without --address (a Ray "
             f"cluster) give at most --jobs {os.cpu_count() or 1}"
         )
-    engine = choose_engine(engine, address, jobs)
+    if engine is not None or address is not None:
+        engine = choose_engine(engine, address, jobs)  # a bad combination fails before the spec is expanded
     _check_table_packages()
     spec = _load_spec(spec)
     if spec.kind not in TASKS:
@@ -554,6 +603,8 @@ def run_sweep(
         raise ValueError(f"sweep {spec.name!r}: configuration column(s) {clash} clash with the table's own columns")
     digest = spec.digest()
     base = spec.base_scenario()
+    if engine is None:
+        engine = choose_engine(None, None, jobs, estimated_work_s(configs, base))
 
     from eval.runs import LOCK_FILE, RUN_FILE, folder_kind, lock_output_dir
 
