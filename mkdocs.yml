@@ -37,7 +37,9 @@ nav:
   - Controllers: controllers.md
   - Results: results.md
   - A fair verdict: verdict.md
+  - Robustness margins: robustness.md
   - Model identification: identification.md
+  - Identify your arm: identify-your-arm.md
   - Residual RL: residual-rl.md
   - Sweeps: sweeps.md
   - Command line: cli.md

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
-# Regenerate the generated tables of docs/identification.md: every `rfac-bench identify` and `rfac-bench compare`
-# run the page quotes, one at a time, then `rfac-bench report ... --docs docs` (which rewrites only the marked
-# blocks). Run from the repository root:
+# Regenerate the generated tables of docs/identification.md and docs/identify-your-arm.md: every `rfac-bench
+# identify` and `rfac-bench compare` run the pages quote, one at a time, then `rfac-bench report ... --docs docs`
+# (which rewrites only the marked blocks). Run from the repository root:
 #
 #     bash docs/regenerate-identification.sh            # runs into runs/ (git-ignored)
 #     RUNS=/tmp/idruns bash docs/regenerate-identification.sh
@@ -22,7 +22,8 @@ else
 fi
 M="phi_ls phi_base phi_lag_ls phi_lag_base torque_ls torque_tls torque_base torque_iv"
 FOLDERS="id id-noisy id-control id-control-noisy acc-default acc-noisy acc-order2 acc-noisy-order2 acc-heavy
-acc-light-fourier acc-light-current acc-fourier acc-noisy-fourier"
+acc-light-fourier acc-light-current acc-fourier acc-noisy-fourier log-sim-1khz log-1khz log-sim-200hz log-200hz
+log-sim-200hz-qd log-200hz-qd log-sim-4khz log-4khz log-4khz-dec log-example ex-control logs"
 for f in $FOLDERS; do
     if [ -e "$RUNS/$f" ]; then
         echo "regenerate-identification: $RUNS/$f exists; remove it or set RUNS to another folder" >&2
@@ -91,9 +92,41 @@ run $BENCH compare --scenario paper-noisy --policies ctc:model=true ctc \
     "ctc:model=$RUNS/id-noisy/params/torque_base.json" "ctc:model=$RUNS/id-noisy/params/phi_lag_base.json" \
     "ctc:model=$RUNS/id-noisy/params/phi_ls.json" rfac rfac:order=2 --no-plots --quiet --out "$RUNS/id-control-noisy"
 
-# the page's tables
+# From a recorded log (identification.md) and Identify your arm: the default arm at 1 kHz and 4 kHz written as logs
+# (every column; currents and the reference only; 200 Hz), identified back with --data, and the shipped example log
+cat > "$ARMS/4khz.toml" <<'TOML'
+name = "default-4khz"
+description = "the paper scenario controlled at 4 kHz"
+base = "paper"
+
+[env]
+dt = 0.00025
+TOML
+mkdir -p "$RUNS/logs"
+L="phi_ls phi_wls phi_tls phi_base phi_lag_ls phi_lag_base torque_ls torque_wls torque_base torque_iv torque_phys"
+run $BENCH identify --methods $L --out "$RUNS/log-sim-1khz" --export-log "$RUNS/logs/default-1khz.csv"
+run $BENCH identify --data "$RUNS/logs/default-1khz.csv" --out "$RUNS/log-1khz"
+run $BENCH identify --methods $L --out "$RUNS/log-sim-200hz" --export-log "$RUNS/logs/default-200hz-currents.csv" \
+    --export-rate 200 --export-columns q i reference
+run $BENCH identify --data "$RUNS/logs/default-200hz-currents.csv" --out "$RUNS/log-200hz"
+run $BENCH identify --methods $L --out "$RUNS/log-sim-200hz-qd" --export-log "$RUNS/logs/default-200hz.csv" \
+    --export-rate 200 --export-columns q qd i reference
+run $BENCH identify --data "$RUNS/logs/default-200hz.csv" --out "$RUNS/log-200hz-qd"
+run $BENCH identify --scenario "$ARMS/4khz.toml" --methods $L --out "$RUNS/log-sim-4khz" \
+    --export-log "$RUNS/logs/default-4khz-currents.csv" --export-columns q i reference
+run $BENCH identify --data "$RUNS/logs/default-4khz-currents.csv" --out "$RUNS/log-4khz"
+run $BENCH identify --data "$RUNS/logs/default-4khz-currents.csv" --decimate 20 --out "$RUNS/log-4khz-dec"
+run $BENCH identify --data examples/logs/arm-200hz.csv --arm examples/logs/arm.toml \
+    --validate examples/logs/arm-200hz-validation.csv --out "$RUNS/log-example"
+run $BENCH compare --scenario examples/logs/arm.toml --policies ctc "ctc:model=$RUNS/log-example/params/torque_base.json" \
+    ctc:model=true rfac --no-plots --quiet --out "$RUNS/ex-control"
+
+# the page's tables (identification.md and identify-your-arm.md)
 $BENCH report "$RUNS/id" id-control="$RUNS/id-control" id-control-noisy="$RUNS/id-control-noisy" \
     acc-default="$RUNS/acc-default" acc-noisy="$RUNS/acc-noisy" acc-order2="$RUNS/acc-order2" \
     acc-noisy-order2="$RUNS/acc-noisy-order2" acc-heavy="$RUNS/acc-heavy" \
     acc-light-fourier="$RUNS/acc-light-fourier" acc-light-current="$RUNS/acc-light-current" \
-    acc-fourier="$RUNS/acc-fourier" acc-noisy-fourier="$RUNS/acc-noisy-fourier" --docs docs
+    acc-fourier="$RUNS/acc-fourier" acc-noisy-fourier="$RUNS/acc-noisy-fourier" \
+    log-sim-1khz="$RUNS/log-sim-1khz" log-1khz="$RUNS/log-1khz" log-sim-4khz="$RUNS/log-sim-4khz" \
+    log-4khz="$RUNS/log-4khz" log-4khz-dec="$RUNS/log-4khz-dec" log-200hz-qd="$RUNS/log-200hz-qd" \
+    log-200hz="$RUNS/log-200hz" log-example="$RUNS/log-example" ex-control="$RUNS/ex-control" --docs docs

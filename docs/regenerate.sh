@@ -5,6 +5,7 @@
 #     bash docs/regenerate.sh                 # runs into runs/ (git-ignored)
 #     RUNS=/tmp/docruns bash docs/regenerate.sh
 #     PARTS="compare perf" bash docs/regenerate.sh    # only some parts: compare perf soak identification sweeps verdict
+#                                                     # (verdict: tune, robustness and verdict, about 20 minutes)
 #     PARTS=residual bash docs/regenerate.sh          # not by default (about 1 hour): residual RL against the tuned
 #                                                     # baselines; needs $RUNS/tune from the verdict part
 #
@@ -67,13 +68,18 @@ if has sweeps; then
         "$RUNS/sweep-bench" --docs docs/sweeps.md
 fi
 if has verdict; then
-    for f in tune verdict; do
+    for f in tune robustness verdict; do
         if [ -e "$RUNS/$f" ]; then echo "regenerate: $RUNS/$f exists; remove it or set RUNS" >&2; exit 2; fi
     done
-    run $BENCH tune all --suite tune --budget 100 --out "$RUNS/tune" --jobs 2 --no-progress
-    run $BENCH verdict --tuned "$RUNS/tune" --suite test --out "$RUNS/verdict" --jobs 2 --no-progress
+    run $BENCH tune all --suite tune --budget 100 --out "$RUNS/tune" --jobs 2 --engine process --no-progress
+    run $BENCH robustness --tuned "$RUNS/tune" --out "$RUNS/robustness" --jobs 2 --engine process --no-progress
+    run $BENCH verdict --tuned "$RUNS/tune" --suite test --robustness "$RUNS/robustness" --out "$RUNS/verdict" \
+        --jobs 2 --engine process --no-progress
     cp "$RUNS/verdict/pareto-chatter.png" "$RUNS/verdict/pareto-peak.png" docs/img/
+    cp "$RUNS/robustness/figures/action-delay.png" docs/img/robustness-action-delay.png
+    cp "$RUNS/robustness/figures/velocity-noise.png" docs/img/robustness-velocity-noise.png
     $BENCH report "$RUNS/tune" "$RUNS/verdict" --docs docs
+    $BENCH report "$RUNS/robustness" --docs docs/robustness.md
 fi
 if has residual; then
     if [ -e "$RUNS/residual-verdict" ]; then echo "regenerate: $RUNS/residual-verdict exists; remove it or set RUNS" >&2; exit 2; fi

@@ -132,7 +132,8 @@ def _compare_arguments(p: argparse.ArgumentParser) -> None:
         metavar="NAME|FILE",
         help="run every policy on every member of a scenario suite instead (a shipped suite: tune, test; or a "
         ".toml/.json suite file; see eval.suites) through the sweep engine, each member with its own seed; prints "
-        "per policy the mean over the members and its 95 %% interval, also written to DIR/suite-table.md (the "
+        "per policy the mean over the members with its 95 %% bootstrap interval stratified by family, and every "
+        "policy against the first paired on the same members (eval.stats), also written to DIR/suite-table.md (the "
         "per-member rows are in DIR/results.csv). Not with --scenario, --seeds or --first-seed",
     )
     p.add_argument(
@@ -867,6 +868,13 @@ def _tune_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--batch", type=int, default=10, help="trials asked at once and run as one sweep (default: 10)")
     p.add_argument("--seed", type=int, default=0, help="seed of the sampler (default: 0)")
     p.add_argument(
+        "--objective",
+        default="mean",
+        metavar="NAME",
+        help="what is minimised over the members' RMS errors: mean (default), p90 (90th percentile), max (the worst "
+        "member) or gmean (geometric mean); see eval.tuning.OBJECTIVES",
+    )
+    p.add_argument(
         "--chatter-max", type=float, default=0.3, metavar="A", help="largest mean current chatter [A] (default: 0.3)"
     )
     p.add_argument(
@@ -900,8 +908,9 @@ def _check_jobs_option(args: argparse.Namespace) -> None:
 
 def run_tune(args: argparse.Namespace) -> int:
     """``rfac-bench tune``: :func:`eval.tuning.tune_all`, then one line per law."""
-    from .tuning import Constraints, check_laws, tunable_laws, tune_all
+    from .tuning import Constraints, check_laws, check_objective, tunable_laws, tune_all
 
+    check_objective(args.objective)
     laws = tunable_laws() if args.laws == ["all"] else _split_list(args.laws)
     if "all" in laws:
         raise UsageError(f"'all' stands alone (every law with a search space); got {' '.join(args.laws)}")
@@ -933,16 +942,19 @@ def run_tune(args: argparse.Namespace) -> int:
         batch=args.batch,
         seed=args.seed,
         constraints=cons,
+        objective=args.objective,
         jobs=args.jobs,
         address=args.address,
         engine=args.engine,
         resume=args.resume,
         progress=not args.no_progress,
     )
-    print("| law | best mean RMS error [mm] | chatter [A] | saturated | feasible trials | wall [s] | tuned file |")
+    print(
+        f"| law | best objective ({args.objective} RMS error) [mm] | chatter [A] | saturated | feasible trials | wall [s] | tuned file |"
+    )
     print("|---|---:|---:|---:|---:|---:|---|")
     for law, r in results.items():
-        best = [t for t in r.trials if t["feasible"] and t["ee_rms_mm"] == r.value]
+        best = [t for t in r.trials if t["feasible"] and t["objective"] == r.value]
         b = best[0] if best else None
         n_ok = sum(1 for t in r.trials if t["feasible"])
         cells = (
@@ -962,9 +974,11 @@ TUNE = SimpleNamespace(add_arguments=_tune_arguments, run=run_tune)
 def _verdict_arguments(p: argparse.ArgumentParser) -> None:
     p.description = (
         "The fair verdict: every law at the paper's gains, at matched error-dynamics bandwidth and at its tuned "
-        "gains (--tuned: the --out of rfac-bench tune) on a held-out suite, with 95 % intervals over its members; "
-        "and each law's Pareto front of error against effort over its tuning trials. Writes verdict.md, "
-        "verdict.json, pareto-*.png and pareto.md into --out."
+        "gains (--tuned: the --out of rfac-bench tune), and at the tuned gains held to the effort limits on the "
+        "held-out suite, every law on the same members; paired comparisons (per-member log ratios, bootstrap "
+        "intervals stratified by family: better / worse / not distinguishable, overall and per family; eval.stats); "
+        "each law's Pareto front of error against effort over its tuning trials; with --robustness the margins "
+        "table. Writes verdict.md, verdict.json, pareto-*.png and pareto.md into --out."
     )
     p.add_argument(
         "--tuned", default=None, metavar="DIR", help="the folder of rfac-bench tune (tuned-<law>.toml, trials.csv)"
@@ -975,6 +989,25 @@ def _verdict_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--laws", nargs="+", default=None, metavar="LAW", help="laws to compare (default: all)")
     p.add_argument("--omega", type=float, default=20.0, help="matched natural frequency [rad/s] (default: 20)")
     p.add_argument("--zeta", type=float, default=1.0, help="matched damping [-] (default: 1)")
+    p.add_argument(
+        "--reference",
+        default=None,
+        metavar="LAW",
+        help="the law compared in pairs with every other, overall and per family (default: rfac)",
+    )
+    p.add_argument(
+        "--effort-trials",
+        type=int,
+        default=4,
+        metavar="K",
+        help="tuning trials per law re-scored on the suite to hold the effort limits there (default: 4; 0: none)",
+    )
+    p.add_argument(
+        "--robustness",
+        default=None,
+        metavar="DIR",
+        help="a folder of rfac-bench robustness: its margins table is embedded in verdict.md",
+    )
     p.add_argument("--out", required=True, metavar="DIR", help="output folder")
     _engine_arguments(p)
 
@@ -1037,6 +1070,14 @@ def run_verdict(args: argparse.Namespace) -> int:
 
     laws = _split_list(args.laws) if args.laws else tunable_laws()
     check_laws(laws)  # before the folder is claimed: a refused command leaves nothing behind
+    if args.reference is not None and args.reference not in laws:
+        raise UsageError(f"--reference {args.reference!r} is not among the laws compared: {', '.join(laws)}")
+    if args.effort_trials < 0:
+        raise UsageError(f"--effort-trials must be an integer >= 0, got {args.effort_trials}")
+    if args.robustness is not None:
+        from .verdict import _robustness_markdown
+
+        _robustness_markdown(args.robustness)  # a bad folder (or no eval.robustness) is refused before any work
     for law in laws if args.tuned is not None else []:
         f = Path(args.tuned) / f"tuned-{law_file_name(law)}.toml"
         if f.is_file():
@@ -1048,6 +1089,8 @@ def run_verdict(args: argparse.Namespace) -> int:
         "--laws": args.laws,
         "--omega": args.omega,
         "--zeta": args.zeta,
+        "--reference": args.reference,
+        "--effort-trials": args.effort_trials,
     }
     claim_output_dir(
         args.out, "verdict", resume=args.resume, digest=config_digest(config), config=config, argv=sys.argv
@@ -1059,6 +1102,9 @@ def run_verdict(args: argparse.Namespace) -> int:
         laws=_split_list(args.laws) if args.laws else None,
         omega=args.omega,
         zeta=args.zeta,
+        reference=args.reference,
+        effort_trials=args.effort_trials,
+        robustness=args.robustness,
         jobs=args.jobs,
         address=args.address,
         engine=args.engine,

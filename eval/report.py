@@ -30,6 +30,7 @@ kind              file                         written by                       
 ``verdict``       ``verdict.json``             ``rfac-bench verdict ... --out DIR``   ``verdict``
 ``residual-``     ``verdict.json`` (schema     ``rfac-bench residual-verdict ...``    ``residual-verdict``
 ``verdict``       ``rfac-bench-residual-...``)
+``robustness``    ``robustness.json``          ``rfac-bench robustness --out DIR``    ``robustness``
 ================  ===========================  =====================================  ============================
 
 ``NAME=PATH`` gives a run another name (two runs of the same scenario, or one page block per variant).
@@ -83,6 +84,7 @@ RUN_FILES: dict[str, str] = {
     "sweep-bench": "sweep-bench.json",
     "tune": "tune.json",
     "verdict": "verdict.json",
+    "robustness": "robustness.json",
 }
 
 _NAME = re.compile(r"^[A-Za-z0-9_.-]+$")
@@ -185,6 +187,8 @@ def _kind_of(data: Any) -> str | None:
         return "verdict"
     if data.get("schema") == "rfac-bench-residual-verdict/1":
         return "residual-verdict"
+    if data.get("schema") == "rfac-bench-robustness/1":
+        return "robustness"
     return None
 
 
@@ -199,7 +203,7 @@ def _default_name(kind: str, data: Mapping[str, Any]) -> str:
         return "soak"
     if kind == "sweep":
         return "sweep-" + str(data.get("name") or "sweep")
-    if kind in ("sweep-bench", "tune", "verdict", "residual-verdict"):
+    if kind in ("sweep-bench", "tune", "verdict", "residual-verdict", "robustness"):
         return kind
     return "perf"
 
@@ -581,7 +585,10 @@ def _identify_experiment(run: Run) -> str:
 
 
 #: identify options that do not change the experiment (left out of the row labels of ``accuracy``).
-_NOT_SETTINGS = frozenset({"methods", "out", "json", "save_method", "command"})
+_NOT_SETTINGS = frozenset(
+    {"methods", "out", "json", "save_method", "command"}
+    | {"export", "export_log", "export_rate", "export_columns", "export_digits"}  # files written beside the run
+)
 
 
 def _identify_defaults() -> dict[str, Any] | None:
@@ -640,6 +647,41 @@ def _identify_accuracy(runs: Sequence[Run]) -> str:
         "Largest \\|relative error\\| of the inertial / viscous coefficients [%] of each method; `cond` is the "
         "excitation's condition number, torque and \\|X\\| the RMS applied torque and measured mismatch "
         "`X = phi_hat - phi` after the transient (joint 1 / 2).\n\n" + _table(head, rows)
+    )
+
+
+def _identify_validation(run: Run) -> str:
+    """Per method: worst errors, physical consistency and the cross-validation error (``--validate LOG2``)."""
+    worst = run.data.get("max_relative_error", {})
+    cons = run.data.get("physical_consistency") or {}
+    val = run.data.get("validation") or {}
+    rows = []
+    for m in _methods(run):
+        w, c = worst.get(m, {}), cons.get(m) or {}
+        v = (val.get("methods") or {}).get(m) or {}
+        ok = c.get("consistent")
+        rows.append(
+            [
+                f"`{m}`",
+                f"{_sig(100 * _num(w.get('inertial')))} / {_sig(100 * _num(w.get('viscous')))}",
+                "n/a" if ok is None else ("yes" if ok else "no: " + "; ".join(c.get("problems") or [])),
+                _f(c.get("min_eigenvalue"), "{:.3g}"),
+                _slash(v.get("rms_error_nm"), "{:.3g}"),
+                _slash([100 * _num(x) for x in v.get("relative_rms_error") or []], "{:.2f}"),
+            ]
+        )
+    head = ["method", "max \\|err\\| inertial / viscous [%]", "physically consistent", "min eig M [kg m^2]"]
+    head += ["validation RMS error [N m]", "[% of torque RMS]"]
+    caption = (
+        f"Cross-validation on `{Path(str(val.get('data'))).name}` ({val.get('samples')} samples): torque prediction "
+        "error per joint (1 / 2)."
+        if val
+        else "No validation log (`--validate LOG2`)."
+    )
+    return (
+        caption
+        + " Physically consistent: mass matrix positive definite over the elbow range, friction >= 0.\n\n"
+        + _table(head, rows, ["---", "---:", "---", "---:", "---:", "---:"])
     )
 
 
@@ -941,28 +983,40 @@ def _sweep_by_policy(run: Run) -> str:
 
 def _tune_table(run: Run) -> str:
     d = run.data
+    with_defaults = any(isinstance(r, Mapping) and r.get("defaults") for r in d.get("laws", {}).values())
     head = ["law", "tuned keywords", "mean RMS error [mm]", "feasible trials", "wall [s]"]
+    if with_defaults:
+        head.insert(3, "defaults (trial 0) [mm]")
     body = []
     for law, r in d.get("laws", {}).items():
         best = r.get("best")
-        kw = "none feasible" if not best else ", ".join(f"{k}={_kw(v)}" for k, v in best.items())
-        body.append(
-            [
-                f"`{law}`",
-                kw,
-                _f(r.get("ee_rms_mm"), "{:.3g}"),
-                f"{r.get('feasible_trials')} of {d.get('budget')}",
-                _f(r.get("wall_s"), "{:.0f}"),
-            ]
-        )
+        if best is None:
+            kw = "none feasible"
+        else:
+            kw = ", ".join(f"{k}={_kw(v)}" for k, v in best.items()) or "the defaults (trial 0)"
+        d0 = r.get("defaults") or {}
+        dcell = "" if not d0 else _f(d0.get("ee_rms_mm"), "{:.3g}") + ("" if d0.get("feasible") else " (infeasible)")
+        cells = [
+            f"`{law}`",
+            kw,
+            _f(r.get("ee_rms_mm"), "{:.3g}"),
+            f"{r.get('feasible_trials')} of {d.get('budget')}",
+            _f(r.get("wall_s"), "{:.0f}"),
+        ]
+        if with_defaults:
+            cells.insert(3, dcell)
+        body.append(cells)
     c = d.get("constraints", {})
     cap = (
         f"Suite `{d.get('suite')}` ({d.get('members')} members), {d.get('budget')} trials per law in batches of "
         f"{d.get('batch')}, sampler seed {d.get('seed')}; constraints: mean current chatter <= "
         f"{c.get('chatter_max')} A, saturated steps <= {100 * _num(c.get('saturation_max')):g} % on every member; "
-        f"{_f(d.get('wall_s'), '{:.0f}')} s in all.\n\n"
+        f"{_f(d.get('wall_s'), '{:.0f}')} s in all."
     )
-    return cap + _table(head, body, ["---", "---", "---:", "---:", "---:"])
+    if d.get("objective_description"):  # tune.json of a version that starts every study at the defaults
+        cap += f" Objective: the {d['objective_description']}; trial 0 of every law is the law at its defaults."
+    cap += "\n\n"
+    return cap + _table(head, body, ["---", "---"] + ["---:"] * (len(head) - 2))
 
 
 def _kw(v: Any) -> str:
@@ -973,14 +1027,31 @@ def _kw(v: Any) -> str:
     return str(v)
 
 
-def _verdict_table(run: Run) -> str:
+def _verdict(run: Run) -> Any:
     from .verdict import VerdictResult
 
-    d = run.data
-    res = VerdictResult(
-        str(d.get("suite")), float(d.get("omega", math.nan)), float(d.get("zeta", math.nan)), list(d.get("rows", []))
-    )
-    return res.markdown()
+    return VerdictResult.from_json(run.data)
+
+
+def _verdict_table(run: Run) -> str:
+    return str(_verdict(run).three_way())
+
+
+def _verdict_part(method: str, what: str) -> Callable[[Run], str]:
+    def render(run: Run) -> str:
+        text = str(getattr(_verdict(run), method)())
+        if not text:
+            raise ReportError(f"verdict run {str(run.path)!r} has no {what} (made by an older rfac-bench verdict?)")
+        return text
+
+    return render
+
+
+def _verdict_robustness(run: Run) -> str:
+    text = _verdict(run).robustness
+    if not text:
+        raise ReportError(f"verdict run {str(run.path)!r} embeds no robustness margins (run it with --robustness DIR)")
+    return str(text).strip() + "\n"
 
 
 def _verdict_pareto(run: Run) -> str:
@@ -1011,6 +1082,12 @@ def _residual_seen(run: Run) -> str:
     return seen_table(run.data)
 
 
+def _robustness_margins(run: Run) -> str:
+    from .robustness import margins_table
+
+    return margins_table(run.data)
+
+
 def _sweep_best_error(run: Run) -> str:
     return _sweep_best(run, "ee_rms_mm")
 
@@ -1037,6 +1114,12 @@ TABLES: dict[str, tuple[str, bool, Callable[[Any], str], str]] = {
     "table1": ("identify", False, _identify_table1, "the paper's Table I with every method's estimates"),
     "experiment": ("identify", False, _identify_experiment, "excitation, samples and regime of the experiment"),
     "accuracy": ("identify", True, _identify_accuracy, "worst inertial / viscous error of each method across runs"),
+    "validation": (
+        "identify",
+        False,
+        _identify_validation,
+        "each method's physical consistency and torque prediction error on the --validate log",
+    ),
     "env": ("perf", False, _perf_env, "environment steps per second"),
     "controllers": ("perf", False, _perf_controllers, "per-step cost of every controller"),
     "compare": ("perf", False, _perf_compare, "wall time of rfac-bench compare with its defaults"),
@@ -1059,6 +1142,31 @@ TABLES: dict[str, tuple[str, bool, Callable[[Any], str], str]] = {
         "every law at paper, matched and tuned gains on the held-out suite",
     ),
     "pareto": ("verdict", False, _verdict_pareto, "each law's Pareto front of error against effort, dominance"),
+    "effort": (
+        "verdict",
+        False,
+        _verdict_part("effort_table", "effort table"),
+        "each law's tuned gains held to the effort limits on the held-out suite (re-scored tuning trials)",
+    ),
+    "paired": (
+        "verdict",
+        False,
+        _verdict_part("paired_table", "paired comparisons"),
+        "the reference law against every other, paired per member: ratio, interval, decision, detectable ratio",
+    ),
+    "families": (
+        "verdict",
+        False,
+        _verdict_part("families_table", "per-family table"),
+        "per suite family at the tuned gains: each law's error and the reference law's ratio to each other",
+    ),
+    "matrix": (
+        "verdict",
+        False,
+        _verdict_part("matrix", "pair matrix"),
+        "every pair of laws at the tuned gains: geometric-mean ratio and decision",
+    ),
+    "robustness": ("verdict", False, _verdict_robustness, "the robustness margins embedded with verdict --robustness"),
     "residual-baselines": (
         "residual-verdict",
         False,
@@ -1079,6 +1187,7 @@ TABLES: dict[str, tuple[str, bool, Callable[[Any], str], str]] = {
     ),
     "lockstep": ("sweep-bench", False, _bench_lockstep, "lockstep batch against one episode at a time, per law"),
     "engines": ("sweep-bench", False, _bench_engines, "sweep wall time on Ray (1 and 2 CPUs) and a process pool"),
+    "margins": ("robustness", False, _robustness_margins, "each law's robustness margins per axis and gain point"),
 }
 
 

@@ -6,9 +6,10 @@ seed, ``rfac-bench train --algo ALGO --base rfac`` (the residual on the regresso
 own process (``--jobs`` at a time, ``torch`` on one thread each), then evaluates every trained agent and ``rfac``
 alone with the benchmark harness (:func:`eval.harness.evaluate`) on the scenario and prints:
 
-* the after-transient RMS Cartesian error [mm] per training seed, its mean and 95 % interval (Student t over the
-  training seeds; the scenario itself is deterministic, so one evaluation episode per agent);
-* the reduction against ``rfac`` alone [%] (mean and interval over the training seeds);
+* the after-transient RMS Cartesian error [mm] per training seed and its mean over the seeds (the scenario itself is
+  deterministic, so one evaluation episode per agent), with a 95 % bootstrap interval over the seeds only from
+  :data:`eval.stats.MIN_N` (8) seeds on (:func:`eval.stats.summarize`; with fewer, "-": too few to decide);
+* the reduction against ``rfac`` alone [%] (per seed, and the mean over the seeds);
 * the first periodic evaluation at which the residual is 30 % below ``rfac`` alone (steps, wall time);
 * the training wall time and steps of every run.
 
@@ -31,7 +32,15 @@ from typing import Any
 
 from rfac_gym.io import atomic_write_text
 
-from .metrics import mean_interval
+from .stats import summarize
+
+
+def mean_interval(values: Sequence[float]) -> tuple[float, tuple[float, float] | None, float]:
+    """Mean over the seeds, the 95 % bootstrap interval of the mean (None below :data:`eval.stats.MIN_N` finite
+    values: too few for an interval), and the largest value (:func:`eval.stats.summarize`)."""
+    s = summarize(values)
+    return s.mean, ((s.low, s.high) if s.has_interval else None), s.max
+
 
 __all__ = ["main", "run_benchmark"]
 

@@ -74,6 +74,10 @@ NOMINAL_KEYS: tuple[str, ...] = ("source", "relative_error", "arm")
 METRICS_KEYS: tuple[str, ...] = ("transient",)
 #: Env keywords a scenario may not set (rendering is not part of an experiment).
 _EXCLUDED_ENV_KEYS = ("render_mode",)
+#: Env keywords added after scenario digests were first recorded, with their defaults: :meth:`Scenario.resolved`
+#: leaves them out at these values, so a scenario that does not use them keeps its digest (and stored runs, sweep
+#: configuration keys and tuning suites stay valid).
+_OMITTED_AT_DEFAULT: dict[str, Any] = {"action_delay": 0}
 #: ArmParams fields outside the paper's model, which the default nominal model does not know.
 _UNMODELED_FIELDS = ("coulomb1", "coulomb2", "payload")
 _ARM_FIELDS = tuple(f.name for f in dataclasses.fields(ArmParams))
@@ -238,6 +242,9 @@ class Scenario:
     def resolved(self) -> dict[str, Any]:
         """The fully expanded scenario as plain JSON-able data (loads again with :func:`load_scenario`)."""
         env = {**env_keywords(), **dict(self.env)}
+        for key, default in _OMITTED_AT_DEFAULT.items():
+            if key in env and type(env[key]) is type(default) and env[key] == default:
+                del env[key]
         env["arm"] = self.true_arm().to_dict()
         nominal_model = self.nominal_model()
         nominal: dict[str, Any] = {"source": self.nominal.get("source", "arm")}

@@ -10,12 +10,27 @@ process pool), so tuning costs what the episodes cost.
 
 Objective and constraints, the same for every law:
 
-* minimise the mean over the suite's members of the RMS Cartesian error after the transient (``ee_rms_mm``) [mm];
+* minimise the mean over the suite's members of the RMS Cartesian error after the transient (``ee_rms_mm``) [mm]
+  (``objective="mean"``, the default), or a robust statistic of the same per-member errors (:data:`OBJECTIVES`:
+  ``"p90"``, the 90th percentile over the members; ``"max"``, the worst member; ``"gmean"``, the geometric mean,
+  which weighs every member's relative error alike), so that a user can ask for gains that do not trade a few
+  members' failure for the others' accuracy;
 * subject to the mean current chatter (``current_chatter_a``, the RMS step-to-step change of the current, under the
   suite's noisy sensors) at most ``chatter_max`` [A] and the largest saturated fraction of steps
   (``saturation_fraction``) at most ``saturation_max`` [-] (Optuna's ``Trial.set_constraint``: TPE never prefers an
   infeasible trial to a feasible one);
 * a trial whose episode diverges, fails or leaves NaN is infeasible with the error :data:`PENALTY_MM`.
+
+**Trial 0 is the law at its defaults** (the paper's gains where it gives them): it runs with no keywords at all, so
+it is exactly :func:`paper_gains`, and since the best trial is chosen among all trials, tuning never returns gains
+worse on the tuning objective than the defaults when the defaults are feasible. The sampler is told trial 0 as a
+point of the search space (``study.enqueue_trial``, :func:`default_point`): a keyword whose default is a number
+inside its range (or one of its choices) as it is; a default the scalar search space cannot hold is told as the
+nearest such point: a per-joint default (Slotine-Li's ``kd = (200, 150)``) as its geometric mean (mean for a
+``uniform`` range), clipped into the range, and a derived default (``None``, e.g. ``rfac``'s pole ``a``) as the
+value the law's class declares in ``derived_defaults`` when it does, or else the range's (geometric)
+centre. What ran and what ``trials.csv`` records (``keywords``: ``{}``; ``defaults``: true) are the defaults
+themselves.
 
 Outputs in ``out``: ``tuned-<law>.toml`` (the best feasible trial's keywords, a policy file that ``compare``, sweeps
 and :func:`load_tuned` accept), ``trials.csv`` (every trial of every law: keywords, the objective, the mean chatter,
@@ -49,6 +64,8 @@ from .policy_files import is_tuned_file, load_tuned, write_tuned
 
 __all__ = [
     "PENALTY_MM",
+    "OBJECTIVES",
+    "default_point",
     "Constraints",
     "search_space",
     "tunable_laws",
@@ -65,6 +82,23 @@ __all__ = [
 
 #: Objective of a trial that diverged, failed or gave NaN [mm] (far above any working gain point's error).
 PENALTY_MM: float = 1e3
+
+
+def _p90(err: np.ndarray) -> float:
+    return float(np.percentile(err, 90.0))
+
+
+def _gmean(err: np.ndarray) -> float:
+    return float(np.exp(np.mean(np.log(np.maximum(err, 1e-12)))))
+
+
+#: ``tune --objective``: name -> (statistic of the per-member RMS errors [mm] -> objective [mm], description).
+OBJECTIVES: dict[str, tuple[Any, str]] = {
+    "mean": (lambda e: float(np.mean(e)), "mean ee_rms_mm over the suite's members"),
+    "p90": (_p90, "90th percentile of ee_rms_mm over the suite's members (numpy's linear interpolation)"),
+    "max": (lambda e: float(np.max(e)), "largest ee_rms_mm of a member"),
+    "gmean": (_gmean, "geometric mean of ee_rms_mm over the suite's members"),
+}
 
 
 @dataclass(frozen=True)
@@ -137,6 +171,60 @@ def search_space(law: str) -> dict[str, dict[str, Any]]:
     return {k: dict(v) for k, v in cls.search_space.items()}
 
 
+def default_point(law: str) -> tuple[dict[str, Any], bool]:
+    """Where the law's defaults lie in its search space: ``(point, exact)`` (the module docstring).
+
+    ``point`` maps every searched keyword to a value the search space holds (what the sampler is told about trial
+    0); ``exact`` is whether the law with ``point`` is the law at its defaults (every default a number inside its
+    range, one of its choices, or a derived default the class declares in ``derived_defaults``). Trial 0 itself always runs with
+    no keywords.
+
+    Raises:
+        ValueError: as :func:`search_space`.
+    """
+    import inspect
+
+    from policies.registry import get_class
+
+    space = search_space(law)
+    params = inspect.signature(get_class(law).__init__).parameters
+    derived = dict(get_class(law).derived_defaults)
+    point: dict[str, Any] = {}
+    exact = True
+    for k, dist in space.items():
+        ((kind, value),) = dist.items()
+        d = params[k].default if k in params else None
+        if d is inspect.Parameter.empty:
+            d = None
+        if d is None and k in derived:
+            d = derived[k]
+        if kind == "choice":
+            choices = list(value)
+            hit = [c for c in choices if _same(c, d)]
+            point[k] = hit[0] if hit else choices[0]
+            exact = exact and bool(hit)
+            continue
+        lo, hi = float(value[0]), float(value[1])
+        if not isinstance(d, bool) and isinstance(d, (int, float, np.integer, np.floating)):
+            x = float(d)
+            if lo <= x <= hi and (kind != "int_uniform" or x.is_integer()):
+                point[k] = int(x) if kind == "int_uniform" else x
+                continue
+        exact = False
+        log = kind == "log_uniform"
+        try:
+            arr = np.asarray(d, dtype=np.float64).reshape(-1) if d is not None else np.empty(0)
+        except (TypeError, ValueError):
+            arr = np.empty(0)
+        if arr.size and np.all(np.isfinite(arr)) and (not log or np.all(arr > 0)):
+            v = float(np.exp(np.mean(np.log(arr)))) if log else float(np.mean(arr))
+        else:
+            v = math.sqrt(lo * hi) if log else (lo + hi) / 2.0
+        v = min(max(v, lo), hi)
+        point[k] = int(round(v)) if kind == "int_uniform" else float(f"{v:.6g}")
+    return point, exact
+
+
 def check_laws(laws: Sequence[str]) -> None:
     """Every law resolves and has a search space (checked before any work); one ``ValueError`` listing each bad one."""
     if not laws:
@@ -155,6 +243,12 @@ def check_laws(laws: Sequence[str]) -> None:
 
 def _check_law(law: str) -> None:
     search_space(law)
+
+
+def check_objective(objective: Any) -> None:
+    """Raise ``ValueError`` naming ``objective`` and the valid ones unless it is a name of :data:`OBJECTIVES`."""
+    if not isinstance(objective, str) or objective not in OBJECTIVES:
+        raise ValueError(f"unknown objective {objective!r}; valid: {', '.join(OBJECTIVES)}")
 
 
 def law_file_name(law: str) -> str:
@@ -214,8 +308,9 @@ class TuneResult:
     """What :func:`tune` found for one law.
 
     Attributes:
-        law: the law; best: the best feasible trial's keywords (None if no trial was feasible); value: its
-            objective [mm]; trials: one row per trial (a list of dicts, ``trials.csv``'s rows); path: the tuned file.
+        law: the law; best: the best feasible trial's keywords (``{}``: the defaults, trial 0; None if no trial was
+            feasible); value: its objective [mm]; trials: one row per trial (a list of dicts, ``trials.csv``'s
+            rows); path: the tuned file.
     """
 
     law: str
@@ -232,7 +327,7 @@ class TuneResult:
         fig = _figure((6.4, 3.8))
         ax = fig.add_subplot(1, 1, 1)
         xs = [t["trial"] for t in self.trials]
-        ys = [t["ee_rms_mm"] for t in self.trials]
+        ys = [t.get("objective", t["ee_rms_mm"]) for t in self.trials]
         ok = [bool(t["feasible"]) for t in self.trials]
         ax.scatter([x for x, o in zip(xs, ok) if o], [y for y, o in zip(ys, ok) if o], s=12, label="feasible")
         ax.scatter(
@@ -249,7 +344,7 @@ class TuneResult:
         ax.step(xs, run, where="post", color="k", label="best feasible")
         ax.set_yscale("log")
         ax.set_xlabel("trial")
-        ax.set_ylabel("mean RMS error [mm]")
+        ax.set_ylabel("objective: RMS error [mm]")
         ax.set_title(f"tuning {self.law}")
         ax.legend(fontsize=8)
         return Path(_save(fig, Path(path), 110))
@@ -293,10 +388,25 @@ def _same(a: Any, b: Any) -> bool:
         return bool(a == b)
 
 
+def _missing(v: Any) -> bool:
+    return v is None or (isinstance(v, float) and math.isnan(v))
+
+
 def _trial_row(
-    law: str, number: int, params: Mapping[str, Any], rows: Sequence[Mapping[str, Any]], constraints: Constraints
+    law: str,
+    number: int,
+    params: Mapping[str, Any],
+    rows: Sequence[Mapping[str, Any]],
+    constraints: Constraints,
+    objective: str = "mean",
+    keywords: Mapping[str, Any] | None = None,
 ) -> dict[str, Any]:
-    """A trial's objective, effort and feasibility from its episodes' rows (one per suite member)."""
+    """A trial's objective, effort and feasibility from its episodes' rows (one per suite member).
+
+    ``params`` are the trial's point in the search space (the ``kw.*`` columns); ``keywords`` what ran (default
+    ``params``; trial 0: ``{}``, the defaults). ``ee_rms_mm`` is the mean error over the members [mm] and
+    ``objective`` the tuning objective (:data:`OBJECTIVES`) [mm], both :data:`PENALTY_MM` for a broken trial.
+    """
 
     def col(key: str) -> np.ndarray:
         return np.array([float(r.get(key, math.nan)) if r.get(key) is not None else math.nan for r in rows])
@@ -307,6 +417,7 @@ def _trial_row(
     failed = any(_failed(r) for r in rows) or not rows
     broken = failed or bool(np.any(div > 0)) or not np.all(np.isfinite(err)) or not np.all(np.isfinite(chat))
     value = PENALTY_MM if broken else float(np.mean(err))
+    goal = PENALTY_MM if broken else float(OBJECTIVES[objective][0](err))
     chatter = float(np.mean(chat)) if np.all(np.isfinite(chat)) else math.inf
     saturation = float(np.max(sat)) if np.all(np.isfinite(sat)) else 1.0
     feasible = (not broken) and chatter <= constraints.chatter_max and saturation <= constraints.saturation_max
@@ -314,6 +425,9 @@ def _trial_row(
         "law": law,
         "trial": number,
         **{f"kw.{k}": v for k, v in params.items()},
+        "keywords": dict(params if keywords is None else keywords),
+        "defaults": keywords is not None and not keywords,
+        "objective": goal,
         "ee_rms_mm": value,
         "ee_rms_mm_worst": float(np.max(err)) if not broken else PENALTY_MM,
         "current_chatter_a": chatter,
@@ -333,6 +447,7 @@ def tune(
     batch: int = 10,
     seed: int = 0,
     constraints: Constraints | None = None,
+    objective: str = "mean",
     jobs: int | None = None,
     address: str | None = None,
     engine: str | None = None,
@@ -346,11 +461,15 @@ def tune(
         budget: trials, >= 1 (the same for every law of a comparison); batch: trials per sweep (>= 1).
         out: the tuning folder (``tuned-<law>.toml``, ``<law>/``); seed: the sampler's seed.
         constraints: the shared effort limits (default :class:`Constraints`).
+        objective: what is minimised, a name of :data:`OBJECTIVES` (default ``"mean"``).
         jobs, address, engine: as :func:`eval.sweep.engine.run_sweep`.
         resume: reuse the finished batches in ``out/<law>/`` (same suite, seed, budget and batch).
 
+    Trial 0 is the law at its defaults (module docstring), so the result is never worse on the objective than the
+    defaults when they are feasible.
+
     Raises:
-        ValueError: an unknown law, a bad budget / batch / seed, a bad suite.
+        ValueError: an unknown law, a bad budget / batch / seed / objective, a bad suite.
     """
     require_sweep_extra("optuna", "pandas", "pyarrow")
     import optuna
@@ -359,6 +478,7 @@ def tune(
     from .sweep.engine import run_sweep
 
     _check_law(law)
+    check_objective(objective)
     for name, v, lo in (("budget", budget, 1), ("batch", batch, 1), ("seed", seed, 0)):
         if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo:
             raise ValueError(f"{name} must be an integer >= {lo}, got {v!r}")
@@ -377,6 +497,8 @@ def tune(
     )
     study = optuna.create_study(direction="minimize", sampler=sampler)
     space = search_space(law)
+    point, _ = default_point(law)
+    study.enqueue_trial(point)  # trial 0: the defaults (it runs with no keywords; the sampler is told this point)
     trials: list[dict[str, Any]] = []
     number = 0
     b = 0
@@ -384,11 +506,12 @@ def tune(
         k = min(batch, budget - number)
         asked = [study.ask() for _ in range(k)]
         params = [_suggest(t, space) for t in asked]
+        runs = [{} if number + i == 0 else p for i, p in enumerate(params)]  # what each trial runs with
         spec = {
             "name": f"tune-{law_file_name(law)}-{b:03d}",
             "description": f"rfac-bench tune {law}: trials {number} .. {number + k - 1}",
             "suite": suite_reference(the_suite),
-            "policies": [{"name": law, "fixed": {**p, **_quiet(law)}} for p in params],
+            "policies": [{"name": law, "fixed": {**p, **_quiet(law)}} for p in runs],
         }
         sub = law_dir / f"batch-{b:03d}"
         with warnings.catch_warnings():
@@ -397,21 +520,25 @@ def tune(
                 spec, sub, jobs=jobs, address=address, engine=engine, resume=resume and sub.exists(), progress=progress
             )
         records = res.table.to_dict("records")
-        for i, (t, p) in enumerate(zip(asked, params)):
-            # a trial's episodes: the rows with its keyword values (identical trials share their rows)
-            rows = [r for r in records if all(_same(r.get(kname), v) for kname, v in p.items())]
-            row = _trial_row(law, number + i, p, rows, cons)
+        for i, (t, p, ran) in enumerate(zip(asked, params, runs)):
+            # a trial's episodes: the rows with its keyword values (identical trials share their rows); the
+            # defaults' rows are those without any searched keyword
+            if ran:
+                rows = [r for r in records if all(_same(r.get(kname), v) for kname, v in ran.items())]
+            else:
+                rows = [r for r in records if all(_missing(r.get(kname)) for kname in space)]
+            row = _trial_row(law, number + i, p, rows, cons, objective, ran)
             t.set_constraint("chatter", row["current_chatter_a"] - cons.chatter_max)
             t.set_constraint("saturation", row["saturation_fraction"] - cons.saturation_max)
-            study.tell(t, row["ee_rms_mm"])
+            study.tell(t, row["objective"])
             trials.append(row)
         number += k
         b += 1
     feasible = [r for r in trials if r["feasible"]]
-    best_row = min(feasible, key=lambda r: r["ee_rms_mm"]) if feasible else None
-    best = None if best_row is None else {k[3:]: v for k, v in best_row.items() if k.startswith("kw.")}
+    best_row = min(feasible, key=lambda r: (r["objective"], r["trial"])) if feasible else None
+    best = None if best_row is None else dict(best_row["keywords"])
     wall = _dt.datetime.now().timestamp() - t0
-    result = TuneResult(law, best, math.nan if best_row is None else float(best_row["ee_rms_mm"]), trials, None, wall)
+    result = TuneResult(law, best, math.nan if best_row is None else float(best_row["objective"]), trials, None, wall)
     if best is not None:
         info = {
             "suite": the_suite.name,
@@ -420,7 +547,10 @@ def tune(
             "batch": int(batch),
             "seed": int(seed),
             "sampler": f"optuna {optuna.__version__} TPESampler(multivariate, constant_liar)",
-            "objective": "mean ee_rms_mm over the suite's members",
+            "objective": objective,
+            "objective_description": OBJECTIVES[objective][1],
+            "objective_mm": float(best_row["objective"]),  # type: ignore[index]
+            "defaults": bool(best_row["defaults"]),  # type: ignore[index]
             "ee_rms_mm": float(best_row["ee_rms_mm"]),  # type: ignore[index]
             "current_chatter_a": float(best_row["current_chatter_a"]),  # type: ignore[index]
             "saturation_fraction": float(best_row["saturation_fraction"]),  # type: ignore[index]
@@ -434,6 +564,21 @@ def tune(
     return result
 
 
+def _best_mean(r: TuneResult) -> float:
+    """The mean RMS error over the members [mm] of the trial :func:`tune` chose (NaN without one)."""
+    best = [t for t in r.trials if t["feasible"] and t["objective"] == r.value]
+    return float(min(best, key=lambda t: t["trial"])["ee_rms_mm"]) if best else math.nan
+
+
+def _defaults_row(r: TuneResult) -> dict[str, Any] | None:
+    """Trial 0 (the defaults) of a tuning: its objective, mean error, effort and feasibility."""
+    for t in r.trials:
+        if t.get("defaults"):
+            keep = ("objective", "ee_rms_mm", "current_chatter_a", "saturation_fraction", "feasible")
+            return {k: t[k] for k in keep}
+    return None
+
+
 def tune_all(
     laws: Sequence[str],
     suite: Any = "tune",
@@ -443,6 +588,7 @@ def tune_all(
     batch: int = 10,
     seed: int = 0,
     constraints: Constraints | None = None,
+    objective: str = "mean",
     jobs: int | None = None,
     address: str | None = None,
     engine: str | None = None,
@@ -456,6 +602,7 @@ def tune_all(
         ValueError: an unknown law (all names are checked before anything runs), or as :func:`tune`.
     """
     check_laws(laws)
+    check_objective(objective)
     require_sweep_extra("optuna", "pandas", "pyarrow")
     from .suites import load_suite
 
@@ -492,6 +639,7 @@ def tune_all(
                 batch=batch,
                 seed=seed,
                 constraints=cons,
+                objective=objective,
                 jobs=jobs,
                 address=address,
                 engine=engine,
@@ -506,7 +654,7 @@ def tune_all(
             ray.shutdown()
     import pandas as pd
 
-    rows = [t for r in results.values() for t in r.trials]
+    rows = [{**t, "keywords": json.dumps(to_jsonable(t["keywords"]))} for r in results.values() for t in r.trials]
     atomic_write_text(folder / "trials.csv", pd.DataFrame(rows).to_csv(index=False))
     info = {
         "suite": the_suite.name,
@@ -516,12 +664,17 @@ def tune_all(
         "budget": budget,
         "batch": batch,
         "seed": seed,
+        "objective": objective,
+        "objective_description": OBJECTIVES[objective][1],
         "constraints": {"chatter_max": cons.chatter_max, "saturation_max": cons.saturation_max},
         "wall_s": _dt.datetime.now().timestamp() - t0,
         "laws": {
             law: {
                 "best": r.best,
-                "ee_rms_mm": r.value,
+                "objective_mm": r.value,
+                "ee_rms_mm": _best_mean(r),
+                "defaults_best": bool(r.best is not None and not r.best),
+                "defaults": _defaults_row(r),
                 "wall_s": r.wall_s,
                 "tuned": None if r.path is None else r.path.name,
                 "feasible_trials": sum(1 for t in r.trials if t["feasible"]),

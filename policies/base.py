@@ -698,6 +698,9 @@ class Controller:
     #: ``rfac_gym.lumped.COEFFICIENTS``), ``"estimator_lag"`` (:meth:`estimator_lag` returns the coefficients of
     #: its ``phi -> phi_hat`` filter, eqs. 21-22).
     identification: ClassVar[frozenset[str]] = frozenset()
+    #: the values of keywords whose default is ``None`` (derived from other keywords) at the law's defaults, e.g.
+    #: ``{"a": 80.0}`` for ``rfac`` (order 1): where the law's defaults lie in its search space (tuning's trial 0).
+    derived_defaults: ClassVar[Mapping[str, Any]] = {}
     #: keyword sets that ``rfac-bench compare``'s default comparison runs beside the law's defaults (a built-in law's
     #: notable configurations, e.g. ``({"model": "true"},)`` for the oracle computed torque).
     default_variants: ClassVar[tuple[Mapping[str, Any], ...]] = ()

@@ -19,7 +19,7 @@ check                     kind          what it checks
 ``name``                  declaration   ``name`` is a lowercase name (letters, digits, ``. _ + -``), not the base's
 ``keywords documented``   declaration   every ``__init__`` keyword (besides ``self``, ``env``) appears in the class
                                         docstring
-``declared attributes``   declaration   ``per_env_keywords`` and ``bench_kwargs`` name ``__init__`` keywords;
+``declared attributes``   declaration   ``per_env_keywords``, ``bench_kwargs``, ``derived_defaults`` name keywords;
                                         ``identification`` is a set of :data:`policies.base.IDENTIFICATION_OUTPUTS`
 ``build``                 declaration   the law builds with ``bench_kwargs`` on ``gymnasium.make("RFAC-Arm2-v0")``
 ``unknown keyword``       declaration   an unknown keyword raises ``TypeError`` (no ``**kwargs`` that swallows it)
@@ -427,6 +427,15 @@ class _Checker:
             for k in bench:
                 if k not in self.keywords and not self.var_keyword:
                     out.append(self._p(f"bench_kwargs has {k!r}, which is not a keyword of __init__ ({self.keywords})"))
+        derived = getattr(cls, "derived_defaults", {})
+        if not isinstance(derived, Mapping):
+            out.append(self._p(f"derived_defaults must be a dict of keywords, got {derived!r}"))
+        else:
+            for k in derived:
+                if k not in self.keywords:
+                    out.append(
+                        self._p(f"derived_defaults has {k!r}, which is not a keyword of __init__ ({self.keywords})")
+                    )
         ident: Any = getattr(cls, "identification", frozenset())
         allowed = ", ".join(sorted(IDENTIFICATION_OUTPUTS))
         if isinstance(ident, str) or not isinstance(ident, (set, frozenset, tuple, list)):

@@ -500,6 +500,7 @@ class RFAC(Controller):
     }
     identification = frozenset({"phi_hat", "estimator_lag"})
     default_variants = ({"order": 2},)  # the paper's higher-order law (m = 2)
+    derived_defaults = {"a": 80.0}  # order 1 (the default): a = 80 rad/s, the paper's experiment
 
     @classmethod
     def matched_gains(cls, omega: float, zeta: float, nominal: Any = None) -> dict[str, Any]:

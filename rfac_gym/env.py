@@ -12,6 +12,7 @@ import numpy as np
 from gymnasium import spaces
 from numpy.typing import NDArray
 
+from .actuator import Actuator, ActuatorDynamics
 from .model import ArmModel, ArmParams
 from .render import available_render_modes, check_human_rendering
 from .sim import ArmSimulation
@@ -154,6 +155,9 @@ class RFACArm2Env(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
     ``i_max``. The joint torque is ``action * tau_max`` with ``tau_max = n_r k_t i_max`` [N m]. Actions outside
     ``[-1, 1]`` are clipped (hard current limit) and flagged in ``info["saturated"]``; a non-finite action, or
     anything but 2 real numbers (shape ``(2,)``), raises ``ValueError`` before the physics is touched.
+    By default the clipped command is the applied current; ``action_delay`` and ``current_bandwidth`` insert an
+    input delay and a current-loop lag between them (:mod:`rfac_gym.actuator`): ``info["saturated"]`` then
+    flags the command given to this step, ``info["current"]`` and ``info["tau"]`` are the applied values.
 
     ## Observation Space
 
@@ -219,6 +223,11 @@ class RFACArm2Env(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
     * ``w_ee`` [1/m^2] = 1e4, ``w_q`` [1/rad^2] = 0.1, ``w_current`` = 1e-3: reward weights, in [0, 1e12].
     * ``max_speed`` [rad/s] = 200 (> 0, finite in float32), ``max_joint_separation`` [m] = 1e-3 (> 0):
       divergence limits.
+    * ``action_delay`` [control steps] = 0, an integer in [0, 10000]: the command given to ``step()`` is applied
+      that many steps later (the first steps after a reset apply zero current).
+    * ``current_bandwidth`` [Hz] = None (off), else a finite number > 0: the applied current follows the
+      (delayed) command through a first-order lag of time constant ``1 / (2 pi f)``, discretised exactly
+      (:mod:`rfac_gym.actuator`). With both at their defaults the env is exactly the paper's plant.
     * ``render_mode``: None, ``"rgb_array"`` (numpy only, works headless) or ``"human"`` (a matplotlib window:
       without a display, or with a non-interactive matplotlib backend, construction raises ``ValueError``
       pointing to ``"rgb_array"``). ``env.metadata["render_modes"]`` lists only the modes this process can serve.
@@ -264,6 +273,8 @@ class RFACArm2Env(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         max_speed: float = 200.0,
         max_joint_separation: float = 1e-3,
         trajectory_speed: float = 1.0,
+        action_delay: int = 0,
+        current_bandwidth: float | None = None,
         render_mode: str | None = None,
     ) -> None:
         # -- scalars: real numbers only (numpy scalars fine, bool/str not), finite, in range -----------------
@@ -317,6 +328,10 @@ class RFACArm2Env(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
             )
         for name, val in (("w_ee", w_ee), ("w_q", w_q), ("w_current", w_current)):
             check_real(name, val, low=0.0, high=MAX_WEIGHT)
+        #: the input delay and current-loop lag (fixed at construction; ``action_delay``, ``current_bandwidth``)
+        self.actuator_dynamics = ActuatorDynamics.from_keywords(action_delay, current_bandwidth, dt_v)
+        # the delay line and lag state (None at the defaults: the step is then the paper's plant, unchanged)
+        self._actuator = Actuator(self.actuator_dynamics) if self.actuator_dynamics.active else None
         self._disturbance = make_disturbance(disturbance)
         self.disturbance_spec = disturbance
         if isinstance(disturbance, Mapping) and abs(float(disturbance.get("frequency", 0.0))) > 0.5 / dt_v:
@@ -502,6 +517,16 @@ class RFACArm2Env(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
                 f"{bound:g} {unit} (observation_space cannot hold it){hint}"
             )
 
+    @property
+    def action_delay(self) -> int:
+        """The input delay [control steps] (``action_delay``; fixed at construction)."""
+        return self.actuator_dynamics.delay
+
+    @property
+    def current_bandwidth(self) -> float | None:
+        """The current loop's bandwidth [Hz], None without a lag (``current_bandwidth``; fixed at construction)."""
+        return self.actuator_dynamics.bandwidth
+
     # -- helpers ---------------------------------------------------------------------------------------
     def _observe(self) -> NDArray[np.float32]:
         q1, q2, w1, w2 = self._state
@@ -578,6 +603,8 @@ class RFACArm2Env(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         if self.initial_noise > 0.0:
             q0 = q0 + self.np_random.uniform(-self.initial_noise, self.initial_noise, size=2)
         self.sim.reset(q0, self._qd0)
+        if self._actuator is not None:
+            self._actuator.reset()
         self._k = 0
         self._state = self.sim.joint_state()
         self._last_tau = (0.0, 0.0)
@@ -618,8 +645,10 @@ class RFACArm2Env(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         s1, s2 = a1 >= 1.0 or a1 <= -1.0, a2 >= 1.0 or a2 <= -1.0
         a1 = 1.0 if a1 > 1.0 else (-1.0 if a1 < -1.0 else a1)
         a2 = 1.0 if a2 > 1.0 else (-1.0 if a2 < -1.0 else a2)
+        # the applied current [fraction of i_max]: the clipped command itself, or after the delay and the lag
+        u1, u2 = (a1, a2) if self._actuator is None else self._actuator.apply(a1, a2)
         tm = self.tau_max
-        tau1, tau2 = a1 * float(tm[0]), a2 * float(tm[1])
+        tau1, tau2 = u1 * float(tm[0]), u2 * float(tm[1])
         t = self._k * self.dt
         d1, d2 = self._disturbance(t) if self._disturbance is not None else (0.0, 0.0)
         _, _, w1_old, w2_old = self._state
@@ -662,7 +691,7 @@ class RFACArm2Env(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
             "q": np.array([q1, q2]),
             "qd": np.array([w1, w2]),
             "tau": np.array([tau1, tau2]),
-            "current": np.array([a1 * ia1, a2 * ia2]),
+            "current": np.array([u1 * ia1, u2 * ia2]),
             "saturated": np.array([s1, s2]),
             "ee": np.array([ex, ey]),
             "ee_d": np.array(xd),

@@ -26,6 +26,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_differing_spaces, batch_space
 from numpy.typing import NDArray
 
+from .actuator import BatchActuator
 from .env import OBSERVATION_BOUNDS, ResetNeededError, RFACArm2Env
 
 __all__ = ["RFACArm2VectorEnv", "to_sb3", "COMMON_KEYWORDS"]
@@ -160,7 +161,9 @@ class RFACArm2VectorEnv(VectorEnv[NDArray[np.float32], NDArray[np.float32], NDAr
       ``circle_center``, ``circle_radius``, ``elbow``, ``substeps``, ``duration``, ``start_xy``, ``initial_q``,
       ``initial_qd``, ``initial_noise``, ``q_noise_std``, ``qd_noise_std``, ``encoder_resolution``,
       ``disturbance``, ``w_ee``, ``w_q``, ``w_current``, ``max_speed``, ``max_joint_separation``,
-      ``trajectory_speed``, ``dt``, ``render_mode``), same units and defaults as the single env.
+      ``trajectory_speed``, ``action_delay``, ``current_bandwidth``, ``dt``, ``render_mode``), same units and
+      defaults as the single env (each arm's input delay and current-loop lag run in the batch, per arm:
+      :class:`rfac_gym.actuator.BatchActuator`).
     * ``per_env``: per-arm keywords overriding the common ones, either a list of ``num_envs`` dicts
       (``[{"omega": 2.0}, {"trajectory": "fourier", "arm": {"payload": 0.1}}]``; ``None`` or ``{}`` entries keep
       the common values), or a dict of lists, one value per arm (``{"omega": [2.0, 4.0], "q_noise_std": [0,
@@ -314,6 +317,13 @@ class RFACArm2VectorEnv(VectorEnv[NDArray[np.float32], NDArray[np.float32], NDAr
         self._arms = [(e.sim.step, e.sim.joint_state, e.substeps, e._disturbance) for e in envs]
         self._disturbed = np.array([e._disturbance is not None for e in envs])
         self._any_disturbed = bool(self._disturbed.any())
+        # every arm's input delay and current-loop lag (None when no arm has one: the plain batched step)
+        # (kept across a set_attr: the dynamics are fixed at construction, the state belongs to the episode)
+        dynamics = [e.actuator_dynamics for e in envs]
+        old = getattr(self, "_actuator", None)
+        if old is None or old.dynamics != dynamics:
+            actuator = BatchActuator(dynamics)
+            self._actuator: BatchActuator | None = actuator if actuator.active else None
 
     def _sync(self) -> None:
         """Write the batch state back into the arms' ``RFACArm2Env`` objects (for render, get_attr, call)."""
@@ -382,6 +392,8 @@ class RFACArm2VectorEnv(VectorEnv[NDArray[np.float32], NDArray[np.float32], NDAr
         self._state[i, 2:4] = info["qd"]
         self._k[i] = 0
         self._last_tau[i] = 0.0
+        if self._actuator is not None:
+            self._actuator.reset(i)
         self._autoreset[i] = False
         return self._add_info(infos, info, i)
 
@@ -475,7 +487,9 @@ class RFACArm2VectorEnv(VectorEnv[NDArray[np.float32], NDArray[np.float32], NDAr
         saturated = np.abs(a) >= 1.0
         np.maximum(a, -1.0, out=a)
         np.minimum(a, 1.0, out=a)
-        tau = a * p["tau_max"]
+        # the applied current [fraction of i_max]: the clipped command, or after each arm's delay and lag
+        applied = a if self._actuator is None else self._actuator.apply(rows, k, a)
+        tau = applied * p["tau_max"]
         # physics, per arm (the floor): the single env's disturbance function and ArmSimulation at t = k dt
         states = []
         if disturbed:
@@ -549,7 +563,7 @@ class RFACArm2VectorEnv(VectorEnv[NDArray[np.float32], NDArray[np.float32], NDAr
             "q": new[:, 0:2],
             "qd": new[:, 2:4],
             "tau": tau,
-            "current": a * p["i_max"],
+            "current": applied * p["i_max"],
             "saturated": saturated,
             "ee": ee,
             "ee_d": ee_d,

@@ -578,6 +578,8 @@ KEYWORD_VALUES = {
         st.none(),
     ),
     "render_mode": st.sampled_from([None, "rgb_array", "human", "ansi", 3, ["rgb_array"]]),
+    "action_delay": st.one_of(_real, st.integers(-2, 10_002), st.sampled_from([np.int64(3), 2.0, True, None])),
+    "current_bandwidth": st.one_of(_real, st.none(), st.floats(1e-3, 1e6), st.just(np.float32(50.0))),
     "arm": st.one_of(
         st.none(),
         st.just("abc"),

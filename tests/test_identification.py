@@ -849,3 +849,81 @@ def test_default_output_folder_has_one_name_everywhere(tmp_path, monkeypatch, ca
     docs = Path(__file__).resolve().parents[1] / "docs"
     assert DEFAULT_OUT in (docs / "identification.md").read_text()
     assert DEFAULT_OUT in (docs / "cli.md").read_text()
+
+
+# ---------------------------------------------------------------------------------------------------------
+# physical consistency, the constrained fit, decimation
+# ---------------------------------------------------------------------------------------------------------
+def test_physical_consistency_of_true_and_broken_coefficients() -> None:
+    p = ArmModel().coefficients()
+    c = ident.physical_consistency(p, (-2.9, 2.9))
+    assert c["consistent"] and c["symmetric"] and c["min_eigenvalue"] > 0 and c["problems"] == []
+    bad = p.copy()
+    bad[COEFFICIENTS.index("m11p")] = 1.5 * p[0]  # M11 = m11 (1 + 1.5 cos q2) < 0 near q2 = +-pi
+    bad[COEFFICIENTS.index("f22")] = -0.01
+    c = ident.physical_consistency(bad, (-2.9, 2.9))
+    assert not c["consistent"] and not c["mass_matrix_positive_definite"] and not c["friction_nonnegative"]
+    assert re.search(r"not positive definite for q2 in \[-2.9, .*\] rad", c["problems"][0]) and abs(c["at_q2"]) > 2
+    assert c["problems"][1] == "viscous friction f22 = -0.01 N m s/rad < 0"
+    assert ident.physical_consistency(bad, (0.0, 0.5))["mass_matrix_positive_definite"]  # fine near q2 = 0
+    with pytest.raises(ValueError, match="12 finite numbers"):
+        ident.physical_consistency(p[:11])
+
+
+def test_consistent_ls_enforces_the_constraints_and_is_the_constrained_optimum() -> None:
+    from scipy import optimize
+
+    from eval.identification.estimators import _base_problem
+
+    # an arm at the edge of consistency (almost no link inertia about the centres, no hubs, no friction): noise
+    # pushes the unconstrained base fit out of the physically possible set
+    arm = ArmParams(I1=1e-6, I2=1e-6, rotor_inertia1=0, rotor_inertia2=0, m1=0.01, c2=0.25, viscous1=0, viscous2=0)
+    q, qd, qdd = _excitation(np.random.default_rng(3), 1500)
+    Y = ArmModel.regressor(q, qd, qdd)
+    B = np.einsum("nij,j->ni", Y, ArmModel(arm).coefficients())
+    np.testing.assert_allclose(ident.consistent_ls(Y, B), base_ls(Y, B), rtol=1e-9, atol=1e-12)  # feasible: unchanged
+    Bn = B + np.random.default_rng(0).normal(size=B.shape) * 0.05
+    free, fit = base_ls(Y, Bn), ident.consistent_ls(Y, Bn)
+    assert not ident.physical_consistency(free)["consistent"] and ident.physical_consistency(fit)["consistent"]
+    # the same problem solved directly on the base parameters (SLSQP with the constraints) is no better
+    A, b, beta = _base_problem(Y, Bn, True)
+    n = np.linalg.norm(A, axis=0)
+    cons = [
+        {"type": "ineq", "fun": lambda x: (x[0] / n[0] - x[1] / n[1]) * x[1] / n[1] - (x[2] / n[2]) ** 2},
+        {"type": "ineq", "fun": lambda x: x[1:2]},
+        {"type": "ineq", "fun": lambda x: x[3:5]},
+    ]
+    ref = optimize.minimize(lambda x: np.sum((A / n @ x - b) ** 2), beta * n, constraints=cons, method="SLSQP")
+    cost = float(np.sum((A @ ArmModel.coefficients_to_base(fit) - b) ** 2))
+    assert cost <= ref.fun * (1 + 1e-9), (cost, ref.fun)
+
+
+def test_decimation_keeps_every_nth_step_and_is_checked_against_the_filter() -> None:
+    data = _synthetic_experiment(ArmParams(), seconds=3.0)
+    kw = dict(lowpass=LowPass(20.0), transient=0.5, x_threshold=None)
+    full = build_regression(data, "torque", **kw)
+    thin = build_regression(data, "torque", decimate=5, **kw)
+    assert np.all(np.flatnonzero(thin.mask) % 5 == 0) and thin.selection["decimate"] == 5
+    assert abs(int(thin.mask.sum()) - int(full.mask.sum()) / 5) <= 1
+    np.testing.assert_allclose(base_ls(thin.Y, thin.B), base_ls(full.Y, full.B), rtol=1e-4)
+    with pytest.raises(ValueError, match=r"decimate=20 leaves 50 Hz .* this filter allows at most 12"):
+        build_regression(data, "torque", decimate=20, **kw)
+    with pytest.raises(ValueError, match="needs a low-pass filter"):
+        build_regression(data, "torque", LowPass(None), transient=0.5, x_threshold=None, decimate=2)
+    with pytest.raises(ValueError, match="decimate must be an integer >= 1"):
+        build_regression(data, "torque", decimate=0, **kw)
+
+
+def test_identify_reports_consistency_and_refuses_iv_without_a_reference() -> None:
+    from eval.identification.report import _report_text
+
+    data = _synthetic_experiment(ArmParams(), seconds=2.0)
+    res = ident.identify(data, None, ["torque_ls", "torque_phys"], LowPass(None), transient=0.5, x_threshold=None)
+    assert all(c["consistent"] for c in res.consistency.values())
+    text = _report_text(res)
+    assert "physically consistent (mass matrix positive definite for q2 in [-2.9, 2.9] rad" in text
+    assert re.search(r"^consistent +yes +yes$", text, re.M) and "physically consistent" in res.markdown()
+    assert set(res.to_dict()["physical_consistency"]) == {"torque_ls", "torque_phys"}
+    data.q_d[:] = np.nan  # a log without the reference
+    with pytest.raises(ValueError, match=r"\['torque_iv'\] use the reference trajectory .* as instruments"):
+        ident.identify(data, None, ["torque_iv"], LowPass(None), transient=0.5, x_threshold=None)

@@ -551,7 +551,7 @@ def test_cli_verdict(cli_dir, tuned):
         )  # fmt: skip
     )
     rows = json.loads((out / "verdict.json").read_text())["rows"]
-    assert {(r["law"], r["gains"]) for r in rows} == {("smc", g) for g in ("paper", "matched", "tuned")}
+    assert {("smc", g) for g in ("paper", "matched", "tuned")} <= {(r["law"], r["gains"]) for r in rows}
     matched = next(r for r in rows if r["gains"] == "matched")
     from eval.scenarios import load_scenario
 

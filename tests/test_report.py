@@ -383,3 +383,32 @@ def test_tune_and_verdict_tables(tmp_path):
     assert vrun.kind == "verdict"
     assert "| `pd` | 2 (1 .. 3) | 0.1 | 2.0 | 2 (1 .. 3) |" in render("three-way", [vrun])
     assert render("pareto", [vrun]).startswith("**Error against chatter**")
+
+
+def test_identify_validation_table_of_a_log_run(tmp_path, capsys):
+    """``validation``: each method's consistency and cross-validation error, from ``identify --data --validate``."""
+    import math
+
+    import numpy as np
+
+    from eval.identification import ExperimentData, write_log
+    from rfac_gym.model import ArmModel
+    from rfac_gym.trajectories import FourierTrajectory
+
+    def log(name: str, seed: int) -> Path:
+        traj = FourierTrajectory.random(np.random.default_rng(seed), 4, 2 * math.pi * 0.4, 1.0, q0=(0.2, 1.3))
+        q, qd, qdd = traj(np.arange(501) * 0.01)
+        mid = (0.5 * (q[1:] + q[:-1]), 0.5 * (qd[1:] + qd[:-1]), np.diff(qd, axis=0) / 0.01)
+        tau = ArmModel().inverse_dynamics(*mid)
+        data = ExperimentData(0.01, q, qd, q, qd, qdd, tau, np.full_like(tau, np.nan), np.zeros((500, 2), bool))
+        return write_log(tmp_path / name, data, groups=["q", "qd", "tau"])
+
+    a, b = log("a.csv", 1), log("b.csv", 2)
+    out = tmp_path / "id"
+    code, _, err = run(
+        ["identify", "--data", a, "--validate", b, "--cutoff", "0", "--transient", "0.5", "--out", out], capsys
+    )
+    assert code == 0, err
+    text = render("validation", [load_run(out)])
+    assert "Cross-validation on `b.csv` (" in text and "| `torque_base` | 0.00 / 0.00 | yes |" in text
+    assert "| `torque_phys` |" in text and "0.00 / 0.00 |" in text.splitlines()[-1]

@@ -188,7 +188,8 @@ def test_nominal_model_relative_error_and_sources():
 def test_resolved_scenario_is_complete_and_round_trips(tmp_path):
     s = load_scenario("unmodeled")
     r = s.resolved()
-    assert set(env_keywords()) - {"initial_q", "disturbance"} <= set(r["env"])  # None-valued keys omitted
+    # None-valued keys omitted, and the actuator keywords at their defaults (scenario digests stay as they were)
+    assert set(env_keywords()) - {"initial_q", "disturbance", "action_delay", "current_bandwidth"} <= set(r["env"])
     assert r["env"]["arm"] == s.true_arm().to_dict()
     assert r["nominal"]["arm"] == s.nominal_model().to_dict()
     assert r["metrics"]["transient_s"] == pytest.approx(s.period)

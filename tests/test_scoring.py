@@ -10,7 +10,6 @@ from typing import Any
 import pytest
 
 from eval.harness import run_episode
-from eval.metrics import mean_interval
 from eval.suites import load_suite
 from eval.training.scoring import SCORE_METRICS, markdown_table, safety_check, score_policies, summarise
 
@@ -82,9 +81,10 @@ def test_summarise_gives_the_mean_over_the_members(rows):
         for m in SCORE_METRICS[:-1]:
             values = [r[m] for r in rows if r["policy"] == policy]
             s = summary[policy][m]
-            mean, (low, high), worst = mean_interval(values)  # type: ignore[misc]
-            assert s["mean"] == pytest.approx(sum(values) / 2) and s["mean"] == mean
-            assert (s["low"], s["high"], s["worst"], s["n"]) == (low, high, worst, 2)
+            assert s["mean"] == pytest.approx(sum(values) / 2)
+            # two members are too few for an interval (eval.stats.MIN_N): none, never a fake one
+            assert math.isnan(s["low"]) and math.isnan(s["high"]) and (s["worst"], s["n"]) == (max(values), 2)
+            assert s["min"] == min(values) and s["median"] == pytest.approx(s["mean"])
         nan = summary[policy]["residual_bound_fraction"]
         assert math.isnan(nan["mean"]) and math.isnan(nan["low"]) and nan["n"] == 0
     by_member = summarise(rows, by="member")

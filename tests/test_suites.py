@@ -6,6 +6,7 @@ from __future__ import annotations
 import copy
 import json
 import textwrap
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -274,27 +275,44 @@ def test_the_shipped_tune_and_test_suites():
     tune, test = load_suite("tune"), load_suite("test")
     check_disjoint(tune, test)
     check_disjoint(test, tune)
+    check_disjoint(load_suite(Path(__file__).parent.parent / "examples" / "tune-wide.toml"), test)
     assert load_suite("tune").digest() == tune.digest()  # seeded: the same members every time
-    assert tune.seed != test.seed and 6 <= len(tune.members) <= 10 and 6 <= len(test.members) <= 10
+    assert tune.seed != test.seed and 6 <= len(tune.members) <= 10
+    # the held-out suite is broad and stratified: 11 families of 8, enough to decide per family (eval.stats.MIN_N)
+    from eval.stats import MIN_N
+
+    families = {m.family for m in test.members}
+    assert len(test.members) >= 64 and len(families) == 11
+    assert all(sum(1 for m in test.members if m.family == f) >= MIN_N for f in families)
     kinds: dict[str, set[str]] = {"tune": set(), "test": set()}
     for label, s in (("tune", tune), ("test", test)):
         for m in s.members:
             assert m.scenario.duration == 6.0 and m.scenario.transient == 2.0
             assert float(np.max(steady_torque_fraction(m.scenario))) <= 0.8
             kinds[label].add(str(m.scenario.env.get("trajectory", "circle")))
-    assert kinds["tune"] == {"circle", "fourier"} and "circle+fourier" in kinds["test"]
-    # other speeds: no test circle runs at a tune circle's rate within 10 % on the same geometry (checked above);
-    # and the rates themselves differ: tune 2.5 .. 4, test 4.3 .. 5 and 1.2 .. 2.2 rad/s
-    rates = {
-        label: sorted(
-            float(m.scenario.env.get("omega", 4.0))
-            for m in s.members
-            if m.scenario.env.get("trajectory", "circle") == "circle"
-        )
-        for label, s in (("tune", tune), ("test", test))
-    }
-    assert all(2.5 <= w <= 4.0 for w in rates["tune"])
-    assert all(w >= 4.3 or w <= 2.2 for w in rates["test"])
+    assert kinds["tune"] == {"circle", "fourier"} and kinds["test"] == {"circle", "fourier", "circle+fourier"}
+    # the factors reach what the issue asks: inertia x0.5 .. x2, payloads, Coulomb friction, noise, disturbances
+    over = {m.name: dict(m.overrides) for m in test.members}
+    rotor = [v["env.arm.rotor_inertia1"] / 7.2e-5 for k, v in over.items() if k.startswith("rotor-inertia")]
+    assert min(rotor) >= 0.5 and max(rotor) <= 2.0 and max(rotor) / min(rotor) > 2.0
+    noise = [v["env.qd_noise_std"] for k, v in over.items() if k.startswith("noise")]
+    assert max(noise) > 0.02  # above tune's 0.01 rad/s
+
+
+def test_the_former_test_suite_is_kept_as_test_small():
+    small = load_suite("test-small")
+    assert small.name == "test-small" and len(small.members) == 8
+    assert small.seed == 1 and small.names() == [  # the members of the 8-member suite called test until the broad one
+        "unmodeled-slow",
+        "fast-circle-1",
+        "fast-circle-2",
+        "slow-circle-1",
+        "slow-circle-2",
+        "circle-fourier-1",
+        "circle-fourier-2",
+        "fast-fourier-1",
+    ]
+    check_disjoint(load_suite("tune"), small)
 
 
 # -- rfac-bench compare --suite --------------------------------------------------------------------------
@@ -327,7 +345,7 @@ def test_compare_suite_runs_every_policy_on_every_member(tmp_path, capsys, monke
     assert code == 0, err
     table = (tmp_path / "run" / "suite-table.md").read_text()
     assert table in out and "Suite `tiny` (2 members, seed 3" in table
-    rows = [line for line in table.splitlines() if line.startswith("| `")]
+    rows = [line for line in table.split("Paired")[0].splitlines() if line.startswith("| `")]
     assert [r.split("|")[1].strip() for r in rows] == ["`rfac`", "`pd:kp=400`"]
     assert all(r.split("|")[2].strip() == "2" and r.split("|")[3].strip() == "0" for r in rows)
     import pandas as pd
@@ -336,7 +354,9 @@ def test_compare_suite_runs_every_policy_on_every_member(tmp_path, capsys, monke
     s = load_suite(tmp_path / "tiny.toml")
     assert sorted(zip(df["member"], df["seed"])) == sorted((m.name, m.seed) for m in s.members for _ in range(2))
     rfac = df[df["policy"] == "rfac"]["ee_rms_mm"]
-    mean = float(table.split("`rfac`")[1].split("|")[3].split("[")[0])
+    mean = float(table.split("`rfac`")[1].split("|")[3].split()[0])
+    assert "too few for an interval" in table  # two members: no interval (eval.stats.MIN_N)
+    assert "Paired on the same members" in out and "| `pd:kp=400` | `rfac` | 2 |" in out
     assert mean == pytest.approx(float(rfac.mean()), rel=1e-3)
     # the folder is not reused; --resume continues it (nothing left to compute)
     args = ["compare", "--suite", "tiny.toml", "--policies", "rfac,pd:kp=400", "--out", "run", "--quiet"]

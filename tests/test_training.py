@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+import math
 import subprocess
 import sys
 from pathlib import Path
@@ -505,8 +506,9 @@ def test_training_seeds_aggregate_and_resume(tmp_path):
     last = [r["last.ee_rms_mm"] for r in info["rows"]]
     agg = info["aggregate"]["last.ee_rms_mm"]
     assert agg["n"] == 2 and agg["mean"] == pytest.approx(sum(last) / 2)
-    assert agg["low"] <= agg["mean"] <= agg["high"]
-    assert "95 %" in (tmp_path / "seeds" / "seeds.md").read_text()
+    # two seeds are too few for an interval (eval.stats.MIN_N): their range, and seeds.md says so
+    assert math.isnan(agg["low"]) and agg["min"] == min(last) and agg["max"] == max(last)
+    assert "2 seeds are too few for an interval" in (tmp_path / "seeds" / "seeds.md").read_text()
     again = train_seeds([0, 1], tmp_path / "seeds", engine="serial", **_seed_kwargs())  # resumes: nothing to train
     assert [r["last.ee_rms_mm"] for r in again["rows"]] == last
     with pytest.raises(ValueError, match="distinct integers"):

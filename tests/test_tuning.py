@@ -11,7 +11,7 @@ import pytest
 
 from eval.harness import run_episode
 from eval.policy_files import load_tuned, write_tuned
-from eval.tuning import Constraints, matched_gains, search_space, tune
+from eval.tuning import OBJECTIVES, Constraints, default_point, matched_gains, search_space, tune
 
 SUITE = """
 name = "tiny"
@@ -84,6 +84,40 @@ def test_same_seed_same_trials_and_constraints_bind(suite_file, tmp_path):
     none = _tune(suite_file, tmp_path / "none", constraints=Constraints(chatter_max=1e-9))
     assert none.best is None and math.isnan(none.value) and none.path is None
     assert not (tmp_path / "none" / "tuned-pd.toml").exists()
+
+
+def test_trial_zero_is_the_defaults_so_tuning_never_loses_to_them(suite_file, tmp_path):
+    from eval.suites import load_suite
+
+    members = load_suite(suite_file).members
+    for law in ("rfac", "slotine-li"):  # a derived default (rfac's a) and a per-joint one (Slotine-Li's kd)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            res = tune(law, suite_file, 10, tmp_path / law, batch=5, engine="serial", constraints=LOOSE)
+        t0 = res.trials[0]
+        assert t0["trial"] == 0 and t0["defaults"] and t0["keywords"] == {}
+        errs = [run_episode(law, m.scenario, m.seed).metrics["ee_rms_mm"] for m in members]  # the law as shipped
+        assert t0["objective"] == pytest.approx(float(np.mean(errs)), rel=1e-12)
+        assert t0["feasible"] and res.value <= t0["objective"]  # never worse than the defaults
+        assert not any(t["defaults"] for t in res.trials[1:])
+    assert default_point("rfac") == ({"order": 1, "kp": 100.0, "kv": 10.0, "a": 80.0}, True)
+    point, exact = default_point("slotine-li")
+    assert not exact and point["kd"] == pytest.approx(float(np.sqrt(200.0 * 150.0)), rel=1e-5)
+
+
+def test_a_robust_objective(suite_file, tmp_path):
+    res = _tune(suite_file, tmp_path / "p90", objective="max")
+    from eval.suites import load_suite
+
+    members = load_suite(suite_file).members
+    t1 = res.trials[1]
+    kw = ":".join(f"{k}={v!r}" for k, v in t1["keywords"].items())
+    errs = [run_episode(f"pd:{kw}:check_stability='off'", m.scenario, m.seed).metrics["ee_rms_mm"] for m in members]
+    assert t1["objective"] == pytest.approx(max(errs), rel=1e-12) and t1["ee_rms_mm"] == pytest.approx(np.mean(errs))
+    assert res.value == min(t["objective"] for t in res.trials if t["feasible"])
+    assert set(OBJECTIVES) == {"mean", "p90", "max", "gmean"}
+    with pytest.raises(ValueError, match="unknown objective 'median'; valid: mean, p90, max, gmean"):
+        tune("pd", suite_file, 4, tmp_path / "bad", objective="median")
 
 
 def test_bad_tuning_input_is_named(suite_file, tmp_path):

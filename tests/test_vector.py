@@ -40,7 +40,8 @@ def dist(t):
 
 
 #: One scenario per arm: every kind of per-env keyword, episodes of different lengths (so autoresets fall on
-#: different steps), and three ways to diverge (pivot separation, overspeed, the angle bound).
+#: different steps), and three ways to diverge (pivot separation, overspeed, the angle bound). Arms 0-2 have
+#: actuator dynamics (delay and lag, a delay alone, a lag alone), the others none.
 SCENARIOS = [
     dict(
         omega=6.0,
@@ -48,6 +49,8 @@ SCENARIOS = [
         qd_noise_std=1e-3,
         encoder_resolution=1e-4,
         disturbance={"constant": [0.1, -0.1], "amplitude": [0.2, 0.1], "frequency": 1.0},
+        action_delay=3,
+        current_bandwidth=40.0,
         duration=0.2,
     ),
     dict(
@@ -56,6 +59,7 @@ SCENARIOS = [
         initial_q="reference",
         disturbance=[0.1, -0.2],
         substeps=3,
+        action_delay=7,
         duration=0.15,
     ),
     dict(
@@ -65,6 +69,7 @@ SCENARIOS = [
         initial_qd=(0.5, -0.2),
         initial_noise=0.05,
         qd_noise_std=1e-2,
+        current_bandwidth=np.float32(150.0),
         duration=0.1,
     ),
     dict(circle_center=(0.2, 0.3), circle_radius=0.1, max_speed=3.0, w_ee=2e4, w_q=1.0, w_current=0.1, duration=0.2),

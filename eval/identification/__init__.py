@@ -15,11 +15,16 @@ The package, from the bottom up (each module imports only the ones above it):
 * :mod:`~eval.identification.estimators`: estimators on stacked data ``Y (N, 2, 12)``, ``B (N, 2)``:
   :func:`per_row_ls` (eq. 25, one problem per joint row), :func:`weighted_ls`, :func:`total_ls` (the paper's
   suggested improvement), :func:`base_ls` (the physically minimal parameter set, with Gautier-Khalil
-  per-joint weighting), :func:`instrumental_ls`, and :func:`estimate` dispatching by name;
+  per-joint weighting), :func:`instrumental_ls`, :func:`consistent_ls` (the base form constrained to a physically
+  consistent model), and :func:`estimate` dispatching by name; :func:`physical_consistency` checks a model;
 * :mod:`~eval.identification.excitation`: the excitation of eq. 24, optimised for the regressor's condition
   number under angle, speed and current limits (Swevers et al. 1997) that hold over the whole run (periodic by
   default: ``omega_f`` = a third of the circle's rate): :func:`design_excitation`;
 * :mod:`~eval.identification.data`: :class:`ExperimentData`, what an experiment records;
+* :mod:`~eval.identification.logs`: the log format of a recorded experiment (CSV or Parquet, one row per sample:
+  ``t``, ``q1, q2``, ``tau1, tau2`` or ``i1, i2``, ...): :func:`read_log` with every check (:class:`LogError` naming
+  the column and the rows), :meth:`Log.to_experiment`, :func:`write_log` and :func:`write_excitation` (the
+  excitation with its feed-forward current, to run on a real arm);
 * :mod:`~eval.identification.regression`: :func:`build_regression` (midpoint alignment, filtering, regime
   mask) returning a :class:`Regression`;
 * :mod:`~eval.identification.report`: :func:`identify` (several methods on one experiment; warns with
@@ -28,7 +33,8 @@ The package, from the bottom up (each module imports only the ones above it):
   (:func:`save_parameters` / :func:`load_parameters`: plain JSON, never pickle, read by
   ``policies.make("ctc", env, model=FILE)``);
 * :mod:`~eval.identification.experiment`: :func:`collect_data` (runs a controller in ``RFAC-Arm2-v0`` and
-  records everything a real experiment would have) and :func:`run_identification` (the whole pipeline);
+  records everything a real experiment would have), :func:`run_identification` (the whole pipeline) and
+  :func:`identify_log` (the same estimators on a recorded log, with :func:`cross_validate` on a second one);
 * :mod:`~eval.identification.cli`: the ``rfac-bench identify`` subcommand, :func:`add_arguments` and
   :func:`run`.
 
@@ -58,15 +64,29 @@ from .estimators import (
     ROW_COLUMNS,
     VISCOUS,
     base_ls,
+    consistent_ls,
     estimate,
     instrumental_ls,
     per_row_ls,
+    physical_consistency,
     relative_error,
     total_ls,
     weighted_ls,
 )
 from .excitation import ExcitationDesign, ExcitationLimits, default_omega_f, design_excitation, excitation_period
-from .experiment import collect_data, identify_scenario, lag_filter_for, load_arm_file, run_identification
+from .experiment import (
+    PreparedLog,
+    collect_data,
+    estimator_lag_coefficients,
+    identify_log,
+    identify_scenario,
+    lag_filter_for,
+    load_arm_file,
+    log_methods,
+    prepare_log,
+    run_identification,
+)
+from .logs import LOG_COLUMNS, Log, LogError, LogWarning, load_log, read_log, write_excitation, write_log
 from .regression import SOURCES, Regression, build_regression
 from .report import (
     COND_WARN,
@@ -76,6 +96,7 @@ from .report import (
     TARGETS,
     IdentificationResult,
     IdentificationWarning,
+    cross_validate,
     identify,
     load_parameters,
     parse_method,
@@ -111,6 +132,8 @@ __all__ = [
     "total_ls",
     "base_ls",
     "instrumental_ls",
+    "consistent_ls",
+    "physical_consistency",
     "estimate",
     "parse_method",
     "relative_error",
@@ -126,6 +149,20 @@ __all__ = [
     "identify",
     "run_identification",
     "identify_scenario",
+    "identify_log",
+    "prepare_log",
+    "PreparedLog",
+    "log_methods",
+    "estimator_lag_coefficients",
+    "cross_validate",
+    "LOG_COLUMNS",
+    "Log",
+    "LogError",
+    "LogWarning",
+    "read_log",
+    "load_log",
+    "write_log",
+    "write_excitation",
     "ExcitationLimits",
     "ExcitationDesign",
     "design_excitation",

@@ -1,12 +1,20 @@
 """``rfac-bench identify``: the argparse options (:func:`add_arguments`) and the run (:func:`run`).
 
-Argument handling only: the procedure is :func:`~eval.identification.experiment.run_identification`, the
-reports are :mod:`eval.identification.report`. Writes ``params/<method>.json``, ``identified.json``,
-``table1.md`` and, last, ``identification.json`` (:data:`RESULT_FILE`, the file that marks a finished run) to the
-output folder, by default :data:`DEFAULT_OUT` (:func:`default_output_dir`). A folder that already holds a run is
-refused (identify has no ``--resume``: a run is one simulation), and the folder is locked while the command runs.
-Every option is checked before the excitation design and the simulation; a bad one exits with code 2 and a
-message naming it.
+Argument handling only: the procedure is :func:`~eval.identification.experiment.run_identification` (a simulated
+experiment) or :func:`~eval.identification.experiment.identify_log` (``--data LOG``, a recorded one), the reports
+are :mod:`eval.identification.report`, the log format and the exports :mod:`eval.identification.logs`. Three modes:
+
+* the simulated experiment (no ``--data``), optionally written as a log (``--export-log FILE``) and its excitation
+  as a table (``--export FILE``);
+* ``--data LOG``: the same estimators on a recorded log;
+* ``--design-only --export FILE``: only the excitation design, written for a user's own arm.
+
+The first two write ``params/<method>.json``, ``identified.json``, ``table1.md`` and, last, ``identification.json``
+(:data:`RESULT_FILE`, the file that marks a finished run) to the output folder, by default :data:`DEFAULT_OUT`
+(:func:`default_output_dir`). A folder that already holds a run is refused (identify has no ``--resume``: a run is
+one simulation), and the folder is locked while the command runs. Every option (and a ``--data``/``--validate``
+log) is checked before the excitation design, the simulation or the first estimate; a bad one exits with code 2
+and a message naming it. An export never overwrites a file.
 """
 
 from __future__ import annotations
@@ -16,6 +24,7 @@ import datetime
 import math
 import re
 import sys
+import warnings
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, TextIO
@@ -23,9 +32,19 @@ from typing import Any, TextIO
 from rfac_gym.io import atomic_write_text as _atomic_write_text
 from rfac_gym.model import ArmParams
 
-from .excitation import ExcitationLimits
-from .experiment import load_arm_file, run_identification
-from .report import DEFAULT_METHODS, METHODS, _report_markdown, _report_text, parse_method
+from .excitation import ExcitationLimits, design_excitation
+from .experiment import _require_samples, load_arm_file, log_methods, prepare_log, run_identification
+from .logs import EXPORT_GROUPS, LogWarning, read_log, write_excitation
+from .report import (
+    DEFAULT_METHODS,
+    METHODS,
+    IdentificationResult,
+    IdentificationWarning,
+    _report_markdown,
+    _report_text,
+    cross_validate,
+    parse_method,
+)
 from .signals import LowPass
 
 __all__ = ["PAPER_NOISY_SENSORS", "RESULT_FILE", "DEFAULT_OUT", "default_output_dir", "add_arguments", "run"]
@@ -61,7 +80,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.description = (
         "Identify the arm's 12 lumped coefficients (paper Sec. IV, eq. 24-25, Table I) from the regressor-free "
         "adaptive controller's phi_hat, next to the standard torque-based IDIM; prints Table I and writes "
-        "Markdown, JSON and parameter files that `policies.make('ctc', env, model=FILE)` loads."
+        "Markdown, JSON and parameter files that `policies.make('ctc', env, model=FILE)` loads. The experiment is "
+        "simulated, or recorded on any arm (--data LOG); --design-only --export FILE writes the excitation to run "
+        "on your own arm."
     )
     g = parser.add_argument_group("scenario")
     g.add_argument(
@@ -156,6 +177,78 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     s.add_argument("--causal", action="store_true", help="causal (online) filter instead of zero-phase")
     s.add_argument("--exclude-saturated", action="store_true", help="drop samples near current saturation")
+    s.add_argument(
+        "--decimate",
+        type=int,
+        default=1,
+        metavar="N",
+        help="keep every N-th sample after the parallel filter (Gautier's decimation; the decimated rate must stay "
+        ">= 4 x --cutoff; default 1)",
+    )
+    d = parser.add_argument_group("recorded log (instead of the simulation; the format: docs/identify-your-arm.md)")
+    d.add_argument(
+        "--data",
+        default=None,
+        metavar="LOG",
+        help="identify from a recorded log (CSV, .csv.gz or Parquet: t, q1, q2, [qd1, qd2], tau1, tau2 or i1, i2, "
+        "[phi_hat1, phi_hat2], [reference]) instead of simulating; --arm then gives the arm's drive constants "
+        "(currents) and the reference column of the report",
+    )
+    d.add_argument(
+        "--hold",
+        type=float,
+        default=None,
+        metavar="S",
+        help="time [s] each logged torque/current was applied after its row (default: the log's hold_s, else its "
+        "sample period; 0 = measured at the row's instant)",
+    )
+    d.add_argument(
+        "--validate",
+        default=None,
+        metavar="LOG2",
+        help="cross-validation: the torque prediction error of every method on a second log (same format)",
+    )
+    x = parser.add_argument_group("export (files for your own arm; never overwritten)")
+    x.add_argument(
+        "--design-only",
+        action="store_true",
+        help="only design the excitation (eq. 24) and write it with --export; no simulation",
+    )
+    x.add_argument(
+        "--export",
+        default=None,
+        metavar="FILE",
+        help="write the excitation (t, q_d, qd_d, qdd_d, feed-forward tau_ff [N m] and i_ff [A]) and the limits it "
+        "was checked against (CSV or Parquet)",
+    )
+    x.add_argument(
+        "--export-log",
+        default=None,
+        metavar="FILE",
+        help="also write the simulated experiment as a log (CSV, .csv.gz or Parquet), which --data reads back",
+    )
+    x.add_argument(
+        "--export-rate",
+        type=float,
+        default=None,
+        metavar="HZ",
+        help="sample rate of the exports: --export-log an integer divisor of the simulation's rate (default: the "
+        "simulation's), --export any (default 1000)",
+    )
+    x.add_argument(
+        "--export-columns",
+        nargs="+",
+        default=None,
+        metavar="GROUP",
+        help=f"column groups of --export-log ({' '.join(EXPORT_GROUPS)}; default: all the experiment has but i)",
+    )
+    x.add_argument(
+        "--export-digits",
+        type=int,
+        default=17,
+        metavar="N",
+        help="significant digits of the exported CSV numbers (default 17: exact; fewer: a smaller file)",
+    )
     o = parser.add_argument_group("output")
     o.add_argument(
         "--out",
@@ -175,13 +268,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--save-method",
         default=None,
         metavar="METHOD",
-        help="method whose coefficients go to identified.json (default: phi_lag_base if run, else the first method)",
+        help="method whose coefficients go to identified.json (default: phi_lag_base if run, else torque_base if "
+        "run, else the first method)",
     )
 
 
-def _methods_from(values: Sequence[str] | None) -> list[str]:
+def _methods_from(values: Sequence[str] | None, default: Sequence[str] = DEFAULT_METHODS) -> list[str]:
     if not values:
-        return list(DEFAULT_METHODS)
+        return list(default)
     out: list[str] = []
     for v in values:
         out.extend(p.strip() for p in v.split(",") if p.strip())
@@ -216,6 +310,8 @@ def _check_args(args: argparse.Namespace) -> None:
         ("--q-noise-std", args.q_noise_std, True, None),
         ("--qd-noise-std", args.qd_noise_std, True, None),
         ("--encoder-resolution", args.encoder_resolution, True, None),
+        ("--hold", args.hold, True, None),
+        ("--export-rate", args.export_rate, False, None),
     ):
         _check_number(option, value, zero_ok=zero_ok, upper=upper)
     if args.transient >= args.duration:
@@ -224,22 +320,97 @@ def _check_args(args: argparse.Namespace) -> None:
         ("--harmonics", args.harmonics, 1),
         ("--order", args.order, 1),
         ("--seed", args.seed, 0),
+        ("--decimate", args.decimate, 1),
     ):
         if value < low:
             raise ValueError(f"{option} must be an integer >= {low}, got {value}")
+    if not 6 <= args.export_digits <= 17:
+        raise ValueError(f"--export-digits must be an integer in [6, 17], got {args.export_digits}")
+    for g in args.export_columns or []:
+        if g not in EXPORT_GROUPS:
+            raise ValueError(f"--export-columns: unknown group {g!r}; valid: {' '.join(EXPORT_GROUPS)}")
+    _check_mode(args)
 
 
-def run(args: argparse.Namespace) -> int:
-    """Run ``rfac-bench identify``: returns the exit code (0 on success; bad usage raises ValueError)."""
-    from ..runs import RunFolderError, claim_output_dir, lock_output_dir
+#: Options that describe the simulated experiment (they do not apply to --data).
+_SIMULATION_OPTIONS = (
+    "scenario",
+    "noisy",
+    "q_noise_std",
+    "qd_noise_std",
+    "encoder_resolution",
+    "seed",
+    "excitation",
+    "no_optimize",
+    "harmonics",
+    "omega_f",
+    "current_fraction",
+    "duration",
+    "order",
+    "pole",
+    "design_only",
+    "export",
+    "export_log",
+    "export_rate",
+    "export_columns",
+)
 
-    # with --json - the JSON owns standard output; the human-readable report goes to standard error
-    human: TextIO = sys.stderr if args.json == "-" else sys.stdout
-    _check_args(args)
-    methods = _methods_from(args.methods)
-    save_method = args.save_method or ("phi_lag_base" if "phi_lag_base" in methods else methods[0])
+
+def _given(args: argparse.Namespace, names: Sequence[str]) -> list[str]:
+    """The options among ``names`` set to something other than their default."""
+    defaults = vars(_defaults())
+    return ["--" + n.replace("_", "-") for n in names if getattr(args, n, None) != defaults.get(n)]
+
+
+def _defaults() -> argparse.Namespace:
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    return parser.parse_args([])
+
+
+def _check_mode(args: argparse.Namespace) -> None:
+    """The options of one mode (simulation, --data, --design-only) do not mix with another's."""
+    if args.data is not None:
+        wrong = _given(args, _SIMULATION_OPTIONS)
+        if wrong:
+            raise ValueError(
+                f"{', '.join(wrong)} describe the simulated experiment and do not apply to --data (the log is the "
+                "experiment); --transient, --arm and the estimation and output options do"
+            )
+    elif args.hold is not None:
+        raise ValueError("--hold applies to a recorded log (--data LOG)")
+    if args.design_only:
+        wrong = _given(args, ("validate", "export_log", "export_columns", "hold", "json", "out", "save_method"))
+        if wrong:
+            raise ValueError(f"{', '.join(wrong)} do not apply to --design-only (it only designs the excitation)")
+        if args.export is None:
+            raise ValueError("--design-only needs --export FILE (the file the excitation is written to)")
+    if args.export_columns is not None and args.export_log is None:
+        raise ValueError("--export-columns applies to --export-log FILE")
+    for option in ("export", "export_log"):
+        value = getattr(args, option)
+        if value is None:
+            continue
+        path = Path(value)
+        name = "--" + option.replace("_", "-")
+        if path.exists():
+            raise ValueError(f"{name}: {value!r} exists; choose a new file (an existing file is never overwritten)")
+        if not path.resolve().parent.is_dir():
+            raise ValueError(f"{name}: folder {str(path.resolve().parent)!r} of {value!r} does not exist")
+        if not path.name.lower().endswith((".csv", ".csv.gz", ".parquet", ".pq")):
+            raise ValueError(f"{name}: {value!r} must end in .csv, .csv.gz or .parquet")
+
+
+def _save_method(args: argparse.Namespace, methods: Sequence[str]) -> str:
+    default = next((m for m in ("phi_lag_base", "torque_base") if m in methods), methods[0])
+    save_method = args.save_method or default
     if save_method not in methods:
         raise ValueError(f"--save-method {save_method!r} is not among the methods run: {' '.join(methods)}")
+    return save_method
+
+
+def _simulation_settings(args: argparse.Namespace) -> tuple[ArmParams | None, dict[str, Any], str]:
+    """The true arm, the env keywords and the arm label of the simulated experiment."""
     env_kwargs: dict[str, Any] = {}
     arm: ArmParams | None = None
     scenario_name = "default"
@@ -256,10 +427,7 @@ def run(args: argparse.Namespace) -> int:
             if k in sc.env:
                 env_kwargs[k] = sc.env[k]
     if args.arm is not None:
-        try:
-            arm = load_arm_file(args.arm)
-        except ValueError as exc:
-            raise ValueError(f"--arm: {exc}") from None
+        arm = _arm_file(args.arm)
         scenario_name = Path(args.arm).stem
     if args.noisy:
         env_kwargs.update(PAPER_NOISY_SENSORS)
@@ -267,12 +435,95 @@ def run(args: argparse.Namespace) -> int:
         v = getattr(args, k)
         if v is not None:
             env_kwargs[k] = v
-    ctrl_kwargs: dict[str, Any] = {"order": args.order}
-    if args.pole is not None:
-        ctrl_kwargs["a"] = args.pole
+    return arm, env_kwargs, scenario_name
+
+
+def _arm_file(path: str) -> ArmParams:
+    try:
+        return load_arm_file(path)
+    except ValueError as exc:
+        raise ValueError(f"--arm: {exc}") from None
+
+
+def _design(args: argparse.Namespace, arm: ArmParams) -> Any:
+    return design_excitation(
+        kind=args.excitation,
+        harmonics=args.harmonics,
+        omega_f=args.omega_f,
+        nominal=arm,
+        limits=ExcitationLimits(current_fraction=args.current_fraction),
+        optimize_coefficients=not args.no_optimize,
+        seed=args.seed,
+        duration=args.duration,
+    )
+
+
+def _run_design_only(args: argparse.Namespace) -> int:
+    """``--design-only --export FILE``: design the excitation for the arm of ``--arm``/``--scenario`` and write it."""
+    arm, _, _ = _simulation_settings(args)
+    design = _design(args, arm if arm is not None else ArmParams())
+    rate = args.export_rate if args.export_rate is not None else 1000.0
+    path = write_excitation(args.export, design, args.duration, rate, args.export_digits)
+    print(design.summary())
+    print(
+        f"wrote {path}: {args.duration:g} s at {rate:g} Hz (reference q_d, qd_d, qdd_d, feed-forward tau_ff [N m] and "
+        "i_ff [A]; the limits in its metadata). Run it on your arm, log t, q1, q2, tau1, tau2 (or i1, i2) and "
+        f"identify with: rfac-bench identify --data LOG --arm ARM.toml"
+    )
+    return 0
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run ``rfac-bench identify``: returns the exit code (0 on success; bad usage raises ValueError)."""
+    from ..runs import RunFolderError, claim_output_dir, lock_output_dir
+
+    # with --json - the JSON owns standard output; the human-readable report goes to standard error
+    human: TextIO = sys.stderr if args.json == "-" else sys.stdout
+    _check_args(args)
+    if args.design_only:
+        return _run_design_only(args)
     lowpass = LowPass(None if args.cutoff == 0 else args.cutoff, causal=args.causal)
     x_thr = None if args.x_threshold == 0 else args.x_threshold
-    arm_used = arm if arm is not None else ArmParams()
+    # a recorded log (and a validation log) is read, converted and checked before anything else
+    log = read_log(args.data) if args.data is not None else None
+    validation = read_log(args.validate) if args.validate is not None else None
+    prepared = None
+    validation_data = None
+    if log is not None:
+        methods = _methods_from(args.methods, log_methods(log))
+        arm = _arm_file(args.arm) if args.arm is not None else None
+        scenario_name = Path(args.data).stem
+        env_kwargs: dict[str, Any] = {}
+        prepared = prepare_log(
+            log,
+            arm=arm,
+            methods=methods,
+            lowpass=lowpass,
+            transient=args.transient,
+            x_threshold=x_thr,
+            exclude_saturated=args.exclude_saturated,
+            hold_s=args.hold,
+            decimate=args.decimate,
+            validate=validation,
+        )
+        if args.arm is not None:
+            prepared.reference = f"--arm {args.arm}"
+    else:
+        methods = _methods_from(args.methods)
+        arm, env_kwargs, scenario_name = _simulation_settings(args)
+        if args.export_log is not None:
+            dt = float(env_kwargs.get("dt", 0.001))
+            if args.export_rate is not None:
+                ratio = 1.0 / (args.export_rate * dt)
+                if abs(ratio - round(ratio)) > 1e-9 * ratio or round(ratio) < 1:
+                    raise ValueError(
+                        f"--export-rate {args.export_rate:g} Hz must divide the simulation's {1 / dt:g} Hz by an integer"
+                    )
+        if validation is not None:
+            validation_data = validation.to_experiment(arm if arm is not None else validation.arm)
+            lowpass.sos(validation.dt)
+            _require_samples(validation, args.transient, lowpass)
+    save_method = _save_method(args, methods)
     if args.json not in (None, "-"):
         parent = Path(args.json).resolve().parent
         if not parent.is_dir():
@@ -287,28 +538,20 @@ def run(args: argparse.Namespace) -> int:
                 "resume (a run is one simulation): choose a new --out folder"
             ) from None
         raise exc
-    with lock_output_dir(out):
-        # the excitation is designed on the simulated arm itself (limits and scaling need only rough values)
-        result = run_identification(
-            arm=arm_used,
-            excitation=args.excitation,
-            optimize_excitation=not args.no_optimize,
-            harmonics=args.harmonics,
-            omega_f=args.omega_f,
-            duration=args.duration,
-            transient=args.transient,
-            controller="rfac",
-            controller_kwargs=ctrl_kwargs,
-            methods=methods,
-            lowpass=lowpass,
-            x_threshold=x_thr,
-            exclude_saturated=args.exclude_saturated,
-            env_kwargs=env_kwargs,
-            nominal=None,
-            limits=ExcitationLimits(current_fraction=args.current_fraction),
-            seed=args.seed,
-        )
-        result.settings["scenario"] = scenario_name
+    exported: list[str] = []
+    with lock_output_dir(out), warnings.catch_warnings():
+        # the report lists every warning (WARNING: lines); Python's own display would repeat them
+        warnings.simplefilter("ignore", IdentificationWarning)
+        warnings.simplefilter("ignore", LogWarning)
+        if prepared is not None:
+            result = prepared.identify()
+        else:
+            result = _simulate(args, arm, env_kwargs, methods, lowpass, x_thr)
+            result.settings["scenario"] = scenario_name
+            if validation is not None and validation_data is not None:
+                cross_validate(result, validation_data, lowpass, args.transient, label=validation.path)
+                result.warnings.extend(validation.warnings)
+            exported = _exports(args, result)
         result.settings["cli_args"] = {k: v for k, v in vars(args).items() if not k.startswith("_") and k != "command"}
         # the parameter files and the table first, the result JSON last: its presence marks a finished run
         for m in methods:
@@ -322,6 +565,8 @@ def run(args: argparse.Namespace) -> int:
         f"and one parameter file per method in {out / 'params'}",
         file=human,
     )
+    for line in exported:
+        print(line, file=human)
     print(f"use it: policies.make('ctc', env, model='{out / 'identified.json'}')", file=human)
     if args.json is not None:
         if args.json == "-":
@@ -330,3 +575,51 @@ def run(args: argparse.Namespace) -> int:
         else:
             result.to_json(args.json)
     return 0
+
+
+def _simulate(
+    args: argparse.Namespace,
+    arm: ArmParams | None,
+    env_kwargs: dict[str, Any],
+    methods: list[str],
+    lowpass: LowPass,
+    x_thr: float | None,
+) -> IdentificationResult:
+    """The simulated experiment of :func:`run_identification` with the command line's settings."""
+    ctrl_kwargs: dict[str, Any] = {"order": args.order}
+    if args.pole is not None:
+        ctrl_kwargs["a"] = args.pole
+    # the excitation is designed on the simulated arm itself (limits and scaling need only rough values)
+    return run_identification(
+        arm=arm if arm is not None else ArmParams(),
+        excitation=args.excitation,
+        optimize_excitation=not args.no_optimize,
+        harmonics=args.harmonics,
+        omega_f=args.omega_f,
+        duration=args.duration,
+        transient=args.transient,
+        controller="rfac",
+        controller_kwargs=ctrl_kwargs,
+        methods=methods,
+        lowpass=lowpass,
+        x_threshold=x_thr,
+        exclude_saturated=args.exclude_saturated,
+        env_kwargs=env_kwargs,
+        nominal=None,
+        limits=ExcitationLimits(current_fraction=args.current_fraction),
+        seed=args.seed,
+        decimate=args.decimate,
+    )
+
+
+def _exports(args: argparse.Namespace, result: IdentificationResult) -> list[str]:
+    """``--export-log`` and ``--export`` of a simulated run; returns one line per file written."""
+    lines = []
+    if args.export_log is not None:
+        path = result.write_log(args.export_log, args.export_rate, args.export_columns, args.export_digits)
+        lines.append(f"wrote the experiment as a log: {path} (read it back with --data {path})")
+    if args.export is not None:
+        rate = args.export_rate if args.export_rate is not None else 1000.0
+        path = write_excitation(args.export, result.design, args.duration, rate, args.export_digits)
+        lines.append(f"wrote the excitation: {path}")
+    return lines

@@ -32,9 +32,11 @@ class ExperimentData:
     Attributes:
         dt: control step [s].
         q, qd: measured joint angles [rad] and velocities [rad/s] from the observations, ``(K+1, 2)``.
-        q_d, qd_d, qdd_d: the reference [rad, rad/s, rad/s^2], ``(K+1, 2)``.
+        q_d, qd_d, qdd_d: the reference [rad, rad/s, rad/s^2], ``(K+1, 2)``; all NaN when it is not known (a log
+            without the reference columns, :mod:`eval.identification.logs`).
         tau: applied joint torque [N m] during step k (``info["tau"]``), ``(K, 2)``.
-        phi_hat: the controller's estimate of ``phi = tau - qdd`` [N m] used in step k, ``(K, 2)``.
+        phi_hat: the controller's estimate of ``phi = tau - qdd`` [N m] used in step k, ``(K, 2)``; all NaN for a
+            law without one (or a log without it).
         saturated: per-joint current saturation during step k, ``(K, 2)`` bool.
         phi_true: the environment's true phi [N m] of step k (diagnostics only; never used to estimate).
         q_true, qd_true: the true state (diagnostics only), ``(K+1, 2)``.
@@ -76,6 +78,16 @@ class ExperimentData:
         self.saturated = np.asarray(self.saturated, dtype=bool).reshape(K, 2)
         if not (isinstance(self.dt, (int, float)) and math.isfinite(self.dt) and self.dt > 0):
             raise ValueError(f"dt must be a positive time step [s], got {self.dt!r}")
+
+    @property
+    def has_phi_hat(self) -> bool:
+        """Whether the controller's ``phi_hat`` is known (finite) on every step."""
+        return bool(np.all(np.isfinite(self.phi_hat)))
+
+    @property
+    def has_reference(self) -> bool:
+        """Whether the reference ``q_d, qd_d, qdd_d`` is known (finite) on every sample (the instruments of IV)."""
+        return bool(all(np.all(np.isfinite(v)) for v in (self.q_d, self.qd_d, self.qdd_d)))
 
     @property
     def steps(self) -> int:

@@ -11,6 +11,10 @@ the 12 coefficients (kg m^2 for the inertial ones, N m s/rad for the viscous one
 * :func:`base_ls`: least squares on the 5 physically minimal base parameters, both rows stacked, with
   Gautier-Khalil per-joint weighting;
 * :func:`instrumental_ls`: instrumental variables (the reference trajectory's regressor as instruments);
+* :func:`consistent_ls`: the base form under the physical-consistency constraints (mass matrix positive
+  semi-definite for every elbow angle, friction >= 0), in the spirit of Wensing, Kim and Slotine 2017;
+* :func:`physical_consistency`: whether a set of coefficients is physically consistent (positive-definite
+  mass matrix over a joint range, non-negative friction);
 * :func:`estimate`: dispatch by name (:data:`ESTIMATORS`); :func:`relative_error`: signed relative errors.
 
 Rank-deficient (insufficiently excited) problems raise ``ValueError`` naming the unexcited columns.
@@ -37,6 +41,8 @@ __all__ = [
     "total_ls",
     "base_ls",
     "instrumental_ls",
+    "consistent_ls",
+    "physical_consistency",
     "estimate",
     "relative_error",
 ]
@@ -47,7 +53,7 @@ __all__ = [
 VISCOUS: tuple[str, ...] = ("f11", "f22")
 INERTIAL: tuple[str, ...] = tuple(n for n in COEFFICIENTS if n not in VISCOUS)
 #: Estimator names accepted by :func:`estimate`.
-ESTIMATORS: tuple[str, ...] = ("ls", "wls", "tls", "base", "iv")
+ESTIMATORS: tuple[str, ...] = ("ls", "wls", "tls", "base", "iv", "phys")
 
 
 def _check_stack(Y: ArrayLike, B: ArrayLike) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
@@ -234,6 +240,26 @@ def total_ls(
     return p
 
 
+def _base_problem(
+    Y: NDArray[np.float64], B: NDArray[np.float64], weighting: bool
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """The stacked (and, with ``weighting``, per-joint weighted) base-parameter problem ``A beta ~ b`` of
+    :func:`base_ls` and its least-squares solution ``beta`` (5,)."""
+    W = Y @ ArmModel.base_to_coefficients_matrix()  # (N, 2, 5)
+    A = W.reshape(-1, 5)
+    b = B.reshape(-1)
+    _check_rank(A, list(BASE_PARAMETERS), -1)
+    beta = _lstsq_scaled(A, b)
+    if weighting:
+        r = B - np.einsum("nij,j->ni", W, beta)
+        sigma = np.sqrt(np.mean(r**2, axis=0))
+        sigma = np.where(sigma > 0, sigma, 1.0)
+        A = (W / sigma[None, :, None]).reshape(-1, 5)
+        b = (B / sigma[None, :]).reshape(-1)
+        beta = _lstsq_scaled(A, b)
+    return A, b, beta
+
+
 def base_ls(
     Y: ArrayLike, B: ArrayLike, weighting: bool = True, return_base: bool = False
 ) -> NDArray[np.float64] | tuple[NDArray[np.float64], NDArray[np.float64]]:
@@ -249,22 +275,147 @@ def base_ls(
         ``rfac_gym.BASE_PARAMETERS`` when ``return_base=True``.
     """
     Y, B = _check_stack(Y, B)
-    P = ArmModel.base_to_coefficients_matrix()
-    W = Y @ P  # (N, 2, 5)
-    A = W.reshape(-1, 5)
-    b = B.reshape(-1)
-    names = list(BASE_PARAMETERS)
-    _check_rank(A, names, -1)
-    beta = _lstsq_scaled(A, b)
-    if weighting:
-        r = B - np.einsum("nij,j->ni", W, beta)
-        sigma = np.sqrt(np.mean(r**2, axis=0))
-        sigma = np.where(sigma > 0, sigma, 1.0)
-        A = (W / sigma[None, :, None]).reshape(-1, 5)
-        b = (B / sigma[None, :]).reshape(-1)
-        beta = _lstsq_scaled(A, b)
-    p = P @ beta
+    _, _, beta = _base_problem(Y, B, weighting)
+    p = ArmModel.base_to_coefficients_matrix() @ beta
     return (p, beta) if return_base else p
+
+
+#: The constrained fit keeps ``J`` this far inside the cone: its Cholesky diagonal is at least ``_MARGIN`` times the
+#: square root of the inertia scale, so the mass matrix is strictly positive definite (relative margin 1e-8).
+_MARGIN = 1e-4
+
+
+def _base_is_consistent(beta: NDArray[np.float64]) -> bool:
+    """``J = [[b_m11 - b_I2, b_h], [b_h, b_I2]]`` positive definite and ``b_f1, b_f2 >= 0``."""
+    m11, i2, h, f1, f2 = (float(v) for v in beta)
+    return i2 > 0 and m11 - i2 > 0 and (m11 - i2) * i2 - h * h > 0 and f1 >= 0 and f2 >= 0
+
+
+def consistent_ls(Y: ArrayLike, B: ArrayLike, weighting: bool = True) -> NDArray[np.float64]:
+    """Base-parameter least squares (:func:`base_ls`, same weighting) under the physical-consistency constraints.
+
+    For this mechanism the mass matrix is ``M(q2) = [[b_m11 + 2 b_h c2, b_I2 + b_h c2], [b_I2 + b_h c2, b_I2]]``
+    (paper Section V with the base parameters of ``rfac_gym.BASE_PARAMETERS``), whose determinant is
+    ``b_I2 (b_m11 - b_I2) - b_h^2 c2^2``. It is positive semi-definite for *every* elbow angle exactly when
+    ``J = [[b_m11 - b_I2, b_h], [b_h, b_I2]]`` is (``b_m11 - b_I2 = I1j + m2 l1^2`` and ``b_I2 = I2j`` of a real
+    arm, so ``J >= 0`` also says that the link inertias are those of a real mass distribution: the planar case of
+    the linear matrix inequalities of Wensing, Kim and Slotine, "Linear matrix inequalities for physically
+    consistent inertial parameter identification", IEEE RA-L 3(1), 2017), and viscous friction must be >= 0.
+
+    The problem ``min |A beta - b|^2`` subject to ``J(beta) >= 0``, ``b_f1, b_f2 >= 0`` is convex. When the
+    unconstrained :func:`base_ls` solution satisfies the constraints it is returned unchanged; otherwise ``J`` is
+    parametrised by its Cholesky factor ``J = L L^T`` (``L11, L22`` at least 1e-4 times the square root of the
+    inertia scale, so that ``M`` stays strictly positive definite) and the friction by bounds, and the
+    bounded nonlinear least squares (``scipy.optimize.least_squares``, trust-region reflective) starts from the
+    unconstrained solution projected onto the constraints.
+
+    Returns:
+        the 12 coefficients (kg m^2, N m s/rad), physically consistent by construction.
+    """
+    from scipy import optimize
+
+    Y, B = _check_stack(Y, B)
+    A, b, beta0 = _base_problem(Y, B, weighting)
+    P = ArmModel.base_to_coefficients_matrix()
+    if _base_is_consistent(beta0):
+        return P @ beta0
+    norms = np.linalg.norm(A, axis=0)
+    As = A / norms  # column-scaled: beta_s = beta * norms
+
+    def beta_of(x: NDArray[np.float64]) -> NDArray[np.float64]:
+        l11, l21, l22, f1, f2 = x
+        return np.array([l11 * l11 + l21 * l21 + l22 * l22, l21 * l21 + l22 * l22, l11 * l21, f1, f2])
+
+    def dbeta(x: NDArray[np.float64]) -> NDArray[np.float64]:
+        l11, l21, l22, _, _ = x
+        D = np.zeros((5, 5))
+        D[0, :3] = (2 * l11, 2 * l21, 2 * l22)
+        D[1, 1:3] = (2 * l21, 2 * l22)
+        D[2, :2] = (l21, l11)
+        D[3, 3] = D[4, 4] = 1.0
+        return D
+
+    # start: J of the unconstrained solution with its negative eigenvalues clipped, friction clipped at 0
+    m11, i2, h, f1, f2 = beta0
+    scale = max(abs(m11), abs(i2), 1e-12)
+    low = _MARGIN * math.sqrt(scale)
+    w, V = np.linalg.eigh(np.array([[m11 - i2, h], [h, i2]]))
+    J0 = (V * np.maximum(w, 1e-4 * scale)) @ V.T
+    l11 = math.sqrt(J0[0, 0])
+    l21 = J0[0, 1] / l11
+    l22 = math.sqrt(max(J0[1, 1] - l21 * l21, 0.0))
+    x0 = np.array([max(l11, 2 * low), l21, max(l22, 2 * low), max(f1, 0.0), max(f2, 0.0)])
+    res = optimize.least_squares(
+        lambda x: As @ (beta_of(x) * norms) - b,
+        x0,
+        jac=lambda x: As @ (norms[:, None] * dbeta(x)),
+        bounds=([low, -np.inf, low, 0.0, 0.0], [np.inf] * 5),
+        method="trf",
+        x_scale="jac",
+        ftol=1e-14,
+        xtol=1e-14,
+        gtol=1e-14,
+        max_nfev=2000,
+    )
+    return P @ beta_of(res.x)
+
+
+def physical_consistency(
+    coefficients: ArrayLike, q2_range: tuple[float, float] = (-math.pi, math.pi), n_grid: int = 721
+) -> dict[str, object]:
+    """Whether 12 lumped coefficients describe a physically possible arm (paper Section V's ``M`` and ``F``).
+
+    Checks (Wensing, Kim and Slotine 2017 give the general conditions; for this planar model they reduce to these):
+
+    * the mass matrix ``M(q2)`` is positive definite for every elbow angle ``q2`` in ``q2_range`` [rad]: the
+      smallest eigenvalue of its symmetric part ``(M + M^T) / 2`` (the kinetic energy ``qd^T M qd / 2`` must be
+      positive; per-row estimates need not give ``m12 = m21``) on a grid of ``n_grid`` angles plus ``q2 = 0``
+      and ``+-pi`` where they lie in the range;
+    * viscous friction ``f11, f22 >= 0``.
+
+    Returns:
+        ``{"consistent": bool, "mass_matrix_positive_definite": bool, "min_eigenvalue": float [kg m^2],
+        "at_q2": float [rad], "q2_range": [lo, hi], "friction_nonnegative": bool, "f11": float, "f22": float,
+        "symmetric": bool (m12 = m21 to 1e-6 relative), "problems": [sentences]}``.
+    """
+    p = np.asarray(coefficients, dtype=np.float64).reshape(-1)
+    if p.shape != (12,) or not np.all(np.isfinite(p)):
+        raise ValueError(f"coefficients must be 12 finite numbers, got {coefficients!r}")
+    lo, hi = (float(v) for v in q2_range)
+    if not (math.isfinite(lo) and math.isfinite(hi) and lo <= hi):
+        raise ValueError(f"q2_range must be (lo, hi) with finite lo <= hi [rad], got {q2_range!r}")
+    m11, m11p, m12, m12p, _, _, f11, m21, m21p, m22, _, f22 = p
+    extra = [v for v in (0.0, math.pi, -math.pi) if lo <= v <= hi]
+    q2 = np.concatenate([np.linspace(lo, hi, n_grid), extra])
+    c = np.cos(q2)
+    s11 = m11 + m11p * c
+    s12 = 0.5 * (m12 + m21 + (m12p + m21p) * c)
+    eig = 0.5 * (s11 + m22) - np.sqrt((0.5 * (s11 - m22)) ** 2 + s12**2)
+    k = int(np.argmin(eig))
+    pd = bool(eig[k] > 0)
+    fric = bool(f11 >= 0 and f22 >= 0)
+    problems = []
+    if not pd:
+        bad = q2[eig <= 0]
+        problems.append(
+            f"the mass matrix is not positive definite for q2 in [{bad.min():.3g}, {bad.max():.3g}] rad (smallest "
+            f"eigenvalue {eig[k]:.3g} kg m^2 at q2 = {q2[k]:.3g} rad)"
+        )
+    for name, v in (("f11", f11), ("f22", f22)):
+        if v < 0:
+            problems.append(f"viscous friction {name} = {v:.3g} N m s/rad < 0")
+    return {
+        "consistent": pd and fric,
+        "mass_matrix_positive_definite": pd,
+        "min_eigenvalue": float(eig[k]),
+        "at_q2": float(q2[k]),
+        "q2_range": [lo, hi],
+        "friction_nonnegative": fric,
+        "f11": float(f11),
+        "f22": float(f22),
+        "symmetric": bool(abs(m12 - m21) <= 1e-6 * max(abs(m12), abs(m21), 1e-300)),
+        "problems": problems,
+    }
 
 
 def instrumental_ls(Y: ArrayLike, B: ArrayLike, Z: ArrayLike) -> NDArray[np.float64]:
@@ -305,8 +456,8 @@ def estimate(
     instruments: ArrayLike | None = None,
 ) -> NDArray[np.float64]:
     """Dispatch to an estimator by name: ``"ls"`` (:func:`per_row_ls`), ``"wls"`` (:func:`weighted_ls`),
-    ``"tls"`` (:func:`total_ls`), ``"base"`` (:func:`base_ls`) or ``"iv"`` (:func:`instrumental_ls`, needs
-    ``instruments``). Returns the 12 coefficients."""
+    ``"tls"`` (:func:`total_ls`), ``"base"`` (:func:`base_ls`), ``"iv"`` (:func:`instrumental_ls`, needs
+    ``instruments``) or ``"phys"`` (:func:`consistent_ls`). Returns the 12 coefficients."""
     if estimator == "ls":
         return per_row_ls(Y, B)
     if estimator == "wls":
@@ -319,6 +470,8 @@ def estimate(
         if instruments is None:
             raise ValueError("estimator 'iv' needs instruments (the reference regressor, see build_regression)")
         return instrumental_ls(Y, B, instruments)
+    if estimator == "phys":
+        return consistent_ls(Y, B)
     raise ValueError(f"unknown estimator {estimator!r}; valid: {list(ESTIMATORS)}")
 
 

@@ -10,6 +10,9 @@
   identification (:mod:`eval.identification.online`) on exactly identify's samples.
 * :func:`run_identification`: excitation design (eq. 24), experiment, and :func:`identify
   <eval.identification.report.identify>` with every method (eq. 25, Table I).
+* :func:`identify_log`: the same estimators, report and checks on a recorded log
+  (:mod:`eval.identification.logs`: a real arm, another simulator, or ``--export-log``), with
+  :func:`log_methods` its default methods; optionally cross-validated on a second log.
 
 Angles rad, velocities rad/s, torques N m, time s, ``omega_f`` rad/s.
 """
@@ -21,6 +24,7 @@ import json
 import math
 import os
 from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -31,10 +35,31 @@ from rfac_gym.model import ArmParams
 
 from .data import ExperimentData
 from .excitation import KINDS, ExcitationDesign, ExcitationLimits, design_excitation
-from .report import DEFAULT_METHODS, METHODS, IdentificationResult, identify, parse_method
+from .logs import Log, read_log
+from .report import (
+    DEFAULT_METHODS,
+    METHODS,
+    MIN_SAMPLES_PER_UNKNOWN,
+    Q2_RANGE,
+    IdentificationResult,
+    cross_validate,
+    identify,
+    parse_method,
+)
 from .signals import DiscreteFilter, LowPass, estimator_lag_filter
 
-__all__ = ["collect_data", "lag_filter_for", "load_arm_file", "run_identification", "identify_scenario"]
+__all__ = [
+    "collect_data",
+    "lag_filter_for",
+    "load_arm_file",
+    "run_identification",
+    "identify_scenario",
+    "identify_log",
+    "prepare_log",
+    "PreparedLog",
+    "log_methods",
+    "estimator_lag_coefficients",
+]
 
 #: A design may exceed its limits by this much on the run's own samples (it is fitted to 0.999 on a grid at most
 #: 1 ms apart; another grid sees a slightly different peak).
@@ -109,6 +134,13 @@ def lag_filter_for(controller: Any, dt: float, env: int = 0) -> DiscreteFilter |
     per-env poles, shape (n, m), row ``env``) and discretises ``H(s) = 1 - s^m / A(s)`` (:func:`estimator_lag_filter`) with forward Euler, the
     discretisation of a sampled integrator chain. Returns None for a controller without such a law.
     """
+    coeffs = estimator_lag_coefficients(controller, env)
+    return None if coeffs is None else estimator_lag_filter(coeffs, dt, "euler")
+
+
+def estimator_lag_coefficients(controller: Any, env: int = 0) -> list[float] | None:
+    """The update law's ``a_0..a_{m-1}`` (eq. 21-22) of a controller (or a hybrid agent's ``base``) that declares
+    ``"estimator_lag"``, or None: what a log's ``estimator_lag`` metadata holds."""
     for obj in (controller, getattr(controller, "base", None)):
         if obj is None or "estimator_lag" not in getattr(obj, "identification", ()):
             continue
@@ -116,7 +148,7 @@ def lag_filter_for(controller: Any, dt: float, env: int = 0) -> DiscreteFilter |
         if coeffs is not None:
             c = np.asarray(coeffs, dtype=np.float64)
             c = c[env] if c.ndim == 2 else c.reshape(-1)
-            return estimator_lag_filter(c.tolist(), dt, "euler")
+            return [float(v) for v in c]
     return None
 
 
@@ -268,6 +300,7 @@ def run_identification(
     limits: ExcitationLimits | Mapping[str, Any] | None = None,
     seed: int = 0,
     design: ExcitationDesign | None = None,
+    decimate: int = 1,
 ) -> IdentificationResult:
     """The paper's identification procedure end to end (Section IV).
 
@@ -292,6 +325,7 @@ def run_identification(
         limits: :class:`~eval.identification.excitation.ExcitationLimits` (or a dict of its fields).
         design: an existing :class:`~eval.identification.excitation.ExcitationDesign` to use instead of designing
             one (its limits must hold over ``duration``).
+        decimate: keep every ``decimate``-th step after the parallel filter (:func:`build_regression`).
 
     Returns:
         :class:`IdentificationResult` with ``.data`` (the :class:`ExperimentData`) and ``.design`` attached.
@@ -349,6 +383,7 @@ def run_identification(
         )
     lp = lowpass if lowpass is not None else LowPass()
     lp.sos(probe.dt)  # the cut-off must be below the Nyquist frequency of the env's step
+    _check_decimate(decimate, lp, probe.dt)
     dt, n_steps = float(probe.dt), int(probe.n_steps)
     probe.close()
 
@@ -379,7 +414,10 @@ def run_identification(
     data = collect_data(env, ctrl, seed=seed)
     data.meta.update({"controller": controller, "controller_kwargs": ctrl_kwargs, "duration_s": duration})
     lag = lag_filter_for(ctrl, env.dt)
-    result = identify(data, true_arm, method_list, lp, lag, transient, x_threshold, bool(exclude_saturated))
+    lag_coeffs = estimator_lag_coefficients(ctrl)
+    result = identify(
+        data, true_arm, method_list, lp, lag, transient, x_threshold, bool(exclude_saturated), int(decimate)
+    )
     result.excitation = {**design.to_dict(), "usage_run": run_usage}
     result.settings.update(
         {
@@ -389,12 +427,269 @@ def run_identification(
             "seed": seed,
             "env": _jsonable({k: v for k, v in kw.items() if not callable(v)}),
             "dt_s": env.dt,
+            "estimator_lag": lag_coeffs,
             "nominal_arm_for_excitation": nominal_arm.to_dict(),
         }
     )
     result.design = design
     env.close()
     return result
+
+
+def _check_decimate(decimate: Any, lp: LowPass, dt: float) -> None:
+    """The decimation rule of :func:`build_regression` (an integer >= 1, rate >= 4 x cut-off), checked up front."""
+    if isinstance(decimate, (bool, np.bool_)) or not isinstance(decimate, (int, np.integer)) or decimate < 1:
+        raise ValueError(f"decimate must be an integer >= 1 (keep every decimate-th step), got {decimate!r}")
+    if decimate > 1 and (lp.cutoff_hz is None or 1.0 / (decimate * dt) < 4.0 * lp.cutoff_hz):
+        most = (
+            "no decimation without a low-pass"
+            if lp.cutoff_hz is None
+            else f"at most {int(1 / (4 * lp.cutoff_hz * dt))}"
+        )
+        raise ValueError(
+            f"decimate={decimate} leaves {1 / (decimate * dt):g} Hz of the {1 / dt:g} Hz data; it must stay at least "
+            f"4 times the parallel filter's cut-off ({lp.describe()}): {most}"
+        )
+
+
+def log_methods(log: Log) -> list[str]:
+    """The default methods for a log: IDIM always (``torque_ls``, ``torque_wls``, ``torque_base``, ``torque_phys``
+    and ``torque_iv`` when the reference is logged: its regressor is the instrument), and the paper's route when
+    ``phi_hat`` is logged (``phi_ls``, ``phi_wls``, ``phi_tls``, ``phi_base``; ``phi_lag_ls``, ``phi_lag_base`` when
+    the metadata give the update law's ``estimator_lag``)."""
+    out = []
+    if log.has("phi_hat"):
+        out += ["phi_ls", "phi_wls", "phi_tls", "phi_base"]
+        if log.estimator_lag is not None:
+            out += ["phi_lag_ls", "phi_lag_base"]
+    out += ["torque_ls", "torque_wls", "torque_base"]
+    if log.has("reference"):
+        out.append("torque_iv")
+    out.append("torque_phys")
+    return out
+
+
+def _log_arg(log: Log | str | os.PathLike[str]) -> Log:
+    return log if isinstance(log, Log) else read_log(log)
+
+
+@dataclass
+class PreparedLog:
+    """An identification from a log with every check done (:func:`prepare_log`): :meth:`identify` runs it.
+
+    Attributes:
+        log, data: the log and its experiment (:meth:`~eval.identification.logs.Log.to_experiment`).
+        arm: the reference arm (None: unknown); reference: where it comes from (for the report), or None.
+        methods, lowpass, transient, x_threshold, exclude_saturated, decimate, q2_range, hold_s: the settings.
+        notes: warnings about the log (the log's own and those of the preparation).
+        validation: ``(log, data)`` of the ``validate`` log, or None.
+    """
+
+    log: Log
+    data: ExperimentData
+    arm: ArmParams | None
+    reference: str | None
+    methods: list[str]
+    lowpass: LowPass
+    transient: float
+    x_threshold: float | None
+    exclude_saturated: bool
+    decimate: int
+    q2_range: tuple[float, float]
+    hold_s: float | None
+    notes: list[str]
+    validation: tuple[Log, ExperimentData] | None = None
+
+    def identify(self) -> IdentificationResult:
+        """Run the estimators (:func:`~eval.identification.report.identify`) and the cross-validation."""
+        log = self.log
+        lag_coeffs = log.estimator_lag
+        lag = estimator_lag_filter(lag_coeffs, log.dt, "euler") if lag_coeffs is not None else None
+        result = identify(
+            self.data,
+            self.arm or ArmParams(),
+            self.methods,
+            self.lowpass,
+            lag,
+            self.transient,
+            self.x_threshold,
+            self.exclude_saturated,
+            self.decimate,
+            self.q2_range,
+        )
+        if self.arm is None:
+            result.true = np.full(12, np.nan)
+            result.arm = None
+        result.warnings[:0] = list(self.notes)
+        info = log.info(self.hold_s)
+        result.settings.update(
+            {
+                "log": info,
+                "reference": self.reference,
+                "scenario": Path(log.path).stem,
+                "controller": log.metadata.get("controller"),
+                "controller_kwargs": {},
+                "dt_s": log.dt,
+                "duration_s": info["duration_s"],
+                "estimator_lag": lag_coeffs,
+            }
+        )
+        if self.validation is not None:
+            second, data2 = self.validation
+            cross_validate(result, data2, self.lowpass, self.transient, label=second.path)
+        return result
+
+
+def prepare_log(
+    log: Log | str | os.PathLike[str],
+    arm: ArmParams | Mapping[str, Any] | str | os.PathLike[str] | None = None,
+    methods: Sequence[str] | str | None = None,
+    lowpass: LowPass | None = None,
+    transient: float = 2.0,
+    x_threshold: float | None = 0.5,
+    exclude_saturated: bool = False,
+    hold_s: float | None = None,
+    decimate: int = 1,
+    validate: Log | str | os.PathLike[str] | None = None,
+    q2_range: tuple[float, float] = Q2_RANGE,
+) -> PreparedLog:
+    """Check everything :func:`identify_log` needs (the log, the methods, the filter, the samples) and convert the
+    log, without estimating: ``prepare_log(...).identify()`` is ``identify_log(...)``. Arguments and errors as
+    :func:`identify_log`."""
+    log = _log_arg(log)
+    true_arm: ArmParams | None
+    try:
+        true_arm = _parse_arm(arm) if arm is not None else log.arm
+    except TypeError as exc:
+        raise ValueError(f"arm: {exc}") from None
+    reference = (
+        (f"--arm {arm}" if isinstance(arm, (str, os.PathLike)) else "the given arm")
+        if arm is not None
+        else ("the log's arm metadata" if log.arm is not None else None)
+    )
+    method_list = _methods_list(methods) if methods is not None else log_methods(log)
+    needs = {
+        "phi": ("phi_hat", "the phi_hat1, phi_hat2 columns"),
+        "phi_lag": ("phi_hat", "the phi_hat1, phi_hat2 columns and the metadata estimator_lag"),
+    }
+    for m in method_list:
+        src, est = parse_method(m)
+        if src in needs and not log.has("phi_hat"):
+            raise ValueError(f"method {m!r} needs {needs[src][1]}; log {log.path!r} has no phi_hat (drop the method)")
+        if src == "phi_lag" and log.estimator_lag is None:
+            raise ValueError(
+                f"method {m!r} needs the controller's update law: metadata 'estimator_lag: [a_0, ...]' (e.g. [80.0] "
+                f"for the paper's rfac); log {log.path!r} has none"
+            )
+        if est == "iv" and not log.has("reference"):
+            raise ValueError(
+                f"method {m!r} uses the reference as instruments: columns q_d1, q_d2, qd_d1, qd_d2, qdd_d1, qdd_d2; "
+                f"log {log.path!r} has none"
+            )
+    transient = _number("transient", transient, strict=False, unit=" s")
+    if x_threshold is not None:
+        x_threshold = _number("x_threshold", x_threshold, unit=" N m (or None: no regime selection)")
+    if lowpass is not None and not isinstance(lowpass, LowPass):
+        raise ValueError(f"lowpass must be a LowPass or None, got {lowpass!r}")
+    lp = lowpass if lowpass is not None else LowPass()
+    dt = log.dt
+    lp.sos(dt)  # below the log's Nyquist frequency
+    _check_decimate(decimate, lp, dt)
+    notes = list(log.warnings)
+    if not log.has("tau") and true_arm is None:
+        notes.append(
+            f"log {log.path!r}: currents converted with the default arm's drive constants n_r k_t = "
+            f"{ArmParams().torque_per_amp.tolist()} N m/A (no --arm and no arm metadata)"
+        )
+    data = log.to_experiment(true_arm, hold_s)
+    _require_samples(log, transient, lp)
+    validation = None
+    if validate is not None:
+        second = _log_arg(validate)
+        lp.sos(second.dt)
+        validation = (second, second.to_experiment(true_arm if true_arm is not None else second.arm, hold_s))
+        _require_samples(second, transient, lp)
+        notes.extend(w for w in second.warnings if w not in notes)
+    return PreparedLog(
+        log,
+        data,
+        true_arm,
+        reference,
+        method_list,
+        lp,
+        transient,
+        x_threshold,
+        bool(exclude_saturated),
+        int(decimate),
+        (float(q2_range[0]), float(q2_range[1])),
+        hold_s,
+        notes,
+        validation,
+    )
+
+
+def identify_log(
+    log: Log | str | os.PathLike[str],
+    arm: ArmParams | Mapping[str, Any] | str | os.PathLike[str] | None = None,
+    methods: Sequence[str] | str | None = None,
+    lowpass: LowPass | None = None,
+    transient: float = 2.0,
+    x_threshold: float | None = 0.5,
+    exclude_saturated: bool = False,
+    hold_s: float | None = None,
+    decimate: int = 1,
+    validate: Log | str | os.PathLike[str] | None = None,
+    q2_range: tuple[float, float] = Q2_RANGE,
+) -> IdentificationResult:
+    """Identify the 12 lumped coefficients from a recorded log (:mod:`eval.identification.logs`).
+
+    The same estimators, report, identifiability and condition numbers as :func:`run_identification` on the log's
+    experiment (:meth:`~eval.identification.logs.Log.to_experiment`): ``identify_log`` of a log written by
+    ``write_log(path, result.data, ...)`` at the experiment's rate reproduces ``result`` (every method, to
+    rounding). Every check (the log's, the methods', the filter's) runs before the first estimate.
+
+    Args:
+        log: a path (CSV, ``.csv.gz``, Parquet) or a :class:`~eval.identification.logs.Log`.
+        arm: the arm the log comes from, as far as it is known (``ArmParams``, dict or TOML/JSON file): its drive
+            constants convert currents (eq. 5) and its coefficients fill the report's ``true`` column. Default:
+            the log's metadata ``arm``; without either, the currents use ``ArmParams()``'s drive constants (with a
+            warning) and the ``true`` column is empty.
+        methods: default :func:`log_methods`. ``phi*`` methods need ``phi_hat`` columns, ``phi_lag*`` the metadata
+            ``estimator_lag``, ``*_iv`` the reference columns.
+        lowpass: the parallel filter (default ``LowPass()``, 20 Hz; the command line's is 10 Hz); transient [s]
+            from the first row; ``x_threshold`` [N m] the paper's regime for the ``phi*`` methods.
+        hold_s: how long [s] each row's torque was applied (default: the metadata's, else the sample period).
+        decimate: keep every ``decimate``-th sample after the parallel filter (Gautier's decimation).
+        validate: a second log (same arm): ``result.validation`` gets every method's torque prediction error on
+            it (:func:`~eval.identification.report.cross_validate`).
+        q2_range: the elbow range [rad] of the physical-consistency check.
+
+    Raises:
+        LogError: a malformed log (the message names the column and the rows), too few samples after the
+            transient.
+        ValueError: a bad argument or a method the log cannot serve.
+    """
+    return prepare_log(
+        log, arm, methods, lowpass, transient, x_threshold, exclude_saturated, hold_s, decimate, validate, q2_range
+    ).identify()
+
+
+def _require_samples(log: Log, transient: float, lp: LowPass) -> None:
+    """Enough rows after the transient and inside the filter's edges: at least ``MIN_SAMPLES_PER_UNKNOWN`` per
+    unknown of joint 1's 7 coefficients (LogError naming the rows otherwise)."""
+    t = log.columns["t"] - log.columns["t"][0]
+    edge = 0 if lp.cutoff_hz is None else int(math.ceil(3.0 / (lp.cutoff_hz * log.dt)))
+    usable = np.flatnonzero(t + 0.5 * log.dt >= transient)
+    usable = usable[(usable < log.rows - 1 - edge) & (usable >= (0 if lp.causal else edge))]
+    need = MIN_SAMPLES_PER_UNKNOWN * 7
+    if usable.size < need:
+        span = log.where(usable) if usable.size else "none"
+        raise log.error(
+            f"only {usable.size} usable samples ({span}) of its {log.where(np.arange(log.rows))} (t = 0 to "
+            f"{t[-1]:.6g} s) after the {transient:g} s transient and the low-pass's {edge} edge samples at each end; "
+            f"identification needs at least {need} ({MIN_SAMPLES_PER_UNKNOWN} per unknown of joint 1's 7 "
+            "coefficients): log longer, or shorten the transient (--transient)"
+        )
 
 
 def identify_scenario(

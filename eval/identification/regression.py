@@ -82,6 +82,7 @@ def build_regression(
     transient: float = 2.0,
     x_threshold: float | None = 0.5,
     exclude_saturated: bool = False,
+    decimate: int = 1,
 ) -> Regression:
     """Assemble ``Y p = B`` from an experiment (paper eq. 25 for ``source="phi"``).
 
@@ -104,10 +105,15 @@ def build_regression(
        ``x_threshold`` [N m] is given, only steps with ``|X_i| <= x_threshold`` on both joints, with
        ``X = phi_hat - tau + qdd`` the measured mismatch ``phi_hat - phi`` (the paper: "take the values of
        phi_hat whenever [X = 0] is true").
+    5. Decimation (``decimate = r > 1``, Gautier's parallel decimation): every r-th step is kept (``k % r == 0``).
+       The parallel low-pass of step 2 is the anti-aliasing filter, so the decimated rate ``1 / (r dt)`` must
+       be at least 4 times its cut-off (the zero-phase 4th-order Butterworth then attenuates everything above
+       the new Nyquist frequency by 48 dB or more). It thins the strongly correlated filtered samples of a fast
+       log (4 kHz) without changing what they say.
 
     Raises:
         ValueError: unknown source, ``phi`` sources without ``phi_hat`` data, ``phi_lag`` without a lag
-            filter, or too few selected samples.
+            filter, a decimation the filter does not allow, or too few selected samples.
     """
     if source not in SOURCES:
         raise ValueError(f"unknown source {source!r}; valid: {list(SOURCES)}")
@@ -123,6 +129,21 @@ def build_regression(
         raise ValueError(f"x_threshold must be a positive torque [N m] or None, got {x_threshold!r}")
     lp = lowpass if lowpass is not None else LowPass()
     dt, K = data.dt, data.steps
+    if isinstance(decimate, bool) or not isinstance(decimate, (int, np.integer)) or decimate < 1:
+        raise ValueError(f"decimate must be an integer >= 1 (keep every decimate-th step), got {decimate!r}")
+    decimate = int(decimate)
+    if decimate > 1:
+        rate = 1.0 / (decimate * dt)
+        if lp.cutoff_hz is None or rate < 4.0 * lp.cutoff_hz:
+            allowed = (
+                "needs a low-pass filter"
+                if lp.cutoff_hz is None
+                else f"allows at most {int(1.0 / (4.0 * lp.cutoff_hz * dt))}"
+            )
+            raise ValueError(
+                f"decimate={decimate} leaves {rate:g} Hz of the {1.0 / dt:g} Hz data, which must be at least 4 times "
+                f"the parallel filter's cut-off ({lp.describe()}) to avoid aliasing: this filter {allowed}"
+            )
     has_phi = bool(np.all(np.isfinite(data.phi_hat)))
     if not has_phi and (source != "torque" or x_threshold is not None):
         raise ValueError(
@@ -136,7 +157,7 @@ def build_regression(
     qF, qdF, qddF, tauF, phF = Fs[:, 0:2], Fs[:, 2:4], Fs[:, 4:6], Fs[:, 6:8], Fs[:, 8:10]
     Y0 = LumpedModel.regressor(qF, qdF, qddF)  # (K, 2, 12)
     Z0 = LumpedModel.regressor(Fs[:, 10:12], Fs[:, 12:14], Fs[:, 14:16])
-    X = phF - tauF + qddF
+    X = phF - tauF + qddF if has_phi else np.full_like(tauF, np.nan)  # no phi_hat: no mismatch to measure
     if source == "torque":
         Y, B, Z = Y0, tauF, Z0
     elif source == "phi":
@@ -162,12 +183,16 @@ def build_regression(
     n_unsaturated = int(mask.sum())
     if x_threshold is not None:
         mask &= np.all(np.abs(X) <= x_threshold, axis=1)
+    n_regime = int(mask.sum())
+    if decimate > 1:
+        mask &= np.arange(K) % decimate == 0
     n = int(mask.sum())
     if n < 24:
+        thinned = f", decimated by {decimate}: {n}" if decimate > 1 else ""
         raise ValueError(
             f"only {n} samples selected for identification (after the transient: {n_after_transient}, "
-            f"unsaturated: {n_unsaturated}, |X| <= {x_threshold} N m: {n}); use a longer experiment, a larger "
-            "x_threshold or a gentler excitation"
+            f"unsaturated: {n_unsaturated}, |X| <= {x_threshold} N m: {n_regime}{thinned}); use a longer experiment, "
+            "a larger x_threshold or a gentler excitation"
         )
     after = t >= transient
     Xs = X[after]
@@ -176,13 +201,14 @@ def build_regression(
         "x_threshold_nm": x_threshold,
         "exclude_saturated": exclude_saturated,
         "filter": lp.describe(),
+        "decimate": decimate,
         "steps": K,
         "after_transient": n_after_transient,
         "unsaturated": n_unsaturated,
         "selected": n,
         "saturated_fraction": data.saturated[after].mean(axis=0).tolist() if after.any() else [0.0, 0.0],
-        "x_rms_nm": np.sqrt(np.mean(Xs**2, axis=0)).tolist() if len(Xs) else [math.nan, math.nan],
-        "x_max_nm": np.max(np.abs(Xs), axis=0).tolist() if len(Xs) else [math.nan, math.nan],
+        "x_rms_nm": np.sqrt(np.mean(Xs**2, axis=0)).tolist() if len(Xs) and has_phi else [math.nan, math.nan],
+        "x_max_nm": np.max(np.abs(Xs), axis=0).tolist() if len(Xs) and has_phi else [math.nan, math.nan],
         "b_rms_nm": np.sqrt(np.mean(B[mask] ** 2, axis=0)).tolist(),
     }
     return Regression(Y[mask], B[mask], Z[mask], source, mask, X, selection)

@@ -11,6 +11,9 @@
   model=FILE)`` (:meth:`IdentificationResult.save_parameters`).
 * :func:`save_parameters` / :func:`load_parameters`: the coefficient file of :mod:`rfac_gym.io` (plain JSON,
   written atomically, never a pickle).
+* Every estimate is checked for physical consistency (:func:`~eval.identification.estimators.physical_consistency`:
+  positive-definite mass matrix over the elbow's joint range, friction >= 0), and :func:`cross_validate` adds the
+  torque prediction error of every method on a second experiment (the usual check of an identified model).
 * ``_report_text`` / ``_report_markdown``: the run header (arm, excitation, filter, sample counts) plus the
   table, as printed and written by ``rfac-bench identify``.
 
@@ -36,7 +39,8 @@ from rfac_gym.io import coefficients_dict, load_coefficients, save_coefficients,
 from rfac_gym.model import BASE_PARAMETERS, COEFFICIENT_FORMULAS, COEFFICIENTS, ArmModel, ArmParams
 
 from .data import ExperimentData
-from .estimators import ESTIMATORS, INERTIAL, ROW_COLUMNS, VISCOUS, estimate, relative_error
+from .estimators import ESTIMATORS, INERTIAL, ROW_COLUMNS, VISCOUS, estimate, physical_consistency, relative_error
+from .excitation import ExcitationLimits
 from .regression import SOURCES, build_regression
 from .signals import DiscreteFilter, LowPass
 
@@ -54,6 +58,7 @@ __all__ = [
     "load_parameters",
     "IdentificationResult",
     "identify",
+    "cross_validate",
 ]
 
 #: The coefficient file lives in :mod:`rfac_gym.io` (one format for ``identify`` and ``policies.make(model=FILE)``).
@@ -87,6 +92,9 @@ MIN_SAMPLES_PER_UNKNOWN: int = 10
 COND_WARN: float = 1e3
 #: Condition number at which the regression counts as rank deficient (the estimators refuse it).
 COND_RANK_DEFICIENT: float = 1e10
+#: The elbow range [rad] over which :func:`identify` checks that the identified mass matrix is positive definite:
+#: the joint range of joint 2 (``ExcitationLimits().q_min[1]``, ``q_max[1]``).
+Q2_RANGE: tuple[float, float] = (ExcitationLimits().q_min[1], ExcitationLimits().q_max[1])
 
 
 def parse_method(method: str) -> tuple[str, str]:
@@ -102,27 +110,34 @@ class IdentificationResult:
     """Table I reproduced: the true coefficients of the simulated arm and every method's estimate.
 
     Attributes:
-        true: ``(12,)`` true coefficients (``ArmModel(arm).coefficients()``), order ``rfac_gym.COEFFICIENTS``.
+        true: ``(12,)`` true coefficients (``ArmModel(arm).coefficients()``), order ``rfac_gym.COEFFICIENTS``;
+            all NaN when no reference arm is known (a log of a real arm identified without ``--arm``).
         estimates: ``{METHOD: (12,)}``.
-        arm: the true ``ArmParams`` of the simulation.
+        arm: the true ``ArmParams`` of the simulation (for a log: the reference arm), or None.
         selection: ``{SOURCE: selection info}`` from :func:`build_regression` (threshold, counts, X stats).
         condition: condition numbers of the regressor actually used (column-normalised, per row).
         settings: every setting of the run (excitation, controller, filter, noise, durations).
         excitation: the excitation design summary (or None when the data came from elsewhere).
         warnings: what :func:`identify` warned about (too few samples, a badly conditioned regression), one
             sentence each (also issued as :class:`IdentificationWarning`).
+        consistency: ``{METHOD: physical_consistency(...)}`` (positive-definite mass matrix over ``q2_range``,
+            friction >= 0).
+        validation: the torque prediction error of every method on a second experiment (:func:`cross_validate`),
+            or None.
         data: the :class:`ExperimentData` (not serialised); design: the
             :class:`~eval.identification.excitation.ExcitationDesign` (not serialised).
     """
 
     true: NDArray[np.float64]
     estimates: dict[str, NDArray[np.float64]]
-    arm: ArmParams
+    arm: ArmParams | None
     selection: dict[str, Any] = field(default_factory=dict)
     condition: dict[str, Any] = field(default_factory=dict)
     settings: dict[str, Any] = field(default_factory=dict)
     excitation: dict[str, Any] | None = None
     warnings: list[str] = field(default_factory=list)
+    consistency: dict[str, dict[str, Any]] = field(default_factory=dict)
+    validation: dict[str, Any] | None = None
     data: ExperimentData | None = field(default=None, repr=False)
     design: Any = field(default=None, repr=False)
 
@@ -136,8 +151,8 @@ class IdentificationResult:
     def max_error(self, method: str, group: str = "inertial") -> float:
         """Largest |relative error| of a method over ``group`` = ``"inertial"``, ``"viscous"`` or ``"all"``."""
         names = {"inertial": INERTIAL, "viscous": VISCOUS, "all": COEFFICIENTS}[group]
-        e = self.relative_error(method)
-        return float(np.nanmax(np.abs([e[COEFFICIENTS.index(n)] for n in names])))
+        e = np.abs([self.relative_error(method)[COEFFICIENTS.index(n)] for n in names])
+        return float(np.nanmax(e)) if np.any(np.isfinite(e)) else math.nan
 
     def coefficients(self, method: str) -> dict[str, float]:
         return coefficients_dict(self.estimates[method])
@@ -156,6 +171,32 @@ class IdentificationResult:
             source="rfac-bench identify",
         )
 
+    def write_log(
+        self,
+        path: str | os.PathLike[str],
+        rate_hz: float | None = None,
+        groups: Sequence[str] | None = None,
+        digits: int = 17,
+    ) -> Path:
+        """Write the experiment as a log (:func:`eval.identification.logs.write_log`, with this result's arm, the
+        update law's ``estimator_lag`` and the controller in the metadata): ``identify_log`` of it at the
+        experiment's rate reproduces this result."""
+        from .logs import write_log
+
+        if self.data is None:
+            raise ValueError("this result holds no experiment data (loaded from JSON?) to write as a log")
+        s = self.settings
+        return write_log(
+            path,
+            self.data,
+            rate_hz=rate_hz,
+            groups=groups,
+            arm=self.arm,
+            estimator_lag=s.get("estimator_lag"),
+            metadata={"controller": f"{s.get('controller')} {json.dumps(s.get('controller_kwargs') or {})}"},
+            digits=digits,
+        )
+
     def to_dict(self) -> dict[str, Any]:
         coeffs: dict[str, Any] = {}
         for i, name in enumerate(COEFFICIENTS):
@@ -169,7 +210,7 @@ class IdentificationResult:
             coeffs[name] = entry
         rel = {m: {n: _json_float(v) for n, v in zip(COEFFICIENTS, self.relative_error(m))} for m in self.estimates}
         worst = {m: {g: self.max_error(m, g) for g in ("inertial", "viscous")} for m in self.estimates}
-        base_true = ArmModel(self.arm).base_parameters()
+        base_true = ArmModel.coefficients_to_base(self.true) if np.all(np.isfinite(self.true)) else np.full(5, np.nan)
         base = {"true": dict(zip(BASE_PARAMETERS, base_true.tolist()))}
         for m, p in self.estimates.items():
             base[m] = dict(zip(BASE_PARAMETERS, ArmModel.coefficients_to_base(p).tolist()))
@@ -183,8 +224,10 @@ class IdentificationResult:
             "condition": self.condition,
             "excitation": self.excitation,
             "warnings": list(self.warnings),
+            "physical_consistency": self.consistency,
+            "validation": self.validation,
             "settings": self.settings,
-            "arm": self.arm.to_dict(),
+            "arm": None if self.arm is None else self.arm.to_dict(),
         }
 
     def to_json(self, path: str | os.PathLike[str] | None = None) -> str:
@@ -199,39 +242,67 @@ class IdentificationResult:
         head = ["Var.", "Paper's equivalent", "This arm", "True"] + self.methods
         lines = ["| " + " | ".join(head) + " |", "|" + "|".join(["---"] * len(head)) + "|"]
         for i, name in enumerate(COEFFICIENTS):
-            row = [f"`{name}`", COEFFICIENT_FORMULAS[name][0], COEFFICIENT_FORMULAS[name][1], f"{self.true[i]:.5g}"]
+            row = [f"`{name}`", COEFFICIENT_FORMULAS[name][0], COEFFICIENT_FORMULAS[name][1], _num(self.true[i], ".5g")]
             for m in self.methods:
-                e = self.relative_error(m)[i]
-                row.append(f"{self.estimates[m][i]:.5g} ({100 * e:+.2f} %)")
+                row.append(f"{self.estimates[m][i]:.5g}{_pct(self.relative_error(m)[i], '+.2f', ' (', ')')}")
             lines.append("| " + " | ".join(row) + " |")
+        for g, fmt in (("inertial", ".2f"), ("viscous", ".1f")):
+            lines.append(
+                f"| **max \\|err\\| {g}** | | | "
+                + "".join(f"| {_pct(self.max_error(m, g), fmt)} " for m in self.methods)
+                + "|"
+            )
         lines.append(
-            "| **max \\|err\\| inertial** | | | "
-            + "".join(f"| {100 * self.max_error(m, 'inertial'):.2f} % " for m in self.methods)
-            + "|"
-        )
-        lines.append(
-            "| **max \\|err\\| viscous** | | | "
-            + "".join(f"| {100 * self.max_error(m, 'viscous'):.1f} % " for m in self.methods)
-            + "|"
+            "| **physically consistent** | | | " + "".join(f"| {self._consistent_word(m)} " for m in self.methods) + "|"
         )
         return "\n".join(lines) + "\n"
+
+    def _consistent_word(self, method: str) -> str:
+        c = self.consistency.get(method)
+        if c is None:
+            return "n/a"
+        if c["consistent"]:
+            return "yes"
+        what = [] if c["mass_matrix_positive_definite"] else ["M not PD"]
+        return "no (" + ", ".join(what + ([] if c["friction_nonnegative"] else ["f < 0"])) + ")"
 
     def summary(self) -> str:
         """Plain-text table for the terminal: estimate and relative error per coefficient and method."""
         cells = {
-            m: [f"{self.estimates[m][i]:.4g} ({100 * self.relative_error(m)[i]:+.2f}%)" for i in range(12)]
+            m: [f"{self.estimates[m][i]:.4g}{_pct(self.relative_error(m)[i], '+.2f', ' (', ')')}" for i in range(12)]
             for m in self.methods
         }
-        w = {m: max(len(m), *(len(c) for c in cells[m])) for m in self.methods}
+        consistent = {m: self._consistent_word(m) for m in self.methods}
+        w = {m: max(len(m), len(consistent[m]), *(len(c) for c in cells[m])) for m in self.methods}
         out = [f"{'coef':16s} {'true':>9s}  " + "  ".join(f"{m:>{w[m]}s}" for m in self.methods)]
         for i, name in enumerate(COEFFICIENTS):
-            out.append(f"{name:16s} {self.true[i]:9.4g}  " + "  ".join(f"{cells[m][i]:>{w[m]}s}" for m in self.methods))
+            out.append(
+                f"{name:16s} {_num(self.true[i], '9.4g')}  "
+                + "  ".join(f"{cells[m][i]:>{w[m]}s}" for m in self.methods)
+            )
         for g, fmt in (("inertial", ".2f"), ("viscous", ".1f")):
             out.append(
                 f"{'max |err| ' + g:16s} {'':9s}  "
-                + "  ".join(f"{format(100 * self.max_error(m, g), fmt) + ' %':>{w[m]}s}" for m in self.methods)
+                + "  ".join(f"{_pct(self.max_error(m, g), fmt):>{w[m]}s}" for m in self.methods)
             )
+        out.append(f"{'consistent':16s} {'':9s}  " + "  ".join(f"{consistent[m]:>{w[m]}s}" for m in self.methods))
         return "\n".join(out)
+
+
+def _num(v: float, fmt: str) -> str:
+    """``v`` formatted, or ``n/a`` (right-aligned to the format's width) when it is not finite."""
+    if math.isfinite(float(v)):
+        return format(float(v), fmt)
+    width = "".join(ch for ch in fmt.split(".")[0] if ch.isdigit())
+    return format("n/a", f">{width}") if width else "n/a"
+
+
+def _pct(v: float, fmt: str, before: str = "", after: str = "") -> str:
+    """``100 v`` as a percentage with ``before``/``after`` around it; ``n/a`` alone (or nothing when ``before`` is
+    given: the cell then shows only the estimate) when ``v`` is not finite."""
+    if not math.isfinite(float(v)):
+        return "" if before else "n/a"
+    return f"{before}{format(100 * float(v), fmt)} %{after}"
 
 
 def _json_float(v: float) -> float | None:
@@ -335,6 +406,8 @@ def identify(
     transient: float = 2.0,
     x_threshold: float | None = 0.5,
     exclude_saturated: bool = False,
+    decimate: int = 1,
+    q2_range: tuple[float, float] = Q2_RANGE,
 ) -> IdentificationResult:
     """Estimate the 12 lumped coefficients from one experiment with several methods.
 
@@ -349,6 +422,9 @@ def identify(
         data: the experiment (:func:`collect_data`).
         arm: the true arm of the simulation (for the "true" column only; None = default arm).
         lag: the estimator's transfer function (needed for ``phi_lag_*``, :func:`lag_filter_for`).
+        decimate: keep every ``decimate``-th step after the parallel filter (:func:`build_regression`, step 5).
+        q2_range: the elbow range [rad] over which each estimate's mass matrix must be positive definite
+            (:func:`~eval.identification.estimators.physical_consistency`; default :data:`Q2_RANGE`).
 
     Before estimating, each regression is checked (:func:`regression_diagnostics`): fewer than
     :data:`MIN_SAMPLES_PER_UNKNOWN` samples per unknown, or a column-normalised condition number above
@@ -356,11 +432,12 @@ def identify(
     line to the report (:attr:`IdentificationResult.warnings`).
 
     Returns:
-        :class:`IdentificationResult`.
+        :class:`IdentificationResult`, with the physical consistency of every estimate.
 
     Raises:
-        ValueError: an unknown method, too few samples, or a rank-deficient regression (the message names the
-            coefficients the data do not determine).
+        ValueError: an unknown method, an ``iv`` method without the reference trajectory (its instruments), too
+            few samples, or a rank-deficient regression (the message names the coefficients the data do not
+            determine).
     """
     arm = arm if isinstance(arm, ArmParams) else ArmParams.from_dict(arm or {})
     methods = list(dict.fromkeys(methods))
@@ -368,11 +445,19 @@ def identify(
         raise ValueError(f"methods must name at least one of {list(METHODS)}")
     parsed = [parse_method(m) for m in methods]
     sources = sorted({s for s, _ in parsed}, key=SOURCES.index)
+    needs_reference = [m for m, (_, est) in zip(methods, parsed) if est == "iv"]
+    if needs_reference and not data.has_reference:
+        raise ValueError(
+            f"method(s) {needs_reference} use the reference trajectory (q_d, qd_d, qdd_d) as instruments, and these "
+            "data have none (a log without the q_d1 ... qdd_d2 columns): drop them or log the reference"
+        )
     lp = lowpass if lowpass is not None else LowPass()
     # the regime |X| <= x_threshold is the paper's requirement on phi_hat; the torque method needs no regime
     # and uses every step after the transient of the same experiment
     regs = {
-        s: build_regression(data, s, lp, lag, transient, None if s == "torque" else x_threshold, exclude_saturated)
+        s: build_regression(
+            data, s, lp, lag, transient, None if s == "torque" else x_threshold, exclude_saturated, decimate
+        )
         for s in sources
     }
     phi_sources = [s for s in sources if s != "torque"]
@@ -414,7 +499,9 @@ def identify(
         "transient_s": transient,
         "x_threshold_nm": x_threshold,
         "exclude_saturated": exclude_saturated,
+        "decimate": decimate,
         "lag_filter": None if lag is None else {"b": list(lag.b), "a": list(lag.a)},
+        "q2_range_rad": [float(q2_range[0]), float(q2_range[1])],
     }
     return IdentificationResult(
         ArmModel(arm).coefficients(),
@@ -424,20 +511,83 @@ def identify(
         condition,
         settings,
         warnings=notes,
+        consistency={m: physical_consistency(estimates[m], q2_range) for m in methods},
         data=data,
     )
+
+
+def cross_validate(
+    result: IdentificationResult,
+    data: ExperimentData,
+    lowpass: LowPass | None = None,
+    transient: float | None = None,
+    label: str = "",
+) -> dict[str, Any]:
+    """The torque prediction error of every method of ``result`` on another experiment ``data`` (cross-validation).
+
+    ``data`` goes through the torque regression of :func:`build_regression` with the same filter (the result's own,
+    unless ``lowpass`` is given) and transient [s] (the result's, unless given), every step after it (no regime
+    selection): ``tau_hat = Y(q, qd, qdd) p`` against the measured torque. Stored as ``result.validation`` and returned:
+    ``{"data": label, "samples": n, "tau_rms_nm": [2], "methods": {METHOD: {"rms_error_nm": [2],
+    "relative_rms_error": [2]}}}`` (the relative error is the RMS error over the RMS torque, per joint).
+    """
+    s = result.settings
+    if lowpass is None:
+        lowpass = LowPass(s.get("cutoff_hz"), causal=bool(s.get("causal", False)))
+    if transient is None:
+        transient = float(s.get("transient_s", 2.0))
+    reg = build_regression(data, "torque", lowpass, None, transient, None, False)
+    tau_rms = np.sqrt(np.mean(reg.B**2, axis=0))
+    methods: dict[str, Any] = {}
+    for m, p in result.estimates.items():
+        err = np.sqrt(np.mean((np.einsum("nij,j->ni", reg.Y, p) - reg.B) ** 2, axis=0))
+        methods[m] = {
+            "rms_error_nm": err.tolist(),
+            "relative_rms_error": (err / np.where(tau_rms > 0, tau_rms, np.nan)).tolist(),
+        }
+    result.validation = {
+        "data": label,
+        "samples": int(reg.B.shape[0]),
+        "transient_s": transient,
+        "filter": lowpass.describe(),
+        "tau_rms_nm": tau_rms.tolist(),
+        "methods": methods,
+    }
+    return result.validation
+
+
+def _log_lines(s: Mapping[str, Any]) -> list[str]:
+    """The header lines of an identification from a recorded log (``settings["log"]``, see
+    :func:`~eval.identification.experiment.identify_log`)."""
+    log = s["log"]
+    decimate = s.get("decimate", 1)
+    lines = [
+        f"log: {log.get('path')} ({log.get('rows')} rows at {log.get('rate_hz', math.nan):.6g} Hz, "
+        f"{log.get('duration_s', math.nan):.4g} s; source: {log.get('source') or 'not given'}); "
+        f"{log.get('signals')}",
+        f"reference coefficients ('true' column): {s.get('reference') or 'none (no arm known)'}; filter: "
+        f"{s.get('filter')}; transient {s.get('transient_s')} s discarded"
+        + (f"; decimated by {decimate}" if decimate and decimate > 1 else ""),
+    ]
+    if log.get("ignored_columns"):
+        lines.append(f"ignored columns: {', '.join(log['ignored_columns'])}")
+    return lines
 
 
 def _report_header(result: IdentificationResult) -> list[str]:
     s = result.settings
     ex = result.excitation or {}
-    lines = [
-        f"arm: {s.get('scenario', 'default')}; controller: {s.get('controller')} {s.get('controller_kwargs')}; "
-        f"dt {s.get('dt_s')} s; env settings: {s.get('env', {})}",
-        f"excitation: {ex.get('kind')} (optimised: {ex.get('optimized')}), condition number "
-        f"{ex.get('condition_number', float('nan')):.4g} ({ex.get('criterion')}, scaling {ex.get('scaling')}), "
-        f"duration {s.get('duration_s')} s; filter: {s.get('filter')}; transient {s.get('transient_s')} s discarded",
-    ]
+    if s.get("log"):
+        lines = _log_lines(s)
+    else:
+        lines = [
+            f"arm: {s.get('scenario', 'default')}; controller: {s.get('controller')} {s.get('controller_kwargs')}; "
+            f"dt {s.get('dt_s')} s; env settings: {s.get('env', {})}",
+            f"excitation: {ex.get('kind')} (optimised: {ex.get('optimized')}), condition number "
+            f"{ex.get('condition_number', float('nan')):.4g} ({ex.get('criterion')}, scaling {ex.get('scaling')}), "
+            f"duration {s.get('duration_s')} s; filter: {s.get('filter')}; transient {s.get('transient_s')} s "
+            "discarded" + (f"; decimated by {s['decimate']}" if s.get("decimate", 1) > 1 else ""),
+        ]
     usage = ex.get("usage_run") or ex.get("usage")
     if usage:
         frac = (ex.get("limits") or {}).get("current_fraction")
@@ -452,13 +602,44 @@ def _report_header(result: IdentificationResult) -> list[str]:
             if sel.get("x_threshold_nm") is not None
             else "no regime selection"
         )
-        lines.append(
-            f"{src} samples: {sel.get('selected')} of {sel.get('steps')} ({regime}); measured |X| RMS "
-            f"{_fmt_pair(sel.get('x_rms_nm'))} N m; right-hand side RMS {_fmt_pair(sel.get('b_rms_nm'))} N m; "
-            f"saturated after the transient {_fmt_pair([100 * v for v in sel.get('saturated_fraction') or []])} %"
+        x_rms = sel.get("x_rms_nm") or []
+        measured = f"measured |X| RMS {_fmt_pair(x_rms)} N m; " if all(_finite(v) for v in x_rms) else ""
+        saturated = (
+            f"; saturated after the transient {_fmt_pair([100 * v for v in sel.get('saturated_fraction') or []])} %"
+            if (s.get("log") or {}).get("saturated", True)
+            else ""
         )
+        lines.append(
+            f"{src} samples: {sel.get('selected')} of {sel.get('steps')} ({regime}); {measured}right-hand side RMS "
+            f"{_fmt_pair(sel.get('b_rms_nm'))} N m{saturated}"
+        )
+    bad = {m: c for m, c in result.consistency.items() if not c["consistent"]}
+    if result.consistency:
+        lo, hi = next(iter(result.consistency.values()))["q2_range"]
+        ok = [m for m in result.consistency if m not in bad]
+        lines.append(
+            f"physically consistent (mass matrix positive definite for q2 in [{lo:.3g}, {hi:.3g}] rad, friction "
+            f">= 0): {', '.join(ok) or 'none'}"
+        )
+        lines.extend(f"  not consistent: {m}: {'; '.join(c['problems'])}" for m, c in bad.items())
+    if result.validation:
+        v = result.validation
+        lines.append(
+            f"cross-validation on {v.get('data') or 'a second experiment'} ({v['samples']} samples, torque RMS "
+            f"{_fmt_pair(v['tau_rms_nm'])} N m): torque prediction error RMS per joint, N m (% of the torque RMS):"
+        )
+        for m, e in v["methods"].items():
+            rel = ", ".join(_pct(x, ".2f") for x in e["relative_rms_error"])
+            lines.append(f"  {m}: {_fmt_pair(e['rms_error_nm'])} ({rel})")
     lines.extend(f"WARNING: {w}" for w in result.warnings)
     return lines
+
+
+def _finite(v: Any) -> bool:
+    try:
+        return math.isfinite(float(v))
+    except (TypeError, ValueError):
+        return False
 
 
 def _fmt_pair(v: Any) -> str:

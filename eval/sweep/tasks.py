@@ -180,21 +180,25 @@ def episode_chunk(payload: Mapping[str, Any]) -> list[dict[str, Any]]:
             wall = ep.wall_s if math.isfinite(getattr(ep, "wall_s", math.nan)) else share
             rows[i] = _row(configs[i], ep.metrics, ep.steps, wall, None)
 
-    if items:
+    def settle(batch: list[tuple[int, Any]]) -> None:
+        # find the bad episode(s) by halving the batch: the good halves still run in lockstep (a law that refuses
+        # a few members, e.g. fat without a period, costs a few failed constructions, not a batch run one by one)
+        t0 = time.perf_counter()
         try:
-            run(items)
+            run(batch)
         except KeyboardInterrupt:
             raise
         except Exception:
-            for one in items:  # find the bad episode(s); the others keep their results
-                t0 = time.perf_counter()
-                try:
-                    run([one])
-                except KeyboardInterrupt:
-                    raise
-                except Exception:
-                    wall = time.perf_counter() - t0
-                    rows[one[0]] = _row(configs[one[0]], None, 0, wall, traceback.format_exc())
+            if len(batch) == 1:
+                rows[batch[0][0]] = _row(
+                    configs[batch[0][0]], None, 0, time.perf_counter() - t0, traceback.format_exc()
+                )
+            else:
+                settle(batch[: len(batch) // 2])
+                settle(batch[len(batch) // 2 :])
+
+    if items:
+        settle(items)
     return [r for r in rows if r is not None]
 
 

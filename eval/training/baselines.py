@@ -17,8 +17,12 @@
    gains (its defaults) and at its tuned gains, the oracle ``ctc`` (the true arm as its model) at ctc's tuned gains,
    and the best tuned law of any kind, chosen on the tuning suite (``tune.json``), never on the test suite.
 3. **The learners** are scored on the same members by each run's own test (``seed-<s>/test.json``, written at the
-   end of training): mean over the members per seed, then the mean over the seeds with a 95 % Student-t interval.
-   The reduction against the tuned base is paired per seed.
+   end of training): mean over the members per seed, then the mean over the seeds (:func:`eval.stats.summarize`:
+   with three seeds their range, too few for an interval). The hybrid is compared with the tuned base **paired on
+   the same members**, seed by seed (:func:`eval.stats.paired`: the geometric-mean ratio of the RMS errors with a
+   95 % bootstrap interval stratified by family, the decision better / worse / not distinguishable); the reduction
+   of the mean RMS error is also given per seed and as the mean over the seeds, without an interval over so few
+   seeds.
 4. **Safety** (:func:`.scoring.safety_check`): on every member of ``test_suite`` and of ``limits_suite``
    (references beyond the current limits), each seed's hybrid against the tuned base: the hybrid's maximum error
    after the transient may exceed the base's by at most ``tolerance`` (10 %). The same agents are also scored with
@@ -303,15 +307,14 @@ def residual_verdict(
     base_chatter = baselines[tuned_label]["current_chatter_a"]["mean"]
     hyb = learner_data["hybrid"]["seeds"]
     reductions = [100.0 * (1.0 - s["ee_rms_mm"] / base_rms) for s in hyb]
-    from ..metrics import mean_interval
-
-    red_mean, red_ci, _ = mean_interval(reductions)
+    red_mean = float(sum(reductions) / len(reductions)) if reductions else math.nan
     chatter = learner_data["hybrid"]["aggregate"]["current_chatter_a"]["mean"]
     target = {
         "reduction_pct": red_mean,
-        "reduction_low": red_ci[0] if red_ci else math.nan,
-        "reduction_high": red_ci[1] if red_ci else math.nan,
+        "reduction_low": math.nan,  # no interval over a few training seeds (eval.stats.MIN_N)
+        "reduction_high": math.nan,
         "per_seed_pct": reductions,
+        "paired": hybrid_pairs(hyb, baseline_rows, tuned_label),
         "required_pct": 30.0,
         "hybrid_chatter_a": chatter,
         "base_chatter_a": base_chatter,
@@ -452,34 +455,79 @@ def _seen(
 
 
 def _over_seeds(per_seed: Sequence[Mapping[str, Any]]) -> dict[str, dict[str, float]]:
-    from ..metrics import mean_interval
+    """Per metric, :class:`eval.stats.Summary` fields over the seeds' means (no interval below
+    :data:`eval.stats.MIN_N` seeds: the range instead)."""
+    from ..stats import summarize
 
     agg = {}
     for m, _ in (*_COLUMNS, ("wall_s", "")):
         vals = [float(s[m]) if _finite(s.get(m)) else math.nan for s in per_seed]
-        mean, ci, _ = mean_interval(vals)
-        agg[m] = {"mean": mean, "low": ci[0] if ci else math.nan, "high": ci[1] if ci else math.nan}
+        agg[m] = summarize(vals).to_dict()
     return agg
 
 
-def _cell(v: Mapping[str, Any] | None, fmt: str = "{:.4g}") -> str:
+def hybrid_pairs(
+    hybrids: Sequence[Mapping[str, Any]], baseline_rows: Sequence[Mapping[str, Any]], base_label: str
+) -> list[dict[str, Any]]:
+    """Each seed's hybrid against the tuned base on the same test members (:func:`eval.stats.paired` on the RMS
+    error, strata = families): one :class:`eval.stats.Paired` dict per seed, with ``seed``."""
+    from ..stats import paired
+
+    base = {str(r["member"]): r for r in baseline_rows if r.get("policy") == base_label}
+    out = []
+    for s in hybrids:
+        mine = {str(r["member"]): r for r in s.get("rows", [])}
+        names = [m for m in base if m in mine]
+        p = paired(
+            [_num(mine[m].get("ee_rms_mm")) for m in names],
+            [_num(base[m].get("ee_rms_mm")) for m in names],
+            [str(base[m].get("family", m)) for m in names],
+            names=names,
+            broken_a=[bool(mine[m].get("diverged")) for m in names],
+            broken_b=[bool(base[m].get("diverged")) for m in names],
+            labels=(f"hybrid seed {s['seed']}", base_label),
+        )
+        out.append({**p.to_dict(), "seed": s["seed"]})
+    return out
+
+
+def _num(v: Any) -> float:
+    return float(v) if _finite(v) else math.nan
+
+
+def _cell(v: Mapping[str, Any] | None, fmt: str = "{:.4g}", noun: str = "") -> str:
     if not v or not _finite(v.get("mean")):
         return "n/a"
     text = fmt.format(float(v["mean"]))
     if _finite(v.get("low")) and _finite(v.get("high")):
         text += f" ({fmt.format(float(v['low']))} .. {fmt.format(float(v['high']))})"
+    elif noun and _finite(v.get("min")) and _finite(v.get("max")) and int(v.get("n", 0)) > 1:
+        text += f" ({int(v['n'])} {noun}: {fmt.format(float(v['min']))} .. {fmt.format(float(v['max']))})"
     return text
 
 
 def baseline_table(data: Mapping[str, Any]) -> str:
-    """The baseline table of a ``verdict.json``: every baseline and learner on the test suite, and the target."""
-    n_members = max((int(v["ee_rms_mm"]["n"]) for v in data["baselines"].values()), default=0)
+    """The baseline table of a ``verdict.json``: every baseline and learner on the test suite, and the target.
+
+    The statistics are computed here from the per-member rows the file keeps (``baseline_rows``, each seed's
+    ``rows``), so a ``verdict.json`` of an older version renders with them too (:mod:`eval.stats`)."""
+    from ..stats import METHOD, Paired
+    from .scoring import summarise
+
+    baselines = summarise(data["baseline_rows"]) if data.get("baseline_rows") else data["baselines"]
+    n_members = max((int(v["ee_rms_mm"]["n"]) for v in baselines.values()), default=0)
+    n_seeds = len(data["seeds"])
     lines = [
         f"Held-out suite `{data['test_suite']}` ({n_members} members; trained on `{data['suite']}` without its "
         f"validation members {', '.join(data['validation'])}, which chose the checkpoints). Baselines: mean over the "
-        "members (95 % interval over the members). Learners: the mean over the members per training seed, then "
-        f"the mean over seeds {', '.join(map(str, data['seeds']))} (95 % interval over the seeds); "
-        f"{data['algo']}, {data['timesteps']} agent steps each. "
+        f"members ({METHOD}). Learners: the mean over the members per training seed, then the mean over seeds "
+        f"{', '.join(map(str, data['seeds']))} "
+        + (
+            "(95 % bootstrap interval over the seeds); "
+            if n_seeds >= 8
+            else f"(and the seeds' range: {n_seeds} seeds are too few for an interval); "
+        )
+        + f"{data['algo']}, {data['timesteps']} agent steps each. "
         + (
             "Checkpoint rule: the lowest validation RMS error among checkpoints whose max error stays within "
             f"+{100 * float(data['max_error_tolerance']):.0f} % of the base's on every validation member."
@@ -490,7 +538,7 @@ def baseline_table(data: Mapping[str, Any]) -> str:
         "| policy | " + " | ".join(h for _, h in _COLUMNS) + " | training wall time [s] |",
         "|---|" + "---:|" * (len(_COLUMNS) + 1),
     ]
-    for label, v in data["baselines"].items():
+    for label, v in baselines.items():
         lines.append(f"| {label} | " + " | ".join(_cell(v.get(m)) for m, _ in _COLUMNS) + " | - |")
     names = {
         "hybrid": f"{data['algo']} residual on {data['base']} (tuned)",
@@ -498,21 +546,36 @@ def baseline_table(data: Mapping[str, Any]) -> str:
         "scratch-1khz": f"{data['algo']} from scratch, 1 kHz",
     }
     for name, v in data["learners"].items():
-        agg = v["aggregate"]
+        agg = _over_seeds(v["seeds"]) if v.get("seeds") else v["aggregate"]
         lines.append(
             f"| {names.get(name, name)} | "
-            + " | ".join(_cell(agg.get(m)) for m, _ in _COLUMNS)
-            + f" | {_cell(agg.get('wall_s'), '{:.0f}')} |"
+            + " | ".join(_cell(agg.get(m), noun="seeds") for m, _ in _COLUMNS)
+            + f" | {_cell(agg.get('wall_s'), '{:.0f}', noun='seeds')} |"
         )
     t = data["target"]
+    tuned_label = f"{data['base']} (tuned)"
+    pairs = t.get("paired")
+    if pairs is None and data.get("baseline_rows") and data["learners"].get("hybrid", {}).get("seeds"):
+        pairs = hybrid_pairs(data["learners"]["hybrid"]["seeds"], data["baseline_rows"], tuned_label)
+    per_seed = []
+    for d in pairs or []:
+        p = Paired.from_dict(d)
+        per_seed.append(f"seed {d.get('seed')}: {p.cell()}, {p.decision}")
     lines += [
         "",
-        f"Hybrid against `{data['base']}` at its tuned gains, paired per seed: **{t['reduction_pct']:.1f} %** lower "
-        f"RMS error ({t['reduction_low']:.1f} .. {t['reduction_high']:.1f}; seeds: "
+        f"Hybrid against `{data['base']}` at its tuned gains: **{t['reduction_pct']:.1f} %** lower mean RMS error, "
+        "the mean over the seeds (seeds: "
         + ", ".join(f"{x:.1f}" for x in t["per_seed_pct"])
-        + f"), chatter {t['hybrid_chatter_a']:.4g} A against {t['base_chatter_a']:.4g} A. Target (at least "
-        f"{t['required_pct']:.0f} % lower at no more chatter): **{'met' if t['met'] else 'not met'}**. Longest "
-        f"training run: {t['max_wall_s']:.0f} s.",
+        + f" %; {n_seeds} seeds are too few for an interval over training runs), chatter "
+        f"{t['hybrid_chatter_a']:.4g} A against {t['base_chatter_a']:.4g} A. "
+        + (
+            "Paired on the same members, the hybrid's RMS error over the tuned base's (geometric mean, "
+            f"{100 * 0.95:.0f} % bootstrap interval stratified by family): " + "; ".join(per_seed) + ". "
+            if per_seed
+            else ""
+        )
+        + f"Target (at least {t['required_pct']:.0f} % lower at no more chatter): "
+        f"**{'met' if t['met'] else 'not met'}**. Longest training run: {t['max_wall_s']:.0f} s.",
     ]
     return "\n".join(lines) + "\n"
 
@@ -541,9 +604,9 @@ def seen_table(data: Mapping[str, Any]) -> str:
     if not seen:
         return ""
     lines = [
-        f"On the training suite `{data['suite']}` itself: mean RMS error after the transient [mm] (95 % interval "
-        "over the members) on the members trained on, and on the validation members (only used to choose the "
-        "checkpoint).",
+        f"On the training suite `{data['suite']}` itself: mean RMS error after the transient [mm] (95 % bootstrap "
+        "interval over the members, stratified by family; none below 8) on the members trained on, and on the "
+        "validation members (only used to choose the checkpoint).",
         "",
         "| policy | training members | validation members |",
         "|---|---:|---:|",

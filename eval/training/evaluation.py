@@ -196,7 +196,7 @@ def score_test(run: RunState) -> dict[str, Any]:
     text = (
         f"Test suite {run.test_suite.name!r} ({len(run.test_suite.members)} members, held out from training and "
         f"checkpoint selection): `{agent.name}` after {data['timesteps']} steps; mean over the members (95 % "
-        "Student-t interval).\n\n" + markdown_table(summary)
+        "bootstrap interval stratified by family, none below 8 members; eval.stats).\n\n" + markdown_table(summary)
     )
     atomic_write_text(run.out / "test.md", text)
     if run.verbose:

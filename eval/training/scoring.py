@@ -3,7 +3,8 @@
 :func:`score_policies` runs each policy once on each member of a suite (:mod:`eval.suites`), with the member's own
 scenario and env seed, through the benchmark harness (:func:`eval.harness.run_episode`), and returns one row per
 (policy, member) pair with the metrics of :data:`SCORE_METRICS`. :func:`summarise` turns the rows into a mean over
-the members with its 95 % Student-t interval (:func:`eval.metrics.mean_interval`) per policy and metric;
+the members with its 95 % bootstrap interval stratified by the members' families (:func:`eval.stats.summarize`; none
+below :data:`eval.stats.MIN_N` members) per policy and metric;
 :func:`markdown_table` writes that as a table; :func:`safety_check` compares a hybrid agent with its base controller
 member by member on the maximum error (the safety check on the ``limits`` suite: the hybrid's ``ee_max_mm`` no worse
 than the base's by more than 10 %).
@@ -29,7 +30,7 @@ The rows are plain dicts (JSON-able once NaN is handled, e.g. with :func:`rfac_g
      "ee_rms_mm": 3.1, "ee_max_mm": 9.8, "current_chatter_a": 0.012, "saturation_fraction": 0.21,
      "residual_bound_fraction": 0.03}
 
-This module imports only :mod:`eval.harness`, :mod:`eval.suites` and :mod:`eval.metrics` (and numpy); torch and
+This module imports only :mod:`eval.harness`, :mod:`eval.suites` and :mod:`eval.stats` (and numpy, scipy); torch and
 Stable-Baselines3 are imported only when a policy needs them (an agent file), by the harness.
 """
 
@@ -40,7 +41,7 @@ from collections.abc import Mapping, Sequence
 from typing import Any
 
 from ..harness import check_policy_specs, resolve_policy, run_episode
-from ..metrics import mean_interval
+from ..stats import summarize
 from ..suites import load_suite
 
 __all__ = ["SCORE_METRICS", "METRIC_UNITS", "score_policies", "summarise", "safety_check", "markdown_table"]
@@ -178,7 +179,7 @@ def score_policies(
 def summarise(
     rows: Sequence[Mapping[str, Any]], by: str = "policy", *, metrics: Sequence[str] = SCORE_METRICS
 ) -> dict[str, dict[str, dict[str, float]]]:
-    """Mean over the members with its 95 % Student-t interval, per group (policy) and metric.
+    """Mean over the members with its 95 % bootstrap interval, per group (policy) and metric.
 
     Args:
         rows: rows of :func:`score_policies`.
@@ -187,10 +188,11 @@ def summarise(
 
     Returns:
         ``{group: {metric: {"mean", "low", "high", "worst", "n"}}}``, groups in the order they first appear:
-        the mean over the group's rows (in the metric's unit), the 95 % Student-t interval of the mean ``[low,
-        high]`` (:func:`eval.metrics.mean_interval`; NaN with fewer than two finite values), the worst (largest)
-        value and ``n``, the number of finite values (NaN values, e.g. ``residual_bound_fraction`` of a plain
-        controller, are left out; all NaN: mean NaN and ``n`` 0).
+        the mean over the group's rows (in the metric's unit), the 95 % bootstrap interval of the mean ``[low,
+        high]`` (:func:`eval.stats.summarize`, resampled within the rows' ``family`` when the rows have one and
+        ``by`` is not ``"family"``; NaN with fewer than :data:`eval.stats.MIN_N` finite values), the worst
+        (largest) value, and ``n``, the number of finite values (NaN values, e.g. ``residual_bound_fraction`` of a
+        plain controller, are left out; all NaN: mean NaN and ``n`` 0); also ``median``, ``iqm`` and ``min``.
 
     Raises:
         ValueError: no rows, a row without ``by`` or without one of the metrics.
@@ -208,16 +210,19 @@ def summarise(
     out: dict[str, dict[str, dict[str, float]]] = {}
     for group, members in groups.items():
         per: dict[str, dict[str, float]] = {}
+        strata = [r["family"] for r in members] if by != "family" and all("family" in r for r in members) else None
         for metric in metrics:
             values = [_float(r[metric]) for r in members]
-            mean, ci, worst = mean_interval(values)
-            low, high = ci if ci is not None else (math.nan, math.nan)
+            s = summarize(values, strata)
             per[metric] = {
-                "mean": mean,
-                "low": float(low),
-                "high": float(high),
-                "worst": worst,
-                "n": sum(1 for v in values if not math.isnan(v)),
+                "mean": s.mean,
+                "low": s.low,
+                "high": s.high,
+                "worst": s.max,
+                "n": s.n,
+                "median": s.median,
+                "iqm": s.iqm,
+                "min": s.min,
             }
         out[group] = per
     return out
@@ -303,6 +308,10 @@ def _cell(stats: Mapping[str, float]) -> str:
     if math.isnan(mean):
         return "n/a"
     if math.isnan(low) or math.isnan(high):
+        nv = _float(stats.get("n"))
+        n, lo, hi = (0 if math.isnan(nv) else int(nv)), _float(stats.get("min")), _float(stats.get("worst"))
+        if n > 1 and not (math.isnan(lo) or math.isnan(hi)):  # too few for an interval: the range
+            return f"{mean:.4g} ({n}: {lo:.4g} .. {hi:.4g}, too few for an interval)"
         return f"{mean:.4g}"
     return f"{mean:.4g} ({low:.4g} .. {high:.4g})"
 

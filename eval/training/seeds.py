@@ -4,8 +4,10 @@
 ``out/seed-<s>`` (locked, resumable, as a single run), as tasks of :class:`eval.sweep.engine.Runner`: embedded Ray
 by default, an existing cluster with ``address``, a local process pool or in-process. A seed whose worker dies is
 retried by Ray (its run folder resumes from its last checkpoint). When every seed is done the final and best
-evaluations (and, for runs on a suite, the test-suite means) are aggregated over the seeds (mean and 95 % Student-t
-interval, :func:`eval.metrics.mean_interval`) into ``out/seeds.json`` and ``out/seeds.md``. :func:`train_many` does
+evaluations (and, for runs on a suite, the test-suite means) are aggregated over the seeds (:func:`eval.stats.summarize`:
+mean, median, range and a 95 % bootstrap interval of the mean, given only from :data:`eval.stats.MIN_N` (8) seeds on;
+with fewer, ``seeds.md`` prints the seeds' range and says they are too few for an interval) into ``out/seeds.json``
+and ``out/seeds.md``. :func:`train_many` does
 the same for several configurations at once (``rfac-bench residual-verdict``).
 """
 
@@ -159,20 +161,16 @@ def train_many(
 def _aggregate(
     seeds: list[int], engine: str, ordered: list[dict[str, Any]], failures: list[str], kwargs: Mapping[str, Any]
 ) -> dict[str, Any]:
-    """The ``seeds.json`` content: the per-seed rows and the mean and 95 % interval of every metric over them."""
-    from ..metrics import mean_interval
+    """The ``seeds.json`` content: the per-seed rows and, per metric, :class:`eval.stats.Summary` fields over them
+    (``mean``, ``median``, ``iqm``, ``min``, ``max``, ``n`` and the interval ``low`` .. ``high``, NaN below
+    :data:`eval.stats.MIN_N` seeds)."""
+    from ..stats import summarize
 
     agg: dict[str, Any] = {}
     for which in SEED_ROWS:
         for m in SEED_METRICS:
             vals = [float(r.get(f"{which}.{m}", math.nan)) for r in ordered if not r.get("error")]
-            mean, ci, _ = mean_interval(vals)
-            agg[f"{which}.{m}"] = {
-                "mean": mean,
-                "low": ci[0] if ci else math.nan,
-                "high": ci[1] if ci else math.nan,
-                "n": sum(1 for v in vals if math.isfinite(v)),
-            }
+            agg[f"{which}.{m}"] = summarize(vals).to_dict()
     return {
         "seeds": seeds,
         "engine": engine,
@@ -184,9 +182,17 @@ def _aggregate(
 
 
 def _markdown(info: Mapping[str, Any]) -> str:
+    from ..stats import MIN_N, Summary
+
+    n = len(info["seeds"])
+    how = (
+        "with its 95 % bootstrap interval"
+        if n >= MIN_N
+        else f"and the seeds' range: {n} seeds are too few for an interval (eval.stats: none below {MIN_N}), so "
+        "these seeds cannot decide a difference smaller than that range"
+    )
     lines = [
-        f"Training seeds {', '.join(map(str, info['seeds']))} ({info['engine']}): mean over the seeds and its 95 % "
-        "Student-t interval.",
+        f"Training seeds {', '.join(map(str, info['seeds']))} ({info['engine']}): mean over the seeds {how}.",
         "",
         "| evaluation | " + " | ".join(SEED_METRICS) + " |",
         "|---|" + "---:|" * len(SEED_METRICS),
@@ -197,8 +203,10 @@ def _markdown(info: Mapping[str, Any]) -> str:
         cells = []
         for m in SEED_METRICS:
             a = info["aggregate"][f"{which}.{m}"]
-            ci = "" if not math.isfinite(a["low"]) else f" ({a['low']:.4g} .. {a['high']:.4g})"
-            cells.append("n/a" if not math.isfinite(a["mean"]) else f"{a['mean']:.4g}{ci}")
+            s = Summary.from_dict(a)
+            if not math.isfinite(s.min) and math.isfinite(s.mean):  # seeds.json of an older version: no range
+                s = Summary(s.n, s.mean, s.mean, s.mean, s.low, s.high, s.mean, s.mean)
+            cells.append(s.cell("{:.4g}", noun="seeds").replace(", too few for an interval", ""))
         lines.append(f"| {which} | " + " | ".join(cells) + " |")
     for r in info["rows"]:
         if r.get("error"):
