@@ -101,6 +101,15 @@ def test_residual_verdict_end_to_end_on_tiny_suites(tmp_path):
     for x in members:
         assert x["ok"] == (x["hybrid_max_mm"] <= 1.1 * x["base_max_mm"] * (1 + 1e-12))
     assert "Target" in baseline_table(data) and "within +10 %" in safety_table(data)
+    # one training seed (--seeds 0): the table says the seeds are too few instead of failing on a missing interval
+    import copy
+
+    one = copy.deepcopy(data)
+    one["learners"]["hybrid"]["seeds"] = one["learners"]["hybrid"]["seeds"][:1]
+    one["target"]["per_seed_pct"] = one["target"]["per_seed_pct"][:1]
+    one["target"]["paired"] = (one["target"].get("paired") or [])[:1]
+    text = baseline_table(one)
+    assert "Target" in text and "too few" in text
     # the training suite itself: the validation member apart from the two trained on
     seen = data["seen"]
     assert set(seen["train"]) == {"rfac (tuned)", "hybrid seed 0", "hybrid seed 1"}
