@@ -69,7 +69,7 @@ import math
 import os
 import sys
 import time
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -463,33 +463,11 @@ def prepare_scenario(scenario: Any = DEFAULT_SCENARIO, duration: float | None = 
     return scen
 
 
-@contextlib.contextmanager
-def _engine_session(engine: str | None, jobs: int | None) -> Iterator[None]:
+def _engine_session(engine: str | None, jobs: int | None) -> Any:
     """One embedded Ray for every step (as ``rfac-bench tune``), when Ray is the engine; nothing otherwise."""
-    started = False
-    if engine in (None, "ray"):
-        import importlib.util
+    from .sweep.engine import ray_session
 
-        if importlib.util.find_spec("ray") is not None:
-            import logging
-
-            import ray
-
-            if not ray.is_initialized():
-                ray.init(
-                    num_cpus=jobs or os.cpu_count() or 1,
-                    include_dashboard=False,
-                    logging_level=logging.WARNING,
-                    log_to_driver=False,
-                )
-                started = True
-    try:
-        yield
-    finally:
-        if started:
-            import ray
-
-            ray.shutdown()
+    return ray_session(engine, jobs)
 
 
 def robustness(

@@ -610,26 +610,11 @@ def tune_all(
     cons = constraints or Constraints()
     folder = Path(out)
     folder.mkdir(parents=True, exist_ok=True)
-    started_ray = False
-    if engine in (None, "ray") and address is None:
-        import importlib.util
+    from .sweep.engine import ray_session
 
-        if importlib.util.find_spec("ray") is not None:  # else the sweep engine falls back to processes, says so
-            import ray
-
-        if importlib.util.find_spec("ray") is not None and not ray.is_initialized():
-            import logging
-
-            ray.init(
-                num_cpus=jobs or os.cpu_count() or 1,
-                include_dashboard=False,
-                logging_level=logging.WARNING,
-                log_to_driver=False,
-            )
-            started_ray = True
     results: dict[str, TuneResult] = {}
     t0 = _dt.datetime.now().timestamp()
-    try:
+    with ray_session(engine, jobs, address):  # one engine start for every law's batches
         for law in laws:
             results[law] = tune(
                 law,
@@ -647,11 +632,6 @@ def tune_all(
                 progress=progress,
             )
             results[law].plot(folder / f"history-{law_file_name(law)}.png")
-    finally:
-        if started_ray:
-            import ray
-
-            ray.shutdown()
     import pandas as pd
 
     rows = [{**t, "keywords": json.dumps(to_jsonable(t["keywords"]))} for r in results.values() for t in r.trials]

@@ -50,7 +50,7 @@ import signal
 import sys
 import time
 from collections import deque
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -348,6 +348,34 @@ def local_ray_auth() -> None:
         lg.addFilter(_TokenNotice())
 
 
+@contextlib.contextmanager
+def ray_session(engine: str | None, jobs: int | None, address: str | None = None) -> Iterator[None]:
+    """One embedded Ray for several sweeps in a row (``tune``, ``robustness``: one start-up for all of them), when
+    Ray is the engine (``engine`` None or ``"ray"``), no ``address`` is given, Ray is installed and none is running;
+    it is shut down at the end. Otherwise nothing (each sweep starts what it needs)."""
+    started = False
+    if engine in (None, "ray") and address is None and _ray_installed():
+        import ray
+
+        if not ray.is_initialized():
+            local_ray_auth()
+            ray.init(
+                num_cpus=jobs or os.cpu_count() or 1,
+                include_dashboard=False,
+                logging_level=logging.WARNING,
+                log_to_driver=False,
+            )
+            started = True
+    try:
+        yield
+    finally:
+        if started:
+            import ray
+
+            with contextlib.suppress(Exception):
+                ray.shutdown()
+
+
 def _warm_worker() -> int:
     """Import what a chunk's task needs (a Ray worker starts empty); returns the worker's process id."""
     import eval.lockstep
@@ -408,6 +436,7 @@ class Runner:
                 else:
                     local_ray_auth()
                     ray.init(num_cpus=self.jobs or os.cpu_count() or 1, include_dashboard=False, **kw)
+                    # (several sweeps in a row share one start: ray_session)
                 self._started_ray = True
             cpus = int(ray.cluster_resources().get("CPU", 1)) or 1
             self.workers = self.jobs if self.jobs is not None and self.address is not None else cpus
