@@ -27,6 +27,7 @@ __all__ = [
     "coefficients_dict",
     "read_coefficients",
     "read_json_file",
+    "read_file_bytes",
     "read_table_file",
     "load_coefficients",
     "save_coefficients",
@@ -166,6 +167,22 @@ def read_coefficients(doc: Any, where: str = "coefficient file") -> dict[str, fl
     return coefficients_dict(doc["coefficients"], f"{where}: 'coefficients'")
 
 
+def read_file_bytes(path: str | os.PathLike[str], label: str) -> bytes:
+    """The bytes of a file, or ``ValueError`` naming ``label`` (e.g. ``"log 'x.csv'"``): missing, a directory,
+    unreadable."""
+    path = Path(path)
+    try:
+        return path.read_bytes()
+    except FileNotFoundError:
+        raise ValueError(f"{label} does not exist") from None
+    except IsADirectoryError:
+        raise ValueError(f"{label} is a directory, not a file") from None
+    except OSError as exc:
+        if path.is_dir():  # Windows reports a directory as PermissionError
+            raise ValueError(f"{label} is a directory, not a file") from None
+        raise ValueError(f"{label} cannot be read: {exc.strerror or exc}") from None
+
+
 def read_json_file(path: str | os.PathLike[str], what: str = "file") -> Any:
     """Parse a UTF-8 JSON file (a UTF-8 byte-order mark is allowed).
 
@@ -177,16 +194,7 @@ def read_json_file(path: str | os.PathLike[str], what: str = "file") -> Any:
 
     path = Path(path)
     label = f"{what} {str(path)!r}"
-    try:
-        data = path.read_bytes()
-    except FileNotFoundError:
-        raise ValueError(f"{label} does not exist") from None
-    except IsADirectoryError:
-        raise ValueError(f"{label} is a directory, not a file") from None
-    except OSError as exc:
-        if path.is_dir():  # Windows reports a directory as PermissionError
-            raise ValueError(f"{label} is a directory, not a file") from None
-        raise ValueError(f"{label} cannot be read: {exc.strerror or exc}") from None
+    data = read_file_bytes(path, label)
     bom = 3 if data.startswith(b"\xef\xbb\xbf") else 0  # a UTF-8 byte-order mark (some editors write one)
     try:
         text = data[bom:].decode("utf-8")

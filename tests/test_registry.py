@@ -143,7 +143,7 @@ def test_module_class_names_resolve_anywhere_a_name_does(user_path):
     with pytest.raises(ValueError, match="has no 'Missing'"):
         policies.get_class("userlaw_b:Missing")
     with pytest.raises(ValueError, match="not a subclass"):
-        policies.get_class("userlaw_b:Controller.__init__") if False else policies.get_class("numpy:ndarray")
+        policies.get_class("numpy:ndarray")
     with pytest.raises(ValueError, match=r"unknown controller 'rfca' \(did you mean 'rfac'\?\)"):
         policies.get_class("rfca")
 

@@ -450,14 +450,12 @@ def _parse_metadata_value(key: str, value: str, where: str) -> Any:
 
 
 def _read_text(path: Path) -> str:
+    from rfac_gym.io import read_file_bytes
+
     try:
-        raw = path.read_bytes()
-    except FileNotFoundError:
-        raise LogError(f"log {str(path)!r} does not exist") from None
-    except IsADirectoryError:
-        raise LogError(f"log {str(path)!r} is a directory, not a file") from None
-    except OSError as exc:
-        raise LogError(f"log {str(path)!r} cannot be read: {exc.strerror or exc}") from None
+        raw = read_file_bytes(path, f"log {str(path)!r}")
+    except ValueError as exc:
+        raise LogError(str(exc)) from None
     if path.name.lower().endswith(".gz"):
         try:
             raw = gzip.decompress(raw)
