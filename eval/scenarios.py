@@ -1,7 +1,8 @@
 """Scenarios as data: every keyword of the environment, the controllers' nominal model and the metric window.
 
 A scenario is a TOML file (read with the standard library's :mod:`tomllib`), a JSON file or a dict with the
-sections below. Unknown keys anywhere raise ``ValueError`` naming the key and listing the valid ones.
+sections below (declared as models of :mod:`eval.schema`: :func:`scenario_model`). Unknown keys anywhere raise
+``ValueError`` naming the key (with a "did you mean" hint) and listing the valid ones.
 
 .. code-block:: toml
 
@@ -41,19 +42,23 @@ from __future__ import annotations
 import copy
 import dataclasses
 import difflib
+import functools
 import hashlib
 import inspect
 import json
-import math
 import os
 import tomllib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any, ClassVar, Literal
+
+from pydantic import Field
 
 from rfac_gym.io import atomic_write_text, to_jsonable
 from rfac_gym.model import ArmParams
+
+from .schema import Number, Schema, Text, table, validate
 
 __all__ = [
     "Scenario",
@@ -62,6 +67,7 @@ __all__ = [
     "scenario_names",
     "env_keywords",
     "parse_override",
+    "scenario_model",
     "TOP_LEVEL_KEYS",
     "NOMINAL_KEYS",
     "METRICS_KEYS",
@@ -70,8 +76,6 @@ __all__ = [
 TOP_LEVEL_KEYS: tuple[str, ...] = ("name", "description", "base", "env", "nominal", "metrics")
 #: Keys written by :meth:`Scenario.resolved` for information only; ignored (recomputed) on load.
 _INFO_KEYS = ("origin", "period_s")
-NOMINAL_KEYS: tuple[str, ...] = ("source", "relative_error", "arm")
-METRICS_KEYS: tuple[str, ...] = ("transient",)
 #: Env keywords a scenario may not set (rendering is not part of an experiment).
 _EXCLUDED_ENV_KEYS = ("render_mode",)
 #: Env keywords added after scenario digests were first recorded, with their defaults: :meth:`Scenario.resolved`
@@ -115,13 +119,44 @@ def list_scenarios() -> dict[str, str]:
     return out
 
 
-def _unknown(keys: Any, valid: Any, where: str, origin: str) -> None:
-    valid = list(valid)
-    for key in keys:
-        if key not in valid:
-            close = difflib.get_close_matches(str(key), valid, n=1)
-            hint = f" (did you mean {close[0]!r}?)" if close else ""
-            raise ValueError(f"scenario {origin}: unknown key {key!r} in {where}{hint}; valid keys: {', '.join(valid)}")
+class _Nominal(Schema):
+    source: Annotated[Text, Field(min_length=1, description="'arm', 'true' or a file path")] = "arm"
+    relative_error: Any = None  # a table of ArmParams fields (scenario_model)
+    arm: Any = None
+
+
+class _Metrics(Schema):
+    transient: Annotated[
+        Literal["period"] | Annotated[Number, Field(ge=0)], Field(description="'period' or seconds >= 0")
+    ] = "period"
+
+
+class _Table(Schema):
+    allowed: ClassVar[str | None] = "a table of ArmParams fields"
+
+
+NOMINAL_KEYS: tuple[str, ...] = tuple(_Nominal.model_fields)
+METRICS_KEYS: tuple[str, ...] = tuple(_Metrics.model_fields)
+
+
+@functools.cache
+def scenario_model() -> type[Schema]:
+    """The scenario format as a model of :mod:`eval.schema` (built once: the env keywords are the env's)."""
+    fraction = Annotated[Number, Field(gt=-1, description="a finite fraction > -1 (nominal = true * (1 + error))")]
+    arm = table("arm", _Table, **{f: (Any, None) for f in _ARM_FIELDS})  # values: ArmParams's
+    errors = table("relative_error", _Table, **{f: (fraction | None, None) for f in _ARM_FIELDS})
+    nominal = table("nominal", _Nominal, relative_error=(errors | None, None), arm=(arm | None, None))
+    env_fields: dict[str, Any] = {k: (arm | None, None) if k == "arm" else (Any, None) for k in env_keywords()}
+    env = table("env", **env_fields)  # values: checked by building the env
+    return table(
+        "scenario",
+        name=(Annotated[Text, Field(min_length=1, description="a non-empty string")], "unnamed"),
+        description=(Text, ""),
+        base=(Any, None),  # resolved before: load_scenario
+        env=(env, {}),
+        nominal=(nominal, {}),
+        metrics=(_Metrics, {}),
+    )
 
 
 _jsonable = to_jsonable
@@ -390,36 +425,19 @@ def load_scenario(
             path = key.split(".") if isinstance(key, str) else list(key)
             _set_path(raw, path, value)
 
-    valid_env = env_keywords()
-    env_names = list(valid_env)
+    env_names = list(env_keywords())
     for key in raw:
         if key not in TOP_LEVEL_KEYS and key in env_names:
             raise ValueError(
                 f"scenario {label}: {key!r} is an env keyword; put it under [env] "
                 f"(top-level keys: {', '.join(TOP_LEVEL_KEYS)})"
             )
-    _unknown(raw, TOP_LEVEL_KEYS, "the top level", label)
-    for section in ("env", "nominal", "metrics"):
-        if not isinstance(raw.get(section, {}), Mapping):
-            raise ValueError(f"scenario {label}: [{section}] must be a table, got {raw[section]!r}")
-    env = dict(raw.get("env", {}))
-    nominal = dict(raw.get("nominal", {}))
-    metrics = dict(raw.get("metrics", {}))
-    _unknown(env, env_names, "[env]", label)
-    _unknown(nominal, NOMINAL_KEYS, "[nominal]", label)
-    _unknown(metrics, METRICS_KEYS, "[metrics]", label)
-
-    arm = env.get("arm", {}) or {}
-    if isinstance(arm, ArmParams):
-        arm = arm.to_dict()
-    if not isinstance(arm, Mapping):
-        raise ValueError(f"scenario {label}: [env.arm] must be a table of ArmParams fields, got {arm!r}")
-    _unknown(arm, _ARM_FIELDS, "[env.arm]", label)
-    env["arm"] = dict(arm)
-
+    if isinstance(raw.get("env"), Mapping) and isinstance(raw["env"].get("arm"), ArmParams):
+        raw["env"] = {**raw["env"], "arm": raw["env"]["arm"].to_dict()}
+    validate(scenario_model(), raw, f"scenario {label}")
+    env, nominal, metrics = (dict(raw.get(k, {})) for k in ("env", "nominal", "metrics"))
+    env["arm"] = dict(env.get("arm") or {})
     source = nominal.get("source", "arm")
-    if not isinstance(source, str) or not source:
-        raise ValueError(f"scenario {label}: [nominal] source must be 'arm', 'true' or a file path; got {source!r}")
     if source not in ("arm", "true"):
         p = Path(source)
         if not p.is_absolute() and folder is not None:
@@ -430,36 +448,13 @@ def load_scenario(
                 f"existing file of identified coefficients"
             )
         nominal["source"] = str(p)
-    rel = nominal.get("relative_error", {}) or {}
-    if not isinstance(rel, Mapping):
-        raise ValueError(f"scenario {label}: [nominal] relative_error must be a table field -> fraction")
-    _unknown(rel, _ARM_FIELDS, "[nominal.relative_error]", label)
-    for f, e in rel.items():
-        if isinstance(e, bool) or not isinstance(e, (int, float)) or not math.isfinite(e) or e <= -1.0:
-            raise ValueError(
-                f"scenario {label}: [nominal.relative_error] {f} must be a finite fraction > -1 "
-                f"(nominal = true * (1 + error)), got {e!r}"
-            )
-    nominal_arm = nominal.get("arm", {}) or {}
-    if not isinstance(nominal_arm, Mapping):
-        raise ValueError(f"scenario {label}: [nominal.arm] must be a table of ArmParams fields")
-    _unknown(nominal_arm, _ARM_FIELDS, "[nominal.arm]", label)
-    if source in ("true",) and (rel or nominal_arm):
+    if source == "true" and (nominal.get("relative_error") or nominal.get("arm")):
         raise ValueError(f"scenario {label}: [nominal] relative_error/arm only apply to source = 'arm'")
     transient = metrics.get("transient", "period")
-    if transient != "period" and (
-        isinstance(transient, bool)
-        or not isinstance(transient, (int, float))
-        or not math.isfinite(transient)
-        or transient < 0
-    ):
-        raise ValueError(f"scenario {label}: [metrics] transient must be 'period' or seconds >= 0, got {transient!r}")
     name = raw.get("name", "unnamed")
-    if not isinstance(name, str) or not name:
-        raise ValueError(f"scenario {label}: name must be a non-empty string, got {name!r}")
 
     scen = Scenario(
-        name=name, description=str(raw.get("description", "")), env=env, nominal=nominal, metrics=metrics, origin=origin
+        name=name, description=raw.get("description", ""), env=env, nominal=nominal, metrics=metrics, origin=origin
     )
     # Validate every value by building what the harness will build (cheap: ~20 ms). Any failure to build is a bad
     # value of that section (a wrong type can surface as TypeError, AttributeError, ...): a ValueError naming it.

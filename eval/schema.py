@@ -1,0 +1,451 @@
+"""One schema layer for the configuration formats: scenarios, suites, sweep specs, hyperparameters, tuned policies.
+
+Each format declares its structure as pydantic models built on :class:`Schema`: unknown keys are refused, scalars
+are strictly typed (a boolean is not a number, a float is not an integer, a string is not a number; NaN and the
+infinities are refused), ranges and list lengths are declared with the field. :func:`validate` turns a
+:class:`pydantic.ValidationError` into one ``ValueError`` in the style of the format's messages: the file (the
+``label``), the key path, the bad value and what is allowed (the field's ``description``), and for an unknown key a
+"did you mean" hint and the valid keys. The domain checks that build what will run (the env of a scenario, the
+controllers of a sweep, a suite's members) stay in the loaders, after this check.
+
+The search-space vocabulary (:class:`Distribution`, :data:`DISTRIBUTIONS`) is the one of sweep specs' ``random``
+axes, suites' ``ranges`` and tuning (the names of a controller's ``search_space``, ``policies.base.DISTRIBUTIONS``):
+``uniform = [lo, hi]``, ``log_uniform = [lo, hi]``, ``int_uniform = [lo, hi]`` and ``choice = [v1, v2, ...]``;
+``lo`` and ``hi`` of ``uniform`` and ``log_uniform`` may be lists of one length (each coordinate drawn in its
+interval: a pair such as ``env.circle_center``). ``box = [[lo1, lo2], [hi1, hi2]]``, the suites' former spelling
+of a uniform pair, still reads (as ``uniform``) in saved runs.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import json
+import math
+import re
+import types
+import typing
+from collections.abc import Mapping, Sequence
+from typing import Annotated, Any, ClassVar, Literal, TypeVar, Union, get_args, get_origin
+
+from pydantic import (
+    AfterValidator,
+    BaseModel,
+    BeforeValidator,
+    ConfigDict,
+    Field,
+    StrictBool,
+    StrictFloat,
+    StrictInt,
+    StrictStr,
+    ValidationError,
+    create_model,
+    model_validator,
+)
+from pydantic.fields import FieldInfo
+
+__all__ = [
+    "Schema",
+    "table",
+    "validate",
+    "canonical",
+    "plain",
+    "Distribution",
+    "DISTRIBUTIONS",
+    "Int",
+    "Number",
+    "Text",
+    "Flag",
+    "Value",
+    "Values",
+    "Tables",
+]
+
+T = TypeVar("T")
+M = TypeVar("M", bound=BaseModel)
+
+
+class Schema(BaseModel):
+    """The base of every format's models: unknown keys refused, finite numbers only (scalars strictly typed through
+    :data:`Int`, :data:`Number`, :data:`Text` and :data:`Flag`)."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, frozen=True)
+
+    #: What the keys of this table are called in messages ("unknown {what} 'x'").
+    what: ClassVar[str] = "key"
+    #: What a value of this table's type is, when it is not a table of these keys ("must be {allowed}").
+    allowed: ClassVar[str | None] = None
+    #: How a value error reads: "toml" (``[section] key must be ..., got VALUE``) or "dotted" (``a.b = VALUE:
+    #: expected ...``), from the model validated.
+    style: ClassVar[str] = "toml"
+
+    @classmethod
+    def item_label(cls, n: int, item: Any) -> str:
+        """How an entry of a list of these tables is named in messages: ``#n`` and its name (or kind), if it has one."""
+        name = item.get("name", item.get("kind")) if isinstance(item, Mapping) else None
+        return f"#{n + 1}" + (f" ({name})" if isinstance(name, str) and name else "")
+
+
+def table(name: str, base: type[Schema] = Schema, /, **fields: Any) -> type[Schema]:
+    """A model built at run time (keys read from a signature): ``fields`` as in :func:`pydantic.create_model`."""
+    out: type[Schema] = create_model(name, __base__=base, **fields)
+    return out
+
+
+# -- scalars and values -----------------------------------------------------------------------------------
+Int = StrictInt
+Number = StrictInt | StrictFloat  # an int stays an int (values are keyed as written); a bool is neither
+Text = StrictStr
+Flag = StrictBool
+
+
+def canonical(obj: Any) -> str:
+    """Canonical JSON: sorted keys, no spaces, ASCII, floats as repr, no NaN."""
+    return json.dumps(obj, sort_keys=True, separators=(",", ":"), ensure_ascii=True, allow_nan=False)
+
+
+def plain(v: Any) -> Any:
+    """A plain, finite JSON-able copy of a TOML/JSON value (tuples become lists, keys strings)."""
+    if v is None:
+        raise ValueError("a value is null/None; give a TOML value")
+    if isinstance(v, float) and not math.isfinite(v):
+        raise ValueError(f"{v!r} is not a finite number")
+    if isinstance(v, (bool, int, float, str)):
+        return v
+    if isinstance(v, (list, tuple)):
+        return [plain(x) for x in v]
+    if isinstance(v, Mapping):
+        return {str(k): plain(x) for k, x in v.items()}
+    raise ValueError(f"{v!r} ({type(v).__name__}) is not a number, boolean, string, list or table")
+
+
+def _distinct(values: list[Any]) -> list[Any]:
+    seen: set[str] = set()
+    for v in values:
+        if canonical(v) in seen:
+            raise ValueError(f"the value {v!r} is given twice (values must be distinct)")
+        seen.add(canonical(v))
+    return values
+
+
+def _as_list(v: Any) -> Any:
+    return [v] if isinstance(v, Mapping) else v
+
+
+#: A TOML value: a number, boolean, string, list or table, finite, never null.
+Value = Annotated[Any, AfterValidator(plain)]
+#: A non-empty list of distinct values (a grid axis, a linked axis, a choice).
+Values = Annotated[
+    list[Value], Field(min_length=1, description="a non-empty list of values"), AfterValidator(_distinct)
+]
+#: A list of tables (``[[name]]``); a single table reads as a list of one.
+Tables = Annotated[list[T], BeforeValidator(_as_list)]
+
+
+# -- the search-space vocabulary --------------------------------------------------------------------------
+#: The distributions and their value forms (the names are those of ``policies.base.DISTRIBUTIONS``).
+DISTRIBUTIONS: dict[str, str] = {
+    "uniform": "[lo, hi] with lo < hi (numbers, or lists of numbers of one length)",
+    "log_uniform": "[lo, hi] with 0 < lo < hi (numbers, or lists of numbers of one length)",
+    "int_uniform": "[lo, hi], integers with lo < hi",
+    "choice": "a non-empty list [v, ...] of distinct values",
+}
+_Bounds = Annotated[list[Number | list[Number]], Field(min_length=2, max_length=2)]
+
+
+class Distribution(Schema):
+    """One random axis: exactly one of :data:`DISTRIBUTIONS`."""
+
+    allowed: ClassVar[str | None] = (
+        f"a distribution, a table with one of {', '.join(DISTRIBUTIONS)} (e.g. {{ uniform = [0, 1] }})"
+    )
+    what: ClassVar[str] = "distribution"
+
+    uniform: Annotated[_Bounds, Field(description=DISTRIBUTIONS["uniform"])] | None = None
+    log_uniform: Annotated[_Bounds, Field(description=DISTRIBUTIONS["log_uniform"])] | None = None
+    int_uniform: (
+        Annotated[list[Int], Field(min_length=2, max_length=2, description=DISTRIBUTIONS["int_uniform"])] | None
+    ) = None
+    choice: Annotated[Values, Field(description=DISTRIBUTIONS["choice"])] | None = None
+
+    @model_validator(mode="before")
+    @classmethod
+    def _box(cls, data: Any) -> Any:
+        return {"uniform": data["box"]} if isinstance(data, Mapping) and set(data) == {"box"} else data
+
+    @model_validator(mode="after")
+    def _one(self) -> Distribution:
+        given = [k for k in DISTRIBUTIONS if getattr(self, k) is not None]
+        if len(given) != 1:
+            raise ValueError(
+                f"a distribution is a table with exactly one of {', '.join(DISTRIBUTIONS)} (e.g. {{ uniform = [0, "
+                f"1] }}), got {', '.join(given) or 'none'}"
+            )
+        kind, args = self.kind, list(self.args)
+        if kind in ("uniform", "log_uniform"):
+            lo, hi = ([x] if not isinstance(x, list) else x for x in args)
+            if isinstance(args[0], list) != isinstance(args[1], list) or len(lo) != len(hi) or not lo:
+                raise ValueError(f"{kind} needs [lo, hi] with lo and hi numbers or lists of one length, got {args!r}")
+        else:
+            lo, hi = [args[0]], [args[-1]]
+        if kind != "choice" and not all(a < b for a, b in zip(lo, hi)):
+            raise ValueError(f"{kind} needs lo < hi{' in each coordinate' * isinstance(args[0], list)}, got {args!r}")
+        if kind == "log_uniform" and not all(a > 0 for a in lo):
+            raise ValueError(f"log_uniform needs 0 < lo, got {args!r}")
+        return self
+
+    @property
+    def kind(self) -> str:
+        """The distribution's name."""
+        return next(k for k in DISTRIBUTIONS if getattr(self, k) is not None)
+
+    @property
+    def args(self) -> tuple[Any, ...]:
+        """``(lo, hi)``, or the choices."""
+        return tuple(getattr(self, self.kind))
+
+    def spec(self) -> dict[str, list[Any]]:
+        """The distribution as data (``{"uniform": [lo, hi]}``)."""
+        return {self.kind: list(self.args)}
+
+
+# -- validation and messages ------------------------------------------------------------------------------
+def validate(model: type[M], data: Any, label: str = "") -> M:
+    """``model`` validated from ``data``; every problem in one ``ValueError`` (``"{label}: {problem}"``, or a list of
+    the problems, one a line)."""
+    try:
+        return model.model_validate(data)
+    except ValidationError as exc:
+        problems = explain(exc, model, data)
+        text = problems[0] if len(problems) == 1 else f"{len(problems)} problems:\n  " + "\n  ".join(problems)
+        raise ValueError(f"{label}: {text}" if label else text) from None
+
+
+_MISSING = object()
+
+
+@dataclasses.dataclass
+class _Step:
+    key: Any
+    tp: Any  # the type at this key (Annotated and Optional stripped)
+    allowed: str | None  # what a value here may be (the field's description, a table's ``allowed``)
+    value: Any  # the input at this key (_MISSING when it cannot be found)
+    tag: bool  # a union member's tag in the error's location, not a key
+
+
+def _is_union(tp: Any) -> bool:
+    return get_origin(tp) in (Union, types.UnionType)
+
+
+def _is_model(tp: Any) -> bool:
+    return isinstance(tp, type) and issubclass(tp, BaseModel)
+
+
+def _unwrap(tp: Any) -> tuple[Any, str | None]:
+    """``tp`` without Annotated and Optional, and the description found on the way."""
+    desc = None
+    while True:
+        if get_origin(tp) is Annotated:
+            tp, *meta = get_args(tp)
+            desc = desc or next((m.description for m in meta if isinstance(m, FieldInfo) and m.description), None)
+        elif _is_union(tp) and len(members := [a for a in get_args(tp) if a is not type(None)]) == 1:
+            tp = members[0]
+        else:
+            return tp, desc
+
+
+def _literals(model: Any, field: str | None = None) -> list[str]:
+    """The values of a model's Literal fields (or of the one called ``field``): a tagged union's tags."""
+    fields = [f for k, f in model.model_fields.items() if field in (None, k)] if _is_model(model) else []
+    return [str(a) for f in fields if get_origin(f.annotation) is Literal for a in get_args(f.annotation)]
+
+
+def _tags(tp: Any, field: str) -> list[str]:
+    """The tags of a tagged union's member models (the values of their Literal field ``field``)."""
+    return [t for m in get_args(tp) for t in _literals(_unwrap(m)[0], field)]
+
+
+def _member(tp: Any, tag: Any) -> Any:
+    """The member of union ``tp`` that pydantic's location tag ``tag`` names (``Any`` if none is recognised)."""
+    tag = str(tag)
+    while tag.startswith("function-") and "[" in tag:  # a member with validators or constraints: its inner type
+        tag = tag[tag.index("[") + 1 : -1].rsplit(", ", 1)[-1]
+    for m in get_args(tp):
+        base = _unwrap(m)[0]
+        if _is_model(base) and (tag == base.__name__ or tag in _literals(base)):
+            return m
+        origin = get_origin(base) or base
+        name = "union" if _is_union(base) else "literal" if origin is Literal else getattr(origin, "__name__", "")
+        if name and tag.split("[")[0].lower() == name.lower():
+            return m
+    return Any
+
+
+def _child(tp: Any, key: Any) -> tuple[Any, str | None]:
+    """The type under ``key`` of a value of type ``tp``, and the field's description."""
+    if _is_model(tp):
+        field = tp.model_fields.get(key)
+        if field is not None:
+            return field.annotation, field.description
+        try:
+            extra = typing.get_type_hints(tp).get("__pydantic_extra__")
+        except Exception:  # an annotation that does not resolve: nothing known about the extra keys
+            extra = None
+        return (get_args(extra)[1] if len(get_args(extra)) == 2 else Any), None
+    args = get_args(tp)
+    if get_origin(tp) in (list, Sequence) and args:
+        return args[0], None
+    if get_origin(tp) in (dict, Mapping) and len(args) == 2:
+        return args[1], None
+    return Any, None
+
+
+def _get(value: Any, key: Any) -> Any:
+    """The input under ``key`` (a dotted key also through nested tables), or _MISSING."""
+    if isinstance(value, Mapping):
+        if key in value or not (isinstance(key, str) and "." in key):
+            return value.get(key, _MISSING)
+        for part in key.split("."):
+            value = value.get(part, _MISSING) if isinstance(value, Mapping) else _MISSING
+        return value
+    if isinstance(value, Sequence) and not isinstance(value, str) and isinstance(key, int) and key < len(value):
+        return value[key]
+    return _MISSING
+
+
+def _steps(model: Any, loc: Sequence[Any], data: Any) -> list[_Step]:
+    """The location of an error, walked through the types: every key with its type, description and input."""
+    steps: list[_Step] = []
+    tp, value = model, data
+    for key in loc:
+        tp = _unwrap(tp)[0]
+        if _is_union(tp):
+            tp = _member(tp, key)
+            steps.append(_Step(key, _unwrap(tp)[0], None, value, True))
+            continue
+        tp, desc = _child(tp, key)
+        base, inner = _unwrap(tp)
+        value = _get(value, key)
+        allowed = desc or inner or (getattr(base, "allowed", None) if _is_model(base) else None)
+        steps.append(_Step(key, base, allowed, value, False))
+    return steps
+
+
+_BARE = re.compile(r"^[A-Za-z0-9_-]+$")
+
+
+def _bare(key: Any) -> str:
+    return str(key) if _BARE.match(str(key)) else json.dumps(str(key))
+
+
+def _is_table(tp: Any) -> bool:
+    if _is_union(tp):
+        return all(_is_table(_unwrap(a)[0]) for a in get_args(tp))
+    return _is_model(tp) or get_origin(tp) in (dict, Mapping) or tp in (dict, Mapping)
+
+
+def _label(step: _Step) -> str:
+    owner = step.tp if _is_model(step.tp) and issubclass(step.tp, Schema) else Schema
+    return owner.item_label(step.key, step.value if step.value is not _MISSING else None)
+
+
+def _key(key: Any) -> str:
+    return str(key) if _BARE.match(str(key)) else repr(key)
+
+
+def _where(steps: Sequence[_Step]) -> str:
+    """A table's path as in TOML: ``[env.arm]``, ``[[policies]] #1 (rfac) random``."""
+    out: str | None = None
+    header: list[str] = []
+    for s in steps:
+        if isinstance(s.key, int):
+            head = out if out is not None else ("[[{}]]" if _is_table(s.tp) else "{}").format(".".join(header))
+            out = f"{head} {_label(s)}".strip()
+        elif out is not None:
+            out += " " + _key(s.key)
+        else:
+            header.append(_bare(s.key))
+    if out is not None or not header:
+        return out or ""
+    if _is_table(steps[-1].tp):
+        return f"[{'.'.join(header)}]"
+    return f"[{'.'.join(header[:-1])}] {_key(steps[-1].key)}" if len(header) > 1 else _key(steps[-1].key)
+
+
+def _path(steps: Sequence[_Step]) -> str:
+    """A value's path: ``[env]`` for a table in header position, else its table's path and its key."""
+    if not steps:
+        return "the top level"
+    if isinstance(steps[-1].key, int) or (_is_table(steps[-1].tp) and all(isinstance(s.key, str) for s in steps)):
+        return _where(steps)
+    return f"{_where(steps[:-1])} {_key(steps[-1].key)}".strip()
+
+
+def _auto(tp: Any) -> str | None:
+    """What a value of type ``tp`` is, for a field without a description."""
+    if _is_union(tp):
+        parts = [p for p in (_auto(_unwrap(a)[0]) for a in get_args(tp) if a is not type(None)) if p]
+        parts = ["a number" if p == "an integer" and "a number" in parts else p for p in parts]
+        return " or ".join(dict.fromkeys(parts)) or None
+    if get_origin(tp) is Literal:
+        return "one of " + ", ".join(str(a) for a in get_args(tp))
+    names = {bool: "true or false", int: "an integer", float: "a number", str: "a string", list: "a list"}
+    return "a table" if _is_table(tp) else names.get(get_origin(tp) or tp)
+
+
+def _hint(key: Any, valid: Sequence[str]) -> str:
+    close = difflib.get_close_matches(str(key), list(valid), n=1)
+    return f" (did you mean {close[0]!r}?)" if close else ""
+
+
+def _message(err: Any, steps: list[_Step], root: Any, style: str) -> str:
+    kind, ctx = err["type"], err.get("ctx") or {}
+    keys = [s for s in steps if not s.tag]
+    if kind == "extra_forbidden":
+        owner = _unwrap(steps[-2].tp if len(steps) > 1 else root)[0]
+        word, valid = getattr(owner, "what", "key"), list(owner.model_fields) if _is_model(owner) else []
+        where = _where(keys[:-1]) or "the top level"
+        return (
+            f"unknown {word} {keys[-1].key!r} in {where}{_hint(keys[-1].key, valid)}; valid {word}s: {', '.join(valid)}"
+        )
+    if kind == "missing":
+        return f"{_where(keys[:-1])} needs {keys[-1].key}{f' ({keys[-1].allowed})' if keys[-1].allowed else ''}".strip()
+    if kind in ("union_tag_invalid", "union_tag_not_found"):
+        disc = str(ctx.get("discriminator", "kind")).strip("'")
+        tags = _tags(keys[-1].tp, disc)
+        if kind == "union_tag_not_found":
+            return f"{_path(keys)} needs {disc} (one of {', '.join(tags)})"
+        tag = ctx.get("tag")
+        return f"unknown {disc} {tag!r} in {_path(keys)}{_hint(tag, tags)}; valid {disc}s: {', '.join(tags)}"
+    if kind in ("value_error", "assertion_error"):
+        text = str(ctx.get("error", err["msg"]))
+        return f"{_path(keys)}: {text}" if keys else text
+    # a type or a constraint: said of the deepest key that tells what is allowed
+    at = max((i for i, s in enumerate(keys) if s.allowed), default=len(keys) - 1)
+    target = keys[: at + 1]
+    step = target[-1] if target else _Step(None, root, None, _MISSING, False)
+    value = err["input"] if at == len(keys) - 1 else step.value
+    allowed = step.allowed or _auto(step.tp) or str(err["msg"]).lower()
+    got = "" if value is _MISSING else f", got {value!r}"
+    if style == "dotted":
+        path = ".".join(str(s.key) for s in target)
+        return f"{path} = {value!r}: expected {allowed}" if got else f"{path}: expected {allowed}"
+    return f"{_path(target)} must be {allowed}{got}"
+
+
+def explain(exc: ValidationError, model: type[BaseModel], data: Any) -> list[str]:
+    """The problems of ``exc`` as messages (see :func:`validate`), each said once.
+
+    An error at a key with an error deeper under it is left out: it is a member of a union that did not fit (e.g.
+    ``seeds = [1.5]`` is not a count; the list's message is the one that helps)."""
+    errors = exc.errors()
+    steps = [_steps(model, e["loc"], data) for e in errors]
+    shown = [tuple(s.key for s in st if not s.tag) for st in steps]
+    out: list[str] = []
+    for err, st, path in zip(errors, steps, shown):
+        if any(len(o) > len(path) and o[: len(path)] == path for o in shown):
+            continue
+        text = _message(err, st, model, getattr(model, "style", "toml"))
+        if text not in out:
+            out.append(text)
+    return out
