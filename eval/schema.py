@@ -48,10 +48,12 @@ __all__ = [
     "Schema",
     "table",
     "validate",
+    "did_you_mean",
     "canonical",
     "plain",
     "Distribution",
     "DISTRIBUTIONS",
+    "search_space",
     "Int",
     "Number",
     "Text",
@@ -209,6 +211,20 @@ class Distribution(Schema):
         return {self.kind: list(self.args)}
 
 
+def search_space(space: Any, label: str = "search_space") -> dict[str, Distribution]:
+    """A search space (keyword -> distribution, e.g. a controller's ``search_space``) in this vocabulary.
+
+    Raises:
+        ValueError: naming the keyword and what is wrong, as :func:`validate` does.
+    """
+    return dict(validate(_SearchSpace, space, label).model_extra or {})
+
+
+class _SearchSpace(Schema):
+    model_config = ConfigDict(extra="allow")
+    __pydantic_extra__: dict[str, Distribution]
+
+
 # -- validation and messages ------------------------------------------------------------------------------
 def validate(model: type[M], data: Any, label: str = "") -> M:
     """``model`` validated from ``data``; every problem in one ``ValueError`` (``"{label}: {problem}"``, or a list of
@@ -237,12 +253,13 @@ def _is_union(tp: Any) -> bool:
     return get_origin(tp) in (Union, types.UnionType)
 
 
-def _is_model(tp: Any) -> bool:
+def is_model(tp: Any) -> bool:
+    """Whether a type is a model (a table of declared keys)."""
     return isinstance(tp, type) and issubclass(tp, BaseModel)
 
 
-def _unwrap(tp: Any) -> tuple[Any, str | None]:
-    """``tp`` without Annotated and Optional, and the description found on the way."""
+def unwrap(tp: Any) -> tuple[Any, str | None]:
+    """A type without Annotated and Optional, and the description found on the way."""
     desc = None
     while True:
         if get_origin(tp) is Annotated:
@@ -256,13 +273,13 @@ def _unwrap(tp: Any) -> tuple[Any, str | None]:
 
 def _literals(model: Any, field: str | None = None) -> list[str]:
     """The values of a model's Literal fields (or of the one called ``field``): a tagged union's tags."""
-    fields = [f for k, f in model.model_fields.items() if field in (None, k)] if _is_model(model) else []
+    fields = [f for k, f in model.model_fields.items() if field in (None, k)] if is_model(model) else []
     return [str(a) for f in fields if get_origin(f.annotation) is Literal for a in get_args(f.annotation)]
 
 
 def _tags(tp: Any, field: str) -> list[str]:
     """The tags of a tagged union's member models (the values of their Literal field ``field``)."""
-    return [t for m in get_args(tp) for t in _literals(_unwrap(m)[0], field)]
+    return [t for m in get_args(tp) for t in _literals(unwrap(m)[0], field)]
 
 
 def _member(tp: Any, tag: Any) -> Any:
@@ -271,8 +288,8 @@ def _member(tp: Any, tag: Any) -> Any:
     while tag.startswith("function-") and "[" in tag:  # a member with validators or constraints: its inner type
         tag = tag[tag.index("[") + 1 : -1].rsplit(", ", 1)[-1]
     for m in get_args(tp):
-        base = _unwrap(m)[0]
-        if _is_model(base) and (tag == base.__name__ or tag in _literals(base)):
+        base = unwrap(m)[0]
+        if is_model(base) and (tag == base.__name__ or tag in _literals(base)):
             return m
         origin = get_origin(base) or base
         name = "union" if _is_union(base) else "literal" if origin is Literal else getattr(origin, "__name__", "")
@@ -283,7 +300,7 @@ def _member(tp: Any, tag: Any) -> Any:
 
 def _child(tp: Any, key: Any) -> tuple[Any, str | None]:
     """The type under ``key`` of a value of type ``tp``, and the field's description."""
-    if _is_model(tp):
+    if is_model(tp):
         field = tp.model_fields.get(key)
         if field is not None:
             return field.annotation, field.description
@@ -318,15 +335,15 @@ def _steps(model: Any, loc: Sequence[Any], data: Any) -> list[_Step]:
     steps: list[_Step] = []
     tp, value = model, data
     for key in loc:
-        tp = _unwrap(tp)[0]
+        tp = unwrap(tp)[0]
         if _is_union(tp):
             tp = _member(tp, key)
-            steps.append(_Step(key, _unwrap(tp)[0], None, value, True))
+            steps.append(_Step(key, unwrap(tp)[0], None, value, True))
             continue
         tp, desc = _child(tp, key)
-        base, inner = _unwrap(tp)
+        base, inner = unwrap(tp)
         value = _get(value, key)
-        allowed = desc or inner or (getattr(base, "allowed", None) if _is_model(base) else None)
+        allowed = desc or inner or (getattr(base, "allowed", None) if is_model(base) else None)
         steps.append(_Step(key, base, allowed, value, False))
     return steps
 
@@ -340,12 +357,12 @@ def _bare(key: Any) -> str:
 
 def _is_table(tp: Any) -> bool:
     if _is_union(tp):
-        return all(_is_table(_unwrap(a)[0]) for a in get_args(tp))
-    return _is_model(tp) or get_origin(tp) in (dict, Mapping) or tp in (dict, Mapping)
+        return all(_is_table(unwrap(a)[0]) for a in get_args(tp))
+    return is_model(tp) or get_origin(tp) in (dict, Mapping) or tp in (dict, Mapping)
 
 
 def _label(step: _Step) -> str:
-    owner = step.tp if _is_model(step.tp) and issubclass(step.tp, Schema) else Schema
+    owner = step.tp if is_model(step.tp) and issubclass(step.tp, Schema) else Schema
     return owner.item_label(step.key, step.value if step.value is not _MISSING else None)
 
 
@@ -376,7 +393,7 @@ def _path(steps: Sequence[_Step]) -> str:
     """A value's path: ``[env]`` for a table in header position, else its table's path and its key."""
     if not steps:
         return "the top level"
-    if isinstance(steps[-1].key, int) or (_is_table(steps[-1].tp) and all(isinstance(s.key, str) for s in steps)):
+    if isinstance(steps[-1].key, int) or (_is_table(steps[-1].tp) and all(_BARE.match(str(s.key)) for s in steps)):
         return _where(steps)
     return f"{_where(steps[:-1])} {_key(steps[-1].key)}".strip()
 
@@ -384,7 +401,7 @@ def _path(steps: Sequence[_Step]) -> str:
 def _auto(tp: Any) -> str | None:
     """What a value of type ``tp`` is, for a field without a description."""
     if _is_union(tp):
-        parts = [p for p in (_auto(_unwrap(a)[0]) for a in get_args(tp) if a is not type(None)) if p]
+        parts = [p for p in (_auto(unwrap(a)[0]) for a in get_args(tp) if a is not type(None)) if p]
         parts = ["a number" if p == "an integer" and "a number" in parts else p for p in parts]
         return " or ".join(dict.fromkeys(parts)) or None
     if get_origin(tp) is Literal:
@@ -393,7 +410,7 @@ def _auto(tp: Any) -> str | None:
     return "a table" if _is_table(tp) else names.get(get_origin(tp) or tp)
 
 
-def _hint(key: Any, valid: Sequence[str]) -> str:
+def did_you_mean(key: Any, valid: Sequence[str]) -> str:
     close = difflib.get_close_matches(str(key), list(valid), n=1)
     return f" (did you mean {close[0]!r}?)" if close else ""
 
@@ -402,12 +419,10 @@ def _message(err: Any, steps: list[_Step], root: Any, style: str) -> str:
     kind, ctx = err["type"], err.get("ctx") or {}
     keys = [s for s in steps if not s.tag]
     if kind == "extra_forbidden":
-        owner = _unwrap(steps[-2].tp if len(steps) > 1 else root)[0]
-        word, valid = getattr(owner, "what", "key"), list(owner.model_fields) if _is_model(owner) else []
+        owner = unwrap(steps[-2].tp if len(steps) > 1 else root)[0]
+        word, valid = getattr(owner, "what", "key"), list(owner.model_fields) if is_model(owner) else []
         where = _where(keys[:-1]) or "the top level"
-        return (
-            f"unknown {word} {keys[-1].key!r} in {where}{_hint(keys[-1].key, valid)}; valid {word}s: {', '.join(valid)}"
-        )
+        return f"unknown {word} {keys[-1].key!r} in {where}{did_you_mean(keys[-1].key, valid)}; valid {word}s: {', '.join(valid)}"
     if kind == "missing":
         return f"{_where(keys[:-1])} needs {keys[-1].key}{f' ({keys[-1].allowed})' if keys[-1].allowed else ''}".strip()
     if kind in ("union_tag_invalid", "union_tag_not_found"):
@@ -416,12 +431,12 @@ def _message(err: Any, steps: list[_Step], root: Any, style: str) -> str:
         if kind == "union_tag_not_found":
             return f"{_path(keys)} needs {disc} (one of {', '.join(tags)})"
         tag = ctx.get("tag")
-        return f"unknown {disc} {tag!r} in {_path(keys)}{_hint(tag, tags)}; valid {disc}s: {', '.join(tags)}"
+        return f"unknown {disc} {tag!r} in {_path(keys)}{did_you_mean(tag, tags)}; valid {disc}s: {', '.join(tags)}"
     if kind in ("value_error", "assertion_error"):
         text = str(ctx.get("error", err["msg"]))
         return f"{_path(keys)}: {text}" if keys else text
-    # a type or a constraint: said of the deepest key that tells what is allowed
-    at = max((i for i, s in enumerate(keys) if s.allowed), default=len(keys) - 1)
+    # a type or a constraint: said of the deepest key (not a list position: a list is one value)
+    at = max((i for i, s in enumerate(keys) if not isinstance(s.key, int)), default=len(keys) - 1)
     target = keys[: at + 1]
     step = target[-1] if target else _Step(None, root, None, _MISSING, False)
     value = err["input"] if at == len(keys) - 1 else step.value

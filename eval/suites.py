@@ -7,9 +7,9 @@ tuned on and tested on: the shipped ``tune`` suite (``eval/suites/tune.toml``) a
 every member, and a sweep spec takes ``suite = "tune"`` instead of ``scenario`` and ``seeds``
 (:mod:`eval.sweep.spec`).
 
-A suite is a TOML file (read with :mod:`tomllib`), a JSON file or a dict; unknown keys raise ``ValueError`` naming
-the file, the key (with a "did you mean" hint) and the valid keys; bad values raise ``ValueError`` naming the file
-and where the value is.
+A suite is a TOML file (read with :mod:`tomllib`), a JSON file or a dict, its structure declared as models of
+:mod:`eval.schema`; unknown keys raise ``ValueError`` naming the file, the key (with a "did you mean" hint) and the
+valid keys; bad values raise ``ValueError`` naming the file, where the value is and what is allowed.
 
 .. code-block:: toml
 
@@ -34,7 +34,7 @@ and where the value is.
     fixed = { "env.trajectory" = "circle" }                      # dotted keys set in every member of the family
     ranges = { "env.omega" = { uniform = [2.0, 4.0] },            # rad/s
                "env.circle_radius" = { uniform = [0.08, 0.15] },  # m
-               "env.circle_center" = { box = [[0.18, 0.16], [0.26, 0.22]] } }   # m: a pair drawn in a box
+               "env.circle_center" = { uniform = [[0.18, 0.16], [0.26, 0.22]] } }   # m: a pair
 
 A suite needs at least one member. **Keys** (``overrides``, ``fixed``, ``ranges``) are the dotted keys of the
 scenario format (:mod:`eval.scenarios`; the same as a sweep spec's ``[scenarios]``), quoted or as nested tables:
@@ -48,19 +48,19 @@ this order, the suite's ``duration`` and ``transient``, the member's ``overrides
 the drawn values (a later key replaces an earlier one and everything under it). A key may appear in only one of a
 family's ``fixed`` and ``ranges``, and not beside a key it contains.
 
-**Ranges** are distributions as in a sweep spec (:mod:`eval.sweep.spec`): ``uniform = [lo, hi]``, ``log_uniform
+**Ranges** are distributions as in a sweep spec (:mod:`eval.schema`): ``uniform = [lo, hi]``, ``log_uniform
 = [lo, hi]`` (0 < lo < hi), ``int_uniform = [lo, hi]`` (integers, both ends included), ``choice = [v1, v2, ...]``;
-and, for a pair-valued key (``env.circle_center``, ``env.disturbance.amplitude``, ``env.initial_q``), ``box =
-[[lo1, lo2], [hi1, hi2]]`` (each coordinate uniform in its interval, lo < hi). Continuous draws are rounded to 6
-significant digits (``float(f"{x:.6g}")``, clipped to the range), as in a sweep spec.
+for a pair-valued key (``env.circle_center``, ``env.disturbance.amplitude``, ``env.initial_q``) ``lo`` and ``hi``
+are pairs, ``uniform = [[lo1, lo2], [hi1, hi2]]`` (each coordinate uniform in its interval, lo < hi). Continuous
+draws are rounded to 6 significant digits (``float(f"{x:.6g}")``, clipped to the range), as in a sweep spec.
 
 **Seeds and draws.** Member ``NAME``'s env seed (the ``seed`` of its episode) is the first 31 bits of the SHA-256
 of ``"<suite seed>:<NAME>"``; the draws of family ``F`` come from ``numpy.random.default_rng([seed, h(F)])`` with
 ``h(F)`` the first 64 bits of the SHA-256 of ``"family:<F>"``. So the same file and seed give the same members
 (values and seeds) on every platform, another ``seed`` gives other draws and other seeds, editing one family does
 not change the others, and raising ``count`` keeps the earlier members. A candidate takes one ``u =
-rng.random()`` per range in the order written (two for a ``box``), mapped as in a sweep spec (``uniform``: ``lo +
-(hi - lo) u``, ...).
+rng.random()`` per range in the order written (one per coordinate of a pair), mapped as in a sweep spec
+(``uniform``: ``lo + (hi - lo) u``, ...).
 
 **The torque check.** A candidate is kept only if its scenario loads (e.g. its circle fits the workspace) and the
 torque that follows its reference is within ``torque_margin`` of the limits: ``|tau_j(t)| <= torque_margin *
@@ -86,7 +86,6 @@ from __future__ import annotations
 
 import copy
 import dataclasses
-import difflib
 import hashlib
 import math
 import os
@@ -95,26 +94,15 @@ import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any, Literal
 
 import numpy as np
 from numpy.typing import NDArray
+from pydantic import BeforeValidator, Field
 
-from eval.axes import (
-    DISTRIBUTIONS,
-    _Axis,
-    _canonical,
-    _check_dotted,
-    _Ctx,
-    _distribution,
-    _draw,
-    _flatten,
-    _is_int,
-    _is_number,
-    _plain,
-    _toml_value,
-)
+from eval.axes import _Axis, _canonical, _check_dotted, _Ctx, _draw, _flatten, _overlap, _toml_value
 from eval.scenarios import Scenario, env_keywords, load_scenario
+from eval.schema import Distribution, Int, Number, Schema, Tables, Text, Value, did_you_mean, validate
 from rfac_gym.io import read_table_file
 
 __all__ = [
@@ -139,21 +127,8 @@ __all__ = [
     "RADIUS_TOLERANCE",
 ]
 
-TOP_LEVEL_KEYS: tuple[str, ...] = (
-    "name",
-    "description",
-    "seed",
-    "base",
-    "duration",
-    "transient",
-    "torque_margin",
-    "members",
-    "families",
-)
 #: Keys :meth:`Suite.to_dict` writes for information only; ignored on load.
 _INFO_KEYS = ("origin", "digest", "resolved")
-MEMBER_KEYS: tuple[str, ...] = ("name", "overrides")
-FAMILY_KEYS: tuple[str, ...] = ("name", "count", "fixed", "ranges")
 #: Draws of one member before its family is refused.
 MAX_TRIES = 200
 #: Most members of one family.
@@ -169,11 +144,57 @@ SUITE_METRICS: tuple[str, ...] = ("ee_rms_mm", "ee_max_mm", "current_chatter_a",
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._+-]*$")
 
 
-class _SuiteCtx(_Ctx):
-    """The suite's origin (for messages) and folder (for relative paths); the sweep spec's checks reused."""
+# -- the format ------------------------------------------------------------------------------------------
+_Keys = Annotated[dict[str, Value], BeforeValidator(_flatten), Field(description="a table of dotted scenario keys")]
+_MemberName = Annotated[
+    Text,
+    Field(
+        pattern=_NAME.pattern,
+        description="a non-empty name of letters, digits and . _ + - (starting with a letter or digit)",
+    ),
+]
 
-    def error(self, text: str) -> ValueError:
-        return ValueError(f"suite {self.origin!r}: {text}")
+
+class _Entry(Schema):
+    @classmethod
+    def item_label(cls, n: int, item: Any) -> str:
+        name = item.get("name") if isinstance(item, Mapping) else None
+        return repr(name) if isinstance(name, str) and _NAME.match(name) else f"#{n + 1}"
+
+
+class _Member(_Entry):
+    name: _MemberName
+    overrides: _Keys = {}
+
+
+class _Family(_Entry):
+    name: _MemberName
+    count: Annotated[Int, Field(ge=1, le=MAX_COUNT, description=f"an integer in 1 .. {MAX_COUNT} (members drawn)")]
+    fixed: _Keys = {}
+    ranges: Annotated[dict[str, Distribution], BeforeValidator(_flatten)] = {}
+
+
+class _SuiteFile(Schema):
+    name: Annotated[Text, Field(pattern=r"\S", description="a non-empty string (required)")]
+    description: Text = ""
+    seed: Annotated[Int, Field(ge=0, le=2**63 - 1, description="an integer in 0 .. 2**63 - 1")] = 0
+    base: Annotated[Text, Field(min_length=1, description="a shipped scenario name or a .toml/.json file")] = "paper"
+    duration: Annotated[Number, Field(gt=0, description="a number of seconds > 0")] | None = None
+    transient: (
+        Annotated[
+            Literal["period"] | Annotated[Number, Field(ge=0)],
+            Field(description='a number of seconds >= 0 or "period"'),
+        ]
+        | None
+    ) = None
+    torque_margin: Annotated[Number, Field(gt=0, description="a fraction of tau_max > 0 (e.g. 0.8)")] = 1.0
+    members: Annotated[Tables[_Member], Field(description="a list of [[members]] tables")] = []
+    families: Annotated[Tables[_Family], Field(description="a list of [[families]] tables")] = []
+
+
+TOP_LEVEL_KEYS: tuple[str, ...] = tuple(_SuiteFile.model_fields)
+MEMBER_KEYS: tuple[str, ...] = tuple(_Member.model_fields)
+FAMILY_KEYS: tuple[str, ...] = tuple(_Family.model_fields)
 
 
 # -- the suite -------------------------------------------------------------------------------------------
@@ -299,91 +320,25 @@ def _looks_like_file(text: str) -> bool:
     return Path(text).suffix.lower() in (".toml", ".json") or "/" in text or os.sep in text
 
 
-def _read(source: Any) -> tuple[dict[str, Any], _SuiteCtx]:
+def _read(source: Any) -> tuple[dict[str, Any], _Ctx]:
     if isinstance(source, Mapping):
-        return copy.deepcopy(dict(source)), _SuiteCtx("<dict>", None)
+        return copy.deepcopy(dict(source)), _Ctx("<dict>", None, "suite")
     if not isinstance(source, (str, os.PathLike)):
         raise TypeError(f"a suite must be a name, a path or a dict; got {type(source).__name__}")
     text = os.fspath(source)
     if not _looks_like_file(text):
         names = suite_names()
         if text not in names:
-            close = difflib.get_close_matches(text, names, n=1)
-            hint = f" (did you mean {close[0]!r}?)" if close else ""
             raise ValueError(
-                f"unknown suite {text!r}{hint}; shipped suites: {', '.join(names)} (or a .toml/.json file)"
+                f"unknown suite {text!r}{did_you_mean(text, names)}; shipped suites: {', '.join(names)} (or a "
+                f".toml/.json file)"
             )
         raw = tomllib.loads(_suite_dir().joinpath(f"{text}.toml").read_text(encoding="utf-8"))
-        return raw, _SuiteCtx(f"builtin:{text}", _suite_dir())
+        return raw, _Ctx(f"builtin:{text}", _suite_dir(), "suite")
     path = Path(text)
     raw = read_table_file(path, "suite file")
     raw.setdefault("name", path.stem)
-    return raw, _SuiteCtx(text, path.parent)
-
-
-# -- parsing ---------------------------------------------------------------------------------------------
-def _keys_table(raw: Any, where: str, ctx: _SuiteCtx) -> list[tuple[str, Any]]:
-    """A table of dotted scenario keys (quoted or nested) as checked ``(key, value)`` pairs."""
-    if raw is None:
-        return []
-    if not isinstance(raw, Mapping):
-        raise ctx.error(f"{where} must be a table of dotted scenario keys, got {raw!r}")
-    out: list[tuple[str, Any]] = []
-    for key, value in _flatten(raw):
-        _check_dotted(key, where, ctx)
-        for other, _ in out:
-            if other == key or other.startswith(key + ".") or key.startswith(other + "."):
-                raise ctx.error(f"{where}: scenario key {key!r} overlaps {other!r}; set each key once")
-        out.append((key, value))
-    return out
-
-
-@dataclass(frozen=True)
-class _Range:
-    key: str
-    axes: tuple[_Axis, ...]  # one axis, or two uniform axes for a box
-    box: bool
-
-    def draw(self, rng: np.random.Generator) -> Any:
-        values = [_draw(a, float(rng.random())) for a in self.axes]
-        return values if self.box else values[0]
-
-    def spec(self) -> dict[str, Any]:
-        if self.box:
-            return {"box": [[float(a.args[0]) for a in self.axes], [float(a.args[1]) for a in self.axes]]}
-        a = self.axes[0]
-        return {str(a.dist): list(a.args)}
-
-
-def _range(key: str, raw: Any, where: str, ctx: _SuiteCtx) -> _Range:
-    if isinstance(raw, Mapping) and set(raw) == {"box"}:
-        box = raw["box"]
-        ok = (
-            isinstance(box, list)
-            and len(box) == 2
-            and all(isinstance(c, list) and len(c) == 2 and all(_is_number(x) for x in c) for c in box)
-        )
-        if not ok:
-            raise ctx.error(f"{where}: box needs [[lo1, lo2], [hi1, hi2]] (finite numbers), got {box!r}")
-        (lo1, lo2), (hi1, hi2) = box
-        if not (lo1 < hi1 and lo2 < hi2):
-            raise ctx.error(f"{where}: box needs lo < hi in each coordinate, got {box!r}")
-        axes = tuple(_Axis("random", key, (key,), dist="uniform", args=(lo, hi)) for lo, hi in ((lo1, hi1), (lo2, hi2)))
-        return _Range(key, axes, True)
-    if isinstance(raw, Mapping) and len(raw) == 1 and next(iter(raw)) not in DISTRIBUTIONS:
-        valid = (*DISTRIBUTIONS, "box")
-        ctx.unknown(raw, valid, where, "distribution")
-    dist, args = _distribution(raw, where, ctx)
-    return _Range(key, (_Axis("random", key, (key,), dist=dist, args=args),), False)
-
-
-def _name(raw: Any, where: str, ctx: _SuiteCtx) -> str:
-    if not isinstance(raw, str) or not _NAME.match(raw):
-        raise ctx.error(
-            f"{where}: name must be a non-empty name of letters, digits and . _ + - (starting with a letter or "
-            f"digit), got {raw!r}"
-        )
-    return raw
+    return raw, _Ctx(text, path.parent, "suite")
 
 
 def layer_overrides(*layers: Mapping[str, Any]) -> dict[str, Any]:
@@ -504,46 +459,15 @@ def load_suite(source: str | os.PathLike[str] | Mapping[str, Any] | Suite) -> Su
     raw, ctx = _read(source)
     for key in _INFO_KEYS:
         raw.pop(key, None)
-    ctx.unknown(raw, TOP_LEVEL_KEYS, "the top level")
-    name = raw.get("name")
-    if not isinstance(name, str) or not name.strip():
-        raise ctx.error(f"name must be a non-empty string (required), got {name!r}")
-    name = name.strip()
-    description = raw.get("description", "")
-    if not isinstance(description, str):
-        raise ctx.error(f"description must be a string, got {description!r}")
-    seed = raw.get("seed", 0)
-    if not _is_int(seed) or not 0 <= seed <= 2**63 - 1:
-        raise ctx.error(f"seed must be an integer in 0 .. 2**63 - 1, got {seed!r}")
-    base_name = raw.get("base", "paper")
-    if not isinstance(base_name, str) or not base_name:
-        raise ctx.error(f"base must be a shipped scenario name or a .toml/.json file, got {base_name!r}")
-    if _looks_like_file(base_name):
-        base_name = ctx.path(base_name)
+    spec = validate(_SuiteFile, raw, ctx.label)
+    base_name = ctx.path(spec.base) if _looks_like_file(spec.base) else spec.base
     try:
         base = load_scenario(base_name)
     except ValueError as exc:
-        raise ctx.error(f"base = {raw.get('base')!r}: {exc}") from None
-
-    top: dict[str, Any] = {}
-    duration = raw.get("duration")
-    if duration is not None:
-        if not _is_number(duration) or duration <= 0:
-            raise ctx.error(f"duration must be a number of seconds > 0, got {duration!r}")
-        top["env.duration"] = duration
-    transient = raw.get("transient")
-    if transient is not None:
-        if transient != "period" and (not _is_number(transient) or transient < 0):
-            raise ctx.error(f'transient must be a number of seconds >= 0 or "period", got {transient!r}')
-        top["metrics.transient"] = transient
-    margin = raw.get("torque_margin", 1.0)
-    if not _is_number(margin) or margin <= 0:
-        raise ctx.error(f"torque_margin must be a fraction of tau_max > 0 (e.g. 0.8), got {margin!r}")
-    margin = float(margin)
-
-    members_raw = _list_of_tables(raw.get("members", []), "members", ctx)
-    families_raw = _list_of_tables(raw.get("families", []), "families", ctx)
-    if not members_raw and not families_raw:
+        raise ctx.error(f"base = {spec.base!r}: {exc}") from None
+    top = {k: v for k, v in (("env.duration", spec.duration), ("metrics.transient", spec.transient)) if v is not None}
+    margin, name, seed = float(spec.torque_margin), spec.name.strip(), spec.seed
+    if not spec.members and not spec.families:
         raise ctx.error("has no member: give [[members]] (fixed) or [[families]] (drawn) entries")
 
     members: list[SuiteMember] = []
@@ -554,93 +478,58 @@ def load_suite(source: str | os.PathLike[str] | Mapping[str, Any] | Suite) -> Su
             raise ctx.error(f"{where}: member name {member!r} is already used by {taken[member]}; names must be unique")
         taken[member] = where
 
-    norm_members: list[dict[str, Any]] = []
-    for i, m in enumerate(members_raw):
-        where = f"[[members]] #{i + 1}"
-        if "name" not in m:
-            raise ctx.error(f'{where} needs name = "..."')
-        mname = _name(m["name"], where, ctx)
-        where = f"[[members]] {mname!r}"
-        ctx.unknown(m, MEMBER_KEYS, where)
-        claim(mname, where)
-        over = {
-            k: _plain(v, f"{where} overrides {k!r}", ctx)
-            for k, v in _keys_table(m.get("overrides"), f"{where} overrides", ctx)
-        }
-        overrides = layer_overrides(top, over)
-        scen, why = _build(base, overrides, margin, f"{name}/{mname}")
+    def keys(table: Mapping[str, Any], where: str) -> list[str]:
+        for k in table:
+            _check_dotted(k, where, ctx)
+        _overlap(list(table), where, ctx)
+        return list(table)
+
+    for m in spec.members:
+        where = f"[[members]] {m.name!r}"
+        claim(m.name, where)
+        keys(m.overrides, f"{where} overrides")
+        overrides = layer_overrides(top, m.overrides)
+        scen, why = _build(base, overrides, margin, f"{name}/{m.name}")
         if scen is None:
             raise ctx.error(f"{where}: {why}")
-        members.append(SuiteMember(mname, scen, _member_seed(seed, mname), mname, overrides))
-        norm_members.append({"name": mname, "overrides": over})
+        members.append(SuiteMember(m.name, scen, _member_seed(seed, m.name), m.name, overrides))
 
-    norm_families: list[dict[str, Any]] = []
-    fam_names: set[str] = set()
-    for i, f in enumerate(families_raw):
-        where = f"[[families]] #{i + 1}"
-        if "name" not in f:
-            raise ctx.error(f'{where} needs name = "..."')
-        fname = _name(f["name"], where, ctx)
-        where = f"[[families]] {fname!r}"
-        ctx.unknown(f, FAMILY_KEYS, where)
-        if fname in fam_names or fname in taken:
+    for i, f in enumerate(spec.families):
+        where = f"[[families]] {f.name!r}"
+        if f.name in {g.name for g in spec.families[:i]} or f.name in taken:
             raise ctx.error(f"{where}: the family name is already used by a family or a fixed member")
-        fam_names.add(fname)
-        count: Any = f.get("count")
-        if not _is_int(count) or not 1 <= count <= MAX_COUNT:
-            raise ctx.error(f"{where}: count must be an integer in 1 .. {MAX_COUNT} (members drawn), got {count!r}")
-        fixed = {
-            k: _plain(v, f"{where} fixed {k!r}", ctx) for k, v in _keys_table(f.get("fixed"), f"{where} fixed", ctx)
-        }
-        ranges = [
-            _range(k, v, f"{where} ranges {k!r}", ctx) for k, v in _keys_table(f.get("ranges"), f"{where} ranges", ctx)
-        ]
-        for r in ranges:
+        fixed = keys(f.fixed, f"{where} fixed")
+        for r in keys(f.ranges, f"{where} ranges"):
             for k in fixed:
-                if k == r.key or k.startswith(r.key + ".") or r.key.startswith(k + "."):
-                    raise ctx.error(
-                        f"{where}: scenario key {r.key!r} is in both fixed ({k!r}) and ranges; give it once"
-                    )
-        if not ranges:
+                if k == r or k.startswith(r + ".") or r.startswith(k + "."):
+                    raise ctx.error(f"{where}: scenario key {r!r} is in both fixed ({k!r}) and ranges; give it once")
+        if not f.ranges:
             raise ctx.error(
                 f"{where} has no ranges: give ranges = {{ KEY = {{ uniform = [lo, hi] }} }} (or use [[members]])"
             )
-        rng = _family_stream(seed, fname)
-        for j in range(1, count + 1):
-            mname = f"{fname}-{j}"
+        ranges = [_Axis.random(k, d) for k, d in f.ranges.items()]
+        rng = _family_stream(seed, f.name)
+        for j in range(1, f.count + 1):
+            mname = f"{f.name}-{j}"
             claim(mname, where)
             why = ""
             for _ in range(MAX_TRIES):
-                drawn = {r.key: r.draw(rng) for r in ranges}
-                overrides = layer_overrides(top, fixed, drawn)
+                overrides = layer_overrides(top, f.fixed, {r.column: _draw(r, rng) for r in ranges})
                 scen, why = _build(base, overrides, margin, f"{name}/{mname}")
                 if scen is not None:
-                    members.append(SuiteMember(mname, scen, _member_seed(seed, mname), fname, overrides))
+                    members.append(SuiteMember(mname, scen, _member_seed(seed, mname), f.name, overrides))
                     break
             else:
                 raise ctx.error(
                     f"{where}: no draw of member {mname!r} was acceptable in {MAX_TRIES} tries (narrow the ranges); "
                     f"the last: {why}"
                 )
-        norm_families.append(
-            {"name": fname, "count": count, "fixed": fixed, "ranges": {r.key: r.spec() for r in ranges}}
-        )
 
-    spec: dict[str, Any] = {"name": name, "description": description, "seed": seed, "base": base_name}
-    if duration is not None:
-        spec["duration"] = duration
-    if transient is not None:
-        spec["transient"] = transient
-    spec.update(torque_margin=margin, members=norm_members, families=norm_families)
-    return Suite(name, description, int(seed), ctx.origin, tuple(members), base_name, margin, spec, base)
-
-
-def _list_of_tables(raw: Any, key: str, ctx: _SuiteCtx) -> list[Mapping[str, Any]]:
-    if isinstance(raw, Mapping):
-        raw = [raw]
-    if not isinstance(raw, list) or not all(isinstance(x, Mapping) for x in raw):
-        raise ctx.error(f"{key} must be a list of [[{key}]] tables, got {raw!r}")
-    return raw
+    norm = spec.model_dump(exclude_none=True)
+    norm.update(name=name, base=base_name, torque_margin=margin)
+    for fam, f in zip(norm["families"], spec.families):
+        fam["ranges"] = {k: d.spec() for k, d in f.ranges.items()}
+    return Suite(name, spec.description, int(seed), ctx.origin, tuple(members), base_name, margin, norm, base)
 
 
 # -- disjointness ----------------------------------------------------------------------------------------

@@ -42,7 +42,7 @@ def suite(**over: Any) -> dict[str, Any]:
                 "fixed": {"env.trajectory": "circle"},
                 "ranges": {
                     "env.omega": {"uniform": [2.0, 4.0]},
-                    "env.circle_center": {"box": [[0.18, 0.16], [0.26, 0.22]]},
+                    "env.circle_center": {"uniform": [[0.18, 0.16], [0.26, 0.22]]},
                     "env.arm.payload": {"uniform": [0.0, 0.2]},
                     "env.elbow": {"choice": [1, -1]},
                 },
@@ -174,8 +174,8 @@ def test_bad_suites_are_refused_naming_the_key(change, message):
         ({"ranges": {}}, "has no ranges"),
         ({"ranges": {"env.omega": {"uniform": [4.0, 2.0]}}}, "uniform needs lo < hi"),
         ({"ranges": {"env.omega": {"unifrm": [2.0, 4.0]}}}, "did you mean 'uniform'?"),
-        ({"ranges": {"env.circle_center": {"box": [[0.2, 0.2], [0.1, 0.3]]}}}, "box needs lo < hi"),
-        ({"ranges": {"env.circle_center": {"box": [0.2, 0.3]}}}, "box needs [[lo1, lo2], [hi1, hi2]]"),
+        ({"ranges": {"env.circle_center": {"uniform": [[0.2, 0.2], [0.1, 0.3]]}}}, "uniform needs lo < hi"),
+        ({"ranges": {"env.circle_center": {"uniform": [0.2, [0.3, 0.4]]}}}, "uniform needs [lo, hi] with lo and hi"),
         ({"ranges": {"env.trajectory": {"choice": ["circle"]}}}, "is in both fixed"),
     ],
 )
@@ -185,6 +185,17 @@ def test_bad_families_are_refused(family, message):
     with pytest.raises(ValueError, match="circle") as exc:
         load_suite(s)
     assert message in str(exc.value)
+
+
+def test_a_pair_drawn_uniformly_and_the_former_box_spelling():
+    """A pair-valued key takes ``uniform = [[lo1, lo2], [hi1, hi2]]`` (one draw per coordinate, in order); the
+    former ``box`` spelling, in saved runs, reads as the same distribution (the same members)."""
+    s = load_suite(suite())
+    old = suite()
+    old["families"][0]["ranges"]["env.circle_center"] = {"box": [[0.18, 0.16], [0.26, 0.22]]}
+    assert drawn(load_suite(old)) == drawn(s) and load_suite(old).digest() == s.digest()
+    ranges = s.to_dict()["families"][0]["ranges"]
+    assert ranges["env.circle_center"] == {"uniform": [[0.18, 0.16], [0.26, 0.22]]}
 
 
 def test_shipped_names_and_unknown_names():

@@ -268,6 +268,23 @@ def test_distribution_draws_in_bounds(dist: str, bounds: tuple[float, float], sa
             assert v == float(f"{v:.{SIGNIFICANT_DIGITS}g}") or v in (float(lo), float(hi))
 
 
+def test_one_search_space_vocabulary():
+    """Sweep specs, suites, tuning and the controllers' own search spaces speak one vocabulary (eval.schema)."""
+    from eval.schema import DISTRIBUTIONS, search_space
+    from eval.tuning import search_space as law_space
+    from eval.tuning import tunable_laws
+    from policies.base import DISTRIBUTIONS as LAW_DISTRIBUTIONS
+
+    assert set(DISTRIBUTIONS) == set(LAW_DISTRIBUTIONS)
+    for law in tunable_laws():
+        space = law_space(law)
+        assert {k: d.spec() for k, d in search_space(space).items()} == {
+            k: {kind: list(v) for kind, v in d.items()} for k, d in space.items()
+        }
+    with pytest.raises(ValueError, match=r"search_space: \[kp\]: log_uniform needs 0 < lo"):
+        search_space({"kp": {"log_uniform": [0.0, 1.0]}})
+
+
 # -- keys ------------------------------------------------------------------------------------------
 def test_key_is_the_canonical_json_hash_and_equal_across_loads():
     s = load_sweep(spec(seeds=2))

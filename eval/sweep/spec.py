@@ -1,7 +1,7 @@
 """Sweep specs: grids and random draws over controller keywords, scenario keys and seeds, as TOML data.
 
-A sweep spec is a TOML file (read with :mod:`tomllib`), a JSON file or a dict. :func:`load_sweep` validates it
-completely before anything runs and :meth:`SweepSpec.configs` expands it into :class:`SweepConfig` s, one per
+A sweep spec is a TOML file (read with :mod:`tomllib`), a JSON file or a dict, its structure declared as models of
+:mod:`eval.schema`. :func:`load_sweep` validates it completely before anything runs and :meth:`SweepSpec.configs` expands it into :class:`SweepConfig` s, one per
 episode. Unknown keys at every level raise ``ValueError`` naming the file, the key (with a "did you mean" hint)
 and the valid keys; bad values raise ``ValueError`` naming the file, where the value is and what is allowed.
 
@@ -62,7 +62,9 @@ sets each of its ``keys``.
 
 **Distributions** (a table with exactly one of these keys; ``samples`` >= 1, an integer, is required beside them):
 ``uniform = [lo, hi]`` (lo < hi), ``log_uniform = [lo, hi]`` (0 < lo < hi; uniform in log), ``int_uniform = [lo,
-hi]`` (integers, lo < hi, both ends included) and ``choice = [v1, v2, ...]`` (distinct values, equally likely).
+hi]`` (integers, lo < hi, both ends included) and ``choice = [v1, v2, ...]`` (distinct values, equally likely); the
+``lo`` and ``hi`` of ``uniform`` and ``log_uniform`` may be lists of one length, for a list-valued key (each
+coordinate drawn in its interval, e.g. ``"env.circle_center" = { uniform = [[0.18, 0.16], [0.26, 0.22]] }``).
 
 **Expansion.** Per ``[[policies]]`` block the *policy points* are the grid's cartesian product (axes in the order
 written, the last one varying fastest) and, for each grid point, every random draw of the block (the same draws
@@ -75,7 +77,8 @@ more than :data:`MAX_CONFIGS` is refused.
 **Random draws.** Each section has its own generator, ``np.random.default_rng([random_seed, i])`` with ``i = 0``
 for ``[scenarios]`` and ``i = 1 + n`` for the ``n``-th ``[[policies]]`` block (0-based), so editing one section
 does not change the draws of the others, and raising ``samples`` keeps the earlier draws. A section draws sample by
-sample and, within a sample, one ``u = rng.random()`` (uniform in [0, 1)) per random axis in the order written:
+sample and, within a sample, one ``u = rng.random()`` (uniform in [0, 1)) per random axis in the order written (one
+per coordinate of a list-valued axis):
 ``uniform``: ``lo + (hi - lo) u``; ``log_uniform``: ``exp(log lo + (log hi - log lo) u)``; ``int_uniform``:
 ``lo + floor((hi - lo + 1) u)``; ``choice``: ``values[floor(n u)]``. Continuous draws are rounded to
 :data:`SIGNIFICANT_DIGITS` (6) significant digits (``float(f"{x:.6g}")``, then clipped to [lo, hi]), so the
@@ -122,31 +125,30 @@ import warnings
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any, ClassVar, Literal, get_args
 
 import numpy as np
+from pydantic import BeforeValidator, ConfigDict, Field, model_validator
 
-from eval.axes import (
-    DISTRIBUTIONS,
-    SIGNIFICANT_DIGITS,
-    _Axis,
-    _canonical,
-    _check_dotted,
-    _Ctx,
-    _distinct,
-    _distribution,
-    _draw,
-    _flatten,
-    _is_int,
-    _plain,
-    _same,
-    _table,
-    _toml_value,
-)
+from eval.axes import SIGNIFICANT_DIGITS, _Axis, _canonical, _check_dotted, _Ctx, _draw, _flatten, _same, _toml_value
 from eval.harness import MAX_SEED
 from eval.harness import MAX_SEEDS as _MAX_SEEDS
 from eval.metrics import METRICS
 from eval.scenarios import Scenario, load_scenario
+from eval.schema import (
+    DISTRIBUTIONS,
+    Distribution,
+    Flag,
+    Int,
+    Number,
+    Schema,
+    Tables,
+    Text,
+    Value,
+    Values,
+    did_you_mean,
+    validate,
+)
 from rfac_gym.io import read_table_file
 
 __all__ = [
@@ -174,30 +176,6 @@ __all__ = [
     "CHECK_LIMIT_SCENARIOS",
 ]
 
-TOP_LEVEL_KEYS: tuple[str, ...] = (
-    "name",
-    "description",
-    "kind",
-    "scenario",
-    "seeds",
-    "chunk",
-    "random_seed",
-    "policies",
-    "scenarios",
-    "figures",
-    "suite",
-)
-POLICY_KEYS: tuple[str, ...] = ("name", "fixed", "grid", "random")
-SCENARIO_KEYS: tuple[str, ...] = ("fixed", "grid", "linked", "random")
-LINKED_KEYS: tuple[str, ...] = ("values", "keys")
-#: Sweep kinds (the engine's task functions, ``eval.sweep.tasks.TASKS``).
-KINDS: tuple[str, ...] = ("episodes",)
-#: Figure kind -> (required fields, optional fields) besides ``kind``.
-FIGURE_KINDS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
-    "heatmap": (("x", "y", "value"), ("facet", "reduce", "log", "title", "name", "where")),
-    "line": (("x", "y"), ("hue", "facet", "reduce", "log", "logx", "title", "name", "where")),
-}
-FIGURE_REDUCE: tuple[str, ...] = ("mean", "median")
 #: Columns of the engine's rows besides the configuration and metric columns (no axis may be named so).
 RESERVED_COLUMNS: tuple[str, ...] = ("policy", "seed", "key", "error", "steps", "wall_s", "member", "family")
 #: Largest number of configurations of one sweep.
@@ -214,6 +192,140 @@ CHECK_LIMIT_POLICIES = 500
 CHECK_LIMIT_SCENARIOS = 500
 
 _SEED_STREAM_SCENARIOS = 0
+
+
+# -- the format ------------------------------------------------------------------------------------
+def _none_if_empty(v: Any) -> Any:
+    return None if isinstance(v, Mapping) and not v else v
+
+
+class _Random(Schema):
+    """``random = { samples = N, KEY = { DISTRIBUTION = [...] }, ... }``: joint draws of the keys."""
+
+    model_config = ConfigDict(extra="allow")
+    samples: Annotated[Int, Field(ge=1, description="an integer >= 1 (the number of draws)")]
+    __pydantic_extra__: dict[str, Distribution]
+
+    @model_validator(mode="after")
+    def _some(self) -> _Random:
+        if not self.model_extra:
+            raise ValueError("has samples but no distribution (e.g. kp = { uniform = [100, 400] })")
+        return self
+
+
+class _ScenarioRandom(_Random):
+    @model_validator(mode="before")
+    @classmethod
+    def _dotted(cls, data: Any) -> Any:
+        if not isinstance(data, Mapping):
+            return data
+        return {
+            **{k: v for k, v in data.items() if k == "samples"},
+            **_flatten({k: v for k, v in data.items() if k != "samples"}),
+        }
+
+
+class _Policy(Schema):
+    name: Annotated[Text, Field(description="a controller name, module:Class or the path of a saved agent (*.zip)")]
+    fixed: dict[str, Value] = {}
+    grid: dict[str, Values] = {}
+    random: Annotated[_Random | None, BeforeValidator(_none_if_empty)] = None
+
+
+class _Linked(Schema):
+    allowed: ClassVar[str | None] = "a table { values = [...], keys = [...] }"
+    values: Values
+    keys: Annotated[list[Text], Field(min_length=1, description="a non-empty list of dotted scenario keys")]
+
+
+_Dotted = BeforeValidator(_flatten)
+
+
+class _Scenarios(Schema):
+    fixed: Annotated[dict[str, Value], _Dotted] = {}
+    grid: Annotated[dict[str, Values], _Dotted] = {}
+    linked: dict[str, _Linked] = {}
+    random: Annotated[_ScenarioRandom | None, BeforeValidator(_none_if_empty)] = None
+
+
+_Column = Annotated[Text, Field(description="a column name (a string)")]
+_Scalar = Flag | Number | Text
+
+
+class _Figure(Schema):
+    kind: Text
+    x: _Column
+    y: _Column
+    facet: _Column | None = None
+    reduce: Literal["mean", "median"] = "mean"
+    log: Flag = False
+    title: Text | None = None
+    name: Text | None = None
+    where: dict[
+        str,
+        Annotated[
+            _Scalar | Annotated[list[_Scalar], Field(min_length=1)],
+            Field(description="a value or a non-empty list of values"),
+        ],
+    ] = {}
+
+
+class _Heatmap(_Figure):
+    kind: Literal["heatmap"]
+    value: _Column
+
+
+class _Line(_Figure):
+    kind: Literal["line"]
+    hue: _Column | None = None
+    logx: Flag = False
+
+
+class _Spec(Schema):
+    name: Annotated[Text, Field(pattern=r"\S", description="a non-empty string (required)")]
+    description: Text = ""
+    kind: Literal["episodes"] = "episodes"
+    scenario: Annotated[Text, Field(min_length=1, description="a shipped scenario name or a .toml/.json file")] = (
+        "paper"
+    )
+    seeds: Annotated[Int | list[Int], Field(description=f"a count (1 .. {MAX_SEEDS}) or a list of integer seeds")] = 1
+    chunk: Annotated[Int, Field(ge=1, le=MAX_CHUNK, description=f"an integer in 1 .. {MAX_CHUNK}")] = 64
+    random_seed: Annotated[Int, Field(ge=0, le=2**63 - 1, description="an integer in 0 .. 2**63 - 1")] = 0
+    policies: Annotated[
+        Tables[_Policy],
+        Field(min_length=1, description='a list of at least one [[policies]] block (e.g. [[policies]] name = "rfac")'),
+    ]
+    scenarios: Annotated[_Scenarios, BeforeValidator(lambda v: {} if v is None else v)] = Field(
+        default_factory=_Scenarios
+    )
+    figures: Annotated[
+        Tables[Annotated[_Heatmap | _Line, Field(discriminator="kind")]],
+        Field(description="a list of [[figures]] tables"),
+    ] = []
+    suite: (
+        Annotated[
+            Annotated[Text, Field(min_length=1)] | dict[str, Any],
+            Field(description="a shipped suite name (tune, test) or a .toml/.json file"),
+        ]
+        | None
+    ) = None
+
+
+TOP_LEVEL_KEYS: tuple[str, ...] = tuple(_Spec.model_fields)
+POLICY_KEYS: tuple[str, ...] = tuple(_Policy.model_fields)
+SCENARIO_KEYS: tuple[str, ...] = tuple(_Scenarios.model_fields)
+LINKED_KEYS: tuple[str, ...] = tuple(_Linked.model_fields)
+#: Sweep kinds (the engine's task functions, ``eval.sweep.tasks.TASKS``).
+KINDS: tuple[str, ...] = get_args(_Spec.model_fields["kind"].annotation)
+#: Figure kind -> (required fields, optional fields) besides ``kind``.
+FIGURE_KINDS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
+    get_args(m.model_fields["kind"].annotation)[0]: (
+        tuple(k for k, f in m.model_fields.items() if f.is_required() and k != "kind"),
+        tuple(k for k, f in m.model_fields.items() if not f.is_required()),
+    )
+    for m in (_Heatmap, _Line)
+}
+FIGURE_REDUCE: tuple[str, ...] = get_args(_Figure.model_fields["reduce"].annotation)
 
 
 def metric_columns() -> tuple[str, ...]:
@@ -455,7 +567,7 @@ class _Section:
         random_axes = self.random()
         draws: list[list[Any]] = [[]]
         if random_axes:
-            draws = [[_draw(a, float(rng.random())) for a in random_axes] for _ in range(self.samples)]
+            draws = [[_draw(a, rng) for a in random_axes] for _ in range(self.samples)]
         fixed = self.fixed()
         listed = self.listed()
         out = []
@@ -473,17 +585,6 @@ class _Section:
                 cols = {c: cols[c] for c in self.columns()}
                 out.append((assign, cols))
         return out
-
-
-def _samples(raw: Mapping[str, Any], where: str, ctx: _Ctx, has_axes: bool) -> int:
-    if "samples" not in raw:
-        raise ctx.error(f"{where} needs samples = N (the number of draws, an integer >= 1)")
-    n = raw["samples"]
-    if not _is_int(n) or n < 1:
-        raise ctx.error(f"{where}: samples must be an integer >= 1, got {n!r}")
-    if not has_axes:
-        raise ctx.error(f"{where} has samples but no distribution (e.g. kp = {{ uniform = [100, 400] }})")
-    return int(n)
 
 
 # -- policies --------------------------------------------------------------------------------------
@@ -538,36 +639,46 @@ def _policy_name(raw: Any, where: str, ctx: _Ctx) -> str:
 
 
 def _keyword_value(k: str, v: Any, where: str, ctx: _Ctx) -> Any:
-    if k == "model":
-        if v is True:
-            return "true"
-        if not isinstance(v, str) or not v:
-            raise ctx.error(f'{where}: model must be "true" (the oracle) or a coefficient file, got {v!r}')
-        if v == "true":
-            return v
-        return ctx.path(v)
-    return _plain(v, where, ctx)
+    if k != "model" or v is True or v == "true":
+        return "true" if k == "model" else v
+    if not isinstance(v, str) or not v:
+        raise ctx.error(f'{where}: model must be "true" (the oracle) or a coefficient file, got {v!r}')
+    return ctx.path(v)
 
 
-def _policy_section(raw: Any, n: int, ctx: _Ctx) -> tuple[str, _Section, dict[str, Any]]:
+def _norm(axes: Sequence[_Axis], samples: int, keep: Sequence[str] = ()) -> dict[str, Any]:
+    """A section as data (:attr:`SweepSpec.policies`, :attr:`SweepSpec.scenarios`): its non-empty parts (and
+    ``keep``) in the order fixed, grid, linked, random."""
+    out: dict[str, Any] = {}
+    for part in ("fixed", "grid", "linked"):
+        these = [a for a in axes if a.section == part]
+        if these or part in keep:
+            out[part] = {
+                a.column: a.values[0]
+                if part == "fixed"
+                else list(a.values)
+                if part == "grid"
+                else {"values": list(a.values), "keys": list(a.keys)}
+                for a in these
+            }
+    if samples:
+        out["random"] = {"samples": samples, **{a.column: a.spec() for a in axes if a.section == "random"}}
+    return out
+
+
+def _policy_section(raw: _Policy, n: int, ctx: _Ctx) -> tuple[str, _Section, dict[str, Any]]:
     where = f"[[policies]] #{n + 1}"
-    if not isinstance(raw, Mapping):
-        raise ctx.error(f"{where} must be a table, got {raw!r}")
-    ctx.unknown(raw, POLICY_KEYS, where)
-    if "name" not in raw:
-        raise ctx.error(f'{where} needs name = "CONTROLLER" (e.g. name = "rfac")')
-    name = _policy_name(raw["name"], where, ctx)
-    where = f"[[policies]] #{n + 1} ({raw['name']})"
+    name = _policy_name(raw.name, where, ctx)
+    where = f"[[policies]] #{n + 1} ({raw.name})"
     valid_kw = _keyword_names(name)
     axes: list[_Axis] = []
     seen: dict[str, str] = {}
-    norm: dict[str, Any] = {"name": name}
 
-    def keyword(k: Any, part: str) -> str:
-        if not isinstance(k, str) or not k.isidentifier():
+    def keyword(k: str, part: str) -> str:
+        if not k.isidentifier():
             raise ctx.error(f"{where} {part}: {k!r} is not a keyword name")
         if valid_kw is not None:
-            ctx.unknown([k], valid_kw, f"{where} {part} (keywords of {name})", "keyword")
+            ctx.unknown(k, valid_kw, f"{where} {part} (keywords of {name})", "keyword")
         if k in seen:
             raise ctx.error(f"{where}: keyword {k!r} is in both {seen[k]} and {part}; give it in one of them")
         if k in RESERVED_COLUMNS or k in metric_columns():
@@ -577,119 +688,53 @@ def _policy_section(raw: Any, n: int, ctx: _Ctx) -> tuple[str, _Section, dict[st
         seen[k] = part
         return k
 
-    fixed = _table(raw.get("fixed"), f"{where} fixed", ctx)
-    for k, v in fixed.items():
-        keyword(k, "fixed")
-        axes.append(_Axis("fixed", k, (k,), (_keyword_value(k, v, f"{where} fixed {k}", ctx),)))
-    grid = _table(raw.get("grid"), f"{where} grid", ctx)
-    for k, v in grid.items():
-        keyword(k, "grid")
-        if not isinstance(v, list) or not v:
-            raise ctx.error(f"{where} grid {k}: must be a non-empty list of values, got {v!r}")
-        vals = tuple(_keyword_value(k, x, f"{where} grid {k}", ctx) for x in v)
-        _distinct(vals, f"{where} grid {k}", ctx)
-        axes.append(_Axis("grid", k, (k,), vals))
-    rnd = _table(raw.get("random"), f"{where} random", ctx)
-    samples = 0
-    if rnd:
-        for k, v in rnd.items():
-            if k == "samples":
-                continue
-            keyword(k, "random")
-            if k == "model":
-                raise ctx.error(f"{where} random: model cannot be drawn; use grid or fixed")
-            dist, args = _distribution(v, f"{where} random {k}", ctx)
-            axes.append(_Axis("random", k, (k,), dist=dist, args=args))
-        samples = _samples(rnd, f"{where} random", ctx, any(a.section == "random" for a in axes))
-    norm["fixed"] = {a.column: a.values[0] for a in axes if a.section == "fixed"}
-    norm["grid"] = {a.column: list(a.values) for a in axes if a.section == "grid"}
-    if samples:
-        norm["random"] = {
-            "samples": samples,
-            **{a.column: {str(a.dist): list(a.args)} for a in axes if a.section == "random"},
-        }
-    return name, _Section(where, tuple(axes), samples), norm
+    for k, v in raw.fixed.items():
+        axes.append(_Axis("fixed", keyword(k, "fixed"), (k,), (_keyword_value(k, v, f"{where} fixed {k}", ctx),)))
+    for k, vals in raw.grid.items():
+        values = tuple(_keyword_value(k, x, f"{where} grid {k}", ctx) for x in vals)
+        axes.append(_Axis("grid", keyword(k, "grid"), (k,), values))
+    for k, d in (raw.random.model_extra or {}).items() if raw.random else ():
+        if keyword(k, "random") == "model":
+            raise ctx.error(f"{where} random: model cannot be drawn; use grid or fixed")
+        axes.append(_Axis.random(k, d))
+    samples = raw.random.samples if raw.random else 0
+    return name, _Section(where, tuple(axes), samples), {"name": name, **_norm(axes, samples, ("fixed", "grid"))}
 
 
 # -- scenarios -------------------------------------------------------------------------------------
 
 
-def _scenario_section(raw: Any, ctx: _Ctx, policy_columns: set[str]) -> tuple[_Section, dict[str, Any]]:
+def _scenario_section(raw: _Scenarios, ctx: _Ctx, policy_columns: set[str]) -> tuple[_Section, dict[str, Any]]:
     where = "[scenarios]"
-    raw = _table(raw, where, ctx)
-    ctx.unknown(raw, SCENARIO_KEYS, where)
     axes: list[_Axis] = []
     seen: dict[str, str] = {}
-    norm: dict[str, Any] = {}
 
-    def claim(key: str, part: str) -> None:
+    def claim(key: str, part: str) -> str:
         _check_dotted(key, f"{where} {part}", ctx)
         for other, p in seen.items():
             if other == key or other.startswith(key + ".") or key.startswith(other + "."):
                 what = "is in both" if other == key else f"overlaps {other!r} in"
                 raise ctx.error(f"{where}: scenario key {key!r} {what} {p} and {part}; set each key in one axis")
         seen[key] = part
+        return key
 
-    fixed = _table(raw.get("fixed"), f"{where} fixed", ctx)
-    for key, v in _flatten(fixed):
-        claim(key, "fixed")
-        axes.append(_Axis("fixed", key, (key,), (_plain(v, f"{where} fixed {key!r}", ctx),)))
-    grid = _table(raw.get("grid"), f"{where} grid", ctx)
-    for key, v in _flatten(grid):
-        claim(key, "grid")
-        if not isinstance(v, list) or not v:
-            raise ctx.error(f"{where} grid {key!r}: must be a non-empty list of values, got {v!r}")
-        vals = tuple(_plain(x, f"{where} grid {key!r}", ctx) for x in v)
-        _distinct(vals, f"{where} grid {key!r}", ctx)
-        axes.append(_Axis("grid", key, (key,), vals))
-    linked = _table(raw.get("linked"), f"{where} linked", ctx)
-    for col, spec in linked.items():
+    axes += [_Axis("fixed", claim(k, "fixed"), (k,), (v,)) for k, v in raw.fixed.items()]
+    axes += [_Axis("grid", claim(k, "grid"), (k,), tuple(vals)) for k, vals in raw.grid.items()]
+    for col, spec in raw.linked.items():
         w = f"[scenarios.linked] {col}"
-        if not isinstance(spec, Mapping):
-            raise ctx.error(f"{w} must be a table {{ values = [...], keys = [...] }}, got {spec!r}")
-        ctx.unknown(spec, LINKED_KEYS, w)
-        if not isinstance(col, str) or not col or "." in col:
+        if not col or "." in col:
             raise ctx.error(f"{w}: the column name must be a non-empty name without '.' (dotted names are keys)")
         if col in RESERVED_COLUMNS or col in policy_columns or col in metric_columns():
             raise ctx.error(
                 f"{w}: the column name {col!r} is taken (reserved: {', '.join(RESERVED_COLUMNS)}; a metric column; or "
                 f"a policy keyword column); rename it"
             )
-        vals_raw, keys_raw = spec.get("values"), spec.get("keys")
-        if not isinstance(vals_raw, list) or not vals_raw:
-            raise ctx.error(f"{w}: values must be a non-empty list, got {vals_raw!r}")
-        if not isinstance(keys_raw, list) or not keys_raw or not all(isinstance(k, str) for k in keys_raw):
-            raise ctx.error(f"{w}: keys must be a non-empty list of dotted scenario keys, got {keys_raw!r}")
-        for key in keys_raw:
-            claim(key, f"linked {col}")
-        vals = tuple(_plain(x, f"{w} values", ctx) for x in vals_raw)
-        _distinct(vals, f"{w} values", ctx)
-        axes.append(_Axis("linked", col, tuple(keys_raw), vals))
-    rnd = _table(raw.get("random"), f"{where} random", ctx)
-    samples = 0
-    if rnd:
-        for key, v in _flatten({k: x for k, x in rnd.items() if k != "samples"}):
-            claim(key, "random")
-            dist, args = _distribution(v, f"{where} random {key!r}", ctx)
-            axes.append(_Axis("random", key, (key,), dist=dist, args=args))
-        samples = _samples(rnd, f"{where} random", ctx, any(a.section == "random" for a in axes))
-    # order the axes as the section is expanded and documented: fixed, grid, linked, random
-    order = {"fixed": 0, "grid": 1, "linked": 2, "random": 3}
-    axes.sort(key=lambda a: order[a.section])
-    if any(a.section == "fixed" for a in axes):
-        norm["fixed"] = {a.column: a.values[0] for a in axes if a.section == "fixed"}
-    if any(a.section == "grid" for a in axes):
-        norm["grid"] = {a.column: list(a.values) for a in axes if a.section == "grid"}
-    if any(a.section == "linked" for a in axes):
-        norm["linked"] = {
-            a.column: {"values": list(a.values), "keys": list(a.keys)} for a in axes if a.section == "linked"
-        }
-    if samples:
-        norm["random"] = {
-            "samples": samples,
-            **{a.column: {str(a.dist): list(a.args)} for a in axes if a.section == "random"},
-        }
-    return _Section(where, tuple(axes), samples), norm
+        axes.append(_Axis("linked", col, tuple(claim(k, f"linked {col}") for k in spec.keys), tuple(spec.values)))
+    axes += (
+        [_Axis.random(claim(k, "random"), d) for k, d in (raw.random.model_extra or {}).items()] if raw.random else []
+    )
+    samples = raw.random.samples if raw.random else 0
+    return _Section(where, tuple(axes), samples), _norm(axes, samples)
 
 
 # -- checks by building ----------------------------------------------------------------------------
@@ -829,32 +874,15 @@ def _check_policies(
 
 
 # -- figures ---------------------------------------------------------------------------------------
-def _figure(raw: Any, n: int, columns: Sequence[str], ctx: _Ctx) -> dict[str, Any]:
-    where = f"[[figures]] #{n + 1}"
-    if not isinstance(raw, Mapping):
-        raise ctx.error(f"{where} must be a table, got {raw!r}")
-    kind = raw.get("kind")
-    if kind is None:
-        raise ctx.error(f"{where} needs kind = one of {', '.join(FIGURE_KINDS)}")
-    ctx.unknown([kind], list(FIGURE_KINDS), f"{where} kind", "figure kind")
-    required, optional = FIGURE_KINDS[kind]
-    ctx.unknown(raw, ["kind", *required, *optional], f"{where} ({kind})", "field")
-    for f in required:
-        if f not in raw:
-            raise ctx.error(
-                f"{where} ({kind}) needs {f}; fields: {', '.join(required)} (required), {', '.join(optional)}"
-            )
-    metric_field = "value" if kind == "heatmap" else "y"
-    fig: dict[str, Any] = {"kind": kind}
-    for f in (*required, "hue", "facet"):
-        if f not in required and f not in optional:
-            continue
-        v = raw.get(f)
+def _figure(fig: _Heatmap | _Line, n: int, columns: Sequence[str], ctx: _Ctx) -> dict[str, Any]:
+    """The figure as data (its defaults filled in), its columns checked against the configuration columns and
+    its metric against the metric columns."""
+    where, out = f"[[figures]] #{n + 1}", fig.model_dump()
+    metric_field = "value" if fig.kind == "heatmap" else "y"
+    for f in ("x", "y", "value", "hue", "facet"):
+        v = out.get(f)
         if v is None:
-            fig[f] = None
             continue
-        if not isinstance(v, str):
-            raise ctx.error(f"{where} {f} must be a column name (a string), got {v!r}")
         if f == metric_field:
             values = _figure_values()
             if v not in values:
@@ -863,81 +891,46 @@ def _figure(raw: Any, n: int, columns: Sequence[str], ctx: _Ctx) -> dict[str, An
                     cols = [c for c in values if c.startswith(v + "_") and c[len(v) + 1 :] and c not in METRICS]
                     hint = f" ({v} has {len(cols)} values, one column each: {', '.join(cols)})"
                 else:
-                    close = difflib.get_close_matches(v, values, n=1)
-                    hint = f" (did you mean {close[0]!r}?)" if close else ""
+                    hint = did_you_mean(v, values)
                 raise ctx.error(f"{where} {f}: {v!r} is not a metric column{hint}; metric columns: {', '.join(values)}")
-        else:
-            if v not in columns:
-                close = difflib.get_close_matches(v, list(columns), n=1)
-                hint = f" (did you mean {close[0]!r}?)" if close else ""
-                raise ctx.error(
-                    f"{where} {f}: {v!r} is not a configuration column{hint}; columns: {', '.join(columns)}"
-                )
-        fig[f] = v
-    if kind == "heatmap" and fig["x"] == fig["y"]:
-        raise ctx.error(f"{where}: x and y are both {fig['x']!r}; give two different columns")
-    reduce = raw.get("reduce", "mean")
-    if reduce not in FIGURE_REDUCE:
-        raise ctx.error(f"{where} reduce must be one of {', '.join(FIGURE_REDUCE)}, got {reduce!r}")
-    fig["reduce"] = reduce
-    for f in ("log", "logx"):
-        if f not in required and f not in optional:
-            continue
-        flag = raw.get(f, False)
-        if not isinstance(flag, bool):
-            raise ctx.error(f"{where} {f} must be true or false, got {flag!r}")
-        fig[f] = flag
-    for f in ("title", "name"):
-        text = raw.get(f)
-        if text is not None and not isinstance(text, str):
-            raise ctx.error(f"{where} {f} must be a string, got {text!r}")
-        fig[f] = text
-    rows = raw.get("where", {})
-    if not isinstance(rows, Mapping):
-        raise ctx.error(f"{where} where must be a table of column = value (or [values]), got {rows!r}")
-    for col, val in rows.items():
-        if col not in columns:
-            close = difflib.get_close_matches(str(col), list(columns), n=1)
-            hint = f" (did you mean {close[0]!r}?)" if close else ""
+        elif v not in columns:
             raise ctx.error(
-                f"{where} where: {col!r} is not a configuration column{hint}; columns: {', '.join(columns)}"
+                f"{where} {f}: {v!r} is not a configuration column{did_you_mean(v, columns)}; columns: "
+                f"{', '.join(columns)}"
             )
-        if not (_is_scalar_value(val) or (isinstance(val, list) and val and all(_is_scalar_value(v) for v in val))):
-            raise ctx.error(f"{where} where {col}: give a value or a non-empty list of values, got {val!r}")
-    fig["where"] = {str(k): v for k, v in rows.items()}
-    return fig
-
-
-def _is_scalar_value(v: Any) -> bool:
-    return isinstance(v, (bool, int, float, str))
+    if fig.kind == "heatmap" and out["x"] == out["y"]:
+        raise ctx.error(f"{where}: x and y are both {out['x']!r}; give two different columns")
+    for col in out["where"]:
+        if col not in columns:
+            raise ctx.error(
+                f"{where} where: {col!r} is not a configuration column{did_you_mean(col, columns)}; columns: "
+                f"{', '.join(columns)}"
+            )
+    return out
 
 
 # -- the top level ---------------------------------------------------------------------------------
-def _seeds(raw: Any, ctx: _Ctx) -> tuple[int, ...]:
-    if _is_int(raw):
+def _seeds(raw: int | list[int], ctx: _Ctx) -> tuple[int, ...]:
+    if isinstance(raw, int):
         if not 1 <= raw <= MAX_SEEDS:
             raise ctx.error(f"seeds = {raw!r}: a seed count must be 1 .. {MAX_SEEDS}")
         return tuple(range(raw))
-    if isinstance(raw, list):
-        if not raw:
-            raise ctx.error("seeds = []: give a count (seeds = 3) or a non-empty list of seeds")
-        if len(raw) > MAX_SEEDS:
-            raise ctx.error(f"seeds: at most {MAX_SEEDS} seeds, got {len(raw)}")
-        for s in raw:
-            if not _is_int(s) or not 0 <= s <= MAX_SEED_VALUE:
-                raise ctx.error(f"seeds: {s!r} is not an integer in 0 .. 2**63 - 1 ({MAX_SEED_VALUE})")
-        if len(set(raw)) != len(raw):
-            dup = next(s for s in raw if raw.count(s) > 1)
-            raise ctx.error(f"seeds: seed {dup} is given twice")
-        return tuple(int(s) for s in raw)
-    raise ctx.error(f"seeds must be a count (1 .. {MAX_SEEDS}) or a list of seeds, got {raw!r}")
+    if not raw:
+        raise ctx.error("seeds = []: give a count (seeds = 3) or a non-empty list of seeds")
+    if len(raw) > MAX_SEEDS:
+        raise ctx.error(f"seeds: at most {MAX_SEEDS} seeds, got {len(raw)}")
+    for s in raw:
+        if not 0 <= s <= MAX_SEED_VALUE:
+            raise ctx.error(f"seeds: {s!r} is not an integer in 0 .. 2**63 - 1 ({MAX_SEED_VALUE})")
+    if len(set(raw)) != len(raw):
+        raise ctx.error(f"seeds: seed {next(s for s in raw if raw.count(s) > 1)} is given twice")
+    return tuple(raw)
 
 
-def _suite(raw: Mapping[str, Any], ctx: _Ctx) -> tuple[Any, str | dict[str, Any] | None]:
+def _suite(raw: Mapping[str, Any], spec: _Spec, ctx: _Ctx) -> tuple[Any, str | dict[str, Any] | None]:
     """The spec's suite (an :class:`eval.suites.Suite`) and its source as the spec keeps it (a shipped name, a
     resolved path or a suite dict), or ``(None, None)`` without ``suite``."""
-    source = raw.get("suite")
-    if source is None:
+    if spec.suite is None:
         return None, None
     both = [k for k in ("scenario", "seeds") if k in raw]
     if both:
@@ -947,24 +940,14 @@ def _suite(raw: Mapping[str, Any], ctx: _Ctx) -> tuple[Any, str | dict[str, Any]
         )
     from eval.suites import load_suite
 
-    if isinstance(source, str) and source:
-        if source.lower().endswith((".toml", ".json")) or "/" in source or os.sep in source:
-            source = ctx.path(source)
-    elif isinstance(source, Mapping):
-        source = copy.deepcopy(dict(source))
-    else:
-        raise ctx.error(f"suite must be a shipped suite name (tune, test) or a .toml/.json file, got {source!r}")
+    source = copy.deepcopy(spec.suite)
+    if isinstance(source, str) and (source.lower().endswith((".toml", ".json")) or "/" in source or os.sep in source):
+        source = ctx.path(source)
     try:
         suite = load_suite(source)
     except ValueError as exc:
         raise ctx.error(f"suite = {raw.get('suite')!r}: {exc}") from None
     return suite, source
-
-
-def _int_in(raw: Any, name: str, lo: int, hi: int, ctx: _Ctx) -> int:
-    if not _is_int(raw) or not lo <= raw <= hi:
-        raise ctx.error(f"{name} must be an integer in {lo} .. {hi}, got {raw!r}")
-    return int(raw)
 
 
 def load_sweep(source: str | os.PathLike[str] | Mapping[str, Any]) -> SweepSpec:
@@ -982,46 +965,26 @@ def load_sweep(source: str | os.PathLike[str] | Mapping[str, Any]) -> SweepSpec:
         TypeError: ``source`` of the wrong type.
     """
     raw, ctx = _read(source)
-    # the top level
-    ctx.unknown(raw, TOP_LEVEL_KEYS, "the top level")
-    name = raw.get("name")
-    if not isinstance(name, str) or not name.strip():
-        raise ctx.error(f"name must be a non-empty string (required), got {name!r}")
-    description = raw.get("description", "")
-    if not isinstance(description, str):
-        raise ctx.error(f"description must be a string, got {description!r}")
-    kind = raw.get("kind", "episodes")
-    ctx.unknown([kind], KINDS, "kind", "sweep kind")
-    suite, suite_source = _suite(raw, ctx)
+    spec = validate(_Spec, raw, ctx.label)
+    suite, suite_source = _suite(raw, spec, ctx)
     if suite is not None:
         scenario_name = suite.base
         seeds = tuple(m.seed for m in suite.members)
         base = suite.base_scenario()
     else:
-        scenario_name = raw.get("scenario", "paper")
-        if not isinstance(scenario_name, str) or not scenario_name:
-            raise ctx.error(f"scenario must be a shipped scenario name or a .toml/.json file, got {scenario_name!r}")
+        scenario_name = spec.scenario
         if scenario_name.lower().endswith((".toml", ".json")) or "/" in scenario_name or os.sep in scenario_name:
             scenario_name = ctx.path(scenario_name)
-        seeds = _seeds(raw.get("seeds", 1), ctx)
-    chunk = _int_in(raw.get("chunk", 64), "chunk", 1, MAX_CHUNK, ctx)
-    random_seed = _int_in(raw.get("random_seed", 0), "random_seed", 0, 2**63 - 1, ctx)
-
-    if suite is None:
+        seeds = _seeds(spec.seeds, ctx)
         try:
             base = load_scenario(scenario_name)
         except ValueError as exc:
-            raise ctx.error(f"scenario = {raw.get('scenario', 'paper')!r}: {exc}") from None
+            raise ctx.error(f"scenario = {spec.scenario!r}: {exc}") from None
 
     # policies
-    blocks_raw = raw.get("policies")
-    if isinstance(blocks_raw, Mapping):
-        blocks_raw = [blocks_raw]
-    if not isinstance(blocks_raw, list) or not blocks_raw:
-        raise ctx.error('needs at least one [[policies]] block (e.g. [[policies]] name = "rfac")')
-    sections = [_policy_section(b, i, ctx) for i, b in enumerate(blocks_raw)]
+    sections = [_policy_section(b, i, ctx) for i, b in enumerate(spec.policies)]
     policy_columns = {c for _, s, _ in sections for c in s.columns()}
-    scen_section, scen_norm = _scenario_section(raw.get("scenarios"), ctx, policy_columns)
+    scen_section, scen_norm = _scenario_section(spec.scenarios, ctx, policy_columns)
 
     # size, before expanding anything
     total = sum(s.size() for _, s, _ in sections) * scen_section.size() * len(seeds)
@@ -1041,17 +1004,12 @@ def load_sweep(source: str | os.PathLike[str] | Mapping[str, Any]) -> SweepSpec:
         *scen_section.columns(),
         "seed",
     ]
-    figs_raw = raw.get("figures", [])
-    if isinstance(figs_raw, Mapping):
-        figs_raw = [figs_raw]
-    if not isinstance(figs_raw, list):
-        raise ctx.error(f"figures must be a list of [[figures]] tables, got {figs_raw!r}")
-    figures = tuple(_figure(f, i, columns, ctx) for i, f in enumerate(figs_raw))
+    figures = tuple(_figure(f, i, columns, ctx) for i, f in enumerate(spec.figures))
 
     # expand
-    scen_points = scen_section.points(np.random.default_rng([random_seed, _SEED_STREAM_SCENARIOS]))
+    scen_points = scen_section.points(np.random.default_rng([spec.random_seed, _SEED_STREAM_SCENARIOS]))
     blocks = [
-        (pname, section, section.points(np.random.default_rng([random_seed, 1 + i])))
+        (pname, section, section.points(np.random.default_rng([spec.random_seed, 1 + i])))
         for i, (pname, section, _) in enumerate(sections)
     ]
     point_assigns = [p for p, _ in scen_points]
@@ -1105,13 +1063,13 @@ def load_sweep(source: str | os.PathLike[str] | Mapping[str, Any]) -> SweepSpec:
 
     norm_policies = tuple(n for _, _, n in sections)
     return SweepSpec(
-        name=name.strip(),
-        description=description,
-        kind=kind,
+        name=spec.name.strip(),
+        description=spec.description,
+        kind=spec.kind,
         scenario=scenario_name,
         seeds=seeds,
-        chunk=chunk,
-        random_seed=random_seed,
+        chunk=spec.chunk,
+        random_seed=spec.random_seed,
         figures=figures,
         origin=ctx.origin,
         policies=norm_policies,
