@@ -4,8 +4,9 @@ A file has a ``[default]`` table and optional ``[scenario.<name>]`` tables (merg
 scenario). Besides the algorithm's own Stable-Baselines3 keywords a set has the sub-tables ``residual``
 (:class:`policies.residual.ResidualEnv` keywords with a base controller), ``scratch`` (the same without one) and
 ``init`` (``zero_init``, ``log_std_bias``). Overrides are dotted keys (``--hp KEY=VALUE`` on the command line,
-values read as TOML); :func:`load_hyperparams` rejects unknown keys (listing the valid ones) and values of the
-wrong type or out of range (:func:`check_model_hyperparams`, naming the key), before any training starts.
+values read as TOML); :func:`load_hyperparams` rejects unknown keys (listing the valid ones: the layout is declared
+as models of :mod:`eval.schema`, the algorithm's keywords read from its constructor) and values of the wrong type
+or out of range (:func:`check_model_hyperparams`, naming the key), before any training starts.
 
 The step budget (:func:`check_budget`): SB3's algorithms collect whole rollouts before they stop, so
 ``learn(total_timesteps=N)`` can train more than ``N`` steps. PPO collects ``n_steps * n_envs`` steps per update
@@ -19,6 +20,7 @@ from __future__ import annotations
 
 import collections.abc
 import copy
+import functools
 import inspect
 import math
 import os
@@ -27,11 +29,13 @@ import types
 import typing
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any, ClassVar
 
 import numpy as np
+from pydantic import ConfigDict, Field
 
 from ..scenarios import parse_override
+from ..schema import Flag, Int, Number, Schema, table, validate
 
 __all__ = [
     "ALGOS",
@@ -47,7 +51,6 @@ __all__ = [
 ALGOS: tuple[str, ...] = ("sac", "td3", "ppo")
 #: Sub-tables of a hyperparameter set besides the algorithm's own keywords.
 HYPERPARAM_SECTIONS: tuple[str, ...] = ("residual", "scratch", "init")
-_INIT_KEYS = ("zero_init", "log_std_bias")
 #: Training envs per run (``rfac-bench train`` trains on one env): PPO's rollout is ``n_steps * N_ENVS`` steps.
 N_ENVS = 1
 #: Folder of the shipped files (package data of :mod:`eval`).
@@ -89,6 +92,67 @@ def _algo_keywords(algo: str) -> list[str]:
     ]
 
 
+class _File(Schema):
+    what: ClassVar[str] = "table"
+    default: dict[str, Any] = {}
+    scenario: dict[str, dict[str, Any]] = {}
+
+
+class _Residual(Schema):
+    what: ClassVar[str] = "residual setting"
+
+
+class _Scratch(Schema):
+    what: ClassVar[str] = "scratch setting"
+
+
+class _Init(Schema):
+    what: ClassVar[str] = "init setting"
+    zero_init: Flag = True
+    log_std_bias: Number | None = None
+
+
+_Layers = list[Annotated[Int, Field(ge=1)]]
+
+
+class _PolicyKwargs(Schema):
+    """SB3's ``policy_kwargs``: the layer sizes declared here, the other keywords checked by building the model."""
+
+    model_config = ConfigDict(extra="allow")
+    allowed: ClassVar[str | None] = "a table, e.g. { net_arch = [64, 64] }"
+    net_arch: (
+        Annotated[
+            _Layers | Annotated[dict[str, _Layers], Field(min_length=1)],
+            Field(
+                description="a list of layer sizes (integers >= 1), e.g. [64, 64], or a table of them, e.g. "
+                "{ pi = [64, 64], vf = [64, 64] }"
+            ),
+        ]
+        | None
+    ) = None
+    log_std_init: Number | None = None
+
+
+class _Set(Schema):
+    style: ClassVar[str] = "dotted"
+
+
+@functools.cache
+def _set_model(algo: str) -> type[Schema]:
+    """A hyperparameter set of ``algo``: its SB3 keywords (types and ranges: :func:`check_model_hyperparams`) and
+    the sub-tables, declared as a model of :mod:`eval.schema`."""
+    words = type(f"_{algo}", (_Set,), {"what": f"{algo} hyperparameter"})
+    residual = {k: (Any, None) for k in _residual_keywords()}  # values: ResidualEnv's checks
+    fields: dict[str, Any] = {k: (Any, None) for k in _algo_keywords(algo)}  # values: check_model_hyperparams
+    fields.update(
+        policy_kwargs=(_PolicyKwargs, {}),
+        residual=(table("residual", _Residual, **residual), {}),
+        scratch=(table("scratch", _Scratch, **residual), {}),
+        init=(_Init, {}),
+    )
+    return table(algo, words, **fields)
+
+
 def load_hyperparams(
     algo: str,
     scenario: str | None = None,
@@ -119,13 +183,10 @@ def load_hyperparams(
         raise ValueError(f"hyperparameter file {str(path)!r} does not exist") from None
     except tomllib.TOMLDecodeError as exc:
         raise ValueError(f"hyperparameter file {str(path)!r} is not valid TOML: {exc}") from exc
-    unknown_top = sorted(set(raw) - {"default", "scenario"})
-    if unknown_top:
-        raise ValueError(f"{path}: unknown table(s) {unknown_top}; valid: default, scenario.<name>")
-    hp = dict(raw.get("default", {}))
-    scen_tables = raw.get("scenario", {})
-    if scenario is not None and scenario in scen_tables:
-        hp = _merge(hp, scen_tables[scenario])
+    spec = validate(_File, raw, f"hyperparameter file {str(path)!r}")
+    hp = dict(spec.default)
+    if scenario is not None and scenario in spec.scenario:
+        hp = _merge(hp, spec.scenario[scenario])
     items: list[tuple[list[str], Any]]
     if overrides is None:
         items = []
@@ -140,29 +201,14 @@ def load_hyperparams(
             if not isinstance(node, dict):
                 raise ValueError(f"hyperparameter {'.'.join(keys)}: {k!r} is not a table")
         node[keys[-1]] = value
+    validate(_set_model(algo), hp, f"{algo} hyperparameters")
     out = {
         "model": {k: v for k, v in hp.items() if k not in HYPERPARAM_SECTIONS},
         **{s: dict(hp.get(s, {})) for s in HYPERPARAM_SECTIONS},
     }
-    valid_model = _algo_keywords(algo)
-    bad = sorted(set(out["model"]) - set(valid_model))
-    if bad:
-        raise ValueError(
-            f"unknown {algo} hyperparameter(s) {bad}; valid: {', '.join(valid_model)} "
-            f"(and the tables {', '.join(HYPERPARAM_SECTIONS)})"
-        )
-    valid_res = _residual_keywords()
-    for section in ("residual", "scratch"):
-        bad = sorted(set(out[section]) - set(valid_res))
-        if bad:
-            raise ValueError(
-                f"unknown {section} setting(s) {bad}; valid (ResidualEnv keywords): {', '.join(valid_res)}"
-            )
-    bad = sorted(set(out["init"]) - set(_INIT_KEYS))
-    if bad:
-        raise ValueError(f"unknown init setting(s) {bad}; valid: {', '.join(_INIT_KEYS)}")
     check_model_hyperparams(algo, out["model"])
-    _check_init(algo, out["init"])
+    if out["init"].get("log_std_bias") is not None and algo != "sac":
+        raise ValueError("hyperparameter init.log_std_bias applies to SAC only (PPO: policy_kwargs.log_std_init)")
     return out
 
 
@@ -231,38 +277,33 @@ def _describe(ann: Any) -> str:
     return ""  # None, callables, classes: not written in TOML
 
 
+#: Ranges of the common numeric keywords: key -> (lowest, whether it is allowed, highest or None).
+_RANGES: dict[str, tuple[int, bool, int | None]] = {
+    **dict.fromkeys(("learning_rate", "clip_range", "clip_range_vf", "max_grad_norm", "target_kl"), (0, False, None)),
+    **dict.fromkeys(("vf_coef", "target_policy_noise", "target_noise_clip", "learning_starts"), (0, True, None)),
+    **dict.fromkeys(("gamma", "gae_lambda"), (0, True, 1)),
+    "tau": (0, False, 1),
+    **dict.fromkeys(
+        ("buffer_size", "batch_size", "n_epochs", "policy_delay", "target_update_interval", "stats_window_size"),
+        (1, True, None),
+    ),
+    "n_steps": (1, True, None),
+}
+
+
 def _range_problem(algo: str, key: str, v: Any) -> str | None:
     """What is wrong with the value ``v`` (of the right type) of ``key``, or None."""
     if _is_number(v) and not math.isfinite(float(v)):
         return "must be finite"
-    positive = ("learning_rate", "clip_range", "clip_range_vf", "max_grad_norm", "target_kl")
-    nonnegative = ("vf_coef", "target_policy_noise", "target_noise_clip")
-    unit = ("gamma", "gae_lambda")
-    at_least_1 = (
-        "buffer_size",
-        "batch_size",
-        "n_epochs",
-        "policy_delay",
-        "target_update_interval",
-        "stats_window_size",
-    )
-    if key in positive and _is_number(v) and v <= 0:
-        return "must be > 0"
-    if key in nonnegative and _is_number(v) and v < 0:
-        return "must be >= 0"
-    if key in unit and _is_number(v) and not 0 <= v <= 1:
-        return "must be in [0, 1]"
-    if key == "tau" and _is_number(v) and not 0 < v <= 1:
-        return "must be in (0, 1]"
-    if key in at_least_1 and _is_int(v) and v < 1:
-        return "must be >= 1"
-    if key == "learning_starts" and _is_int(v) and v < 0:
-        return "must be >= 0"
-    if key == "n_steps" and _is_int(v) and v < (2 if algo == "ppo" else 1):
-        # PPO normalises the advantages over a rollout: it needs at least 2 steps
-        return "must be >= 2 (PPO's rollout)" if algo == "ppo" else "must be >= 1"
-    if key == "batch_size" and algo == "ppo" and _is_int(v) and v < 2:
-        return "must be >= 2 (PPO normalises the advantages over a mini-batch)"
+    if algo == "ppo" and key in ("n_steps", "batch_size") and _is_int(v) and v < 2:
+        # PPO normalises the advantages over a rollout and over a mini-batch: it needs at least 2 steps
+        why = "PPO's rollout" if key == "n_steps" else "PPO normalises the advantages over a mini-batch"
+        return f"must be >= 2 ({why})"
+    if key in _RANGES and _is_number(v):
+        lo, closed, hi = _RANGES[key]
+        if v < lo or (v == lo and not closed) or (hi is not None and v > hi):
+            bound = f"{'>=' if closed else '>'} {lo}"
+            return f"must be in {'[' if closed else '('}{lo}, {hi}]" if hi is not None else f"must be {bound}"
     if key == "gradient_steps" and _is_int(v) and v < 1 and v != -1:
         return "must be >= 1 (or -1: as many as steps collected)"
     if key == "train_freq":
@@ -284,31 +325,6 @@ def _range_problem(algo: str, key: str, v: Any) -> str | None:
     return None
 
 
-def _check_policy_kwargs(pk: Any) -> None:
-    if not isinstance(pk, Mapping):
-        raise ValueError(f"hyperparameter policy_kwargs = {pk!r}: expected a table, e.g. {{ net_arch = [64, 64] }}")
-    arch = pk.get("net_arch")
-
-    def layers(x: Any) -> bool:
-        return isinstance(x, (list, tuple)) and all(_is_int(n) and n >= 1 for n in x)
-
-    if arch is not None and not (
-        layers(arch) or (isinstance(arch, Mapping) and arch and all(layers(x) for x in arch.values()))
-    ):
-        raise ValueError(
-            f"hyperparameter policy_kwargs.net_arch = {arch!r}: expected a list of layer sizes (integers >= 1), "
-            f"e.g. [64, 64], or a table of them, e.g. {{ pi = [64, 64], vf = [64, 64] }}"
-        )
-    if "log_std_init" in pk and not (_is_number(pk["log_std_init"]) and math.isfinite(pk["log_std_init"])):
-        raise ValueError(f"hyperparameter policy_kwargs.log_std_init = {pk['log_std_init']!r}: expected a number")
-    from policies.hybrid import policy_kwargs_from_json
-
-    try:
-        policy_kwargs_from_json(pk)  # activation_fn names, unsupported classes
-    except ValueError as exc:
-        raise ValueError(f"hyperparameter {exc}") from None
-
-
 def check_model_hyperparams(algo: str, model: Mapping[str, Any]) -> None:
     """Check the types and ranges of an algorithm's keywords (the ``"model"`` part of :func:`load_hyperparams`).
 
@@ -318,8 +334,9 @@ def check_model_hyperparams(algo: str, model: Mapping[str, Any]) -> None:
     Raises:
         ValueError: naming the key, the value given and what it should be.
     """
-    from policies.hybrid import algo_class
+    from policies.hybrid import algo_class, policy_kwargs_from_json
 
+    validate(_set_model(algo), dict(model), f"{algo} hyperparameters")
     params = inspect.signature(algo_class(algo)).parameters
     for key, value in model.items():
         if key == "action_noise":
@@ -329,7 +346,10 @@ def check_model_hyperparams(algo: str, model: Mapping[str, Any]) -> None:
                 raise ValueError(f"hyperparameter {key}: {exc}") from None
             continue
         if key == "policy_kwargs":
-            _check_policy_kwargs(value)
+            try:
+                policy_kwargs_from_json(value)  # activation_fn names, unsupported classes
+            except ValueError as exc:
+                raise ValueError(f"hyperparameter {exc}") from None
             continue
         param = params.get(key)
         if param is None:
@@ -352,18 +372,6 @@ def check_model_hyperparams(algo: str, model: Mapping[str, Any]) -> None:
         problem = _range_problem(algo, key, value)
         if problem:
             raise ValueError(f"hyperparameter {key} = {value!r}: {problem}")
-
-
-def _check_init(algo: str, init: Mapping[str, Any]) -> None:
-    zi = init.get("zero_init", True)
-    if not isinstance(zi, bool):
-        raise ValueError(f"hyperparameter init.zero_init = {zi!r}: expected true or false")
-    lsb = init.get("log_std_bias")
-    if lsb is not None:
-        if not (_is_number(lsb) and math.isfinite(lsb)):
-            raise ValueError(f"hyperparameter init.log_std_bias = {lsb!r}: expected a number")
-        if algo != "sac":
-            raise ValueError("hyperparameter init.log_std_bias applies to SAC only (PPO: policy_kwargs.log_std_init)")
 
 
 # -- the step budget ---------------------------------------------------------------------------------
