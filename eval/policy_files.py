@@ -24,13 +24,22 @@ import os
 import tomllib
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 import numpy as np
+from pydantic import Field
 
 from rfac_gym.io import atomic_write_text
 
+from .schema import Schema, Text, validate
+
 __all__ = ["write_tuned", "load_tuned", "is_tuned_file"]
+
+
+class _TunedFile(Schema):
+    policy: Annotated[Text, Field(description="a controller name (rfac-bench list policies) or module:Class")]
+    keywords: dict[str, Any] = {}  # policies.make(policy, env, **keywords) checks them
+    tuning: dict[str, Any] = {}  # information only
 
 
 def write_tuned(path: str | os.PathLike[str], law: str, keywords: Mapping[str, Any], info: Mapping[str, Any]) -> Path:
@@ -74,7 +83,8 @@ def load_tuned(path: str | os.PathLike[str]) -> tuple[str, dict[str, Any]]:
     """``(law, keywords)`` of a tuned policy file.
 
     Raises:
-        ValueError: the file is not valid TOML, lacks ``policy`` or ``[keywords]``, or names an unknown law.
+        ValueError: the file is not valid TOML, lacks ``policy``, has a key other than ``policy``, ``[keywords]``
+            and ``[tuning]`` (the format is declared as a model of :mod:`eval.schema`), or names an unknown law.
     """
     import policies
 
@@ -83,21 +93,9 @@ def load_tuned(path: str | os.PathLike[str]) -> tuple[str, dict[str, Any]]:
         data = tomllib.loads(p.read_text(encoding="utf-8"))
     except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
         raise ValueError(f"tuned policy file {str(p)!r}: {exc}") from None
-    law, kw = data.get("policy"), data.get("keywords", {})
-    if not isinstance(law, str):
-        raise ValueError(
-            f"tuned policy file {str(p)!r}: policy must be a controller name ({', '.join(policies.names())}) or "
-            f"module:Class, got {law!r}"
-        )
+    spec = validate(_TunedFile, data, f"tuned policy file {str(p)!r}")
     try:
-        policies.get_class(law)
+        policies.get_class(spec.policy)
     except ValueError as exc:
-        raise ValueError(f"tuned policy file {str(p)!r}: policy = {law!r}: {exc}") from None
-    if not isinstance(kw, Mapping):
-        raise ValueError(f"tuned policy file {str(p)!r}: [keywords] must be a table, got {kw!r}")
-    unknown = set(data) - {"policy", "keywords", "tuning"}
-    if unknown:
-        raise ValueError(
-            f"tuned policy file {str(p)!r}: unknown key(s) {sorted(unknown)}; valid: policy, keywords, tuning"
-        )
-    return law, dict(kw)
+        raise ValueError(f"tuned policy file {str(p)!r}: policy = {spec.policy!r}: {exc}") from None
+    return spec.policy, dict(data.get("keywords", {}))
