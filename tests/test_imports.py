@@ -1,4 +1,4 @@
-"""The import graph of the project's own modules: no cycle, and the layers point one way.
+"""The import graph of the project's own modules: no cycle.
 
 Every ``.py`` file under ``rfac_gym/``, ``policies/`` and ``eval/`` is parsed with :mod:`ast` (never imported) and
 every import statement in it is an edge of the graph, wherever it is: at the top of the module, inside a function
@@ -20,8 +20,10 @@ how packages work, and a package's ``__init__`` importing its own submodules wou
 A submodule importing its own package's ``__init__`` (``import policies`` in ``policies/residual.py``) *is*
 an edge, and a cycle if that ``__init__`` imports the submodule back.
 
-The layers: ``rfac_gym`` (the env) <- ``policies`` (controllers) <- ``eval`` (evaluation): nothing in
-``rfac_gym`` imports ``policies`` or ``eval``, nothing in ``policies`` imports ``eval``.
+The layers (``rfac_gym`` <- ``policies`` <- ``eval``, nothing imports upward) are import-linter's ``layers``
+contract in ``pyproject.toml`` (``[tool.importlinter]``), checked by ``.venv/bin/lint-imports`` in ``.ci/run``.
+import-linter's own cycle contract (``acyclic_siblings``) does not see a cycle through a package's ``__init__``
+(``rfac_gym`` <-> ``rfac_gym.model`` below), so the cycles are checked here.
 
 The functions take the repository root, so the same check runs on any checkout.
 """
@@ -31,7 +33,7 @@ from __future__ import annotations
 import ast
 from pathlib import Path
 
-#: The project's top-level packages, lowest layer first (a package may import only itself and lower layers).
+#: The project's top-level packages.
 LAYERS: tuple[str, ...] = ("rfac_gym", "policies", "eval")
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -236,17 +238,6 @@ def describe_cycle(cycle: list[str], graph: Graph) -> str:
     return out
 
 
-def layer_violations(graph: Graph) -> list[str]:
-    """Imports from a lower layer into a higher one (``rfac_gym`` <- ``policies`` <- ``eval``)."""
-    rank = {top: i for i, top in enumerate(LAYERS)}
-    bad = []
-    for src, targets in sorted(graph.items()):
-        for dst, lines in sorted(targets.items()):
-            if rank[dst.split(".")[0]] > rank[src.split(".")[0]]:
-                bad.append(f"{src} imports {dst} (line {', '.join(map(str, lines))})")
-    return bad
-
-
 # -- tests -------------------------------------------------------------------------------------------------
 def test_graph_covers_every_layer():
     graph = import_graph()
@@ -262,11 +253,6 @@ def test_no_import_cycle():
     assert not cycles, "import cycle(s) among the project's modules:\n" + "\n".join(
         "  " + describe_cycle(c, graph) for c in cycles
     )
-
-
-def test_layers_point_one_way():
-    bad = layer_violations(import_graph())
-    assert not bad, "imports against the layer order rfac_gym <- policies <- eval:\n" + "\n".join("  " + b for b in bad)
 
 
 def test_resolution_and_cycle_detection(tmp_path):
@@ -305,11 +291,5 @@ def test_resolution_and_cycle_detection(tmp_path):
     assert "eval.x -> eval.y (eval.x line 1) -> eval.x (eval.y line 2)" == describe_cycle(
         ["eval.x", "eval.y", "eval.x"], graph
     )
-    assert layer_violations(graph) == []
-
-    write("policies/b.py", "import eval.x\n")
-    write("policies/__init__.py", "from .a import A\nfrom .b import *\n")
-    graph = import_graph(tmp_path)
-    assert layer_violations(graph) == ["policies.b imports eval.x (line 1)"]
     write("rfac_gym/model.py", "def f():\n    import rfac_gym\n")  # rfac_gym/__init__ <-> rfac_gym.model
     assert ["rfac_gym", "rfac_gym.model", "rfac_gym"] in find_cycles(import_graph(tmp_path))
