@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import json
 import os
-import tomllib
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Annotated, Any
@@ -29,7 +28,7 @@ from typing import Annotated, Any
 import numpy as np
 from pydantic import Field
 
-from rfac_gym.io import atomic_write_text
+from rfac_gym.io import atomic_write_text, read_table_file
 
 from .schema import Schema, Text, validate
 
@@ -89,10 +88,7 @@ def load_tuned(path: str | os.PathLike[str]) -> tuple[str, dict[str, Any]]:
     import policies
 
     p = Path(path)
-    try:
-        data = tomllib.loads(p.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
-        raise ValueError(f"tuned policy file {str(p)!r}: {exc}") from None
+    data = read_table_file(p, "tuned policy file")
     spec = validate(_TunedFile, data, f"tuned policy file {str(p)!r}")
     try:
         policies.get_class(spec.policy)

@@ -55,7 +55,7 @@ from typing import Annotated, Any, ClassVar, Literal
 
 from pydantic import Field
 
-from rfac_gym.io import atomic_write_text, to_jsonable
+from rfac_gym.io import atomic_write_text, read_table_file, to_jsonable
 from rfac_gym.model import ArmParams
 
 from .schema import Number, Schema, Text, table, validate
@@ -342,38 +342,10 @@ def _raw_from(spec: Any) -> tuple[dict[str, Any], str, Path | None]:
                 )
             raw = tomllib.loads(_scenario_dir().joinpath(f"{text}.toml").read_text(encoding="utf-8"))
             return raw, f"builtin:{text}", None
-        raw = _read_file(path, text)
-        if not isinstance(raw, dict):
-            raise ValueError(f"scenario file {text!r} must hold a table/object at the top level")
+        raw = read_table_file(path, "scenario file")
         raw.setdefault("name", path.stem)
         return raw, str(path), path.parent
     raise TypeError(f"a scenario must be a name, a path, a dict or a Scenario; got {type(spec).__name__}")
-
-
-def _read_file(path: Path, text: str) -> Any:
-    """The parsed content of a scenario file; every failure is a ``ValueError`` naming the file."""
-    kind = "JSON" if path.suffix.lower() == ".json" else "TOML"
-    try:
-        if path.is_dir():
-            raise ValueError(f"scenario file {text!r} is a directory, not a .toml/.json file")
-        if not path.is_file():
-            raise ValueError(f"scenario file {text!r} does not exist")
-        data = path.read_bytes()
-    except OSError as exc:
-        raise ValueError(f"cannot read scenario file {text!r}: {exc.strerror or exc}") from None
-    try:
-        body = data.decode("utf-8")
-    except UnicodeDecodeError as exc:
-        raise ValueError(
-            f"scenario file {text!r} is not UTF-8 text (byte {data[exc.start : exc.start + 1]!r} at offset "
-            f"{exc.start}); save it as UTF-8"
-        ) from None
-    try:
-        return json.loads(body) if kind == "JSON" else tomllib.loads(body)
-    except (tomllib.TOMLDecodeError, json.JSONDecodeError) as exc:
-        raise ValueError(f"scenario file {text!r} is not valid {kind}: {exc}") from exc
-    except RecursionError:
-        raise ValueError(f"scenario file {text!r} is not valid {kind}: nested too deeply") from None
 
 
 def load_scenario(

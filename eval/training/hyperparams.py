@@ -18,13 +18,11 @@ learn (``learning_starts`` >= the budget).
 
 from __future__ import annotations
 
-import collections.abc
 import copy
 import functools
 import inspect
 import math
 import os
-import tomllib
 import types
 import typing
 from collections.abc import Mapping, Sequence
@@ -32,7 +30,9 @@ from pathlib import Path
 from typing import Annotated, Any, ClassVar
 
 import numpy as np
-from pydantic import ConfigDict, Field
+from pydantic import ConfigDict, Field, TypeAdapter, ValidationError
+
+from rfac_gym.io import read_table_file
 
 from ..scenarios import parse_override
 from ..schema import Flag, Int, Number, Schema, table, validate
@@ -177,13 +177,7 @@ def load_hyperparams(
     path = Path(file) if file is not None else hyperparams_path(algo)
     if algo not in ALGOS:
         raise ValueError(f"unknown algorithm {algo!r}; valid: {', '.join(ALGOS)}")
-    try:
-        raw = tomllib.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise ValueError(f"hyperparameter file {str(path)!r} does not exist") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ValueError(f"hyperparameter file {str(path)!r} is not valid TOML: {exc}") from exc
-    spec = validate(_File, raw, f"hyperparameter file {str(path)!r}")
+    spec = validate(_File, read_table_file(path, "hyperparameter file"), f"hyperparameter file {str(path)!r}")
     hp = dict(spec.default)
     if scenario is not None and scenario in spec.scenario:
         hp = _merge(hp, spec.scenario[scenario])
@@ -221,40 +215,26 @@ def _is_number(v: Any) -> bool:
     return isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, (bool, np.bool_))
 
 
-def _matches(value: Any, ann: Any) -> bool | None:
-    """Whether ``value`` (plain data) fits the annotation ``ann``; None: cannot tell (any value accepted)."""
-    if ann is inspect.Parameter.empty or ann is Any:
+@functools.cache
+def _adapter(ann: Any) -> TypeAdapter[Any] | None:
+    try:
+        return TypeAdapter(ann, config=ConfigDict(strict=True, arbitrary_types_allowed=True))
+    except Exception:  # an annotation pydantic cannot check: any value accepted
         return None
-    origin = typing.get_origin(ann)
-    if origin in (typing.Union, types.UnionType):
-        results = [_matches(value, a) for a in typing.get_args(ann)]
-        return True if True in results else (None if None in results else False)
-    if ann is type(None):
-        return value is None
-    if ann is bool:
-        return isinstance(value, (bool, np.bool_))
-    if ann is int:
-        return _is_int(value)
-    if ann is float:
-        return _is_number(value)
-    if ann is str:
-        return isinstance(value, str)
-    if ann is dict or origin is dict:
-        return isinstance(value, Mapping)
-    if origin is tuple:
-        args = typing.get_args(ann)
-        return (
-            isinstance(value, (list, tuple))
-            and len(value) == len(args)
-            and all(_matches(v, a) is not False for v, a in zip(value, args))
-        )
-    if origin is collections.abc.Callable or ann is collections.abc.Callable:
-        return callable(value)
-    if origin is type:
-        return isinstance(value, type)
-    if isinstance(ann, type):
-        return isinstance(value, ann)
-    return None
+
+
+def _matches(value: Any, ann: Any) -> bool | None:
+    """Whether ``value`` (plain data) fits the annotation ``ann`` (checked strictly by pydantic: a bool is not a
+    number, a float not an integer; a TOML list is a tuple); None: cannot tell (any value accepted)."""
+    adapter = None if ann is inspect.Parameter.empty or ann is Any else _adapter(ann)
+    if adapter is None:
+        return None
+    value = value.item() if isinstance(value, np.generic) else tuple(value) if isinstance(value, list) else value
+    try:
+        adapter.validate_python(value)
+    except ValidationError:
+        return False
+    return True
 
 
 def _describe(ann: Any) -> str:
