@@ -18,7 +18,6 @@ of a uniform pair, still reads (as ``uniform``) in saved runs.
 
 from __future__ import annotations
 
-import dataclasses
 import difflib
 import json
 import math
@@ -49,6 +48,7 @@ __all__ = [
     "table",
     "validate",
     "did_you_mean",
+    "describe",
     "canonical",
     "plain",
     "Distribution",
@@ -237,20 +237,26 @@ def validate(model: type[M], data: Any, label: str = "") -> M:
         raise ValueError(f"{label}: {text}" if label else text) from None
 
 
-_MISSING = object()
+def explain(exc: ValidationError, model: type[BaseModel], data: Any) -> list[str]:
+    """The problems of ``exc`` as messages (see :func:`validate`), each said once.
+
+    An error at a key with an error deeper under it is left out: it is a member of a union that did not fit (e.g.
+    ``seeds = [1.5]`` is not a count: the list's message is the one that helps)."""
+    errors = exc.errors()
+    steps = [_steps(model, e["loc"], data) for e in errors]
+    keys = [tuple(s.key for s in st if not s.tag) for st in steps]
+    out: list[str] = []
+    for err, st, path in zip(errors, steps, keys):
+        if not any(len(o) > len(path) and o[: len(path)] == path for o in keys):
+            text = _message(err, st, model, getattr(model, "style", "toml"))
+            out += [text] if text not in out else []
+    return out
 
 
-@dataclasses.dataclass
-class _Step:
-    key: Any
-    tp: Any  # the type at this key (Annotated and Optional stripped)
-    allowed: str | None  # what a value here may be (the field's description, a table's ``allowed``)
-    value: Any  # the input at this key (_MISSING when it cannot be found)
-    tag: bool  # a union member's tag in the error's location, not a key
-
-
-def _is_union(tp: Any) -> bool:
-    return get_origin(tp) in (Union, types.UnionType)
+def did_you_mean(key: Any, valid: Sequence[str]) -> str:
+    """``" (did you mean 'x'?)"`` for the closest of ``valid``, or nothing."""
+    close = difflib.get_close_matches(str(key), list(valid), n=1)
+    return f" (did you mean {close[0]!r}?)" if close else ""
 
 
 def is_model(tp: Any) -> bool:
@@ -271,15 +277,33 @@ def unwrap(tp: Any) -> tuple[Any, str | None]:
             return tp, desc
 
 
-def _literals(model: Any, field: str | None = None) -> list[str]:
-    """The values of a model's Literal fields (or of the one called ``field``): a tagged union's tags."""
-    fields = [f for k, f in model.model_fields.items() if field in (None, k)] if is_model(model) else []
+_MISSING = object()
+_BARE = re.compile(r"^[A-Za-z0-9_-]+$")
+
+
+class _Step(typing.NamedTuple):
+    key: Any
+    tp: Any  # the type at this key (Annotated and Optional stripped)
+    allowed: str | None  # what a value here may be: the field's description, a table's ``allowed``
+    value: Any  # the input at this key, or _MISSING
+    tag: bool = False  # a union member's tag in the error's location, not a key
+
+
+def _is_union(tp: Any) -> bool:
+    return get_origin(tp) in (Union, types.UnionType)
+
+
+def _is_table(tp: Any) -> bool:
+    if _is_union(tp):
+        return all(_is_table(unwrap(a)[0]) for a in get_args(tp))
+    return is_model(tp) or (get_origin(tp) or tp) in (dict, Mapping)
+
+
+def _tags(tp: Any, field: str | None = None) -> list[str]:
+    """The values of the Literal fields (or of ``field``) of a model, or of a union's member models."""
+    models = [unwrap(m)[0] for m in get_args(tp)] if _is_union(tp) else [tp]
+    fields = [f for m in models if is_model(m) for k, f in m.model_fields.items() if field in (None, k)]
     return [str(a) for f in fields if get_origin(f.annotation) is Literal for a in get_args(f.annotation)]
-
-
-def _tags(tp: Any, field: str) -> list[str]:
-    """The tags of a tagged union's member models (the values of their Literal field ``field``)."""
-    return [t for m in get_args(tp) for t in _literals(unwrap(m)[0], field)]
 
 
 def _member(tp: Any, tag: Any) -> Any:
@@ -289,7 +313,7 @@ def _member(tp: Any, tag: Any) -> Any:
         tag = tag[tag.index("[") + 1 : -1].rsplit(", ", 1)[-1]
     for m in get_args(tp):
         base = unwrap(m)[0]
-        if is_model(base) and (tag == base.__name__ or tag in _literals(base)):
+        if is_model(base) and (tag == base.__name__ or tag in _tags(base)):
             return m
         origin = get_origin(base) or base
         name = "union" if _is_union(base) else "literal" if origin is Literal else getattr(origin, "__name__", "")
@@ -301,37 +325,33 @@ def _member(tp: Any, tag: Any) -> Any:
 def _child(tp: Any, key: Any) -> tuple[Any, str | None]:
     """The type under ``key`` of a value of type ``tp``, and the field's description."""
     if is_model(tp):
-        field = tp.model_fields.get(key)
-        if field is not None:
-            return field.annotation, field.description
+        if key in tp.model_fields:
+            return tp.model_fields[key].annotation, tp.model_fields[key].description
         try:
-            extra = typing.get_type_hints(tp).get("__pydantic_extra__")
-        except Exception:  # an annotation that does not resolve: nothing known about the extra keys
-            extra = None
-        return (get_args(extra)[1] if len(get_args(extra)) == 2 else Any), None
+            extra = get_args(typing.get_type_hints(tp).get("__pydantic_extra__"))  # the type of the extra keys
+        except Exception:
+            extra = ()
+        return (extra[1] if len(extra) == 2 else Any), None
     args = get_args(tp)
-    if get_origin(tp) in (list, Sequence) and args:
-        return args[0], None
-    if get_origin(tp) in (dict, Mapping) and len(args) == 2:
-        return args[1], None
+    if get_origin(tp) in (list, dict) and args:
+        return args[-1], None
     return Any, None
 
 
 def _get(value: Any, key: Any) -> Any:
     """The input under ``key`` (a dotted key also through nested tables), or _MISSING."""
-    if isinstance(value, Mapping):
-        if key in value or not (isinstance(key, str) and "." in key):
-            return value.get(key, _MISSING)
+    if isinstance(value, Mapping) and isinstance(key, str) and key not in value:
         for part in key.split("."):
             value = value.get(part, _MISSING) if isinstance(value, Mapping) else _MISSING
         return value
-    if isinstance(value, Sequence) and not isinstance(value, str) and isinstance(key, int) and key < len(value):
+    try:
         return value[key]
-    return _MISSING
+    except (KeyError, IndexError, TypeError):
+        return _MISSING
 
 
 def _steps(model: Any, loc: Sequence[Any], data: Any) -> list[_Step]:
-    """The location of an error, walked through the types: every key with its type, description and input."""
+    """The location of an error walked through the types: every key with its type, description and input."""
     steps: list[_Step] = []
     tp, value = model, data
     for key in loc:
@@ -344,21 +364,16 @@ def _steps(model: Any, loc: Sequence[Any], data: Any) -> list[_Step]:
         base, inner = unwrap(tp)
         value = _get(value, key)
         allowed = desc or inner or (getattr(base, "allowed", None) if is_model(base) else None)
-        steps.append(_Step(key, base, allowed, value, False))
+        steps.append(_Step(key, base, allowed, value))
     return steps
-
-
-_BARE = re.compile(r"^[A-Za-z0-9_-]+$")
 
 
 def _bare(key: Any) -> str:
     return str(key) if _BARE.match(str(key)) else json.dumps(str(key))
 
 
-def _is_table(tp: Any) -> bool:
-    if _is_union(tp):
-        return all(_is_table(unwrap(a)[0]) for a in get_args(tp))
-    return is_model(tp) or get_origin(tp) in (dict, Mapping) or tp in (dict, Mapping)
+def _key(key: Any) -> str:
+    return str(key) if _BARE.match(str(key)) else repr(key)
 
 
 def _label(step: _Step) -> str:
@@ -366,14 +381,11 @@ def _label(step: _Step) -> str:
     return owner.item_label(step.key, step.value if step.value is not _MISSING else None)
 
 
-def _key(key: Any) -> str:
-    return str(key) if _BARE.match(str(key)) else repr(key)
-
-
-def _where(steps: Sequence[_Step]) -> str:
-    """A table's path as in TOML: ``[env.arm]``, ``[[policies]] #1 (rfac) random``."""
+def _path(steps: Sequence[_Step]) -> str:
+    """A key's path as in TOML: ``[env.arm]`` (a table), ``[nominal.relative_error] m2``, ``[[policies]] #1 (rfac)
+    random kp`` (a table in a list of tables, and keys under it)."""
     out: str | None = None
-    header: list[str] = []
+    header: list[Any] = []
     for s in steps:
         if isinstance(s.key, int):
             head = out if out is not None else ("[[{}]]" if _is_table(s.tp) else "{}").format(".".join(header))
@@ -381,86 +393,56 @@ def _where(steps: Sequence[_Step]) -> str:
         elif out is not None:
             out += " " + _key(s.key)
         else:
-            header.append(_bare(s.key))
+            header.append(s.key)
     if out is not None or not header:
         return out or ""
-    if _is_table(steps[-1].tp):
+    if _is_table(steps[-1].tp) and all(_BARE.match(str(k)) for k in header):
         return f"[{'.'.join(header)}]"
-    return f"[{'.'.join(header[:-1])}] {_key(steps[-1].key)}" if len(header) > 1 else _key(steps[-1].key)
+    *parents, last = header
+    return f"[{'.'.join(map(_bare, parents))}] {_key(last)}" if parents else _key(last)
 
 
-def _path(steps: Sequence[_Step]) -> str:
-    """A value's path: ``[env]`` for a table in header position, else its table's path and its key."""
-    if not steps:
-        return "the top level"
-    if isinstance(steps[-1].key, int) or (_is_table(steps[-1].tp) and all(_BARE.match(str(s.key)) for s in steps)):
-        return _where(steps)
-    return f"{_where(steps[:-1])} {_key(steps[-1].key)}".strip()
-
-
-def _auto(tp: Any) -> str | None:
-    """What a value of type ``tp`` is, for a field without a description."""
+def describe(tp: Any) -> str | None:
+    """What a TOML value of type ``tp`` is (``"an integer or a list [integer, string]"``); None: not written in TOML
+    (None, callables, classes)."""
+    tp = unwrap(tp)[0]
     if _is_union(tp):
-        parts = [p for p in (_auto(unwrap(a)[0]) for a in get_args(tp) if a is not type(None)) if p]
-        parts = ["a number" if p == "an integer" and "a number" in parts else p for p in parts]
-        return " or ".join(dict.fromkeys(parts)) or None
+        parts = {p: None for p in (describe(a) for a in get_args(tp) if a is not type(None)) if p}
+        return "a number" if set(parts) == {"an integer", "a number"} else " or ".join(parts) or None
     if get_origin(tp) is Literal:
         return "one of " + ", ".join(str(a) for a in get_args(tp))
+    if get_origin(tp) is tuple:
+        return f"a list [{', '.join((describe(a) or '?').split(' ', 1)[-1] for a in get_args(tp))}]"
     names = {bool: "true or false", int: "an integer", float: "a number", str: "a string", list: "a list"}
     return "a table" if _is_table(tp) else names.get(get_origin(tp) or tp)
-
-
-def did_you_mean(key: Any, valid: Sequence[str]) -> str:
-    close = difflib.get_close_matches(str(key), list(valid), n=1)
-    return f" (did you mean {close[0]!r}?)" if close else ""
 
 
 def _message(err: Any, steps: list[_Step], root: Any, style: str) -> str:
     kind, ctx = err["type"], err.get("ctx") or {}
     keys = [s for s in steps if not s.tag]
+    leaf = keys[-1] if keys else _Step(None, root, None, _MISSING)
     if kind == "extra_forbidden":
         owner = unwrap(steps[-2].tp if len(steps) > 1 else root)[0]
         word, valid = getattr(owner, "what", "key"), list(owner.model_fields) if is_model(owner) else []
-        where = _where(keys[:-1]) or "the top level"
-        return f"unknown {word} {keys[-1].key!r} in {where}{did_you_mean(keys[-1].key, valid)}; valid {word}s: {', '.join(valid)}"
+        hint = did_you_mean(leaf.key, valid)
+        return f"unknown {word} {leaf.key!r} in {_path(keys[:-1]) or 'the top level'}{hint}; valid {word}s: {', '.join(valid)}"
     if kind == "missing":
-        return f"{_where(keys[:-1])} needs {keys[-1].key}{f' ({keys[-1].allowed})' if keys[-1].allowed else ''}".strip()
+        return f"{_path(keys[:-1])} needs {leaf.key}{f' ({leaf.allowed})' if leaf.allowed else ''}".strip()
     if kind in ("union_tag_invalid", "union_tag_not_found"):
         disc = str(ctx.get("discriminator", "kind")).strip("'")
-        tags = _tags(keys[-1].tp, disc)
+        tags, tag = _tags(leaf.tp, disc), ctx.get("tag")
         if kind == "union_tag_not_found":
             return f"{_path(keys)} needs {disc} (one of {', '.join(tags)})"
-        tag = ctx.get("tag")
         return f"unknown {disc} {tag!r} in {_path(keys)}{did_you_mean(tag, tags)}; valid {disc}s: {', '.join(tags)}"
     if kind in ("value_error", "assertion_error"):
-        text = str(ctx.get("error", err["msg"]))
-        return f"{_path(keys)}: {text}" if keys else text
-    # a type or a constraint: said of the deepest key (not a list position: a list is one value)
+        return f"{_path(keys)}: {ctx.get('error', err['msg'])}" if keys else str(ctx.get("error", err["msg"]))
+    # a type or a constraint, said of the deepest key (not of a list position: a list is one value)
     at = max((i for i, s in enumerate(keys) if not isinstance(s.key, int)), default=len(keys) - 1)
     target = keys[: at + 1]
-    step = target[-1] if target else _Step(None, root, None, _MISSING, False)
+    step = target[-1] if target else leaf
     value = err["input"] if at == len(keys) - 1 else step.value
-    allowed = step.allowed or _auto(step.tp) or str(err["msg"]).lower()
-    got = "" if value is _MISSING else f", got {value!r}"
+    allowed = step.allowed or describe(step.tp) or str(err["msg"]).lower()
     if style == "dotted":
         path = ".".join(str(s.key) for s in target)
-        return f"{path} = {value!r}: expected {allowed}" if got else f"{path}: expected {allowed}"
-    return f"{_path(target)} must be {allowed}{got}"
-
-
-def explain(exc: ValidationError, model: type[BaseModel], data: Any) -> list[str]:
-    """The problems of ``exc`` as messages (see :func:`validate`), each said once.
-
-    An error at a key with an error deeper under it is left out: it is a member of a union that did not fit (e.g.
-    ``seeds = [1.5]`` is not a count; the list's message is the one that helps)."""
-    errors = exc.errors()
-    steps = [_steps(model, e["loc"], data) for e in errors]
-    shown = [tuple(s.key for s in st if not s.tag) for st in steps]
-    out: list[str] = []
-    for err, st, path in zip(errors, steps, shown):
-        if any(len(o) > len(path) and o[: len(path)] == path for o in shown):
-            continue
-        text = _message(err, st, model, getattr(model, "style", "toml"))
-        if text not in out:
-            out.append(text)
-    return out
+        return f"{path}: expected {allowed}" if value is _MISSING else f"{path} = {value!r}: expected {allowed}"
+    return f"{_path(target) or 'the top level'} must be {allowed}{'' if value is _MISSING else f', got {value!r}'}"

@@ -23,8 +23,6 @@ import functools
 import inspect
 import math
 import os
-import types
-import typing
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Annotated, Any, ClassVar
@@ -35,7 +33,7 @@ from pydantic import ConfigDict, Field, TypeAdapter, ValidationError
 from rfac_gym.io import read_table_file
 
 from ..scenarios import parse_override
-from ..schema import Flag, Int, Number, Schema, table, validate
+from ..schema import Flag, Int, Number, Schema, describe, table, validate
 
 __all__ = [
     "ALGOS",
@@ -237,26 +235,6 @@ def _matches(value: Any, ann: Any) -> bool | None:
     return True
 
 
-def _describe(ann: Any) -> str:
-    """What a TOML value for ``ann`` looks like (``"an integer or a list [integer, string]"``)."""
-    names = {bool: "true or false", int: "an integer", float: "a number", str: "a string", dict: "a table"}
-    origin = typing.get_origin(ann)
-    if origin in (typing.Union, types.UnionType):
-        parts = [_describe(a) for a in typing.get_args(ann)]
-        return " or ".join(dict.fromkeys(p for p in parts if p))
-    if ann in names:
-        return names[ann]
-    if origin is dict:
-        return "a table"
-    if origin is tuple:
-        return (
-            "a list ["
-            + ", ".join(_describe(a).removeprefix("an ").removeprefix("a ") for a in typing.get_args(ann))
-            + "]"
-        )
-    return ""  # None, callables, classes: not written in TOML
-
-
 #: Ranges of the common numeric keywords: key -> (lowest, whether it is allowed, highest or None).
 _RANGES: dict[str, tuple[int, bool, int | None]] = {
     **dict.fromkeys(("learning_rate", "clip_range", "clip_range_vf", "max_grad_norm", "target_kl"), (0, False, None)),
@@ -339,7 +317,7 @@ def check_model_hyperparams(algo: str, model: Mapping[str, Any]) -> None:
         else:
             ok = _matches(value, param.annotation)
         if ok is False:
-            want = _describe(param.annotation) or "another kind of value"
+            want = describe(param.annotation) or "another kind of value"
             default = param.default
             example = (
                 f" (SB3's default: {default!r})"
