@@ -2,20 +2,32 @@
 
 :func:`run_batch` is the batched form of :func:`eval.harness.run_episode`. The N episodes run in one
 :class:`rfac_gym.vector.RFACArm2VectorEnv` (arm ``i`` built from item ``i``'s scenario, reset with item ``i``'s
-seed) under one :class:`policies.batch.PolicyBatch` (item ``i``'s controller configuration, with the scenario's
-nominal model as ``model=`` for model-based laws, as ``run_episode`` does). Every step is recorded for all arms at
-once and each episode's metrics, identification and trace are computed by the same function as a single run
-(:func:`eval.harness.finish_episode`), so item ``i``'s result equals ``run_episode`` of it alone (tested to 1e-12;
-only the timing fields ``compute_s`` and ``wall_s`` differ: they are the batch's time shared equally).
+seed) under one :class:`policies.batch.PolicyBatch`: item ``i``'s controller configuration (with the scenario's
+nominal model as ``model=`` for model-based laws, as ``run_episode`` does), or, for a saved agent (any spec
+:func:`eval.harness.resolve_policy` accepts that is not a controller: ``ALGO:PATH`` SB3 zips, agent files, hybrid
+agents), one predictor per agent shared by all the items of that agent, loaded once on their view of the vector
+env and predicting for all of them in one call per step. Every step is recorded for all arms at once; the online
+identification of all the episodes that identify in one mode is one
+:class:`~eval.identification.online.BatchIdentification`, fed every 100 steps; each episode's metrics, identification
+summary and trace are computed by the same function as a single run (:func:`eval.harness.finish_episode`).
+
+Equality with ``run_episode``: item ``i``'s result equals ``run_episode`` of it alone (tested to 1e-12; only the
+timing fields ``compute_s`` and ``wall_s`` differ: they are the batch's time shared equally). One exception: a
+neural network (an SB3 agent, a hybrid's residual policy) evaluated for several envs in one batch rounds in float32
+slightly differently from one evaluated for a single observation (torch's CPU matrix product for one row is not the
+same kernel as for many), so an agent shared by several items matches its single runs to that float32 rounding;
+an agent with one item in the batch matches to 1e-12.
 
 What lockstep needs: items of one batch share the control step ``dt`` (items with other steps run as further
 batches). Episodes may have different lengths: the batch runs until its longest episode ends and each episode
-keeps its own steps (an arm that ends early, for example on divergence, is simply no longer recorded). Policies
-that are not controllers (:func:`policies.names`, ``module:Class``; saved agents) run one at a time through ``run_episode``.
+keeps its own steps (an arm that ends early, for example on divergence, is simply no longer recorded). An agent
+shared by several items must predict batches (SB3 models and :class:`policies.hybrid.HybridAgent` do); a hybrid's
+composer reads one ``tau_max`` and ``duration``, so its items share a predictor only when their arms agree on them.
 """
 
 from __future__ import annotations
 
+import functools
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -31,12 +43,13 @@ from .harness import (
     STEP_FIELDS,
     EpisodeResult,
     finish_episode,
+    parse_agent_spec,
     parse_policy_spec,
-    run_episode,
+    resolve_policy,
     takes_model,
 )
 from .identification.experiment import lag_filter_for
-from .identification.online import EpisodeIdentification
+from .identification.online import BatchIdentification, EpisodeIdentification, identification_mode
 from .policy_files import is_tuned_file, load_tuned
 from .scenarios import Scenario, env_keywords, load_scenario
 
@@ -48,7 +61,7 @@ _INFO_FIELDS: tuple[str, ...] = tuple(
     for f in STEP_FIELDS
     if f not in ("action", "phi_hat", "model_term", "model_term_ref", "tau_cmd", "reward", "compute_s")
 )
-#: Steps recorded between two feeds of the online identification (its buffers take any block).
+#: Steps recorded between two feeds of the online identification (its blocks: whole blocks are one copy each).
 _IDENT_BLOCK = 100
 
 
@@ -58,10 +71,12 @@ class BatchItem:
 
     Attributes:
         policy: a controller spec string (``"rfac:kp=400"``), ``(name, keywords)`` for :func:`policies.make`, or
-            a saved agent's spec (run alone).
+            a saved agent's spec (anything :func:`eval.harness.resolve_policy` accepts: ``"sac:agent.zip"``,
+            ``"runs/x/best.zip"``).
         scenario: a :class:`~eval.scenarios.Scenario` (or anything :func:`~eval.scenarios.load_scenario` accepts).
         seed: the env seed of the episode.
         label: the policy's name in the results (default: the spec string).
+        extra: options: ``unsafe_pickle`` (bool) for ``ALGO:PATH`` agents, as :func:`eval.harness.resolve_policy`.
     """
 
     policy: str | tuple[str, dict[str, Any]]
@@ -71,6 +86,17 @@ class BatchItem:
     extra: dict[str, Any] = field(default_factory=dict)
 
 
+@dataclass(frozen=True)
+class _Agent:
+    """A saved agent's spec (not a controller): the items with the same spec share one loaded predictor."""
+
+    spec: str
+    unsafe_pickle: bool = False
+
+
+_Config = tuple[str, dict[str, Any]] | _Agent
+
+
 def _spec_string(policy: str | tuple[str, dict[str, Any]]) -> str:
     if isinstance(policy, str):
         return policy.strip()
@@ -78,21 +104,35 @@ def _spec_string(policy: str | tuple[str, dict[str, Any]]) -> str:
     return ":".join([name, *(f"{k}={v}" for k, v in kw.items())])
 
 
-def _controller_config(item: BatchItem, scen: Scenario) -> tuple[str, dict[str, Any]] | None:
-    """``(name, keywords)`` for :class:`policies.batch.PolicyBatch`, or None for a policy that runs alone."""
+def _controller_config(item: BatchItem, scen: Scenario) -> _Config:
+    """``(name, keywords)`` for :class:`policies.batch.PolicyBatch`, or :class:`_Agent` for a saved agent."""
     from policies.registry import is_class_path, names
 
+    unsafe = bool(item.extra.get("unsafe_pickle", False))
     if isinstance(item.policy, tuple):
         name, kw = item.policy[0], dict(item.policy[1])
     elif is_tuned_file(item.policy.strip()):
         name, kw = load_tuned(item.policy.strip())
+    elif parse_agent_spec(item.policy) is not None:  # ALGO:PATH (before parse_policy_spec: PATH has no "=")
+        return _Agent(item.policy.strip(), unsafe)
     else:
         name, kw = parse_policy_spec(item.policy)
-    if name not in names() and not is_class_path(name):  # a saved agent
-        return None
+    if name not in names() and not is_class_path(name):  # a saved agent (or a bad name: resolve_policy says so)
+        return _Agent(_spec_string(item.policy), unsafe)
     if "model" not in kw and takes_model(name):
         kw["model"] = scen.nominal_model()
     return name, kw
+
+
+def _order_keys(cfgs: Sequence[_Config]) -> list[Any]:
+    """A grouping key per configuration (equal keys: one group of the PolicyBatch), to put groups side by side."""
+    from policies.batch import group_keys
+
+    keys: list[Any] = [("agent", c.spec, c.unsafe_pickle) if isinstance(c, _Agent) else None for c in cfgs]
+    ctrl = [i for i, c in enumerate(cfgs) if not isinstance(c, _Agent)]
+    for i, key in zip(ctrl, group_keys([cfgs[i] for i in ctrl])):  # type: ignore[misc]
+        keys[i] = key
+    return keys
 
 
 def run_batch(items: Sequence[BatchItem], keep_trace: bool = False) -> list[EpisodeResult]:
@@ -103,24 +143,19 @@ def run_batch(items: Sequence[BatchItem], keep_trace: bool = False) -> list[Epis
         keep_trace: keep each episode's recorded arrays (``EpisodeResult.trace``).
 
     Raises:
-        ValueError: a bad policy spec or keyword (the message names the envs), a bad scenario.
+        ValueError: a bad policy spec or keyword (the message names the envs), a bad scenario, an agent file that
+            does not load.
     """
     scens = [it.scenario if isinstance(it.scenario, Scenario) else load_scenario(it.scenario) for it in items]
     results: list[EpisodeResult | None] = [None] * len(items)
     default_dt = env_keywords()["dt"]
     batches: dict[float, list[int]] = {}
-    cfgs: dict[int, tuple[str, dict[str, Any]]] = {}
+    cfgs: list[_Config] = []
     for i, (it, scen) in enumerate(zip(items, scens)):
-        cfg = _controller_config(it, scen)
-        if cfg is None:  # a saved agent: alone
-            results[i] = run_episode(_spec_string(it.policy), scen, it.seed, label=it.label, keep_trace=keep_trace)
-            continue
-        cfgs[i] = cfg
+        cfgs.append(_controller_config(it, scen))
         batches.setdefault(float(scen.env_kwargs().get("dt", default_dt)), []).append(i)
-    from policies.batch import group_keys
-
     for members in batches.values():
-        keys = group_keys([cfgs[i] for i in members])
+        keys = _order_keys([cfgs[i] for i in members])
         rank = {k: r for r, k in enumerate(dict.fromkeys(keys))}
         ordered = [m for _, m in sorted(zip((rank[k] for k in keys), members), key=lambda t: t[0])]
         out = _run_lockstep(
@@ -131,13 +166,40 @@ def run_batch(items: Sequence[BatchItem], keep_trace: bool = False) -> list[Epis
     return [r for r in results if r is not None]
 
 
+def _load_agent(spec: str, scen: Scenario, unsafe_pickle: bool, env: Any) -> Any:
+    """The predictor of a saved agent for ``env`` (a group's view of the vector env), as ``run_episode`` loads it."""
+    return resolve_policy(spec, env, scen, unsafe_pickle=unsafe_pickle)
+
+
+def _batch_configs(venv: Any, scens: Sequence[Scenario], cfgs: Sequence[_Config]) -> list[Any]:
+    """The :class:`policies.batch.PolicyBatch` configurations: controllers as they are; every agent as a
+    :class:`policies.batch.Shared` factory, keyed by its spec (and, for agents other than plain SB3 zips, by the
+    arm's ``tau_max`` and ``duration``, which a hybrid's composer reads once for all its envs)."""
+    from policies.batch import Shared
+
+    tau_max = duration = None
+    out: list[Any] = []
+    for i, cfg in enumerate(cfgs):
+        if not isinstance(cfg, _Agent):
+            out.append(cfg)
+            continue
+        key: tuple[Any, ...] = ("agent", cfg.spec, cfg.unsafe_pickle)
+        if parse_agent_spec(cfg.spec) is None:
+            if tau_max is None:
+                tau_max, duration = venv.get_attr("tau_max"), venv.get_attr("duration")
+            assert duration is not None
+            key += (tuple(np.asarray(tau_max[i], dtype=np.float64).reshape(-1).tolist()), float(duration[i]))
+        out.append(Shared(key, functools.partial(_load_agent, cfg.spec, scens[i], cfg.unsafe_pickle)))
+    return out
+
+
 def _run_lockstep(
     items: Sequence[BatchItem],
     scens: Sequence[Scenario],
-    cfgs: Sequence[tuple[str, dict[str, Any]]],
+    cfgs: Sequence[_Config],
     keep_trace: bool,
 ) -> list[EpisodeResult]:
-    from policies.batch import PolicyBatch, coefficient_law
+    from policies.batch import PolicyBatch
     from rfac_gym.vector import RFACArm2VectorEnv
 
     start = time.perf_counter()
@@ -150,7 +212,7 @@ def _run_lockstep(
     common = {} if dt is None else {"dt": dt}
     venv = RFACArm2VectorEnv(num_envs=n, per_env=per_env, **common)
     try:
-        pb = PolicyBatch(venv, list(cfgs))
+        pb = PolicyBatch(venv, _batch_configs(venv, scens, cfgs))
         arms = venv.envs
         obs, info0 = venv.reset(seed=[int(it.seed) for it in items])
         pb.reset()
@@ -162,32 +224,30 @@ def _run_lockstep(
             else (np.zeros((T, n, 2), dtype=bool) if k == "saturated" else np.full((T, n, 2), np.nan))
             for k in (STEP_FIELDS if keep_trace else METRIC_FIELDS)
         }
-        keep = set(rec)
+        keep = [key for key in _INFO_FIELDS if key in rec]
         full = keep_trace
         layout = venv.observation_layout
         lq, lqd = layout["q"], layout["qd"]
-        obs_q = np.empty((T, n, 2))
-        obs_qd = np.empty((T, n, 2))
+        obs_q = np.zeros((T, n, 2))
+        obs_qd = np.zeros((T, n, 2))
         true_p = np.array([a.model.coefficients() for a in arms])
         dt = float(venv.dt)
         every = max(1, int(round(IDENT_RECORD_S / dt)))
-        params_rec: NDArray[np.float64] | None = None
         idents: list[EpisodeIdentification | None] = [None] * n
-        final_params: dict[int, NDArray[np.float64]] = {}
+        ident_batches: list[tuple[BatchIdentification, NDArray[np.intp]]] = []
+        params_batch: tuple[BatchIdentification, NDArray[np.intp]] | None = None
         alive = np.ones(n, dtype=bool)
         steps = n_steps.copy()
         diverged = np.zeros(n, dtype=bool)
-        fed = np.zeros(n, dtype=np.int64)
+        fed = 0
         first = np.ones(n, dtype=bool)
         later = np.zeros(n, dtype=bool)
         obs0 = np.asarray(obs, dtype=np.float64)
         has_ref = True
-        group_of = np.empty(n, dtype=np.intp)
-        for gi, g in enumerate(pb.groups):
-            group_of[g.envs] = gi
-        param_groups = [g for g in pb.groups if coefficient_law(g.policy) is not None]
         perf = time.perf_counter
         k = 0
+        # per step everything is one call for the batch (predict: one per group; step; identification: one block
+        # per mode every _IDENT_BLOCK steps); no loop over the arms
         for k in range(T):
             t0 = perf()
             action, _ = pb.predict(obs, episode_start=first if k == 0 else later)
@@ -202,44 +262,18 @@ def _run_lockstep(
                 rec["model_term_ref"][k] = ref
                 if k == 0:
                     has_ref = bool(np.isfinite(ref).any())
-            if param_groups and (k + 1) % every == 0:
-                if params_rec is None:
-                    params_rec = np.full((T, n, 12), np.nan)
-                params_rec[k] = pb.param_estimates()
             if k == 0:
-                no_ref = ~np.isfinite(rec["model_term_ref"][0]).any(axis=1)
-                for i in range(n):
-                    g = pb.groups[group_of[i]]
-                    row = int(np.flatnonzero(g.envs == i)[0])
-                    law = coefficient_law(g.policy)
-                    scen = scens[i]
-                    if law is not None:
-                        last = final_params.setdefault(i, np.full(12, np.nan))
-                        idents[i] = EpisodeIdentification(
-                            int(n_steps[i]),
-                            dt,
-                            true_p[i],
-                            scen.transient,
-                            "params",
-                            param_fn=_constant(last),
-                            record_every=every,
-                        )
-                    elif no_ref[i] and np.all(np.isfinite(rec["phi_hat"][0, i])):
-                        idents[i] = EpisodeIdentification(
-                            int(n_steps[i]),
-                            dt,
-                            true_p[i],
-                            scen.transient,
-                            "phi",
-                            lag=lag_filter_for(g.policy, dt, row),
-                            record_every=every,
-                        )
-                    if idents[i] is not None:
-                        idents[i].start(obs0[i, lq], obs0[i, lqd])  # type: ignore[union-attr]
+                ident_batches = _start_identification(pb, scens, true_p, n_steps, dt, every, rec, obs0, lq, lqd)
+                for bi, idx in ident_batches:
+                    for j, i in enumerate(idx.tolist()):  # once: each episode's view for finish_episode
+                        idents[i] = bi.episode(j)
+                    if bi.mode == "params":
+                        params_batch = (bi, idx)
+            if params_batch is not None and (k + 1) % every == 0:
+                params_batch[0].record_params(k, pb.param_estimates()[params_batch[1]])
             obs, reward, _, truncated, info = venv.step(action)
-            for key in _INFO_FIELDS:
-                if key in keep:
-                    rec[key][k] = info[key]
+            for key in keep:
+                rec[key][k] = info[key]
             if full:
                 rec["reward"][k] = reward
             obs_q[k] = obs[:, lq]
@@ -249,19 +283,22 @@ def _run_lockstep(
                 idx = np.flatnonzero(ended)
                 steps[idx] = k + 1
                 diverged[idx] = np.asarray(info.get("diverged", np.zeros(n, dtype=bool)))[idx]
-                if final_params:  # the laws' estimates after this step's predict (env.step does not touch them)
-                    est = pb.param_estimates()
-                    for i in idx.tolist():
-                        if i in final_params:
-                            final_params[i][:] = est[i]
+                for bi, members in ident_batches:  # their later rows are ignored from now on
+                    local = np.flatnonzero(ended[members])
+                    bi.end(local, k + 1)
+                    if bi.mode == "params" and local.size:  # the laws' estimates after this step's predict
+                        bi.final_params[local] = pb.param_estimates()[members[local]]
                 alive &= ~ended
-            if (k + 1) % _IDENT_BLOCK == 0 or ended.any() or not alive.any():
-                _feed(idents, fed, steps, k + 1, rec, obs_q, obs_qd, params_rec)
+            if (k + 1) % _IDENT_BLOCK == 0 or not alive.any():
+                fed = _feed(ident_batches, fed, k + 1, rec, obs_q, obs_qd)
             if not alive.any():
                 break
-        _feed(idents, fed, steps, k + 1, rec, obs_q, obs_qd, params_rec)
+        _feed(ident_batches, fed, k + 1, rec, obs_q, obs_qd)
+        for bi, _ in ident_batches:
+            bi.close()
         wall = (time.perf_counter() - start) / n
         out = []
+        # per episode once at the end: each episode's own metrics (finish_episode is the single run's code)
         for i, (it, scen) in enumerate(zip(items, scens)):
             s = int(steps[i])
             data = {key: arr[:s, i].copy() for key, arr in rec.items()}
@@ -277,34 +314,66 @@ def _run_lockstep(
         venv.close()
 
 
-def _constant(value: NDArray[np.float64]) -> Any:
-    """``() -> value`` (the law's final estimate, filled in when the episode ends)."""
-    return lambda: value
+def _start_identification(
+    pb: Any,
+    scens: Sequence[Scenario],
+    true_p: NDArray[np.float64],
+    n_steps: NDArray[np.int64],
+    dt: float,
+    every: int,
+    rec: dict[str, NDArray[Any]],
+    obs0: NDArray[np.float64],
+    lq: Any,
+    lqd: Any,
+) -> list[tuple[BatchIdentification, NDArray[np.intp]]]:
+    """After the first predict: the online identification of the batch, one :class:`BatchIdentification` per mode
+    with the indices of its envs. The mode is :func:`~eval.identification.online.identification_mode`'s choice
+    (as for a single run); this per-env loop runs once per batch (each env's mode and estimator lag are read from
+    its group's policy, with its row in that group)."""
+    has_ref = np.isfinite(rec["model_term_ref"][0]).any(axis=1)
+    chosen: dict[str, list[int]] = {"params": [], "phi": []}
+    lags = []
+    for g in pb.groups:
+        for row, i in enumerate(g.envs.tolist()):
+            mode = identification_mode(g.policy, rec["phi_hat"][0, i], bool(has_ref[i]))
+            if mode is not None:
+                chosen[mode].append(i)
+            if mode == "phi":
+                lags.append((i, lag_filter_for(g.policy, dt, row)))
+    lag_of = dict(lags)
+    out = []
+    for mode, members in chosen.items():
+        if not members:
+            continue
+        idx = np.array(sorted(members), dtype=np.intp)
+        bi = BatchIdentification(
+            n_steps[idx],
+            dt,
+            true_p[idx],
+            np.array([scens[i].transient for i in idx.tolist()]),
+            mode,
+            lags=[lag_of[i] for i in idx.tolist()] if mode == "phi" else None,
+            record_every=every,
+        )
+        bi.start(obs0[idx][:, lq], obs0[idx][:, lqd])
+        out.append((bi, idx))
+    return out
 
 
 def _feed(
-    idents: Sequence[EpisodeIdentification | None],
-    fed: NDArray[np.int64],
-    steps: NDArray[np.int64],
+    ident_batches: Sequence[tuple[BatchIdentification, NDArray[np.intp]]],
+    fed: int,
     upto: int,
     rec: dict[str, NDArray[Any]],
     obs_q: NDArray[np.float64],
     obs_qd: NDArray[np.float64],
-    params_rec: NDArray[np.float64] | None,
-) -> None:
-    """Push each env's recorded steps ``fed[i] .. min(upto, steps[i])`` into its online identification."""
-    for i, ident in enumerate(idents):
-        if ident is None:
-            continue
-        lo, hi = int(fed[i]), int(min(upto, steps[i]))
-        if hi <= lo:
-            continue
-        ident.push_block(
-            lo,
-            obs_q[lo:hi, i],
-            obs_qd[lo:hi, i],
-            rec["tau"][lo:hi, i],
-            rec["phi_hat"][lo:hi, i],
-            None if params_rec is None else params_rec[lo:hi, i],
+) -> int:
+    """Push the recorded steps ``fed .. upto - 1`` of every env into its mode's identification (one block each);
+    returns ``upto``."""
+    if upto <= fed:
+        return fed
+    for bi, idx in ident_batches:
+        bi.push_block(
+            obs_q[fed:upto, idx], obs_qd[fed:upto, idx], rec["tau"][fed:upto, idx], rec["phi_hat"][fed:upto, idx]
         )
-        fed[i] = hi
+    return upto

@@ -5,7 +5,10 @@ keywords, or a factory for any other predictor). Configurations of the same law 
 ``per_env_keywords`` (gains, poles, nominal model, ...) share one controller with :class:`~policies.base.PerEnv`
 values; a different law or a different structural keyword (``order``, ``realisation``, ...) is another group.
 Each group's controller sees only its envs (an index view of the vector env), so env ``i`` behaves exactly as
-the controller built for it alone (tested to 1e-12).
+the controller built for it alone (tested to 1e-12). A :class:`Shared` configuration is a factory shared by every
+env whose configuration has an equal ``key``: it is called once, with the view of all those envs, and its predictor
+answers for all of them in one ``predict`` call per step (saved agents in :func:`eval.lockstep.run_batch`: one
+loaded SB3 model or hybrid agent for all the episodes of that agent).
 
 For speed, put the envs of one group next to each other (:func:`group_keys` gives the grouping before the vector
 env is built): a contiguous group is served through slices, without copies.
@@ -19,7 +22,7 @@ from __future__ import annotations
 
 import inspect
 import json
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Hashable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -30,10 +33,22 @@ from rfac_gym.lumped import COEFFICIENTS, LumpedModel
 
 from .base import Controller, PerEnv
 
-__all__ = ["PolicyBatch", "BatchGroup", "group_keys"]
+__all__ = ["PolicyBatch", "BatchGroup", "Shared", "group_keys"]
 
-#: A configuration: ``(name, keywords)`` for :func:`policies.make`, or a factory ``env -> predictor``.
-Config = tuple[str, Mapping[str, Any]] | Callable[[Any], Any]
+
+@dataclass(frozen=True)
+class Shared:
+    """A factory ``env -> predictor`` shared by all the envs whose :class:`Shared` configuration has an equal
+    ``key`` (hashable): :class:`PolicyBatch` calls the factory of the first of them once, with the view of all of
+    them, so the predictor must predict a batch of observations ``(n, obs_dim) -> (n, 2)``."""
+
+    key: Hashable
+    factory: Callable[[Any], Any]
+
+
+#: A configuration: ``(name, keywords)`` for :func:`policies.make`, a factory ``env -> predictor`` (one env), or a
+#: :class:`Shared` factory.
+Config = tuple[str, Mapping[str, Any]] | Callable[[Any], Any] | Shared
 
 
 def _canonical(value: Any) -> str:
@@ -62,10 +77,13 @@ def group_keys(configs: Sequence[Config]) -> list[Any]:
 
     A law's configurations share a group when they agree on every keyword outside its ``per_env_keywords``
     (a per-env keyword whose default is None, such as ``rfac``'s derived poles ``a``, must be given in all or
-    none of them). Factories are each their own group.
+    none of them). Factories are each their own group; :class:`Shared` factories with equal keys are one group.
     """
     keys: list[Any] = []
     for i, cfg in enumerate(configs):
+        if isinstance(cfg, Shared):
+            keys.append(("shared", cfg.key))
+            continue
         if callable(cfg):
             keys.append(("factory", i))
             continue
@@ -119,11 +137,12 @@ class PolicyBatch:
         env: a vector env with ``get_attr`` and ``num_envs`` (:class:`rfac_gym.vector.RFACArm2VectorEnv`, an SB3
             VecEnv, a Gymnasium ``SyncVectorEnv``).
         configs: one per env: ``(name, keywords)`` (keywords as :func:`policies.make` takes them; ``model="true"``
-            is each env's own true arm) or a factory ``env -> predictor`` called with a one-env view.
+            is each env's own true arm), a factory ``env -> predictor`` called with a one-env view, or a
+            :class:`Shared` factory (called once per key with the view of its envs).
 
     Raises:
         ValueError: ``len(configs) != env.num_envs``, an unknown name, or a bad keyword value (the message names
-            the env).
+            the env); a group's predictor that returns other than one action row per env.
     """
 
     def __init__(self, env: Any, configs: Sequence[Config]) -> None:
@@ -145,6 +164,13 @@ class PolicyBatch:
                 factory = configs[members[0]]
                 assert callable(factory)
                 pol = factory(view)
+            elif key[0] == "shared":
+                shared = configs[members[0]]
+                assert isinstance(shared, Shared)
+                try:
+                    pol = shared.factory(view)
+                except (ValueError, TypeError) as exc:
+                    raise type(exc)(f"envs {members}: {exc}") from exc
             else:
                 name = key[0]
                 per = set(_class(name).per_env_keywords)
@@ -200,13 +226,13 @@ class PolicyBatch:
             g = self.groups[0]
             action, _ = g.policy.predict(obs, state=None, episode_start=es, deterministic=True)
             self._collect(g, slice(None))
-            return np.asarray(action, dtype=np.float32), state
+            return _rows_of(action, g, obs.shape[0]), state
         out = np.empty((self.num_envs, 2), dtype=np.float32)
-        for g in self.groups:
+        for g in self.groups:  # one predict per group (a loop over groups, never over envs)
             a, _ = g.policy.predict(
                 obs[g.rows], state=None, episode_start=None if es is None else es[g.rows], deterministic=True
             )
-            out[g.rows] = np.reshape(a, (-1, 2))
+            out[g.rows] = _rows_of(a, g, len(g.envs))
             self._collect(g, g.rows)
         return out, state
 
@@ -265,6 +291,18 @@ class PolicyBatch:
             m = len(g.envs)
             out[g.rows] = np.column_stack([np.reshape(est[c], (m, -1))[:, 0] for c in COEFFICIENTS])
         return out
+
+
+def _rows_of(action: Any, g: BatchGroup, m: int) -> NDArray[np.float32]:
+    """A group's action as ``(m, 2)`` float32; ValueError when it is not one row per env (a predictor that does
+    not predict batches would otherwise be broadcast to all its envs)."""
+    a = np.asarray(action, dtype=np.float32)
+    if a.size != 2 * m:
+        raise ValueError(
+            f"envs {g.envs.tolist()}: {type(g.policy).__name__}.predict returned an action of shape {a.shape} for "
+            f"{m} observations (it must predict a batch: one row of 2 per env)"
+        )
+    return a.reshape(m, 2)
 
 
 def coefficient_law(policy: Any) -> Any:

@@ -73,3 +73,51 @@ def test_factories_and_errors():
         PolicyBatch(vec, [("nope", {}), ("pd", {})])
     with pytest.raises(ValueError, match=r"envs \[0, 1\].*kp"):
         PolicyBatch(vec, [("pd", {"kp": -1.0}), ("pd", {"kp": -2.0})])
+
+
+def test_shared_factories_serve_their_envs_in_one_predict():
+    """Shared configurations with equal keys are one group: the factory is called once, with the view of all its
+    envs, and answers for them in one predict call per step; a predictor that is not batched is refused."""
+    from policies.batch import Shared
+
+    made, calls = [], []
+
+    class Batched:
+        def __init__(self, env):
+            made.append(env.num_envs)
+            self.inner = policies.make("pd", env)
+
+        def predict(self, obs, state=None, episode_start=None, deterministic=True):
+            calls.append(np.shape(obs))
+            return self.inner.predict(obs, state=state, episode_start=episode_start, deterministic=deterministic)
+
+    vec = RFACArm2VectorEnv(per_env=[{"omega": 4.0}, {}, {"omega": 2.0}, {}])
+    cfgs = [Shared("a", Batched), ("rfac", {}), Shared("a", Batched), Shared("b", Batched)]
+    pb = PolicyBatch(vec, cfgs)
+    assert made == [2, 1] and len(pb.groups) == 3
+    singles = [gym.make("RFAC-Arm2-v0", **kw) for kw in ({"omega": 4.0}, {"omega": 2.0})]
+    ctrls = [policies.make("pd", env) for env in singles]
+    obs, _ = vec.reset(seed=3)
+    sobs = [env.reset(seed=3 + i)[0] for i, env in zip((0, 2), singles)]
+    for k in range(50):
+        act, _ = pb.predict(obs, episode_start=np.full(4, k == 0))
+        for j, i in enumerate((0, 2)):
+            a, _ = ctrls[j].predict(sobs[j], episode_start=np.array([k == 0]))
+            np.testing.assert_array_equal(act[i], a)
+            sobs[j] = singles[j].step(a)[0]
+        obs = vec.step(act)[0]
+    assert calls.count((2, 13)) == 50 and calls.count((1, 13)) == 50 and len(calls) == 100
+
+    class Unbatched(Batched):
+        def predict(self, obs, state=None, episode_start=None, deterministic=True):
+            return np.zeros(2, dtype=np.float32), None
+
+    pb = PolicyBatch(vec, [Shared("u", Unbatched)] * 3 + [("pd", {})])
+    with pytest.raises(ValueError, match="must predict a batch"):
+        pb.predict(vec.reset(seed=0)[0])
+    with pytest.raises(ValueError, match=r"envs \[0, 1\].*broken"):
+        PolicyBatch(RFACArm2VectorEnv(num_envs=2), [Shared("x", _broken)] * 2)
+
+
+def _broken(env):
+    raise ValueError("broken agent file")

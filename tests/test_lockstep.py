@@ -118,3 +118,98 @@ def test_results_come_back_in_item_order_whatever_the_grouping():
 def test_bad_policy_keyword_names_the_envs():
     with pytest.raises((ValueError, TypeError), match="kp"):
         run_batch([BatchItem("rfac:kp=-1", _scen(duration=0.1), 0), BatchItem("rfac", _scen(duration=0.1), 0)])
+
+
+# -- saved agents in the batch ----------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def agents(tmp_path_factory):
+    """A hybrid agent file (SAC residual on rfac, random untrained network), the same with a zero-initialised
+    residual, and a plain SB3 zip (``sac:PATH``): tiny, untrained, written as the training code writes them."""
+    import gymnasium as gym
+    import torch
+
+    import rfac_gym  # noqa: F401
+    from policies.hybrid import _sb3_class, agent_config, build_model, save_agent, zero_init_residual
+    from policies.residual import ResidualEnv
+
+    torch.set_num_threads(1)
+    folder = tmp_path_factory.mktemp("agents")
+    renv = ResidualEnv(gym.make("RFAC-Arm2-v0", disable_env_checker=True, duration=0.2), "rfac", rate=100.0)
+    model = build_model("sac", renv, seed=0, policy_kwargs={"net_arch": [16, 16]}, buffer_size=10)
+    cfg = agent_config(model, {**renv.settings(), "base_kwargs": {}}, renv.composer.feature_dim)
+    hybrid = str(save_agent(model, folder / "hybrid.zip", cfg))
+    zero_init_residual(model)
+    zero = str(save_agent(model, folder / "zero.zip", cfg))
+    plain = _sb3_class("sac")("MlpPolicy", gym.make("RFAC-Arm2-v0", duration=0.2), seed=0, buffer_size=10)
+    plain.save(folder / "plain.zip")
+    return {"hybrid": hybrid, "zero": zero, "plain": f"sac:{folder / 'plain.zip'}"}
+
+
+@pytest.fixture
+def predict_calls(monkeypatch):
+    """The observation shape of every predict call of the agents (HybridAgent, SB3Agent), by class."""
+    from policies.hybrid import HybridAgent, SB3Agent
+
+    calls: dict[str, list] = {"HybridAgent": [], "SB3Agent": []}
+    for cls in (HybridAgent, SB3Agent):
+        real = cls.predict
+
+        def counted(self, observation, *a, _real=real, _name=cls.__name__, **kw):
+            calls[_name].append(np.shape(observation))
+            return _real(self, observation, *a, **kw)
+
+        monkeypatch.setattr(cls, "predict", counted)
+    return calls
+
+
+def test_saved_agents_join_the_batch_and_equal_single_runs(agents, predict_calls):
+    """A hybrid agent and a plain SB3 agent run in the batch with controllers (each one item: its group of one
+    predicts one observation per step) and give run_episode's metrics and trace to 1e-12."""
+    items = [
+        BatchItem(agents["hybrid"], _scen(), 0),
+        BatchItem("rfac", _scen(), 1),
+        BatchItem(agents["plain"], _scen(omega=3.0), 2),
+        BatchItem("slotine-li", _scen(), 0),
+    ]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        run_batch(items[:1])
+    for v in predict_calls.values():
+        v.clear()
+    out = _check(items, keep_trace=True)
+    assert all(r.steps == 600 for r in out)
+    assert out[0].trace.meta["ident_mode"] == "phi"  # the hybrid identifies through its rfac base
+    assert out[2].trace.meta["ident_mode"] is None
+    # _check ran the batch (first) and then each item alone: the batch's 600 calls come first
+    assert predict_calls["HybridAgent"][:600] == [(1, 13)] * 600
+    assert predict_calls["SB3Agent"][:600] == [(1, 13)] * 600
+
+
+def test_an_agent_of_several_items_predicts_once_per_step(agents, predict_calls):
+    """The items of one agent share one loaded predictor: ONE predict call per step for all of them. With a
+    zero-initialised residual network the results equal run_episode to 1e-12; with a random one to float32
+    rounding (a network evaluated for a batch rounds differently from one for a single observation)."""
+    for key, tol in (("zero", 1e-12), ("hybrid", 1e-5)):
+        items = [
+            BatchItem(agents[key], _scen(), 0),
+            BatchItem("rfac", _scen(), 1),
+            BatchItem(agents[key], _scen(omega=3.0), 1),
+            BatchItem(agents[key], _scen(duration=0.4), 2),
+            BatchItem(agents["plain"], _scen(), 3),
+            BatchItem(agents["plain"], _scen(), 4),
+        ]
+        for v in predict_calls.values():
+            v.clear()
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            batched = run_batch(items)
+        # the duration 0.4 item has another composer duration: a group of its own; the other two share one (and
+        # the batch steps every group until its longest episode ends)
+        assert sorted(predict_calls["HybridAgent"]) == sorted([(2, 13)] * 600 + [(1, 13)] * 600)
+        assert predict_calls["SB3Agent"] == [(2, 13)] * 600
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            for it, b in zip(items, batched):
+                s = run_episode(it.policy, it.scenario, it.seed, label=it.label, keep_trace=False)
+                plain = it.policy == agents["plain"]
+                _assert_equal(s, b, tol=1e-5 if plain else tol)

@@ -184,3 +184,233 @@ def test_identification_metrics_none_is_all_nan_and_json_null() -> None:
     assert set(m) == set(IDENT_KEYS)
     text = json.dumps(_to_jsonable(m))
     assert "NaN" not in text and "null" in text
+
+
+# -- the batched identification of lockstep batches ------------------------------------------------------------
+class _ReferenceEpisode:
+    """The one-episode identification as it was before :class:`BatchIdentification` (its code, verbatim, on
+    :class:`OnlineIdentifier`, with the former per-row eigen-solve): the reference the batch must reproduce."""
+
+    def __init__(self, n_steps, dt, true, transient, mode, *, param_fn=None, lag=None, record_every=10):
+        self.mode, self.true, self.param_fn = mode, np.asarray(true, dtype=np.float64), param_fn
+        self.record_every, self.transient = record_every, transient
+        sources = ("torque",) if mode == "params" else ("phi", "phi_lag", "torque")
+        self.ident = OnlineIdentifier(dt, None, lag if mode == "phi" else None, transient, 0.5, sources=sources)
+        self.rel_err = np.full((n_steps, 12), np.nan)
+        self._abs_true = np.where(self.true != 0, np.abs(self.true), np.nan)
+
+    def _estimate_now(self):
+        if self.mode == "params":
+            return np.asarray(self.param_fn(), dtype=np.float64)
+        return self.ident.eqs["phi"].quick_solve()
+
+    def push(self, k, q, qd, tau, phi_hat):
+        self.ident.push(q, qd, tau, phi_hat)
+        if (k + 1) % self.record_every == 0:
+            self.rel_err[k] = (self._estimate_now() - self.true) / self._abs_true
+
+    @staticmethod
+    def _solve(eq, sc, rcond=1e-3, loading=0.05, min_share=1e-3):
+        from eval.identification.online import _ROWS, Solution
+
+        p, ident, cond = np.full(12, np.nan), np.zeros(12, dtype=bool), np.full(2, np.nan)
+        for row, cols in enumerate(_ROWS):
+            G, h = eq.G[row], eq.h[row]
+            if eq.n < len(cols):
+                continue
+            d = np.sqrt(np.maximum(np.diag(G), 0.0))
+            live = d > 0
+            excited = live & (d * sc[cols] >= min_share * math.sqrt(max(float(eq.bb[row]), 0.0)))
+            if not live.any():
+                cond[row] = math.inf
+                continue
+            ds = np.where(live, d, 1.0)
+            Gs = G / ds[:, None] / ds[None, :]
+            Gs[~live, :] = 0.0
+            Gs[:, ~live] = 0.0
+            w, V = np.linalg.eigh(Gs)
+            s = np.sqrt(np.maximum(w, 0.0))
+            smax = float(s[-1])
+            if smax <= 0:
+                cond[row] = math.inf
+                continue
+            cond[row] = smax / float(s[0]) if s[0] > 0 else math.inf
+            good = s > rcond * smax
+            ok = excited.copy()
+            weak = V[:, ~good]
+            if weak.size:
+                ok &= ~np.any(np.abs(weak) >= loading, axis=1)
+            Vg = V[:, good]
+            est = (Vg @ ((Vg.T @ (h / ds)) / w[good])) / ds
+            est[~ok] = np.nan
+            p[cols], ident[cols] = est, ok
+        return Solution(p, ident, cond, eq.n)
+
+    def finish(self, steps, t):
+        self.ident._flush()
+        sc = np.abs(self.true)
+        sols = {s: self._solve(e, sc) for s, e in self.ident.eqs.items()}
+        rel = self.rel_err[:steps]
+        if self.mode == "params":
+            est, ident, cond = self._estimate_now(), sols["torque"].identifiable, sols["torque"].condition
+        else:
+            est, ident, cond = sols["phi"].p, sols["phi"].identifiable, sols["phi"].condition
+        est = np.where(ident, est, np.nan)
+        rel_final = (est - self.true) / self._abs_true
+        tt = np.asarray(t)[:steps]
+        rows = np.flatnonzero((tt > self.transient) & np.any(np.isfinite(rel), axis=1))
+        masked = np.where(ident[None, :], rel[rows], np.nan) if rows.size else np.full((0, 12), np.nan)
+        over_time = np.array([group_error(r) for r in masked]) if rows.size else np.full((0, 2), np.nan)
+        out = {
+            "mode": self.mode,
+            "estimate": est,
+            "true": self.true.copy(),
+            "rel_err": rel_final,
+            "identifiable": ident.copy(),
+            "condition": cond.copy(),
+            "group_final": group_error(rel_final),
+            "group_mean": tuple(float(np.nanmean(c)) if np.any(np.isfinite(c)) else math.nan for c in over_time.T)
+            if over_time.size
+            else (math.nan, math.nan),
+        }
+        for s in ("phi_lag", "torque"):
+            sol = sols.get(s)
+            ok = sol is not None and self.mode == "phi"
+            out[f"group_{s}"] = group_error((sol.p - self.true) / self._abs_true) if ok else (math.nan, math.nan)
+        return out
+
+
+DT = 1e-3
+#: five episodes of one batch: lengths (not all whole blocks), transients, estimator lags (rfac m = 1, m = 2, none)
+EP_LENGTHS = (2350, 1870, 2500, 2000, 950)
+EP_TRANSIENTS = (1.0, 0.5, 1.2, 1.0, 0.3)
+
+
+def _episodes():
+    """Synthetic measured episodes: multisine motions, torques from the true model plus noise, ``phi_hat = tau -
+    qdd`` plus noise; episode 3 keeps joint 2 still (rank-deficient: most coefficients not identifiable)."""
+    from eval.identification.signals import estimator_lag_filter
+    from rfac_gym.lumped import LumpedModel
+
+    true = ArmModel(ArmParams()).coefficients()
+    eps = []
+    for i, n in enumerate(EP_LENGTHS):
+        r = np.random.default_rng(i)
+        t = np.arange(n + 1) * DT
+        w, ph, A = r.uniform(1, 6, (3, 2)), r.uniform(0, 6, (3, 2)), r.uniform(0.1, 0.5, (3, 2))
+        arg = w[None] * t[:, None, None] + ph[None]
+        q, qd, qdd = (A * np.sin(arg)).sum(1), (A * w * np.cos(arg)).sum(1), -(A * w**2 * np.sin(arg)).sum(1)
+        if i == 3:
+            q[:, 1], qd[:, 1], qdd[:, 1] = 0.7, 0.0, 0.0
+        tau = np.einsum("nij,j->ni", LumpedModel.regressor(q[1:], qd[1:], qdd[1:]), true) + 0.01 * r.normal(size=(n, 2))
+        phi_hat = tau - qdd[1:] + 0.05 * r.normal(size=(n, 2))
+        params = true * (1 + 0.5 * np.exp(-np.arange(n)[:, None] * DT) * r.normal(size=(1, 12)))
+        eps.append((q + 1e-4 * r.normal(size=q.shape), qd + 1e-3 * r.normal(size=qd.shape), tau, phi_hat, params))
+    lags = [estimator_lag_filter([80.0], DT), estimator_lag_filter([900.0, 60.0], DT), None]
+    lags += [estimator_lag_filter([40.0], DT), None]
+    return true, eps, lags
+
+
+def _batch_run(mode, true, eps, lags, idx, sizes=(37, 163, 1, 99, 300)):
+    """Episodes ``idx`` through one BatchIdentification, fed in uneven blocks, each ended at its own length."""
+    from eval.identification.online import BatchIdentification
+
+    lens = [EP_LENGTHS[i] for i in idx]
+    T = max(lens)
+    E = len(idx)
+    arr = {k: np.zeros((T + (k in "qv"), E, 12 if k == "p" else 2)) for k in "qvtfp"}
+    for j, i in enumerate(idx):
+        q, qd, tau, ph, par = eps[i]
+        n = EP_LENGTHS[i]
+        arr["q"][: n + 1, j], arr["v"][: n + 1, j], arr["t"][:n, j], arr["f"][:n, j], arr["p"][:n, j] = (
+            q,
+            qd,
+            tau,
+            ph,
+            par,
+        )
+    b = BatchIdentification(
+        lens, DT, np.tile(true, (E, 1)), [EP_TRANSIENTS[i] for i in idx], mode, lags=[lags[i] for i in idx]
+    )
+    b.start(arr["q"][0], arr["v"][0])
+    k = j = 0
+    while k < T:
+        m = min(sizes[j % len(sizes)], T - k)
+        j += 1
+        for e, n in enumerate(lens):  # an episode that ends within the block: said before the block is pushed
+            if k < n <= k + m:
+                b.end([e], n)
+                b.final_params[e] = arr["p"][n - 1, e]
+        b.push_block(
+            arr["q"][k + 1 : k + m + 1],
+            arr["v"][k + 1 : k + m + 1],
+            arr["t"][k : k + m],
+            arr["f"][k : k + m],
+            arr["p"][k : k + m] if mode == "params" else None,
+        )
+        k += m
+    b.close()
+    return b
+
+
+def _assert_summary_equal(ref, got, rtol=1e-12):
+    assert set(ref) == set(got) and ref["mode"] == got["mode"]
+    for key in ref:
+        if key != "mode":
+            np.testing.assert_allclose(
+                np.array(got[key], float), np.array(ref[key], float), rtol=rtol, atol=0, err_msg=key
+            )
+
+
+@pytest.mark.parametrize("mode", ["phi", "params"])
+@pytest.mark.parametrize("lfilter_groups", [8, 0])  # scipy's lfilter per distinct lag filter, or the recursion
+def test_batch_identification_equals_separate_episodes(mode, lfilter_groups, monkeypatch) -> None:
+    """One BatchIdentification of five episodes (other lengths, ends, transients, lags, a rank-deficient one) gives
+    each episode's summary and recorded history of the former one-episode identification (to 1e-12; in fact
+    bitwise), and an episode's numbers do not depend on the batch it is in (bitwise)."""
+    import eval.identification.online as online
+
+    monkeypatch.setattr(online, "_LFILTER_GROUPS", lfilter_groups)
+    true, eps, lags = _episodes()
+    b = _batch_run(mode, true, eps, lags, list(range(5)))
+    for i, n in enumerate(EP_LENGTHS):
+        q, qd, tau, ph, par = eps[i]
+        k_now = [0]
+        ref = _ReferenceEpisode(n, DT, true, EP_TRANSIENTS[i], mode, param_fn=lambda: par[k_now[0]], lag=lags[i])
+        ref.ident.start(q[0], qd[0])
+        for k in range(n):
+            k_now[0] = k
+            ref.push(k, q[k + 1], qd[k + 1], tau[k], ph[k])
+        t = np.arange(1, n + 1) * DT
+        want = ref.finish(n, t)
+        got = b.summary(i, n, t)
+        _assert_summary_equal(want, got)
+        np.testing.assert_allclose(b.rel_err_of(i)[:n], ref.rel_err[:n], rtol=1e-12, atol=0)
+        assert np.isfinite(ref.rel_err).any()
+        alone = _batch_run(mode, true, eps, lags, [i])  # the same episode in a batch of one
+        np.testing.assert_array_equal(alone.rel_err_of(0), b.rel_err_of(i))
+        _assert_summary_equal(alone.summary(0, n, t), got, rtol=0)
+    ident = [b.summary(i, n, np.arange(1, n + 1) * DT)["identifiable"].sum() for i, n in enumerate(EP_LENGTHS)]
+    assert ident[3] < 6 and min(ident[:3]) >= 9  # the still joint leaves most of row 2 undetermined
+
+
+def test_episode_identification_is_a_batch_of_one() -> None:
+    """EpisodeIdentification (run_episode's) is the one-episode view of BatchIdentification: same numbers."""
+    from eval.identification.online import EpisodeIdentification
+
+    true, eps, lags = _episodes()
+    q, qd, tau, ph, _ = eps[0]
+    n = EP_LENGTHS[0]
+    one = EpisodeIdentification(n, DT, true, EP_TRANSIENTS[0], "phi", lag=lags[0])
+    one.start(q[0], qd[0])
+    for k in range(n):
+        one.push(k, q[k + 1], qd[k + 1], tau[k], ph[k])
+    t = np.arange(1, n + 1) * DT
+    got = one.finish(n, t)
+    b = _batch_run("phi", true, eps, lags, [0, 2])
+    _assert_summary_equal(b.summary(0, n, t), got, rtol=0)
+    np.testing.assert_array_equal(one.rel_err, b.rel_err_of(0))
+    view = b.episode(0)
+    assert view.mode == "phi" and np.array_equal(view.true, true)
+    with pytest.raises(TypeError, match="BatchIdentification"):
+        view.push(0, q[1], qd[1], tau[0], ph[0])

@@ -20,6 +20,10 @@ identifier is the causal, streaming form of :func:`~eval.identification.regressi
 5. per joint row an exact streaming accumulation of the normal equations (:class:`RowNormalEquations`:
    information matrix ``A^T A`` and vector ``A^T b``), solved on demand after column scaling.
 
+The evaluation harness and the lockstep batches (:mod:`eval.lockstep`) use :class:`BatchIdentification`, the same
+computation for all the episodes of a batch at once (:class:`EpisodeIdentification` is its one-episode view; per
+episode the numbers do not depend on the batch), and :func:`identification_mode` to choose what an episode identifies.
+
 Identifiability: a column that contributes less than :data:`IDENT_MIN_SHARE` of the right-hand side (with the
 true coefficient as its scale) is not excited (flagged, but kept in the solve). Then the column-scaled information matrix ``D^-1 A^T A D^-1`` (``D`` = column norms) has the squared
 singular values of the column-normalised regressor. A singular value below :data:`IDENT_RCOND` times the largest
@@ -42,9 +46,14 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy import signal
 
-from rfac_gym.lumped import COEFFICIENTS, ROW_COLUMNS, LumpedModel
+from rfac_gym.lumped import COEFFICIENTS, ROW_COLUMNS, LumpedModel, packed_regressor
 
 from .estimators import INERTIAL, VISCOUS
+
+try:  # the gufunc of numpy.linalg.solve (for a stacked solve that gives NaN, not an error, for a singular matrix)
+    from numpy.linalg import _umath_linalg
+except ImportError:  # pragma: no cover - numpy always has it; the fallback solves one by one
+    _umath_linalg = None  # type: ignore[assignment]
 from .signals import DiscreteFilter, LowPass
 
 __all__ = [
@@ -54,8 +63,11 @@ __all__ = [
     "RowNormalEquations",
     "Solution",
     "OnlineIdentifier",
+    "BatchIdentification",
     "EpisodeIdentification",
     "MODES",
+    "identification_mode",
+    "solve_rows",
     "group_error",
 ]
 
@@ -159,42 +171,85 @@ class RowNormalEquations:
         p = np.full(12, np.nan)
         ident = np.zeros(12, dtype=bool)
         cond = np.full(2, np.nan)  # NaN: too few samples to say
-        for row, cols in enumerate(_ROWS):
-            G, h = self.G[row], self.h[row]
-            nc = len(cols)
-            if self.n < nc:
-                continue
-            d = np.sqrt(np.maximum(np.diag(G), 0.0))
-            live = d > 0
-            excited = live.copy()
-            if sc is not None:
-                excited &= d * sc[cols] >= min_share * math.sqrt(max(float(self.bb[row]), 0.0))
-            if not live.any():
-                cond[row] = math.inf
-                continue
-            ds = np.where(live, d, 1.0)
-            Gs = G / ds[:, None] / ds[None, :]
-            Gs[~live, :] = 0.0
-            Gs[:, ~live] = 0.0
-            w, V = np.linalg.eigh(Gs)
-            s = np.sqrt(np.maximum(w, 0.0))
-            smax = float(s[-1])
-            if smax <= 0:
-                cond[row] = math.inf
-                continue
-            cond[row] = smax / float(s[0]) if s[0] > 0 else math.inf
-            good = s > rcond * smax
-            ok = excited.copy()
-            weak = V[:, ~good]
-            if weak.size:
-                ok &= ~np.any(np.abs(weak) >= loading, axis=1)
-            Vg = V[:, good]
-            x = Vg @ ((Vg.T @ (h / ds)) / w[good])
-            est = x / ds
-            est[~ok] = np.nan
-            p[cols] = est
-            ident[cols] = ok
+        n = np.array([self.n])
+        for row, cols in enumerate(ROW_COLUMNS):
+            est, ok, c = solve_rows(
+                self.G[row][None],
+                self.h[row][None],
+                self.bb[row : row + 1],
+                n,
+                None if sc is None else sc[None, cols],
+                rcond,
+                loading,
+                min_share,
+            )
+            p[cols], ident[cols], cond[row] = est[0], ok[0], c[0]
         return Solution(p, ident, cond, self.n)
+
+
+def solve_rows(
+    G: NDArray[np.float64],
+    h: NDArray[np.float64],
+    bb: NDArray[np.float64],
+    n: NDArray[np.integer[Any]],
+    scale: NDArray[np.float64] | None = None,
+    rcond: float = IDENT_RCOND,
+    loading: float = IDENT_LOADING,
+    min_share: float = IDENT_MIN_SHARE,
+) -> tuple[NDArray[np.float64], NDArray[np.bool_], NDArray[np.float64]]:
+    """:meth:`RowNormalEquations.solve` of one joint row for a stack of ``k`` problems (the one implementation).
+
+    Args:
+        G: ``(k, p, p)`` information matrices; h: ``(k, p)``; bb: ``(k,)`` ``b^T b``; n: ``(k,)`` sample counts.
+        scale: ``(k, p)`` ``|typical coefficient|`` of the row's columns, or None (see
+            :meth:`RowNormalEquations.solve`).
+
+    Returns:
+        ``(estimate (k, p)`` NaN where not identifiable, ``identifiable (k, p)``, ``condition (k,))``.
+
+    Every problem gets exactly the numbers it gets alone: the eigen-decompositions are one LAPACK call per matrix
+    and the products over the well-determined directions (a suffix of the ascending eigenvalues) are stacked over
+    the problems with the same number of such directions, each as the single problem's BLAS call.
+    """
+    k, p = h.shape
+    est = np.full((k, p), np.nan)
+    ident = np.zeros((k, p), dtype=bool)
+    cond = np.full(k, np.nan)  # NaN: too few samples to say
+    d = np.sqrt(np.maximum(np.diagonal(G, axis1=1, axis2=2), 0.0))
+    live = d > 0
+    excited = live.copy()
+    if scale is not None:
+        excited &= d * scale >= (min_share * np.sqrt(np.maximum(bb, 0.0)))[:, None]
+    enough = np.asarray(n) >= p
+    cond[enough & ~live.any(axis=1)] = math.inf
+    i = np.flatnonzero(enough & live.any(axis=1))
+    if i.size == 0:
+        return est, ident, cond
+    ds = np.where(live[i], d[i], 1.0)
+    Gs = G[i] / ds[:, :, None] / ds[:, None, :]
+    dead = ~live[i]
+    Gs[dead[:, :, None] | dead[:, None, :]] = 0.0
+    w, V = np.linalg.eigh(Gs)
+    s = np.sqrt(np.maximum(w, 0.0))
+    smax = s[:, -1]
+    pos = smax > 0
+    cond[i[~pos]] = math.inf
+    c = np.full(i.size, math.inf)
+    np.divide(smax, s[:, 0], out=c, where=pos & (s[:, 0] > 0))
+    cond[i[pos]] = c[pos]
+    good = s > rcond * smax[:, None]
+    ok = excited[i] & ~np.any((np.abs(V) >= loading) & ~good[:, None, :], axis=2)
+    ng = good.sum(axis=1)
+    for g in np.unique(ng[pos]):
+        j = np.flatnonzero(pos & (ng == g))
+        # the g well-determined directions (largest eigenvalues), laid out as V[:, good] of one problem (F order)
+        VgT = np.ascontiguousarray(V[j, :, p - g :].transpose(0, 2, 1))
+        y = np.matmul(VgT, (h[i[j]] / ds[j])[:, :, None])[:, :, 0] / w[j, p - g :]
+        x = np.matmul(VgT.transpose(0, 2, 1), y[:, :, None])[:, :, 0] / ds[j]
+        x[~ok[j]] = np.nan
+        est[i[j]] = x
+        ident[i[j]] = ok[j]
+    return est, ident, cond
 
 
 def group_error(rel_err: ArrayLike) -> tuple[float, float]:
@@ -377,13 +432,586 @@ class OnlineIdentifier:
         return {s: e.solve(scale) for s, e in self.eqs.items()}
 
 
-#: Identification modes of :class:`EpisodeIdentification`: the law's own coefficient estimates, or regression
-#: on the law's ``phi_hat``.
+#: Identification modes of :class:`EpisodeIdentification` / :class:`BatchIdentification`: the law's own coefficient
+#: estimates, or regression on the law's ``phi_hat``.
 MODES: tuple[str, ...] = ("params", "phi")
+
+
+def identification_mode(policy: Any, phi_hat0: ArrayLike, has_reference_term: bool) -> str | None:
+    """Which identification an episode of ``policy`` gets (the one place this is decided; the harness and the
+    lockstep batches ask here after the episode's first ``predict``).
+
+    * ``"params"``: the law estimates the 12 coefficients itself (it, or a hybrid agent's ``base``, declares
+      ``"coefficients"`` in its ``identification``: ``regressor``, ``slotine-li``);
+    * ``"phi"``: its first ``phi_hat`` is finite and it has no reference model term (``reference_model_term``
+      missing or None): its ``phi_hat`` estimates ``phi`` itself (``rfac``, ``tdc``, ``adrc``, hybrids on them);
+    * None: nothing to identify (``pd``, ``ctc``'s fixed model, ``fat``'s time-domain weights, plain RL agents).
+
+    Args:
+        policy: the policy (a controller or an agent; for a hybrid its ``base`` is read).
+        phi_hat0: its ``phi_hat`` after the first step ``(2,)`` (NaN when it has none).
+        has_reference_term: whether its ``reference_model_term`` gave a value at the first step.
+    """
+    from policies.batch import coefficient_law
+
+    if coefficient_law(policy) is not None:
+        return "params"
+    if not has_reference_term and bool(np.all(np.isfinite(np.asarray(phi_hat0, dtype=np.float64)))):
+        return "phi"
+    return None
+
+
+def _row_group_errors(rel: NDArray[np.float64]) -> NDArray[np.float64]:
+    """:func:`group_error` of every row of ``rel`` ``(n, 12)`` at once -> ``(n, 2)`` (the same numbers)."""
+    out = np.full((rel.shape[0], 2), np.nan)
+    for j, idx in enumerate((_INERTIAL_IDX, _VISCOUS_IDX)):
+        v = np.abs(rel[:, idx])
+        fin = np.isfinite(v)
+        worst = np.where(fin, v, -np.inf).max(axis=1, initial=-np.inf)
+        out[:, j] = np.where(fin.any(axis=1), worst, np.nan)
+    return out
+
+
+#: Columns of the per-block sample table of :class:`BatchIdentification` (time, episode, column): the packed
+#: regressor (row 1 in 0-6, row 2 in 7-11, :func:`rfac_gym.lumped.packed_regressor`), ``tau``, ``phi_hat + qdd``,
+#: ``X``, then with a lag filter the filtered regressor and ``phi_hat + H[qdd]``.
+_COL_Y, _COL_TAU, _COL_BPHI, _COL_X, _COL_YL, _COL_BL = 0, 12, 14, 16, 18, 30
+#: Up to this many distinct estimator-lag filters in a batch, each is one ``scipy.signal.lfilter`` call on its
+#: episodes; more: one vectorised recursion for all.
+_LFILTER_GROUPS = 8
+
+
+def _solve_stack(A: NDArray[np.float64], b: NDArray[np.float64]) -> NDArray[np.float64]:
+    """``numpy.linalg.solve`` of a stack ``A`` ``(k, p, p)``, ``b`` ``(k, p)``, NaN rows for the singular matrices
+    (where ``numpy.linalg.solve`` of that matrix alone raises ``LinAlgError``). The gufunc behind
+    ``numpy.linalg.solve`` (the same LAPACK ``gesv`` per matrix) called without its raise-on-singular error state."""
+    if _umath_linalg is not None:
+        with np.errstate(invalid="ignore", over="ignore", divide="ignore", under="ignore"):
+            return np.asarray(_umath_linalg.solve(A, b[:, :, None], signature="dd->d"))[:, :, 0]
+    try:
+        return np.linalg.solve(A, b[:, :, None])[:, :, 0]
+    except np.linalg.LinAlgError:  # one singular matrix: solve one by one (that one NaN)
+        x = np.full(b.shape, np.nan)
+        for j in range(b.shape[0]):
+            try:
+                x[j] = np.linalg.solve(A[j], b[j])
+            except np.linalg.LinAlgError:
+                pass
+        return x
+
+
+class BatchIdentification:
+    """The online identification of the E episodes of one lockstep batch that identify in the same mode.
+
+    The episodes start together and step together (one batch of :func:`eval.lockstep.run_batch`; or one episode:
+    :class:`EpisodeIdentification`), each with its own length, true coefficients, transient and (``"phi"``) estimator
+    lag. The formulas are those of :class:`OnlineIdentifier` and :class:`EpisodeIdentification` (module docstring),
+    computed for all episodes at once per block of ``batch`` steps: one ``sosfilt`` along the time axis of a
+    (steps, episodes, signals) array, the regressor rows of all episodes, the estimator lags as one recursion (each
+    episode with its own coefficients, scipy's ``lfilter`` arithmetic), and per source and joint row ONE stacked
+    ``matmul`` update of the ``(E, p, p)`` information matrices (each episode's selected samples compacted to the
+    front of the block, the rest zero: the product then sums exactly as over the selected rows alone); in ``"phi"``
+    mode the recorded estimate is one stacked ``numpy.linalg.solve`` per flush.
+
+    Per episode the result equals :class:`OnlineIdentifier` / the former one-episode identification fed that episode
+    alone (information matrices bitwise, ``A^T b`` to rounding; tested to 1e-12), and it never depends on the other
+    episodes of the batch: every operation is elementwise or one BLAS / LAPACK call per episode's matrix, so an
+    episode gives bitwise the same numbers in a batch of one (:func:`eval.harness.run_episode`) and of many.
+
+    Usage: :meth:`start`, then :meth:`push` / :meth:`push_block` for all episodes (rows of an episode after its
+    end are ignored: say :meth:`end` when it ends, before pushing further blocks), in ``"params"`` mode
+    :meth:`record_params` at the recording instants (or ``params`` in :meth:`push_block`) and :attr:`final_params`
+    at the end; :meth:`close` after the last step; :meth:`summary` per episode (what
+    :meth:`EpisodeIdentification.finish` returns), :meth:`rel_err_of` its recorded history; :meth:`episode` its
+    one-episode view for :func:`eval.harness.finish_episode`.
+
+    Args:
+        n_steps: ``(E,)`` each episode's step count (its largest length).
+        dt: control step [s] (common: lockstep); true: ``(E, 12)`` true coefficients; transient: start of the samples
+            [s], one or ``(E,)``.
+        mode: one of :data:`MODES`.
+        lags: ``"phi"`` only: each episode's estimator lag filter or None (no ``phi_lag`` source for it).
+        record_every: decimation of the recorded estimate [steps]; lowpass, x_threshold: as :class:`OnlineIdentifier`.
+        batch: steps per block (flush).
+    """
+
+    def __init__(
+        self,
+        n_steps: ArrayLike,
+        dt: float,
+        true: ArrayLike,
+        transient: ArrayLike,
+        mode: str,
+        *,
+        lags: Sequence[DiscreteFilter | None] | None = None,
+        record_every: int = 10,
+        lowpass: LowPass | None = None,
+        x_threshold: float | None = 0.5,
+        batch: int = 100,
+    ) -> None:
+        if mode not in MODES:
+            raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+        steps = np.asarray(n_steps, dtype=np.int64).reshape(-1)
+        E = int(steps.size)
+        if E == 0:
+            raise ValueError("BatchIdentification needs at least one episode")
+        lp = lowpass if lowpass is not None else LowPass(20.0, causal=True)
+        if lp.cutoff_hz is not None and not lp.causal:
+            raise ValueError("online identification needs a causal low-pass (LowPass(..., causal=True))")
+        if int(batch) < 1:
+            raise ValueError(f"batch must be >= 1 step, got {batch!r}")
+        self.n_episodes = E
+        self.mode = mode
+        self.n_steps = steps.copy()
+        self.dt = float(dt)
+        self.true = np.array(true, dtype=np.float64).reshape(E, 12)
+        self._abs_true = np.where(self.true != 0, np.abs(self.true), np.nan)
+        self.transient = np.broadcast_to(np.asarray(transient, dtype=np.float64), (E,)).copy()
+        self.record_every = max(1, int(record_every))
+        self.x_threshold = x_threshold
+        self.lowpass = lp
+        self.sos = lp.sos(self.dt)
+        self.edge = 0 if lp.cutoff_hz is None else int(math.ceil(3.0 / (lp.cutoff_hz * self.dt)))
+        self.batch = int(batch)
+        lag_list: list[DiscreteFilter | None] = [None] * E if lags is None or mode != "phi" else list(lags)
+        if len(lag_list) != E:
+            raise ValueError(f"lags must have one entry per episode ({E}), got {len(lag_list)}")
+        #: ``(E,)`` whether the episode has an estimator lag (a ``phi_lag`` source).
+        self.has_lag = np.array([lag is not None for lag in lag_list], dtype=bool)
+        if mode == "params":
+            self.sources: tuple[str, ...] = ("torque",)
+        else:
+            self.sources = ("phi", "phi_lag", "torque") if self.has_lag.any() else ("phi", "torque")
+        self._lag_b: NDArray[np.float64] | None = None
+        self._lag_a: NDArray[np.float64] | None = None
+        self._lag_z: NDArray[np.float64] | None = None
+        self._lag_groups: list[tuple[NDArray[np.intp], tuple[float, ...], tuple[float, ...]]] | None = None
+        if self.has_lag.any():
+            # scipy's lfilter (direct form II transposed): b, a zero padded to one length and divided by a[0]; a
+            # longer common length only adds exact zero terms, so every episode filters as lfilter alone would
+            n = max(max(len(f.a), len(f.b)) for f in lag_list if f is not None)
+            b = np.zeros((n, E))
+            a = np.zeros((n, E))
+            a[0] = 1.0
+            for e, f in enumerate(lag_list):
+                if f is None:
+                    continue  # b = 0: its phi_lag columns stay zero (and are never solved)
+                fb, fa = np.asarray(f.b, dtype=np.float64), np.asarray(f.a, dtype=np.float64)
+                b[: len(fb), e] = fb
+                a[: len(fa), e] = fa
+                a0 = a[0, e]
+                b[:, e] /= a0
+                a[:, e] /= a0
+            self._lag_b, self._lag_a = b[:, :, None], a[:, :, None]
+            self._lag_z = np.zeros((n - 1, E, 14))
+            # few distinct filters (a sweep over gains shares the poles; a single episode has one): scipy's lfilter
+            # once per filter on its episodes; many: one recursion for all (both give lfilter's numbers)
+            by_filter: dict[tuple[tuple[float, ...], tuple[float, ...]], list[int]] = {}
+            for e, f in enumerate(lag_list):
+                if f is not None:
+                    by_filter.setdefault((tuple(f.b), tuple(f.a)), []).append(e)
+            if len(by_filter) <= _LFILTER_GROUPS:
+                self._lag_groups = [(np.array(m, dtype=np.intp), fb, fa) for (fb, fa), m in by_filter.items()]
+        self._width = _COL_BL + 2 if self._lag_b is not None else _COL_YL
+        # episode-major, time-last buffers (E, channel, step): every elementwise operation, the low-pass and the
+        # products run along contiguous time rows, and an episode's regressor block (p, steps) is already A^T
+        self._state = np.zeros((E, 4, self.batch + 1))  # measured (q, qd) before the block, then after each step
+        self._inputs = np.zeros((E, 4, self.batch))  # (tau, phi_hat) of each step
+        self._nbuf = 0
+        self._k = 0  # steps pushed
+        self._nflush = 0  # blocks filtered
+        self._acc = 0  # first step not yet accumulated
+        self._blocks: list[tuple[int, NDArray[np.float64]]] = []  # (first step, (E, C, batch) samples) still needed
+        self._zi: NDArray[np.float64] | None = None
+        self._closed = False
+        self._solved: dict[str, tuple[NDArray[np.float64], NDArray[np.bool_], NDArray[np.float64]]] = {}
+        #: ``(E,)`` steps each episode has run (its ``n_steps`` until :meth:`end` says otherwise).
+        self.ends = self.n_steps.copy()
+        self._ended_early = False
+        sizes = [c.stop - c.start for c in ROW_COLUMNS]
+        self._G = {s: [np.zeros((E, p, p)) for p in sizes] for s in self.sources}
+        self._h = {s: [np.zeros((E, p)) for p in sizes] for s in self.sources}
+        self._bb = {s: np.zeros((E, 2)) for s in self.sources}
+        self._n = {s: np.zeros(E, dtype=np.int64) for s in self.sources}
+        self._n_rec = int(self.n_steps.max()) // self.record_every
+        self._rec = np.full((E, self._n_rec, 12), np.nan)  # relative error at steps every-1, 2 every-1, ...
+        #: ``(E, 12)`` ``"params"``: each law's final estimate (set by the caller when the episode ends).
+        self.final_params = np.full((E, 12), np.nan)
+
+    # -- feeding ------------------------------------------------------------------------------------------
+    def start(self, q: ArrayLike, qd: ArrayLike) -> None:
+        """The measured state ``(E, 2)`` [rad, rad/s] of every episode before the first step."""
+        self._state[:, 0:2, 0] = q
+        self._state[:, 2:4, 0] = qd
+
+    def room(self) -> int:
+        """Steps :meth:`push_block` takes before the next flush."""
+        return self.batch - self._nbuf
+
+    def push(
+        self, q: ArrayLike, qd: ArrayLike, tau: ArrayLike, phi_hat: ArrayLike, params: ArrayLike | None = None
+    ) -> None:
+        """One control step of every episode: measured state after it, applied torque [N m] and ``phi_hat`` [N m]
+        of it, ``(E, 2)`` each; ``params`` ``(E, 12)``: ``"params"`` mode, the laws' estimates (read at recording
+        instants only, see :meth:`record_params`). Only copies into the block buffers."""
+        if self._closed:
+            raise RuntimeError("BatchIdentification is closed")
+        k = self._k
+        if params is not None:
+            self.record_params(k, params)
+        i = self._nbuf
+        st = self._state[:, :, i + 1]
+        st[:, 0:2] = q
+        st[:, 2:4] = qd
+        io = self._inputs[:, :, i]
+        io[:, 0:2] = tau
+        io[:, 2:4] = phi_hat
+        if self._ended_early:  # rows after an episode's end: zeros (never used, kept finite)
+            gone = self.ends <= k
+            st[gone] = 0.0
+            io[gone] = 0.0
+        self._nbuf = i + 1
+        self._k = k + 1
+        if self._nbuf == self.batch:
+            self._flush()
+
+    def push_block(
+        self, q: ArrayLike, qd: ArrayLike, tau: ArrayLike, phi_hat: ArrayLike, params: ArrayLike | None = None
+    ) -> None:
+        """``m`` consecutive steps of every episode at once (``(m, E, 2)`` arrays, ``params`` ``(m, E, 12)``): the
+        same as ``m`` calls of :meth:`push`. The block may cross flushes."""
+        if self._closed:
+            raise RuntimeError("BatchIdentification is closed")
+        arrays = [np.asarray(v, dtype=np.float64) for v in (q, qd, tau, phi_hat)]
+        m = int(arrays[0].shape[0])
+        if params is not None:
+            par = np.asarray(params, dtype=np.float64)
+            every = self.record_every
+            for j in range(-(self._k + 1) % every, m, every):  # the recording instants of the block
+                self.record_params(self._k + j, par[j])
+        done = 0
+        while done < m:
+            step = min(m - done, self.room())
+            lo, hi = done, done + step
+            i = self._nbuf
+            st = self._state[:, :, i + 1 : i + 1 + step]
+            io = self._inputs[:, :, i : i + step]
+            for dst, src in ((st[:, 0:2], arrays[0]), (st[:, 2:4], arrays[1]), (io[:, 0:2], arrays[2])):
+                dst[...] = src[lo:hi].transpose(1, 2, 0)
+            io[:, 2:4] = arrays[3][lo:hi].transpose(1, 2, 0)
+            if self._ended_early:  # rows after an episode's end: zeros (never used, kept finite)
+                gone = ((self._k + np.arange(step))[None, :] >= self.ends[:, None])[:, None, :]
+                st[...] = np.where(gone, 0.0, st)
+                io[...] = np.where(gone, 0.0, io)
+            self._nbuf = i + step
+            self._k += step
+            done = hi
+            if self._nbuf == self.batch:
+                self._flush()
+
+    def record_params(self, k: int, params: ArrayLike) -> None:
+        """``"params"`` mode: the laws' estimates ``(E, 12)`` at step ``k`` (recorded when ``(k + 1)`` is a multiple
+        of ``record_every``, ignored otherwise)."""
+        if self.mode != "params":
+            raise ValueError("record_params is for mode 'params'")
+        if (k + 1) % self.record_every:
+            return
+        i = (k + 1) // self.record_every - 1
+        if 0 <= i < self._n_rec:
+            p = np.asarray(params, dtype=np.float64).reshape(self.n_episodes, 12)
+            self._rec[:, i] = (p - self.true) / self._abs_true
+
+    def end(self, episodes: ArrayLike, steps: int | ArrayLike) -> None:
+        """Episodes ``episodes`` (indices) ended after ``steps`` steps: their later rows are ignored. Must come
+        before the rows of their last ``edge`` steps are accumulated (the lockstep harness says it at once)."""
+        idx = np.asarray(episodes, dtype=np.intp).reshape(-1)
+        s = np.broadcast_to(np.asarray(steps, dtype=np.int64), idx.shape)
+        if idx.size == 0:
+            return
+        if np.any((s < self.ends[idx]) & (np.maximum(s - self.edge, 0) < self._acc)):
+            raise ValueError("BatchIdentification.end: samples after those episodes' ends are already accumulated")
+        self.ends[idx] = np.minimum(self.ends[idx], s)
+        self._ended_early = bool(np.any(self.ends < self.n_steps))
+
+    def close(self) -> None:
+        """After the last step: filter the partial block (zero padded to a whole block; the rows after each
+        episode's end, and its last ``edge`` samples, stay out, as in ``build_regression``). Idempotent."""
+        if self._closed:
+            return
+        self._closed = True
+        m = self._nbuf
+        if m == 0:
+            return
+        self._state[m + 1 :] = 0.0
+        self._inputs[m:] = 0.0
+        self._nbuf = self.batch
+        self._flush()
+
+    # -- per block ----------------------------------------------------------------------------------------
+    def _lag_filter(self, x: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Each episode's lag filter along axis 0 of ``x`` ``(m, E, 14)``, state carried over: scipy's ``lfilter``
+        recursion term by term (``y = z_0 + b_0 x``, ``z_j = z_{j+1} + b_{j+1} x - a_{j+1} y``), so the numbers are
+        lfilter's; one time loop for all episodes, each with its own coefficients."""
+        b, a, z = self._lag_b, self._lag_a, self._lag_z
+        assert b is not None and a is not None and z is not None
+        n = b.shape[0]
+        if self._lag_groups is not None:
+            y = np.zeros_like(x)  # episodes without a lag: zeros (never solved)
+            for idx, fb, fa in self._lag_groups:
+                nz = max(len(fb), len(fa)) - 1
+                sel: slice | NDArray[np.intp] = slice(None) if idx.size == self.n_episodes else idx
+                if nz == 0:
+                    y[:, sel] = signal.lfilter(fb, fa, x[:, sel], axis=0)
+                    continue
+                y[:, sel], zf = signal.lfilter(fb, fa, x[:, sel], axis=0, zi=z[:nz, sel])
+                z[:nz, sel] = zf
+            return y
+        if n == 1:
+            return x * b[0]
+        xb = [x * b[j] for j in range(n)]  # the products b_j x of every step at once
+        y = np.empty_like(x)
+        for t in range(x.shape[0]):
+            yn = y[t]
+            np.add(z[0], xb[0][t], out=yn)
+            for j in range(n - 2):
+                z[j] = z[j + 1] + xb[j + 1][t] - yn * a[j + 1]
+            z[n - 2] = xb[n - 1][t] - yn * a[n - 1]
+        return y
+
+    def _flush(self) -> None:
+        B = self.batch
+        if self._nbuf != B:
+            return
+        S = self._state
+        E = self.n_episodes
+        raw = np.empty((E, 10, B))
+        raw[:, 0:4] = 0.5 * (S[:, :, :-1] + S[:, :, 1:])  # midpoint q, qd
+        raw[:, 4:6] = (S[:, 2:4, 1:] - S[:, 2:4, :-1]) / self.dt  # average acceleration of the step
+        raw[:, 6:10] = self._inputs
+        np.nan_to_num(raw, copy=False)
+        S[:, :, 0] = S[:, :, B]
+        self._nbuf = 0
+        if self.sos is None:
+            Fs = raw
+        else:
+            if self._zi is None:  # steady state at each episode's first sample
+                self._zi = signal.sosfilt_zi(self.sos)[:, None, None, :] * raw[None, :, :, 0:1]
+            Fs, self._zi = signal.sosfilt(self.sos, raw, axis=-1, zi=self._zi)
+        tauF, phF, qddF = Fs[:, 6:8], Fs[:, 8:10], Fs[:, 4:6]
+        P = np.empty((E, self._width, B))
+        qd_t = Fs[:, 2:4].transpose(0, 2, 1)  # (E, B, 2) views: the regressor takes joint pairs last
+        F = packed_regressor(np.cos(Fs[:, 1]), np.sin(Fs[:, 1]), qd_t, qd_t, qddF.transpose(0, 2, 1))
+        P[:, _COL_Y:_COL_TAU] = F.transpose(0, 2, 1)
+        P[:, _COL_TAU:_COL_BPHI] = tauF
+        P[:, _COL_BPHI:_COL_X] = phF + qddF
+        P[:, _COL_X:_COL_YL] = phF - tauF + qddF
+        if self._lag_b is not None:
+            x = np.empty((B, E, 14))  # time first: the recursion steps through time
+            x[:, :, :12] = F.transpose(1, 0, 2)
+            x[:, :, 12:] = qddF.transpose(2, 0, 1)
+            yl = self._lag_filter(x)
+            P[:, _COL_YL:_COL_BL] = yl[:, :, :12].transpose(1, 2, 0)
+            P[:, _COL_BL : _COL_BL + 2] = phF + yl[:, :, 12:].transpose(1, 2, 0)
+        self._blocks.append((self._nflush * B, P))
+        self._nflush += 1
+        ready = self._nflush * B - self.edge  # samples with `edge` newer ones (build_regression's end trim)
+        if ready > self._acc:
+            self._accumulate(self._window(self._acc, ready), self._acc)
+            self._acc = ready
+            self._blocks = [(s0, blk) for s0, blk in self._blocks if s0 + B > ready]
+        if self.mode == "phi":
+            self._record_estimates()
+
+    def _window(self, lo: int, hi: int) -> NDArray[np.float64]:
+        """The samples of steps ``lo .. hi - 1`` as one contiguous ``(E, C, hi - lo)`` array."""
+        B = self.batch
+        parts = [blk[:, :, max(lo - s0, 0) : min(hi - s0, B)] for s0, blk in self._blocks if s0 < hi and s0 + B > lo]
+        if len(parts) == 1 and parts[0].shape[-1] == B:
+            return parts[0]
+        return np.concatenate(parts, axis=-1)
+
+    def _accumulate(self, W: NDArray[np.float64], lo: int) -> None:
+        """Add the samples of steps ``lo .. lo + L - 1`` (``W`` ``(E, C, L)``) to every episode's equations."""
+        L = W.shape[-1]
+        idx = np.arange(lo, lo + L)
+        tmid = (idx + 0.5) * self.dt
+        sel = (tmid[None, :] >= self.transient[:, None]) & (idx[None, :] < (self.ends - self.edge)[:, None])
+        if not sel.any():
+            return
+        if "torque" in self._G:  # IDIM needs no regime: every step after the transient (as identify)
+            self._add("torque", W, sel, _COL_Y, _COL_TAU)
+        if self.mode != "phi":
+            return
+        if self.x_threshold is not None:
+            sel = sel & np.all(np.abs(W[:, _COL_X:_COL_YL]) <= self.x_threshold, axis=1)
+        if not sel.any():
+            return
+        self._add("phi", W, sel, _COL_Y, _COL_BPHI)
+        if "phi_lag" in self._G:
+            self._add("phi_lag", W, sel, _COL_YL, _COL_BL)
+
+    def _add(self, source: str, W: NDArray[np.float64], sel: NDArray[np.bool_], ycol: int, bcol: int) -> None:
+        """Add the selected samples of the window ``W`` ``(E, C, L)`` to ``source``'s equations of every episode:
+        ``G += A^T A``, ``h += A^T b``, ``bb += b^T b`` per joint row, ``A`` the episode's selected regressor rows in
+        time order.
+
+        Stacked over the episodes with the same number of selected samples (one stack in a window where all are
+        selected), each episode's matrices laid out as :class:`RowNormalEquations` gets them (``A^T``
+        C-contiguous, ``b`` a column of the ``(n, 2)`` right-hand sides): every product is then the very BLAS call
+        of the single-episode code, so the sums are bitwise the same and an episode never depends on the others
+        (zero-padding the shorter ones instead would change how BLAS groups the terms of ``A^T b``)."""
+        L = W.shape[-1]
+        nsel = sel.sum(axis=1)
+        full = nsel == L
+        stacks: list[tuple[NDArray[np.intp] | None, NDArray[np.float64]]] = []
+        if full.all():
+            stacks.append((None, W))  # every episode, no copy
+        elif full.any():
+            whole = np.flatnonzero(full)
+            stacks.append((whole, W[whole]))
+        part = np.flatnonzero(~full & (nsel > 0))
+        if part.size:  # selected samples first, in time order, then one stack per count
+            order = np.argsort(~sel[part], axis=1, kind="stable")
+            R = np.take_along_axis(W[part], order[:, None, :], axis=2)
+            for c in np.unique(nsel[part]):
+                j = np.flatnonzero(nsel[part] == c)
+                stacks.append((part[j], R[j, :, :c]))
+        G, h, bb = self._G[source], self._h[source], self._bb[source]
+        for idx, X in stacks:
+            Bc = np.ascontiguousarray(X[:, bcol : bcol + 2].transpose(0, 2, 1))  # (g, c, 2)
+            for r, cs in enumerate(ROW_COLUMNS):
+                At = X[:, ycol + cs.start : ycol + cs.stop]  # (g, p, c): A^T of each episode
+                if At.strides[-2] != 8 * At.shape[-1]:
+                    At = np.ascontiguousarray(At)
+                b = Bc[:, :, r : r + 1]
+                dG = np.matmul(At, At.transpose(0, 2, 1))  # one buffer: BLAS syrk, as A.T @ A
+                dh = np.matmul(At, b)[:, :, 0]
+                dbb = np.matmul(Bc[:, None, :, r], b)[:, 0, 0]
+                if idx is None:
+                    G[r] += dG
+                    h[r] += dh
+                    bb[:, r] += dbb
+                else:
+                    G[r][idx] += dG
+                    h[r][idx] += dh
+                    bb[idx, r] += dbb
+        self._n[source] += nsel
+
+    def _quick_solve(self, source: str) -> NDArray[np.float64]:
+        """:meth:`RowNormalEquations.quick_solve` of every episode ``(E, 12)``: one stacked solve per row."""
+        E = self.n_episodes
+        p = np.full((E, 12), np.nan)
+        n = self._n[source]
+        for r, c in enumerate(ROW_COLUMNS):
+            G, h = self._G[source][r], self._h[source][r]
+            d = np.sqrt(np.maximum(np.diagonal(G, axis1=1, axis2=2), 0.0))
+            ok = (n >= G.shape[-1]) & np.all(d > 0, axis=1)
+            i = np.flatnonzero(ok)
+            if i.size == 0:
+                continue
+            dd = d[i]
+            Gs = G[i] / dd[:, :, None] / dd[:, None, :]
+            rhs = h[i] / dd
+            x = _solve_stack(Gs, rhs)
+            p[i, c] = x / dd
+        return p
+
+    def _record_estimates(self) -> None:
+        """``"phi"``: the estimate after this flush is the recorded one until the next flush (steps ``f B - 1``
+        .. ``(f + 1) B - 2``, ``f`` flushes done): one stacked solve, written for all those recording instants."""
+        f, B, every = self._nflush, self.batch, self.record_every
+        lo = min(-(-f * B // every) - 1, self._n_rec)
+        hi = min(-(-(f + 1) * B // every) - 1, self._n_rec)
+        if hi <= lo:
+            return
+        est = self._quick_solve("phi")
+        self._rec[:, lo:hi] = ((est - self.true) / self._abs_true)[:, None, :]
+
+    # -- results ------------------------------------------------------------------------------------------
+    def rel_err_of(self, e: int) -> NDArray[np.float64]:
+        """Episode ``e``'s recorded signed relative error ``(n_steps, 12)``, NaN between recording instants and
+        after the steps pushed (and after its end)."""
+        out = np.full((int(self.n_steps[e]), 12), np.nan)
+        n = int(min(self.n_steps[e], self.ends[e], self._k))
+        c = n // self.record_every
+        if c:
+            out[self.record_every - 1 : c * self.record_every : self.record_every] = self._rec[e, :c]
+        return out
+
+    def solution(self, source: str, e: int) -> Solution:
+        """Episode ``e``'s solve of ``source`` (:meth:`RowNormalEquations.solve` with the true coefficients as
+        scale), after :meth:`close`: all episodes are solved at once (:func:`solve_rows`) the first time."""
+        self.close()
+        if source not in self._solved:
+            E = self.n_episodes
+            p, ident, cond = np.full((E, 12), np.nan), np.zeros((E, 12), dtype=bool), np.full((E, 2), np.nan)
+            sc = np.abs(self.true)
+            n = self._n[source]
+            for r, c in enumerate(ROW_COLUMNS):
+                p[:, c], ident[:, c], cond[:, r] = solve_rows(
+                    self._G[source][r], self._h[source][r], self._bb[source][:, r], n, sc[:, c]
+                )
+            self._solved[source] = (p, ident, cond)
+        p, ident, cond = self._solved[source]
+        return Solution(p[e].copy(), ident[e].copy(), cond[e].copy(), int(self._n[source][e]))
+
+    def summary(self, e: int, steps: int, t: ArrayLike, estimate: ArrayLike | None = None) -> dict[str, Any]:
+        """Episode ``e``'s final solve: the summary :func:`eval.metrics.identification_metrics` turns into metrics
+        (closes the batch first).
+
+        Args:
+            steps: steps it ran; t: ``(steps,)`` time after each step [s]; estimate: ``"params"``: the law's final
+                estimate ``(12,)`` (default :attr:`final_params`).
+        """
+        self.close()
+        sols = {s: self.solution(s, e) for s in self.sources if s != "phi_lag" or self.has_lag[e]}
+        true, abs_true = self.true[e], self._abs_true[e]
+        rel = self.rel_err_of(e)[:steps]
+        if self.mode == "params":
+            est = np.asarray(self.final_params[e] if estimate is None else estimate, dtype=np.float64).reshape(12)
+            anchor = sols["torque"]
+            ident, cond = anchor.identifiable, anchor.condition
+        else:
+            head = sols["phi"]
+            est, ident, cond = head.p, head.identifiable, head.condition
+        est = np.where(ident, est, np.nan)
+        rel_final = (est - true) / abs_true
+        tt = np.asarray(t, dtype=np.float64)[:steps]
+        rows = np.flatnonzero((tt > self.transient[e]) & np.any(np.isfinite(rel), axis=1))
+        masked = np.where(ident[None, :], rel[rows], np.nan) if rows.size else np.full((0, 12), np.nan)
+        over_time = _row_group_errors(masked) if rows.size else np.full((0, 2), np.nan)
+        out: dict[str, Any] = {
+            "mode": self.mode,
+            "estimate": est,
+            "true": true.copy(),
+            "rel_err": rel_final,
+            "identifiable": ident.copy(),
+            "condition": cond.copy(),
+            "group_final": group_error(rel_final),
+            "group_mean": tuple(float(np.nanmean(c)) if np.any(np.isfinite(c)) else math.nan for c in over_time.T)
+            if over_time.size
+            else (math.nan, math.nan),
+        }
+        for s in ("phi_lag", "torque"):
+            sol = sols.get(s)
+            if sol is not None and self.mode == "phi":
+                out[f"group_{s}"] = group_error((sol.p - true) / abs_true)
+            else:
+                out[f"group_{s}"] = (math.nan, math.nan)
+        return out
+
+    def episode(self, e: int) -> EpisodeIdentification:
+        """Episode ``e``'s one-episode view (``mode``, ``true``, ``rel_err``, ``finish``) for
+        :func:`eval.harness.finish_episode`; it is fed through this batch."""
+        return EpisodeIdentification._view(self, e)
 
 
 class EpisodeIdentification:
     """Identification accuracy of one episode, recorded online by the evaluation harness.
+
+    The one-episode form of :class:`BatchIdentification` (a batch of one, fed step by step by
+    :func:`eval.harness.run_episode`), or, from :meth:`BatchIdentification.episode`, the view of one episode of a
+    lockstep batch (then fed through the batch: its ``push`` methods refuse).
 
     Two modes:
 
@@ -391,10 +1019,12 @@ class EpisodeIdentification:
       ``param_estimate()``); the estimate is read every ``record_every`` steps. The episode's identifiability
       (which coefficients its motion excites) comes from the torque regression (IDIM) of the same episode.
     * ``"phi"``: the law estimates ``phi = tau - qdd`` (``rfac``, ``tdc``, ``adrc``, hybrids through their base);
-      an :class:`OnlineIdentifier` regresses ``phi_hat + qdd`` (eq. 25, the headline), the lag-modelled
-      ``phi_lag`` (when ``lag`` is given: ``rfac``) and the applied torque (IDIM-LS, the anchor) on the
+      the streaming regression of :class:`OnlineIdentifier` on ``phi_hat + qdd`` (eq. 25, the headline), the
+      lag-modelled ``phi_lag`` (when ``lag`` is given: ``rfac``) and the applied torque (IDIM-LS, the anchor) on the
       episode's samples, solving the ``phi`` source every ``record_every`` steps (:meth:`RowNormalEquations.quick_solve`:
       the samples accumulated so far, i.e. up to one batch plus the filter's edge length, 0.25 s at 1 kHz, behind).
+
+    :func:`identification_mode` says which mode a policy gets.
 
     Args:
         n_steps: the episode's step count (size of the recorded arrays).
@@ -423,35 +1053,58 @@ class EpisodeIdentification:
             raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
         if mode == "params" and param_fn is None:
             raise ValueError("mode 'params' needs param_fn")
-        self.mode = mode
-        self.true = np.asarray(true, dtype=np.float64).reshape(12)
-        self.param_fn = param_fn
-        self.record_every = max(1, int(record_every))
-        self.transient = float(transient)
-        self.dt = float(dt)
-        sources: tuple[str, ...] = ("torque",) if mode == "params" else ("phi", "phi_lag", "torque")
-        self.ident = OnlineIdentifier(
-            dt, lowpass, lag if mode == "phi" else None, transient, x_threshold, sources=sources
+        batch = BatchIdentification(
+            [int(n_steps)],
+            dt,
+            np.asarray(true, dtype=np.float64).reshape(1, 12),
+            transient,
+            mode,
+            lags=[lag] if mode == "phi" else None,
+            record_every=record_every,
+            lowpass=lowpass,
+            x_threshold=x_threshold,
         )
-        #: ``(n_steps, 12)`` signed relative error of the estimate, NaN between recording instants.
-        self.rel_err = np.full((int(n_steps), 12), np.nan)
-        self._abs_true = np.where(self.true != 0, np.abs(self.true), np.nan)
+        self._bind(batch, 0, param_fn, own=True)
+
+    @classmethod
+    def _view(cls, batch: BatchIdentification, e: int) -> EpisodeIdentification:
+        self = cls.__new__(cls)
+        self._bind(batch, int(e), None, own=False)
+        return self
+
+    def _bind(self, batch: BatchIdentification, e: int, param_fn: Callable[[], ArrayLike] | None, *, own: bool) -> None:
+        self.batch = batch
+        self.index = e
+        self.param_fn = param_fn
+        self._own = own
+        self.mode = batch.mode
+        self.true = batch.true[e].copy()
+        self.dt = batch.dt
+        self.transient = float(batch.transient[e])
+        self.record_every = batch.record_every
+
+    @property
+    def rel_err(self) -> NDArray[np.float64]:
+        """``(n_steps, 12)`` signed relative error of the estimate, NaN between recording instants."""
+        return self.batch.rel_err_of(self.index)
+
+    def _fed_here(self) -> None:
+        if not self._own:
+            raise TypeError("this episode is fed through its BatchIdentification (a lockstep batch)")
 
     def start(self, q: ArrayLike, qd: ArrayLike) -> None:
         """The measured state [rad, rad/s] before the first step."""
-        self.ident.start(q, qd)
-
-    def _estimate_now(self) -> NDArray[np.float64]:
-        if self.mode == "params":
-            assert self.param_fn is not None
-            return np.asarray(self.param_fn(), dtype=np.float64).reshape(12)
-        return self.ident.eqs["phi"].quick_solve()
+        self._fed_here()
+        self.batch.start(np.reshape(q, (1, 2)), np.reshape(qd, (1, 2)))
 
     def push(self, k: int, q: ArrayLike, qd: ArrayLike, tau: ArrayLike, phi_hat: ArrayLike) -> None:
         """Step ``k`` done: measured state after it, applied torque [N m], the law's ``phi_hat`` of it [N m]."""
-        self.ident.push(q, qd, tau, phi_hat)
-        if (k + 1) % self.record_every == 0:
-            self.rel_err[k] = (self._estimate_now() - self.true) / self._abs_true
+        self._fed_here()
+        b = self.batch
+        if b.mode == "params" and (k + 1) % b.record_every == 0:
+            assert self.param_fn is not None
+            b.record_params(k, self.param_fn())
+        b.push(q, qd, tau, phi_hat)
 
     def push_block(
         self,
@@ -464,34 +1117,23 @@ class EpisodeIdentification:
     ) -> None:
         """Steps ``k0 .. k0 + m - 1`` at once (rows of ``(m, 2)`` arrays), equal to ``m`` calls of :meth:`push`.
 
-        The block may cross flushes of the identifier. In ``"params"`` mode ``params`` holds the law's estimate
-        ``(m, 12)`` recorded at each step (only the rows at recording instants are read); ``param_fn`` is not called.
+        In ``"params"`` mode ``params`` holds the law's estimate ``(m, 12)`` recorded at each step (only the rows at
+        recording instants are read); ``param_fn`` is not called.
         """
+        self._fed_here()
+        b = self.batch
+        if k0 != b._k:
+            raise ValueError(f"push_block: step {k0} given, but {b._k} steps were pushed")
+        if b.mode == "params" and params is None:
+            raise ValueError("mode 'params' needs params in push_block")
         q = np.asarray(q, dtype=np.float64)
-        qd = np.asarray(qd, dtype=np.float64)
-        tau = np.asarray(tau, dtype=np.float64)
-        phi_hat = np.asarray(phi_hat, dtype=np.float64)
-        m = q.shape[0]
-        every = self.record_every
-        done = 0
-        while done < m:
-            step = min(m - done, self.ident.room())
-            lo, hi = done, done + step
-            rec = [j for j in range(lo, hi) if (k0 + j + 1) % every == 0]
-            if self.mode == "phi" and rec:  # estimates before this block's flush (if any) ...
-                before = self.ident.eqs["phi"].quick_solve()
-            self.ident.push_block(q[lo:hi], qd[lo:hi], tau[lo:hi], phi_hat[lo:hi])
-            for j in rec:
-                if self.mode == "params":
-                    if params is None:
-                        raise ValueError("mode 'params' needs params in push_block")
-                    est = np.asarray(np.asarray(params, dtype=np.float64)[j])
-                elif j == hi - 1 and self.ident.room() == self.ident.batch:
-                    est = self.ident.eqs["phi"].quick_solve()  # ... and after it, for the step that flushed
-                else:
-                    est = before
-                self.rel_err[k0 + j] = (est - self.true) / self._abs_true
-            done = hi
+        b.push_block(
+            q[:, None],
+            np.asarray(qd, dtype=np.float64)[:, None],
+            np.asarray(tau, dtype=np.float64)[:, None],
+            np.asarray(phi_hat, dtype=np.float64)[:, None],
+            None if params is None else np.asarray(params, dtype=np.float64)[:, None],
+        )
 
     def finish(self, steps: int, t: ArrayLike) -> dict[str, Any]:
         """Final solve; returns the summary :func:`eval.metrics.identification_metrics` turns into metrics.
@@ -499,37 +1141,10 @@ class EpisodeIdentification:
         Args:
             steps: steps actually run; t: ``(steps,)`` time after each step [s].
         """
-        sols = self.ident.finish(self.true)
-        rel = self.rel_err[:steps]
-        if self.mode == "params":
-            est = self._estimate_now()
-            anchor = sols["torque"]
-            ident, cond = anchor.identifiable, anchor.condition
-        else:
-            head = sols["phi"]
-            est, ident, cond = head.p, head.identifiable, head.condition
-        est = np.where(ident, est, np.nan)
-        rel_final = (est - self.true) / self._abs_true
-        tt = np.asarray(t, dtype=np.float64)[:steps]
-        rows = np.flatnonzero((tt > self.transient) & np.any(np.isfinite(rel), axis=1))
-        masked = np.where(ident[None, :], rel[rows], np.nan) if rows.size else np.full((0, 12), np.nan)
-        over_time = np.array([group_error(r) for r in masked]) if rows.size else np.full((0, 2), np.nan)
-        out: dict[str, Any] = {
-            "mode": self.mode,
-            "estimate": est,
-            "true": self.true.copy(),
-            "rel_err": rel_final,
-            "identifiable": ident.copy(),
-            "condition": cond.copy(),
-            "group_final": group_error(rel_final),
-            "group_mean": tuple(float(np.nanmean(c)) if np.any(np.isfinite(c)) else math.nan for c in over_time.T)
-            if over_time.size
-            else (math.nan, math.nan),
-        }
-        for s in ("phi_lag", "torque"):
-            sol = sols.get(s)
-            if sol is not None and self.mode == "phi":
-                out[f"group_{s}"] = group_error((sol.p - self.true) / self._abs_true)
-            else:
-                out[f"group_{s}"] = (math.nan, math.nan)
-        return out
+        b = self.batch
+        if self._own:
+            b.end([self.index], int(steps))
+        estimate = None
+        if b.mode == "params" and self.param_fn is not None:
+            estimate = self.param_fn()
+        return b.summary(self.index, int(steps), t, estimate)
