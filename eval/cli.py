@@ -153,7 +153,20 @@ def _compare_arguments(p: argparse.ArgumentParser) -> None:
         help=f"number of seeds per policy, 1 .. {MAX_SEEDS} (default: 1)",
     )
     p.add_argument("--first-seed", type=int, default=None, metavar="S", help="first seed, an integer >= 0 (default: 0)")
-    p.add_argument("--jobs", type=int, default=1, metavar="N", help="parallel episodes across processes (default: 1)")
+    p.add_argument(
+        "--jobs",
+        type=int,
+        default=1,
+        metavar="N",
+        help="CPUs: lockstep chunks of episodes on N processes (default: 1, in this process)",
+    )
+    p.add_argument(
+        "--chunk",
+        type=int,
+        default=64,
+        metavar="N",
+        help="episodes per lockstep batch, at most (default: 64; a finished batch is saved at once)",
+    )
     p.add_argument(
         "--out",
         default=None,
@@ -225,7 +238,7 @@ def _find_resume_dir(scenario: Any) -> Path:
         raise UsageError(f"--resume: cannot look for earlier runs in {root}/: {exc.strerror or exc}") from None
     for c in candidates:
         try:
-            if json.loads(run_file(c).read_text(encoding="utf-8")).get("scenario_digest") == digest:
+            if json.loads(run_file(c).read_text(encoding="utf-8")).get("digest") == digest:
                 return c
         except (OSError, ValueError):
             continue
@@ -237,7 +250,7 @@ def _find_resume_dir(scenario: Any) -> Path:
 def run_compare(args: argparse.Namespace) -> int:
     """``rfac-bench compare``: evaluate, print the table, save JSON/CSV/Markdown/figures."""
     from .harness import MAX_SEED, check_policy_specs
-    from .runs import claim_output_dir, lock_output_dir
+    from .runs import claim_output_dir
     from .scenarios import load_scenario
 
     if args.suite is not None:
@@ -258,6 +271,10 @@ def run_compare(args: argparse.Namespace) -> int:
             )
         if args.jobs < 1:
             raise UsageError(f"--jobs must be >= 1, got {args.jobs}")
+        if args.jobs > (os.cpu_count() or 1):
+            raise UsageError(f"--jobs {args.jobs} is more than this machine's {os.cpu_count() or 1} CPUs")
+        if args.chunk < 1:
+            raise UsageError(f"--chunk must be >= 1 (episodes per lockstep batch), got {args.chunk}")
         _check_json_target(args.json)
         scenario = load_scenario(args.scenario, overrides=args.overrides or None)
         specs = _policy_specs(args.policies)
@@ -285,13 +302,10 @@ def run_compare(args: argparse.Namespace) -> int:
         target = _find_resume_dir(scenario)
     else:
         target = _new_run_dir(scenario.name)
-    # another command's folder, or a compare run without --resume: RunFolderError (a ValueError), exit 2
-    out = claim_output_dir(target, "compare", resume=args.resume, write=False)
-    with lock_output_dir(out):  # a second writer on the same folder is refused (exit 2) instead of mixing files
-        if not args.resume and (out / "run.json").exists():  # another compare finished here meanwhile
-            claim_output_dir(out, "compare", resume=False, write=False)
-        claim_output_dir(out, "compare", resume=True, write=False)  # again under the lock: no other command's run
-        return _compare_in(args, scenario, specs, out)
+    # another command's folder, or a compare run without --resume: RunFolderError (a ValueError), exit 2; the
+    # engine claims and locks the folder itself (evaluate -> eval.sweep.engine.run_job)
+    out = claim_output_dir(target, "compare", resume=args.resume, digest=scenario.digest(), create=False)
+    return _compare_in(args, scenario, specs, out)
 
 
 def _policy_specs(policies: Sequence[str] | None) -> list[str]:
@@ -463,7 +477,7 @@ def _new_run_dir(name: str) -> Path:
 
 def _compare_in(args: argparse.Namespace, scenario: Any, specs: list[str], out: Path) -> int:
     """The run itself, in the checked and locked output folder ``out``."""
-    from .harness import evaluate
+    from .evaluation import evaluate
     from .results import summary_line
     from .runs import figures_dir
 
@@ -502,10 +516,11 @@ def _compare_in(args: argparse.Namespace, scenario: Any, specs: list[str], out: 
             save_traces=args.save_traces,
             unsafe_pickle=args.unsafe_pickle,
             check=False,  # done above, before the folder was touched
+            chunk=args.chunk,
         )
     except KeyboardInterrupt:
         print(
-            f"\ninterrupted: finished episodes are saved in {out}/episodes; rerun the same command with "
+            f"\ninterrupted: finished episodes are saved in {out}/chunks; rerun the same command with "
             f"--resume{'' if args.out else ' (or --out ' + str(out) + ' --resume)'} to continue",
             file=sys.stderr,
         )
@@ -532,8 +547,9 @@ def _compare_in(args: argparse.Namespace, scenario: Any, specs: list[str], out: 
             results.to_json(args.json)
             paths["json_copy"] = args.json
     say(
-        f"wrote {paths['json']}, {paths['csv']}, {paths['summary_csv']}, {paths['markdown']}, "
-        f"{paths['scenario']}" + (f" and {len(figures)} figures in {figures_dir(out)}" if figures else "")
+        f"wrote {out / 'results.parquet'}, {out / 'results.csv'}, {out / 'summary.csv'}, {paths['json']}, "
+        f"{paths['csv']}, {paths['summary_csv']}, {paths['markdown']}, {paths['scenario']}"
+        + (f" and {len(figures)} figures in {figures_dir(out)}" if figures else "")
     )
     say(
         f"wall time {total:.1f} s (episodes {wall:.1f} s"
@@ -542,7 +558,8 @@ def _compare_in(args: argparse.Namespace, scenario: Any, specs: list[str], out: 
     failed = sum(len(p.failed_seeds) for p in results.policies)
     if failed:
         print(
-            f"{failed} episode(s) FAILED (tracebacks in {out}/episodes/*.error.txt); rerun with --resume to retry them",
+            f"{failed} episode(s) FAILED (tracebacks in the error column of {out}/results.csv); fix the cause and "
+            "run into a new --out (a failed episode is kept on --resume: episodes are deterministic)",
             file=sys.stderr,
         )
         return 1
@@ -677,10 +694,9 @@ def _report_arguments(p: argparse.ArgumentParser) -> None:
         "runs",
         nargs="+",
         metavar="RUN_DIR",
-        help="a folder written by 'rfac-bench compare --out', 'rfac-bench identify --out', "
-        "'rfac-bench perf --json' or 'python -m eval.residual_bench --out' (or its results file); "
-        "NAME=RUN_DIR names it (default: the scenario for compare, identify-<arm> for identify, "
-        "perf, residual-<scenario>)",
+        help="a folder written by 'rfac-bench compare --out', 'identify --out', 'perf --json', 'soak', 'sweep', "
+        "'tune', 'verdict', 'residual-verdict' or 'robustness' (or its results file); NAME=RUN_DIR names it "
+        "(default: the scenario for compare, identify-<arm> for identify, else the command)",
     )
     p.add_argument(
         "--docs",

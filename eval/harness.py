@@ -1,7 +1,7 @@
 """The evaluation harness: run any policy on any scenario for a set of seeds and score it.
 
 A *policy* is anything with Stable-Baselines3's ``predict`` signature (:class:`PolicyPredictor`): a controller
-of :mod:`policies`, an SB3 agent, or a hybrid agent. :func:`evaluate` also accepts controller names (built per
+of :mod:`policies`, an SB3 agent, or a hybrid agent. :func:`eval.evaluation.evaluate` and :func:`run_episode` also accept controller names (built per
 scenario with ``policies.make(name, env, model=<the scenario's nominal model>)``), names with keywords
 (``"rfac:order=2:a=60"``, ``"ctc:model=true"``), paths to saved agents (``*.zip``, through the loader hook
 :func:`register_agent_loader`), plain Stable-Baselines3 zips named with their algorithm (``"sac:path/agent.zip"``,
@@ -18,23 +18,14 @@ coefficient estimates (``regressor``, ``slotine-li``) or a streaming least squar
 eq. 25; ``rfac``, ``tdc``, ``adrc``, hybrids), recorded every :data:`IDENT_RECORD_S` in ``Trace.ident_rel_err``
 and summarised in the ``ident_*`` metrics.
 
-With an output folder every finished episode is written at once, atomically (``episodes/<policy>.s<seed>
-.npz`` then ``.json``), so an interrupted or crashed run loses nothing already computed, and ``resume=True``
-skips the episodes already on disk (after checking they were computed for the same scenario). The folder's
-layout and the resume check live in :mod:`eval.runs`. Which traces go to disk is ``save_traces``: by default
-(``"figures"``) only the episode each figure draws (the first seed of every policy), as a light float32 trace
-(:data:`eval.results.FIGURE_FIELDS`); ``"all"`` writes the full float64 trace of every episode, ``"none"`` none.
+:func:`eval.evaluation.evaluate` runs policies x seeds through the sweep engine into one run folder (its layout:
+:mod:`eval.runs`); :func:`run_episode` runs one episode here.
 """
 
 from __future__ import annotations
 
-import concurrent.futures as cf
-import contextlib
 import os
-import signal
-import sys
 import time
-import traceback
 import warnings
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from pathlib import Path
@@ -42,16 +33,17 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
-from . import runs
 from .identification.online import EpisodeIdentification
 from .metrics import episode_metrics
 from .policy_files import is_tuned_file, load_tuned
-from .results import EpisodeResult, PolicyResult, Results, Trace
+from .policy_spec import PolicySpec, parse_keywords
+from .results import EpisodeResult, Trace
 from .scenarios import Scenario, load_scenario
 
 __all__ = [
     "PolicyPredictor",
-    "evaluate",
+    "policy_label",
+    "seed_list",
     "run_episode",
     "resolve_policy",
     "parse_policy_spec",
@@ -151,55 +143,16 @@ def default_policies() -> list[str]:
     out = list(builtin_names())
     for name in builtin_names():
         for variant in policies.get_class(name).default_variants:
-            out.append(":".join([name, *(f"{k}={_format_value(v)}" for k, v in variant.items())]))
+            out.append(PolicySpec(name, dict(variant)).text)
     return out
-
-
-def _format_value(v: Any) -> str:
-    """A keyword value as :func:`parse_policy_spec` reads it back (TOML for numbers, lists and booleans)."""
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, (list, tuple)):
-        return "[" + ",".join(_format_value(x) for x in v) + "]"
-    return str(v)
-
-
-def _parse_value(raw: str) -> Any:
-    import tomllib
-
-    try:
-        return tomllib.loads(f"v = {raw}")["v"]
-    except tomllib.TOMLDecodeError:
-        return raw
-
-
-def _parse_kwargs(spec: str, parts: Sequence[str]) -> dict[str, Any]:
-    kwargs: dict[str, Any] = {}
-    for part in parts:
-        if "=" not in part:
-            raise ValueError(f"policy {spec!r}: {part!r} must look like key=value (e.g. rfac:order=2)")
-        k, v = part.split("=", 1)
-        k = k.strip()
-        if not k.isidentifier():
-            raise ValueError(f"policy {spec!r}: {k!r} is not a keyword name")
-        if k in kwargs:
-            raise ValueError(f"policy {spec!r}: keyword {k!r} is given twice")
-        kwargs[k] = v.strip() if k == "model" else _parse_value(v.strip())
-    return kwargs
 
 
 def parse_policy_spec(spec: str) -> tuple[str, dict[str, Any]]:
     """Split ``"name:key=value:key=value"`` (or ``"module:Class:key=value"``, :func:`policies.registry.split_spec`)
-    into ``(name, {key: value})``; values are read as TOML values
-    (``2`` -> int, ``0.5`` -> float, ``true`` -> bool, ``[64,64]`` -> list), anything else stays a string
-    (``model=true`` is the string ``"true"`` for the ``model`` keyword, which ``policies.make`` reads as the
-    oracle)."""
-    if not isinstance(spec, str) or not spec.strip():
-        raise ValueError(f"a policy must be a non-empty name or path, got {spec!r}")
-    from policies.registry import split_spec
-
-    name, parts = split_spec(spec)
-    return name, _parse_kwargs(spec, parts)
+    into ``(name, {key: value})``: :meth:`eval.policy_spec.PolicySpec.parse` (values are TOML values, ``2`` -> int,
+    ``0.5`` -> float, ``true`` -> bool, ``[64,64]`` -> list, anything else stays a string; ``model=true`` is the
+    string ``"true"`` for the ``model`` keyword, which ``policies.make`` reads as the oracle)."""
+    return PolicySpec.parse(spec).as_tuple()
 
 
 def _sb3_algos() -> tuple[str, ...]:
@@ -225,7 +178,7 @@ def parse_agent_spec(spec: Any) -> tuple[str, str, dict[str, Any]] | None:
     algo, path = parts[0].lower(), parts[1].strip()
     if not path:
         raise ValueError(f"policy {spec!r}: {algo}: needs the path of a saved SB3 model, e.g. {algo}:agent.zip")
-    return algo, path, _parse_kwargs(spec, parts[2:])
+    return algo, path, parse_keywords(spec, parts[2:])
 
 
 def _is_agent_path(name: str) -> bool:
@@ -477,7 +430,7 @@ def run_episode(
         unsafe_pickle: let ``ALGO:PATH`` specs unpickle their file (see :func:`resolve_policy`).
     """
     scen = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
-    label = label or _label(policy)
+    label = label or policy_label(policy)
     start = time.perf_counter()
     env = scen.make_env()
     try:
@@ -698,7 +651,8 @@ def finish_episode(
     return EpisodeResult(policy=label, seed=seed, metrics=metrics, steps=steps, wall_s=0.0, trace=trace)
 
 
-def _label(policy: Any) -> str:
+def policy_label(policy: Any) -> str:
+    """A policy's name in the results: the spec string, the object's ``name``, or its class name."""
     if isinstance(policy, str):
         return policy.strip()
     name = getattr(policy, "name", None)
@@ -707,84 +661,8 @@ def _label(policy: Any) -> str:
     return getattr(policy, "__name__", type(policy).__name__)
 
 
-# -- files (layout and resume: eval.runs) -------------------------------------------------------------
-def _save_episode(folder: Path, ep: EpisodeResult, digest: str, trace: str | None = "full") -> None:
-    """Write one episode; ``trace`` = ``"full"``, ``"light"`` (:data:`eval.results.FIGURE_FIELDS`, float32) or
-    None (no trace file)."""
-    npz = None
-    if ep.trace is not None and trace is not None:
-        npz = ep.trace.to_npz_bytes(light=trace == "light")
-    trace_path = runs.save_episode(
-        folder,
-        ep.policy,
-        ep.seed,
-        digest,
-        metrics=ep.metrics,
-        steps=ep.steps,
-        wall_s=ep.wall_s,
-        trace_npz=npz,
-    )
-    if trace_path is not None:
-        ep.trace_path = str(trace_path)
-
-
-def _episode_from_record(rec: Mapping[str, Any]) -> EpisodeResult:
-    return EpisodeResult(
-        policy=rec["policy"],
-        seed=rec["seed"],
-        metrics=rec["metrics"],
-        steps=rec["steps"],
-        wall_s=rec["wall_s"],
-        trace_path=rec["trace_path"],
-    )
-
-
-def _task(
-    policy: Any,
-    scenario: Scenario,
-    seed: int,
-    folder: str | None,
-    digest: str,
-    keep_trace: bool,
-    trace: str | None = "full",
-    unsafe_pickle: bool = False,
-) -> tuple[str, int, EpisodeResult | None, str | None]:
-    """Run one episode and save it (in a worker process or in-process) with a ``trace`` file of that kind
-    (``"full"``, ``"light"`` or None). Never raises for episode errors."""
-    label = _label(policy)
-    try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)
-            warnings.filterwarnings("ignore", message="unsafe_pickle")  # said once, by the caller
-            ep = run_episode(
-                policy,
-                scenario,
-                seed,
-                label=label,
-                keep_trace=keep_trace or (folder is not None and trace is not None),
-                unsafe_pickle=unsafe_pickle,
-            )
-        if folder is not None:
-            _save_episode(Path(folder), ep, digest, trace)
-            if not keep_trace:
-                ep.trace = None
-        return label, seed, ep, None
-    except KeyboardInterrupt:
-        raise
-    except Exception:
-        details = traceback.format_exc()
-        if folder is not None:
-            with contextlib.suppress(OSError):
-                runs.save_error(folder, label, seed, details)
-        return label, seed, None, details
-
-
-def _worker_init() -> None:
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent handles Ctrl-C and stops the pool
-    os.environ.setdefault("MPLBACKEND", "Agg")
-
-
-def _seeds(seeds: int | Iterable[int]) -> list[int]:
+def seed_list(seeds: int | Iterable[int]) -> list[int]:
+    """The seeds of ``seeds``: a count ``N`` (``0 .. N-1``) or distinct integers in ``0 .. MAX_SEED``."""
     if isinstance(seeds, bool):
         raise TypeError(f"seeds must be a count or a list of seeds, got {seeds!r}")
     if isinstance(seeds, (int, np.integer)):
@@ -804,216 +682,3 @@ def _seeds(seeds: int | Iterable[int]) -> list[int]:
     if len(set(out)) != len(out):
         raise ValueError(f"seeds must be distinct, got {out}")
     return out
-
-
-def evaluate(
-    policy: Any | Sequence[Any],
-    scenario: Any = "paper",
-    seeds: int | Iterable[int] = 1,
-    *,
-    jobs: int = 1,
-    out: str | os.PathLike[str] | None = None,
-    resume: bool = False,
-    overrides: Sequence[str] | Mapping[str, Any] | None = None,
-    progress: bool = False,
-    on_policy_done: Callable[[PolicyResult], None] | None = None,
-    keep_traces: bool = True,
-    stream: Any = None,
-    save_traces: str = "figures",
-    unsafe_pickle: bool = False,
-    check: bool = True,
-) -> Results:
-    """Evaluate one policy or a list of policies on a scenario over seeds.
-
-    Args:
-        policy: a policy or a list of them (see :func:`resolve_policy`: names, ``name:key=value``, agent paths,
-            objects with ``predict``, factories).
-        scenario: a shipped name, a TOML/JSON path, a dict or a :class:`Scenario`.
-        seeds: a number ``N`` (seeds ``0 .. N-1``) or an explicit list.
-        jobs: parallel episodes across processes (``concurrent.futures.ProcessPoolExecutor``); policies that
-            are objects rather than names always run in this process.
-        out: folder to write every episode into as it finishes (atomically) and the run's ``scenario.json`` /
-            ``run.json``; None keeps everything in memory.
-        resume: skip the episodes already in ``out`` (they must have been computed for the same scenario).
-        overrides: dotted scenario overrides (``["env.duration=0.5"]``).
-        progress: show a tqdm progress bar over episodes.
-        on_policy_done: called with each :class:`PolicyResult` as soon as all its seeds are finished.
-        keep_traces: keep per-step arrays in memory (False: the figures read the traces saved in ``out``).
-        stream: file for the progress bar (default standard error).
-        save_traces: which per-step traces go to ``out``: ``"figures"`` (default) only those the figures draw
-            (the first seed of every policy), light (:data:`eval.results.FIGURE_FIELDS`, float32); ``"all"``
-            the full float64 trace of every episode; ``"none"`` none. Metrics never depend on it. On resume, a
-            finished first-seed episode without a trace file is run again (unless ``"none"``).
-        unsafe_pickle: let ``ALGO:PATH`` specs unpickle their file with ``ALGO.load`` (runs code from the file).
-        check: build every string spec once before the run (:func:`check_policy_specs` with the scenario);
-            False when the caller already did.
-
-    Returns:
-        :class:`Results`. Failed episodes are listed in ``PolicyResult.failed_seeds`` (their traceback in
-        ``results.info["errors"]`` and in ``episodes/*.error.txt``).
-
-    Raises:
-        ValueError: bad scenario, seeds or ``save_traces``, a policy spec that does not build (every bad one
-            listed, see :func:`check_policy_specs`), ``resume`` without ``out``, a folder holding a different
-            scenario's results.
-        KeyboardInterrupt: after writing what was finished (partial ``results.json``) and stopping workers.
-    """
-    scen = scenario if isinstance(scenario, Scenario) and not overrides else load_scenario(scenario, overrides)
-    specs = list(policy) if isinstance(policy, (list, tuple)) else [policy]
-    if not specs:
-        raise ValueError("no policies to evaluate")
-    labels = [_label(p) for p in specs]
-    if len(set(labels)) != len(labels):
-        raise ValueError(f"policy labels must be distinct, got {labels}")
-    if save_traces not in SAVE_TRACES:
-        raise ValueError(f"save_traces must be one of {', '.join(SAVE_TRACES)}, got {save_traces!r}")
-    seed_list = _seeds(seeds)
-    check_policy_specs(specs, scen if check else None, unsafe_pickle=unsafe_pickle)
-    if not isinstance(jobs, int) or jobs < 1:
-        raise ValueError(f"jobs must be an integer >= 1, got {jobs!r}")
-    if resume and out is None:
-        raise ValueError("resume needs an output folder (out=...)")
-    digest = scen.digest()
-    folder = Path(out) if out is not None else None
-    if folder is not None:
-        runs.start_run(
-            folder,
-            scenario=scen.name,
-            digest=digest,
-            policies=labels,
-            seeds=seed_list,
-            scenario_json=scen.to_json(),
-            argv=sys.argv,
-        )
-
-    done: dict[tuple[str, int], EpisodeResult] = {}
-    if resume and folder is not None:
-        done = {
-            k: _episode_from_record(rec) for k, rec in runs.finished_episodes(folder, labels, seed_list, digest).items()
-        }
-    fig_seed = min(seed_list)  # the seed the figures draw (Results.plot: the first seed of every policy)
-
-    def trace_kind(s: int) -> str | None:
-        if folder is None or save_traces == "none":
-            return None
-        if save_traces == "all":
-            return "full"
-        return "light" if s == fig_seed else None
-
-    if save_traces != "none":
-        for label in labels:  # a resumed first-seed episode saved without its trace: run it again for the figures
-            rec = done.get((label, fig_seed))
-            if rec is not None and rec.trace_path is None:
-                del done[(label, fig_seed)]
-    failed: dict[tuple[str, int], str] = {}
-    todo = [(spec, label, s) for spec, label in zip(specs, labels) for s in seed_list if (label, s) not in done]
-
-    reported: set[str] = set()
-
-    def policy_result(label: str) -> PolicyResult:
-        eps = [done[(label, s)] for s in seed_list if (label, s) in done]
-        return PolicyResult(label, eps, [s for s in seed_list if (label, s) in failed])
-
-    def maybe_report(label: str) -> None:
-        if label in reported:
-            return
-        if all((label, s) in done or (label, s) in failed for s in seed_list):
-            reported.add(label)
-            if on_policy_done is not None:
-                on_policy_done(policy_result(label))
-
-    bar = None
-    if progress:
-        from tqdm.auto import tqdm
-
-        bar = tqdm(
-            total=len(specs) * len(seed_list),
-            initial=len(done),
-            unit="episode",
-            desc=scen.name,
-            file=stream or sys.stderr,
-            dynamic_ncols=True,
-        )
-    write = bar.write if bar is not None else (lambda s: None)
-
-    def record(label: str, s: int, ep: EpisodeResult | None, err: str | None) -> None:
-        if ep is not None:
-            done[(label, s)] = ep
-        else:
-            failed[(label, s)] = err or "unknown error"
-            write(f"episode {label} seed {s} FAILED: {(err or '').strip().splitlines()[-1]}")
-        if bar is not None:
-            bar.update(1)
-            bar.set_postfix_str(f"{label} s{s}", refresh=False)
-        maybe_report(label)
-
-    for label in labels:  # policies finished entirely by resume
-        maybe_report(label)
-
-    remote = [t for t in todo if isinstance(t[0], str)]
-    local = [t for t in todo if not isinstance(t[0], str)]
-    interrupted = False
-    try:
-        if jobs > 1 and len(remote) > 1:
-            pool = cf.ProcessPoolExecutor(max_workers=min(jobs, len(remote)), initializer=_worker_init)
-            try:
-                # with a folder the worker saves the trace and the parent reloads it lazily (no pickling)
-                futs = [
-                    pool.submit(
-                        _task,
-                        spec,
-                        scen,
-                        s,
-                        str(folder) if folder else None,
-                        digest,
-                        keep_traces and folder is None,
-                        trace_kind(s),
-                        unsafe_pickle,
-                    )
-                    for spec, _, s in remote
-                ]
-                for fut in cf.as_completed(futs):
-                    record(*fut.result())
-                pool.shutdown(wait=True)
-            except BaseException:
-                procs = list((getattr(pool, "_processes", None) or {}).values())
-                for p in procs:  # stop the running episodes now (finished ones are already on disk)
-                    with contextlib.suppress(Exception):
-                        p.terminate()
-                pool.shutdown(wait=False, cancel_futures=True)
-                for p in procs:
-                    with contextlib.suppress(Exception):
-                        p.join(timeout=5)
-                raise
-            local_run = local
-        else:
-            local_run = remote + local
-        for spec, label, s in local_run:
-            record(
-                *_task(
-                    spec, scen, s, str(folder) if folder else None, digest, keep_traces, trace_kind(s), unsafe_pickle
-                )
-            )
-    except KeyboardInterrupt:
-        interrupted = True
-        raise
-    finally:
-        if bar is not None:
-            bar.close()
-        results = Results(
-            scenario=scen.resolved(),
-            policies=[policy_result(lb) for lb in labels],
-            seeds=seed_list,
-            out_dir=str(folder) if folder else None,
-            info={
-                "scenario_digest": digest,
-                "interrupted": interrupted,
-                "errors": {f"{k[0]} seed {k[1]}": v for k, v in failed.items()},
-            },
-        )
-        if folder is not None and (interrupted or sys.exc_info()[0] is not None):
-            with contextlib.suppress(Exception):  # save what was finished; never mask the original error
-                files = runs.results_paths(folder)
-                results.to_json(files["json"])
-                results.to_markdown(files["markdown"])
-    return results

@@ -22,7 +22,6 @@ kind              file                         written by                       
 ``compare``       ``results.json``             ``rfac-bench compare --out DIR``       the scenario's name
 ``identify``      ``identification.json``      ``rfac-bench identify --out DIR``      ``identify-<arm/scenario>``
 ``perf``          ``perf.json`` (or the file)  ``rfac-bench perf --json FILE``        ``perf``
-``residual``      ``bench.json``               ``python -m eval.residual_bench``      ``residual-<scenario>``
 ``soak``          ``soak.json``                ``rfac-bench soak --out DIR``          ``soak``
 ``sweep``         ``sweep.json``               ``rfac-bench sweep SPEC --out DIR``    ``sweep-<spec name>``
 ``sweep-bench``   ``sweep-bench.json``         ``python -m eval.sweep.bench --out F`` ``sweep-bench``
@@ -78,7 +77,6 @@ RUN_FILES: dict[str, str] = {
     "compare": "results.json",
     "identify": "identification.json",
     "perf": "perf.json",
-    "residual": "bench.json",
     "soak": "soak.json",
     "sweep": "sweep.json",
     "sweep-bench": "sweep-bench.json",
@@ -100,7 +98,7 @@ class Run:
 
     Attributes:
         name: the name blocks refer to it by.
-        kind: ``compare``, ``identify``, ``perf``, ``residual``, ``soak`` or ``sweep`` (see :data:`RUN_FILES`).
+        kind: ``compare``, ``identify``, ``perf``, ``soak``, ``sweep``, ... (see :data:`RUN_FILES`).
         path: the results file that was read.
         data: its parsed JSON.
     """
@@ -171,8 +169,6 @@ def _kind_of(data: Any) -> str | None:
         return "compare"
     if isinstance(data.get("coefficients"), Mapping) and isinstance(data.get("relative_error"), Mapping):
         return "identify"
-    if isinstance(data.get("scenarios"), Mapping) and isinstance(data.get("training"), Mapping):
-        return "residual"
     if isinstance(data.get("env"), Mapping) and "machine" in data:
         return "perf"
     if data.get("schema") == "rfac-bench-soak/1" and isinstance(data.get("cases"), list):
@@ -197,8 +193,6 @@ def _default_name(kind: str, data: Mapping[str, Any]) -> str:
         return str(data.get("scenario", {}).get("name") or "compare")
     if kind == "identify":
         return "identify-" + str(data.get("settings", {}).get("scenario") or "default")
-    if kind == "residual":
-        return "residual-" + str(data.get("scenario") or "bench")
     if kind == "soak":
         return "soak"
     if kind == "sweep":
@@ -235,7 +229,8 @@ def load_run(path: str | os.PathLike[str], name: str | None = None) -> Run:
     kind = _kind_of(data)
     if kind is None:
         raise ReportError(
-            f"{str(file)!r} is not a results file of rfac-bench compare, identify, perf, soak, sweep or eval.residual_bench"
+            f"{str(file)!r} is not a results file of rfac-bench compare, identify, perf, soak, sweep, tune, verdict, "
+            "residual-verdict or robustness"
         )
     run_name = name if name is not None else _default_name(kind, data)
     if not _NAME.match(run_name):
@@ -745,84 +740,6 @@ def _perf_compare(run: Run) -> str:
     return _table(["command", "wall time [s]", "episodes [s]", "figures [s]", "status"], [row])
 
 
-# -- residual bench ------------------------------------------------------------------------------------------
-def _ci(v: Any, fmt: str) -> str:
-    return "-" if not v else f"[{_f(v[0], fmt)}, {_f(v[1], fmt)}]"
-
-
-def _residual_label(algo: str, base: str) -> str:
-    a = algo.upper()
-    return (
-        f"{a} residual on `rfac`"
-        if base == "rfac"
-        else (f"{a} from scratch" if base == "none" else f"{a} residual on `{base}`")
-    )
-
-
-def _residual_errors(run: Run) -> str:
-    d = run.data
-    algo = str(d.get("algo", "?"))
-    head = [
-        "scenario",
-        "policy",
-        "per training seed [mm]",
-        "mean [mm]",
-        "95 % interval [mm]",
-        "reduction vs `rfac` [%] (mean, 95 % interval)",
-        "current step RMS [mA]",
-    ]
-    rows = []
-    for scen, e in d.get("scenarios", {}).items():
-        alone = e.get("rfac_alone", {})
-        v = _f(alone.get("ee_rms_mm"), "{:.4f}")
-        rows.append([f"`{scen}`", "`rfac` alone", v, v, "-", "-", _f(alone.get("di_rms_ma"), "{:.2f}")])
-        for base, a in e.get("agents", {}).items():
-            rows.append(
-                [
-                    "",
-                    _residual_label(algo, base),
-                    ", ".join(_f(x, "{:.4f}") for x in a.get("per_seed", [])),
-                    _f(a.get("mean"), "{:.4f}"),
-                    _ci(a.get("interval95"), "{:.4f}"),
-                    f"{_f(a.get('reduction_mean'), '{:.1f}')} {_ci(a.get('reduction_interval95'), '{:.1f}')}",
-                    _f(a.get("di_rms_ma_mean"), "{:.2f}"),
-                ]
-            )
-    cap = (
-        f"{algo.upper()}, {d.get('timesteps')} training steps on `{d.get('scenario')}`, `{d.get('checkpoint')}` "
-        f"checkpoints; RMS Cartesian error after the transient."
-    )
-    return cap + "\n\n" + _table(head, rows, ["---", "---"] + ["---:"] * 5)
-
-
-def _residual_training(run: Run) -> str:
-    d = run.data
-    head = [
-        "run",
-        "status",
-        "env steps",
-        "control steps",
-        "wall time [s]",
-        "first evaluation >= 30 % below `rfac` alone: steps, wall time [s]",
-    ]
-    rows = []
-    for runs in d.get("training", {}).values():
-        for r in runs:
-            tt = r.get("to_target")
-            first = "not reached" if not tt else f"{tt.get('timesteps')}, {_f(tt.get('wall_s'), '{:.0f}')}"
-            rows.append(
-                [
-                    f"`{Path(str(r.get('run'))).name}`",
-                    str(r.get("status")),
-                    str(r.get("num_timesteps")),
-                    str(r.get("control_steps")),
-                    _f(r.get("wall_s"), "{:.0f}"),
-                    first,
-                ]
-            )
-    return _table(head, rows, ["---", "---"] + ["---:"] * 4)
-
-
 # -- soak ----------------------------------------------------------------------------------------------------
 def _soak_table(run: Run) -> str:
     from .soak import SoakResult
@@ -872,33 +789,36 @@ def _bench_lockstep(run: Run) -> str:
     if not isinstance(rows, list) or not rows:
         raise ReportError(f"{str(run.path)!r} has no lockstep part (python -m eval.sweep.bench --parts lockstep)")
     r0 = rows[0]
-    head = [
-        "law",
-        "one at a time [steps/s]",
-        f"lockstep {r0.get('batch')} [arm steps/s]",
-        "ratio",
-        "per arm [us]",
-        "ArmSimulation.step floor [us]",
-        "Space.step floor [us]",
-    ]
-    body = [
-        [
-            f"`{r.get('law')}`",
-            _f(r.get("single"), "{:,.0f}"),
-            _f(r.get("lockstep"), "{:,.0f}"),
-            _f(r.get("ratio"), "{:.1f}"),
-            _f(1e6 / _num(r.get("lockstep")), "{:.2f}"),
+    batches = [int(b) for b in r0.get("batches") or [r0.get("batch")]]
+    one = len(batches) == 1 and "lockstep" in r0  # a file of the one-batch bench
+
+    def speed(r: Mapping[str, Any], b: int) -> float:
+        return _num(r.get("lockstep" if one else f"lockstep_{b}"))
+
+    last = batches[-1]
+    head = ["law", "one at a time [steps/s]"]
+    for b in batches:
+        head += [f"lockstep {b} [arm steps/s]", f"ratio {b}"]
+    head += [f"per arm {last} [us]", "ArmSimulation.step floor [us]", "Space.step floor [us]", f"{last} / Space.step"]
+    body = []
+    for r in rows:
+        cells = [f"`{r.get('law')}`", _f(r.get("single"), "{:,.0f}")]
+        for b in batches:
+            cells += [_f(speed(r, b), "{:,.0f}"), _f(speed(r, b) / _num(r.get("single")), "{:.1f}")]
+        cells += [
+            _f(1e6 / speed(r, last), "{:.2f}"),
             _f(1e6 / _num(r.get("sim_step_floor")), "{:.2f}"),
             _f(1e6 / _num(r.get("space_step_floor")), "{:.2f}"),
+            _f(_num(r.get("space_step_floor")) / speed(r, last), "{:.1f}"),
         ]
-        for r in rows
-    ]
+        body.append(cells)
     command = re.sub(r"\s--out\s+\S+", "", str(run.data.get("command")))
     cap = (
         f"`{command}`: episodes of {_f(r0.get('duration_s'), '{:g}')} s on the paper scenario, one "
-        f"process, best of the repeats.\n\n"
+        f"process, best of the repeats; the last column is the per arm-step cost of the {last}-episode batch over "
+        "pymunk's `Space.step` of one arm in its own space.\n\n"
     )
-    return cap + _table(head, body, ["---"] + ["---:"] * 6)
+    return cap + _table(head, body, ["---"] + ["---:"] * (len(head) - 1))
 
 
 def _bench_engines(run: Run) -> str:
@@ -1123,8 +1043,6 @@ TABLES: dict[str, tuple[str, bool, Callable[[Any], str], str]] = {
     "env": ("perf", False, _perf_env, "environment steps per second"),
     "controllers": ("perf", False, _perf_controllers, "per-step cost of every controller"),
     "compare": ("perf", False, _perf_compare, "wall time of rfac-bench compare with its defaults"),
-    "errors": ("residual", False, _residual_errors, "residual RL bench: errors per scenario and agent"),
-    "training": ("residual", False, _residual_training, "residual RL bench: training runs"),
     "soak": ("soak", False, _soak_table, "soak test: per-window error, peak command, saturation and verdict"),
     "best": ("sweep", False, _sweep_best_error, "sweep: the 10 configurations with the lowest RMS error"),
     "best-ident": ("sweep", False, _sweep_best_ident, "sweep: the 10 with the lowest inertial identification error"),

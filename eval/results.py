@@ -363,10 +363,13 @@ class Results:
         folder, p = runs.results_file(path)
         res = cls.from_dict(json.loads(p.read_text(encoding="utf-8")))
         res.out_dir = str(folder)
+        digest = res.info.get("scenario_digest")
         for pr in res.policies:
             for e in pr.episodes:
-                tp = runs.trace_file(folder, pr.policy, e.seed)
-                if tp is not None:
+                if digest is None:
+                    continue
+                tp = runs.trace_path(folder, runs.episode_key(pr.policy, e.seed, str(digest)))
+                if tp.is_file():
                     e.trace_path = str(tp)
         return res
 
@@ -536,7 +539,7 @@ class Results:
         return plots.plot_results(self, folder, policies=policies, fmt=fmt, dpi=dpi, jobs=jobs)
 
     def save(self, out_dir: str | os.PathLike[str], plots: bool = True) -> dict[str, str]:
-        """Write ``results.json``, ``episodes.csv``, ``summary.csv``, ``results.md``, ``scenario.json`` and
+        """Write ``results.json``, ``episodes.csv``, ``policies.csv``, ``results.md``, ``scenario.json`` and
         (with ``plots``) the figures into ``out_dir``. Returns name -> path."""
         folder = Path(out_dir)
         folder.mkdir(parents=True, exist_ok=True)

@@ -1,25 +1,26 @@
-"""The run folder: where an evaluation's files go, and which of its episodes are already finished.
+"""The run folder: one layout for every command that runs episodes, and the one rule for claiming a folder.
 
-``evaluate(..., out=DIR)`` and ``rfac-bench compare --out DIR`` write::
+``evaluate(..., out=DIR)``, ``rfac-bench compare --out DIR`` (with ``--scenario`` or ``--suite``) and ``rfac-bench
+sweep --out DIR`` all run through the sweep engine (:func:`eval.sweep.engine.run_job`) and write::
 
     DIR/
-      run.json                            what the folder holds: scenario name and digest, policies, seeds,
-                                          start time, command line (checked before anything is added)
-      scenario.json                       the resolved scenario
-      episodes/<slug>.s<seed>.npz         the trace of one finished episode (written first)
-      episodes/<slug>.s<seed>.json        its metrics; this file's presence means "finished" (written last)
-      episodes/<slug>.s<seed>.error.txt   the traceback of an episode that failed
-      results.json  episodes.csv  summary.csv  results.md     :meth:`eval.results.Results.save`
-      figures/                            :meth:`eval.results.Results.plot`
-
-``<slug>`` is the policy label with every character outside ``[A-Za-z0-9._=-]`` replaced by ``_`` (at most 60
-characters) plus ``-`` and the first 6 hex digits of the label's SHA-1, so two labels never share a file.
+      run.json                     which command's folder this is, and the digest a resume must match
+      sweep.json                   the job: its configuration, engine, counts, status, wall times
+      chunks/<id>.parquet          finished lockstep chunks, one row per episode keyed by its configuration
+                                   (resume runs only the keys without a row)
+      traces/<key>.npz             per-episode traces that were asked for (written before the chunk's row)
+      results.parquet  results.csv one row per episode (the configuration columns, every metric, steps, error)
+      summary.csv  summary.md      per configuration without the seed: n, failed, means and 95 % intervals
+      figures/                     figures
+    compare adds the views of that table: results.json, episodes.csv (tidy), policies.csv, results.md,
+    scenario.json (:meth:`eval.results.Results.save`); compare --suite adds suite-table.md.
 
 Every file is written atomically (:func:`rfac_gym.io.atomic_write_bytes`): an interrupted or crashed run leaves
-each file either complete or absent, and :func:`finished_episodes` (resume) trusts what it finds.
+each file either complete or absent. An evaluation episode's key is :func:`episode_key` (policy label, seed,
+scenario digest).
 
 This module deals in paths, bytes and plain data (dicts), and imports no other module of :mod:`eval`, so the
-harness and the result objects both build on it.
+harness, the engine and the result objects all build on it.
 """
 
 from __future__ import annotations
@@ -27,14 +28,11 @@ from __future__ import annotations
 import datetime as _dt
 import hashlib
 import json
-import math
 import os
-import re
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from rfac_gym.io import atomic_write_bytes as _atomic_write_bytes
 from rfac_gym.io import atomic_write_text as _atomic_write_text
 from rfac_gym.io import to_jsonable as _to_jsonable
 
@@ -42,22 +40,15 @@ __all__ = [
     "DEFAULT_RUNS_DIR",
     "RUN_FILE",
     "SCENARIO_FILE",
-    "EPISODES_DIR",
     "FIGURES_DIR",
     "RESULTS_FILES",
-    "policy_slug",
-    "episode_paths",
-    "error_path",
+    "episode_key",
+    "trace_path",
+    "TRACES_DIR",
     "results_paths",
     "results_file",
     "run_file",
     "figures_dir",
-    "trace_file",
-    "start_run",
-    "save_episode",
-    "load_episode",
-    "finished_episodes",
-    "save_error",
     "LOCK_FILE",
     "RunFolderError",
     "check_output_dir",
@@ -71,45 +62,35 @@ __all__ = [
 #: Parent folder of the run folders that ``compare``, ``identify`` and ``soak`` name when ``--out`` is not given.
 DEFAULT_RUNS_DIR = "rfac-bench-runs"
 
-#: The run's description (scenario digest, policies, seeds), checked before a folder is reused.
+#: Which command's folder this is and the digest a resume must match (:func:`claim_output_dir`).
 RUN_FILE = "run.json"
 #: The resolved scenario.
 SCENARIO_FILE = "scenario.json"
-#: Sub-folder of the per-episode files.
-EPISODES_DIR = "episodes"
 #: Sub-folder of the figures.
 FIGURES_DIR = "figures"
+#: Sub-folder of the per-episode traces (``<key>.npz``, :func:`trace_path`).
+TRACES_DIR = "traces"
 #: The result files written by :meth:`eval.results.Results.save`: key -> file name.
 RESULTS_FILES: dict[str, str] = {
     "json": "results.json",
     "csv": "episodes.csv",
-    "summary_csv": "summary.csv",
+    "summary_csv": "policies.csv",
     "markdown": "results.md",
     "scenario": SCENARIO_FILE,
 }
 
 
 # -- layout ------------------------------------------------------------------------------------------------
-def policy_slug(label: str) -> str:
-    """The file-name stem of a policy label (see the module docstring)."""
-    s = re.sub(r"[^A-Za-z0-9._=-]+", "_", label).strip("._")[:60] or "policy"
-    return f"{s}-{hashlib.sha1(label.encode()).hexdigest()[:6]}"
+def episode_key(label: str, seed: int, digest: str) -> str:
+    """The configuration key of one evaluation episode (16 hex digits): the policy label, the seed and the scenario
+    digest; the table row and the trace file of the episode carry it, and resume looks it up."""
+    text = json.dumps([str(label), int(seed), str(digest)])
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
-def _stem(policy: str, seed: int) -> str:
-    return f"{policy_slug(policy)}.s{int(seed)}"
-
-
-def episode_paths(folder: str | os.PathLike[str], policy: str, seed: int) -> tuple[Path, Path]:
-    """``(metrics JSON, trace NPZ)`` paths of one episode inside a run folder."""
-    stem = _stem(policy, seed)
-    folder = Path(folder) / EPISODES_DIR
-    return folder / f"{stem}.json", folder / f"{stem}.npz"
-
-
-def error_path(folder: str | os.PathLike[str], policy: str, seed: int) -> Path:
-    """Where the traceback of a failed episode goes."""
-    return Path(folder) / EPISODES_DIR / f"{_stem(policy, seed)}.error.txt"
+def trace_path(folder: str | os.PathLike[str], key: str) -> Path:
+    """Where the trace of the episode with configuration ``key`` is kept: ``DIR/traces/<key>.npz``."""
+    return Path(folder) / TRACES_DIR / f"{key}.npz"
 
 
 def results_paths(folder: str | os.PathLike[str]) -> dict[str, Path]:
@@ -134,168 +115,6 @@ def run_file(folder: str | os.PathLike[str]) -> Path:
 def figures_dir(folder: str | os.PathLike[str]) -> Path:
     """The figures folder of a run folder."""
     return Path(folder) / FIGURES_DIR
-
-
-def trace_file(folder: str | os.PathLike[str], policy: str, seed: int) -> Path | None:
-    """The saved trace of an episode, or None if the folder has none."""
-    path = episode_paths(folder, policy, seed)[1]
-    return path if path.is_file() else None
-
-
-# -- the run -----------------------------------------------------------------------------------------------
-def start_run(
-    folder: str | os.PathLike[str],
-    *,
-    scenario: str,
-    digest: str,
-    policies: Sequence[str],
-    seeds: Sequence[int],
-    scenario_json: str,
-    argv: Sequence[str],
-) -> Path:
-    """Create (or reuse) a run folder: check ``run.json``, write ``scenario.json`` and the updated ``run.json``.
-
-    A folder that already holds a run keeps its policies and seeds (``run.json`` lists the union).
-
-    Raises:
-        ValueError: the folder holds results of a scenario with another digest.
-    """
-    folder = Path(folder)
-    folder.mkdir(parents=True, exist_ok=True)
-    path = run_file(folder)
-    labels, seed_list = list(policies), [int(s) for s in seeds]
-    if path.is_file():
-        old = json.loads(path.read_text(encoding="utf-8"))
-        if old.get("scenario_digest") != digest:
-            raise ValueError(
-                f"{folder} holds results of a different scenario ({old.get('scenario')!r}, digest "
-                f"{old.get('scenario_digest')}); use another output folder"
-            )
-        old_policies = [p for p in old.get("policies", []) if p not in labels]
-        old_seeds = [s for s in old.get("seeds", []) if s not in seed_list]
-    else:
-        old_policies, old_seeds = [], []
-    _atomic_write_text(folder / SCENARIO_FILE, scenario_json)
-    _atomic_write_text(
-        path,
-        json.dumps(
-            _to_jsonable(
-                {
-                    "kind": "compare",
-                    "scenario": scenario,
-                    "scenario_digest": digest,
-                    "policies": old_policies + labels,
-                    "seeds": sorted(set(old_seeds + seed_list)),
-                    "started": _dt.datetime.now().isoformat(timespec="seconds"),
-                    "argv": list(argv),
-                }
-            ),
-            indent=2,
-        )
-        + "\n",
-    )
-    return path
-
-
-# -- episodes ----------------------------------------------------------------------------------------------
-def save_episode(
-    folder: str | os.PathLike[str],
-    policy: str,
-    seed: int,
-    digest: str,
-    *,
-    metrics: Mapping[str, Any],
-    steps: int,
-    wall_s: float,
-    trace_npz: bytes | None = None,
-) -> Path | None:
-    """Write one finished episode: its trace (``trace_npz``, the ``.npz`` bytes) first, then its JSON record.
-
-    The record holds the policy, seed, scenario digest, ``status = "ok"``, steps, wall time, metrics, the trace
-    file's name and the finishing time. Returns the trace path (None without a trace).
-    """
-    jpath, npath = episode_paths(folder, policy, seed)
-    if trace_npz is not None:
-        _atomic_write_bytes(npath, trace_npz)  # the trace first: the JSON's presence means "finished"
-    rec = {
-        "policy": policy,
-        "seed": int(seed),
-        "scenario_digest": digest,
-        "status": "ok",
-        "steps": steps,
-        "wall_s": wall_s,
-        "metrics": metrics,
-        "trace": npath.name if trace_npz is not None else None,
-        "finished": _dt.datetime.now().isoformat(timespec="seconds"),
-    }
-    _atomic_write_text(jpath, json.dumps(_to_jsonable(rec), indent=1) + "\n")
-    return npath if trace_npz is not None else None
-
-
-def _nan(value: Any) -> Any:
-    if value is None:
-        return math.nan
-    if isinstance(value, list):
-        return [math.nan if x is None else x for x in value]
-    return value
-
-
-def load_episode(folder: str | os.PathLike[str], policy: str, seed: int, digest: str) -> dict[str, Any] | None:
-    """The saved record of a finished episode, or None if it is not finished (absent, unreadable, not "ok").
-
-    Returns ``{"policy", "seed", "metrics", "steps", "wall_s", "trace_path"}``: metrics with ``null`` read back
-    as NaN, ``trace_path`` the ``.npz`` file as a string (None if it is missing).
-
-    Raises:
-        ValueError: the episode was computed for a scenario with another digest.
-    """
-    jpath, npath = episode_paths(folder, policy, seed)
-    if not jpath.is_file():
-        return None
-    try:
-        rec = json.loads(jpath.read_text(encoding="utf-8"))
-    except (OSError, json.JSONDecodeError):
-        return None  # unreadable (cannot happen with atomic writes, but never trust a file): recompute
-    if rec.get("scenario_digest") != digest:
-        raise ValueError(
-            f"{jpath} was computed for a different scenario (digest {rec.get('scenario_digest')} "
-            f"!= {digest}); use another --out folder or drop the changed options"
-        )
-    if rec.get("status") != "ok" or rec.get("policy") != policy:
-        return None
-    return {
-        "policy": policy,
-        "seed": int(seed),
-        "metrics": {k: _nan(v) for k, v in rec["metrics"].items()},
-        "steps": int(rec.get("steps", 0)),
-        "wall_s": float(rec.get("wall_s") or math.nan),
-        "trace_path": str(npath) if npath.is_file() else None,
-    }
-
-
-def finished_episodes(
-    folder: str | os.PathLike[str], policies: Iterable[str], seeds: Iterable[int], digest: str
-) -> dict[tuple[str, int], dict[str, Any]]:
-    """Resume: ``(policy, seed) -> record`` (see :func:`load_episode`) of every episode already finished.
-
-    Raises:
-        ValueError: an episode in the folder was computed for a scenario with another digest.
-    """
-    seed_list = [int(s) for s in seeds]
-    done: dict[tuple[str, int], dict[str, Any]] = {}
-    for policy in policies:
-        for s in seed_list:
-            rec = load_episode(folder, policy, s, digest)
-            if rec is not None:
-                done[(policy, s)] = rec
-    return done
-
-
-def save_error(folder: str | os.PathLike[str], policy: str, seed: int, details: str) -> Path:
-    """Write the traceback of a failed episode (:func:`error_path`)."""
-    path = error_path(folder, policy, seed)
-    _atomic_write_text(path, details)
-    return path
 
 
 # -- claiming a folder -------------------------------------------------------------------------------------

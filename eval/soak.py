@@ -1,7 +1,7 @@
 """Soak test: every controller on every shipped scenario for a long episode, judged window by window.
 
 ``soak()`` (and ``rfac-bench soak``) runs each policy on each scenario for ``duration`` simulated seconds (default 60,
-six times the paper's episode) through the harness (:func:`eval.harness.evaluate`, ``jobs`` processes) and cuts
+six times the paper's episode) through the harness (:func:`eval.evaluation.evaluate`, ``jobs`` processes) and cuts
 every episode into windows of ``window`` seconds (default 10). Per window it reports:
 
 * ``ee_rms_mm``: RMS Cartesian end-effector error [mm];
@@ -543,7 +543,8 @@ def soak(
     Raises:
         ValueError: bad duration, window, jobs, scenario or policy name.
     """
-    from .harness import check_policy_specs, evaluate
+    from .evaluation import evaluate
+    from .harness import check_policy_specs
     from .scenarios import load_scenario, scenario_names
 
     specs = list(controllers) if controllers is not None else default_policies()

@@ -5,7 +5,7 @@
 *environment's* observation (shape (13,) or (n_envs, 13)) and returns the environment's action, running the base
 every control step and the residual policy every ``1 / (rate dt)`` steps through the same
 :class:`~policies.residual.ResidualComposer` as in training. It therefore works with
-``stable_baselines3.common.evaluation.evaluate_policy``, the harness (``eval.harness.evaluate``) and
+``stable_baselines3.common.evaluation.evaluate_policy``, the harness (``eval.evaluation.evaluate``) and
 ``rfac-bench compare --policies rfac,path/to/agent.zip``.
 
 Agent files

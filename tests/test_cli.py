@@ -183,19 +183,21 @@ def test_resume_recomputes_only_missing_episodes(capsys, short, tmp_path):
         "--no-plots",
         "--quiet",
     ]
-    assert run(args, capsys)[0] == 0
+    import pandas as pd
+
+    assert run(args + ["--chunk", "1"], capsys)[0] == 0  # one episode per chunk file
     assert not (out / "figures").exists()
-    episodes = sorted((out / "episodes").glob("*.json"))
-    assert len(episodes) == 4
-    stamps = {p.name: p.stat().st_mtime_ns for p in episodes}
+    chunks = sorted((out / "chunks").glob("*.parquet"))
+    assert len(chunks) == 4 and len(pd.read_csv(out / "results.csv")) == 4
+    stamps = {p.name: p.stat().st_mtime_ns for p in chunks}
     before = json.loads((out / "results.json").read_text())["results"]
-    episodes[0].unlink()  # as if the run had been interrupted before this episode finished
-    code, stdout, _ = run(args + ["--resume"], capsys)
+    chunks[0].unlink()  # as if the run had been interrupted before this episode finished
+    code, stdout, _ = run(args + ["--chunk", "1", "--resume"], capsys)
     assert code == 0
-    after = sorted((out / "episodes").glob("*.json"))
+    after = sorted((out / "chunks").glob("*.parquet"))
     assert len(after) == 4
     changed = [p.name for p in after if p.stat().st_mtime_ns != stamps.get(p.name)]
-    assert changed == [episodes[0].name]
+    assert changed == [chunks[0].name]
     again = json.loads((out / "results.json").read_text())["results"]
     for a, b in zip(before, again):
         assert a["metrics"]["ee_rms_mm"] == pytest.approx(b["metrics"]["ee_rms_mm"])
@@ -288,7 +290,7 @@ def test_a_folder_holding_a_run_is_refused_unless_resume(capsys, short, tmp_path
     assert run([*args, "--resume"], capsys)[0] == 0
     # another scenario in the same folder, even with --resume: refused before any episode
     code, _, err = run([*args, "--resume", "--set", "env.omega=3"], capsys)
-    assert code == 2 and "different scenario" in err
+    assert code == 2 and "another configuration" in err
 
 
 def test_a_second_writer_on_the_same_folder_is_refused(capsys, short, tmp_path):
@@ -354,14 +356,18 @@ def test_closed_standard_output_exits_quietly():
 def test_default_traces_are_light_and_only_where_figures_need_them(capsys, short, tmp_path):
     import numpy as np
 
-    from eval.runs import episode_paths
+    from eval import runs
+
+    def trace(folder, policy, seed):  # where the engine keeps an episode's trace (DIR/traces/<key>.npz)
+        digest = json.loads((folder / "run.json").read_text())["digest"]
+        return runs.trace_path(folder, runs.episode_key(policy, seed, digest))
 
     out = tmp_path / "run"
     args = ["compare", "--policies", "pd,rfac", "--scenario", short, "--seeds", "2", "--out", out, "--quiet"]
     assert run(args, capsys)[0] == 0
     for policy in ("pd", "rfac"):
-        assert episode_paths(out, policy, 0)[1].is_file() and not episode_paths(out, policy, 1)[1].is_file()
-        with np.load(episode_paths(out, policy, 0)[1]) as z:
+        assert trace(out, policy, 0).is_file() and not trace(out, policy, 1).is_file()
+        with np.load(trace(out, policy, 0)) as z:
             assert z["q"].dtype == np.float32 and z["t"].dtype == np.float64
             assert "action" not in z.files and "compute_s" not in z.files
             assert json.loads(str(z["__meta__"]))["stored"] == "light"
@@ -370,19 +376,19 @@ def test_default_traces_are_light_and_only_where_figures_need_them(capsys, short
     # resume redraws every figure from the saved light traces; a lost figure trace is recomputed
     for p in (out / "figures").iterdir():
         p.unlink()
-    episode_paths(out, "rfac", 0)[1].unlink()
+    trace(out, "rfac", 0).unlink()
     assert run([*args, "--resume"], capsys)[0] == 0
     assert sorted(p.name for p in (out / "figures").iterdir()) == figs
-    assert episode_paths(out, "rfac", 0)[1].is_file() and not episode_paths(out, "rfac", 1)[1].is_file()
+    assert trace(out, "rfac", 0).is_file() and not trace(out, "rfac", 1).is_file()
     # --save-traces: the full float64 trace of every episode
     full = tmp_path / "full"
     assert run([*args[:-3], "--out", full, "--quiet", "--no-plots", "--save-traces"], capsys)[0] == 0
     for s in (0, 1):
-        with np.load(episode_paths(full, "pd", s)[1]) as z:
+        with np.load(trace(full, "pd", s)) as z:
             assert z["q"].dtype == np.float64 and "action" in z.files
     none = tmp_path / "none"
     assert run([*args[:-3], "--out", none, "--quiet", "--save-traces", "none"], capsys)[0] == 0
-    assert not list((none / "episodes").glob("*.npz"))
+    assert not (none / "traces").exists() or not list((none / "traces").glob("*.npz"))
 
 
 # -- property-based: any policy spec or seed range works or is a clean exit 2 naming it --------------------

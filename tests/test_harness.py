@@ -9,10 +9,11 @@ import math
 import numpy as np
 import pytest
 
-from eval.harness import EpisodeError, evaluate, parse_policy_spec, register_agent_loader, resolve_policy, run_episode
+from eval import runs
+from eval.evaluation import evaluate
+from eval.harness import EpisodeError, parse_policy_spec, register_agent_loader, resolve_policy, run_episode
 from eval.metrics import episode_metrics
 from eval.results import Results
-from eval.runs import episode_paths
 from eval.scenarios import load_scenario
 from rfac_gym import ArmParams
 
@@ -101,6 +102,17 @@ def test_seeds_change_noise_and_same_seed_repeats():
     assert a == b and a != c
 
 
+def _row_of(folder, label, seed):
+    """The table row of one episode in a run folder's store (None: not finished), and its trace file."""
+    import pandas as pd
+
+    digest = json.loads((folder / "run.json").read_text())["digest"]
+    key = runs.episode_key(label, seed, digest)
+    frames = [pd.read_parquet(p) for p in sorted((folder / "chunks").glob("*.parquet"))]
+    rows = [r for df in frames for r in df.to_dict("records") if r["key"] == key]
+    return (rows[0] if rows else None), runs.trace_path(folder, key)
+
+
 def test_crash_of_one_episode_loses_nothing(tmp_path):
     def crashing(env):
         return JointPD(name="crasher", fail_at=100)
@@ -111,10 +123,10 @@ def test_crash_of_one_episode_loses_nothing(tmp_path):
     assert res["crasher"].failed_seeds == [0, 1] and res["crasher"].episodes == []
     assert "simulated controller crash" in next(iter(res.info["errors"].values()))
     for s in (0, 1):
-        j, n = episode_paths(tmp_path, "joint-pd", s)
-        assert j.is_file() and n.is_file()
-        assert not episode_paths(tmp_path, "crasher", s)[0].is_file()
-    assert any(p.name.endswith(".error.txt") for p in (tmp_path / "episodes").iterdir())
+        row, trace = _row_of(tmp_path, "joint-pd", s)
+        assert row is not None and not isinstance(row["error"], str) and trace.is_file()
+        row, trace = _row_of(tmp_path, "crasher", s)  # a failed episode keeps its traceback in the table
+        assert "simulated controller crash" in row["error"] and not trace.is_file()
     assert isinstance(EpisodeError("x", 0, "tb"), RuntimeError)
 
 
@@ -122,20 +134,21 @@ def test_interrupt_then_resume_skips_finished_episodes(tmp_path):
     a = JointPD(name="A")
     b = JointPD(name="B", interrupt_at=450)  # seed 0 (300 calls) finishes, seed 1 is interrupted
     with pytest.raises(KeyboardInterrupt):
-        evaluate([a, b], SHORT, seeds=2, out=tmp_path)
+        evaluate([a, b], SHORT, seeds=2, out=tmp_path, chunk=1)  # one episode per chunk: each saved as it ends
     assert a.calls == 600
     for name, seed in (("A", 0), ("A", 1), ("B", 0)):
-        assert episode_paths(tmp_path, name, seed)[0].is_file()
-    assert not episode_paths(tmp_path, "B", 1)[0].is_file()
+        assert _row_of(tmp_path, name, seed)[0] is not None
+    assert _row_of(tmp_path, "B", 1)[0] is None
     partial = json.loads((tmp_path / "results.json").read_text())
     assert partial["info"]["interrupted"] is True
     assert {r["policy"]: r["n_episodes"] for r in partial["results"]} == {"A": 2, "B": 1}
-    first = episode_paths(tmp_path, "A", 0)[0].stat().st_mtime_ns
+    first = sorted((tmp_path / "chunks").glob("*.parquet"))
+    stamps = {p.name: p.stat().st_mtime_ns for p in first}
 
     a2, b2 = JointPD(name="A"), JointPD(name="B")
-    res = evaluate([a2, b2], SHORT, seeds=2, out=tmp_path, resume=True)
+    res = evaluate([a2, b2], SHORT, seeds=2, out=tmp_path, resume=True, chunk=1)
     assert a2.calls == 0 and b2.calls == 300  # only B seed 1 ran
-    assert episode_paths(tmp_path, "A", 0)[0].stat().st_mtime_ns == first
+    assert all(p.stat().st_mtime_ns == stamps[p.name] for p in first)  # finished chunks untouched
     assert [len(p.episodes) for p in res.policies] == [2, 2]
     # resumed episodes carry their traces from disk
     assert res["A"].episodes[0].get_trace() is not None

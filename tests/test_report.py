@@ -220,55 +220,6 @@ def test_perf_and_identify_runs(tmp_path, capsys):
         render("headline", [load_run(ident)])
 
 
-def test_residual_bench_file(tmp_path):
-    """``bench.json`` as :func:`eval.residual_bench.run_benchmark` writes it (values made up)."""
-    bench = {
-        "algo": "sac",
-        "scenario": "unmodeled",
-        "timesteps": 1000,
-        "seeds": [0, 1],
-        "checkpoint": "last",
-        "scenarios": {
-            "unmodeled": {
-                "rfac_alone": {"ee_rms_mm": 1.25, "di_rms_ma": 4.5},
-                "agents": {
-                    "rfac": {
-                        "per_seed": [0.03, 0.05],
-                        "mean": 0.04,
-                        "interval95": [0.01, 0.07],
-                        "reduction_pct": [97.6, 96.0],
-                        "reduction_mean": 96.8,
-                        "reduction_interval95": [90.0, 100.0],
-                        "di_rms_ma": [13.0, 14.0],
-                        "di_rms_ma_mean": 13.5,
-                    }
-                },
-            }
-        },
-        "training": {
-            "rfac": [
-                {
-                    "run": "x/sac_rfac_s0",
-                    "status": "finished",
-                    "num_timesteps": 1000,
-                    "wall_s": 12.5,
-                    "control_steps": 10000,
-                    "to_target": {"timesteps": 500, "wall_s": 6.0, "ee_rms_mm": 0.5},
-                }
-            ]
-        },
-    }
-    folder = tmp_path / "bench"
-    folder.mkdir()
-    (folder / "bench.json").write_text(json.dumps(bench))
-    r = load_run(folder)
-    assert r.kind == "residual" and r.name == "residual-unmodeled"
-    errors = render("errors", [r])
-    assert "| `unmodeled` | `rfac` alone | 1.2500 |" in errors and "SAC residual on `rfac`" in errors
-    assert "96.8 [90.0, 100.0]" in errors
-    assert "| `sac_rfac_s0` | finished | 1000 | 10000 | 12 | 500, 6 |" in render("training", [r])
-
-
 def test_markers_in_code_and_running_text_are_not_blocks(compare_run, tmp_path):
     page = tmp_path / "page.md"
     text = (
@@ -325,7 +276,7 @@ def test_sweep_and_sweep_bench_tables(tmp_path):
     brun = load_run(path.parent)
     assert brun.kind == "sweep-bench"
     table = render("lockstep", [brun])
-    assert "| `pd` | 10,000 | 50,000 | 5.0 | 20.00 | 2.50 | 1.00 |" in table
+    assert "| `pd` | 10,000 | 50,000 | 5.0 | 20.00 | 2.50 | 1.00 | 20.0 |" in table
     assert "--out" not in table
     with pytest.raises(ReportError, match="no engines or large part"):
         render("engines", [brun])

@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import math
 import os
 import shutil
 from pathlib import Path
@@ -22,87 +21,26 @@ DIGEST = "0123456789abcdef"
 
 
 def test_layout_paths(tmp_path):
-    j, n = runs.episode_paths(tmp_path, "rfac:order=2", 3)
-    assert j.parent == n.parent == tmp_path / "episodes"
-    assert j.name.endswith(".s3.json") and n.name.endswith(".s3.npz") and j.stem == n.stem
-    assert j.name.startswith("rfac_order=2-")  # ':' is not kept in file names
-    assert runs.error_path(tmp_path, "rfac:order=2", 3) == j.with_name(j.name[:-5] + ".error.txt")
     assert runs.results_paths(tmp_path) == {
         "json": tmp_path / "results.json",
         "csv": tmp_path / "episodes.csv",
-        "summary_csv": tmp_path / "summary.csv",
+        "summary_csv": tmp_path / "policies.csv",
         "markdown": tmp_path / "results.md",
         "scenario": tmp_path / "scenario.json",
     }
     assert runs.run_file(tmp_path) == tmp_path / "run.json"
     assert runs.figures_dir(tmp_path) == tmp_path / "figures"
+    assert runs.trace_path(tmp_path, "0123456789abcdef") == tmp_path / "traces" / "0123456789abcdef.npz"
     assert runs.results_file(tmp_path) == (tmp_path, tmp_path / "results.json")
     assert runs.results_file(tmp_path / "copy.json") == (tmp_path, tmp_path / "copy.json")
 
 
-def test_slugs_keep_distinct_labels_apart():
-    labels = ["a/b", "a_b", "a b", "x" * 80, "x" * 81, "", "..."]
-    slugs = [runs.policy_slug(s) for s in labels]
-    assert len(set(slugs)) == len(labels)
-    assert all(len(s) <= 60 + 7 and "/" not in s and " " not in s for s in slugs)
-    assert runs.policy_slug("pd") == runs.policy_slug("pd")  # stable: resume finds the same files
-
-
-def test_saved_episode_reads_back_and_counts_as_finished(tmp_path):
-    metrics = {"ee_rms_mm": 1.5, "phi_tilde_rms": [math.nan, 0.25], "diverged": 0}
-    trace = runs.save_episode(tmp_path, "pd", 0, DIGEST, metrics=metrics, steps=300, wall_s=0.5, trace_npz=b"npz bytes")
-    j, n = runs.episode_paths(tmp_path, "pd", 0)
-    assert trace == n and n.read_bytes() == b"npz bytes"
-    rec = json.loads(j.read_text())
-    assert rec["status"] == "ok" and rec["scenario_digest"] == DIGEST and rec["trace"] == n.name
-    assert rec["metrics"]["phi_tilde_rms"] == [None, 0.25]  # strict JSON on disk
-    back = runs.load_episode(tmp_path, "pd", 0, DIGEST)
-    assert back["steps"] == 300 and back["wall_s"] == 0.5 and back["trace_path"] == str(n)
-    assert math.isnan(back["metrics"]["phi_tilde_rms"][0]) and back["metrics"]["ee_rms_mm"] == 1.5
-    assert runs.trace_file(tmp_path, "pd", 0) == n and runs.trace_file(tmp_path, "pd", 1) is None
-    # without a trace: no .npz, and the record says so
-    assert runs.save_episode(tmp_path, "pd", 1, DIGEST, metrics={"ee_rms_mm": None}, steps=1, wall_s=0.1) is None
-    assert runs.load_episode(tmp_path, "pd", 1, DIGEST)["trace_path"] is None
-    assert math.isnan(runs.load_episode(tmp_path, "pd", 1, DIGEST)["metrics"]["ee_rms_mm"])
-    assert sorted(p.name for p in (tmp_path / "episodes").iterdir()) == sorted(
-        [j.name, n.name, runs.episode_paths(tmp_path, "pd", 1)[0].name]
-    )  # atomic writes leave no temporaries
-
-
-def test_resume_finds_exactly_the_finished_episodes(tmp_path):
-    for policy, seed in (("pd", 0), ("pd", 2), ("rfac", 1)):
-        runs.save_episode(tmp_path, policy, seed, DIGEST, metrics={"ee_rms_mm": 1.0}, steps=10, wall_s=0.1)
-    runs.save_error(tmp_path, "rfac", 0, "Traceback ...")  # a failed episode is not finished
-    bad = runs.episode_paths(tmp_path, "rfac", 2)[0]  # an unreadable record: recompute, do not crash
-    bad.write_text("{not json")
-    other = runs.episode_paths(tmp_path, "ctc", 0)[0]  # a record of another policy under this name
-    other.write_text(json.dumps({"policy": "someone else", "scenario_digest": DIGEST, "status": "ok", "metrics": {}}))
-    done = runs.finished_episodes(tmp_path, ["pd", "rfac", "ctc"], [0, 1, 2], DIGEST)
-    assert sorted(done) == [("pd", 0), ("pd", 2), ("rfac", 1)]
-    assert done[("rfac", 1)]["policy"] == "rfac" and done[("rfac", 1)]["seed"] == 1
-    assert runs.error_path(tmp_path, "rfac", 0).read_text() == "Traceback ..."
-    assert runs.finished_episodes(tmp_path / "empty", ["pd"], [0], DIGEST) == {}
-    with pytest.raises(ValueError, match="different scenario"):
-        runs.finished_episodes(tmp_path, ["pd"], [0], "another digest")
-
-
-def test_start_run_merges_and_refuses_another_scenario(tmp_path):
-    folder = tmp_path / "run"
-    runs.start_run(
-        folder, scenario="fast", digest=DIGEST, policies=["pd"], seeds=[0, 1], scenario_json="{}\n", argv=["rfac-bench"]
-    )
-    runs.start_run(
-        folder, scenario="fast", digest=DIGEST, policies=["rfac"], seeds=[2], scenario_json="{}\n", argv=["rfac-bench"]
-    )
-    info = json.loads(runs.run_file(folder).read_text())
-    assert info["policies"] == ["pd", "rfac"] and info["seeds"] == [0, 1, 2]
-    assert info["scenario"] == "fast" and info["scenario_digest"] == DIGEST
-    assert (folder / "scenario.json").read_text() == "{}\n"
-    with pytest.raises(ValueError, match="different scenario"):
-        runs.start_run(
-            folder, scenario="paper", digest="another", policies=["pd"], seeds=[0], scenario_json="{}\n", argv=[]
-        )
-    assert json.loads(runs.run_file(folder).read_text())["scenario_digest"] == DIGEST  # untouched
+def test_episode_keys_are_stable_and_keep_episodes_apart():
+    labels = ["a/b", "a_b", "a b", "x" * 80, "x" * 81, "", "...", "rfac:order=2"]
+    keys = {runs.episode_key(label, seed, d) for label in labels for seed in (0, 1) for d in (DIGEST, "other")}
+    assert len(keys) == len(labels) * 2 * 2
+    assert all(len(k) == 16 and int(k, 16) >= 0 for k in keys)
+    assert runs.episode_key("pd", 0, DIGEST) == runs.episode_key("pd", 0, DIGEST)  # stable: resume finds the row
 
 
 def test_runs_imports_no_other_eval_module():
@@ -293,7 +231,7 @@ def commands(f: dict[str, Path], out: Path) -> dict[str, list[str]]:
 
 
 #: the kind of folder each invocation makes (compare --suite runs a sweep of the suite)
-KIND = {"compare": "compare", "compare-suite": "sweep", "sweep": "sweep", "tune": "tune", "verdict": "verdict",
+KIND = {"compare": "compare", "compare-suite": "compare", "sweep": "sweep", "tune": "tune", "verdict": "verdict",
         "soak": "soak"}  # fmt: skip
 
 

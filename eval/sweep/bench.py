@@ -4,11 +4,17 @@ Parts (``--parts``, default all):
 
 ``lockstep``
     For each law, control steps per second of the one-episode-at-a-time harness (:func:`eval.harness.run_episode`
-    in a loop, what ``compare`` runs per episode) against one lockstep batch of ``--batch`` (64) episodes
+    in a loop) against lockstep batches of each ``--batch`` size (64 and 256) episodes of ``--duration`` (10 s)
     (:func:`eval.lockstep.run_batch`) with a different gain point and seed in every episode, as a sweep chunk has.
     Both record every metric, the online identification and nothing else; they alternate within each repeat and
     the best repeat counts. Beside them the per-arm floors: ``ArmSimulation.step`` (what every env calls per arm
     and step) and pymunk's ``Space.step`` alone (:func:`policies.bench.step_floors`).
+``compare``
+    The default ``rfac-bench compare`` (every default policy, one episode each, on ``--compare-scenario``, the paper's
+    10 s circle by default): the episodes one at a time (:func:`eval.harness.run_episode` in a loop, what compare
+    ran before it went through the engine) against :func:`eval.evaluation.evaluate` (one lockstep batch in this
+    process, into a run folder with the light figure traces), side by side, best of ``--repeats``; and the largest
+    relative difference of any metric between the two (timing metrics excepted).
 ``engines``
     One sweep of ``--episodes`` (256) episodes through :func:`eval.sweep.engine.run_sweep` with Ray on 1 CPU, Ray
     on ``--jobs`` CPUs and a plain process pool of ``--jobs`` processes running the same chunks.
@@ -34,7 +40,7 @@ from typing import Any
 
 from rfac_gym.io import atomic_write_text, to_jsonable
 
-__all__ = ["lockstep_speed", "engine_speed", "large_sweep", "main"]
+__all__ = ["lockstep_speed", "compare_speed", "engine_speed", "large_sweep", "main"]
 
 #: Where the lockstep part's 4 x 4 gain grid sits in each of the law's first two continuous search-space ranges, as
 #: fractions of the range (log scale for log_uniform): 16 distinct points around the middle of the searched gains.
@@ -70,13 +76,15 @@ def _gain_specs(law: str, n: int) -> list[str]:
 
 def lockstep_speed(
     laws: Sequence[str] = ("rfac", "pd", "slotine-li", "fat"),
-    batch: int = 64,
-    duration: float = 1.0,
+    batches: Sequence[int] = (64, 256),
+    duration: float = 10.0,
     singles: int = 4,
     repeats: int = 2,
 ) -> list[dict[str, Any]]:
-    """Control steps per second [steps/s, one process] of ``singles`` one-at-a-time episodes against one lockstep
-    batch of ``batch`` episodes of ``duration`` [s] on the paper scenario, per law (module docstring)."""
+    """Control steps per second [steps/s, one process] of ``singles`` one-at-a-time episodes against lockstep
+    batches of each size in ``batches`` of episodes of ``duration`` [s] on the paper scenario, per law (module
+    docstring). Each row: ``single``, ``lockstep_<N>`` per batch size, the floors, ``ratio_<N>`` (lockstep / one at
+    a time) and ``floor_x_<N>`` (the per arm-step cost over the ``Space.step`` floor)."""
     from policies.bench import step_floors
 
     from ..harness import run_episode
@@ -87,38 +95,102 @@ def lockstep_speed(
     sim_step, space_step = step_floors(5000, **{k: v for k, v in scen.env_kwargs().items() if k != "duration"})
     rows = []
     for law in laws:
-        specs = _gain_specs(law, batch)
+        specs = _gain_specs(law, max(batches))
         items = [BatchItem(s, scen, seed) for seed, s in enumerate(specs)]
-        best = {"single": 0.0, "lockstep": 0.0, "sim_step_floor": 0.0, "space_step_floor": 0.0}
+        best = {
+            "single": 0.0,
+            "sim_step_floor": 0.0,
+            "space_step_floor": 0.0,
+            **{f"lockstep_{b}": 0.0 for b in batches},
+        }
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             for _ in range(repeats):
                 t0 = time.perf_counter()
                 steps = sum(run_episode(it.policy, scen, it.seed, keep_trace=False).steps for it in items[:singles])
                 best["single"] = max(best["single"], steps / (time.perf_counter() - t0))
-                t0 = time.perf_counter()
-                steps = sum(r.steps for r in run_batch(items))
-                best["lockstep"] = max(best["lockstep"], steps / (time.perf_counter() - t0))
+                for b in batches:
+                    t0 = time.perf_counter()
+                    steps = sum(r.steps for r in run_batch(items[:b]))
+                    best[f"lockstep_{b}"] = max(best[f"lockstep_{b}"], steps / (time.perf_counter() - t0))
                 best["sim_step_floor"] = max(best["sim_step_floor"], 5000 / sim_step())
                 best["space_step_floor"] = max(best["space_step_floor"], 5000 / space_step())
-        rows.append(
-            {"law": law, "batch": batch, "duration_s": duration, **best, "ratio": best["lockstep"] / best["single"]}
-        )
+        row: dict[str, Any] = {"law": law, "batches": list(batches), "duration_s": duration, **best}
+        for b in batches:
+            row[f"ratio_{b}"] = best[f"lockstep_{b}"] / best["single"]
+            row[f"floor_x_{b}"] = best["space_step_floor"] / best[f"lockstep_{b}"]
+        rows.append(row)
     return rows
 
 
 def _lockstep_table(rows: Sequence[dict[str, Any]]) -> str:
+    batches = list(rows[0]["batches"]) if rows else []
     lines = [
-        "| law | one at a time [steps/s] | lockstep 64 [arm steps/s] | ratio | per arm [us] | sim.step floor [us] "
-        "| Space.step floor [us] |",
-        "|---|---|---|---|---|---|---|",
+        "| law | one at a time [steps/s] | "
+        + " | ".join(f"lockstep {b} [arm steps/s] | ratio {b}" for b in batches)
+        + " | per arm "
+        + str(batches[-1] if batches else "")
+        + " [us] | Space.step floor [us] | x floor |",
+        "|---|---|" + "---|---|" * len(batches) + "---|---|---|",
     ]
     for r in rows:
+        cells = " | ".join(f"{r[f'lockstep_{b}']:,.0f} | {r[f'ratio_{b}']:.1f}" for b in batches)
+        last = batches[-1]
         lines.append(
-            f"| {r['law']} | {r['single']:,.0f} | {r['lockstep']:,.0f} | {r['ratio']:.1f} | {1e6 / r['lockstep']:.2f} "
-            f"| {1e6 / r['sim_step_floor']:.2f} | {1e6 / r['space_step_floor']:.2f} |"
+            f"| {r['law']} | {r['single']:,.0f} | {cells} | {1e6 / r[f'lockstep_{last}']:.2f} "
+            f"| {1e6 / r['space_step_floor']:.2f} | {r[f'floor_x_{last}']:.1f} |"
         )
     return "\n".join(lines)
+
+
+def compare_speed(scenario: str = "paper", repeats: int = 1) -> dict[str, Any]:
+    """Wall time [s] of the default comparison's episodes one at a time against one :func:`eval.evaluation.evaluate`
+    (module docstring), and the largest relative metric difference between the two."""
+    import math
+
+    import numpy as np
+
+    from ..evaluation import evaluate
+    from ..harness import default_policies, run_episode
+    from ..scenarios import load_scenario
+
+    scen = load_scenario(scenario)
+    specs = default_policies()
+    best = {"one_at_a_time_s": math.inf, "evaluate_s": math.inf}
+    singles: dict[str, Any] = {}
+    batched: Any = None
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            singles = {s: run_episode(s, scen, 0, keep_trace=False).metrics for s in specs}
+            best["one_at_a_time_s"] = min(best["one_at_a_time_s"], time.perf_counter() - t0)
+            with tempfile.TemporaryDirectory() as tmp:
+                t0 = time.perf_counter()
+                batched = evaluate(specs, scen, 1, out=Path(tmp) / "run", keep_traces=False)
+                best["evaluate_s"] = min(best["evaluate_s"], time.perf_counter() - t0)
+    worst = 0.0
+    for s in specs:
+        for key, value in singles[s].items():
+            if key == "compute_us" or value is None:
+                continue
+            a = np.asarray(value, dtype=float).ravel()
+            b = np.asarray(batched[s].episodes[0].metrics.get(key), dtype=float).ravel()
+            if a.shape != b.shape:
+                continue
+            ok = np.isfinite(a) & np.isfinite(b)
+            if np.any(np.isfinite(a) != np.isfinite(b)):
+                worst = math.inf
+            scale = np.maximum(np.abs(a[ok]), 1e-300)
+            if ok.any():
+                worst = max(worst, float(np.max(np.abs(a[ok] - b[ok]) / scale)))
+    return {
+        "scenario": scen.name,
+        "policies": specs,
+        **best,
+        "ratio": best["evaluate_s"] / best["one_at_a_time_s"],
+        "max_rel_metric_difference": worst,
+    }
 
 
 def _sweep_spec(name: str, episodes: int, duration: float, chunk: int) -> dict[str, Any]:
@@ -175,7 +247,10 @@ def large_sweep(episodes: int = 2000, duration: float = 5.0, jobs: int = 2, chun
 def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m eval.sweep.bench", description=__doc__.split("\n\n")[0])
     p.add_argument(
-        "--parts", nargs="+", choices=("lockstep", "engines", "large"), default=["lockstep", "engines", "large"]
+        "--parts",
+        nargs="+",
+        choices=("lockstep", "compare", "engines", "large"),
+        default=["lockstep", "compare", "engines", "large"],
     )
     p.add_argument(
         "--laws",
@@ -184,16 +259,19 @@ def main(argv: Sequence[str] | None = None) -> int:
         metavar="LAW",
         help="laws with two continuous search-space keywords (default: rfac pd slotine-li fat)",
     )
-    p.add_argument("--batch", type=int, default=64, help="episodes per lockstep batch (default 64)")
-    p.add_argument("--duration", type=float, default=1.0, help="episode length of the lockstep and engine parts [s]")
+    p.add_argument(
+        "--batch", type=int, nargs="+", default=[64, 256], help="episodes per lockstep batch (default 64 256)"
+    )
+    p.add_argument("--duration", type=float, default=10.0, help="episode length of the lockstep and engine parts [s]")
     p.add_argument("--repeats", type=int, default=2, help="repeats of the lockstep part, best kept (default 2)")
+    p.add_argument("--compare-scenario", default="paper", help="scenario of the compare part (default paper)")
     p.add_argument("--episodes", type=int, default=256, help="episodes of the engine part (default 256)")
     p.add_argument("--large", type=int, default=2000, help="episodes of the large part (default 2000, 5 s each)")
     p.add_argument("--jobs", type=int, default=2, help="CPUs of the engine and large parts (default 2)")
     p.add_argument("--out", type=Path, default=None, help="write every number to this JSON file")
     a = p.parse_args(argv)
     for name, v, lo in (
-        ("--batch", a.batch, 1),
+        ("--batch", min(a.batch), 1),
         ("--repeats", a.repeats, 1),
         ("--episodes", a.episodes, 16),
         ("--large", a.large, 16),
@@ -208,8 +286,16 @@ def main(argv: Sequence[str] | None = None) -> int:
         "command": "python -m eval.sweep.bench " + " ".join(sys.argv[1:] if argv is None else argv),
     }
     if "lockstep" in a.parts:
-        res["lockstep"] = lockstep_speed(a.laws, a.batch, a.duration, repeats=a.repeats)
+        res["lockstep"] = lockstep_speed(a.laws, sorted(set(a.batch)), a.duration, repeats=a.repeats)
         print(_lockstep_table(res["lockstep"]), flush=True)
+    if "compare" in a.parts:
+        c = res["compare"] = compare_speed(a.compare_scenario, a.repeats)
+        print(
+            f"\ndefault compare on {c['scenario']} ({len(c['policies'])} policies, one episode each): one at a time "
+            f"{c['one_at_a_time_s']:.2f} s, one lockstep evaluate {c['evaluate_s']:.2f} s (x{c['ratio']:.2f}); largest "
+            f"relative metric difference {c['max_rel_metric_difference']:.1e}",
+            flush=True,
+        )
     if "engines" in a.parts:
         e = res["engines"] = engine_speed(a.episodes, a.duration, a.jobs)
         print(

@@ -55,7 +55,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from rfac_gym.io import atomic_write_text, read_json_file, to_jsonable
+from eval.runs import trace_path
+from rfac_gym.io import atomic_write_bytes, atomic_write_text, read_json_file, to_jsonable
 
 from . import table as _table
 from .tasks import RESERVED_COLUMNS, TASKS, metric_columns, scenario_payload
@@ -67,6 +68,8 @@ __all__ = [
     "SweepResult",
     "Chunk",
     "run_sweep",
+    "run_job",
+    "Job",
     "load_sweep_result",
     "make_chunks",
     "check_address",
@@ -193,13 +196,18 @@ class Chunk:
 
 def _config_dict(cfg: Any) -> dict[str, Any]:
     """A SweepConfig as the plain data a task receives (see :mod:`eval.sweep.tasks`)."""
-    return {
+    out = {
         "key": str(cfg.key),
         "policy_spec": cfg.policy_spec(),
         "overrides": to_jsonable(dict(cfg.overrides)),
         "seed": int(cfg.seed),
         "columns": dict(cfg.columns),
     }
+    for name in ("label", "trace", "unsafe_pickle"):  # optional: the policy's label in the results, the trace to
+        value = getattr(cfg, name, None)  # keep, let an ALGO:PATH agent be unpickled
+        if value:
+            out[name] = value
+    return out
 
 
 def _length(cfg: Any, base_env: Mapping[str, Any], defaults: Mapping[str, Any]) -> tuple[float, float]:
@@ -550,28 +558,69 @@ class _EngineStartError(ValueError):
     """The engine could not start (e.g. an unreachable Ray cluster) before any episode ran."""
 
 
-def _check_folder(out: Any, resume: bool, digest: str | None = None) -> Path:
-    """Claim ``out`` for a sweep (:func:`eval.runs.claim_output_dir`: another command's folder is refused)."""
+def _check_folder(
+    out: Any, resume: bool, digest: str | None = None, command: str = "sweep", write: bool = True
+) -> Path:
+    """Claim ``out`` for a ``command`` run (:func:`eval.runs.claim_output_dir`: another command's folder is refused)."""
     from eval.runs import claim_output_dir
 
-    return claim_output_dir(out, "sweep", resume=resume, digest=digest, argv=sys.argv)
+    return claim_output_dir(out, command, resume=resume, digest=digest, argv=sys.argv, write=write)
 
 
-def _check_same_sweep(folder: Path, spec: Any, digest: str) -> None:
+def _check_same_job(folder: Path, job: Job) -> None:
     path = folder / SWEEP_FILE
     if not path.is_file():
         return
     try:
         old = read_json_file(path, "sweep file")
     except ValueError as exc:
-        raise ValueError(f"cannot resume the sweep in {str(folder)!r}: {exc}") from None
+        raise ValueError(f"cannot resume the run in {str(folder)!r}: {exc}") from None
     old = old if isinstance(old, dict) else {}
-    if old.get("digest") != digest:
+    if old.get("digest") != job.digest:
         raise ValueError(
-            f"output folder {str(folder)!r} holds sweep {old.get('name')!r} (spec digest {old.get('digest')}), not "
-            f"the sweep of {spec.origin} ({spec.name!r}, spec digest {digest}): a changed spec cannot resume it; use "
-            f"another --out, or the spec of that sweep (its {SWEEP_FILE} holds it)"
+            f"output folder {str(folder)!r} holds {old.get('name')!r} (digest {old.get('digest')}), not "
+            f"{job.origin} ({job.name!r}, digest {job.digest}): {job.changed} cannot resume it; use "
+            f"another --out, or the configuration of that run (its {SWEEP_FILE} holds it)"
         )
+
+
+@dataclass(frozen=True)
+class Job:
+    """What the engine runs into one folder: a list of episode configurations on a base scenario.
+
+    ``rfac-bench sweep`` builds one from a sweep spec (:func:`run_sweep`), ``compare`` and
+    :func:`eval.evaluation.evaluate` from policies x seeds on one scenario (:func:`eval.evaluation.evaluation_job`),
+    ``compare --suite`` from policies x suite members. Every one of them runs through :func:`run_job`: one runner
+    (lockstep chunks on Ray, a process pool or in-process), one store (``DIR/chunks/*.parquet`` keyed by
+    configuration, ``DIR/traces/<key>.npz``), one resume model.
+
+    Attributes:
+        name: the run's name (``sweep.json`` and messages).
+        digest: what a resumed run must match (a sweep: its spec; an evaluation: its scenario, so that a resumed
+            evaluation may add policies or seeds).
+        description: plain data recorded as ``sweep.json``'s ``"spec"``.
+        configs: objects with ``key``, ``policy_spec()``, ``overrides``, ``seed``, ``columns`` and optionally
+            ``trace`` (None, ``"light"`` or ``"full"``: keep that episode's trace as ``DIR/traces/<key>.npz``).
+        base: the base scenario (:class:`~eval.scenarios.Scenario`).
+        chunk: episodes per lockstep batch (at most).
+        figures: the sweep spec's figures (plain data, :func:`eval.sweep.table.draw_figures`).
+        kind: the task of :data:`eval.sweep.tasks.TASKS` that runs a chunk.
+        origin: where the configuration comes from (messages).
+        local: the configurations carry in-process objects (a policy object): only the serial engine runs them.
+        changed: what differs when the digest does not match (messages).
+    """
+
+    name: str
+    digest: str
+    description: Mapping[str, Any]
+    configs: Sequence[Any]
+    base: Any
+    chunk: int = 64
+    figures: Sequence[Any] = ()
+    kind: str = "episodes"
+    origin: str = "the command line"
+    local: bool = False
+    changed: str = "a changed spec"
 
 
 def run_sweep(
@@ -583,6 +632,7 @@ def run_sweep(
     resume: bool = False,
     engine: str | None = None,
     progress: bool = True,
+    command: str = "sweep",
 ) -> SweepResult:
     """Run a sweep into the folder ``out`` (see the module docstring) and return its result.
 
@@ -596,6 +646,8 @@ def run_sweep(
         engine: ``"ray"``, ``"process"`` or ``"serial"`` (default: Ray if installed, else processes; in-process
             for ``jobs=1`` without Ray).
         progress: a tqdm progress bar over episodes on standard error.
+        command: the command whose folder this is (``run.json``'s kind: ``"sweep"``, ``"compare"`` for
+            ``compare --suite``).
 
     Returns:
         :class:`SweepResult` (``.exit_code`` is 1 if an episode failed or a chunk failed after its retries).
@@ -605,7 +657,25 @@ def run_sweep(
             Ray cluster that cannot be reached.
         KeyboardInterrupt: after keeping every finished chunk (``sweep.json`` says "interrupted"; resume it).
     """
-    t_start = time.perf_counter()
+    jobs, address = _check_resources(jobs, address, engine)
+    spec = _load_spec(spec)
+    job = Job(
+        name=spec.name,
+        digest=spec.digest(),
+        description=spec.to_dict(),
+        configs=list(spec.configs()),
+        base=spec.base_scenario(),
+        chunk=spec.chunk,
+        figures=list(spec.figures),
+        kind=spec.kind,
+        origin=str(spec.origin),
+    )
+    return run_job(
+        job, out, jobs=jobs, address=address, resume=resume, engine=engine, progress=progress, command=command
+    )
+
+
+def _check_resources(jobs: Any, address: Any, engine: str | None) -> tuple[int | None, str | None]:
     jobs = _check_jobs(jobs)
     if address is not None:
         address = check_address(address)
@@ -615,37 +685,75 @@ def run_sweep(
             f"cluster) give at most --jobs {os.cpu_count() or 1}"
         )
     if engine is not None or address is not None:
-        engine = choose_engine(engine, address, jobs)  # a bad combination fails before the spec is expanded
+        choose_engine(engine, address, jobs)  # a bad combination fails before anything is expanded
     _check_table_packages()
-    spec = _load_spec(spec)
-    if spec.kind not in TASKS:
-        raise ValueError(f"sweep kind {spec.kind!r} has no task; valid kinds: {', '.join(TASKS)}")
-    task = TASKS[spec.kind]
-    configs = list(spec.configs())
+    return jobs, address
+
+
+def run_job(
+    job: Job,
+    out: str | os.PathLike[str],
+    *,
+    jobs: int | None = None,
+    address: str | None = None,
+    resume: bool = False,
+    engine: str | None = None,
+    progress: bool = True,
+    command: str = "sweep",
+    on_rows: Callable[[list[dict[str, Any]]], None] | None = None,
+    claim: bool = True,
+) -> SweepResult:
+    """Run ``job`` into the folder ``out``: the one runner and store of every command that runs episodes.
+
+    Args:
+        job: the configurations (:class:`Job`).
+        out, jobs, address, resume, engine, progress, command: as for :func:`run_sweep`.
+        on_rows: called in this process with each finished chunk's rows (after they are written; each row's
+            ``"_trace"`` is the episode's :class:`~eval.results.Trace` when its config asked for one).
+        claim: claim ``out`` for ``command`` (False: the caller already claimed and locked it).
+
+    Raises:
+        ValueError, KeyboardInterrupt: as :func:`run_sweep`.
+    """
+    t_start = time.perf_counter()
+    jobs, address = _check_resources(jobs, address, engine)
+    if job.local:
+        if engine not in (None, "serial") or address is not None:
+            raise ValueError(
+                f"{job.name}: policies given as objects run in this process only (engine 'serial'), not on "
+                f"{engine or 'Ray'}; give them as spec strings to run elsewhere"
+            )
+        engine = "serial"
+    if engine is not None or address is not None:
+        engine = choose_engine(engine, address, jobs)
+    if job.kind not in TASKS:
+        raise ValueError(f"sweep kind {job.kind!r} has no task; valid kinds: {', '.join(TASKS)}")
+    task = TASKS[job.kind]
+    configs = list(job.configs)
     keys = [c.key for c in configs]
     if len(set(keys)) != len(keys):
         twice = sorted({k for k in keys if keys.count(k) > 1})
-        raise ValueError(f"sweep {spec.name!r}: {len(twice)} configuration(s) appear twice (keys {twice[:5]})")
+        raise ValueError(f"{job.name!r}: {len(twice)} configuration(s) appear twice (keys {twice[:5]})")
     types = _table.column_types(c.columns for c in configs)
     clash = [c for c in types if c in RESERVED_COLUMNS or c in set(metric_columns())]
     if clash:
-        raise ValueError(f"sweep {spec.name!r}: configuration column(s) {clash} clash with the table's own columns")
-    digest = spec.digest()
-    base = spec.base_scenario()
+        raise ValueError(f"{job.name!r}: configuration column(s) {clash} clash with the table's own columns")
     if engine is None:
-        engine = choose_engine(None, None, jobs, estimated_work_s(configs, base))
+        engine = choose_engine(None, None, jobs, estimated_work_s(configs, job.base))
 
     from eval.runs import LOCK_FILE, RUN_FILE, folder_kind, lock_output_dir
 
+    if not claim:
+        return _run_in(Path(out), job, configs, types, task, engine, jobs, address, progress, t_start, on_rows)
     existed = Path(out).is_dir()
     fresh = not existed or folder_kind(out) == (None, None)
     if resume:
-        _check_same_sweep(Path(out), spec, digest)  # before the folder is claimed: a refused resume changes nothing
-    folder = _check_folder(out, resume, digest)
+        _check_same_job(Path(out), job)  # before the folder is claimed: a refused resume changes nothing
+    folder = _check_folder(out, resume, job.digest, command, write=False)
     try:
-        with lock_output_dir(folder):
-            folder = _check_folder(folder, True, digest)  # again under the lock: the same sweep, or another command
-            return _run_in(folder, spec, configs, types, task, digest, base, engine, jobs, address, progress, t_start)
+        with lock_output_dir(folder):  # a second writer is refused before this one records anything
+            folder = _check_folder(folder, resume, job.digest, command)  # again under the lock, and recorded
+            return _run_in(folder, job, configs, types, task, engine, jobs, address, progress, t_start, on_rows)
     except _EngineStartError as exc:
         if fresh:  # nothing ran: leave the folder as it was, so the corrected command needs no --resume
             for name in (SWEEP_FILE, RUN_FILE, LOCK_FILE):
@@ -661,17 +769,16 @@ def run_sweep(
 
 def _run_in(
     folder: Path,
-    spec: Any,
+    job: Job,
     configs: list[Any],
     types: dict[str, str],
     task: Callable[[Mapping[str, Any]], list[dict[str, Any]]],
-    digest: str,
-    base: Any,
     engine: str,
     jobs: int | None,
     address: str | None,
     progress: bool,
     t_start: float,
+    on_rows_cb: Callable[[list[dict[str, Any]]], None] | None = None,
 ) -> SweepResult:
     chunk_dir = folder / _table.CHUNKS_DIR
     keys = [c.key for c in configs]
@@ -679,13 +786,19 @@ def _run_in(
     required = [*types, *metric_columns(), "key", "error"]
     frames, unreadable = _table.read_chunks(chunk_dir, required)
     for path, problem in unreadable:
-        _say(f"rfac-bench sweep: ignoring unreadable chunk file {path} ({problem}); its episodes run again")
+        _say(f"rfac-bench: ignoring unreadable chunk file {path} ({problem}); its episodes run again")
     done = {k for _, df in frames for k in df["key"] if k in wanted}
-    todo = [c for c in configs if c.key not in done]
+    # a finished episode whose wanted trace file is missing runs again for its trace only (its row stays)
+    retrace = {
+        c.key
+        for c in configs
+        if c.key in done and getattr(c, "trace", None) in ("light", "full") and not trace_path(folder, c.key).is_file()
+    }
+    todo = [c for c in configs if c.key not in done or c.key in retrace]
     info: dict[str, Any] = {
-        "name": spec.name,
-        "digest": digest,
-        "spec": to_jsonable(spec.to_dict()),
+        "name": job.name,
+        "digest": job.digest,
+        "spec": to_jsonable(dict(job.description)),
         "engine": engine,
         "jobs": jobs,
         "address": address,
@@ -705,6 +818,7 @@ def _run_in(
     runner = Runner(engine, jobs, address)
     computed = failed_eps = 0
     failed_chunks: list[dict[str, Any]] = []
+    trace_kind = {c.key: getattr(c, "trace", None) for c in todo}
     bar = None
     t_run = time.perf_counter()
     try:
@@ -715,15 +829,15 @@ def _run_in(
                 raise _EngineStartError(str(exc)) from None
             info["wall_s_engine_start"] = time.perf_counter() - t_run  # Ray start-up or nothing (pools start lazily)
             info["workers"] = runner.workers
-            chunks = make_chunks(todo, base, spec.chunk, runner.workers)
+            chunks = make_chunks(todo, job.base, job.chunk, runner.workers)
             info["counts"]["chunks"] = len(chunks)
             from tqdm.auto import tqdm
 
             bar = pbar = tqdm(
                 total=len(configs),
-                initial=len(done),
+                initial=len(done) - len(retrace),
                 unit="episode",
-                desc=spec.name,
+                desc=job.name,
                 file=sys.stderr,
                 dynamic_ncols=True,
                 disable=not progress,
@@ -735,14 +849,23 @@ def _run_in(
                 if sorted(got) != sorted(ch.keys):  # every key of the chunk exactly once
                     on_fail(ch, f"the task returned rows for keys {sorted(got)[:3]}..., not the chunk's")
                     return
-                _table.write_chunk(chunk_dir / f"{ch.id}.parquet", rows, types)
-                computed += len(rows)
-                for r in rows:
+                for r in rows:  # the artifacts first: a row in a chunk file means its trace is there too
+                    trace = r.get("_trace")
+                    kind = trace_kind.get(str(r["key"]))
+                    if trace is not None and kind in ("light", "full"):
+                        atomic_write_bytes(trace_path(folder, str(r["key"])), trace.to_npz_bytes(light=kind == "light"))
+                new = [r for r in rows if r["key"] not in retrace]
+                if new:
+                    _table.write_chunk(chunk_dir / f"{ch.id}.parquet", [_plain_row(r) for r in new], types)
+                computed += len(new)
+                for r in new:
                     if r.get("error"):
                         failed_eps += 1
                         last = str(r["error"]).strip().splitlines()[-1:] or [""]
                         pbar.write(f"episode {r['key']} ({_describe(r, types)}) FAILED: {last[0]}", file=sys.stderr)
-                pbar.update(len(rows))
+                pbar.update(len(new))
+                if on_rows_cb is not None:
+                    on_rows_cb(rows)
 
             def on_fail(ch: Chunk, text: str) -> None:
                 failed_chunks.append({"chunk": ch.id, "episodes": len(ch.keys), "error": text})
@@ -769,10 +892,10 @@ def _run_in(
     result_table = _table.assemble(frames, keys, columns, types)
     have = set(result_table["key"])
     missing = [k for k in keys if k not in have]
-    paths = _table.write_results(folder, result_table, columns, types, title=f"Sweep {spec.name}")
-    figure_paths, problems = _table.draw_figures(result_table, list(spec.figures), folder / _table.FIGURES_DIR)
+    paths = _table.write_results(folder, result_table, columns, types, title=job.name)
+    figure_paths, problems = _table.draw_figures(result_table, list(job.figures), folder / _table.FIGURES_DIR)
     for p in problems:
-        _say(f"rfac-bench sweep: {p}")
+        _say(f"rfac-bench: {p}")
     info.update(
         status="complete" if not missing else "incomplete",
         finished=_dt.datetime.now().isoformat(timespec="seconds"),
@@ -791,6 +914,11 @@ def _run_in(
     )
     write_info()
     return SweepResult(folder, result_table, info, columns, missing)
+
+
+def _plain_row(row: Mapping[str, Any]) -> dict[str, Any]:
+    """A row without its in-memory artifacts (keys starting with ``_``), as the table stores it."""
+    return {k: v for k, v in row.items() if not k.startswith("_")}
 
 
 def _describe(row: Mapping[str, Any], types: Mapping[str, str]) -> str:

@@ -72,6 +72,7 @@ def run_suite(
     resume: bool = False,
     progress: bool = True,
     sweep: Any = None,
+    command: str = "compare",
 ) -> tuple[Any, str]:
     """Run every policy on every member of a suite through the sweep engine (:func:`suite_sweep`, then
     :func:`eval.sweep.engine.run_sweep` into ``out``); return the sweep's result and the Markdown table of
@@ -83,18 +84,19 @@ def run_suite(
         out: the sweep folder (see :func:`eval.sweep.engine.run_sweep`).
         jobs, engine, resume, progress: as for :func:`eval.sweep.engine.run_sweep`.
         sweep: the spec of :func:`suite_sweep` if already built (it is not built again).
+        command: whose folder ``out`` is (``run.json``'s kind; ``rfac-bench compare --suite``: ``"compare"``).
 
     Raises:
         ValueError: a bad suite, policy spec, override or folder (before anything runs).
         KeyboardInterrupt: as :func:`eval.sweep.engine.run_sweep` (finished chunks are kept; ``resume``).
     """
-    from eval.harness import parse_policy_spec
+    from eval.policy_spec import PolicySpec
     from eval.sweep.engine import run_sweep
     from rfac_gym.io import atomic_write_text
 
     spec = sweep if sweep is not None else suite_sweep(suite, policies, overrides)
-    labels = {_spec_text(*parse_policy_spec(text)): text for text in policies}
-    result = run_sweep(spec, out, jobs=jobs, engine=engine, resume=resume, progress=progress)
+    labels = {PolicySpec.parse(text).text: text for text in policies}
+    result = run_sweep(spec, out, jobs=jobs, engine=engine, resume=resume, progress=progress, command=command)
     by_key = {c.key: labels.get(c.policy_spec(), c.policy_spec()) for c in spec.configs()}
     the_suite = load_suite(spec.suite)
     text = suite_markdown(suite_summary(result.table, by_key, list(policies)), the_suite)
@@ -103,12 +105,6 @@ def run_suite(
         text += "\n" + pairs_markdown(pairs, the_suite)
     atomic_write_text(Path(out) / "suite-table.md", text)
     return result, text
-
-
-def _spec_text(name: str, kwargs: Mapping[str, Any]) -> str:
-    from eval.sweep.spec import format_policy_spec
-
-    return format_policy_spec(name, {k: ("true" if k == "model" and v is True else v) for k, v in kwargs.items()})
 
 
 def _labelled(table: Any, labels: Mapping[str, str], order: Sequence[str]) -> Any:

@@ -40,6 +40,7 @@ __all__ = [
     "episode_chunk",
     "metric_columns",
     "flatten_metrics",
+    "unflatten_metrics",
     "scenario_payload",
     "RESERVED_COLUMNS",
 ]
@@ -104,6 +105,20 @@ def flatten_metrics(metrics: Mapping[str, Any]) -> dict[str, float]:
     return out
 
 
+def unflatten_metrics(row: Mapping[str, Any]) -> dict[str, Any]:
+    """The metrics of one table row in :data:`eval.metrics.METRICS`' shapes (the inverse of
+    :func:`flatten_metrics` for those metrics): scalars as floats, per-joint / per-coefficient ones as lists."""
+    from eval.metrics import METRICS
+
+    out: dict[str, Any] = {}
+    for key, (shape, _, _) in METRICS.items():
+        if not shape:
+            out[key] = _float(row.get(key))
+        else:
+            out[key] = [_float(row.get(key + s)) for s in _suffixes(shape)]
+    return out
+
+
 def scenario_payload(scenario: Any) -> dict[str, Any]:
     """The ``"scenario"`` entry of a payload: what :func:`eval.scenarios.load_scenario` turns back into the same
     scenario (overrides then apply to it exactly as to the original)."""
@@ -155,11 +170,13 @@ def episode_chunk(payload: Mapping[str, Any]) -> list[dict[str, Any]]:
         t0 = time.perf_counter()
         try:
             scen = base.with_overrides(dict(cfg["overrides"])) if cfg["overrides"] else base
+            label = cfg.get("label") or cfg["policy_spec"]
+            extra = {"unsafe_pickle": True} if cfg.get("unsafe_pickle") else {}
             items.append(
                 (
                     i,
                     BatchItem(
-                        policy=cfg["policy_spec"], scenario=scen, seed=int(cfg["seed"]), label=cfg["policy_spec"]
+                        policy=cfg["policy_spec"], scenario=scen, seed=int(cfg["seed"]), label=label, extra=extra
                     ),
                 )
             )
@@ -172,13 +189,16 @@ def episode_chunk(payload: Mapping[str, Any]) -> list[dict[str, Any]]:
         t0 = time.perf_counter()
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)  # empty windows, diverging laws: the metrics say it
-            results = run_batch([it for _, it in batch], keep_trace=False)
+            traced = any(configs[i].get("trace") for i, _ in batch)
+            results = run_batch([it for _, it in batch], keep_trace=traced)
         if len(results) != len(batch):
             raise RuntimeError(f"run_batch returned {len(results)} results for {len(batch)} items")
         share = (time.perf_counter() - t0) / max(1, len(batch))
         for (i, _), ep in zip(batch, results):
             wall = ep.wall_s if math.isfinite(getattr(ep, "wall_s", math.nan)) else share
-            rows[i] = _row(configs[i], ep.metrics, ep.steps, wall, None)
+            row = rows[i] = _row(configs[i], ep.metrics, ep.steps, wall, None)
+            if configs[i].get("trace") and ep.trace is not None:
+                row["_trace"] = ep.trace  # written by the engine as DIR/traces/<key>.npz
 
     def settle(batch: list[tuple[int, Any]]) -> None:
         # find the bad episode(s) by halving the batch: the good halves still run in lockstep (a law that refuses
@@ -197,9 +217,59 @@ def episode_chunk(payload: Mapping[str, Any]) -> list[dict[str, Any]]:
                 settle(batch[: len(batch) // 2])
                 settle(batch[len(batch) // 2 :])
 
+    alone = [(i, it) for i, it in items if not _batchable(it.policy)]
+    if alone:  # policy objects (in-process only): each is one predictor with its own state, so one episode at a time
+        from eval.harness import run_episode
+
+        for i, it in alone:
+            t0 = time.perf_counter()
+            try:
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore", RuntimeWarning)
+                    ep = run_episode(
+                        it.policy,
+                        it.scenario,
+                        it.seed,
+                        label=it.label,
+                        keep_trace=bool(configs[i].get("trace")),
+                        unsafe_pickle=bool(configs[i].get("unsafe_pickle")),
+                    )
+            except KeyboardInterrupt:
+                raise
+            except Exception:
+                rows[i] = _row(configs[i], None, 0, time.perf_counter() - t0, traceback.format_exc())
+                continue
+            row = rows[i] = _row(configs[i], ep.metrics, ep.steps, ep.wall_s, None)
+            if configs[i].get("trace") and ep.trace is not None:
+                row["_trace"] = ep.trace
+        items = [(i, it) for i, it in items if _batchable(it.policy)]
     if items:
         settle(items)
     return [r for r in rows if r is not None]
+
+
+def _batchable(policy: Any) -> bool:
+    """A policy the lockstep batch serves: a controller spec (``name[:k=v]``, ``module:Class``, a tuned file) or
+    ``(name, keywords)``; policy objects and saved agents run one episode at a time."""
+    if isinstance(policy, tuple):
+        return True
+    if not isinstance(policy, str):
+        return False
+    from eval.harness import parse_agent_spec
+    from eval.policy_files import is_tuned_file
+    from eval.policy_spec import PolicySpec
+    from policies.registry import is_class_path, names
+
+    text = policy.strip()
+    if is_tuned_file(text):
+        return True
+    if parse_agent_spec(text) is not None:
+        return False
+    try:
+        name = PolicySpec.parse(text).name
+    except ValueError:
+        return False
+    return name in names() or is_class_path(name)
 
 
 #: Sweep kind -> task function (chunk payload -> rows). Later kinds (identification runs, training seeds) add a line.
