@@ -16,7 +16,8 @@ resume), :mod:`eval.results` (result objects and files), :mod:`eval.plots` (the 
 """
 
 from .evaluation import evaluate
-from .harness import PolicyPredictor, parse_policy_spec, register_agent_loader, resolve_policy, run_episode
+from .harness import PolicyPredictor, parse_policy_spec, register_agent_loader, resolve_policy
+from .lockstep import run_episode
 from .metrics import METRICS, aggregate, episode_metrics
 from .results import EpisodeResult, PolicyResult, Results, Trace
 from .scenarios import Scenario, list_scenarios, load_scenario, scenario_names

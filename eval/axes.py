@@ -8,7 +8,6 @@ keys (nested tables flattened, keys checked against the scenario format) and can
 from __future__ import annotations
 
 import copy
-import json
 import math
 import re
 from collections.abc import Mapping
@@ -29,23 +28,6 @@ _CONTAINERS = ("env", "nominal", "metrics", "env.arm", "nominal.relative_error",
 _OPEN_TABLES = ("env.disturbance",)
 _BARE_KEY = re.compile(r"^[A-Za-z0-9_-]+$")
 _canonical = canonical
-
-
-def _toml_value(v: Any) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, int):
-        return str(v)
-    if isinstance(v, float):
-        return repr(v)
-    if isinstance(v, str):
-        return json.dumps(v)  # a TOML basic string (JSON escapes are TOML escapes)
-    if isinstance(v, (list, tuple)):
-        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
-    if isinstance(v, Mapping):
-        items = [(k if _BARE_KEY.match(str(k)) else json.dumps(str(k))) + " = " + _toml_value(x) for k, x in v.items()]
-        return "{" + ", ".join(items) + "}"
-    raise TypeError(f"cannot write {v!r} ({type(v).__name__}) as a TOML value")
 
 
 class _Ctx:

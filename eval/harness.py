@@ -25,7 +25,6 @@ and summarised in the ``ident_*`` metrics.
 from __future__ import annotations
 
 import os
-import time
 import warnings
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from pathlib import Path
@@ -44,7 +43,6 @@ __all__ = [
     "PolicyPredictor",
     "policy_label",
     "seed_list",
-    "run_episode",
     "resolve_policy",
     "parse_policy_spec",
     "parse_agent_spec",
@@ -376,159 +374,6 @@ def _estimate(policy: Any, attr: str) -> Any:
         return None
     a = np.asarray(v, dtype=np.float64).reshape(-1)
     return a[:2] if a.size >= 2 else None
-
-
-def _episode_identification(
-    pol: Any, u: Any, scen: Scenario, n: int, phi_hat0: Any, no_reference_term: bool
-) -> EpisodeIdentification | None:
-    """The online identification of this episode (:mod:`eval.identification.online`), or None.
-
-    ``"params"`` for laws with their own coefficient estimates (``"coefficients"`` in their ``identification``); ``"phi"`` for laws
-    whose ``phi_hat`` is an estimate of ``phi`` itself (finite ``phi_hat`` and no ``reference_model_term``: rfac,
-    tdc, adrc, hybrids on them), with the estimator lag of a regressor-free law (``acoef``, rfac) when known.
-    Everything else (pd, ctc's fixed model, fat's time-domain Fourier weights) identifies nothing.
-    """
-    true = u.model.coefficients()
-    dt = float(u.dt)
-    every = max(1, int(round(IDENT_RECORD_S / dt)))
-    from policies.batch import coefficient_law
-
-    law = coefficient_law(pol)
-    if law is not None:
-        from rfac_gym.lumped import COEFFICIENTS
-
-        def param_fn() -> Any:
-            est = law.param_estimate()
-            return np.array([np.reshape(est[c], -1)[0] for c in COEFFICIENTS])
-
-        return EpisodeIdentification(n, dt, true, scen.transient, "params", param_fn=param_fn, record_every=every)
-    if no_reference_term and np.all(np.isfinite(phi_hat0)):
-        from .identification.experiment import lag_filter_for
-
-        lag = lag_filter_for(pol, dt)
-        return EpisodeIdentification(n, dt, true, scen.transient, "phi", lag=lag, record_every=every)
-    return None
-
-
-def run_episode(
-    policy: Any,
-    scenario: Any = "paper",
-    seed: int = 0,
-    label: str | None = None,
-    keep_trace: bool = True,
-    *,
-    unsafe_pickle: bool = False,
-) -> EpisodeResult:
-    """Run one episode of ``policy`` on ``scenario`` with env seed ``seed`` and compute its metrics.
-
-    Args:
-        policy: anything :func:`resolve_policy` accepts.
-        scenario: a :class:`Scenario` or anything :func:`eval.scenarios.load_scenario` accepts.
-        seed: passed to ``env.reset(seed=seed)`` (sensor noise and initial noise are drawn from it).
-        label: the policy's name in the results (default: the spec string or the class name).
-        keep_trace: keep the recorded arrays in the result (needed for figures).
-        unsafe_pickle: let ``ALGO:PATH`` specs unpickle their file (see :func:`resolve_policy`).
-    """
-    scen = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
-    label = label or policy_label(policy)
-    start = time.perf_counter()
-    env = scen.make_env()
-    try:
-        pol = resolve_policy(policy, env, scen, unsafe_pickle=unsafe_pickle)
-        u = env.unwrapped
-        obs, info0 = env.reset(seed=int(seed))
-        if hasattr(pol, "reset") and callable(pol.reset):
-            try:
-                pol.reset()
-            except TypeError:
-                pass
-        n = int(getattr(u, "n_steps", round(u.duration / u.dt)))
-        rec = {
-            k: np.full(n, np.nan)
-            if k in SCALAR_STEP_FIELDS
-            else (np.zeros((n, 2), dtype=bool) if k == "saturated" else np.full((n, 2), np.nan))
-            for k in STEP_FIELDS
-        }
-        t_a, q_a, qd_a, ee_a, eed_a = rec["t"], rec["q"], rec["qd"], rec["ee"], rec["ee_d"]
-        eee_a, qe_a, act_a, tau_a, cur_a = rec["ee_error"], rec["q_error"], rec["action"], rec["tau"], rec["current"]
-        sat_a, phi_a, phih_a, mt_a, tc_a = (
-            rec["saturated"],
-            rec["phi"],
-            rec["phi_hat"],
-            rec["model_term"],
-            rec["tau_cmd"],
-        )
-        dist_a, rew_a, cs_a = rec["tau_disturbance"], rec["reward"], rec["compute_s"]
-        mtr_a = rec["model_term_ref"]
-        # the "real" model term of Fig. 4-7 a, c: the law's term with the TRUE model (scoring only; the
-        # controller never sees it). Laws whose model term estimates phi return None.
-        ref_fn = getattr(pol, "reference_model_term", None)
-        true_model = u.model
-        state = None
-        first = np.array([True])
-        later = np.array([False])
-        # online identification (eval.identification.online): the mode is known after the first predict
-        layout = u.observation_layout
-        lq, lqd = layout["q"], layout["qd"]
-        ident: EpisodeIdentification | None = None
-        obs0 = np.asarray(obs, dtype=np.float64)
-        perf = time.perf_counter
-        step = env.step
-        predict = pol.predict
-        diverged = False
-        k = 0
-        for k in range(n):
-            t0 = perf()
-            action, state = predict(obs, state=state, episode_start=first if k == 0 else later, deterministic=True)
-            cs_a[k] = perf() - t0
-            # read after every predict (an attribute may appear only after the first call)
-            v = getattr(pol, "phi_hat", None)
-            if v is not None:
-                phih_a[k] = np.reshape(v, -1)[:2]
-            v = getattr(pol, "model_term", None)
-            if v is not None:
-                mt_a[k] = np.reshape(v, -1)[:2]
-            v = getattr(pol, "tau_cmd", None)
-            if v is not None:
-                tc_a[k] = np.reshape(v, -1)[:2]
-            if ref_fn is not None:
-                v = ref_fn(true_model)
-                if v is None:
-                    ref_fn = None
-                else:
-                    mtr_a[k] = np.reshape(v, -1)[:2]
-            act_a[k] = np.reshape(action, -1)[:2]
-            if k == 0:
-                ident = _episode_identification(pol, u, scen, n, phih_a[0], ref_fn is None)
-                if ident is not None:
-                    ident.start(obs0[lq], obs0[lqd])
-            obs, reward, terminated, truncated, info = step(action)
-            if ident is not None:
-                ident.push(k, obs[lq], obs[lqd], info["tau"], phih_a[k])
-            t_a[k] = info["t"]
-            q_a[k] = info["q"]
-            qd_a[k] = info["qd"]
-            ee_a[k] = info["ee"]
-            eed_a[k] = info["ee_d"]
-            eee_a[k] = info["ee_error"]
-            qe_a[k] = info["q_error"]
-            tau_a[k] = info["tau"]
-            cur_a[k] = info["current"]
-            sat_a[k] = info["saturated"]
-            phi_a[k] = info["phi"]
-            dist_a[k] = info["tau_disturbance"]
-            rew_a[k] = reward
-            if terminated or truncated:
-                diverged = bool(info.get("diverged", False))
-                break
-        steps = k + 1
-        data = {key: arr[:steps] for key, arr in rec.items()}
-        info0_single = {key: info0[key] for key in ("q", "ee", "ee_d")}
-        result = finish_episode(data, scen, u, info0_single, ident, diverged, label, int(seed), keep_trace)
-    finally:
-        env.close()
-    result.wall_s = time.perf_counter() - start
-    return result
 
 
 #: Per-step fields every episode records (shape (steps,) or (steps, 2)); the trace adds ``q_d``, ``qd_d`` and

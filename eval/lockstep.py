@@ -1,6 +1,6 @@
 """Lockstep batches of episodes: N episodes of (policy, scenario, seed) side by side in one vector env.
 
-:func:`run_batch` is the batched form of :func:`eval.harness.run_episode`. The N episodes run in one
+:func:`run_batch` is the package's one episode loop; :func:`run_episode` is a batch of one. The N episodes run in one
 :class:`rfac_gym.vector.RFACArm2VectorEnv` (arm ``i`` built from item ``i``'s scenario, reset with item ``i``'s
 seed) under one :class:`policies.batch.PolicyBatch`: item ``i``'s controller configuration (with the scenario's
 nominal model as ``model=`` for model-based laws, as ``run_episode`` does), or, for a saved agent (any spec
@@ -23,6 +23,8 @@ batches). Episodes may have different lengths: the batch runs until its longest 
 keeps its own steps (an arm that ends early, for example on divergence, is simply no longer recorded). An agent
 shared by several items must predict batches (SB3 models and :class:`policies.hybrid.HybridAgent` do); a hybrid's
 composer reads one ``tau_max`` and ``duration``, so its items share a predictor only when their arms agree on them.
+A policy given as an object (or a factory) has one state, so each of its items runs in a batch of its own, through
+the same loop, its predictor called with the single observation (13,) of its arm as a single env gives it.
 """
 
 from __future__ import annotations
@@ -45,15 +47,17 @@ from .harness import (
     finish_episode,
     parse_agent_spec,
     parse_policy_spec,
+    policy_label,
     resolve_policy,
     takes_model,
 )
 from .identification.experiment import lag_filter_for
 from .identification.online import BatchIdentification, EpisodeIdentification, identification_mode
 from .policy_files import is_tuned_file, load_tuned
+from .policy_spec import PolicySpec
 from .scenarios import Scenario, env_keywords, load_scenario
 
-__all__ = ["BatchItem", "run_batch"]
+__all__ = ["BatchItem", "run_batch", "run_episode"]
 
 #: Per-step fields read from the vector env's info (the rest come from the policy, the reward and the clock).
 _INFO_FIELDS: tuple[str, ...] = tuple(
@@ -70,16 +74,17 @@ class BatchItem:
     """One episode of a batch.
 
     Attributes:
-        policy: a controller spec string (``"rfac:kp=400"``), ``(name, keywords)`` for :func:`policies.make`, or
-            a saved agent's spec (anything :func:`eval.harness.resolve_policy` accepts: ``"sac:agent.zip"``,
-            ``"runs/x/best.zip"``).
+        policy: a controller spec string (``"rfac:kp=400"``), ``(name, keywords)`` for :func:`policies.make`, a
+            saved agent's spec (``"sac:agent.zip"``, ``"runs/x/best.zip"``), or an object with ``predict`` or a
+            factory ``env -> predictor`` (anything :func:`eval.harness.resolve_policy` accepts; such an item runs
+            in a batch of its own, its predictor seeing the one observation of shape (13,) of its arm).
         scenario: a :class:`~eval.scenarios.Scenario` (or anything :func:`~eval.scenarios.load_scenario` accepts).
         seed: the env seed of the episode.
         label: the policy's name in the results (default: the spec string).
         extra: options: ``unsafe_pickle`` (bool) for ``ALGO:PATH`` agents, as :func:`eval.harness.resolve_policy`.
     """
 
-    policy: str | tuple[str, dict[str, Any]]
+    policy: Any
     scenario: Any = "paper"
     seed: int = 0
     label: str | None = None
@@ -94,14 +99,62 @@ class _Agent:
     unsafe_pickle: bool = False
 
 
-_Config = tuple[str, dict[str, Any]] | _Agent
+@dataclass(frozen=True)
+class _Local:
+    """A policy given as an in-process object or factory (anything :func:`eval.harness.resolve_policy` accepts): one
+    predictor with its own state, so its item runs in a batch of its own."""
+
+    policy: Any
 
 
-def _spec_string(policy: str | tuple[str, dict[str, Any]]) -> str:
+class _OneEnv:
+    """A predictor written for one env (observation ``(13,)``, as a single ``RFACArm2Env`` gives it) serving a
+    one-env group of the batch: the observation row in, the action as one row out, its recurrent ``state`` carried
+    from one step to the next; every other attribute (``phi_hat``, ``model_term``, ``identification``, ...) is the
+    predictor's. ``reference_model_term`` is asked with the arm's own true model, as a single-env run asks it."""
+
+    def __init__(self, predictor: Any, true_model: Any) -> None:
+        self._predictor = predictor
+        self._true_model = true_model
+        self._state: Any = None
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.__dict__["_predictor"], name)
+
+    def reset(self) -> None:
+        self._state = None
+        fn = getattr(self._predictor, "reset", None)
+        if callable(fn):
+            try:
+                fn()
+            except TypeError:
+                pass
+
+    def predict(
+        self, observation: Any, state: Any = None, episode_start: Any = None, deterministic: bool = True
+    ) -> tuple[Any, Any]:
+        start = np.array([True]) if episode_start is None else np.asarray(episode_start).reshape(-1)[:1]
+        action, self._state = self._predictor.predict(
+            np.asarray(observation)[0], state=self._state, episode_start=start, deterministic=True
+        )
+        return np.reshape(action, -1)[:2].reshape(1, 2), None
+
+    def reference_model_term(self, model: Any) -> Any:
+        fn = getattr(self._predictor, "reference_model_term", None)
+        return None if fn is None else fn(self._true_model)
+
+
+_Config = tuple[str, dict[str, Any]] | _Agent | _Local
+
+
+def _spec_string(policy: Any) -> str:
+    """The policy's text: a spec string as given, ``(name, keywords)`` as :class:`eval.policy_spec.PolicySpec`
+    writes it, an object by :func:`eval.harness.policy_label`."""
     if isinstance(policy, str):
         return policy.strip()
-    name, kw = policy
-    return ":".join([name, *(f"{k}={v}" for k, v in kw.items())])
+    if isinstance(policy, tuple):
+        return PolicySpec(policy[0], dict(policy[1])).text
+    return policy_label(policy)
 
 
 def _controller_config(item: BatchItem, scen: Scenario) -> _Config:
@@ -109,6 +162,8 @@ def _controller_config(item: BatchItem, scen: Scenario) -> _Config:
     from policies.registry import is_class_path, names
 
     unsafe = bool(item.extra.get("unsafe_pickle", False))
+    if not isinstance(item.policy, (str, tuple)):  # an object or a factory: in this process, alone
+        return _Local(item.policy)
     if isinstance(item.policy, tuple):
         name, kw = item.policy[0], dict(item.policy[1])
     elif is_tuned_file(item.policy.strip()):
@@ -128,8 +183,13 @@ def _order_keys(cfgs: Sequence[_Config]) -> list[Any]:
     """A grouping key per configuration (equal keys: one group of the PolicyBatch), to put groups side by side."""
     from policies.batch import group_keys
 
-    keys: list[Any] = [("agent", c.spec, c.unsafe_pickle) if isinstance(c, _Agent) else None for c in cfgs]
-    ctrl = [i for i, c in enumerate(cfgs) if not isinstance(c, _Agent)]
+    keys: list[Any] = [
+        ("agent", c.spec, c.unsafe_pickle)
+        if isinstance(c, _Agent)
+        else (("local", i) if isinstance(c, _Local) else None)
+        for i, c in enumerate(cfgs)
+    ]
+    ctrl = [i for i, c in enumerate(cfgs) if not isinstance(c, (_Agent, _Local))]
     for i, key in zip(ctrl, group_keys([cfgs[i] for i in ctrl])):  # type: ignore[misc]
         keys[i] = key
     return keys
@@ -149,11 +209,14 @@ def run_batch(items: Sequence[BatchItem], keep_trace: bool = False) -> list[Epis
     scens = [it.scenario if isinstance(it.scenario, Scenario) else load_scenario(it.scenario) for it in items]
     results: list[EpisodeResult | None] = [None] * len(items)
     default_dt = env_keywords()["dt"]
-    batches: dict[float, list[int]] = {}
+    batches: dict[Any, list[int]] = {}
     cfgs: list[_Config] = []
     for i, (it, scen) in enumerate(zip(items, scens)):
         cfgs.append(_controller_config(it, scen))
-        batches.setdefault(float(scen.env_kwargs().get("dt", default_dt)), []).append(i)
+        if isinstance(cfgs[-1], _Local):  # one predictor object: its episodes run one after the other
+            batches[("local", i)] = [i]
+        else:
+            batches.setdefault(float(scen.env_kwargs().get("dt", default_dt)), []).append(i)
     for members in batches.values():
         keys = _order_keys([cfgs[i] for i in members])
         rank = {k: r for r, k in enumerate(dict.fromkeys(keys))}
@@ -164,6 +227,38 @@ def run_batch(items: Sequence[BatchItem], keep_trace: bool = False) -> list[Epis
         for i, res in zip(ordered, out):
             results[i] = res
     return [r for r in results if r is not None]
+
+
+def run_episode(
+    policy: Any,
+    scenario: Any = "paper",
+    seed: int = 0,
+    label: str | None = None,
+    keep_trace: bool = True,
+    *,
+    unsafe_pickle: bool = False,
+) -> EpisodeResult:
+    """Run one episode of ``policy`` on ``scenario`` with env seed ``seed`` and compute its metrics: a lockstep
+    batch of one (``run_batch([BatchItem(...)])``, the one episode loop of the package).
+
+    Args:
+        policy: anything :func:`eval.harness.resolve_policy` accepts (a controller spec, ``(name, keywords)``, a
+            saved agent's path or ``ALGO:PATH``, an object with ``predict``, a factory ``env -> predictor``; an
+            object predicts for one observation of shape (13,), as with a single ``RFACArm2Env``).
+        scenario: a :class:`~eval.scenarios.Scenario` or anything :func:`eval.scenarios.load_scenario` accepts.
+        seed: the env seed (``reset(seed=seed)``: sensor noise and initial noise are drawn from it).
+        label: the policy's name in the results (default: the spec string or the object's name).
+        keep_trace: keep the recorded arrays in the result (needed for figures).
+        unsafe_pickle: let ``ALGO:PATH`` specs unpickle their file (see :func:`eval.harness.resolve_policy`).
+    """
+    scen = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
+    start = time.perf_counter()
+    item = BatchItem(
+        policy, scen, int(seed), label or policy_label(policy), {"unsafe_pickle": True} if unsafe_pickle else {}
+    )
+    (result,) = run_batch([item], keep_trace=keep_trace)
+    result.wall_s = time.perf_counter() - start
+    return result
 
 
 def _load_agent(spec: str, scen: Scenario, unsafe_pickle: bool, env: Any) -> Any:
@@ -180,6 +275,11 @@ def _batch_configs(venv: Any, scens: Sequence[Scenario], cfgs: Sequence[_Config]
     tau_max = duration = None
     out: list[Any] = []
     for i, cfg in enumerate(cfgs):
+        if isinstance(cfg, _Local):
+            arm = venv.envs[i]  # the arm's own RFACArm2Env: what a factory reads (dt, tau_max, model, ...)
+            pred = resolve_policy(cfg.policy, arm, scens[i])
+            out.append(functools.partial(lambda view, p: p, p=_OneEnv(pred, arm.model)))
+            continue
         if not isinstance(cfg, _Agent):
             out.append(cfg)
             continue

@@ -699,7 +699,7 @@ def _check_points(points: Sequence[GainPoint], base: Any) -> None:
     import warnings
 
     from .harness import check_policy_specs
-    from .sweep.spec import format_policy_spec
+    from .policy_spec import PolicySpec
 
     env = base.make_env()
     try:
@@ -708,7 +708,7 @@ def _check_points(points: Sequence[GainPoint], base: Any) -> None:
             problems = []
             for p in points:
                 try:
-                    check_policy_specs([format_policy_spec(p.law, _keywords(p))], base, env=env)
+                    check_policy_specs([PolicySpec(p.law, dict(_keywords(p))).text], base, env=env)
                 except ValueError as exc:
                     problems.append(f"{p.label}{f' ({p.source})' if p.source else ''}: {exc}")
     finally:

@@ -207,7 +207,7 @@ def window_stats(data: Mapping[str, NDArray], tau_max: Any, duration: float, win
     """Cut one recorded episode into windows ``(k window, (k + 1) window]`` of its time ``t`` and summarise each.
 
     Args:
-        data: the trace arrays of :func:`eval.harness.run_episode` (``t``, ``ee_error``, ``tau_cmd``, ``model_term``,
+        data: the trace arrays of :func:`eval.lockstep.run_episode` (``t``, ``ee_error``, ``tau_cmd``, ``model_term``,
             ``action``, ``saturated``, ``q``, ``qd``).
         tau_max: torque limit per joint [N m].
         duration: the scenario's duration [s] (the last window ends there).

@@ -100,7 +100,8 @@ import numpy as np
 from numpy.typing import NDArray
 from pydantic import BeforeValidator, Field
 
-from eval.axes import _Axis, _canonical, _check_dotted, _Ctx, _draw, _flatten, _overlap, _toml_value
+from eval.axes import _Axis, _canonical, _check_dotted, _Ctx, _draw, _flatten, _overlap
+from eval.policy_spec import toml_value
 from eval.scenarios import Scenario, env_keywords, load_scenario
 from eval.schema import Distribution, Int, Number, Schema, Tables, Text, Value, did_you_mean, validate
 from rfac_gym.io import read_table_file
@@ -291,7 +292,7 @@ class Suite:
         """The members as a Markdown table: name, family, seed and the overrides of each."""
         lines = ["| member | family | seed | overrides |", "|---|---|---:|---|"]
         for m in self.members:
-            over = ", ".join(f"`{k} = {_toml_value(v)}`" for k, v in m.overrides.items()) or "(the base)"
+            over = ", ".join(f"`{k} = {toml_value(v)}`" for k, v in m.overrides.items()) or "(the base)"
             lines.append(f"| {m.name} | {m.family} | {m.seed} | {over} |")
         return "\n".join(lines) + "\n"
 

@@ -205,8 +205,7 @@ def test_scenarios_suites_and_overrides_accept_and_check_the_keywords():
 
 
 def test_lockstep_batch_equals_single_episodes_with_actuator_dynamics():
-    from eval.harness import run_episode
-    from eval.lockstep import BatchItem, run_batch
+    from eval.lockstep import BatchItem, run_batch, run_episode
     from eval.scenarios import load_scenario
 
     base = load_scenario("paper", overrides={"env.duration": 0.4, "env.qd_noise_std": 0.01, "metrics.transient": 0.1})

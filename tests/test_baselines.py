@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from eval.harness import run_episode
+from eval.lockstep import run_episode
 from eval.policy_files import write_tuned
 from eval.suites import load_suite
 from eval.training.baselines import baseline_table, best_tuned_law, residual_verdict, safety_table, seen_table

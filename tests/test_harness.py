@@ -11,7 +11,8 @@ import pytest
 
 from eval import runs
 from eval.evaluation import evaluate
-from eval.harness import EpisodeError, parse_policy_spec, register_agent_loader, resolve_policy, run_episode
+from eval.harness import EpisodeError, parse_policy_spec, register_agent_loader, resolve_policy
+from eval.lockstep import run_episode
 from eval.metrics import episode_metrics
 from eval.results import Results
 from eval.scenarios import load_scenario

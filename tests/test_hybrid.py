@@ -157,7 +157,7 @@ def test_save_load_round_trip(tmp_path, algo):
 
 
 def test_load_through_the_harness(tmp_path):
-    from eval import harness
+    from eval import harness, lockstep
 
     model, renv = trained("sac")
     path = str(
@@ -168,13 +168,13 @@ def test_load_through_the_harness(tmp_path):
         )
     )
     scen = {"name": "short", "env": {"duration": 0.2}, "metrics": {"transient": 0.1}}
-    ep = harness.run_episode(lambda env: load_agent(path, env), scen, seed=0, label="agent")
+    ep = lockstep.run_episode(lambda env: load_agent(path, env), scen, seed=0, label="agent")
     assert ep.steps == 200 and np.isfinite(ep.metrics["ee_rms_mm"])
     assert np.all(np.isfinite(ep.trace.data["phi_hat"]))  # the base's estimate is recorded
     old = dict(harness._AGENT_LOADERS)
     try:
         harness.register_agent_loader(".zip", load_agent)
-        ep2 = harness.run_episode(path, scen, seed=0)
+        ep2 = lockstep.run_episode(path, scen, seed=0)
     finally:
         harness._AGENT_LOADERS.clear()
         harness._AGENT_LOADERS.update(old)
@@ -538,7 +538,6 @@ def test_hybrid_with_guards_reproduces_the_training_wrapper(base):
 
 
 def test_agent_fractions_restart_at_the_episode_start():
-    from eval import harness
 
     env = raw_env()
     at_bound = HybridAgent(_Constant([1.0, 0.3]), env, "rfac", saturation_guard=True)
@@ -549,12 +548,14 @@ def test_agent_fractions_restart_at_the_episode_start():
     rollout(inside, env, 50)
     assert inside.residual_bound_fraction == 0.0 and inside.guarded_fraction == 0.0
     # counted since the episode start: two episodes through the harness (reset(), then episode_start=True)
+    from eval import lockstep
+
     scen = {"name": "short", "env": {"duration": 0.05}, "metrics": {"transient": 0.01}}
     agent = HybridAgent(_Constant([0.5, -0.5]), env, "rfac", saturation_guard=True)
-    harness.run_episode(lambda e: agent, scen, seed=0, label="a")
+    lockstep.run_episode(lambda e: agent, scen, seed=0, label="a")
     first = agent.guarded_fraction
     assert agent.composer.control_steps.tolist() == [50] and agent.composer.guarded_steps[0] > 0
-    harness.run_episode(lambda e: agent, scen, seed=0, label="a")
+    lockstep.run_episode(lambda e: agent, scen, seed=0, label="a")
     assert agent.composer.control_steps.tolist() == [50] and agent.guarded_fraction == first
     # episode_start alone (no reset) restarts the counters too
     obs, _ = env.reset(seed=0)

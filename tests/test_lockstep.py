@@ -1,4 +1,4 @@
-"""eval.lockstep: N episodes in one vector env equal N single runs of eval.harness.run_episode (to 1e-12:
+"""eval.lockstep: N episodes in one vector env equal N single runs of eval.lockstep.run_episode (to 1e-12:
 metrics relative to their value, traces relative to each signal's largest magnitude)."""
 
 from __future__ import annotations
@@ -9,8 +9,7 @@ import warnings
 import numpy as np
 import pytest
 
-from eval.harness import run_episode
-from eval.lockstep import BatchItem, run_batch
+from eval.lockstep import BatchItem, run_batch, run_episode
 
 TIMING = ("compute",)
 

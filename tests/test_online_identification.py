@@ -10,12 +10,12 @@ import numpy as np
 import pytest
 
 import policies
-from eval.harness import run_episode
 from eval.identification.estimators import per_row_ls
 from eval.identification.excitation import design_excitation
 from eval.identification.experiment import identify_scenario, run_identification
 from eval.identification.online import OnlineIdentifier, RowNormalEquations, group_error
 from eval.identification.signals import DiscreteFilter, LowPass
+from eval.lockstep import run_episode
 from eval.metrics import IDENT_KEYS, METRICS, identification_metrics
 from eval.scenarios import load_scenario
 from rfac_gym.lumped import COEFFICIENTS

@@ -239,7 +239,7 @@ def test_derived_transient_longer_than_a_shortened_episode_only_warns_in_the_epi
     and the after-transient metrics are NaN: the short training/evaluation scenarios rely on this."""
     s = load_scenario("unmodeled", overrides=["env.duration=0.3"])
     assert s.transient == pytest.approx(s.period) and s.transient > s.duration
-    from eval.harness import run_episode
+    from eval.lockstep import run_episode
 
     with pytest.warns(RuntimeWarning, match="after-transient window is empty"):
         ep = run_episode(lambda env: __import__("policies").make("pd", env), s, label="pd")

@@ -9,7 +9,7 @@ from typing import Any
 
 import pytest
 
-from eval.harness import run_episode
+from eval.lockstep import run_episode
 from eval.suites import load_suite
 from eval.training.scoring import SCORE_METRICS, markdown_table, safety_check, score_policies, summarise
 

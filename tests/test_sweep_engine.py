@@ -1,7 +1,7 @@
 """The sweep engine (eval.sweep.engine, tasks, table) end to end on a tiny sweep of 0.3 s episodes.
 
 Serial, process and Ray (a two-node cluster on this machine) give the same table; the rows equal
-eval.harness.run_episode; an interrupted sweep resumes without recomputing a finished key; a killed Ray worker is
+eval.lockstep.run_episode; an interrupted sweep resumes without recomputing a finished key; a killed Ray worker is
 retried; failed episodes and failed chunks are reported and kept apart.
 """
 
@@ -19,7 +19,7 @@ pd = pytest.importorskip("pandas")
 pytest.importorskip("pyarrow")
 
 from eval import cli  # noqa: E402
-from eval.harness import run_episode  # noqa: E402
+from eval.lockstep import run_episode  # noqa: E402
 from eval.sweep import load_sweep  # noqa: E402
 from eval.sweep import tasks as sweep_tasks  # noqa: E402
 from eval.sweep.engine import SWEEP_FILE, load_sweep_result, make_chunks, run_sweep  # noqa: E402

@@ -19,6 +19,7 @@ from hypothesis import strategies as st
 
 from eval.harness import parse_policy_spec
 from eval.metrics import METRICS, episode_metrics
+from eval.policy_spec import PolicySpec
 from eval.scenarios import load_scenario
 from eval.sweep import SweepConfig, SweepSpec, load_sweep
 from eval.sweep.spec import (
@@ -27,7 +28,6 @@ from eval.sweep.spec import (
     _Axis,
     _Section,
     config_key,
-    format_policy_spec,
     metric_columns,
 )
 
@@ -340,7 +340,7 @@ def test_key_is_stable_across_processes_and_import_is_light():
     ],
 )
 def test_policy_spec_round_trip(kwargs: dict[str, Any]):
-    text = format_policy_spec("rfac", kwargs)
+    text = PolicySpec("rfac", kwargs).text
     name, back = parse_policy_spec(text)
     assert name == "rfac" and json.dumps(back) == json.dumps(kwargs)
     cfg = SweepConfig("rfac", kwargs, {}, 0, {}, "0" * 16)

@@ -86,7 +86,7 @@ def test_smoke_training_run_writes_everything(tmp_path):
         assert k in keys, k
     assert any(p.name.startswith("events.out.tfevents") for p in (out / "logs" / "run1").iterdir())
     # the first evaluation is the base controller alone (zero-initialised residual)
-    from eval.harness import run_episode
+    from eval.lockstep import run_episode
 
     base = run_episode("rfac", training.load_scenario(SCEN), seed=1000, keep_trace=False)
     assert res.evaluations[0]["ee_rms_mm"] == pytest.approx(base.metrics["ee_rms_mm"], rel=1e-12)
@@ -668,7 +668,7 @@ def suite_run(tmp_path_factory):
 
 
 def test_train_on_a_suite_selects_on_validation_and_scores_on_the_test_suite(suite_run):
-    from eval.harness import run_episode
+    from eval.lockstep import run_episode
     from eval.suites import load_suite
 
     res, out = suite_run

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from eval.harness import run_episode
+from eval.lockstep import run_episode
 from eval.policy_files import load_tuned, write_tuned
 from eval.tuning import OBJECTIVES, Constraints, default_point, matched_gains, search_space, tune
 

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from eval import cli
-from eval.harness import run_episode
+from eval.lockstep import run_episode
 from eval.stats import BETTER, TOO_FEW, UNDECIDED, WORSE
 from eval.suites import load_suite
 from eval.tuning import Constraints, matched_gains, tune_all

@@ -516,7 +516,7 @@ class BatchIdentification:
     Per episode the result equals :class:`OnlineIdentifier` / the former one-episode identification fed that episode
     alone (information matrices bitwise, ``A^T b`` to rounding; tested to 1e-12), and it never depends on the other
     episodes of the batch: every operation is elementwise or one BLAS / LAPACK call per episode's matrix, so an
-    episode gives bitwise the same numbers in a batch of one (:func:`eval.harness.run_episode`) and of many.
+    episode gives bitwise the same numbers in a batch of one (:func:`eval.lockstep.run_episode`) and of many.
 
     Usage: :meth:`start`, then :meth:`push` / :meth:`push_block` for all episodes (rows of an episode after its
     end are ignored: say :meth:`end` when it ends, before pushing further blocks), in ``"params"`` mode
@@ -1010,7 +1010,7 @@ class EpisodeIdentification:
     """Identification accuracy of one episode, recorded online by the evaluation harness.
 
     The one-episode form of :class:`BatchIdentification` (a batch of one, fed step by step by
-    :func:`eval.harness.run_episode`), or, from :meth:`BatchIdentification.episode`, the view of one episode of a
+    :func:`eval.lockstep.run_episode`), or, from :meth:`BatchIdentification.episode`, the view of one episode of a
     lockstep batch (then fed through the batch: its ``push`` methods refuse).
 
     Two modes:

@@ -3,7 +3,7 @@
 Parts (``--parts``, default all):
 
 ``lockstep``
-    For each law, control steps per second of the one-episode-at-a-time harness (:func:`eval.harness.run_episode`
+    For each law, control steps per second of the one-episode-at-a-time harness (:func:`eval.lockstep.run_episode`
     in a loop) against lockstep batches of each ``--batch`` size (64 and 256) episodes of ``--duration`` (10 s)
     (:func:`eval.lockstep.run_batch`) with a different gain point and seed in every episode, as a sweep chunk has.
     Both record every metric, the online identification and nothing else; they alternate within each repeat and
@@ -11,7 +11,7 @@ Parts (``--parts``, default all):
     and step) and pymunk's ``Space.step`` alone (:func:`policies.bench.step_floors`).
 ``compare``
     The default ``rfac-bench compare`` (every default policy, one episode each, on ``--compare-scenario``, the paper's
-    10 s circle by default): the episodes one at a time (:func:`eval.harness.run_episode` in a loop, what compare
+    10 s circle by default): the episodes one at a time (:func:`eval.lockstep.run_episode` in a loop, what compare
     ran before it went through the engine) against :func:`eval.evaluation.evaluate` (one lockstep batch in this
     process, into a run folder with the light figure traces), side by side, best of ``--repeats``; and the largest
     relative difference of any metric between the two (timing metrics excepted).
@@ -87,8 +87,7 @@ def lockstep_speed(
     a time) and ``floor_x_<N>`` (the per arm-step cost over the ``Space.step`` floor)."""
     from policies.bench import step_floors
 
-    from ..harness import run_episode
-    from ..lockstep import BatchItem, run_batch
+    from ..lockstep import BatchItem, run_batch, run_episode
     from ..scenarios import load_scenario
 
     scen = load_scenario({"base": "paper", "env": {"duration": float(duration)}})
@@ -151,7 +150,8 @@ def compare_speed(scenario: str = "paper", repeats: int = 1) -> dict[str, Any]:
     import numpy as np
 
     from ..evaluation import evaluate
-    from ..harness import default_policies, run_episode
+    from ..harness import default_policies
+    from ..lockstep import run_episode
     from ..scenarios import load_scenario
 
     scen = load_scenario(scenario)

@@ -130,10 +130,11 @@ from typing import Annotated, Any, ClassVar, Literal, get_args
 import numpy as np
 from pydantic import BeforeValidator, ConfigDict, Field, model_validator
 
-from eval.axes import SIGNIFICANT_DIGITS, _Axis, _canonical, _check_dotted, _Ctx, _draw, _flatten, _same, _toml_value
+from eval.axes import SIGNIFICANT_DIGITS, _Axis, _canonical, _check_dotted, _Ctx, _draw, _flatten, _same
 from eval.harness import MAX_SEED
 from eval.harness import MAX_SEEDS as _MAX_SEEDS
 from eval.metrics import METRICS
+from eval.policy_spec import PolicySpec, toml_value
 from eval.scenarios import Scenario, load_scenario
 from eval.schema import (
     DISTRIBUTIONS,
@@ -157,7 +158,6 @@ __all__ = [
     "load_sweep",
     "metric_columns",
     "config_key",
-    "format_policy_spec",
     "TOP_LEVEL_KEYS",
     "POLICY_KEYS",
     "SCENARIO_KEYS",
@@ -374,15 +374,6 @@ def config_key(
     return hashlib.sha256(_canonical(payload).encode("ascii")).hexdigest()[:16]
 
 
-def format_policy_spec(policy: str, kwargs: Mapping[str, Any]) -> str:
-    """``"name:key=value:..."`` with TOML values (``model`` written as is), read back by
-    :func:`eval.harness.parse_policy_spec` into ``(policy, kwargs)``."""
-    parts = [policy]
-    for k, v in kwargs.items():
-        parts.append(f"{k}={v if k == 'model' else _toml_value(v)}")
-    return ":".join(parts)
-
-
 # -- the configuration -----------------------------------------------------------------------------
 @dataclass(frozen=True)
 class SweepConfig:
@@ -411,7 +402,7 @@ class SweepConfig:
     def policy_spec(self) -> str:
         """The policy as a spec string, ``"rfac:kp=400:kv=20"`` (:func:`eval.harness.parse_policy_spec` reads
         it back into ``(policy, policy_kwargs)``)."""
-        return format_policy_spec(self.policy, self.policy_kwargs)
+        return PolicySpec(self.policy, dict(self.policy_kwargs)).text
 
     def scenario(self, base: Scenario) -> Scenario:
         """The episode's scenario: ``base.with_overrides(self.overrides)`` (``base`` itself without overrides)."""
@@ -761,7 +752,7 @@ def _trials(
     alone = distinct(
         [("", fixed)]
         + [
-            (f"{a.label()} = {_toml_value(v)}", {**fixed, **{k: v for k in a.keys}})
+            (f"{a.label()} = {toml_value(v)}", {**fixed, **{k: v for k in a.keys}})
             for a in section.axes
             if a.section != "fixed"
             for v in a.check_values()
@@ -785,7 +776,7 @@ def _why(exc: BaseException) -> str:
 
 
 def _shown(assign: Mapping[str, Any]) -> str:
-    return ", ".join(f"{k} = {_toml_value(v)}" for k, v in assign.items())
+    return ", ".join(f"{k} = {toml_value(v)}" for k, v in assign.items())
 
 
 def _check_scenarios(
@@ -841,7 +832,7 @@ def _check_policies(
                     before = len(problems)
                     for label, kwargs in phase:
                         where = section.where + (f" {label}" if label else "")
-                        spec = format_policy_spec(name, kwargs)
+                        spec = PolicySpec(name, dict(kwargs)).text
                         try:
                             back: Any = parse_policy_spec(spec)
                         except ValueError as exc:

@@ -217,59 +217,9 @@ def episode_chunk(payload: Mapping[str, Any]) -> list[dict[str, Any]]:
                 settle(batch[: len(batch) // 2])
                 settle(batch[len(batch) // 2 :])
 
-    alone = [(i, it) for i, it in items if not _batchable(it.policy)]
-    if alone:  # policy objects (in-process only): each is one predictor with its own state, so one episode at a time
-        from eval.harness import run_episode
-
-        for i, it in alone:
-            t0 = time.perf_counter()
-            try:
-                with warnings.catch_warnings():
-                    warnings.simplefilter("ignore", RuntimeWarning)
-                    ep = run_episode(
-                        it.policy,
-                        it.scenario,
-                        it.seed,
-                        label=it.label,
-                        keep_trace=bool(configs[i].get("trace")),
-                        unsafe_pickle=bool(configs[i].get("unsafe_pickle")),
-                    )
-            except KeyboardInterrupt:
-                raise
-            except Exception:
-                rows[i] = _row(configs[i], None, 0, time.perf_counter() - t0, traceback.format_exc())
-                continue
-            row = rows[i] = _row(configs[i], ep.metrics, ep.steps, ep.wall_s, None)
-            if configs[i].get("trace") and ep.trace is not None:
-                row["_trace"] = ep.trace
-        items = [(i, it) for i, it in items if _batchable(it.policy)]
     if items:
         settle(items)
     return [r for r in rows if r is not None]
-
-
-def _batchable(policy: Any) -> bool:
-    """A policy the lockstep batch serves: a controller spec (``name[:k=v]``, ``module:Class``, a tuned file) or
-    ``(name, keywords)``; policy objects and saved agents run one episode at a time."""
-    if isinstance(policy, tuple):
-        return True
-    if not isinstance(policy, str):
-        return False
-    from eval.harness import parse_agent_spec
-    from eval.policy_files import is_tuned_file
-    from eval.policy_spec import PolicySpec
-    from policies.registry import is_class_path, names
-
-    text = policy.strip()
-    if is_tuned_file(text):
-        return True
-    if parse_agent_spec(text) is not None:
-        return False
-    try:
-        name = PolicySpec.parse(text).name
-    except ValueError:
-        return False
-    return name in names() or is_class_path(name)
 
 
 #: Sweep kind -> task function (chunk payload -> rows). Later kinds (identification runs, training seeds) add a line.

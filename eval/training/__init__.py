@@ -30,7 +30,7 @@ at its tuned gains (a file of ``rfac-bench tune``).
 ``rfac-bench residual-verdict`` (:mod:`.baselines`) puts such runs beside tuned baselines in one table.
 
 Periodic evaluation runs the *current* policy as a :class:`policies.hybrid.HybridAgent` through the benchmark harness
-(:func:`eval.harness.run_episode`) on a fresh env of the same scenario seeded ``eval_seed, eval_seed + 1, ...``
+(:func:`eval.lockstep.run_episode`) on a fresh env of the same scenario seeded ``eval_seed, eval_seed + 1, ...``
 (separate from the training env), before training (the base controller alone, since the residual starts at zero)
 and every ``eval_freq`` steps. Ctrl-C (or SIGTERM) stops training and saves ``last.zip`` with the replay buffer;
 ``--resume`` continues from it: weights, optimiser states, entropy coefficient, replay buffer and step count are

@@ -1,7 +1,7 @@
 """Evaluating a run's current policy with the benchmark harness, and ``evaluations.csv``.
 
 An evaluation runs the current model as a :class:`policies.hybrid.HybridAgent` through
-:func:`eval.harness.run_episode` on fresh envs of the run's scenario seeded ``eval_seed, eval_seed + 1, ...``
+:func:`eval.lockstep.run_episode` on fresh envs of the run's scenario seeded ``eval_seed, eval_seed + 1, ...``
 (separate from the training env) or, on a suite, on the validation members (:meth:`.state.RunState.eval_items`),
 averages the metrics in :data:`EVAL_KEYS` over the episodes, logs them as
 ``eval/*``, saves ``best.zip`` when the after-transient RMS Cartesian error (:data:`BEST_METRIC`) improves (on a
@@ -26,7 +26,7 @@ import numpy as np
 
 from rfac_gym.io import atomic_write_text, to_jsonable
 
-from ..harness import run_episode
+from ..lockstep import run_episode
 from .checkpoints import save_checkpoint
 from .envs import agent_factory, base_kwargs_for
 from .state import RunState

@@ -1,7 +1,7 @@
 """Scoring policies on every member of a suite, member by member: the numbers of the residual-RL verdict.
 
 :func:`score_policies` runs each policy once on each member of a suite (:mod:`eval.suites`), with the member's own
-scenario and env seed, through the benchmark harness (:func:`eval.harness.run_episode`), and returns one row per
+scenario and env seed, through the benchmark harness (:func:`eval.lockstep.run_episode`), and returns one row per
 (policy, member) pair with the metrics of :data:`SCORE_METRICS`. :func:`summarise` turns the rows into a mean over
 the members with its 95 % bootstrap interval stratified by the members' families (:func:`eval.stats.summarize`; none
 below :data:`eval.stats.MIN_N` members) per policy and metric;
@@ -40,7 +40,8 @@ import math
 from collections.abc import Mapping, Sequence
 from typing import Any
 
-from ..harness import check_policy_specs, resolve_policy, run_episode
+from ..harness import check_policy_specs, resolve_policy
+from ..lockstep import run_episode
 from ..stats import summarize
 from ..suites import load_suite
 
