@@ -12,7 +12,8 @@ identification of all the episodes that identify in one mode is one
 summary and trace are computed by the same function as a single run (:func:`eval.harness.finish_episode`).
 
 Equality with ``run_episode``: item ``i``'s result equals ``run_episode`` of it alone (tested to 1e-12; only the
-timing fields ``compute_s`` and ``wall_s`` differ: they are the batch's time shared equally). One exception: a
+timing fields differ: ``compute_s`` is each episode's share of its own group's ``predict``, ``wall_s`` the batch's
+time shared equally). One exception: a
 neural network (an SB3 agent, a hybrid's residual policy) evaluated for several envs in one batch rounds in float32
 slightly differently from one evaluated for a single observation (torch's CPU matrix product for one row is not the
 same kernel as for many), so an agent shared by several items matches its single runs to that float32 rounding;
@@ -344,14 +345,12 @@ def _run_lockstep(
         later = np.zeros(n, dtype=bool)
         obs0 = np.asarray(obs, dtype=np.float64)
         has_ref = True
-        perf = time.perf_counter
         k = 0
         # per step everything is one call for the batch (predict: one per group; step; identification: one block
         # per mode every _IDENT_BLOCK steps); no loop over the arms
         for k in range(T):
-            t0 = perf()
             action, _ = pb.predict(obs, episode_start=first if k == 0 else later)
-            rec["compute_s"][k] = (perf() - t0) / n
+            rec["compute_s"][k] = pb.compute_s  # each env's share of its own group's predict
             rec["phi_hat"][k] = pb.phi_hat
             rec["model_term"][k] = pb.model_term
             if full:

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import inspect
 import json
+import time
 from collections.abc import Callable, Hashable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -193,6 +194,7 @@ class PolicyBatch:
         self._single_group = len(self.groups) == 1 and isinstance(self.groups[0].rows, slice)
         nan = np.full((n, 2), np.nan)
         self._phi_hat, self._model_term, self._tau_cmd = nan.copy(), nan.copy(), nan.copy()
+        self._compute_s = np.zeros(n)
         self._ref_key: tuple[Any, NDArray[np.float64]] | None = None
         self._ref_models: list[LumpedModel] = []
 
@@ -222,19 +224,30 @@ class PolicyBatch:
         if obs.ndim != 2 or obs.shape[0] != self.num_envs:
             raise ValueError(f"observation must have shape ({self.num_envs}, obs_dim), got {obs.shape}")
         es = None if episode_start is None else np.broadcast_to(np.asarray(episode_start), (self.num_envs,))
+        perf = time.perf_counter
         if self._single_group:
             g = self.groups[0]
+            t0 = perf()
             action, _ = g.policy.predict(obs, state=None, episode_start=es, deterministic=True)
+            self._compute_s[:] = (perf() - t0) / self.num_envs
             self._collect(g, slice(None))
             return _rows_of(action, g, obs.shape[0]), state
         out = np.empty((self.num_envs, 2), dtype=np.float32)
         for g in self.groups:  # one predict per group (a loop over groups, never over envs)
+            t0 = perf()
             a, _ = g.policy.predict(
                 obs[g.rows], state=None, episode_start=None if es is None else es[g.rows], deterministic=True
             )
+            self._compute_s[g.rows] = (perf() - t0) / len(g.envs)
             out[g.rows] = _rows_of(a, g, len(g.envs))
             self._collect(g, g.rows)
         return out, state
+
+    @property
+    def compute_s(self) -> NDArray[np.float64]:
+        """Each env's share of the last ``predict`` [s]: its group's wall time divided by the group's envs,
+        (num_envs,)."""
+        return self._compute_s.copy()
 
     def _collect(self, g: BatchGroup, rows: slice | NDArray[np.intp]) -> None:
         m = len(g.envs)
