@@ -10,6 +10,9 @@ default error correction injects energy and drifts far from the Euler-Lagrange s
 pairs (``link1.torque = tau1 - tau2``, ``link2.torque = tau2``) and must be set before every substep because
 pymunk clears ``Body.torque`` after each ``Space.step``. Friction (viscous and smoothed Coulomb) and the
 disturbance torque are evaluated from the velocities at the start of each substep.
+
+:func:`build_arm` is the one construction of an arm's bodies and joints; :class:`ArmSimulation` puts one arm in
+its own space, :class:`rfac_gym.batch_sim.BatchArmSimulation` many arms in one space (the vector env's physics).
 """
 
 from __future__ import annotations
@@ -17,6 +20,7 @@ from __future__ import annotations
 import math
 import weakref
 from collections.abc import Callable, Sequence
+from typing import NamedTuple
 
 import numpy as np
 import pymunk
@@ -24,7 +28,15 @@ from numpy.typing import ArrayLike, NDArray
 
 from .model import COULOMB_SMOOTHING, ArmModel, ArmParams
 
-__all__ = ["ArmSimulation", "simulate_open_loop", "integrate_analytic"]
+__all__ = [
+    "ArmSimulation",
+    "ArmBodies",
+    "build_arm",
+    "joint_separation",
+    "new_space",
+    "simulate_open_loop",
+    "integrate_analytic",
+]
 
 try:  # Fast path: pymunk's cffi bindings, skipping per-call Python bookkeeping we do not use (no shapes,
     # no callbacks). Falls back to the public API if a future pymunk changes these internals.
@@ -47,6 +59,73 @@ def _release(space: pymunk.Space) -> None:
     """
     space.remove(*space.constraints)
     space.remove(*space.bodies)
+
+
+def new_space(iterations: int) -> pymunk.Space:
+    """An empty space with the arm's solver settings: no gravity, no damping, ``iterations`` solver iterations."""
+    space = pymunk.Space()
+    space.gravity = (0.0, 0.0)
+    space.iterations = iterations
+    space.damping = 1.0
+    return space
+
+
+class ArmBodies(NamedTuple):
+    """The pymunk objects of one arm (built by :func:`build_arm`, not yet in a space)."""
+
+    link1: pymunk.Body
+    link2: pymunk.Body
+    #: pivot of link 1 on the base, pivot of link 2 on link 1 (``error_bias = 0``, ``collide_bodies = False``)
+    joint1: pymunk.PivotJoint
+    joint2: pymunk.PivotJoint
+    #: distances [m] from each joint to its link's centre of mass (the bodies' local frames sit there)
+    c1: float
+    c2: float
+
+
+def build_arm(params: ArmParams, q: ArrayLike, qd: ArrayLike, base: pymunk.Body) -> ArmBodies:
+    """The two link bodies of ``params`` at joint angles ``q`` [rad] and velocities ``qd`` [rad/s], pinned to
+    the static ``base`` body at the origin and to each other: the one construction of an arm, used by
+    :class:`ArmSimulation` and :class:`~rfac_gym.batch_sim.BatchArmSimulation`.
+
+    The caller adds them to a space as ``space.add(link1, link2, joint1, joint2)`` (the joints in this order:
+    the solver visits constraints in the order they were added).
+    """
+    p = params
+    q1, q2 = (float(v) for v in np.asarray(q, dtype=np.float64))
+    w1, w2 = (float(v) for v in np.asarray(qd, dtype=np.float64))
+    m1, c1, i1 = p.link1_rigid_body()
+    m2, c2, i2 = p.link2_rigid_body()
+    b1 = pymunk.Body(m1, i1)
+    b2 = pymunk.Body(m2, i2)
+    a1, a12 = q1, q1 + q2
+    ex, ey = p.l1 * math.cos(a1), p.l1 * math.sin(a1)
+    b1.position = (c1 * math.cos(a1), c1 * math.sin(a1))
+    b1.angle = a1
+    b1.angular_velocity = w1
+    b1.velocity = (-c1 * math.sin(a1) * w1, c1 * math.cos(a1) * w1)
+    b2.position = (ex + c2 * math.cos(a12), ey + c2 * math.sin(a12))
+    b2.angle = a12
+    w12 = w1 + w2
+    vex, vey = -ey * w1, ex * w1
+    b2.velocity = (vex - c2 * math.sin(a12) * w12, vey + c2 * math.cos(a12) * w12)
+    b2.angular_velocity = w12
+    j1 = pymunk.PivotJoint(base, b1, (0.0, 0.0), (-c1, 0.0))
+    j2 = pymunk.PivotJoint(b1, b2, (p.l1 - c1, 0.0), (-c2, 0.0))
+    for j in (j1, j2):
+        j.error_bias = 0.0
+        j.collide_bodies = False
+    return ArmBodies(b1, b2, j1, j2, c1, c2)
+
+
+def joint_separation(link1: pymunk.Body, link2: pymunk.Body, l1: float, c1: float, c2: float) -> float:
+    """Largest distance [m] between the two anchor points of a pivot of one arm (0 for exact rigid joints):
+    link 1's base anchor from the origin, and link 1's elbow anchor from link 2's (``l1`` [m] link-1 length,
+    ``c1``, ``c2`` [m] as :class:`ArmBodies`)."""
+    base = link1.local_to_world((-c1, 0.0))
+    e1 = link1.local_to_world((l1 - c1, 0.0))
+    e2 = link2.local_to_world((-c2, 0.0))
+    return max(math.hypot(base.x, base.y), math.hypot(e1.x - e2.x, e1.y - e2.y))
 
 
 class ArmSimulation:
@@ -75,43 +154,17 @@ class ArmSimulation:
         release = getattr(self, "_release", None)
         if release is not None:
             release()  # empties the previous space now (see _release)
-        p = self.params
-        q1, q2 = (float(v) for v in np.asarray(q, dtype=np.float64))
-        w1, w2 = (float(v) for v in np.asarray(qd, dtype=np.float64))
-        space = pymunk.Space()
-        space.gravity = (0.0, 0.0)
-        space.iterations = self.iterations
-        space.damping = 1.0
-        m1, c1, i1 = p.link1_rigid_body()
-        m2, c2, i2 = p.link2_rigid_body()
-        b1 = pymunk.Body(m1, i1)
-        b2 = pymunk.Body(m2, i2)
-        self._c1, self._c2 = c1, c2
-        a1, a12 = q1, q1 + q2
-        ex, ey = p.l1 * math.cos(a1), p.l1 * math.sin(a1)
-        b1.position = (c1 * math.cos(a1), c1 * math.sin(a1))
-        b1.angle = a1
-        b1.angular_velocity = w1
-        b1.velocity = (-c1 * math.sin(a1) * w1, c1 * math.cos(a1) * w1)
-        b2.position = (ex + c2 * math.cos(a12), ey + c2 * math.sin(a12))
-        b2.angle = a12
-        w12 = w1 + w2
-        vex, vey = -ey * w1, ex * w1
-        b2.velocity = (vex - c2 * math.sin(a12) * w12, vey + c2 * math.cos(a12) * w12)
-        b2.angular_velocity = w12
-        j1 = pymunk.PivotJoint(space.static_body, b1, (0.0, 0.0), (-c1, 0.0))
-        j2 = pymunk.PivotJoint(b1, b2, (p.l1 - c1, 0.0), (-c2, 0.0))
-        for j in (j1, j2):
-            j.error_bias = 0.0
-            j.collide_bodies = False
-        space.add(b1, b2, j1, j2)
+        space = new_space(self.iterations)
+        arm = build_arm(self.params, q, qd, space.static_body)
+        self._c1, self._c2 = arm.c1, arm.c2
+        space.add(arm.link1, arm.link2, arm.joint1, arm.joint2)
         space.step(0.0)  # lets pymunk validate the bodies once
-        self.space, self.link1, self.link2 = space, b1, b2
+        self.space, self.link1, self.link2 = space, arm.link1, arm.link2
         self._release = weakref.finalize(self, _release, space)
         self._release.atexit = False
-        self._fast = _FAST and hasattr(space, "_space") and hasattr(b1, "_body")
+        self._fast = _FAST and hasattr(space, "_space") and hasattr(arm.link1, "_body")
         if self._fast:
-            self._cspace, self._cb1, self._cb2 = space._space, b1._body, b2._body
+            self._cspace, self._cb1, self._cb2 = space._space, arm.link1._body, arm.link2._body
         self.time = 0.0
 
     # -- state ---------------------------------------------------------------------------------------
@@ -136,12 +189,7 @@ class ArmSimulation:
 
     def joint_separation(self) -> float:
         """Largest distance [m] between the two anchor points of a pivot (0 for an exact rigid joint)."""
-        p = self.params
-        b1, b2 = self.link1, self.link2
-        base = b1.local_to_world((-self._c1, 0.0))
-        e1 = b1.local_to_world((p.l1 - self._c1, 0.0))
-        e2 = b2.local_to_world((-self._c2, 0.0))
-        return max(math.hypot(base.x, base.y), math.hypot(e1.x - e2.x, e1.y - e2.y))
+        return joint_separation(self.link1, self.link2, self.params.l1, self._c1, self._c2)
 
     # -- dynamics ------------------------------------------------------------------------------------
     def step(

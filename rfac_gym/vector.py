@@ -3,13 +3,29 @@
 ``gymnasium.make_vec("RFAC-Arm2-v0", num_envs=N, vectorization_mode="vector_entry_point", **kwargs)`` builds it
 (after ``import rfac_gym``); :func:`to_sb3` adapts it to Stable-Baselines3's ``VecEnv`` API.
 
-Design: :class:`~rfac_gym.env.RFACArm2Env` stays the only place the task is defined. The vector env builds
-one ``RFACArm2Env`` per arm (so every keyword is validated, and every trajectory table, pymunk simulation,
-disturbance function and noise generator is built, by the single env's own code), resets arms with the
-single env's own ``reset`` and steps all arms in one loop: the pymunk simulation (``ArmSimulation.step``) and
-the per-arm noise draws are called per arm, everything else (action clipping, divergence test, rewards,
-observation and info assembly) is computed for the whole batch with numpy. That batched part mirrors
-``RFACArm2Env.step`` line by line and ``tests/test_vector.py`` checks it bitwise against single-env runs.
+Design: :class:`~rfac_gym.env.RFACArm2Env` stays the only place the task is defined. The vector env builds one
+``RFACArm2Env`` per arm (so every keyword is validated, and every trajectory table, disturbance function and noise
+generator is built, by the single env's own code) and resets arms with the single env's own ``reset``. The physics
+of all arms runs in one pymunk Space per group of arms with the same ``substeps``
+(:class:`~rfac_gym.batch_sim.BatchArmSimulation`; usually one group): each arm's ``RFACArm2Env.sim`` is replaced by
+a view of its arm in the batch (:class:`~rfac_gym.batch_sim.BatchArm`), so the single env's reset rebuilds that arm
+there, and a control step makes, per substep, one batched read of all angular velocities, the friction and joint
+torques of all arms in numpy, one batched write of all torques and one ``cpSpaceStep`` for all arms (instead of one
+``cpSpaceStep`` call, with its per-call overhead, per arm). Everything else of the step is computed for the whole
+batch with numpy too: action clipping, actuator dynamics, the divergence test (every 50 steps the pivot separations
+from one batched read of the bodies' positions and angles, recomputed exactly near the limit), rewards, observation
+and info assembly. That batched part mirrors ``RFACArm2Env.step`` line by line and ``tests/test_vector.py`` checks
+it bitwise against single-env runs (``tests/test_batch_sim.py`` checks the batched physics against
+``ArmSimulation``).
+
+Per-arm Python work left in a step, and why: the disturbance functions ``tau_a(t)`` of the arms that have one
+(a user callable cannot be batched; arms without one cost nothing); ``math.tanh`` per velocity of the arms with
+Coulomb friction (numpy's tanh rounds differently from libm's, which the single env uses); and, once per block
+of up to 128 steps per noisy arm, drawing that arm's sensor noise from its own generator (each arm keeps its
+``np_random``; ``normal(size=(B, 4))`` gives the numbers of ``B`` successive ``normal(size=4)`` calls, so the
+draws are prefetched, and the generator is put back in sync, its state restored and only the used draws redrawn,
+before its arm resets and whenever ``envs``, ``get_attr``, ``set_attr``, ``call`` or ``render`` expose the
+per-arm envs). Resets are per arm (the single env's ``reset`` and the arm's new bodies and joints in the batch).
 """
 
 from __future__ import annotations
@@ -18,7 +34,7 @@ import functools
 import inspect
 import warnings
 from collections.abc import Mapping, Sequence
-from typing import Any
+from typing import Any, NamedTuple
 
 import gymnasium as gym
 import numpy as np
@@ -27,6 +43,7 @@ from gymnasium.vector.utils import batch_differing_spaces, batch_space
 from numpy.typing import NDArray
 
 from .actuator import BatchActuator
+from .batch_sim import BatchArm, BatchArmSimulation
 from .env import OBSERVATION_BOUNDS, ResetNeededError, RFACArm2Env
 
 __all__ = ["RFACArm2VectorEnv", "to_sb3", "COMMON_KEYWORDS"]
@@ -37,6 +54,15 @@ COMMON_KEYWORDS: tuple[str, ...] = ("dt", "render_mode")
 _F64 = np.float64
 #: Angle bound [rad] of the single env: measured angles saturate at it, an arm winding past it has diverged.
 _Q_MAX = float(OBSERVATION_BOUNDS["q"])
+#: Sensor-noise draws prefetched per arm and block (control steps; fewer when the episode ends sooner).
+_NOISE_BLOCK = 128
+
+
+class _Group(NamedTuple):
+    """Arms sharing one pymunk space: the batch simulation and the vector-env rows of its arms (ascending)."""
+
+    sim: BatchArmSimulation
+    arms: NDArray[np.intp]
 
 
 def _env_keywords() -> tuple[str, ...]:
@@ -100,7 +126,8 @@ class RFACArm2VectorEnv(VectorEnv[NDArray[np.float32], NDArray[np.float32], NDAr
     task and every unit) stepping in lockstep with one common control step ``dt``. Each arm has its own scenario:
     trajectory, arm parameters, noise, disturbance, initial state, episode length, reward weights. Arm ``k`` of a
     lockstep run equals a single ``RFACArm2Env`` built with arm ``k``'s keywords and reset with seed ``s + k``
-    (the vector env reuses that single env's tables, simulation and generator, and mirrors its ``step``).
+    (the vector env reuses that single env's tables and generator, builds its arm with the single env's own
+    simulation code in a pymunk space shared by the arms, and mirrors its ``step``).
 
     ## Action Space
 
@@ -182,8 +209,11 @@ class RFACArm2VectorEnv(VectorEnv[NDArray[np.float32], NDArray[np.float32], NDAr
     values)`` / ``call(name)`` reach the per-arm ``RFACArm2Env`` objects as ``SyncVectorEnv``'s do (after
     ``set_attr`` the batch re-reads the arms' parameters), so ``policies.make(name, vec_env)`` reads the per-arm
     values as it reads an SB3 VecEnv's.
-    ``envs`` is the tuple of per-arm ``RFACArm2Env`` objects (their state is synchronised on access); they hold
-    the configuration and must not be stepped or reset directly.
+    ``envs`` is the tuple of per-arm ``RFACArm2Env`` objects (their state and noise generator are synchronised
+    on access; their ``sim`` is a view of the arm in the batched pymunk space,
+    :class:`~rfac_gym.batch_sim.BatchArm`); they hold the configuration and must not be stepped or reset
+    directly. After ``set_attr`` of ``substeps`` (or of ``sim``) the batched spaces are rebuilt: each arm keeps
+    its exact state (an arm given a new ``ArmSimulation`` starts from its ``joint_state()``).
 
     ## Version History
 
@@ -247,6 +277,9 @@ class RFACArm2VectorEnv(VectorEnv[NDArray[np.float32], NDArray[np.float32], NDAr
         self._autoreset = np.zeros(n, dtype=bool)
         self._needs_reset = True
         self._dirty = False  # per-arm RFACArm2Env objects lag behind the batch state
+        self._groups: list[_Group] = []
+        self._noise_slot = np.full(n, -1, dtype=np.intp)
+        self._noise_saved: list[tuple[np.random.Generator, dict[str, Any]] | None] = []
         self._collect()
 
     # -- per-arm configuration, read from the single envs ----------------------------------------------
@@ -289,34 +322,43 @@ class RFACArm2VectorEnv(VectorEnv[NDArray[np.float32], NDArray[np.float32], NDAr
         self._noisy_pos = np.flatnonzero(self._noisy)
         self._encoded = self._p["encoder_resolution"] > 0.0
         self._encoded_pos = np.flatnonzero(self._encoded)
-        # Per-step table, one row per control step k of every arm: the observation's reference columns where
-        # observation_layout puts them (q_d, qd_d, qdd_d, t = k dt, phase; the measured q, qd columns are
-        # filled per step) and ee_d in the last two columns. Built from the single env's own tables
-        # (_ref, _phase_table, _ee_d_table); arms with shorter episodes are padded with NaN, never read.
+        # Per-step table, one row per control step k and arm (time-major: the rows of arms at the same step are
+        # adjacent in memory): the observation's reference columns where observation_layout puts them (q_d,
+        # qd_d, qdd_d, t = k dt, phase; the measured q, qd columns are filled per step) and ee_d in the last two
+        # columns. Built from the single env's own tables (_ref, _phase_table, _ee_d_table); arms with shorter
+        # episodes are padded with NaN, never read.
         lay = self.observation_layout
         n_obs = gym.spaces.flatdim(envs[0].observation_space)
         length = int(self.n_steps.max()) + 1
-        table = np.full((self.num_envs, length, n_obs + 2), np.nan)
+        table = np.full((length, self.num_envs, n_obs + 2), np.nan)
         for i, e in enumerate(envs):
             m = e.n_steps + 1
             ref = e._ref  # (m, 6): q_d, qd_d, qdd_d
-            table[i, :m, lay["q_d"]] = ref[:, 0:2]
-            table[i, :m, lay["qd_d"]] = ref[:, 2:4]
-            table[i, :m, lay["qdd_d"]] = ref[:, 4:6]
-            table[i, :m, lay["t"]] = (np.arange(m) * e.dt)[:, None]  # k * dt, as the single env computes it
-            table[i, :m, lay["phase"]] = e._phase_table
-            table[i, :m, n_obs : n_obs + 2] = e._ee_d_table
+            table[:m, i, lay["q_d"]] = ref[:, 0:2]
+            table[:m, i, lay["qd_d"]] = ref[:, 2:4]
+            table[:m, i, lay["qdd_d"]] = ref[:, 4:6]
+            table[:m, i, lay["t"]] = (np.arange(m) * e.dt)[:, None]  # k * dt, as the single env computes it
+            table[:m, i, lay["phase"]] = e._phase_table
+            table[:m, i, n_obs : n_obs + 2] = e._ee_d_table
         self._table = table
         self._n_obs = n_obs
         meas = np.r_[np.arange(*lay["q"].indices(n_obs)), np.arange(*lay["qd"].indices(n_obs))]
         self._c_meas: slice | NDArray[np.intp] = (
             slice(int(meas[0]), int(meas[-1]) + 1) if np.all(np.diff(meas) == 1) else meas
         )
-        self._c_qdes, self._c_t = lay["q_d"], int(lay["t"].indices(n_obs)[0])
-        #: per arm: (ArmSimulation.step, ArmSimulation.joint_state, substeps, disturbance function or None)
-        self._arms = [(e.sim.step, e.sim.joint_state, e.substeps, e._disturbance) for e in envs]
-        self._disturbed = np.array([e._disturbance is not None for e in envs])
+        c_qd = range(*lay["q_d"].indices(n_obs))
+        #: columns of q_d (joints 1, 2) and ee_d (x, y) in the table rows
+        self._c_ref = (c_qd[0], c_qd[1], n_obs, n_obs + 1)
+        self._c_t = int(lay["t"].indices(n_obs)[0])
+        #: whether the pivot separation is checked after control step k (every 50 steps)
+        self._check_at = np.arange(length + 1) % 50 == 0
+        #: per arm: the disturbance function tau_a(t) [N m] or None
+        self._dist_fns = [e._disturbance for e in envs]
+        self._disturbed = np.array([fn is not None for fn in self._dist_fns])
+        self._disturbed_pos = np.flatnonzero(self._disturbed)
         self._any_disturbed = bool(self._disturbed.any())
+        self._build_physics()
+        self._build_noise()
         # every arm's input delay and current-loop lag (None when no arm has one: the plain batched step)
         # (kept across a set_attr: the dynamics are fixed at construction, the state belongs to the episode)
         dynamics = [e.actuator_dynamics for e in envs]
@@ -325,8 +367,157 @@ class RFACArm2VectorEnv(VectorEnv[NDArray[np.float32], NDArray[np.float32], NDAr
             actuator = BatchActuator(dynamics)
             self._actuator: BatchActuator | None = actuator if actuator.active else None
 
+    # -- physics: the arms in one pymunk space per (substeps, iterations) ----------------------------------
+    def _build_physics(self) -> None:
+        """Put every arm's simulation into a :class:`~rfac_gym.batch_sim.BatchArmSimulation` (one per group of
+        arms with the same ``substeps`` and solver iterations) and give each ``RFACArm2Env`` a view of its arm
+        (:class:`~rfac_gym.batch_sim.BatchArm`) as its ``sim``, so the single env's own ``reset`` rebuilds the arm
+        in the batch.
+
+        Kept as it is when every arm is already in the right batch; else rebuilt: an arm already in a batch
+        moves with its bodies and joints (its exact state and solver state; the new space's previous step is
+        the old one's when the group's arms share it, so the warm start continues), an arm with its own
+        ``ArmSimulation`` (at construction, or a ``sim`` set with ``set_attr``) starts from that simulation's
+        ``joint_state()``.
+        """
+        envs = self._envs
+        sims = [e.sim for e in envs]
+        keys = [(int(e.substeps), int(s.iterations)) for e, s in zip(envs, sims)]
+        if self._groups and all(
+            isinstance(sims[i], BatchArm)
+            and sims[i].batch is g.sim
+            and sims[i].index == j
+            and keys[i] == (g.sim.substeps, g.sim.iterations)
+            for g in self._groups
+            for j, i in enumerate(g.arms.tolist())
+        ):
+            return
+        members: dict[tuple[int, int], list[int]] = {}
+        for i, key in enumerate(keys):
+            members.setdefault(key, []).append(i)
+        n = self.num_envs
+        groups = []
+        self._arm_group = np.zeros(n, dtype=np.intp)
+        self._arm_local = np.zeros(n, dtype=np.intp)
+        for gi, ((substeps, iterations), arms) in enumerate(members.items()):
+            previous = {s.batch.space.current_time_step for s in (sims[i] for i in arms) if isinstance(s, BatchArm)}
+            warm = previous.pop() if len(previous) == 1 else 0.0
+            batch = BatchArmSimulation([sims[i].params for i in arms], substeps, iterations, warm_dt=warm)
+            for j, i in enumerate(arms):
+                s = sims[i]
+                if isinstance(s, BatchArm):
+                    batch.adopt(j, s.batch, s.index)
+                else:
+                    q1, q2, w1, w2 = s.joint_state()
+                    batch.reset_arm(j, (q1, q2), (w1, w2))
+                    batch.time[j] = s.time
+                envs[i].sim = batch.arm(j, model=s.model)
+            groups.append(_Group(batch, np.array(arms, dtype=np.intp)))
+            self._arm_group[arms] = gi
+            self._arm_local[arms] = np.arange(len(arms))
+        self._groups = groups
+        self._one_space = len(groups) == 1  # then its arms are rows 0..n-1 in order
+
+    def _physics(
+        self, idx: NDArray[np.intp] | None, tau: NDArray[np.float64], dist: NDArray[np.float64] | None
+    ) -> NDArray[np.float64]:
+        """One control step of every arm's pymunk simulation; the new states ``(q1, q2, qd1, qd2)`` [rad, rad/s]
+        of the arms ``idx`` (None: all), whose torques ``tau`` and disturbances ``dist`` [N m] are given.
+
+        Every batch steps all of its arms: an arm outside ``idx`` (one that ``step`` resets right after) gets
+        zero torque and is rebuilt by its reset."""
+        dt = self.dt
+        if self._one_space and idx is None:
+            sim = self._groups[0].sim
+            sim.step(tau, dt, dist)
+            return sim.joint_states()
+        n = self.num_envs
+        if idx is None:
+            tau_all, dist_all = tau, dist
+        else:
+            tau_all = np.zeros((n, 2))
+            tau_all[idx] = tau
+            dist_all = None
+            if dist is not None:
+                dist_all = np.zeros((n, 2))
+                dist_all[idx] = dist
+        states = np.empty((n, 4))
+        for g in self._groups:
+            g.sim.step(tau_all[g.arms], dt, None if dist_all is None else dist_all[g.arms])
+            states[g.arms] = g.sim.joint_states()
+        return states if idx is None else states[idx]
+
+    def _separation_exceeds(self, arms: NDArray[np.intp], limit: NDArray[np.float64]) -> NDArray[np.bool_]:
+        """``joint_separation() > limit`` [m] for the arms ``arms`` (numpy over each batch's bodies)."""
+        if self._one_space:
+            return self._groups[0].sim.separation_exceeds(arms, limit)
+        out = np.zeros(len(arms), dtype=bool)
+        group, local = self._arm_group[arms], self._arm_local[arms]
+        for gi, g in enumerate(self._groups):
+            mask = group == gi
+            if mask.any():
+                out[mask] = g.sim.separation_exceeds(local[mask], limit[mask])
+        return out
+
+    # -- sensor noise: each arm's own generator, prefetched in blocks ------------------------------------
+    def _build_noise(self) -> None:
+        """(Re)allocate the prefetch buffers of the noisy arms (every generator is in sync afterwards)."""
+        self._sync_noise()
+        m = len(self._noisy_pos)
+        self._noise_slot = np.full(self.num_envs, -1, dtype=np.intp)
+        self._noise_slot[self._noisy_pos] = np.arange(m)
+        self._noise_buf = np.empty((m, _NOISE_BLOCK, 4))
+        self._noise_next = np.zeros(m, dtype=np.intp)  # next unused row of each arm's block
+        self._noise_end = np.zeros(m, dtype=np.intp)  # rows drawn into the block
+        #: per slot: (the generator, its state before the block was drawn), None when it is in sync
+        self._noise_saved = [None] * m
+
+    def _noise_draws(self, arms: NDArray[np.intp], k1: NDArray[np.int64]) -> NDArray[np.float64]:
+        """The next ``normal(size=4)`` draw of each noisy arm ``arms`` (at control step ``k1``), shape (len, 4).
+
+        Equal to ``envs[i].np_random.normal(size=4)``: ``normal(size=(B, 4))`` yields the numbers of ``B``
+        successive ``normal(size=4)`` calls, so each arm's draws are prefetched ``B`` at a time (at most the
+        steps left in its episode) and handed out one row per step; the generator is put back in sync (its
+        state before the block restored, the used rows redrawn) whenever anything else may use it."""
+        slots = self._noise_slot[arms]
+        nxt = self._noise_next[slots]
+        empty = nxt >= self._noise_end[slots]
+        if empty.any():
+            limit = self._p["limit"]
+            for s, i, k in zip(slots[empty].tolist(), arms[empty].tolist(), k1[empty].tolist()):
+                rng = self._envs[i].np_random
+                size = int(min(_NOISE_BLOCK, max(1, limit[i] - k + 1)))  # this draw and the episode's later ones
+                self._noise_saved[s] = (rng, rng.bit_generator.state)
+                self._noise_buf[s, :size] = rng.normal(size=(size, 4))
+                self._noise_next[s], self._noise_end[s] = 0, size
+            nxt = self._noise_next[slots]
+        self._noise_next[slots] = nxt + 1
+        return self._noise_buf[slots, nxt]
+
+    def _sync_noise(self, arms: Sequence[int] | None = None) -> None:
+        """Put the generators of ``arms`` (None: all) back in sync: as if only the used draws were made."""
+        saved = self._noise_saved
+        slots = range(len(saved)) if arms is None else [int(self._noise_slot[i]) for i in arms]
+        for s in slots:
+            if s < 0 or saved[s] is None:
+                continue
+            rng, state = saved[s]  # type: ignore[misc]
+            used = int(self._noise_next[s])
+            if used < int(self._noise_end[s]):
+                rng.bit_generator.state = state
+                if used:
+                    rng.normal(size=(used, 4))
+            saved[s] = None
+            self._noise_next[s] = self._noise_end[s] = 0
+
     def _sync(self) -> None:
-        """Write the batch state back into the arms' ``RFACArm2Env`` objects (for render, get_attr, call)."""
+        """Write the batch state back into the arms' ``RFACArm2Env`` objects (for render, get_attr, call) and put
+        their generators in sync (the unused prefetched noise draws are given back)."""
+        self._sync_noise()
+        self._sync_state()
+
+    def _sync_state(self) -> None:
+        """Write the batch state (step count, state, last torque, ended flag) into the ``RFACArm2Env`` objects."""
         if not self._dirty:
             return
         for i, e in enumerate(self._envs):
@@ -372,7 +563,7 @@ class RFACArm2VectorEnv(VectorEnv[NDArray[np.float32], NDArray[np.float32], NDAr
             arms = self._all
         if self._needs_reset and len(arms) != n:
             raise ResetNeededError("the first reset must reset every env (no reset_mask)")
-        self._sync()
+        self._sync_state()  # (each reset arm's generator is synchronised by _reset_arm)
         infos: dict[str, Any] = {}
         obs = self._obs.copy()
         for i in arms:
@@ -384,7 +575,10 @@ class RFACArm2VectorEnv(VectorEnv[NDArray[np.float32], NDArray[np.float32], NDAr
     def _reset_arm(
         self, i: int, obs: NDArray[np.float32], infos: dict[str, Any], seed: int | None, options: Any = None
     ) -> dict[str, Any]:
-        """Reset arm ``i`` with the single env's own ``reset``; writes its row of ``obs`` and adds its info."""
+        """Reset arm ``i`` with the single env's own ``reset``; writes its row of ``obs`` and adds its info.
+
+        (Its generator is put in sync first; its ``sim``, a view of the batch, rebuilds the arm in the batch.)"""
+        self._sync_noise((i,))
         e = self._envs[i]
         o, info = e.reset(seed=seed, options=options)
         obs[i] = o
@@ -475,14 +669,14 @@ class RFACArm2VectorEnv(VectorEnv[NDArray[np.float32], NDArray[np.float32], NDAr
         rewards, truncations and the info arrays of those arms.
         """
         if idx is None:
-            p, k, old, rows, arms = self._p, self._k, self._state, self._arange, self._arms
-            noisy, encoded, disturbed = self._noisy_pos, self._encoded_pos, self._any_disturbed
+            p, k, old, rows = self._p, self._k, self._state, self._arange
+            noisy, encoded, disturbed = self._noisy_pos, self._encoded_pos, self._disturbed_pos
         else:
             p = {key: v[idx] for key, v in self._p.items()}
-            k, old, rows, arms = self._k[idx], self._state[idx], idx, [self._arms[i] for i in idx.tolist()]
+            k, old, rows = self._k[idx], self._state[idx], idx
             noisy, encoded = np.flatnonzero(self._noisy[idx]), np.flatnonzero(self._encoded[idx])
-            disturbed = bool(self._disturbed[idx].any())
-        n, dt = len(arms), self.dt
+            disturbed = np.flatnonzero(self._disturbed[idx])
+        n, dt = len(rows), self.dt
         # action: saturation flag, clip to [-1, 1], torque
         saturated = np.abs(a) >= 1.0
         np.maximum(a, -1.0, out=a)
@@ -490,22 +684,14 @@ class RFACArm2VectorEnv(VectorEnv[NDArray[np.float32], NDArray[np.float32], NDAr
         # the applied current [fraction of i_max]: the clipped command, or after each arm's delay and lag
         applied = a if self._actuator is None else self._actuator.apply(rows, k, a)
         tau = applied * p["tau_max"]
-        # physics, per arm (the floor): the single env's disturbance function and ArmSimulation at t = k dt
-        states = []
-        if disturbed:
-            dists = []
-            for (step, state, substeps, fn), (t1, t2), t in zip(arms, tau.tolist(), (k * dt).tolist()):
-                d1, d2 = fn(t) if fn is not None else (0.0, 0.0)
-                step(t1, t2, dt, substeps, d1, d2)
-                states.append(state())
-                dists.append((d1, d2))
-            dist = np.array(dists, dtype=_F64)
-        else:
-            for (step, state, substeps, _), (t1, t2) in zip(arms, tau.tolist()):
-                step(t1, t2, dt, substeps, 0.0, 0.0)
-                states.append(state())
-            dist = np.zeros((n, 2))
-        new = np.array(states, dtype=_F64)  # (n, 4): q1, q2, qd1, qd2
+        # disturbance: the single env's function at t = k dt, called per arm that has one (a user callable)
+        dist = np.zeros((n, 2))
+        if disturbed.size:
+            fns = self._dist_fns
+            for j, t in zip(disturbed.tolist(), (k[disturbed] * dt).tolist()):
+                dist[j] = fns[int(rows[j])](t)  # type: ignore[misc]
+        # physics: every arm of a pymunk space in one batched step (rfac_gym.batch_sim)
+        new = self._physics(idx, tau, dist if disturbed.size else None)  # (n, 4): q1, q2, qd1, qd2
         k1 = k + 1
         # divergence: a non-finite state, a speed beyond max_speed, an angle beyond the bound, and every 50 steps
         # the pivot separation; a diverged arm keeps its last good state. Fast path: every |value| within its
@@ -517,35 +703,49 @@ class RFACArm2VectorEnv(VectorEnv[NDArray[np.float32], NDArray[np.float32], NDAr
                 diverged |= (np.abs(new) > p["bounds"]).any(axis=1)
         else:
             diverged = np.zeros(n, dtype=bool)
-        check = k1 % 50 == 0
+        check = self._check_at[k1]  # k1 % 50 == 0
         if check.any():
-            for j in np.flatnonzero(check & ~diverged).tolist():
-                if self._envs[int(rows[j])].sim.joint_separation() > p["max_joint_separation"][j]:
-                    diverged[j] = any_div = True
+            js = np.flatnonzero(check & ~diverged)
+            if js.size:
+                exceed = self._separation_exceeds(rows[js], p["max_joint_separation"][js])
+                if exceed.any():
+                    diverged[js[exceed]] = any_div = True
         if any_div:
             new[diverged] = old[diverged]
-        phi = tau - (new[:, 2:4] - old[:, 2:4]) * (1.0 / dt)
-        ref = self._table[rows, k1]  # (n, n_obs + 2): the observation's reference columns and ee_d
+        # (below, the (n, 2) quantities are computed column by column or component-major: numpy then runs each
+        # operation as one loop over the arms, rather than n loops of 2; the float operations are the same)
+        q1, q2, w1, w2 = new[:, 0], new[:, 1], new[:, 2], new[:, 3]
+        phi = np.empty((n, 2))  # tau - (qd - qd_old) / dt
+        np.subtract(w1, old[:, 2], out=phi[:, 0])
+        np.subtract(w2, old[:, 3], out=phi[:, 1])
+        phi *= 1.0 / dt
+        np.subtract(tau, phi, out=phi)
+        ref = self._table[k1, rows]  # (n, n_obs + 2): the observation's reference columns and ee_d
         n_obs = self._n_obs
-        ee_d = ref[:, n_obs:]
-        q_error = new[:, 0:2] - ref[:, self._c_qdes]
-        # end effector: l1 cos q1 + l2 cos(q1 + q2), l1 sin q1 + l2 sin(q1 + q2)
-        ang = new[:, 0:2].copy()
-        ang[:, 1] += ang[:, 0]
-        trig = np.empty((n, 2, 2))
-        np.cos(ang, out=trig[:, 0])
-        np.sin(ang, out=trig[:, 1])
-        trig *= p["links"][:, None, :]
-        ee = trig[:, :, 0] + trig[:, :, 1]
-        # squared errors |x - x_d|^2, |q - q_d|^2, |action|^2 and the reward terms
-        sq = np.empty((n, 3, 2))
-        np.subtract(ee, ee_d, out=sq[:, 0])
-        sq[:, 1] = q_error
-        sq[:, 2] = a
-        sq *= sq
-        err2 = sq[:, :, 0] + sq[:, :, 1]
-        terms = err2 * p["neg_w"]  # reward_ee, reward_q, reward_current
-        reward = terms[:, 0] + terms[:, 1] + terms[:, 2]
+        c_q1, c_q2, c_x, c_y = self._c_ref
+        # end effector: l1 cos q1 + l2 cos(q1 + q2), l1 sin q1 + l2 sin(q1 + q2); ang and trig component-major
+        ang = np.empty((2, n))
+        ang[0] = q1
+        np.add(q2, q1, out=ang[1])
+        trig = np.empty((2, 2, n))
+        np.cos(ang, out=trig[0])
+        np.sin(ang, out=trig[1])
+        links = p["links"]
+        trig[:, 0] *= links[:, 0]
+        trig[:, 1] *= links[:, 1]
+        ee = trig[:, 0] + trig[:, 1]  # (2, n): x, y
+        # errors x - x_d, q - q_d and the action, component-major (3, 2, n); their squares and the reward terms
+        err = np.empty((3, 2, n))
+        np.subtract(ee[0], ref[:, c_x], out=err[0, 0])
+        np.subtract(ee[1], ref[:, c_y], out=err[0, 1])
+        np.subtract(q1, ref[:, c_q1], out=err[1, 0])
+        np.subtract(q2, ref[:, c_q2], out=err[1, 1])
+        err[2, 0] = a[:, 0]
+        err[2, 1] = a[:, 1]
+        sq = err * err
+        err2 = sq[:, 0] + sq[:, 1]  # (3, n): |x - x_d|^2, |q - q_d|^2, |action|^2
+        terms = err2 * p["neg_w"].T  # reward_ee, reward_q, reward_current
+        reward = terms[0] + terms[1] + terms[2]
         truncated = k1 >= p["limit"]
         if any_div:
             truncated |= diverged
@@ -565,23 +765,22 @@ class RFACArm2VectorEnv(VectorEnv[NDArray[np.float32], NDArray[np.float32], NDAr
             "tau": tau,
             "current": applied * p["i_max"],
             "saturated": saturated,
-            "ee": ee,
-            "ee_d": ee_d,
-            "ee_error": np.sqrt(err2[:, 0]),
-            "q_error": q_error,
+            "ee": ee.T,
+            "ee_d": ref[:, n_obs:],
+            "ee_error": np.sqrt(err2[0]),
+            "q_error": err[1].T,
             "phi": phi,
             "tau_disturbance": dist,
-            "reward_ee": terms[:, 0],
-            "reward_q": terms[:, 1],
-            "reward_current": terms[:, 2],
+            "reward_ee": terms[0],
+            "reward_q": terms[1],
+            "reward_current": terms[2],
             "diverged": diverged,
         }
         # observation (RFACArm2Env._observe): the arm's own noise draws, quantisation, then the measurements
         # saturate at the observation bounds
         x = new.copy()
         if noisy.size:
-            envs = self._envs  # each arm's own generator (read each time: a seeded reset replaces it)
-            draws = np.array([envs[int(rows[j])].np_random.normal(size=4) for j in noisy.tolist()])
+            draws = self._noise_draws(rows[noisy], k1[noisy])  # each arm's own generator, prefetched
             x[noisy] += p["noise_std"][noisy] * draws
         if encoded.size:
             res = p["encoder_resolution"][encoded, None]
@@ -623,6 +822,8 @@ class RFACArm2VectorEnv(VectorEnv[NDArray[np.float32], NDArray[np.float32], NDAr
     def close_extras(self, **kwargs: Any) -> None:
         for e in self._envs:
             e.close()
+        for g in self._groups:
+            g.sim.close()
 
 
 def _item(value: Any, i: int) -> Any:

@@ -140,3 +140,24 @@ def test_reset_and_garbage_collection_empty_the_previous_space():
             s.step(0.3, -0.2, DT, 2)
         runs.append(s.joint_state())
     assert runs[0] == runs[1]
+
+
+def test_build_arm_places_bodies_consistently_with_their_pivots():
+    """The one construction of an arm (ArmSimulation and BatchArmSimulation use it): anchors coincide and move
+    together at any q, qd, and the joint state reads back q, qd."""
+    import pymunk
+
+    from rfac_gym.sim import build_arm, joint_separation
+
+    p = ArmParams(l1=0.3, l2=0.2, c1=0.12, c2=0.09)
+    base = pymunk.Body(body_type=pymunk.Body.STATIC)
+    arm = build_arm(p, (0.7, -1.1), (2.0, -3.0), base)
+    assert joint_separation(arm.link1, arm.link2, p.l1, arm.c1, arm.c2) < 1e-15
+    elbow = arm.link1.local_to_world((p.l1 - arm.c1, 0.0))
+    v1, v2 = arm.link1.velocity_at_world_point(elbow), arm.link2.velocity_at_world_point(elbow)
+    assert abs(v1.x - v2.x) < 1e-12 and abs(v1.y - v2.y) < 1e-12
+    assert abs(arm.link1.velocity_at_world_point((0.0, 0.0)).length) < 1e-12
+    assert arm.link1.angle == 0.7 and np.isclose(arm.link2.angle - arm.link1.angle, -1.1)
+    assert arm.link1.angular_velocity == 2.0 and arm.link2.angular_velocity == -1.0
+    assert arm.joint1.a is base and arm.joint2.b is arm.link2
+    assert arm.joint1.error_bias == arm.joint2.error_bias == 0.0

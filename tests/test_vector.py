@@ -13,6 +13,7 @@ from gymnasium.vector import AutoresetMode, SyncVectorEnv
 import policies
 import rfac_gym
 from rfac_gym import RFACArm2Env
+from rfac_gym.batch_sim import BatchArm
 from rfac_gym.env import ResetNeededError
 from rfac_gym.vector import RFACArm2VectorEnv, to_sb3
 
@@ -454,3 +455,158 @@ def test_docstring_documents_every_keyword():
             assert f"``{name}``" in doc, name
     for section in ("## Description", "## Observation Space", "## Episode End and Autoreset", "## Info"):
         assert section in doc
+
+
+# -- the batched physics (rfac_gym.batch_sim) and the prefetched noise -------------------------------------
+
+
+def lockstep_vs_singles(configs, seed, actions, **vec_kwargs):
+    """Max abs difference and bitwise flag of a vector env against single-env runs (next-step autoreset), with
+    the number of autoresets per arm."""
+    vec = RFACArm2VectorEnv(per_env=configs, **vec_kwargs)
+    runs = single_runs(configs, seed, actions)
+    obs, _ = vec.reset(seed=seed)
+    worst = max(diff(obs[k], run[0][0]) for k, run in enumerate(runs))
+    bitwise = worst == 0.0
+    resets = np.zeros(len(configs), int)
+    for t in range(len(actions)):
+        obs, rew, term, trunc, info = vec.step(actions[t])
+        for k, run in enumerate(runs):
+            o, r, te, tr, inf = run[t + 1]
+            assert bool(trunc[k]) is tr, (t, k)
+            worst = max(worst, diff(obs[k], o), diff(float(rew[k]), float(r)))
+            bitwise &= bool(np.array_equal(obs[k], o)) and rew[k] == r
+            for key, value in inf.items():
+                v = info[key][k]
+                worst = max(worst, diff(v.item() if isinstance(v, np.generic) else v, value, f"{t}.{k}.{key}"))
+                bitwise &= bool(np.array_equal(v, value))
+            resets[k] += "reward_ee" not in inf
+    return vec, worst, bitwise, resets
+
+
+#: two substeps groups of several arms each: different masses and geometry, Coulomb friction on some arms,
+#: constant / sinusoidal / callable disturbances, noise, episodes of different lengths and one divergence.
+MIXED = [
+    dict(arm={"m2": 0.5, "coulomb1": 0.05}, duration=0.07),
+    dict(arm={"l1": 0.3, "l2": 0.2, "c1": 0.15, "c2": 0.1, "m1": 1.0, "coulomb2": 0.2}, substeps=3, duration=0.11),
+    dict(disturbance={"constant": [0.1, -0.05], "amplitude": 0.2, "frequency": 3.0}, q_noise_std=1e-3, duration=0.09),
+    dict(arm={"payload": 0.2, "coulomb1": 0.1, "coulomb2": 0.1}, disturbance=dist, substeps=3, duration=0.13),
+    dict(arm={"viscous1": 0.05}, qd_noise_std=1e-2, initial_noise=0.02, duration=0.05),
+    dict(max_speed=3.0, arm={"m1": 2.0}, substeps=3, duration=0.1),
+    dict(trajectory="fourier", substeps=1, disturbance=[0.05, 0.05], duration=0.06),
+]
+
+
+def test_mixed_arms_in_batched_spaces_equal_single_envs_bitwise():
+    """Arms grouped into one pymunk space per substeps value, staggered autoresets, disturbances, noise."""
+    acts = actions_for(len(MIXED), 300, seed=11)
+    acts[:, 5] = 1.2  # overspeed: diverges
+    vec, worst, bitwise, resets = lockstep_vs_singles(MIXED, 21, acts)
+    print(f"\nmixed batch vs single envs: max abs difference {worst:.3g}, bitwise {bitwise}")
+    assert worst == 0.0 and bitwise if EXACT else worst <= TOL
+    assert np.all(resets >= 2), resets
+    groups = [(g.sim.substeps, g.arms.tolist()) for g in vec._groups]
+    assert groups == [(2, [0, 2, 4]), (3, [1, 3, 5]), (1, [6])]
+    for g in vec._groups:
+        assert len(g.sim.space.bodies) == len(g.sim.space.constraints) == 2 * len(g.arms)
+
+
+def test_each_arm_env_reads_its_arm_in_the_batch():
+    vec = RFACArm2VectorEnv(num_envs=4, duration=0.05)
+    assert len(vec._groups) == 1 and vec._groups[0].sim.n == 4
+    vec.reset(seed=0)
+    for a in actions_for(4, 30):
+        vec.step(a)
+    envs = vec.envs
+    for i, e in enumerate(envs):
+        assert isinstance(e.sim, BatchArm) and e.sim.batch is vec._groups[0].sim and e.sim.index == i
+        assert np.array_equal(e.sim.joint_state(), vec._state[i]) and e._state == tuple(vec._state[i])
+        assert e.sim.joint_separation() == vec._groups[0].sim.joint_separation(i)
+    with pytest.raises(RuntimeError, match="step the batch"):
+        envs[0].step(np.zeros(2, np.float32))
+
+
+def test_normal_blocks_equal_successive_draws():
+    """The prefetch relies on it: normal(size=(B, 4)) gives the numbers (and the generator state) of B
+    successive normal(size=4) calls, and restoring the state and redrawing k rows leaves it after k calls."""
+    for seed in range(5):
+        block, calls, partial_ = (np.random.default_rng(seed) for _ in range(3))
+        drawn = block.normal(size=(37, 4))
+        assert np.array_equal(drawn, np.array([calls.normal(size=4) for _ in range(37)]))
+        assert block.bit_generator.state == calls.bit_generator.state
+        state = partial_.bit_generator.state
+        partial_.normal(size=(37, 4))
+        partial_.bit_generator.state = state
+        partial_.normal(size=(5, 4))
+        again = np.random.default_rng(seed)
+        for _ in range(5):
+            again.normal(size=4)
+        assert partial_.bit_generator.state == again.bit_generator.state
+
+
+def test_prefetched_noise_keeps_every_generator_in_sync():
+    """The arms' generators equal the single envs' whenever they are read (envs, get_attr, resets: an episode
+    ending early, by divergence or by a reset_mask, leaves prefetched draws unused), and a draw made from an
+    arm's generator between steps shows in its next observations as in the single env."""
+    cfgs = [
+        dict(q_noise_std=1e-3, qd_noise_std=1e-2, duration=0.3),
+        dict(duration=0.3),
+        dict(qd_noise_std=1e-3, initial_noise=0.01, duration=0.07),
+        dict(q_noise_std=1e-4, initial_noise=0.01, max_speed=3.0, duration=0.3),  # diverges early, every episode
+    ]
+    vec = RFACArm2VectorEnv(per_env=cfgs)
+    singles = [RFACArm2Env(**c) for c in cfgs]
+    obs, _ = vec.reset(seed=4)
+    for k, s in enumerate(singles):
+        assert np.array_equal(obs[k], s.reset(seed=4 + k)[0])
+    done = np.zeros(4, bool)
+    acts = actions_for(4, 260, seed=5)
+    acts[:, 3] = 1.2
+    diverged = 0
+    for t, a in enumerate(acts):
+        obs, _, _, trunc, info = vec.step(a)
+        for k, s in enumerate(singles):
+            o = s.reset()[0] if done[k] else s.step(a[k])[0]
+            assert np.array_equal(obs[k], o), (t, k)
+        done = trunc.copy()
+        diverged += bool(info["diverged"][3])
+        if t == 150 and not done[0]:  # arm 0 reset mid-episode (seed None: its generator continues)
+            obs, _ = vec.reset(options={"reset_mask": np.array([True, False, False, False])})
+            assert np.array_equal(obs[0], singles[0].reset()[0])
+        if t in (3, 90, 200):
+            states = [g.bit_generator.state for g in vec.get_attr("np_random")]
+            assert states == [s.np_random.bit_generator.state for s in singles], t
+        if t == 120:  # a user draw from arm 0's and arm 2's generators, in both
+            for gens in (vec.get_attr("np_random"), [s.np_random for s in singles]):
+                gens[0].normal(size=3)
+                gens[2].uniform()
+    assert diverged >= 2
+
+
+def test_set_attr_substeps_rebuilds_the_batch_and_continues_bitwise():
+    """The arms move into new batches with their exact state and warm start; then they follow single envs whose
+    substeps changed mid-episode."""
+    cfgs = [dict(duration=0.2), dict(duration=0.2, arm={"coulomb2": 0.1}), dict(duration=0.2, substeps=4)]
+    vec = RFACArm2VectorEnv(per_env=cfgs)
+    singles = [RFACArm2Env(**c) for c in cfgs]
+    vec.reset(seed=1)
+    for k, s in enumerate(singles):
+        s.reset(seed=1 + k)
+    acts = actions_for(3, 150, seed=8)
+    before = vec._groups
+    for t, a in enumerate(acts):
+        if t == 40:
+            vec.set_attr("substeps", [3, 2, 4])
+            singles[0].substeps = 3
+            assert [(g.sim.substeps, g.arms.tolist()) for g in vec._groups] == [(3, [0]), (2, [1]), (4, [2])]
+            assert all(g.sim is not b.sim for g, b in zip(vec._groups, before))
+        if t == 60:
+            kept = vec._groups
+            vec.set_attr("w_q", 0.2)  # no change to the physics: the batches are kept
+            assert vec._groups is kept
+            for s in singles:
+                s.w_q = 0.2
+        obs, rew, _, _, _ = vec.step(a)
+        for k, s in enumerate(singles):
+            o, r, _, _, _ = s.step(a[k])
+            assert np.array_equal(obs[k], o) and rew[k] == r, (t, k)
