@@ -163,9 +163,9 @@ def _compare_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--chunk",
         type=int,
-        default=64,
+        default=256,
         metavar="N",
-        help="episodes per lockstep batch, at most (default: 64; a finished batch is saved at once)",
+        help="episodes per lockstep batch, at most (default: 256; a finished batch is saved at once)",
     )
     p.add_argument(
         "--out",

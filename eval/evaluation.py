@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from . import runs
-from .harness import SAVE_TRACES, check_policy_specs, policy_label, seed_list
+from .harness import DEFAULT_CHUNK, SAVE_TRACES, check_policy_specs, policy_label, seed_list
 from .results import EpisodeResult, PolicyResult, Results
 from .scenarios import Scenario, load_scenario
 
@@ -67,7 +67,7 @@ def evaluation_job(
     traces: Callable[[int], str | None] = lambda s: None,
     *,
     unsafe_pickle: bool = False,
-    chunk: int = 64,
+    chunk: int = DEFAULT_CHUNK,
 ) -> Any:
     """The engine job (:class:`eval.sweep.engine.Job`) of every policy x seed on ``scenario``; its digest is the
     scenario's, so a resumed evaluation may add policies or seeds (each episode is keyed by label, seed and
@@ -125,11 +125,11 @@ def evaluate(
     unsafe_pickle: bool = False,
     check: bool = True,
     engine: str | None = None,
-    chunk: int = 64,
+    chunk: int = DEFAULT_CHUNK,
 ) -> Results:
     """Evaluate one policy or a list of policies on a scenario over seeds.
 
-    The episodes run through the sweep engine (:func:`eval.sweep.engine.run_job`): in lockstep batches (up to 64
+    The episodes run through the sweep engine (:func:`eval.sweep.engine.run_job`): in lockstep batches (up to 256
     episodes side by side, :func:`eval.lockstep.run_batch`), in this process or on ``jobs`` processes, into one
     store: ``DIR/chunks/*.parquet`` (one row per episode, keyed by policy label, seed and scenario), the episode
     traces in ``DIR/traces/<key>.npz`` and the views ``results.parquet`` / ``results.csv`` / ``summary.csv``; the

@@ -55,6 +55,7 @@ __all__ = [
     "SAVE_TRACES",
     "MAX_SEED",
     "MAX_SEEDS",
+    "DEFAULT_CHUNK",
 ]
 
 #: Values of ``evaluate(save_traces=...)`` (``rfac-bench compare --save-traces``).
@@ -63,6 +64,11 @@ SAVE_TRACES: tuple[str, ...] = ("figures", "all", "none")
 IDENT_RECORD_S = 0.01
 #: Largest seed accepted (``env.reset(seed=...)`` takes any non-negative integer; this keeps seeds int64-safe).
 MAX_SEED = 2**63 - 1
+#: Episodes per lockstep batch by default (sweep specs' ``chunk``, ``compare --chunk``, :func:`eval.evaluation.evaluate`):
+#: ``python -m eval.sweep.bench --parts lockstep`` measures a batch of 256 at about 0.6 of the per arm-step cost of a
+#: batch of 64 (the per-step numpy work is shared by more arms); its recording of the metric fields holds about
+#: 40 MB per 1,000 control steps.
+DEFAULT_CHUNK = 256
 #: Most seeds per policy a comparison or a sweep accepts (a typo such as --seeds 1000000 would run for days).
 MAX_SEEDS = 10_000
 

@@ -17,7 +17,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from eval.harness import parse_policy_spec
+from eval.harness import DEFAULT_CHUNK, parse_policy_spec
 from eval.metrics import METRICS, episode_metrics
 from eval.policy_spec import PolicySpec
 from eval.scenarios import load_scenario
@@ -69,7 +69,7 @@ def test_grid_expansion_count_and_order():
     assert list(cfgs[0].columns) == ["policy", "kp", "kv", "env.duration", "env.omega", "seed"]
     assert cfgs[0].columns == {"policy": "rfac", "kp": 100, "kv": 10, "env.duration": 0.3, "env.omega": 2.0, "seed": 0}
     assert len({c.key for c in cfgs}) == len(cfgs)
-    assert s.seeds == (0, 1) and s.chunk == 64 and s.kind == "episodes" and s.scenario == "paper"
+    assert s.seeds == (0, 1) and s.chunk == DEFAULT_CHUNK == 256 and s.kind == "episodes" and s.scenario == "paper"
 
 
 def test_blocks_and_seed_list_and_policy_without_keywords():

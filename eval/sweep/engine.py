@@ -55,6 +55,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from eval.harness import DEFAULT_CHUNK
 from eval.runs import trace_path
 from rfac_gym.io import atomic_write_bytes, atomic_write_text, read_json_file, to_jsonable
 
@@ -615,7 +616,7 @@ class Job:
     description: Mapping[str, Any]
     configs: Sequence[Any]
     base: Any
-    chunk: int = 64
+    chunk: int = DEFAULT_CHUNK
     figures: Sequence[Any] = ()
     kind: str = "episodes"
     origin: str = "the command line"

@@ -14,7 +14,7 @@ and the valid keys; bad values raise ``ValueError`` naming the file, where the v
     seeds = 3                      # env seeds: a count N (seeds 0 .. N-1, 1 <= N <= 10000) or a list [0, 5, 9]
                                    #   (distinct integers in 0 .. 2**63 - 1); default 1 (seed 0)
     # suite = "tune"               # instead of scenario and seeds: a scenario suite (see "Suites" below)
-    chunk = 64                     # episodes per lockstep batch (one task of the engine), 1 .. 4096; default 64
+    chunk = 256                    # episodes per lockstep batch (one task of the engine), 1 .. 4096; default 256
     random_seed = 0                # seed of every random draw below, an integer >= 0; default 0
 
     [[policies]]                   # one block per law; at least one
@@ -131,7 +131,7 @@ import numpy as np
 from pydantic import BeforeValidator, ConfigDict, Field, model_validator
 
 from eval.axes import SIGNIFICANT_DIGITS, _Axis, _canonical, _check_dotted, _Ctx, _draw, _flatten, _same
-from eval.harness import MAX_SEED
+from eval.harness import DEFAULT_CHUNK, MAX_SEED
 from eval.harness import MAX_SEEDS as _MAX_SEEDS
 from eval.metrics import METRICS
 from eval.policy_spec import PolicySpec, toml_value
@@ -289,7 +289,7 @@ class _Spec(Schema):
         "paper"
     )
     seeds: Annotated[Int | list[Int], Field(description=f"a count (1 .. {MAX_SEEDS}) or a list of integer seeds")] = 1
-    chunk: Annotated[Int, Field(ge=1, le=MAX_CHUNK, description=f"an integer in 1 .. {MAX_CHUNK}")] = 64
+    chunk: Annotated[Int, Field(ge=1, le=MAX_CHUNK, description=f"an integer in 1 .. {MAX_CHUNK}")] = DEFAULT_CHUNK
     random_seed: Annotated[Int, Field(ge=0, le=2**63 - 1, description="an integer in 0 .. 2**63 - 1")] = 0
     policies: Annotated[
         Tables[_Policy],
@@ -459,7 +459,7 @@ class SweepSpec:
     kind: str = "episodes"
     scenario: str = "paper"
     seeds: tuple[int, ...] = (0,)
-    chunk: int = 64
+    chunk: int = DEFAULT_CHUNK
     random_seed: int = 0
     figures: tuple[Mapping[str, Any], ...] = ()
     origin: str = "<dict>"
