@@ -189,7 +189,7 @@ def _compare_arguments(p: argparse.ArgumentParser) -> None:
         default="figures",
         choices=SAVE_TRACES_CHOICES,
         metavar="WHICH",
-        help="which per-step traces to keep in episodes/*.npz: 'figures' (default) only the episodes the figures "
+        help="which per-step traces to keep in traces/<key>.npz: 'figures' (default) only the episodes the figures "
         "draw (first seed of each policy; float32, the plotted fields), 'all' (also the bare flag) the full "
         "float64 trace of every episode, 'none' none (and no figures)",
     )
