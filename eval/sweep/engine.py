@@ -369,6 +369,7 @@ def ray_session(engine: str | None, jobs: int | None, address: str | None = None
         if not ray.is_initialized():
             local_ray_auth()
             ray.init(
+                address="local",  # a new embedded instance, never another Ray that happens to run on this machine
                 num_cpus=jobs or os.cpu_count() or 1,
                 include_dashboard=False,
                 logging_level=logging.WARNING,
@@ -444,7 +445,8 @@ class Runner:
                         ) from None
                 else:
                     local_ray_auth()
-                    ray.init(num_cpus=self.jobs or os.cpu_count() or 1, include_dashboard=False, **kw)
+                    # address="local": a new embedded instance, even when another Ray runs on this machine
+                    ray.init(address="local", num_cpus=self.jobs or os.cpu_count() or 1, include_dashboard=False, **kw)
                     # (several sweeps in a row share one start: ray_session)
                 self._started_ray = True
             cpus = int(ray.cluster_resources().get("CPU", 1)) or 1
