@@ -289,7 +289,8 @@ def evaluate(
             if label not in reported and on_policy_done is not None and result is not None:
                 reported.add(label)
                 on_policy_done(policy_result(label))
-        if out is not None and table is not None and (interrupted or sys.exc_info()[0] is not None):
+        ours = len(missing_keys) < len(by_key)  # rows of this evaluation (never write into another run's folder)
+        if out is not None and ours and (interrupted or sys.exc_info()[0] is not None):
             with contextlib.suppress(Exception):  # save what was finished; never mask the original error
                 files = runs.results_paths(folder)
                 results.to_json(files["json"])
