@@ -94,18 +94,20 @@ def evaluation_job(
 
 
 def _episode(cfg: EpisodeConfig, row: Mapping[str, Any], folder: Path | None) -> EpisodeResult:
-    """An episode's result from its table row (the metrics are the table's; the trace is loaded when used)."""
+    """An episode's result from its table row: the metrics are the table's; a trace saved in ``folder`` loads when
+    used (:meth:`EpisodeResult.get_trace`), else the row's in-memory trace (``"_trace"``) is kept."""
     from .sweep.tasks import unflatten_metrics
 
     path = runs.trace_path(folder, cfg.key) if folder is not None else None
+    saved = path is not None and path.is_file()
     return EpisodeResult(
         policy=cfg.label,
         seed=cfg.seed,
         metrics=unflatten_metrics(row),
         steps=int(row.get("steps") or 0),
         wall_s=float(row.get("wall_s", float("nan"))),
-        trace=row.get("_trace"),
-        trace_path=str(path) if path is not None and path.is_file() else None,
+        trace=None if saved else row.get("_trace"),
+        trace_path=str(path) if saved else None,
     )
 
 
@@ -221,7 +223,7 @@ def evaluate(
             if row.get("error"):
                 failed[(cfg.label, cfg.seed)] = str(row["error"])
             else:
-                done[(cfg.label, cfg.seed)] = _episode(cfg, row, folder)
+                done[(cfg.label, cfg.seed)] = _episode(cfg, row, folder if out is not None else None)
             seeds_of[cfg.label].add(cfg.seed)
             if len(seeds_of[cfg.label]) == len(seeds_run) and cfg.label not in reported:
                 reported.add(cfg.label)
@@ -261,13 +263,7 @@ def evaluate(
             if row.get("error") and isinstance(row["error"], str):
                 failed[(cfg.label, cfg.seed)] = row["error"]
                 done.pop((cfg.label, cfg.seed), None)
-            elif (cfg.label, cfg.seed) in done:  # run now: a trace saved in the folder loads lazily, else kept
-                mem = done[(cfg.label, cfg.seed)]
-                fresh = _episode(cfg, row, folder if out is not None else None)
-                if fresh.trace_path is None:
-                    fresh.trace = mem.trace
-                done[(cfg.label, cfg.seed)] = fresh
-            else:  # resumed from the folder
+            elif (cfg.label, cfg.seed) not in done:  # resumed from the folder (the episodes run now are in done)
                 done[(cfg.label, cfg.seed)] = _episode(cfg, row, folder if out is not None else None)
         if result is not None:
             for key in missing_keys:  # a chunk that failed after its retries: its episodes have no row
