@@ -319,18 +319,25 @@ def _run_lockstep(
         pb.reset()
         n_steps = np.asarray(venv.n_steps, dtype=np.int64)
         T = int(n_steps.max())
-        rec: dict[str, NDArray[Any]] = {
-            k: np.full((T, n), np.nan)
-            if k in SCALAR_STEP_FIELDS
-            else (np.zeros((T, n, 2), dtype=bool) if k == "saturated" else np.full((T, n, 2), np.nan))
-            for k in (STEP_FIELDS if keep_trace else METRIC_FIELDS)
-        }
+        B = min(_IDENT_BLOCK, T)
+        fields = STEP_FIELDS if keep_trace else METRIC_FIELDS
+
+        def alloc(key: str, lead: tuple[int, int]) -> NDArray[Any]:
+            if key in SCALAR_STEP_FIELDS:
+                return np.full(lead, np.nan)
+            return np.zeros(lead + (2,), dtype=bool) if key == "saturated" else np.full(lead + (2,), np.nan)
+
+        # each step is written into a time-major block of B steps (rows of arms side by side, as the env returns
+        # them); every B steps the block feeds the identification and is copied, transposed, into episode-major
+        # arrays (one contiguous row per episode: what its metrics read)
+        rec = {key: alloc(key, (B, n)) for key in fields}
+        store = {key: alloc(key, (n, T)) for key in fields}
         keep = [key for key in _INFO_FIELDS if key in rec]
         full = keep_trace
         layout = venv.observation_layout
         lq, lqd = layout["q"], layout["qd"]
-        obs_q = np.zeros((T, n, 2))
-        obs_qd = np.zeros((T, n, 2))
+        obs_q = np.zeros((B, n, 2))
+        obs_qd = np.zeros((B, n, 2))
         true_p = np.array([a.model.coefficients() for a in arms])
         dt = float(venv.dt)
         every = max(1, int(round(IDENT_RECORD_S / dt)))
@@ -340,43 +347,49 @@ def _run_lockstep(
         alive = np.ones(n, dtype=bool)
         steps = n_steps.copy()
         diverged = np.zeros(n, dtype=bool)
-        fed = 0
         first = np.ones(n, dtype=bool)
         later = np.zeros(n, dtype=bool)
         obs0 = np.asarray(obs, dtype=np.float64)
         has_ref = True
+        copied = list(rec)  # the fields copied from the blocks (model_term_ref leaves when no law has one)
+        k0 = 0  # the first step of the current block
         k = 0
         # per step everything is one call for the batch (predict: one per group; step; identification: one block
-        # per mode every _IDENT_BLOCK steps); no loop over the arms
+        # per mode every B steps); no loop over the arms
         for k in range(T):
+            j = k - k0
             action, _ = pb.predict(obs, episode_start=first if k == 0 else later)
-            rec["compute_s"][k] = pb.compute_s  # each env's share of its own group's predict
-            rec["phi_hat"][k] = pb.phi_hat
-            rec["model_term"][k] = pb.model_term
+            phi_hat, model_term, tau_cmd, compute_s = pb.last_outputs()  # (the batch's buffers: copied here)
+            rec["compute_s"][j] = compute_s  # each env's share of its own group's predict
+            rec["phi_hat"][j] = phi_hat
+            rec["model_term"][j] = model_term
             if full:
-                rec["tau_cmd"][k] = pb.tau_cmd
-                rec["action"][k] = action
+                rec["tau_cmd"][j] = tau_cmd
+                rec["action"][j] = action
             if has_ref:
                 ref = pb.reference_model_term(true_p)
-                rec["model_term_ref"][k] = ref
+                rec["model_term_ref"][j] = ref
                 if k == 0:
                     has_ref = bool(np.isfinite(ref).any())
+                    if not has_ref:  # step 0 is copied with the first block; the later steps stay NaN
+                        store["model_term_ref"][:, :1] = ref[:, None]
+                        copied.remove("model_term_ref")
             if k == 0:
                 ident_batches = _start_identification(pb, scens, true_p, n_steps, dt, every, rec, obs0, lq, lqd)
                 for bi, idx in ident_batches:
-                    for j, i in enumerate(idx.tolist()):  # once: each episode's view for finish_episode
-                        idents[i] = bi.episode(j)
+                    for jj, i in enumerate(idx.tolist()):  # once: each episode's view for finish_episode
+                        idents[i] = bi.episode(jj)
                     if bi.mode == "params":
                         params_batch = (bi, idx)
             if params_batch is not None and (k + 1) % every == 0:
                 params_batch[0].record_params(k, pb.param_estimates()[params_batch[1]])
             obs, reward, _, truncated, info = venv.step(action)
             for key in keep:
-                rec[key][k] = info[key]
+                rec[key][j] = info[key]
             if full:
-                rec["reward"][k] = reward
-            obs_q[k] = obs[:, lq]
-            obs_qd[k] = obs[:, lqd]
+                rec["reward"][j] = reward
+            obs_q[j] = obs[:, lq]
+            obs_qd[j] = obs[:, lqd]
             ended = truncated & alive
             if ended.any():
                 idx = np.flatnonzero(ended)
@@ -388,11 +401,11 @@ def _run_lockstep(
                     if bi.mode == "params" and local.size:  # the laws' estimates after this step's predict
                         bi.final_params[local] = pb.param_estimates()[members[local]]
                 alive &= ~ended
-            if (k + 1) % _IDENT_BLOCK == 0 or not alive.any():
-                fed = _feed(ident_batches, fed, k + 1, rec, obs_q, obs_qd)
+            if j + 1 == B or not alive.any() or k + 1 == T:
+                _flush_block(ident_batches, j + 1, rec, obs_q, obs_qd, store, copied, k0)
+                k0 = k + 1
             if not alive.any():
                 break
-        _feed(ident_batches, fed, k + 1, rec, obs_q, obs_qd)
         for bi, _ in ident_batches:
             bi.close()
         wall = (time.perf_counter() - start) / n
@@ -400,7 +413,8 @@ def _run_lockstep(
         # per episode once at the end: each episode's own metrics (finish_episode is the single run's code)
         for i, (it, scen) in enumerate(zip(items, scens)):
             s = int(steps[i])
-            data = {key: arr[:s, i].copy() for key, arr in rec.items()}
+            # an episode's rows: views for the metrics alone, copies for a kept trace (which owns its arrays)
+            data = {key: arr[i, :s].copy() if keep_trace else arr[i, :s] for key, arr in store.items()}
             info_i = {key: np.asarray(info0[key][i]) for key in ("q", "ee", "ee_d")}
             label = it.label or _spec_string(it.policy)
             res = finish_episode(
@@ -459,20 +473,20 @@ def _start_identification(
     return out
 
 
-def _feed(
+def _flush_block(
     ident_batches: Sequence[tuple[BatchIdentification, NDArray[np.intp]]],
-    fed: int,
-    upto: int,
+    m: int,
     rec: dict[str, NDArray[Any]],
     obs_q: NDArray[np.float64],
     obs_qd: NDArray[np.float64],
-) -> int:
-    """Push the recorded steps ``fed .. upto - 1`` of every env into its mode's identification (one block each);
-    returns ``upto``."""
-    if upto <= fed:
-        return fed
+    store: dict[str, NDArray[Any]],
+    copied: Sequence[str],
+    k0: int,
+) -> None:
+    """The block's first ``m`` steps (``k0 .. k0 + m - 1``): pushed into every mode's identification (one block
+    each), then copied into the episode-major ``store`` (``store[key][:, k0:k0 + m]``) for the fields
+    ``copied``."""
     for bi, idx in ident_batches:
-        bi.push_block(
-            obs_q[fed:upto, idx], obs_qd[fed:upto, idx], rec["tau"][fed:upto, idx], rec["phi_hat"][fed:upto, idx]
-        )
-    return upto
+        bi.push_block(obs_q[:m, idx], obs_qd[:m, idx], rec["tau"][:m, idx], rec["phi_hat"][:m, idx])
+    for key in copied:
+        store[key][:, k0 : k0 + m] = rec[key][:m].swapaxes(0, 1)

@@ -20,6 +20,7 @@ Outputs after every ``predict`` (shape (n_envs, 2), NaN where a group's policy h
 
 from __future__ import annotations
 
+import functools
 import inspect
 import json
 import time
@@ -129,6 +130,16 @@ def _as_rows(idx: NDArray[np.intp]) -> slice | NDArray[np.intp]:
     if idx.size and np.all(np.diff(idx) == 1):
         return slice(int(idx[0]), int(idx[-1]) + 1)
     return idx
+
+
+@functools.cache
+def _plain_outputs(cls: type) -> bool:
+    """Whether ``cls`` is a :class:`~policies.base.Controller` that keeps the base class's ``phi_hat``,
+    ``model_term`` and ``tau_cmd`` properties (copies of its ``_phi_hat``, ``_model_term``, ``_tau_cmd`` buffers,
+    one row per env), so a batch may read the buffers directly."""
+    return issubclass(cls, Controller) and all(
+        getattr(cls, name) is getattr(Controller, name) for name in ("phi_hat", "model_term", "tau_cmd")
+    )
 
 
 class PolicyBatch:
@@ -251,9 +262,20 @@ class PolicyBatch:
 
     def _collect(self, g: BatchGroup, rows: slice | NDArray[np.intp]) -> None:
         m = len(g.envs)
+        pol = g.policy
+        if _plain_outputs(type(pol)):  # a Controller's own buffers, (m, 2) each: read without the property's copy
+            self._phi_hat[rows] = pol._phi_hat
+            self._model_term[rows] = pol._model_term
+            self._tau_cmd[rows] = pol._tau_cmd
+            return
         for attr, buf in (("phi_hat", self._phi_hat), ("model_term", self._model_term), ("tau_cmd", self._tau_cmd)):
-            v = getattr(g.policy, attr, None)
+            v = getattr(pol, attr, None)
             buf[rows] = np.nan if v is None else np.reshape(v, (m, 2))
+
+    def last_outputs(self) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+        """``(phi_hat, model_term, tau_cmd, compute_s)`` of the last :meth:`predict` as the batch's own buffers
+        (no copies: read them before the next ``predict``; the properties of the same names return copies)."""
+        return self._phi_hat, self._model_term, self._tau_cmd, self._compute_s
 
     @property
     def phi_hat(self) -> NDArray[np.float64]:
