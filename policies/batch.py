@@ -20,7 +20,6 @@ Outputs after every ``predict`` (shape (n_envs, 2), NaN where a group's policy h
 
 from __future__ import annotations
 
-import functools
 import inspect
 import json
 import time
@@ -132,14 +131,19 @@ def _as_rows(idx: NDArray[np.intp]) -> slice | NDArray[np.intp]:
     return idx
 
 
-@functools.cache
 def _plain_outputs(cls: type) -> bool:
     """Whether ``cls`` is a :class:`~policies.base.Controller` that keeps the base class's ``phi_hat``,
     ``model_term`` and ``tau_cmd`` properties (copies of its ``_phi_hat``, ``_model_term``, ``_tau_cmd`` buffers,
     one row per env), so a batch may read the buffers directly."""
-    return issubclass(cls, Controller) and all(
-        getattr(cls, name) is getattr(Controller, name) for name in ("phi_hat", "model_term", "tau_cmd")
-    )
+    plain = _PLAIN.get(cls)
+    if plain is None:
+        plain = _PLAIN[cls] = issubclass(cls, Controller) and all(
+            getattr(cls, name) is getattr(Controller, name) for name in ("phi_hat", "model_term", "tau_cmd")
+        )
+    return plain
+
+
+_PLAIN: dict[type, bool] = {}
 
 
 class PolicyBatch:
