@@ -238,7 +238,9 @@ class PolicyBatch:
         obs = np.asarray(observation)
         if obs.ndim != 2 or obs.shape[0] != self.num_envs:
             raise ValueError(f"observation must have shape ({self.num_envs}, obs_dim), got {obs.shape}")
-        es = None if episode_start is None else np.broadcast_to(np.asarray(episode_start), (self.num_envs,))
+        es = None if episode_start is None else np.asarray(episode_start)
+        if es is not None and es.shape != (self.num_envs,):
+            es = np.broadcast_to(es, (self.num_envs,))
         perf = time.perf_counter
         if self._single_group:
             g = self.groups[0]
