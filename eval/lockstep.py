@@ -331,7 +331,13 @@ def _run_lockstep(
         # them); every B steps the block feeds the identification and is copied, transposed, into episode-major
         # arrays (one contiguous row per episode: what its metrics read)
         rec = {key: alloc(key, (B, n)) for key in fields}
-        store = {key: alloc(key, (n, T)) for key in fields}
+        # (every step of every episode is copied in, so no prefill; tau, fed to the identification from the blocks,
+        # is stored only for a trace)
+        store = {
+            key: np.empty((n, T) + rec[key].shape[2:], dtype=rec[key].dtype)
+            for key in fields
+            if keep_trace or key != "tau"
+        }
         keep = [key for key in _INFO_FIELDS if key in rec]
         full = keep_trace
         layout = venv.observation_layout
@@ -351,7 +357,7 @@ def _run_lockstep(
         later = np.zeros(n, dtype=bool)
         obs0 = np.asarray(obs, dtype=np.float64)
         has_ref = True
-        copied = list(rec)  # the fields copied from the blocks (model_term_ref leaves when no law has one)
+        copied = list(store)  # the fields copied from the blocks (model_term_ref leaves when no law has one)
         k0 = 0  # the first step of the current block
         k = 0
         # per step everything is one call for the batch (predict: one per group; step; identification: one block
@@ -371,7 +377,8 @@ def _run_lockstep(
                 rec["model_term_ref"][j] = ref
                 if k == 0:
                     has_ref = bool(np.isfinite(ref).any())
-                    if not has_ref:  # step 0 is copied with the first block; the later steps stay NaN
+                    if not has_ref:  # no law has a reference term: step 0 as computed, the later steps NaN
+                        store["model_term_ref"][...] = np.nan
                         store["model_term_ref"][:, :1] = ref[:, None]
                         copied.remove("model_term_ref")
             if k == 0:
