@@ -4,6 +4,9 @@ from __future__ import annotations
 
 import functools
 import math
+import threading
+import weakref
+from collections import OrderedDict
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
@@ -28,6 +31,7 @@ from .trajectories import (
     is_real,
     make_trajectory,
     shortest_period,
+    table_key,
 )
 
 __all__ = ["RFACArm2Env", "OBSERVATION_LAYOUT", "OBSERVATION_BOUNDS", "ResetNeededError", "make_disturbance"]
@@ -132,6 +136,64 @@ def make_disturbance(spec: DisturbanceSpec) -> Callable[[float], tuple[float, fl
     except ValueError:
         raise ValueError(f"disturbance must be {DISTURBANCE_FORMS}; got {spec!r}") from None
     return lambda t: (c1, c2)
+
+
+class _ReferenceTables:
+    """An env's per-step reference tables, read-only: ``ref`` (q_d, qd_d, qdd_d; shape (n_steps + 1, 6)), ``ee_d``
+    (the desired end effector [m], (n_steps + 1, 2)) and ``phase`` (sin, cos of 2 pi t / period, (n_steps + 1, 2)).
+
+    One object is shared by the envs whose reference is keyed equal (see :func:`_shared_tables`)."""
+
+    def __init__(self, ref: NDArray[np.float64], ee_d: NDArray[np.float64], phase: NDArray[np.float64]) -> None:
+        for a in (ref, ee_d, phase):
+            a.setflags(write=False)
+        self.ref, self.ee_d, self.phase = ref, ee_d, phase
+        self.nbytes = ref.nbytes + ee_d.nbytes + phase.nbytes
+
+
+# The cache of reference tables (computing them is most of an env's construction: ~10 ms for 10,000 steps of the
+# circle). Keyed by everything that determines them (rfac_gym.trajectories.table_key of a trajectory the env built
+# itself from its spec, the arm's link lengths, dt, n_steps, the period), so a hit returns the very values the
+# computation would. Every table some live env holds is found (weak references: a batch of arms that differ
+# only in gains or weights computes its reference once, whatever the order of the arms); the few last used small
+# ones are also kept after their envs are gone (for the next batch of a sweep).
+_TABLES_LOCK = threading.Lock()
+_LIVE_TABLES: weakref.WeakValueDictionary[Any, _ReferenceTables] = weakref.WeakValueDictionary()
+_RECENT_TABLES: OrderedDict[Any, _ReferenceTables] = OrderedDict()
+#: at most this many tables kept after their envs are gone, together at most _RECENT_TABLES_BYTES bytes
+_RECENT_TABLES_SIZE = 4
+_RECENT_TABLES_BYTES = 64 * 2**20
+
+
+def _shared_tables(key: Any) -> _ReferenceTables | None:
+    """The cached tables of ``key`` (None if none are cached)."""
+    with _TABLES_LOCK:
+        tables = _RECENT_TABLES.get(key)
+        if tables is None:
+            tables = _LIVE_TABLES.get(key)
+            if tables is None:
+                return None
+        _remember(key, tables)
+        return tables
+
+
+def _keep_tables(key: Any, tables: _ReferenceTables) -> None:
+    """Cache ``tables`` under ``key``."""
+    with _TABLES_LOCK:
+        _LIVE_TABLES[key] = tables
+        _remember(key, tables)
+
+
+def _remember(key: Any, tables: _ReferenceTables) -> None:
+    """Make ``tables`` the most recently used of the kept ones, if small enough (call with the lock held)."""
+    if tables.nbytes > _RECENT_TABLES_BYTES:
+        return
+    _RECENT_TABLES[key] = tables
+    _RECENT_TABLES.move_to_end(key)
+    while len(_RECENT_TABLES) > _RECENT_TABLES_SIZE or sum(t.nbytes for t in _RECENT_TABLES.values()) > (
+        _RECENT_TABLES_BYTES
+    ):
+        _RECENT_TABLES.popitem(last=False)
 
 
 class ResetNeededError(gym.error.ResetNeeded, RuntimeError):
@@ -436,20 +498,27 @@ class RFACArm2Env(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
                 f"its period must be >= 2 dt = {2.0 * self.dt:g} s (circle: |omega| <= pi / dt = "
                 f"{math.pi / self.dt:.6g} rad/s; Fourier series: omega_f * harmonics <= pi / dt)"
             )
-        t_grid = np.asarray(np.arange(self.n_steps + 1) * self.dt, dtype=np.float64)
-        try:
-            q_d, qd_d, qdd_d = evaluate_trajectory(self.trajectory, t_grid)
-        except ValueError as exc:
-            raise ValueError(f"invalid reference ({context}): {exc}") from None
-        self._check_reference_bounds(context, q_d, qd_d, qdd_d)
-        self._ref = np.concatenate([q_d, qd_d, qdd_d], axis=1)  # (n+1, 6)
-        self._ee_d_table = self.model.forward_kinematics(q_d)  # (n+1, 2) [m]
-        w = 2 * math.pi / self.period if self.period else 0.0
-        self._phase_table = np.stack([np.sin(w * t_grid), np.cos(w * t_grid)], axis=1)  # (n+1, 2)
+        # the per-step tables (read-only): cached, shared by the envs with the same reference (_shared_tables),
+        # for a trajectory built here from its spec (a user's callable or object is always evaluated)
+        tables_key: tuple[Any, ...] | None = None
+        if isinstance(trajectory, (str, dict)) and type(self.arm) is ArmParams:
+            traj_key = table_key(self.trajectory)
+            if traj_key is not None:
+                bits = [float(v).hex() for v in (self.arm.l1, self.arm.l2, self.dt, self.period or 0.0)]
+                tables_key = (traj_key, *bits, self.n_steps)
+        tables = None if tables_key is None else _shared_tables(tables_key)
+        if tables is None:
+            tables = self._reference_tables(context)
+            if tables_key is not None:
+                _keep_tables(tables_key, tables)
+        self._tables = tables
+        self._ref = tables.ref  # (n+1, 6): q_d, qd_d, qdd_d
+        self._ee_d_table = tables.ee_d  # (n+1, 2) [m]
+        self._phase_table = tables.phase  # (n+1, 2)
 
         if q0 is None:  # initial_q="reference": on the reference, at its velocity
-            q0 = q_d[0].copy()
-            qd0 = (float(qd_d[0][0]), float(qd_d[0][1]))
+            q0 = self._ref[0, 0:2].copy()
+            qd0 = (float(self._ref[0, 2]), float(self._ref[0, 3]))
             if max(abs(qd0[0]), abs(qd0[1])) > max_speed_v:
                 raise ValueError(
                     f"initial_q='reference' starts at the reference velocity {qd0} rad/s, beyond max_speed = "
@@ -470,12 +539,37 @@ class RFACArm2Env(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         low[OBSERVATION_LAYOUT["phase"]], high[OBSERVATION_LAYOUT["phase"]] = -1.0, 1.0
         self.observation_space = spaces.Box(low, high, dtype=np.float32)
 
-        self.sim = ArmSimulation(self.arm)
         self._k = 0
         self._state = (0.0, 0.0, 0.0, 0.0)
         self._last_tau = (0.0, 0.0)
         self._renderer: Any = None
         self._needs_reset = True
+
+    def _reference_tables(self, context: str) -> _ReferenceTables:
+        """Sample the reference on the grid ``k dt`` (k = 0 .. n_steps), check it, and build the per-step tables."""
+        t_grid = np.asarray(np.arange(self.n_steps + 1) * self.dt, dtype=np.float64)
+        try:
+            q_d, qd_d, qdd_d = evaluate_trajectory(self.trajectory, t_grid)
+        except ValueError as exc:
+            raise ValueError(f"invalid reference ({context}): {exc}") from None
+        self._check_reference_bounds(context, q_d, qd_d, qdd_d)
+        ref = np.concatenate([q_d, qd_d, qdd_d], axis=1)
+        ee_d = self.model.forward_kinematics(q_d)
+        w = 2 * math.pi / self.period if self.period else 0.0
+        phase = np.stack([np.sin(w * t_grid), np.cos(w * t_grid)], axis=1)
+        return _ReferenceTables(ref, ee_d, phase)
+
+    @functools.cached_property
+    def sim(self) -> ArmSimulation:
+        """The arm's pymunk simulation (:class:`~rfac_gym.sim.ArmSimulation`), built on first use (normally the first
+        ``reset``; a new one holds the arm at rest at ``q = (0, 0)``). The vector env sets it to a view of the arm in
+        its batch instead, so it never builds one."""
+        return ArmSimulation(self.arm)
+
+    def _built_sim(self) -> ArmSimulation | None:
+        """``sim`` if it has been built or set, else None (without building it)."""
+        sim: ArmSimulation | None = self.__dict__.get("sim")
+        return sim
 
     def _check_initial_noise(self, q0: NDArray[np.float64], initial_noise: Any) -> None:
         if float(np.max(np.abs(q0))) + self.initial_noise > _Q_MAX:

@@ -7,6 +7,8 @@ shape ``t.shape + (2,)``. The classes here compute every derivative analytically
 
 from __future__ import annotations
 
+import functools
+import inspect
 import math
 from collections.abc import Callable, Collection, Mapping, Sequence
 from typing import Any, Protocol, runtime_checkable
@@ -381,6 +383,47 @@ def shortest_period(traj: Any) -> float | None:
     return float(period) if is_real(period) else None
 
 
+def _bits(x: float) -> str:
+    """A float's exact bits as a hashable key (``float.hex``: tells -0.0 from 0.0, unlike ``==``)."""
+    return float(x).hex()
+
+
+def _array_key(a: NDArray[np.float64]) -> tuple[Any, ...]:
+    return (str(a.dtype), a.shape, a.tobytes())
+
+
+def table_key(traj: Any) -> tuple[Any, ...] | None:
+    """A hashable key of everything that determines ``traj``'s values, or None if it cannot be keyed safely.
+
+    Only this module's own classes, exactly (no subclasses), are keyed: :class:`CircleTrajectory` (centre,
+    radius, omega, phase and elbow, and its model's link lengths ``l1``, ``l2``: the kinematics it uses; its margin
+    only validates), :class:`FourierTrajectory` (``a``, ``b``, ``omega_f``, ``q0``), and :class:`SumTrajectory` /
+    :class:`TimeScaled` of keyable trajectories. Floats are keyed by their bits. Two trajectories with equal keys
+    return bitwise equal values on the same time grid (the environment caches its reference tables by it).
+    """
+    kind = type(traj)
+    if kind is CircleTrajectory:
+        model = traj.model
+        if type(model) is not ArmModel or type(model.params) is not ArmParams:
+            return None
+        l1, l2 = model.params.l1, model.params.l2
+        return (
+            "circle",
+            _array_key(traj.center),
+            *(_bits(v) for v in (traj.radius, traj.omega, traj.phase, l1, l2)),
+            int(traj.elbow),
+        )
+    if kind is FourierTrajectory:
+        return ("fourier", _array_key(traj.a), _array_key(traj.b), _bits(traj.omega_f), _array_key(traj.q0))
+    if kind is SumTrajectory:
+        parts = tuple(table_key(p) for p in traj.parts)
+        return None if any(p is None for p in parts) else ("sum", parts)
+    if kind is TimeScaled:
+        inner = table_key(traj.traj)
+        return None if inner is None else ("scaled", inner, _bits(traj.speed))
+    return None
+
+
 #: Default excitation of eq. 24 (5 harmonics, base frequency 0.2 Hz, period 5 s), hand-chosen to span the
 #: workspace around q = (0, 1.2) rad within |q - q0| <= 0.8 rad and |qd| below 4 rad/s.
 DEFAULT_FOURIER: dict[str, Any] = {
@@ -391,10 +434,14 @@ DEFAULT_FOURIER: dict[str, Any] = {
 }
 
 
-def _check_keys(cls: type, spec: dict[str, Any], kind: str) -> None:
-    import inspect
+@functools.cache
+def _spec_keys(cls: type) -> tuple[str, ...]:
+    """The keys a dict spec of ``cls`` may set: its constructor's parameters but ``arm``."""
+    return tuple(n for n in inspect.signature(cls).parameters if n not in ("self", "arm"))
 
-    valid = [n for n in inspect.signature(cls).parameters if n not in ("self", "arm")]
+
+def _check_keys(cls: type, spec: dict[str, Any], kind: str) -> None:
+    valid = list(_spec_keys(cls))
     unknown = sorted(set(spec) - set(valid))
     if unknown:
         raise ValueError(f"unknown key(s) {unknown} for a {kind} trajectory; valid: {valid}")

@@ -5,13 +5,16 @@
 
 Design: :class:`~rfac_gym.env.RFACArm2Env` stays the only place the task is defined. The vector env builds one
 ``RFACArm2Env`` per arm (so every keyword is validated, and every trajectory table, disturbance function and noise
-generator is built, by the single env's own code) and resets arms with the single env's own ``reset``. The physics
-of all arms runs in one pymunk Space per group of arms with the same ``substeps``
-(:class:`~rfac_gym.batch_sim.BatchArmSimulation`; usually one group): each arm's ``RFACArm2Env.sim`` is replaced by
-a view of its arm in the batch (:class:`~rfac_gym.batch_sim.BatchArm`), so the single env's reset rebuilds that arm
-there, and a control step makes, per substep, one batched read of all angular velocities, the friction and joint
-torques of all arms in numpy, one batched write of all torques and one ``cpSpaceStep`` for all arms (instead of one
-``cpSpaceStep`` call, with its per-call overhead, per arm). Everything else of the step is computed for the whole
+generator is built, by the single env's own code) and resets arms with the single env's own ``reset``. Arms with
+the same reference (the same trajectory spec, link lengths and episode length: in a sweep, usually all the arms)
+share one set of tables, which ``RFACArm2Env`` computes once and caches, and one slab of the vector env's per-step
+table. The physics of all arms runs in one pymunk Space per group of arms with the same ``substeps``
+(:class:`~rfac_gym.batch_sim.BatchArmSimulation`; usually one group): each arm's ``RFACArm2Env.sim`` (which the
+single env builds only on first use, so never here) is a view of its arm in the batch
+(:class:`~rfac_gym.batch_sim.BatchArm`), so the single env's reset rebuilds that arm there, and a control step
+makes, per substep, one batched read of all angular velocities, the friction and joint torques of all arms in
+numpy, one batched write of all torques and one ``cpSpaceStep`` for all arms (instead of one ``cpSpaceStep`` call,
+with its per-call overhead, per arm). Everything else of the step is computed for the whole
 batch with numpy too: action clipping, actuator dynamics, the divergence test (every 50 steps the pivot separations
 from one batched read of the bodies' positions and angles, recomputed exactly near the limit), rewards, observation
 and info assembly. That batched part mirrors ``RFACArm2Env.step`` line by line and ``tests/test_vector.py`` checks
@@ -45,6 +48,7 @@ from numpy.typing import NDArray
 from .actuator import BatchActuator
 from .batch_sim import BatchArm, BatchArmSimulation
 from .env import OBSERVATION_BOUNDS, ResetNeededError, RFACArm2Env
+from .sim import ArmSimulation
 
 __all__ = ["RFACArm2VectorEnv", "to_sb3", "COMMON_KEYWORDS"]
 
@@ -54,6 +58,8 @@ COMMON_KEYWORDS: tuple[str, ...] = ("dt", "render_mode")
 _F64 = np.float64
 #: Angle bound [rad] of the single env: measured angles saturate at it, an arm winding past it has diverged.
 _Q_MAX = float(OBSERVATION_BOUNDS["q"])
+#: Solver iterations of an ``ArmSimulation`` built by ``RFACArm2Env`` (its default)
+_SIM_ITERATIONS: int = int(inspect.signature(ArmSimulation).parameters["iterations"].default)
 #: Sensor-noise draws prefetched per arm and block (control steps; fewer when the episode ends sooner).
 _NOISE_BLOCK = 128
 
@@ -322,25 +328,43 @@ class RFACArm2VectorEnv(VectorEnv[NDArray[np.float32], NDArray[np.float32], NDAr
         self._noisy_pos = np.flatnonzero(self._noisy)
         self._encoded = self._p["encoder_resolution"] > 0.0
         self._encoded_pos = np.flatnonzero(self._encoded)
-        # Per-step table, one row per control step k and arm (time-major: the rows of arms at the same step are
-        # adjacent in memory): the observation's reference columns where observation_layout puts them (q_d,
-        # qd_d, qdd_d, t = k dt, phase; the measured q, qd columns are filled per step) and ee_d in the last two
-        # columns. Built from the single env's own tables (_ref, _phase_table, _ee_d_table); arms with shorter
-        # episodes are padded with NaN, never read.
+        # Per-step table, one row per control step k and reference (time-major: the rows of the references at
+        # the same step are adjacent in memory): the observation's reference columns where observation_layout puts
+        # them (q_d, qd_d, qdd_d, t = k dt, phase; the measured q, qd columns, NaN here, are filled per step) and
+        # ee_d in the last two columns. Built from the single env's own tables (_ref, _phase_table, _ee_d_table);
+        # arms holding the same table objects (RFACArm2Env caches them: arms that differ only in gains, weights,
+        # noise, ... share them) and episode length share one reference, ``_slab[i]`` is arm i's. A reference of a
+        # shorter episode is padded with NaN, never read. Row (k, u) is row ``k * n_refs + u`` of ``_rows``.
         lay = self.observation_layout
         n_obs = gym.spaces.flatdim(envs[0].observation_space)
         length = int(self.n_steps.max()) + 1
-        table = np.full((length, self.num_envs, n_obs + 2), np.nan)
-        for i, e in enumerate(envs):
+        slab_of: dict[tuple[int, int, int, int], int] = {}
+        firsts: list[RFACArm2Env] = []
+        slab = np.empty(self.num_envs, dtype=np.intp)
+        for i, e in enumerate(envs):  # (the envs hold the tables, so their ids are unique while this runs)
+            u = slab_of.setdefault((id(e._ref), id(e._phase_table), id(e._ee_d_table), int(e.n_steps)), len(firsts))
+            if u == len(firsts):
+                firsts.append(e)
+            slab[i] = u
+        n_refs = len(firsts)
+        table = np.empty((length, n_refs, n_obs + 2))
+        block = np.full((length, n_obs + 2), np.nan)  # one reference's rows, assembled contiguously
+        block[:, lay["t"]] = (np.arange(length) * self.dt)[:, None]  # k * dt, as the single env computes it
+        for u, e in enumerate(firsts):
             m = e.n_steps + 1
             ref = e._ref  # (m, 6): q_d, qd_d, qdd_d
-            table[:m, i, lay["q_d"]] = ref[:, 0:2]
-            table[:m, i, lay["qd_d"]] = ref[:, 2:4]
-            table[:m, i, lay["qdd_d"]] = ref[:, 4:6]
-            table[:m, i, lay["t"]] = (np.arange(m) * e.dt)[:, None]  # k * dt, as the single env computes it
-            table[:m, i, lay["phase"]] = e._phase_table
-            table[:m, i, n_obs : n_obs + 2] = e._ee_d_table
+            b = block[:m]
+            b[:, lay["q_d"]] = ref[:, 0:2]
+            b[:, lay["qd_d"]] = ref[:, 2:4]
+            b[:, lay["qdd_d"]] = ref[:, 4:6]
+            b[:, lay["phase"]] = e._phase_table
+            b[:, n_obs : n_obs + 2] = e._ee_d_table
+            table[:m, u] = b
+            table[m:, u] = np.nan
         self._table = table
+        self._rows = table.reshape(length * n_refs, n_obs + 2)
+        self._slab = slab
+        self._n_refs = n_refs
         self._n_obs = n_obs
         meas = np.r_[np.arange(*lay["q"].indices(n_obs)), np.arange(*lay["qd"].indices(n_obs))]
         self._c_meas: slice | NDArray[np.intp] = (
@@ -377,12 +401,13 @@ class RFACArm2VectorEnv(VectorEnv[NDArray[np.float32], NDArray[np.float32], NDAr
         Kept as it is when every arm is already in the right batch; else rebuilt: an arm already in a batch
         moves with its bodies and joints (its exact state and solver state; the new space's previous step is
         the old one's when the group's arms share it, so the warm start continues), an arm with its own
-        ``ArmSimulation`` (at construction, or a ``sim`` set with ``set_attr``) starts from that simulation's
-        ``joint_state()``.
+        ``ArmSimulation`` (a ``sim`` set with ``set_attr``, or one built by using it) starts from that simulation's
+        ``joint_state()``, and an arm whose env has not built its simulation yet (at construction) is the new
+        batch's arm as built, at rest at ``q = (0, 0)`` (what a new ``ArmSimulation`` holds).
         """
         envs = self._envs
-        sims = [e.sim for e in envs]
-        keys = [(int(e.substeps), int(s.iterations)) for e, s in zip(envs, sims)]
+        sims = [e._built_sim() for e in envs]  # None: not built yet (an arm at rest at q = (0, 0), as a new one is)
+        keys = [(int(e.substeps), _SIM_ITERATIONS if s is None else int(s.iterations)) for e, s in zip(envs, sims)]
         if self._groups and all(
             isinstance(sims[i], BatchArm)
             and sims[i].batch is g.sim
@@ -402,9 +427,13 @@ class RFACArm2VectorEnv(VectorEnv[NDArray[np.float32], NDArray[np.float32], NDAr
         for gi, ((substeps, iterations), arms) in enumerate(members.items()):
             previous = {s.batch.space.current_time_step for s in (sims[i] for i in arms) if isinstance(s, BatchArm)}
             warm = previous.pop() if len(previous) == 1 else 0.0
-            batch = BatchArmSimulation([sims[i].params for i in arms], substeps, iterations, warm_dt=warm)
+            params = [envs[i].arm if (s := sims[i]) is None else s.params for i in arms]
+            batch = BatchArmSimulation(params, substeps, iterations, warm_dt=warm)
             for j, i in enumerate(arms):
                 s = sims[i]
+                if s is None:  # the new batch built it at rest at q = (0, 0), time 0: as a new ArmSimulation
+                    envs[i].sim = batch.arm(j, model=envs[i].model)
+                    continue
                 if isinstance(s, BatchArm):
                     batch.adopt(j, s.batch, s.index)
                 else:
@@ -720,7 +749,11 @@ class RFACArm2VectorEnv(VectorEnv[NDArray[np.float32], NDArray[np.float32], NDAr
         np.subtract(w2, old[:, 3], out=phi[:, 1])
         phi *= 1.0 / dt
         np.subtract(tau, phi, out=phi)
-        ref = self._table[k1, rows]  # (n, n_obs + 2): the observation's reference columns and ee_d
+        # (n, n_obs + 2): the observation's reference columns and ee_d of each arm's step k1 (a new array)
+        if self._n_refs == 1:
+            ref = self._rows.take(k1, axis=0)
+        else:
+            ref = self._rows.take(k1 * self._n_refs + (self._slab if idx is None else self._slab[idx]), axis=0)
         n_obs = self._n_obs
         c_q1, c_q2, c_x, c_y = self._c_ref
         # end effector: l1 cos q1 + l2 cos(q1 + q2), l1 sin q1 + l2 sin(q1 + q2); ang and trig component-major

@@ -661,3 +661,96 @@ def test_trajectory_speed_slows_the_reference_and_is_checked():
     for bad in (0.0, -1.0, float("inf"), True):
         with pytest.raises(ValueError, match="trajectory_speed"):
             gym.make("RFAC-Arm2-v0", trajectory_speed=bad)
+
+
+def _tables(env):
+    return env._ref, env._ee_d_table, env._phase_table
+
+
+def test_reference_tables_are_cached_shared_and_equal_to_computing_them():
+    """Envs with the same reference (spec, link lengths, dt, episode length) share one read-only set of tables, bitwise
+    what evaluating the reference gives; anything that changes the reference gives other tables."""
+    from rfac_gym.trajectories import CircleTrajectory, SumTrajectory, TimeScaled, make_trajectory
+
+    base = dict(duration=0.3, omega=5.0)
+    a = RFACArm2Env(**base)
+    b = RFACArm2Env(**base, w_ee=10.0, q_noise_std=1e-3, arm={"payload": 0.2, "coulomb1": 0.05})  # same kinematics
+    assert all(x is y for x, y in zip(_tables(a), _tables(b)))
+    for arr in _tables(a):
+        assert not arr.flags.writeable
+        with pytest.raises(ValueError, match="read-only"):
+            arr[0, 0] = 1.0
+    # a user's trajectory object is never cached: it is evaluated, and gives the same bits as the cached tables
+    for spec, kw in [
+        ("circle", base),
+        ("circle+fourier", dict(duration=0.3, trajectory_speed=0.5)),
+        ("fourier", dict(duration=0.3, arm={"l1": 0.3})),
+    ]:
+        cached = RFACArm2Env(trajectory=spec, **kw)
+        again = RFACArm2Env(trajectory=spec, **kw)
+        assert all(x is y for x, y in zip(_tables(cached), _tables(again)))
+        speed = kw.get("trajectory_speed", 1.0)
+        circle_kw = {"omega": kw["omega"]} if "omega" in kw else {}
+        traj = make_trajectory(spec, cached.model, **circle_kw)
+        assert isinstance(traj, (CircleTrajectory, SumTrajectory)) or spec == "fourier"
+        user_kw = {k: v for k, v in kw.items() if k not in ("omega", "trajectory_speed")}
+        user = RFACArm2Env(trajectory=TimeScaled(traj, speed) if speed != 1.0 else traj, **user_kw)
+        user2 = RFACArm2Env(trajectory=TimeScaled(traj, speed) if speed != 1.0 else traj, **user_kw)
+        assert user.period == cached.period
+        assert not any(x is y for x, y in zip(_tables(user), _tables(user2)))
+        for x, y in zip(_tables(cached), _tables(user)):
+            assert x.dtype == y.dtype and x.shape == y.shape and x.tobytes() == y.tobytes()
+    # what determines the tables: each change gives other (and different) tables
+    for other in (
+        dict(base, omega=5.5),
+        dict(base, arm={"l1": 0.26}),
+        dict(base, arm={"l2": 0.26}),
+        dict(base, duration=0.4),
+        dict(base, dt=0.002),
+        dict(base, circle_radius=0.14),
+        dict(base, circle_center=(0.23, 0.24)),
+        dict(base, elbow=-1),
+        dict(base, trajectory_speed=0.5),
+        dict(base, trajectory={"type": "circle", "omega": 5.0, "phase": 0.5}),
+    ):
+        c = RFACArm2Env(**{k: v for k, v in other.items() if not (k == "omega" and "trajectory" in other)})
+        assert not any(x is y for x, y in zip(_tables(a), _tables(c)))
+        assert c._ref.shape != a._ref.shape or not np.array_equal(c._ref, a._ref)
+    # the circle's margin only validates it: the same tables
+    c = RFACArm2Env(duration=0.3, trajectory={"type": "circle", "omega": 5.0, "margin": 0.01})
+    assert all(x is y for x, y in zip(_tables(a), _tables(c)))
+
+
+def test_reference_cache_is_bounded_and_keeps_only_what_is_used():
+    import gc
+    import weakref
+
+    from rfac_gym import env as env_module
+
+    envs = [RFACArm2Env(duration=0.05, omega=1.0 + 0.1 * i) for i in range(10)]
+    kept = env_module._RECENT_TABLES
+    assert len(kept) <= env_module._RECENT_TABLES_SIZE
+    assert sum(t.nbytes for t in kept.values()) <= env_module._RECENT_TABLES_BYTES
+    # the tables of every live env are found (not only the last few): the first env's still is
+    assert RFACArm2Env(duration=0.05, omega=1.0)._ref is envs[0]._ref
+    # once no env holds them, tables beyond the few recent ones are freed
+    old = weakref.ref(envs[1]._tables)
+    del envs
+    gc.collect()
+    assert old() is None
+
+
+def test_sim_is_built_on_first_use():
+    """The env builds its ArmSimulation on first use (the vector env never needs one); it behaves as before."""
+    from rfac_gym.sim import ArmSimulation
+
+    env = RFACArm2Env(duration=0.05)
+    assert env._built_sim() is None and "sim" not in vars(env)
+    sim = env.sim
+    assert isinstance(sim, ArmSimulation) and env.sim is sim and env._built_sim() is sim
+    assert sim.joint_state() == (0.0, 0.0, 0.0, 0.0) and sim.time == 0.0
+    other = ArmSimulation(env.arm)
+    env.sim = other
+    assert env.sim is other and env._built_sim() is other
+    env.reset(seed=0)
+    assert env.sim is other

@@ -215,3 +215,56 @@ def test_time_scaled_plays_the_same_path_slower():
     for bad in (0.0, -1.0, float("nan"), True, "2"):
         with pytest.raises(ValueError, match="speed"):
             TimeScaled(base, bad)  # type: ignore[arg-type]
+
+
+def test_table_key_keys_exactly_what_determines_the_values():
+    from rfac_gym.trajectories import TimeScaled, table_key
+
+    model = ArmModel()
+    key = table_key(CircleTrajectory(model, omega=4.0))
+    assert key is not None and key == table_key(CircleTrajectory(ArmModel(), omega=4.0, margin=0.01))
+    assert hash(key) == hash(table_key(CircleTrajectory(model, omega=4.0)))
+    others = [
+        CircleTrajectory(model, omega=4.5),
+        CircleTrajectory(model, omega=-4.0),
+        CircleTrajectory(model, radius=0.14),
+        CircleTrajectory(model, center=(0.23, 0.24)),
+        CircleTrajectory(model, phase=0.1),
+        CircleTrajectory(model, phase=-0.0),  # the bits: -0.0 may round differently from 0.0
+        CircleTrajectory(model, elbow=-1),
+        CircleTrajectory(ArmModel(ArmParams(l1=0.26)), omega=4.0),
+        CircleTrajectory(ArmModel(ArmParams(l2=0.26)), omega=4.0),
+        TimeScaled(CircleTrajectory(model, omega=4.0), 0.5),
+        SumTrajectory(CircleTrajectory(model, omega=4.0)),
+    ]
+    keys = [table_key(t) for t in others]
+    assert all(k is not None and k != key for k in keys) and len(set(keys)) == len(keys)
+    # the same values for equal keys
+    t = np.linspace(0.0, 3.0, 301)
+    for a, b in [
+        (CircleTrajectory(model, omega=4.0), CircleTrajectory(ArmModel(), omega=4.0, margin=0.01)),
+        (make_trajectory("circle+fourier", model), make_trajectory("circle+fourier", ArmModel())),
+    ]:
+        assert table_key(a) == table_key(b)
+        for x, y in zip(evaluate_trajectory(a, t), evaluate_trajectory(b, t)):
+            assert x.tobytes() == y.tobytes()
+    f = FourierTrajectory(**DEFAULT_FOURIER)
+    assert table_key(f) == table_key(make_trajectory("fourier"))
+    assert table_key(f) != table_key(FourierTrajectory(**{**DEFAULT_FOURIER, "omega_f": 1.0}))
+    assert table_key(f) != table_key(FourierTrajectory(**{**DEFAULT_FOURIER, "q0": [0.0, 1.1]}))
+
+    # anything else cannot be keyed: callables, subclasses, trajectories of a model subclass, sums holding one
+    class Circle(CircleTrajectory):
+        pass
+
+    class Model(ArmModel):
+        pass
+
+    for t in (
+        lambda t: (t, t, t),
+        Circle(model),
+        CircleTrajectory(Model()),
+        SumTrajectory(CircleTrajectory(model), lambda t: (t, t, t)),
+        TimeScaled(lambda t: (t, t, t), 2.0),
+    ):
+        assert table_key(t) is None

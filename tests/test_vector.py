@@ -610,3 +610,35 @@ def test_set_attr_substeps_rebuilds_the_batch_and_continues_bitwise():
         for k, s in enumerate(singles):
             o, r, _, _, _ = s.step(a[k])
             assert np.array_equal(obs[k], o) and rew[k] == r, (t, k)
+
+
+def test_arms_sharing_a_reference_share_one_table_and_equal_single_envs_bitwise():
+    """Arms that differ only in weights, noise or dynamics share their reference tables (cached by RFACArm2Env)
+    and one slab of the per-step table; arms with other references, lengths or callables get their own; the arms'
+    envs never build a throwaway ArmSimulation."""
+    cfgs = [
+        dict(duration=0.08, w_ee=1e3),
+        dict(duration=0.08, q_noise_std=1e-3, arm={"payload": 0.2}),
+        dict(duration=0.05, omega=6.0),
+        dict(duration=0.08, w_q=2.0, arm={"coulomb1": 0.05}, substeps=3),
+        dict(duration=0.05),
+        dict(duration=0.08, trajectory=traj),
+        dict(duration=0.08, trajectory=traj),
+        dict(duration=0.08, omega=6.0, disturbance=dist),
+    ]
+    vec = RFACArm2VectorEnv(per_env=cfgs)
+    envs = vec._envs
+    assert all(isinstance(e.sim, BatchArm) for e in envs)
+    assert envs[0]._ref is envs[1]._ref is envs[3]._ref and envs[2]._ref is not envs[7]._ref
+    assert vec._slab.tolist() == [0, 0, 1, 0, 2, 3, 4, 5] and vec._n_refs == 6
+    assert vec._table.shape == (81, 6, 15) and np.isnan(vec._table[51:, [1, 2]]).all()
+    acts = actions_for(len(cfgs), 200, seed=4)
+    vec, worst, bitwise, resets = lockstep_vs_singles(cfgs, 7, acts)
+    assert worst == 0.0 and bitwise if EXACT else worst <= TOL
+    assert np.all(resets >= 2), resets
+    # all arms on one reference: one slab (the arms' rows are gathered from it)
+    vec, worst, bitwise, _ = lockstep_vs_singles(
+        [dict(duration=0.04, w_ee=1e3 * (1 + i)) for i in range(3)], 2, acts[:, :3]
+    )
+    assert vec._n_refs == 1 and vec._table.shape == (41, 1, 15)
+    assert worst == 0.0 and bitwise if EXACT else worst <= TOL
