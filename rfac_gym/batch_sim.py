@@ -29,7 +29,9 @@ joint keeps its accumulated impulse (``jAcc``, warm starting: ``cpSpaceStep`` ap
 first), so :meth:`~BatchArmSimulation.reset_arm` replaces the arm's bodies and joints by new ones (``jAcc = 0``:
 the cached impulse is zero whatever the space's previous step, exactly as in a fresh space) and leaves every other
 arm untouched. Removing and adding bodies reorders the space's body array, so the batch maps bodies to buffer
-records by ``Body.id`` (re-read after every reset) rather than assuming an order.
+records by ``Body.id`` (re-read after every reset) rather than assuming an order; after resets of at least half the
+arms (a whole batch's reset) it takes every arm out and puts them back in arm order (the same objects: nothing a
+step computes changes), so that reads and writes are slices rather than gathers.
 
 Substeps and solver iterations are per space: arms with different ``substeps`` go into separate batches (the
 vector env groups them, one ``BatchArmSimulation`` per ``(substeps, iterations)``).
@@ -134,6 +136,7 @@ class BatchArmSimulation:
         self._torque_buf.set_float_buf(self._torque)
         self._cspace: Any = self.space._space if _FAST else None
         self._stale = True  # the body order (and so the record of each arm) must be re-read
+        self._moved = 0  # arms put into the space since the body order was last read
         self._cache: NDArray[np.float64] | None = None  # (n, 4) joint states q1, q2, qd1, qd2 after the last step
         for i in range(n):
             self._put(i, self._build(i, (0.0, 0.0), (0.0, 0.0)))
@@ -152,6 +155,7 @@ class BatchArmSimulation:
         self._ids[i] = (b.link1.id, b.link2.id)
         self._c[i] = (b.c1, b.c2)
         self._stale = True
+        self._moved += 1
         self._cache = None
         view = self._views.get(i)
         if view is not None:
@@ -201,6 +205,9 @@ class BatchArmSimulation:
         """Find each arm's two link bodies in the space's body order (read as ``Body.id``)."""
         if any(a is None for a in self._arms):
             raise RuntimeError("an arm of this batch has been moved to another batch (adopt); rebuild the batch")
+        if 2 * self._moved >= self.n:
+            self._reorder()
+        self._moved = 0
         buf = self._read_buf
         buf.clear()
         pmb.get_space_bodies(self.space, _F.BODY_ID, buf)
@@ -215,6 +222,22 @@ class BatchArmSimulation:
         self._pos = pos  # (n, 2): record of link 1 and link 2 of every arm
         self._canonical = bool(np.array_equal(pos.ravel(), np.arange(2 * self.n)))
         self._stale = False
+
+    def _reorder(self) -> None:
+        """Take every arm out of the space and put them back in arm order, so that the space's body order is
+        canonical (arm ``i``'s links are records ``2 i``, ``2 i + 1``: every read and write is then a slice, not a
+        gather). Done when at least half the arms were put in since the order was last read (a reset of the whole
+        batch: about as many space operations as those resets made); after a few resets the records are gathered.
+        The objects are the same (states, cached impulses, the space's previous step): nothing a step computes
+        changes, and each arm's joint 1 still precedes its joint 2."""
+        arms = [a for a in self._arms if a is not None]
+        for arm in arms:
+            b = arm.bodies
+            self.space.remove(b.joint2, b.joint1)
+            self.space.remove(b.link2, b.link1)
+        for arm in arms:
+            b = arm.bodies
+            self.space.add(b.link1, b.link2, b.joint1, b.joint2)
 
     def _read(self, fields: pmb.BodyFields, stride: int, copy: bool = True) -> NDArray[np.float64]:
         """``get_space_bodies(fields)``, one row per link (shape (n, 2, stride)): a copy, or with ``copy=False``

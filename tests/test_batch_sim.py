@@ -88,6 +88,36 @@ def test_batch_equals_separate_simulations_bitwise(substeps):
     np.testing.assert_allclose(batch.time, [s.time for s in sims], rtol=1e-12)
 
 
+def test_resetting_most_arms_restores_the_canonical_body_order_bitwise():
+    """Resets of at least half the arms (a vector env's reset) put the bodies back in arm order, so the records are
+    slices; fewer resets keep the gathered records. Either way every arm follows its separate simulation bitwise
+    (arms that were not reset keep their cached impulses through the reordering)."""
+    rng = np.random.default_rng(7)
+    params = PARAMS * 2
+    n = len(params)
+    sims = [ArmSimulation(p) for p in params]
+    batch = BatchArmSimulation(params, substeps=2)
+    for k in range(600):
+        if k in (100, 300):  # most arms, in a shuffled order, while the others keep running
+            for i in rng.permutation(n)[: n // 2 + 1].tolist():
+                q, qd = rng.uniform(-1, 1, 2), rng.uniform(-2, 2, 2)
+                sims[i].reset(q, qd)
+                batch.reset_arm(i, q, qd)
+        if k == 200:  # one arm
+            sims[3].reset((0.2, 0.1), (0.0, 1.0))
+            batch.reset_arm(3, (0.2, 0.1), (0.0, 1.0))
+        tau = rng.uniform(-1.0, 1.0, (n, 2))
+        for i, s in enumerate(sims):
+            s.step(tau[i, 0], tau[i, 1], DT, 2)
+        batch.step(tau, DT)
+        assert np.array_equal(batch.joint_states(), states(sims)), k
+        if k in (100, 300):
+            assert batch._canonical, k
+        if k == 200:
+            assert not batch._canonical
+    assert_joint_pairs_in_order(batch)
+
+
 def test_reset_needs_new_joints_warm_starting_would_carry_over():
     """Why reset_arm replaces the joints: a pivot joint keeps its accumulated impulse across steps (warm start),
     so an arm put back at its reset state with its old joints does not follow a fresh simulation."""
