@@ -311,26 +311,33 @@ def _episodes():
     return true, eps, lags
 
 
-def _batch_run(mode, true, eps, lags, idx, sizes=(37, 163, 1, 99, 300)):
-    """Episodes ``idx`` through one BatchIdentification, fed in uneven blocks, each ended at its own length."""
+def _batch_run(mode, true, eps, lags, idx, sizes=(37, 163, 1, 99, 300), lens=None, lowpass=None):
+    """Episodes ``idx`` through one BatchIdentification, fed in uneven blocks, each ended at its own length (``lens``:
+    other lengths, at most the episodes' own)."""
     from eval.identification.online import BatchIdentification
 
-    lens = [EP_LENGTHS[i] for i in idx]
+    lens = [EP_LENGTHS[i] for i in idx] if lens is None else list(lens)
     T = max(lens)
     E = len(idx)
     arr = {k: np.zeros((T + (k in "qv"), E, 12 if k == "p" else 2)) for k in "qvtfp"}
     for j, i in enumerate(idx):
         q, qd, tau, ph, par = eps[i]
-        n = EP_LENGTHS[i]
+        n = lens[j]
         arr["q"][: n + 1, j], arr["v"][: n + 1, j], arr["t"][:n, j], arr["f"][:n, j], arr["p"][:n, j] = (
-            q,
-            qd,
-            tau,
-            ph,
-            par,
+            q[: n + 1],
+            qd[: n + 1],
+            tau[:n],
+            ph[:n],
+            par[:n],
         )
     b = BatchIdentification(
-        lens, DT, np.tile(true, (E, 1)), [EP_TRANSIENTS[i] for i in idx], mode, lags=[lags[i] for i in idx]
+        lens,
+        DT,
+        np.tile(true, (E, 1)),
+        [EP_TRANSIENTS[i] for i in idx],
+        mode,
+        lags=[lags[i] for i in idx],
+        lowpass=lowpass,
     )
     b.start(arr["q"][0], arr["v"][0])
     k = j = 0
@@ -414,3 +421,35 @@ def test_episode_identification_is_a_batch_of_one() -> None:
     assert view.mode == "phi" and np.array_equal(view.true, true)
     with pytest.raises(TypeError, match="BatchIdentification"):
         view.push(0, q[1], qd[1], tau[0], ph[0])
+
+
+@pytest.mark.parametrize("cutoff", [None, 100.0, 20.0])  # edge 0 and 30 steps (< one block of 100), and 150
+def test_batch_identification_partial_last_block_and_shared_lags(cutoff) -> None:
+    """A batch whose last block is partial (the longest episode ends 1 step into it) and whose low-pass edge is
+    shorter than a block (so samples of that block are accumulated), with one lag filter shared by episodes that
+    are not neighbours: every episode's numbers are bitwise those of the episode alone."""
+    true, eps, lags = _episodes()
+    idx, lens = [0, 2, 0], [1801, 2250, 2301]  # episodes 0 and 2 share episode 0's lag; episode 1 has none
+    lp = LowPass(cutoff, causal=True)
+    b = _batch_run("phi", true, eps, lags, idx, lens=lens, lowpass=lp)
+    for j, (i, n) in enumerate(zip(idx, lens)):
+        alone = _batch_run("phi", true, eps, lags, [i], lens=[n], lowpass=lp)
+        t = np.arange(1, n + 1) * DT
+        np.testing.assert_array_equal(alone.rel_err_of(0), b.rel_err_of(j))
+        _assert_summary_equal(alone.summary(0, n, t), b.summary(j, n, t), rtol=0)
+        for src in alone.sources:  # (an episode without a lag has no phi_lag source alone)
+            np.testing.assert_array_equal(alone.solution(src, 0).p, b.solution(src, j).p)
+    assert b.solution("phi", 2).samples > b.solution("phi", 0).samples > 0
+
+
+def test_packed_regressor_rows_is_packed_regressor() -> None:
+    """The time-last regressor of the batch identification is bitwise rfac_gym.lumped.packed_regressor."""
+    from eval.identification.online import _packed_regressor_rows
+    from rfac_gym.lumped import packed_regressor
+
+    r = np.random.default_rng(3)
+    q2, qd, qdd = r.normal(size=(4, 37)), r.normal(size=(4, 37, 2)) * 3, r.normal(size=(4, 37, 2)) * 10
+    out = np.empty((4, 12, 37))
+    _packed_regressor_rows(q2, qd[..., 0], qd[..., 1], qdd.transpose(0, 2, 1), out)
+    want = packed_regressor(np.cos(q2), np.sin(q2), qd, qd, qdd)
+    np.testing.assert_array_equal(out.transpose(0, 2, 1), want)

@@ -46,7 +46,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy import signal
 
-from rfac_gym.lumped import COEFFICIENTS, ROW_COLUMNS, LumpedModel, packed_regressor
+from rfac_gym.lumped import COEFFICIENTS, ROW_COLUMNS, LumpedModel
 
 from .estimators import INERTIAL, VISCOUS
 
@@ -476,9 +476,53 @@ def _row_group_errors(rel: NDArray[np.float64]) -> NDArray[np.float64]:
 #: regressor (row 1 in 0-6, row 2 in 7-11, :func:`rfac_gym.lumped.packed_regressor`), ``tau``, ``phi_hat + qdd``,
 #: ``X``, then with a lag filter the filtered regressor and ``phi_hat + H[qdd]``.
 _COL_Y, _COL_TAU, _COL_BPHI, _COL_X, _COL_YL, _COL_BL = 0, 12, 14, 16, 18, 30
+#: The distinct columns of the packed regressor (:func:`rfac_gym.lumped.packed_regressor`): columns 7, 8, 9 (row 2's
+#: ``qdd1``, ``c2 qdd1``, ``qdd2``) repeat columns 0, 1, 2, and columns 0 and 2 are ``qdd1``, ``qdd2`` themselves. The
+#: estimator lag filters only these nine (a filter gives bitwise the same output for the same input) and spreads
+#: them back to the 12 regressor columns; its columns 0 and 2 are ``H[qdd]``.
+_LAG_IN = np.array([0, 1, 2, 3, 4, 5, 6, 10, 11], dtype=np.intp)
+#: Channels of the per-window filter input (time last): ``q2``, ``qd1``, ``qd2`` at the step midpoints, ``qdd1``,
+#: ``qdd2`` (average acceleration of the step), ``tau`` (2), ``phi_hat`` (2). ``q1`` is not needed (the regressor
+#: depends on ``q2`` only).
+_RAW_Q2, _RAW_QD, _RAW_QDD, _RAW_TAU, _RAW_PHI, _RAW_N = 0, 1, 3, 5, 7, 9
+#: Blocks of raw steps the feeding buffer holds beyond the filter's edge length (moved to its front when full).
+_BUFFER_BLOCKS = 4
 #: Up to this many distinct estimator-lag filters in a batch, each is one ``scipy.signal.lfilter`` call on its
 #: episodes; more: one vectorised recursion for all.
 _LFILTER_GROUPS = 8
+
+
+def _packed_regressor_rows(
+    q2: NDArray[np.float64],
+    qd1: NDArray[np.float64],
+    qd2: NDArray[np.float64],
+    qdd: NDArray[np.float64],
+    out: NDArray[np.float64],
+) -> None:
+    """:func:`rfac_gym.lumped.packed_regressor` ``(q2, qd, qd, qdd)`` (paper eq. 8) written time last: ``out``
+    ``(E, 12, L)`` from ``q2``, ``qd1``, ``qd2`` ``(E, L)`` and ``qdd`` ``(E, 2, L)`` (rad, rad/s, rad/s^2). The same
+    operations in the same order as ``packed_regressor``, so the numbers are bitwise its own (tested), without its
+    ``(..., 12)`` result and the transposed copy of it."""
+    c, s = np.cos(q2), np.sin(q2)
+    a1, a2 = qdd[:, 0], qdd[:, 1]
+    out[:, 0] = a1
+    np.multiply(c, a1, out=out[:, 1])
+    out[:, 2] = a2
+    np.multiply(c, a2, out=out[:, 3])
+    v = out[:, 4]
+    np.negative(s, out=v)
+    v *= qd2
+    v *= qd2  # -s w2 v2
+    v = out[:, 5]
+    np.multiply(qd1, qd2, out=v)
+    v += qd2 * qd1
+    np.multiply(-0.5 * s, v, out=v)  # -0.5 s (w1 v2 + w2 v1)
+    out[:, 6] = qd1
+    out[:, 7:10] = out[:, 0:3]
+    v = out[:, 10]
+    np.multiply(s, qd1, out=v)
+    v *= qd1  # s w1 v1
+    out[:, 11] = qd2
 
 
 def _solve_stack(A: NDArray[np.float64], b: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -506,12 +550,15 @@ class BatchIdentification:
     The episodes start together and step together (one batch of :func:`eval.lockstep.run_batch`; or one episode:
     :class:`EpisodeIdentification`), each with its own length, true coefficients, transient and (``"phi"``) estimator
     lag. The formulas are those of :class:`OnlineIdentifier` and :class:`EpisodeIdentification` (module docstring),
-    computed for all episodes at once per block of ``batch`` steps: one ``sosfilt`` along the time axis of a
-    (steps, episodes, signals) array, the regressor rows of all episodes, the estimator lags as one recursion (each
-    episode with its own coefficients, scipy's ``lfilter`` arithmetic), and per source and joint row ONE stacked
-    ``matmul`` update of the ``(E, p, p)`` information matrices (each episode's selected samples compacted to the
-    front of the block, the rest zero: the product then sums exactly as over the selected rows alone); in ``"phi"``
-    mode the recorded estimate is one stacked ``numpy.linalg.solve`` per flush.
+    computed for all episodes at once. The pushed steps are only copied into an (episodes, channels, steps) buffer;
+    each completed block of ``batch`` steps (a flush) processes the samples that now have ``edge`` newer ones (an
+    accumulation window of ``batch`` steps, lagging the block by the filter's edge length), in time-last arrays:
+    the midpoints, one ``sosfilt`` of all episodes' signals with its state carried from window to window, the
+    packed regressor rows, the estimator lags (scipy's ``lfilter`` per distinct filter, its state carried, or one
+    recursion with each episode's coefficients: lfilter's arithmetic) on the nine distinct regressor columns, and
+    per source and joint row a few stacked ``matmul`` updates of the ``(E, p, p)`` information matrices (one stack
+    per number of selected samples, see :meth:`_add`; the phi sources share one gather of their samples); in
+    ``"phi"`` mode the recorded estimate is one stacked ``numpy.linalg.solve`` per flush.
 
     Per episode the result equals :class:`OnlineIdentifier` / the former one-episode identification fed that episode
     alone (information matrices bitwise, ``A^T b`` to rounding; tested to 1e-12), and it never depends on the other
@@ -585,7 +632,8 @@ class BatchIdentification:
         self._lag_b: NDArray[np.float64] | None = None
         self._lag_a: NDArray[np.float64] | None = None
         self._lag_z: NDArray[np.float64] | None = None
-        self._lag_groups: list[tuple[NDArray[np.intp], tuple[float, ...], tuple[float, ...]]] | None = None
+        self._lag_groups: list[tuple[NDArray[np.intp] | slice, tuple[float, ...], tuple[float, ...]]] | None = None
+        self._lag_zi: list[NDArray[np.float64]] = []
         if self.has_lag.any():
             # scipy's lfilter (direct form II transposed): b, a zero padded to one length and divided by a[0]; a
             # longer common length only adds exact zero terms, so every episode filters as lfilter alone would
@@ -603,26 +651,40 @@ class BatchIdentification:
                 b[:, e] /= a0
                 a[:, e] /= a0
             self._lag_b, self._lag_a = b[:, :, None], a[:, :, None]
-            self._lag_z = np.zeros((n - 1, E, 14))
+            self._lag_z = np.zeros((n - 1, E, _LAG_IN.size))
             # few distinct filters (a sweep over gains shares the poles; a single episode has one): scipy's lfilter
-            # once per filter on its episodes; many: one recursion for all (both give lfilter's numbers)
+            # once per filter on its episodes, its state kept between windows; many: one recursion for all (both
+            # give lfilter's numbers)
             by_filter: dict[tuple[tuple[float, ...], tuple[float, ...]], list[int]] = {}
             for e, f in enumerate(lag_list):
                 if f is not None:
                     by_filter.setdefault((tuple(f.b), tuple(f.a)), []).append(e)
             if len(by_filter) <= _LFILTER_GROUPS:
-                self._lag_groups = [(np.array(m, dtype=np.intp), fb, fa) for (fb, fa), m in by_filter.items()]
+                self._lag_groups = []
+                for (gb, ga), m in by_filter.items():
+                    members = np.array(m, dtype=np.intp)
+                    rows: NDArray[np.intp] | slice = members
+                    if members.size == members[-1] - members[0] + 1:  # a run of episodes: a view, no copy
+                        rows = slice(int(members[0]), int(members[-1]) + 1)
+                    self._lag_groups.append((rows, gb, ga))
+                    nz = max(len(gb), len(ga)) - 1
+                    self._lag_zi.append(np.zeros((members.size, _LAG_IN.size, nz)))
         self._width = _COL_BL + 2 if self._lag_b is not None else _COL_YL
-        # episode-major, time-last buffers (E, channel, step): every elementwise operation, the low-pass and the
-        # products run along contiguous time rows, and an episode's regressor block (p, steps) is already A^T
-        self._state = np.zeros((E, 4, self.batch + 1))  # measured (q, qd) before the block, then after each step
-        self._inputs = np.zeros((E, 4, self.batch))  # (tau, phi_hat) of each step
-        self._nbuf = 0
+        # episode-major, time-last buffers (E, channel, step): every elementwise operation, the filters and the
+        # products run along contiguous time rows, and an episode's regressor block (p, steps) is already A^T.
+        # The raw steps are kept until they are accumulated: the filters, regressor and products run once per
+        # accumulation window (steps acc .. ready - 1), never on a block that would have to be re-cut.
+        self._cap = self.edge + _BUFFER_BLOCKS * self.batch
+        self._state = np.zeros((E, 4, self._cap + 1))  # measured (q, qd) before step base + j at column j
+        self._inputs = np.zeros((E, 4, self._cap))  # (tau, phi_hat) of step base + j at column j
+        self._base = 0  # first step held in the buffers
+        self._nbuf = 0  # steps of the current block pushed
         self._k = 0  # steps pushed
-        self._nflush = 0  # blocks filtered
+        self._nflush = 0  # blocks completed
         self._acc = 0  # first step not yet accumulated
-        self._blocks: list[tuple[int, NDArray[np.float64]]] = []  # (first step, (E, C, batch) samples) still needed
         self._zi: NDArray[np.float64] | None = None
+        self._raw = np.empty((E, _RAW_N, self.batch))  # reused per full-length window
+        self._table = np.empty((E, self._width, self.batch))
         self._closed = False
         self._solved: dict[str, tuple[NDArray[np.float64], NDArray[np.bool_], NDArray[np.float64]]] = {}
         #: ``(E,)`` steps each episode has run (its ``n_steps`` until :meth:`end` says otherwise).
@@ -641,8 +703,9 @@ class BatchIdentification:
     # -- feeding ------------------------------------------------------------------------------------------
     def start(self, q: ArrayLike, qd: ArrayLike) -> None:
         """The measured state ``(E, 2)`` [rad, rad/s] of every episode before the first step."""
-        self._state[:, 0:2, 0] = q
-        self._state[:, 2:4, 0] = qd
+        j = self._k - self._base
+        self._state[:, 0:2, j] = q
+        self._state[:, 2:4, j] = qd
 
     def room(self) -> int:
         """Steps :meth:`push_block` takes before the next flush."""
@@ -653,24 +716,24 @@ class BatchIdentification:
     ) -> None:
         """One control step of every episode: measured state after it, applied torque [N m] and ``phi_hat`` [N m]
         of it, ``(E, 2)`` each; ``params`` ``(E, 12)``: ``"params"`` mode, the laws' estimates (read at recording
-        instants only, see :meth:`record_params`). Only copies into the block buffers."""
+        instants only, see :meth:`record_params`). Only copies into the step buffers."""
         if self._closed:
             raise RuntimeError("BatchIdentification is closed")
         k = self._k
         if params is not None:
             self.record_params(k, params)
-        i = self._nbuf
-        st = self._state[:, :, i + 1]
+        j = k - self._base
+        st = self._state[:, :, j + 1]
         st[:, 0:2] = q
         st[:, 2:4] = qd
-        io = self._inputs[:, :, i]
+        io = self._inputs[:, :, j]
         io[:, 0:2] = tau
         io[:, 2:4] = phi_hat
         if self._ended_early:  # rows after an episode's end: zeros (never used, kept finite)
             gone = self.ends <= k
             st[gone] = 0.0
             io[gone] = 0.0
-        self._nbuf = i + 1
+        self._nbuf += 1
         self._k = k + 1
         if self._nbuf == self.batch:
             self._flush()
@@ -693,7 +756,7 @@ class BatchIdentification:
         while done < m:
             step = min(m - done, self.room())
             lo, hi = done, done + step
-            i = self._nbuf
+            i = self._k - self._base
             st = self._state[:, :, i + 1 : i + 1 + step]
             io = self._inputs[:, :, i : i + step]
             for dst, src in ((st[:, 0:2], arrays[0]), (st[:, 2:4], arrays[1]), (io[:, 0:2], arrays[2])):
@@ -703,7 +766,7 @@ class BatchIdentification:
                 gone = ((self._k + np.arange(step))[None, :] >= self.ends[:, None])[:, None, :]
                 st[...] = np.where(gone, 0.0, st)
                 io[...] = np.where(gone, 0.0, io)
-            self._nbuf = i + step
+            self._nbuf += step
             self._k += step
             done = hi
             if self._nbuf == self.batch:
@@ -734,7 +797,7 @@ class BatchIdentification:
         self._ended_early = bool(np.any(self.ends < self.n_steps))
 
     def close(self) -> None:
-        """After the last step: filter the partial block (zero padded to a whole block; the rows after each
+        """After the last step: complete the partial block with zero steps and flush it (the rows after each
         episode's end, and its last ``edge`` samples, stay out, as in ``build_regression``). Idempotent."""
         if self._closed:
             return
@@ -742,93 +805,111 @@ class BatchIdentification:
         m = self._nbuf
         if m == 0:
             return
-        self._state[m + 1 :] = 0.0
-        self._inputs[m:] = 0.0
+        j = self._k - self._base
+        pad = self.batch - m
+        self._state[:, :, j + 1 : j + 1 + pad] = 0.0
+        self._inputs[:, :, j : j + pad] = 0.0
         self._nbuf = self.batch
         self._flush()
 
     # -- per block ----------------------------------------------------------------------------------------
     def _lag_filter(self, x: NDArray[np.float64]) -> NDArray[np.float64]:
-        """Each episode's lag filter along axis 0 of ``x`` ``(m, E, 14)``, state carried over: scipy's ``lfilter``
-        recursion term by term (``y = z_0 + b_0 x``, ``z_j = z_{j+1} + b_{j+1} x - a_{j+1} y``), so the numbers are
-        lfilter's; one time loop for all episodes, each with its own coefficients."""
+        """Each episode's lag filter along the last (time) axis of ``x`` ``(E, 9, L)``, state carried over: scipy's
+        ``lfilter`` per group of episodes with one filter, or for many filters its recursion term by term
+        (``y = z_0 + b_0 x``, ``z_j = z_{j+1} + b_{j+1} x - a_{j+1} y``), so the numbers are lfilter's; one time
+        loop for all episodes, each with its own coefficients."""
         b, a, z = self._lag_b, self._lag_a, self._lag_z
         assert b is not None and a is not None and z is not None
         n = b.shape[0]
         if self._lag_groups is not None:
-            y = np.zeros_like(x)  # episodes without a lag: zeros (never solved)
-            for idx, fb, fa in self._lag_groups:
-                nz = max(len(fb), len(fa)) - 1
-                sel: slice | NDArray[np.intp] = slice(None) if idx.size == self.n_episodes else idx
-                if nz == 0:
-                    y[:, sel] = signal.lfilter(fb, fa, x[:, sel], axis=0)
-                    continue
-                y[:, sel], zf = signal.lfilter(fb, fa, x[:, sel], axis=0, zi=z[:nz, sel])
-                z[:nz, sel] = zf
+            rows0 = self._lag_groups[0][0]
+            whole = len(self._lag_groups) == 1 and isinstance(rows0, slice) and rows0 == slice(0, self.n_episodes)
+            y = None if whole else np.zeros_like(x)  # episodes without a lag: zeros (never solved)
+            for g, (rows, fb, fa) in enumerate(self._lag_groups):
+                zi = self._lag_zi[g]
+                if zi.shape[-1] == 0:
+                    yg = signal.lfilter(fb, fa, x[rows], axis=-1)
+                else:
+                    yg, self._lag_zi[g] = signal.lfilter(fb, fa, x[rows], axis=-1, zi=zi)
+                if y is None:
+                    return np.asarray(yg)
+                y[rows] = yg
+            assert y is not None
             return y
         if n == 1:
-            return x * b[0]
-        xb = [x * b[j] for j in range(n)]  # the products b_j x of every step at once
-        y = np.empty_like(x)
-        for t in range(x.shape[0]):
+            return x * b[0][:, :, None]
+        xt = x.transpose(2, 0, 1)  # (L, E, 9): the recursion steps through time
+        xb = [xt * b[j] for j in range(n)]  # the products b_j x of every step at once
+        y = np.empty_like(xt)
+        for t in range(xt.shape[0]):
             yn = y[t]
             np.add(z[0], xb[0][t], out=yn)
             for j in range(n - 2):
                 z[j] = z[j + 1] + xb[j + 1][t] - yn * a[j + 1]
             z[n - 2] = xb[n - 1][t] - yn * a[n - 1]
-        return y
+        return y.transpose(1, 2, 0)
 
     def _flush(self) -> None:
+        """A block of ``batch`` steps is complete: accumulate the samples that now have ``edge`` newer ones
+        (build_regression's end trim), record the estimate, and make room in the buffers for the next block."""
         B = self.batch
         if self._nbuf != B:
             return
-        S = self._state
-        E = self.n_episodes
-        raw = np.empty((E, 10, B))
-        raw[:, 0:4] = 0.5 * (S[:, :, :-1] + S[:, :, 1:])  # midpoint q, qd
-        raw[:, 4:6] = (S[:, 2:4, 1:] - S[:, 2:4, :-1]) / self.dt  # average acceleration of the step
-        raw[:, 6:10] = self._inputs
-        np.nan_to_num(raw, copy=False)
-        S[:, :, 0] = S[:, :, B]
         self._nbuf = 0
+        self._nflush += 1
+        ready = self._nflush * B - self.edge
+        if ready > self._acc:
+            self._accumulate(self._samples(self._acc, ready), self._acc)
+            self._acc = ready
+        if self.mode == "phi":
+            self._record_estimates()
+        keep = min(self._acc, self._k)  # the state before step keep onwards is still needed
+        if self._k - self._base + B > self._cap:  # the next block does not fit: move the kept steps to the front
+            j0, j1 = keep - self._base, self._k - self._base
+            self._state[:, :, : j1 - j0 + 1] = self._state[:, :, j0 : j1 + 1]
+            self._inputs[:, :, : j1 - j0] = self._inputs[:, :, j0:j1]
+            self._base = keep
+
+    def _samples(self, lo: int, hi: int) -> NDArray[np.float64]:
+        """The sample table of steps ``lo .. hi - 1`` ``(E, C, hi - lo)`` (columns ``_COL_*``): midpoints, the causal
+        low-pass (its state carried from the previous window; steady state at each episode's first sample), the
+        packed regressor, the right-hand sides and ``X``, with a lag filter its filtered regressor and ``phi_hat +
+        H[qdd]``."""
+        E, L = self.n_episodes, hi - lo
+        j = lo - self._base
+        S = self._state[:, :, j : j + L + 1]
+        raw = self._raw if L == self.batch else np.empty((E, _RAW_N, L))
+        mid = raw[:, _RAW_Q2:_RAW_QDD]
+        np.add(S[:, 1:4, :-1], S[:, 1:4, 1:], out=mid)
+        mid *= 0.5  # midpoint q2, qd
+        qdd = raw[:, _RAW_QDD:_RAW_TAU]
+        np.subtract(S[:, 2:4, 1:], S[:, 2:4, :-1], out=qdd)
+        qdd /= self.dt  # average acceleration of the step
+        raw[:, _RAW_TAU:] = self._inputs[:, :, j : j + L]
+        if not np.isfinite(raw).all():
+            np.nan_to_num(raw, copy=False)
         if self.sos is None:
             Fs = raw
         else:
             if self._zi is None:  # steady state at each episode's first sample
                 self._zi = signal.sosfilt_zi(self.sos)[:, None, None, :] * raw[None, :, :, 0:1]
             Fs, self._zi = signal.sosfilt(self.sos, raw, axis=-1, zi=self._zi)
-        tauF, phF, qddF = Fs[:, 6:8], Fs[:, 8:10], Fs[:, 4:6]
-        P = np.empty((E, self._width, B))
-        qd_t = Fs[:, 2:4].transpose(0, 2, 1)  # (E, B, 2) views: the regressor takes joint pairs last
-        F = packed_regressor(np.cos(Fs[:, 1]), np.sin(Fs[:, 1]), qd_t, qd_t, qddF.transpose(0, 2, 1))
-        P[:, _COL_Y:_COL_TAU] = F.transpose(0, 2, 1)
+        tauF, phF, qddF = Fs[:, _RAW_TAU:_RAW_PHI], Fs[:, _RAW_PHI:], Fs[:, _RAW_QDD:_RAW_TAU]
+        P = self._table if L == self.batch else np.empty((E, self._width, L))
+        _packed_regressor_rows(Fs[:, _RAW_Q2], Fs[:, _RAW_QD], Fs[:, _RAW_QD + 1], qddF, P[:, _COL_Y:_COL_TAU])
         P[:, _COL_TAU:_COL_BPHI] = tauF
-        P[:, _COL_BPHI:_COL_X] = phF + qddF
-        P[:, _COL_X:_COL_YL] = phF - tauF + qddF
+        np.add(phF, qddF, out=P[:, _COL_BPHI:_COL_X])
+        X = P[:, _COL_X:_COL_YL]
+        np.subtract(phF, tauF, out=X)
+        X += qddF
         if self._lag_b is not None:
-            x = np.empty((B, E, 14))  # time first: the recursion steps through time
-            x[:, :, :12] = F.transpose(1, 0, 2)
-            x[:, :, 12:] = qddF.transpose(2, 0, 1)
-            yl = self._lag_filter(x)
-            P[:, _COL_YL:_COL_BL] = yl[:, :, :12].transpose(1, 2, 0)
-            P[:, _COL_BL : _COL_BL + 2] = phF + yl[:, :, 12:].transpose(1, 2, 0)
-        self._blocks.append((self._nflush * B, P))
-        self._nflush += 1
-        ready = self._nflush * B - self.edge  # samples with `edge` newer ones (build_regression's end trim)
-        if ready > self._acc:
-            self._accumulate(self._window(self._acc, ready), self._acc)
-            self._acc = ready
-            self._blocks = [(s0, blk) for s0, blk in self._blocks if s0 + B > ready]
-        if self.mode == "phi":
-            self._record_estimates()
-
-    def _window(self, lo: int, hi: int) -> NDArray[np.float64]:
-        """The samples of steps ``lo .. hi - 1`` as one contiguous ``(E, C, hi - lo)`` array."""
-        B = self.batch
-        parts = [blk[:, :, max(lo - s0, 0) : min(hi - s0, B)] for s0, blk in self._blocks if s0 < hi and s0 + B > lo]
-        if len(parts) == 1 and parts[0].shape[-1] == B:
-            return parts[0]
-        return np.concatenate(parts, axis=-1)
+            yl = self._lag_filter(P[:, _LAG_IN])  # the nine distinct columns (E, 9, L)
+            YL = P[:, _COL_YL:_COL_BL]
+            YL[:, 0:7] = yl[:, 0:7]
+            YL[:, 7:10] = yl[:, 0:3]
+            YL[:, 10:12] = yl[:, 7:9]
+            np.add(phF, yl[:, 0:3:2], out=P[:, _COL_BL : _COL_BL + 2])  # H[qdd]: the filtered columns 0 and 2
+        return P
 
     def _accumulate(self, W: NDArray[np.float64], lo: int) -> None:
         """Add the samples of steps ``lo .. lo + L - 1`` (``W`` ``(E, C, L)``) to every episode's equations."""
@@ -839,63 +920,69 @@ class BatchIdentification:
         if not sel.any():
             return
         if "torque" in self._G:  # IDIM needs no regime: every step after the transient (as identify)
-            self._add("torque", W, sel, _COL_Y, _COL_TAU)
+            self._add(W[:, :_COL_BPHI], sel, [("torque", _COL_Y, _COL_TAU)])
         if self.mode != "phi":
             return
         if self.x_threshold is not None:
             sel = sel & np.all(np.abs(W[:, _COL_X:_COL_YL]) <= self.x_threshold, axis=1)
         if not sel.any():
             return
-        self._add("phi", W, sel, _COL_Y, _COL_BPHI)
+        srcs = [("phi", _COL_Y, _COL_BPHI)]
         if "phi_lag" in self._G:
-            self._add("phi_lag", W, sel, _COL_YL, _COL_BL)
+            srcs.append(("phi_lag", _COL_YL, _COL_BL))
+        self._add(W, sel, srcs)
 
-    def _add(self, source: str, W: NDArray[np.float64], sel: NDArray[np.bool_], ycol: int, bcol: int) -> None:
-        """Add the selected samples of the window ``W`` ``(E, C, L)`` to ``source``'s equations of every episode:
-        ``G += A^T A``, ``h += A^T b``, ``bb += b^T b`` per joint row, ``A`` the episode's selected regressor rows in
-        time order.
+    def _add(self, W: NDArray[np.float64], sel: NDArray[np.bool_], sources: Sequence[tuple[str, int, int]]) -> None:
+        """Add the selected samples of the window ``W`` ``(E, C, L)`` to the equations of every episode, for each
+        ``(source, regressor column, right-hand side column)`` of ``sources`` (all with the same selection ``sel``
+        ``(E, L)``): ``G += A^T A``, ``h += A^T b``, ``bb += b^T b`` per joint row, ``A`` the episode's selected
+        regressor rows in time order.
 
         Stacked over the episodes with the same number of selected samples (one stack in a window where all are
-        selected), each episode's matrices laid out as :class:`RowNormalEquations` gets them (``A^T``
+        selected: ``W`` itself), each episode's matrices laid out as :class:`RowNormalEquations` gets them (``A^T``
         C-contiguous, ``b`` a column of the ``(n, 2)`` right-hand sides): every product is then the very BLAS call
         of the single-episode code, so the sums are bitwise the same and an episode never depends on the others
-        (zero-padding the shorter ones instead would change how BLAS groups the terms of ``A^T b``)."""
-        L = W.shape[-1]
+        (zero-padding the shorter ones instead would change how BLAS groups the terms of ``A^T b``). The selected
+        samples of all episodes are gathered in one boolean-mask copy (episode by episode, channels, then time),
+        whose per-episode pieces are already those contiguous stacks."""
+        E, C, L = W.shape
         nsel = sel.sum(axis=1)
-        full = nsel == L
         stacks: list[tuple[NDArray[np.intp] | None, NDArray[np.float64]]] = []
-        if full.all():
+        if bool((nsel == L).all()):
             stacks.append((None, W))  # every episode, no copy
-        elif full.any():
-            whole = np.flatnonzero(full)
-            stacks.append((whole, W[whole]))
-        part = np.flatnonzero(~full & (nsel > 0))
-        if part.size:  # selected samples first, in time order, then one stack per count
-            order = np.argsort(~sel[part], axis=1, kind="stable")
-            R = np.take_along_axis(W[part], order[:, None, :], axis=2)
-            for c in np.unique(nsel[part]):
-                j = np.flatnonzero(nsel[part] == c)
-                stacks.append((part[j], R[j, :, :c]))
-        G, h, bb = self._G[source], self._h[source], self._bb[source]
-        for idx, X in stacks:
-            Bc = np.ascontiguousarray(X[:, bcol : bcol + 2].transpose(0, 2, 1))  # (g, c, 2)
-            for r, cs in enumerate(ROW_COLUMNS):
-                At = X[:, ycol + cs.start : ycol + cs.stop]  # (g, p, c): A^T of each episode
-                if At.strides[-2] != 8 * At.shape[-1]:
-                    At = np.ascontiguousarray(At)
-                b = Bc[:, :, r : r + 1]
-                dG = np.matmul(At, At.transpose(0, 2, 1))  # one buffer: BLAS syrk, as A.T @ A
-                dh = np.matmul(At, b)[:, :, 0]
-                dbb = np.matmul(Bc[:, None, :, r], b)[:, 0, 0]
-                if idx is None:
-                    G[r] += dG
-                    h[r] += dh
-                    bb[:, r] += dbb
+        else:
+            flat = W[np.broadcast_to(sel[:, None, :], W.shape)]  # each episode's (C, n_e) selected samples in turn
+            some = np.flatnonzero(nsel)
+            counts = nsel[some]
+            start = np.zeros(some.size, dtype=np.intp)
+            np.cumsum(C * counts[:-1], out=start[1:])
+            groups = np.unique(counts)
+            for c in groups.tolist():
+                j = np.flatnonzero(counts == c)
+                if groups.size == 1:
+                    X = flat.reshape(j.size, C, c)
                 else:
-                    G[r][idx] += dG
-                    h[r][idx] += dh
-                    bb[idx, r] += dbb
-        self._n[source] += nsel
+                    X = np.take(flat, start[j][:, None] + np.arange(C * c)).reshape(j.size, C, c)
+                stacks.append((some[j], X))
+        for source, ycol, bcol in sources:
+            G, h, bb = self._G[source], self._h[source], self._bb[source]
+            for idx, X in stacks:
+                Bc = np.ascontiguousarray(X[:, bcol : bcol + 2].transpose(0, 2, 1))  # (g, c, 2)
+                for r, cs in enumerate(ROW_COLUMNS):
+                    At = X[:, ycol + cs.start : ycol + cs.stop]  # (g, p, c): A^T of each episode
+                    b = Bc[:, :, r : r + 1]
+                    dG = np.matmul(At, At.transpose(0, 2, 1))  # one buffer: BLAS syrk, as A.T @ A
+                    dh = np.matmul(At, b)[:, :, 0]
+                    dbb = np.matmul(Bc[:, None, :, r], b)[:, 0, 0]
+                    if idx is None:
+                        G[r] += dG
+                        h[r] += dh
+                        bb[:, r] += dbb
+                    else:
+                        G[r][idx] += dG
+                        h[r][idx] += dh
+                        bb[idx, r] += dbb
+            self._n[source] += nsel
 
     def _quick_solve(self, source: str) -> NDArray[np.float64]:
         """:meth:`RowNormalEquations.quick_solve` of every episode ``(E, 12)``: one stacked solve per row."""
@@ -966,7 +1053,6 @@ class BatchIdentification:
         self.close()
         sols = {s: self.solution(s, e) for s in self.sources if s != "phi_lag" or self.has_lag[e]}
         true, abs_true = self.true[e], self._abs_true[e]
-        rel = self.rel_err_of(e)[:steps]
         if self.mode == "params":
             est = np.asarray(self.final_params[e] if estimate is None else estimate, dtype=np.float64).reshape(12)
             anchor = sols["torque"]
@@ -977,8 +1063,13 @@ class BatchIdentification:
         est = np.where(ident, est, np.nan)
         rel_final = (est - true) / abs_true
         tt = np.asarray(t, dtype=np.float64)[:steps]
-        rows = np.flatnonzero((tt > self.transient[e]) & np.any(np.isfinite(rel), axis=1))
-        masked = np.where(ident[None, :], rel[rows], np.nan) if rows.size else np.full((0, 12), np.nan)
+        # the rows of rel_err_of(e)[:steps] with a finite entry after the transient: recording instants only
+        every = self.record_every
+        c = int(min(self.n_steps[e], self.ends[e], self._k, steps, tt.size)) // every
+        rec = self._rec[e, :c]
+        at = np.arange(every - 1, c * every, every)
+        rows = np.flatnonzero((tt[at] > self.transient[e]) & np.any(np.isfinite(rec), axis=1))
+        masked = np.where(ident[None, :], rec[rows], np.nan) if rows.size else np.full((0, 12), np.nan)
         over_time = _row_group_errors(masked) if rows.size else np.full((0, 2), np.nan)
         out: dict[str, Any] = {
             "mode": self.mode,
