@@ -496,4 +496,14 @@ def _flush_block(
     for bi, idx in ident_batches:
         bi.push_block(obs_q[:m, idx], obs_qd[:m, idx], rec["tau"][:m, idx], rec["phi_hat"][:m, idx])
     for key in copied:
-        store[key][:, k0 : k0 + m] = rec[key][:m].swapaxes(0, 1)
+        dst, src = _as_records(store[key]), _as_records(rec[key])
+        dst[:, k0 : k0 + m] = src[:m].T
+
+
+def _as_records(a: NDArray[Any]) -> NDArray[Any]:
+    """A 2-D view of a recording array (steps or episodes first, then the other): per-joint pairs as one 16-byte
+    complex (float pairs) or 2-byte (bool pairs) item, so a transposed copy moves whole pairs (the same bytes;
+    numpy's inner loop then runs over the steps, not over the two joints: about 2x faster for floats, 8x for bools)."""
+    if a.ndim == 2:
+        return a
+    return a.view(np.complex128 if a.dtype == np.float64 else np.uint16)[..., 0]
