@@ -63,8 +63,18 @@ def _canonical(value: Any) -> str:
 
 
 def _defaults(cls: type[Controller]) -> dict[str, Any]:
-    sig = inspect.signature(cls.__init__)
-    return {n: p.default for n, p in sig.parameters.items() if p.default is not inspect.Parameter.empty}
+    """The keyword defaults of ``cls.__init__`` (read once per class: a batch asks for every configuration; the
+    dict is shared, read only)."""
+    out = _DEFAULTS.get(cls)
+    if out is None:
+        sig = inspect.signature(cls.__init__)
+        out = _DEFAULTS[cls] = {
+            n: p.default for n, p in sig.parameters.items() if p.default is not inspect.Parameter.empty
+        }
+    return out
+
+
+_DEFAULTS: dict[type, dict[str, Any]] = {}
 
 
 def _class(name: str) -> type[Controller]:
