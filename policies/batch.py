@@ -280,10 +280,12 @@ class PolicyBatch:
         m = len(g.envs)
         pol = g.policy
         if _plain_outputs(type(pol)):  # a Controller's own buffers, (m, 2) each: read without the property's copy
-            self._phi_hat[rows] = pol._phi_hat
-            self._model_term[rows] = pol._model_term
-            self._tau_cmd[rows] = pol._tau_cmd
-            return
+            ph, mt, tc = pol._phi_hat, pol._model_term, pol._tau_cmd
+            if np.shape(ph) == np.shape(mt) == np.shape(tc) == (m, 2):  # (else as below, which names a bad shape)
+                self._phi_hat[rows] = ph
+                self._model_term[rows] = mt
+                self._tau_cmd[rows] = tc
+                return
         for attr, buf in (("phi_hat", self._phi_hat), ("model_term", self._model_term), ("tau_cmd", self._tau_cmd)):
             v = getattr(pol, attr, None)
             buf[rows] = np.nan if v is None else np.reshape(v, (m, 2))
