@@ -123,13 +123,10 @@ class _OneEnv:
         return getattr(self.__dict__["_predictor"], name)
 
     def reset(self) -> None:
+        from policies.batch import reset_predictor
+
         self._state = None
-        fn = getattr(self._predictor, "reset", None)
-        if callable(fn):
-            try:
-                fn()
-            except TypeError:
-                pass
+        reset_predictor(self._predictor)
 
     def predict(
         self, observation: Any, state: Any = None, episode_start: Any = None, deterministic: bool = True

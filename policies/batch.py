@@ -34,7 +34,7 @@ from rfac_gym.lumped import COEFFICIENTS, LumpedModel
 
 from .base import Controller, PerEnv
 
-__all__ = ["PolicyBatch", "BatchGroup", "Shared", "group_keys"]
+__all__ = ["PolicyBatch", "BatchGroup", "Shared", "group_keys", "reset_predictor"]
 
 
 @dataclass(frozen=True)
@@ -141,6 +141,17 @@ def _as_rows(idx: NDArray[np.intp]) -> slice | NDArray[np.intp]:
     return idx
 
 
+def reset_predictor(predictor: Any) -> None:
+    """Call ``predictor.reset()`` where it has one taking no arguments (a controller forgets its state; an SB3 model
+    has none, a ``reset`` that needs arguments is not this one)."""
+    fn = getattr(predictor, "reset", None)
+    if callable(fn):
+        try:
+            fn()
+        except TypeError:
+            pass
+
+
 def _plain_outputs(cls: type) -> bool:
     """Whether ``cls`` is a :class:`~policies.base.Controller` that keeps the base class's ``phi_hat``,
     ``model_term`` and ``tau_cmd`` properties (copies of its ``_phi_hat``, ``_model_term``, ``_tau_cmd`` buffers,
@@ -230,12 +241,7 @@ class PolicyBatch:
     def reset(self) -> None:
         """Forget every group's state (the next predict starts fresh episodes)."""
         for g in self.groups:
-            r = getattr(g.policy, "reset", None)
-            if callable(r):
-                try:
-                    r()
-                except TypeError:
-                    pass
+            reset_predictor(g.policy)
 
     def predict(
         self,
