@@ -2,15 +2,14 @@
 
 A message context (:class:`_Ctx`: the file's origin and folder), random axes and their draws (the distributions
 of :mod:`eval.schema`; continuous draws rounded to :data:`SIGNIFICANT_DIGITS` significant digits), dotted scenario
-keys (nested tables flattened, keys checked against the scenario format) and canonical JSON / TOML values.
+keys (nested tables flattened, keys checked against the scenario format and each other) and canonical JSON / TOML values.
 """
 
 from __future__ import annotations
 
 import copy
 import math
-import re
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -26,7 +25,6 @@ SIGNIFICANT_DIGITS = 6
 _CONTAINERS = ("env", "nominal", "metrics", "env.arm", "nominal.relative_error", "nominal.arm")
 #: Env keywords whose value is a table a dotted key may reach into (its keys are the env's to check).
 _OPEN_TABLES = ("env.disturbance",)
-_BARE_KEY = re.compile(r"^[A-Za-z0-9_-]+$")
 _canonical = canonical
 
 
@@ -76,11 +74,7 @@ class _Axis:
 
     def check_values(self) -> tuple[Any, ...]:
         """The values tried alone at load: every listed value; a distribution's bounds or choices."""
-        if self.dist is None:
-            return self.values
-        if self.dist == "choice":
-            return self.args
-        return (self.args[0], self.args[1])
+        return self.values if self.dist is None else self.args
 
     def spec(self) -> dict[str, list[Any]]:
         return {str(self.dist): list(self.args)}
@@ -155,9 +149,16 @@ def _check_dotted(key: str, where: str, ctx: _Ctx) -> None:
             return
 
 
-def _overlap(keys: list[str], where: str, ctx: _Ctx) -> None:
-    """Refuse a key beside a key it contains (``env.arm`` and ``env.arm.m1``)."""
-    for i, key in enumerate(keys):
-        for other in keys[:i]:
-            if other.startswith(key + ".") or key.startswith(other + "."):
-                raise ctx.error(f"{where}: scenario key {key!r} overlaps {other!r}; set each key once")
+def _claim_keys(parts: Mapping[str, Iterable[str]], where: str, ctx: _Ctx) -> None:
+    """The dotted scenario keys of each part of ``where`` (``{"fixed": [...], "grid": [...]}``), each checked against
+    the scenario format (:func:`_check_dotted`) and against the keys before it: a key is set once, and not beside a
+    key it contains (``env.arm`` and ``env.arm.m1``)."""
+    seen: dict[str, str] = {}
+    for part, keys in parts.items():
+        for key in keys:
+            _check_dotted(key, f"{where} {part}", ctx)
+            for other, p in seen.items():
+                if other == key or other.startswith(key + ".") or key.startswith(other + "."):
+                    what = f"is in both {p} and {part}" if other == key else f"({part}) overlaps {other!r} ({p})"
+                    raise ctx.error(f"{where}: scenario key {key!r} {what}; set each key once")
+            seen[key] = part

@@ -100,7 +100,7 @@ import numpy as np
 from numpy.typing import NDArray
 from pydantic import BeforeValidator, Field
 
-from eval.axes import _Axis, _canonical, _check_dotted, _Ctx, _draw, _flatten, _overlap
+from eval.axes import _Axis, _canonical, _claim_keys, _Ctx, _draw, _flatten
 from eval.policy_spec import toml_value
 from eval.scenarios import Scenario, env_keywords, load_scenario
 from eval.schema import Distribution, Int, Number, Schema, Tables, Text, Value, did_you_mean, validate
@@ -479,16 +479,10 @@ def load_suite(source: str | os.PathLike[str] | Mapping[str, Any] | Suite) -> Su
             raise ctx.error(f"{where}: member name {member!r} is already used by {taken[member]}; names must be unique")
         taken[member] = where
 
-    def keys(table: Mapping[str, Any], where: str) -> list[str]:
-        for k in table:
-            _check_dotted(k, where, ctx)
-        _overlap(list(table), where, ctx)
-        return list(table)
-
     for m in spec.members:
         where = f"[[members]] {m.name!r}"
         claim(m.name, where)
-        keys(m.overrides, f"{where} overrides")
+        _claim_keys({"overrides": m.overrides}, where, ctx)
         overrides = layer_overrides(top, m.overrides)
         scen, why = _build(base, overrides, margin, f"{name}/{m.name}")
         if scen is None:
@@ -499,11 +493,7 @@ def load_suite(source: str | os.PathLike[str] | Mapping[str, Any] | Suite) -> Su
         where = f"[[families]] {f.name!r}"
         if f.name in {g.name for g in spec.families[:i]} or f.name in taken:
             raise ctx.error(f"{where}: the family name is already used by a family or a fixed member")
-        fixed = keys(f.fixed, f"{where} fixed")
-        for r in keys(f.ranges, f"{where} ranges"):
-            for k in fixed:
-                if k == r or k.startswith(r + ".") or r.startswith(k + "."):
-                    raise ctx.error(f"{where}: scenario key {r!r} is in both fixed ({k!r}) and ranges; give it once")
+        _claim_keys({"fixed": f.fixed, "ranges": f.ranges}, where, ctx)
         if not f.ranges:
             raise ctx.error(
                 f"{where} has no ranges: give ranges = {{ KEY = {{ uniform = [lo, hi] }} }} (or use [[members]])"

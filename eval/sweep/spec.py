@@ -116,7 +116,6 @@ these builds (e.g. gains beyond the sampled-loop bound, which a sweep may explor
 from __future__ import annotations
 
 import copy
-import difflib
 import hashlib
 import inspect
 import itertools
@@ -130,7 +129,7 @@ from typing import Annotated, Any, ClassVar, Literal, get_args
 import numpy as np
 from pydantic import BeforeValidator, ConfigDict, Field, model_validator
 
-from eval.axes import SIGNIFICANT_DIGITS, _Axis, _canonical, _check_dotted, _Ctx, _draw, _flatten, _same
+from eval.axes import SIGNIFICANT_DIGITS, _Axis, _canonical, _claim_keys, _Ctx, _draw, _flatten, _same
 from eval.harness import DEFAULT_CHUNK, MAX_SEED
 from eval.harness import MAX_SEEDS as _MAX_SEEDS
 from eval.metrics import METRICS
@@ -213,16 +212,9 @@ class _Random(Schema):
         return self
 
 
-class _ScenarioRandom(_Random):
-    @model_validator(mode="before")
-    @classmethod
-    def _dotted(cls, data: Any) -> Any:
-        if not isinstance(data, Mapping):
-            return data
-        return {
-            **{k: v for k, v in data.items() if k == "samples"},
-            **_flatten({k: v for k, v in data.items() if k != "samples"}),
-        }
+def _draws(raw: _Random | None) -> tuple[dict[str, Distribution], int]:
+    """The distributions (key -> distribution) and ``samples`` of a ``random`` table (none and 0 without one)."""
+    return (dict(raw.model_extra or {}), raw.samples) if raw else ({}, 0)
 
 
 class _Policy(Schema):
@@ -245,7 +237,7 @@ class _Scenarios(Schema):
     fixed: Annotated[dict[str, Value], _Dotted] = {}
     grid: Annotated[dict[str, Values], _Dotted] = {}
     linked: dict[str, _Linked] = {}
-    random: Annotated[_ScenarioRandom | None, BeforeValidator(_none_if_empty)] = None
+    random: Annotated[_Random | None, _Dotted, BeforeValidator(_none_if_empty)] = None
 
 
 _Column = Annotated[Text, Field(description="a column name (a string)")]
@@ -288,7 +280,10 @@ class _Spec(Schema):
     scenario: Annotated[Text, Field(min_length=1, description="a shipped scenario name or a .toml/.json file")] = (
         "paper"
     )
-    seeds: Annotated[Int | list[Int], Field(description=f"a count (1 .. {MAX_SEEDS}) or a list of integer seeds")] = 1
+    seeds: Annotated[
+        Int | list[Annotated[Int, Field(ge=0, le=MAX_SEED_VALUE)]],
+        Field(description=f"a count (1 .. {MAX_SEEDS}) or a list of distinct integer seeds in 0 .. 2**63 - 1"),
+    ] = 1
     chunk: Annotated[Int, Field(ge=1, le=MAX_CHUNK, description=f"an integer in 1 .. {MAX_CHUNK}")] = DEFAULT_CHUNK
     random_seed: Annotated[Int, Field(ge=0, le=2**63 - 1, description="an integer in 0 .. 2**63 - 1")] = 0
     policies: Annotated[
@@ -593,15 +588,13 @@ def _keyword_names(name: str) -> list[str] | None:
     return [p for p in params if p not in ("self", "env")]
 
 
-def _policy_name(raw: Any, where: str, ctx: _Ctx) -> str:
+def _policy_name(raw: str, where: str, ctx: _Ctx) -> str:
+    """The controller name (checked by importing it) or the agent's path (checked to exist) of ``name``; an empty
+    or unknown name is refused with the valid names."""
     import policies
     from eval.harness import _is_agent_path
     from policies.registry import get_class, is_class_path
 
-    if not isinstance(raw, str) or not raw.strip():
-        raise ctx.error(
-            f"{where}: name must be a controller name ({', '.join(policies.names())}), module:Class or an agent path"
-        )
     name = raw.strip()
     if is_class_path(name) or name in policies.names():
         try:
@@ -621,10 +614,9 @@ def _policy_name(raw: Any, where: str, ctx: _Ctx) -> str:
             f"{where}: name = {name!r}: give the controller's name alone and its keywords in fixed, e.g. "
             f"name = {name.split(':', 1)[0]!r} and fixed = {{ {', '.join(p.replace('=', ' = ') for p in name.split(':')[1:])} }}"
         )
-    close = difflib.get_close_matches(name, policies.names(), n=1)
-    hint = f" (did you mean {close[0]!r}?)" if close else ""
     raise ctx.error(
-        f"{where}: unknown policy {name!r}{hint}; valid names: {', '.join(policies.names())} "
+        f"{where}: unknown policy {name!r}{did_you_mean(name, policies.names())}; valid names: "
+        f"{', '.join(policies.names())} "
         f"(or module:Class, or the path of a saved agent, *.zip)"
     )
 
@@ -658,8 +650,7 @@ def _norm(axes: Sequence[_Axis], samples: int, keep: Sequence[str] = ()) -> dict
 
 
 def _policy_section(raw: _Policy, n: int, ctx: _Ctx) -> tuple[str, _Section, dict[str, Any]]:
-    where = f"[[policies]] #{n + 1}"
-    name = _policy_name(raw.name, where, ctx)
+    name = _policy_name(raw.name, f"[[policies]] #{n + 1}", ctx)
     where = f"[[policies]] #{n + 1} ({raw.name})"
     valid_kw = _keyword_names(name)
     axes: list[_Axis] = []
@@ -676,6 +667,8 @@ def _policy_section(raw: _Policy, n: int, ctx: _Ctx) -> tuple[str, _Section, dic
             raise ctx.error(
                 f"{where} {part}: {k!r} is a column of the table ({', '.join(RESERVED_COLUMNS)} or a metric)"
             )
+        if k == "model" and part == "random":
+            raise ctx.error(f"{where} random: model cannot be drawn; use grid or fixed")
         seen[k] = part
         return k
 
@@ -684,11 +677,8 @@ def _policy_section(raw: _Policy, n: int, ctx: _Ctx) -> tuple[str, _Section, dic
     for k, vals in raw.grid.items():
         values = tuple(_keyword_value(k, x, f"{where} grid {k}", ctx) for x in vals)
         axes.append(_Axis("grid", keyword(k, "grid"), (k,), values))
-    for k, d in (raw.random.model_extra or {}).items() if raw.random else ():
-        if keyword(k, "random") == "model":
-            raise ctx.error(f"{where} random: model cannot be drawn; use grid or fixed")
-        axes.append(_Axis.random(k, d))
-    samples = raw.random.samples if raw.random else 0
+    dists, samples = _draws(raw.random)
+    axes += [_Axis.random(keyword(k, "random"), d) for k, d in dists.items()]
     return name, _Section(where, tuple(axes), samples), {"name": name, **_norm(axes, samples, ("fixed", "grid"))}
 
 
@@ -697,21 +687,10 @@ def _policy_section(raw: _Policy, n: int, ctx: _Ctx) -> tuple[str, _Section, dic
 
 def _scenario_section(raw: _Scenarios, ctx: _Ctx, policy_columns: set[str]) -> tuple[_Section, dict[str, Any]]:
     where = "[scenarios]"
-    axes: list[_Axis] = []
-    seen: dict[str, str] = {}
-
-    def claim(key: str, part: str) -> str:
-        _check_dotted(key, f"{where} {part}", ctx)
-        for other, p in seen.items():
-            if other == key or other.startswith(key + ".") or key.startswith(other + "."):
-                what = "is in both" if other == key else f"overlaps {other!r} in"
-                raise ctx.error(f"{where}: scenario key {key!r} {what} {p} and {part}; set each key in one axis")
-        seen[key] = part
-        return key
-
-    axes += [_Axis("fixed", claim(k, "fixed"), (k,), (v,)) for k, v in raw.fixed.items()]
-    axes += [_Axis("grid", claim(k, "grid"), (k,), tuple(vals)) for k, vals in raw.grid.items()]
-    for col, spec in raw.linked.items():
+    dists, samples = _draws(raw.random)
+    linked = {f"linked {col}": spec.keys for col, spec in raw.linked.items()}
+    _claim_keys({"fixed": raw.fixed, "grid": raw.grid, **linked, "random": dists}, where, ctx)
+    for col in raw.linked:
         w = f"[scenarios.linked] {col}"
         if not col or "." in col:
             raise ctx.error(f"{w}: the column name must be a non-empty name without '.' (dotted names are keys)")
@@ -720,11 +699,12 @@ def _scenario_section(raw: _Scenarios, ctx: _Ctx, policy_columns: set[str]) -> t
                 f"{w}: the column name {col!r} is taken (reserved: {', '.join(RESERVED_COLUMNS)}; a metric column; or "
                 f"a policy keyword column); rename it"
             )
-        axes.append(_Axis("linked", col, tuple(claim(k, f"linked {col}") for k in spec.keys), tuple(spec.values)))
-    axes += (
-        [_Axis.random(claim(k, "random"), d) for k, d in (raw.random.model_extra or {}).items()] if raw.random else []
-    )
-    samples = raw.random.samples if raw.random else 0
+    axes = [
+        *(_Axis("fixed", k, (k,), (v,)) for k, v in raw.fixed.items()),
+        *(_Axis("grid", k, (k,), tuple(vals)) for k, vals in raw.grid.items()),
+        *(_Axis("linked", col, tuple(spec.keys), tuple(spec.values)) for col, spec in raw.linked.items()),
+        *(_Axis.random(k, d) for k, d in dists.items()),
+    ]
     return _Section(where, tuple(axes), samples), _norm(axes, samples)
 
 
@@ -868,54 +848,37 @@ def _check_policies(
 def _figure(fig: _Heatmap | _Line, n: int, columns: Sequence[str], ctx: _Ctx) -> dict[str, Any]:
     """The figure as data (its defaults filled in), its columns checked against the configuration columns and
     its metric against the metric columns."""
-    where, out = f"[[figures]] #{n + 1}", fig.model_dump()
+    where, out, values = f"[[figures]] #{n + 1}", fig.model_dump(), _figure_values()
     metric_field = "value" if fig.kind == "heatmap" else "y"
-    for f in ("x", "y", "value", "hue", "facet"):
-        v = out.get(f)
-        if v is None:
-            continue
-        if f == metric_field:
-            values = _figure_values()
-            if v not in values:
-                shape = METRICS.get(v, ((), "", ""))[0]
-                if shape:
-                    cols = [c for c in values if c.startswith(v + "_") and c[len(v) + 1 :] and c not in METRICS]
-                    hint = f" ({v} has {len(cols)} values, one column each: {', '.join(cols)})"
-                else:
-                    hint = did_you_mean(v, values)
-                raise ctx.error(f"{where} {f}: {v!r} is not a metric column{hint}; metric columns: {', '.join(values)}")
-        elif v not in columns:
+    named = [(f, out[f]) for f in ("x", "y", "value", "hue", "facet") if out.get(f) is not None]
+    for f, v in named + [("where", col) for col in out["where"]]:
+        if f == metric_field and v not in values:
+            hint = did_you_mean(v, values)
+            if METRICS.get(v, ((), "", ""))[0]:  # a metric of several values: one column each
+                cols = [c for c in values if c.startswith(v + "_") and c[len(v) + 1 :] and c not in METRICS]
+                hint = f" ({v} has {len(cols)} values, one column each: {', '.join(cols)})"
+            raise ctx.error(f"{where} {f}: {v!r} is not a metric column{hint}; metric columns: {', '.join(values)}")
+        if f != metric_field and v not in columns:
             raise ctx.error(
                 f"{where} {f}: {v!r} is not a configuration column{did_you_mean(v, columns)}; columns: "
                 f"{', '.join(columns)}"
             )
     if fig.kind == "heatmap" and out["x"] == out["y"]:
         raise ctx.error(f"{where}: x and y are both {out['x']!r}; give two different columns")
-    for col in out["where"]:
-        if col not in columns:
-            raise ctx.error(
-                f"{where} where: {col!r} is not a configuration column{did_you_mean(col, columns)}; columns: "
-                f"{', '.join(columns)}"
-            )
     return out
 
 
 # -- the top level ---------------------------------------------------------------------------------
 def _seeds(raw: int | list[int], ctx: _Ctx) -> tuple[int, ...]:
-    if isinstance(raw, int):
-        if not 1 <= raw <= MAX_SEEDS:
-            raise ctx.error(f"seeds = {raw!r}: a seed count must be 1 .. {MAX_SEEDS}")
-        return tuple(range(raw))
-    if not raw:
-        raise ctx.error("seeds = []: give a count (seeds = 3) or a non-empty list of seeds")
-    if len(raw) > MAX_SEEDS:
-        raise ctx.error(f"seeds: at most {MAX_SEEDS} seeds, got {len(raw)}")
-    for s in raw:
-        if not 0 <= s <= MAX_SEED_VALUE:
-            raise ctx.error(f"seeds: {s!r} is not an integer in 0 .. 2**63 - 1 ({MAX_SEED_VALUE})")
-    if len(set(raw)) != len(raw):
+    """The seeds of ``seeds`` (a count or a list, its values checked by :class:`_Spec`): 1 .. MAX_SEEDS of them,
+    distinct."""
+    n = raw if isinstance(raw, int) else len(raw)
+    if not 1 <= n <= MAX_SEEDS:
+        given = f"seeds = {raw!r}" if isinstance(raw, int) or not raw else f"seeds (a list of {n})"
+        raise ctx.error(f"{given}: give a count 1 .. {MAX_SEEDS} (seeds = 3) or a list of 1 .. {MAX_SEEDS} seeds")
+    if isinstance(raw, list) and len(set(raw)) < n:
         raise ctx.error(f"seeds: seed {next(s for s in raw if raw.count(s) > 1)} is given twice")
-    return tuple(raw)
+    return tuple(range(n)) if isinstance(raw, int) else tuple(raw)
 
 
 def _suite(raw: Mapping[str, Any], spec: _Spec, ctx: _Ctx) -> tuple[Any, str | dict[str, Any] | None]:
