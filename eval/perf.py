@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import datetime as _dt
 import json
+import math
 import os
 import platform
 import subprocess
@@ -29,6 +30,7 @@ from typing import Any
 from rfac_gym.io import atomic_write_text, to_jsonable
 
 from .runs import results_paths
+from .tables import ReportError, Run, cell, markdown_table, number
 
 __all__ = ["add_arguments", "run", "measure_env", "measure_controllers", "measure_compare"]
 
@@ -195,3 +197,64 @@ def run(args: argparse.Namespace) -> int:
     atomic_write_text(path, json.dumps(to_jsonable(report), indent=2) + "\n")
     print(f"wrote {path}")
     return 0 if report.get("compare", {}).get("returncode", 0) == 0 else 1
+
+
+# -- the tables of rfac-bench report (eval.report.TABLES) ----------------------------------------
+def render_env(run: Run) -> str:
+    env = run.data.get("env", {})
+    m = run.data.get("machine", {})
+    rows = [["`RFAC-Arm2-v0`", cell(env.get("RFAC-Arm2-v0"), "{:,.0f}")]]
+    if env.get("Reacher-v5"):
+        rows.append(["`Reacher-v5` (MuJoCo)", cell(env.get("Reacher-v5"), "{:,.0f}")])
+        rows.append(["ratio RFAC / Reacher", cell(env.get("ratio"), "{:.2f}")])
+    else:
+        note = str(env.get("reacher_note") or "mujoco is not installed")
+        note = note.removeprefix("not measured: ")
+        rows.append(["`Reacher-v5` (MuJoCo)", f"not measured ({note})"])
+    cap = (
+        f"`gymnasium.make`, random actions, {env.get('steps')} steps per measurement; {m.get('cpus')} CPUs, "
+        f"Python {m.get('python')}."
+    )
+    return cap + "\n\n" + markdown_table(["environment", "steps/s"], rows)
+
+
+def render_controllers(run: Run) -> str:
+    ctrl = run.data.get("controllers") or {}
+    if not ctrl:
+        raise ReportError(f"{str(run.path)!r} has no controller timings (was it run with a failing import?)")
+    sizes = list(ctrl)
+    names = list(ctrl[sizes[0]])
+    first, last = sizes[0], sizes[-1]
+    pd = number(ctrl[first].get("pd", {}).get("us_per_env"))
+    head = ["controller"] + [f"n_envs = {s} [us/env]" for s in sizes]
+    if len(sizes) > 1:
+        head.append(f"batching speed-up ({first} -> {last})")
+    if math.isfinite(pd):
+        head.append(f"x `pd` (n_envs = {first})")
+    rows = []
+    for name in names:
+        v = [number(ctrl[s].get(name, {}).get("us_per_env")) for s in sizes]
+        row = [f"`{name}`"] + [cell(x, "{:.2f}") for x in v]
+        if len(sizes) > 1:
+            row.append(cell(v[0] / v[-1] if v[-1] > 0 else math.nan, "{:.0f}"))
+        if math.isfinite(pd):
+            row.append(cell(v[0] / pd, "{:.2f}"))
+        rows.append(row)
+    return (
+        "Microseconds per `predict` per env (best of 3 x 2000 calls on observations near the circle).\n\n"
+        + markdown_table(head, rows)
+    )
+
+
+def render_compare(run: Run) -> str:
+    c = run.data.get("compare")
+    if not c:
+        raise ReportError(f"{str(run.path)!r} has no compare timing (it was run with --no-compare)")
+    row = [
+        f"`{c.get('command')}`",
+        cell(c.get("wall_s"), "{:.1f}"),
+        cell(c.get("wall_s_episodes"), "{:.1f}"),
+        cell(c.get("wall_s_figures"), "{:.1f}"),
+        "ok" if c.get("returncode") == 0 else f"exit {c.get('returncode')}",
+    ]
+    return markdown_table(["command", "wall time [s]", "episodes [s]", "figures [s]", "status"], [row])

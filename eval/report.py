@@ -13,6 +13,9 @@ The key is ``RUNS/TABLE``: ``RUNS`` names one run, or several joined by ``+`` fo
 given runs, renders every block whose runs were all given, and rewrites the pages; text outside the markers is
 never touched, a block whose runs were not given is left as it is, and running it twice changes nothing.
 
+The tables themselves belong to the commands that write the runs: each :class:`Table` of :data:`TABLES` names its
+renderer as ``module:function`` beside the command's result type (:mod:`eval.tables`), imported when it renders.
+
 A run is a folder (or its results file) written by one of the package's commands; its kind is recognised from the
 file it holds:
 
@@ -41,22 +44,25 @@ by name without a block, a run that no block uses, an unclosed block) raises :cl
 
 from __future__ import annotations
 
+import importlib
 import json
-import math
 import os
 import re
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 from rfac_gym.io import atomic_write_text
+
+from .tables import ReportError, Run
 
 __all__ = [
     "ReportError",
     "Run",
     "Block",
     "ReportSummary",
+    "Table",
     "TABLES",
     "RUN_FILES",
     "load_run",
@@ -66,10 +72,6 @@ __all__ = [
     "find_pages",
     "update_docs",
 ]
-
-
-class ReportError(ValueError):
-    """Bad input of the report: the message names the folder, file, page, run or table at fault."""
 
 
 #: kind -> the results file a run folder of that kind holds.
@@ -90,23 +92,6 @@ _OPEN = re.compile(r"^\s*<!--\s*report:(?P<key>\S+?)\s*-->\s*$")
 _CLOSE = re.compile(r"^\s*<!--\s*/report:(?P<key>\S+?)\s*-->\s*$")
 _ANY_MARKER = re.compile(r"^\s*<!--\s*/?report:")
 _FENCE = re.compile(r"^\s*(```|~~~)")
-
-
-@dataclass(frozen=True)
-class Run:
-    """One run folder, read.
-
-    Attributes:
-        name: the name blocks refer to it by.
-        kind: ``compare``, ``identify``, ``perf``, ``soak``, ``sweep``, ... (see :data:`RUN_FILES`).
-        path: the results file that was read.
-        data: its parsed JSON.
-    """
-
-    name: str
-    kind: str
-    path: Path
-    data: Mapping[str, Any]
 
 
 @dataclass(frozen=True)
@@ -249,864 +234,199 @@ def parse_run_argument(text: str) -> Run:
     return load_run(text)
 
 
-# -- formatting helpers --------------------------------------------------------------------------------------
-def _num(v: Any) -> float:
-    if v is None or isinstance(v, bool):
-        return math.nan
-    try:
-        return float(v)
-    except (TypeError, ValueError):
-        return math.nan
-
-
-def _f(v: Any, fmt: str, scale: float = 1.0) -> str:
-    x = _num(v) * scale
-    return "n/a" if not math.isfinite(x) else fmt.format(x)
-
-
-def _joint(v: Any, j: int | None) -> Any:
-    if j is None:
-        return v
-    return v[j] if isinstance(v, (list, tuple)) and len(v) > j else None
-
-
-def _sig(x: Any) -> str:
-    """Two or three significant digits, as a percentage table wants them."""
-    v = _num(x)
-    if not math.isfinite(v):
-        return "n/a"
-    a = abs(v)
-    return f"{v:.0f}" if a >= 10 else (f"{v:.1f}" if a >= 1 else f"{v:.2f}")
-
-
-def _table(headers: Sequence[str], rows: Sequence[Sequence[str]], align: Sequence[str] | None = None) -> str:
-    align = align or ["---"] + ["---:"] * (len(headers) - 1)
-    lines = ["| " + " | ".join(headers) + " |", "|" + "|".join(align) + "|"]
-    lines += ["| " + " | ".join(r) + " |" for r in rows]
-    return "\n".join(lines) + "\n"
-
-
-# -- compare -------------------------------------------------------------------------------------------------
-def _results(run: Run) -> list[Mapping[str, Any]]:
-    return [r for r in run.data.get("results", []) if isinstance(r, Mapping)]
-
-
-def _n_seeds(run: Run) -> int:
-    seeds = run.data.get("seeds") or []
-    return len(seeds) or max((int(r.get("n_episodes", 1)) for r in _results(run)), default=1)
-
-
-def _caption(run: Run) -> str:
-    sc = run.data.get("scenario", {})
-    n = _n_seeds(run)
-    seeds = f"{n} seeds; mean ± 95 % interval half-width" if n > 1 else "one seed"
-    t = _num(sc.get("metrics", {}).get("transient_s"))
-    return f"Scenario `{sc.get('name', '?')}`, {seeds}; errors after the transient (t > {t:.3f} s)."
-
-
-def _flags(r: Mapping[str, Any]) -> str:
-    eps = r.get("episodes") or []
-    nd = sum(1 for e in eps if _num(e.get("metrics", {}).get("diverged")) > 0)
-    parts = [f"diverged {nd}/{len(eps)}"] if nd else []
-    if r.get("failed_seeds"):
-        parts.append(f"{len(r['failed_seeds'])} failed")
-    return f" ({', '.join(parts)})" if parts else ""
-
-
-def _cell(r: Mapping[str, Any], key: str, j: int | None, fmt: str, scale: float = 1.0) -> str:
-    """Mean over seeds, with `` ± half-width`` of the 95 % interval when there is one."""
-    m = _num(_joint(r.get("metrics", {}).get(key), j)) * scale
-    text = _f(m, fmt)
-    ci = r.get("interval95", {}).get(key)
-    if ci is not None and math.isfinite(m):
-        lo_hi = ci if j is None else _joint(ci, j)
-        if isinstance(lo_hi, (list, tuple)) and len(lo_hi) == 2:
-            text += " ± " + _f((_num(lo_hi[1]) - _num(lo_hi[0])) / 2, fmt, scale)
-    return text
-
-
-def _pair(r: Mapping[str, Any], key: str, fmt: str, scale: float = 1.0) -> str:
-    a, b = _cell(r, key, 0, fmt, scale), _cell(r, key, 1, fmt, scale)
-    return "n/a" if a == b == "n/a" else f"{a} / {b}"
-
-
-def _compare_summary(run: Run) -> str:
-    from .results import Results
-
-    try:
-        res = Results.from_dict(run.data)
-    except (KeyError, TypeError, ValueError) as exc:
-        raise ReportError(f"{str(run.path)!r}: cannot read the results ({exc})") from exc
-    return res.to_markdown()
-
-
-def _compare_headline(run: Run) -> str:
-    rows = [
-        [
-            f"`{r['policy']}`{_flags(r)}",
-            _cell(r, "ee_rms_mm", None, "{:.3f}"),
-            _cell(r, "ee_max_mm", None, "{:.3f}"),
-            _pair(r, "phi_tilde_rms", "{:.3f}"),
-            _cell(r, "saturation_fraction", None, "{:.1f}", 100.0),
-            _cell(r, "compute_us", None, "{:.1f}"),
-        ]
-        for r in _results(run)
-    ]
-    head = [
-        "policy",
-        "ee RMS [mm]",
-        "ee max [mm]",
-        "phi~ RMS, joint 1 / 2 [N m]",
-        "saturated steps [%]",
-        "predict [us]",
-    ]
-    return _caption(run) + "\n\n" + _table(head, rows)
-
-
-def _compare_mismatch(run: Run) -> str:
-    rows = [
-        [
-            f"`{r['policy']}`{_flags(r)}",
-            _pair(r, "phi_tilde_rms", "{:.3f}"),
-            _pair(r, "phi_tilde_rms_final", "{:.3f}"),
-            _pair(r, "phi_tilde_rel", "{:.1f}", 100.0),
-            _pair(r, "model_tilde_rms", "{:.3f}"),
-        ]
-        for r in _results(run)
-    ]
-    head = [
-        "policy",
-        "phi~ RMS [N m]",
-        "phi~ RMS, last period [N m]",
-        "phi~ RMS / phi RMS [%]",
-        "own model-term mismatch RMS [N m]",
-    ]
-    return _caption(run) + " Joint 1 / joint 2.\n\n" + _table(head, rows)
-
-
-def _compare_identification(run: Run) -> str:
-    """Per law: worst relative error of the identifiable inertial / viscous coefficients at the end of the episode
-    (the law's own estimate, or eq. 25 on its phi_hat), the lag-modelled and torque (IDIM-LS) regressions beside
-    it, the row condition numbers and how many of the 12 coefficients the episode identifies."""
-    rows = [
-        [
-            f"`{r['policy']}`{_flags(r)}",
-            _cell(r, "ident_inertial_rel_err", None, "{:.2f}", 100.0),
-            _cell(r, "ident_viscous_rel_err", None, "{:.1f}", 100.0),
-            _cell(r, "ident_inertial_rel_err_mean", None, "{:.2f}", 100.0),
-            _cell(r, "ident_inertial_rel_err_phi_lag", None, "{:.2f}", 100.0),
-            _cell(r, "ident_inertial_rel_err_torque", None, "{:.3f}", 100.0),
-            _pair(r, "ident_condition", "{:.3g}"),
-            _cell(r, "ident_n_identifiable", None, "{:.0f}"),
-        ]
-        for r in _results(run)
-    ]
-    head = [
-        "policy",
-        "inertial err, end [%]",
-        "viscous err, end [%]",
-        "inertial err, mean after transient [%]",
-        "inertial err, phi_lag [%]",
-        "inertial err, torque IDIM-LS [%]",
-        "condition, row 1 / 2",
-        "identified of 12",
-    ]
-    note = (
-        " Worst relative error over the identifiable coefficients of each group; n/a: the law identifies nothing "
-        "(pd, ctc's fixed model, fat's time-domain weights)."
-    )
-    return _caption(run) + note + "\n\n" + _table(head, rows)
-
-
-def _compare_episode(run: Run) -> str:
-    rows = [
-        [
-            f"`{r['policy']}`{_flags(r)}",
-            _cell(r, "ee_rms_mm_total", None, "{:.2f}"),
-            _cell(r, "ee_max_mm_total", None, "{:.1f}"),
-            _pair(r, "current_peak_a", "{:.2f}"),
-            _pair(r, "current_rms_a", "{:.3f}"),
-            _cell(r, "saturation_fraction", None, "{:.1f}", 100.0),
-        ]
-        for r in _results(run)
-    ]
-    head = [
-        "policy",
-        "ee RMS, whole episode [mm]",
-        "ee max, whole episode [mm]",
-        "peak current, joint 1 / 2 [A]",
-        "RMS current, joint 1 / 2 [A]",
-        "saturated steps [%]",
-    ]
-    sc = run.data.get("scenario", {})
-    n = _n_seeds(run)
-    seeds = "one seed" if n == 1 else f"{n} seeds"
-    cap = f"Scenario `{sc.get('name', '?')}`, {seeds}; the whole episode, transient included."
-    return cap + "\n\n" + _table(head, rows)
-
-
-def _compare_ee_rms(runs: Sequence[Run]) -> str:
-    order: list[str] = []
-    for run in runs:
-        for r in _results(run):
-            if r["policy"] not in order:
-                order.append(r["policy"])
-    by_run = [{r["policy"]: r for r in _results(run)} for run in runs]
-    head = ["policy"] + [f"`{run.name}`" + (f" ({_n_seeds(run)} seeds)" if _n_seeds(run) > 1 else "") for run in runs]
-    rows = []
-    for pol in order:
-        row = [f"`{pol}`"]
-        for table in by_run:
-            found = table.get(pol)
-            row.append("-" if found is None else _cell(found, "ee_rms_mm", None, "{:.3f}") + _flags(found))
-        rows.append(row)
-    starts = [_num(run.data.get("scenario", {}).get("metrics", {}).get("transient_s")) for run in runs]
-    window = (
-        f"t > {starts[0]:.3f} s"
-        if len(set(starts)) == 1
-        else ", ".join(f"`{run.name}` t > {t:.3f} s" for run, t in zip(runs, starts))
-    )
-    cap = (
-        f"RMS Cartesian error after the transient ({window}) [mm]"
-        + ("; mean ± 95 % interval half-width over the seeds" if any(_n_seeds(r) > 1 for r in runs) else "")
-        + "."
-    )
-    return cap + "\n\n" + _table(head, rows)
-
-
-# -- identify ------------------------------------------------------------------------------------------------
-#: The paper's Table I, columns "Cal." and "Sim." (coefficient names of ``rfac_gym.COEFFICIENTS``).
-PAPER_TABLE_I: dict[str, tuple[float, float]] = {
-    "m11": (0.442, 0.442),
-    "m11p": (0.028, 0.027),
-    "m12": (0.009, 0.008),
-    "m12p": (0.014, 0.015),
-    "n11": (0.014, 0.014),
-    "n12": (0.030, 0.028),
-    "f11": (0.001, 0.004),
-    "m21": (0.009, 0.009),
-    "m21p": (0.014, 0.015),
-    "m22": (0.222, 0.222),
-    "n21": (0.014, 0.013),
-    "f22": (0.001, 0.006),
-}
-
-
-def _methods(run: Run) -> list[str]:
-    methods = run.data.get("settings", {}).get("methods")
-    if not methods:
-        methods = list(run.data.get("relative_error", {}))
-    return [str(m) for m in methods]
-
-
-def _identify_table1(run: Run) -> str:
-    coeffs = run.data["coefficients"]
-    rel = run.data.get("relative_error", {})
-    worst = run.data.get("max_relative_error", {})
-    methods = _methods(run)
-    head = ["Var.", "paper's formula", "this arm", "paper Cal. / Sim.", "true"] + [f"`{m}`" for m in methods]
-    rows = []
-    for name, c in coeffs.items():
-        paper = PAPER_TABLE_I.get(name)
-        row = [
-            f"`{name}`",
-            str(c.get("formula_paper", "")),
-            str(c.get("formula_arm", "")),
-            f"{paper[0]:.3f} / {paper[1]:.3f}" if paper else "",
-            _f(c.get("true"), "{:.5g}"),
-        ]
-        for m in methods:
-            e = _num(rel.get(m, {}).get(name))
-            row.append(_f(c.get(m), "{:.5g}") + (f" ({100 * e:+.2f} %)" if math.isfinite(e) else ""))
-        rows.append(row)
-    for group, fmt in (("inertial", "{:.2f} %"), ("viscous", "{:.1f} %")):
-        rows.append(
-            [f"**max \\|err\\| {group}**", "", "", "", ""]
-            + [_f(worst.get(m, {}).get(group), fmt, 100.0) for m in methods]
-        )
-    return _table(head, rows, ["---"] * len(head))
-
-
-def _pair_text(v: Any, fmt: str = "{:.3g}") -> str:
-    if isinstance(v, (list, tuple)):
-        return "(" + ", ".join(_f(x, fmt) for x in v) + ")"
-    return _f(v, fmt)
-
-
-def _slash(v: Any, fmt: str) -> str:
-    """``"a / b"`` for a pair, the number for a scalar, ``n/a`` for nothing."""
-    if isinstance(v, (list, tuple)):
-        return " / ".join(_f(x, fmt) for x in v) if v else "n/a"
-    return _f(v, fmt)
-
-
-def _identify_experiment(run: Run) -> str:
-    s = run.data.get("settings", {})
-    ex = run.data.get("excitation") or {}
-    dt = _num(s.get("dt_s"))
-    rate = _f(1.0 / dt if dt > 0 else math.nan, "{:g}")
-    lines = [
-        (
-            f"- arm: `{s.get('scenario', 'default')}`; controller `{s.get('controller')}` "
-            f"{json.dumps(s.get('controller_kwargs', {}), sort_keys=True)}; {_f(s.get('duration_s'), '{:g}')} s "
-            f"at {rate} Hz, the first {_f(s.get('transient_s'), '{:g}')} s discarded; filter: {s.get('filter')}"
-        )
-    ]
-    if ex:
-        start = _num(ex.get("initial_condition_number"))
-        lines.append(
-            f"- excitation `{ex.get('kind')}`: condition number {_f(ex.get('condition_number'), '{:.0f}')}"
-            + (f" (random start: {start:.3g})" if math.isfinite(start) else "")
-            + f"; peak feed-forward current {_pair_text((ex.get('usage_run') or ex.get('usage') or {}).get('current'), '{:.2f}')}"
-            f" of the limit {_f((ex.get('limits') or {}).get('current_fraction'), '{:g}')} i_max"
-            + (" over the whole run" if ex.get("usage_run") else "")
-        )
-    for src, sel in (run.data.get("selection") or {}).items():
-        thr = sel.get("x_threshold_nm")
-        regime = f"|X| <= {_f(thr, '{:g}')} N m" if thr is not None else "all samples after the transient"
-        lines.append(
-            f"- `{src}` methods: {sel.get('selected')} of the {sel.get('after_transient')} samples after "
-            f"the transient ({regime}); measured "
-            f"|X| RMS {_pair_text(sel.get('x_rms_nm'))} N m; right-hand side RMS "
-            f"{_pair_text(sel.get('b_rms_nm'))} N m"
-        )
-    sat = ((run.data.get("selection") or {}).get("torque") or {}).get("saturated_fraction")
-    if sat is not None:
-        lines.append(
-            f"- current saturated after the transient: {_slash([100 * _num(v) for v in sat], '{:.2g}')} % of the steps"
-        )
-    lines.extend(f"- warning: {w}" for w in run.data.get("warnings") or [])
-    return "\n".join(lines) + "\n"
-
-
-#: identify options that do not change the experiment (left out of the row labels of ``accuracy``).
-_NOT_SETTINGS = frozenset(
-    {"methods", "out", "json", "save_method", "command"}
-    | {"export", "export_log", "export_rate", "export_columns", "export_digits"}  # files written beside the run
-)
-
-
-def _identify_defaults() -> dict[str, Any] | None:
-    """The defaults of ``rfac-bench identify``'s options, from its own parser (None if it cannot be built)."""
-    import argparse
-
-    try:
-        from .identification import add_arguments
-
-        parser = argparse.ArgumentParser()
-        add_arguments(parser)
-        return dict(vars(parser.parse_args([])))
-    except (Exception, SystemExit):  # labels fall back to the first run's options
-        return None
-
-
-def _options_label(args: Mapping[str, Any], defaults: Mapping[str, Any]) -> str:
-    parts = []
-    for key, value in args.items():
-        if key in _NOT_SETTINGS or key.startswith("_") or key not in defaults or value == defaults[key]:
-            continue
-        opt = "--" + key.replace("_", "-")
-        if value is True:
-            parts.append(opt)
-        elif value is False or value is None:
-            continue
-        elif key == "arm":
-            parts.append(f"{opt} {Path(str(value)).name}")
-        elif isinstance(value, float):
-            parts.append(f"{opt} {value:g}")
-        else:
-            parts.append(f"{opt} {value}")
-    return f"`{' '.join(parts)}`" if parts else "(no options)"
-
-
-def _identify_accuracy(runs: Sequence[Run]) -> str:
-    methods = _methods(runs[0])
-    for run in runs[1:]:
-        methods = [m for m in methods if m in _methods(run)]
-    defaults = _identify_defaults() or dict(runs[0].data.get("settings", {}).get("cli_args", {}))
-    head = ["options", "cond", "torque RMS [N m]", "\\|X\\| RMS [N m]"] + [f"`{m}`" for m in methods]
-    rows = []
-    for run in runs:
-        args = run.data.get("settings", {}).get("cli_args", {})
-        worst = run.data.get("max_relative_error", {})
-        cond = (run.data.get("excitation") or {}).get("condition_number")
-        sel = run.data.get("selection") or {}
-        torque = (sel.get("torque") or {}).get("b_rms_nm")
-        x = next((v.get("x_rms_nm") for v in sel.values() if v.get("x_rms_nm") is not None), None)
-        row = [_options_label(args, defaults), _f(cond, "{:.0f}"), _slash(torque, "{:.2g}"), _slash(x, "{:.2g}")]
-        for m in methods:
-            w = worst.get(m, {})
-            row.append(f"{_sig(100 * _num(w.get('inertial')))} / {_sig(100 * _num(w.get('viscous')))}")
-        rows.append(row)
-    return (
-        "Largest \\|relative error\\| of the inertial / viscous coefficients [%] of each method; `cond` is the "
-        "excitation's condition number, torque and \\|X\\| the RMS applied torque and measured mismatch "
-        "`X = phi_hat - phi` after the transient (joint 1 / 2).\n\n" + _table(head, rows)
-    )
-
-
-def _identify_validation(run: Run) -> str:
-    """Per method: worst errors, physical consistency and the cross-validation error (``--validate LOG2``)."""
-    worst = run.data.get("max_relative_error", {})
-    cons = run.data.get("physical_consistency") or {}
-    val = run.data.get("validation") or {}
-    rows = []
-    for m in _methods(run):
-        w, c = worst.get(m, {}), cons.get(m) or {}
-        v = (val.get("methods") or {}).get(m) or {}
-        ok = c.get("consistent")
-        rows.append(
-            [
-                f"`{m}`",
-                f"{_sig(100 * _num(w.get('inertial')))} / {_sig(100 * _num(w.get('viscous')))}",
-                "n/a" if ok is None else ("yes" if ok else "no: " + "; ".join(c.get("problems") or [])),
-                _f(c.get("min_eigenvalue"), "{:.3g}"),
-                _slash(v.get("rms_error_nm"), "{:.3g}"),
-                _slash([100 * _num(x) for x in v.get("relative_rms_error") or []], "{:.2f}"),
-            ]
-        )
-    head = ["method", "max \\|err\\| inertial / viscous [%]", "physically consistent", "min eig M [kg m^2]"]
-    head += ["validation RMS error [N m]", "[% of torque RMS]"]
-    caption = (
-        f"Cross-validation on `{Path(str(val.get('data'))).name}` ({val.get('samples')} samples): torque prediction "
-        "error per joint (1 / 2)."
-        if val
-        else "No validation log (`--validate LOG2`)."
-    )
-    return (
-        caption
-        + " Physically consistent: mass matrix positive definite over the elbow range, friction >= 0.\n\n"
-        + _table(head, rows, ["---", "---:", "---", "---:", "---:", "---:"])
-    )
-
-
-# -- perf ----------------------------------------------------------------------------------------------------
-def _perf_env(run: Run) -> str:
-    env = run.data.get("env", {})
-    m = run.data.get("machine", {})
-    rows = [["`RFAC-Arm2-v0`", _f(env.get("RFAC-Arm2-v0"), "{:,.0f}")]]
-    if env.get("Reacher-v5"):
-        rows.append(["`Reacher-v5` (MuJoCo)", _f(env.get("Reacher-v5"), "{:,.0f}")])
-        rows.append(["ratio RFAC / Reacher", _f(env.get("ratio"), "{:.2f}")])
-    else:
-        note = str(env.get("reacher_note") or "mujoco is not installed")
-        note = note.removeprefix("not measured: ")
-        rows.append(["`Reacher-v5` (MuJoCo)", f"not measured ({note})"])
-    cap = (
-        f"`gymnasium.make`, random actions, {env.get('steps')} steps per measurement; {m.get('cpus')} CPUs, "
-        f"Python {m.get('python')}."
-    )
-    return cap + "\n\n" + _table(["environment", "steps/s"], rows)
-
-
-def _perf_controllers(run: Run) -> str:
-    ctrl = run.data.get("controllers") or {}
-    if not ctrl:
-        raise ReportError(f"{str(run.path)!r} has no controller timings (was it run with a failing import?)")
-    sizes = list(ctrl)
-    names = list(ctrl[sizes[0]])
-    first, last = sizes[0], sizes[-1]
-    pd = _num(ctrl[first].get("pd", {}).get("us_per_env"))
-    head = ["controller"] + [f"n_envs = {s} [us/env]" for s in sizes]
-    if len(sizes) > 1:
-        head.append(f"batching speed-up ({first} -> {last})")
-    if math.isfinite(pd):
-        head.append(f"x `pd` (n_envs = {first})")
-    rows = []
-    for name in names:
-        v = [_num(ctrl[s].get(name, {}).get("us_per_env")) for s in sizes]
-        row = [f"`{name}`"] + [_f(x, "{:.2f}") for x in v]
-        if len(sizes) > 1:
-            row.append(_f(v[0] / v[-1] if v[-1] > 0 else math.nan, "{:.0f}"))
-        if math.isfinite(pd):
-            row.append(_f(v[0] / pd, "{:.2f}"))
-        rows.append(row)
-    return "Microseconds per `predict` per env (best of 3 x 2000 calls on observations near the circle).\n\n" + _table(
-        head, rows
-    )
-
-
-def _perf_compare(run: Run) -> str:
-    c = run.data.get("compare")
-    if not c:
-        raise ReportError(f"{str(run.path)!r} has no compare timing (it was run with --no-compare)")
-    row = [
-        f"`{c.get('command')}`",
-        _f(c.get("wall_s"), "{:.1f}"),
-        _f(c.get("wall_s_episodes"), "{:.1f}"),
-        _f(c.get("wall_s_figures"), "{:.1f}"),
-        "ok" if c.get("returncode") == 0 else f"exit {c.get('returncode')}",
-    ]
-    return _table(["command", "wall time [s]", "episodes [s]", "figures [s]", "status"], [row])
-
-
-# -- soak ----------------------------------------------------------------------------------------------------
-def _soak_table(run: Run) -> str:
-    from .soak import SoakResult
-
-    try:
-        res = SoakResult.from_dict(run.data)
-    except (KeyError, TypeError, ValueError) as exc:
-        raise ReportError(f"{str(run.path)!r}: cannot read the soak result ({exc})") from exc
-    return res.to_markdown()
-
-
-# -- sweep ---------------------------------------------------------------------------------------------------
-def _sweep_best(run: Run, metric: str, n: int = 10) -> str:
-    """The ``n`` configurations of a sweep with the lowest mean ``metric`` (its ``summary.csv``)."""
-    import csv
-
-    path = run.path.parent / "summary.csv"
-    try:
-        with path.open(encoding="utf-8", newline="") as fh:
-            rows = list(csv.DictReader(fh))
-    except OSError as exc:
-        raise ReportError(f"sweep folder {str(run.path.parent)!r} has no readable summary.csv ({exc})") from exc
-    config = (
-        [c for c in run.data.get("columns", {}) if c != "seed"] if isinstance(run.data.get("columns"), Mapping) else []
-    )
-    if not rows:
-        raise ReportError(f"{str(path)!r} has no rows")
-    config = [c for c in config if c in rows[0]] or [c for c in rows[0] if c not in ("n", "failed") and "[" not in c]
-    shown = ("ee_rms_mm", "ee_max_mm", "current_chatter_a", "saturation_fraction", "ident_inertial_rel_err")
-    if f"{metric}_mean" not in rows[0]:
-        raise ReportError(f"{str(path)!r} has no column {metric}_mean")
-    good = [r for r in rows if math.isfinite(_num(r.get(f"{metric}_mean")))]
-    good.sort(key=lambda r: _num(r[f"{metric}_mean"]))
-    units = {"ee_rms_mm": "mm", "ee_max_mm": "mm", "current_chatter_a": "A"}
-    cols = [m for m in shown if f"{m}_mean" in rows[0]]
-    head = [*config, "seeds", *(f"{m} [{units.get(m, '-')}]" for m in cols)]
-    body = [
-        [*(r.get(c, "") for c in config), r.get("n", ""), *(_f(r.get(f"{m}_mean"), "{:.3g}") for m in cols)]
-        for r in good[:n]
-    ]
-    title = f"Sweep `{run.data.get('name')}`: the {min(n, len(good))} of {len(rows)} configurations with the lowest mean {metric}.\n\n"
-    return title + _table(head, body, ["---"] * len(config) + ["---:"] * (1 + len(cols)))
-
-
-def _bench_lockstep(run: Run) -> str:
-    rows = run.data.get("lockstep")
-    if not isinstance(rows, list) or not rows:
-        raise ReportError(f"{str(run.path)!r} has no lockstep part (python -m eval.sweep.bench --parts lockstep)")
-    r0 = rows[0]
-    batches = [int(b) for b in r0.get("batches") or [r0.get("batch")]]
-    one = len(batches) == 1 and "lockstep" in r0  # a file of the one-batch bench
-
-    def speed(r: Mapping[str, Any], b: int) -> float:
-        return _num(r.get("lockstep" if one else f"lockstep_{b}"))
-
-    last = batches[-1]
-    head = ["law", "one at a time [steps/s]"]
-    for b in batches:
-        head += [f"lockstep {b} [arm steps/s]", f"ratio {b}"]
-    head += [f"per arm {last} [us]", "ArmSimulation.step floor [us]", "Space.step floor [us]", f"{last} / Space.step"]
-    body = []
-    for r in rows:
-        cells = [f"`{r.get('law')}`", _f(r.get("single"), "{:,.0f}")]
-        for b in batches:
-            cells += [_f(speed(r, b), "{:,.0f}"), _f(speed(r, b) / _num(r.get("single")), "{:.1f}")]
-        cells += [
-            _f(1e6 / speed(r, last), "{:.2f}"),
-            _f(1e6 / _num(r.get("sim_step_floor")), "{:.2f}"),
-            _f(1e6 / _num(r.get("space_step_floor")), "{:.2f}"),
-            _f(_num(r.get("space_step_floor")) / speed(r, last), "{:.1f}"),
-        ]
-        body.append(cells)
-    command = re.sub(r"\s--out\s+\S+", "", str(run.data.get("command")))
-    cap = (
-        f"`{command}`: episodes of {_f(r0.get('duration_s'), '{:g}')} s on the paper scenario, one "
-        f"process, best of the repeats; the last column is the per arm-step cost of the {last}-episode batch over "
-        "pymunk's `Space.step` of one arm in its own space.\n\n"
-    )
-    return cap + _table(head, body, ["---"] + ["---:"] * (len(head) - 1))
-
-
-def _bench_engines(run: Run) -> str:
-    e, g = run.data.get("engines"), run.data.get("large")
-    if not isinstance(e, Mapping) and not isinstance(g, Mapping):
-        raise ReportError(f"{str(run.path)!r} has no engines or large part (python -m eval.sweep.bench)")
-    head = ["sweep", "engine", "wall [s]", "of which engine start-up [s]"]
-    body = []
-    if isinstance(e, Mapping):
-        j = e.get("jobs")
-        what = f"{e.get('episodes')} x {_f(e.get('duration_s'), '{:g}')} s"
-        for key, label in (
-            ("ray_1", "Ray, 1 CPU"),
-            (f"ray_{j}", f"Ray, {j} CPUs"),
-            (f"process_{j}", f"process pool, {j}"),
-        ):
-            body.append([what, label, _f(e.get(key), "{:.1f}"), _f(e.get(key + "_start"), "{:.1f}")])
-    if isinstance(g, Mapping):
-        body.append(
-            [
-                f"{g.get('episodes')} x {_f(g.get('duration_s'), '{:g}')} s",
-                f"Ray, {g.get('jobs')} CPUs",
-                _f(g.get("wall_s"), "{:.0f}"),
-                "",
-            ]
-        )
-    text = _table(head, body, ["---", "---", "---:", "---:"])
-    if isinstance(e, Mapping):
-        text += (
-            f"\nRay {e.get('jobs')} CPUs against 1: x{_f(e.get('speedup_ray'), '{:.2f}')} end to end, "
-            f"x{_f(e.get('speedup_ray_after_start'), '{:.2f}')} after start-up; Ray against the process pool: "
-            f"{_f(100 * _num(e.get('ray_overhead')), '{:+.0f}')} % end to end, "
-            f"{_f(100 * _num(e.get('ray_overhead_after_start')), '{:+.0f}')} % after start-up.\n"
-        )
-    return text
-
-
-def _sweep_by_policy(run: Run) -> str:
-    """Per policy of a sweep: the spread of its mean RMS error over its configurations, and its median effort."""
-    import csv
-    import statistics
-
-    path = run.path.parent / "summary.csv"
-    try:
-        with path.open(encoding="utf-8", newline="") as fh:
-            rows = list(csv.DictReader(fh))
-    except OSError as exc:
-        raise ReportError(f"sweep folder {str(run.path.parent)!r} has no readable summary.csv ({exc})") from exc
-    groups: dict[str, list[Mapping[str, str]]] = {}
-    for r in rows:
-        groups.setdefault(str(r.get("policy")), []).append(r)
-
-    def col(rs: Sequence[Mapping[str, str]], key: str) -> list[float]:
-        return [v for v in (_num(r.get(key)) for r in rs) if math.isfinite(v)]
-
-    head = [
-        "policy",
-        "configurations",
-        "ee_rms_mm min [mm]",
-        "median [mm]",
-        "max [mm]",
-        "current_chatter_a median [A]",
-        "saturation_fraction median [-]",
-    ]
-    body = []
-    for pol, rs in groups.items():
-        e, c, sat = col(rs, "ee_rms_mm_mean"), col(rs, "current_chatter_a_mean"), col(rs, "saturation_fraction_mean")
-        body.append(
-            [
-                f"`{pol}`",
-                str(len(rs)),
-                _f(min(e) if e else math.nan, "{:.3g}"),
-                _f(statistics.median(e) if e else math.nan, "{:.3g}"),
-                _f(max(e) if e else math.nan, "{:.3g}"),
-                _f(statistics.median(c) if c else math.nan, "{:.3g}"),
-                _f(statistics.median(sat) if sat else math.nan, "{:.3g}"),
-            ]
-        )
-    title = f"Sweep `{run.data.get('name')}`: each policy over its {len(rows) // max(1, len(groups))} configurations (means over seeds).\n\n"
-    return title + _table(head, body, ["---"] + ["---:"] * 6)
-
-
-def _tune_table(run: Run) -> str:
-    d = run.data
-    with_defaults = any(isinstance(r, Mapping) and r.get("defaults") for r in d.get("laws", {}).values())
-    head = ["law", "tuned keywords", "mean RMS error [mm]", "feasible trials", "wall [s]"]
-    if with_defaults:
-        head.insert(3, "defaults (trial 0) [mm]")
-    body = []
-    for law, r in d.get("laws", {}).items():
-        best = r.get("best")
-        if best is None:
-            kw = "none feasible"
-        else:
-            kw = ", ".join(f"{k}={_kw(v)}" for k, v in best.items()) or "the defaults (trial 0)"
-        d0 = r.get("defaults") or {}
-        dcell = "" if not d0 else _f(d0.get("ee_rms_mm"), "{:.3g}") + ("" if d0.get("feasible") else " (infeasible)")
-        cells = [
-            f"`{law}`",
-            kw,
-            _f(r.get("ee_rms_mm"), "{:.3g}"),
-            f"{r.get('feasible_trials')} of {d.get('budget')}",
-            _f(r.get("wall_s"), "{:.0f}"),
-        ]
-        if with_defaults:
-            cells.insert(3, dcell)
-        body.append(cells)
-    c = d.get("constraints", {})
-    cap = (
-        f"Suite `{d.get('suite')}` ({d.get('members')} members), {d.get('budget')} trials per law in batches of "
-        f"{d.get('batch')}, sampler seed {d.get('seed')}; constraints: mean current chatter <= "
-        f"{c.get('chatter_max')} A, saturated steps <= {100 * _num(c.get('saturation_max')):g} % on every member; "
-        f"{_f(d.get('wall_s'), '{:.0f}')} s in all."
-    )
-    if d.get("objective_description"):  # tune.json of a version that starts every study at the defaults
-        cap += f" Objective: the {d['objective_description']}; trial 0 of every law is the law at its defaults."
-    cap += "\n\n"
-    return cap + _table(head, body, ["---", "---"] + ["---:"] * (len(head) - 2))
-
-
-def _kw(v: Any) -> str:
-    if isinstance(v, list):
-        return "[" + ", ".join(_kw(x) for x in v) + "]"
-    if isinstance(v, float):
-        return f"{v:.4g}"
-    return str(v)
-
-
-def _verdict(run: Run) -> Any:
-    from .verdict import VerdictResult
-
-    return VerdictResult.from_json(run.data)
-
-
-def _verdict_table(run: Run) -> str:
-    return str(_verdict(run).three_way())
-
-
-def _verdict_part(method: str, what: str) -> Callable[[Run], str]:
-    def render(run: Run) -> str:
-        text = str(getattr(_verdict(run), method)())
-        if not text:
-            raise ReportError(f"verdict run {str(run.path)!r} has no {what} (made by an older rfac-bench verdict?)")
-        return text
-
-    return render
-
-
-def _verdict_robustness(run: Run) -> str:
-    text = _verdict(run).robustness
-    if not text:
-        raise ReportError(f"verdict run {str(run.path)!r} embeds no robustness margins (run it with --robustness DIR)")
-    return str(text).strip() + "\n"
-
-
-def _verdict_pareto(run: Run) -> str:
-    path = run.path.parent / "pareto.md"
-    try:
-        text = path.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise ReportError(f"verdict folder {str(run.path.parent)!r} has no pareto.md (run it with --tuned)") from exc
-    lines = [f"**{ln[3:]}**" if ln.startswith("## ") else ln for ln in text.splitlines() if not ln.startswith("# ")]
-    return "\n".join(lines).strip() + "\n"
-
-
-def _residual_baselines(run: Run) -> str:
-    from .training.baselines import baseline_table
-
-    return baseline_table(run.data)
-
-
-def _residual_safety(run: Run) -> str:
-    from .training.baselines import safety_table
-
-    return safety_table(run.data)
-
-
-def _residual_seen(run: Run) -> str:
-    from .training.baselines import seen_table
-
-    return seen_table(run.data)
-
-
-def _robustness_margins(run: Run) -> str:
-    from .robustness import margins_table
-
-    return margins_table(run.data)
-
-
-def _sweep_best_error(run: Run) -> str:
-    return _sweep_best(run, "ee_rms_mm")
-
-
-def _sweep_best_ident(run: Run) -> str:
-    return _sweep_best(run, "ident_inertial_rel_err")
-
-
 # -- registry ------------------------------------------------------------------------------------------------
-#: table -> (run kind, takes several runs, renderer, description). A renderer of a single-run table gets a
-#: :class:`Run`, one of a multi-run table a list of them.
-TABLES: dict[str, tuple[str, bool, Callable[[Any], str], str]] = {
-    "summary": ("compare", False, _compare_summary, "the run's results.md table (every column)"),
-    "headline": ("compare", False, _compare_headline, "tracking error, phi-tilde, saturation and cost"),
-    "mismatch": ("compare", False, _compare_mismatch, "phi-tilde and each law's own model-term mismatch (Fig. 8)"),
-    "identification": (
-        "compare",
-        False,
-        _compare_identification,
-        "online identification accuracy and identifiability of every law (eval.identification.online)",
-    ),
-    "episode": ("compare", False, _compare_episode, "whole-episode errors and currents (transient included)"),
-    "ee_rms": ("compare", True, _compare_ee_rms, "RMS error after the transient of every policy across runs"),
-    "table1": ("identify", False, _identify_table1, "the paper's Table I with every method's estimates"),
-    "experiment": ("identify", False, _identify_experiment, "excitation, samples and regime of the experiment"),
-    "accuracy": ("identify", True, _identify_accuracy, "worst inertial / viscous error of each method across runs"),
-    "validation": (
-        "identify",
-        False,
-        _identify_validation,
-        "each method's physical consistency and torque prediction error on the --validate log",
-    ),
-    "env": ("perf", False, _perf_env, "environment steps per second"),
-    "controllers": ("perf", False, _perf_controllers, "per-step cost of every controller"),
-    "compare": ("perf", False, _perf_compare, "wall time of rfac-bench compare with its defaults"),
-    "soak": ("soak", False, _soak_table, "soak test: per-window error, peak command, saturation and verdict"),
-    "best": ("sweep", False, _sweep_best_error, "sweep: the 10 configurations with the lowest RMS error"),
-    "best-ident": ("sweep", False, _sweep_best_ident, "sweep: the 10 with the lowest inertial identification error"),
-    "by-policy": (
-        "sweep",
-        False,
-        _sweep_by_policy,
-        "sweep: per policy, min / median / max RMS error and median effort",
-    ),
-    "tuned": ("tune", False, _tune_table, "rfac-bench tune: each law's tuned keywords, error, feasible trials"),
-    "three-way": (
-        "verdict",
-        False,
-        _verdict_table,
-        "every law at paper, matched and tuned gains on the held-out suite",
-    ),
-    "pareto": ("verdict", False, _verdict_pareto, "each law's Pareto front of error against effort, dominance"),
-    "effort": (
-        "verdict",
-        False,
-        _verdict_part("effort_table", "effort table"),
-        "each law's tuned gains held to the effort limits on the held-out suite (re-scored tuning trials)",
-    ),
-    "paired": (
-        "verdict",
-        False,
-        _verdict_part("paired_table", "paired comparisons"),
-        "the reference law against every other, paired per member: ratio, interval, decision, detectable ratio",
-    ),
-    "families": (
-        "verdict",
-        False,
-        _verdict_part("families_table", "per-family table"),
-        "per suite family at the tuned gains: each law's error and the reference law's ratio to each other",
-    ),
-    "matrix": (
-        "verdict",
-        False,
-        _verdict_part("matrix", "pair matrix"),
-        "every pair of laws at the tuned gains: geometric-mean ratio and decision",
-    ),
-    "robustness": ("verdict", False, _verdict_robustness, "the robustness margins embedded with verdict --robustness"),
-    "residual-baselines": (
-        "residual-verdict",
-        False,
-        _residual_baselines,
-        "residual RL against the base at paper and tuned gains, oracle ctc, best tuned law, RL from scratch",
-    ),
-    "residual-safety": (
-        "residual-verdict",
-        False,
-        _residual_safety,
-        "residual RL: hybrid max error against the tuned base's on the test and beyond-the-limits suites",
-    ),
-    "residual-seen": (
-        "residual-verdict",
-        False,
-        _residual_seen,
-        "residual RL: the tuned base and each hybrid on the training suite's training and validation members",
-    ),
-    "lockstep": ("sweep-bench", False, _bench_lockstep, "lockstep batch against one episode at a time, per law"),
-    "engines": ("sweep-bench", False, _bench_engines, "sweep wall time on Ray (1 and 2 CPUs) and a process pool"),
-    "margins": ("robustness", False, _robustness_margins, "each law's robustness margins per axis and gain point"),
+class Table(NamedTuple):
+    """A table of :data:`TABLES`: which runs it is rendered from, and the producer's renderer that does it."""
+
+    kind: str  #: the kind of run it reads (:data:`RUN_FILES`)
+    takes: str  #: what the renderer is given: "run" (a :class:`Run`), "runs" (a list: a table across runs), "data"
+    renderer: str  #: ``module:function`` of the command that writes that kind of run (imported when rendered)
+    description: str
+
+    @property
+    def multi(self) -> bool:
+        """Whether it is a table across several runs."""
+        return self.takes == "runs"
+
+
+#: table -> its :class:`Table`. Each command renders the tables of its own results (:mod:`eval.tables`).
+TABLES: dict[str, Table] = {
+    name: Table(*spec)
+    for name, spec in {
+        "summary": ("compare", "run", "eval.results:render_summary", "the run's results.md table (every column)"),
+        "headline": (
+            "compare",
+            "run",
+            "eval.results:render_headline",
+            "tracking error, phi-tilde, saturation and cost",
+        ),
+        "mismatch": (
+            "compare",
+            "run",
+            "eval.results:render_mismatch",
+            "phi-tilde and each law's own model-term mismatch (Fig. 8)",
+        ),
+        "identification": (
+            "compare",
+            "run",
+            "eval.results:render_identification",
+            "online identification accuracy and identifiability of every law (eval.identification.online)",
+        ),
+        "episode": (
+            "compare",
+            "run",
+            "eval.results:render_episode",
+            "whole-episode errors and currents (transient included)",
+        ),
+        "ee_rms": (
+            "compare",
+            "runs",
+            "eval.results:render_ee_rms",
+            "RMS error after the transient of every policy across runs",
+        ),
+        "table1": (
+            "identify",
+            "run",
+            "eval.identification.report:render_table1",
+            "the paper's Table I with every method's estimates",
+        ),
+        "experiment": (
+            "identify",
+            "run",
+            "eval.identification.report:render_experiment",
+            "excitation, samples and regime of the experiment",
+        ),
+        "accuracy": (
+            "identify",
+            "runs",
+            "eval.identification.cli:render_accuracy",
+            "worst inertial / viscous error of each method across runs",
+        ),
+        "validation": (
+            "identify",
+            "run",
+            "eval.identification.report:render_validation",
+            "each method's physical consistency and torque prediction error on the --validate log",
+        ),
+        "env": ("perf", "run", "eval.perf:render_env", "environment steps per second"),
+        "controllers": ("perf", "run", "eval.perf:render_controllers", "per-step cost of every controller"),
+        "compare": ("perf", "run", "eval.perf:render_compare", "wall time of rfac-bench compare with its defaults"),
+        "soak": (
+            "soak",
+            "run",
+            "eval.soak:render_soak",
+            "soak test: per-window error, peak command, saturation and verdict",
+        ),
+        "best": (
+            "sweep",
+            "run",
+            "eval.sweep.table:render_best",
+            "sweep: the 10 configurations with the lowest RMS error",
+        ),
+        "best-ident": (
+            "sweep",
+            "run",
+            "eval.sweep.table:render_best_ident",
+            "sweep: the 10 with the lowest inertial identification error",
+        ),
+        "by-policy": (
+            "sweep",
+            "run",
+            "eval.sweep.table:render_by_policy",
+            "sweep: per policy, min / median / max RMS error and median effort",
+        ),
+        "tuned": (
+            "tune",
+            "run",
+            "eval.tuning:render_tuned",
+            "rfac-bench tune: each law's tuned keywords, error, feasible trials",
+        ),
+        "three-way": (
+            "verdict",
+            "run",
+            "eval.verdict:render_three_way",
+            "every law at paper, matched and tuned gains on the held-out suite",
+        ),
+        "pareto": (
+            "verdict",
+            "run",
+            "eval.verdict:render_pareto",
+            "each law's Pareto front of error against effort, dominance",
+        ),
+        "effort": (
+            "verdict",
+            "run",
+            "eval.verdict:render_effort",
+            "each law's tuned gains held to the effort limits on the held-out suite (re-scored tuning trials)",
+        ),
+        "paired": (
+            "verdict",
+            "run",
+            "eval.verdict:render_paired",
+            "the reference law against every other, paired per member: ratio, interval, decision, detectable ratio",
+        ),
+        "families": (
+            "verdict",
+            "run",
+            "eval.verdict:render_families",
+            "per suite family at the tuned gains: each law's error and the reference law's ratio to each other",
+        ),
+        "matrix": (
+            "verdict",
+            "run",
+            "eval.verdict:render_matrix",
+            "every pair of laws at the tuned gains: geometric-mean ratio and decision",
+        ),
+        "robustness": (
+            "verdict",
+            "run",
+            "eval.verdict:render_robustness",
+            "the robustness margins embedded with verdict --robustness",
+        ),
+        "residual-baselines": (
+            "residual-verdict",
+            "data",
+            "eval.training.baselines:baseline_table",
+            "residual RL against the base at paper and tuned gains, oracle ctc, best tuned law, RL from scratch",
+        ),
+        "residual-safety": (
+            "residual-verdict",
+            "data",
+            "eval.training.baselines:safety_table",
+            "residual RL: hybrid max error against the tuned base's on the test and beyond-the-limits suites",
+        ),
+        "residual-seen": (
+            "residual-verdict",
+            "data",
+            "eval.training.baselines:seen_table",
+            "residual RL: the tuned base and each hybrid on the training suite's training and validation members",
+        ),
+        "lockstep": (
+            "sweep-bench",
+            "run",
+            "eval.sweep.bench:render_lockstep",
+            "lockstep batch against one episode at a time, per law",
+        ),
+        "engines": (
+            "sweep-bench",
+            "run",
+            "eval.sweep.bench:render_engines",
+            "sweep wall time on Ray (1 and 2 CPUs) and a process pool",
+        ),
+        "margins": (
+            "robustness",
+            "data",
+            "eval.robustness:margins_table",
+            "each law's robustness margins per axis and gain point",
+        ),
+    }.items()
 }
+
+
+def _renderer(table: Table) -> Callable[[Any], str]:
+    module, _, name = table.renderer.partition(":")
+    fn: Callable[[Any], str] = getattr(importlib.import_module(module), name)
+    return fn
 
 
 def render(table: str, runs: Sequence[Run]) -> str:
@@ -1117,19 +437,21 @@ def render(table: str, runs: Sequence[Run]) -> str:
     """
     if table not in TABLES:
         raise ReportError(f"unknown table {table!r}; valid tables: {', '.join(TABLES)}")
-    kind, multi, fn, _ = TABLES[table]
+    spec = TABLES[table]
+    kind = spec.kind
     if not runs:
         raise ReportError(f"table {table!r} needs at least one run")
     for r in runs:
         if r.kind != kind:
-            valid = ", ".join(t for t, v in TABLES.items() if v[0] == r.kind)
+            valid = ", ".join(t for t, v in TABLES.items() if v.kind == r.kind)
             raise ReportError(
                 f"table {table!r} needs {kind} runs; {r.name!r} is a {r.kind} run (tables of {r.kind} runs: {valid})"
             )
-    if not multi and len(runs) != 1:
+    if not spec.multi and len(runs) != 1:
         raise ReportError(f"table {table!r} takes one run, got {len(runs)} ({'+'.join(r.name for r in runs)})")
+    fn = _renderer(spec)
     try:
-        text = fn(list(runs)) if multi else fn(runs[0])
+        text = fn(list(runs)) if spec.multi else fn(runs[0].data if spec.takes == "data" else runs[0])
     except ReportError:
         raise
     except (KeyError, TypeError, IndexError, AttributeError) as exc:

@@ -43,6 +43,7 @@ from rfac_gym.io import to_jsonable as _to_jsonable
 
 from . import runs
 from .metrics import METRIC_UNITS, METRICS, aggregate
+from .tables import ReportError, Run, markdown_table, number
 
 __all__ = [
     "SCHEMA",
@@ -216,9 +217,15 @@ class PolicyResult:
     policy: str
     episodes: list[EpisodeResult]
     failed_seeds: list[int] = field(default_factory=list)
+    #: the aggregate as a results file holds it (:meth:`Results.from_dict`), or None: computed from the episodes.
+    #: (A file writes an infinite value as null, so the episodes read back could give another aggregate.)
+    stored: dict[str, dict[str, Any]] | None = field(default=None, repr=False, compare=False)
 
     @property
     def aggregate(self) -> dict[str, dict[str, Any]]:
+        """``{"mean", "interval95", "worst"}`` over the seeds (:func:`eval.metrics.aggregate`; see :attr:`stored`)."""
+        if self.stored is not None:
+            return self.stored
         if not self.episodes:
             nan = {k: (math.nan if not METRICS[k][0] else [math.nan] * METRICS[k][0][0]) for k in METRICS}
             return {"mean": nan, "interval95": {k: None for k in METRICS}, "worst": dict(nan)}
@@ -285,6 +292,51 @@ def _fmt(value: float, fmt: str) -> str:
     return "n/a" if not math.isfinite(value) else fmt.format(value)
 
 
+def _cell(agg: Mapping[str, Mapping[str, Any]], key: str, j: int | None, fmt: str, scale: float = 1.0) -> str:
+    """Mean over seeds of ``key`` (joint ``j``) times ``scale``, with `` ± half-width`` of its 95 % interval when it
+    has one; ``n/a`` where undefined."""
+    m = _pick(agg["mean"].get(key), j) * scale
+    text = _fmt(m, fmt)
+    ci = agg["interval95"].get(key)
+    if ci is not None and math.isfinite(m):
+        lo, hi = ci if j is None else ci[j]
+        text += " ± " + _fmt((hi - lo) / 2 * scale, fmt)
+    return text
+
+
+#: The columns of :meth:`Results.headline`, :meth:`~Results.mismatch`, :meth:`~Results.identification` and
+#: :meth:`~Results.episode`, as :data:`_COLUMNS` (joint ``-1``: both, ``"joint 1 / joint 2"``).
+_HEADLINE = (
+    ("ee RMS [mm]", "ee_rms_mm", None, 1.0, "{:.3f}"),
+    ("ee max [mm]", "ee_max_mm", None, 1.0, "{:.3f}"),
+    ("phi~ RMS, joint 1 / 2 [N m]", "phi_tilde_rms", -1, 1.0, "{:.3f}"),
+    ("saturated steps [%]", "saturation_fraction", None, 100.0, "{:.1f}"),
+    ("predict [us]", "compute_us", None, 1.0, "{:.1f}"),
+)
+_MISMATCH = (
+    ("phi~ RMS [N m]", "phi_tilde_rms", -1, 1.0, "{:.3f}"),
+    ("phi~ RMS, last period [N m]", "phi_tilde_rms_final", -1, 1.0, "{:.3f}"),
+    ("phi~ RMS / phi RMS [%]", "phi_tilde_rel", -1, 100.0, "{:.1f}"),
+    ("own model-term mismatch RMS [N m]", "model_tilde_rms", -1, 1.0, "{:.3f}"),
+)
+_IDENTIFICATION = (
+    ("inertial err, end [%]", "ident_inertial_rel_err", None, 100.0, "{:.2f}"),
+    ("viscous err, end [%]", "ident_viscous_rel_err", None, 100.0, "{:.1f}"),
+    ("inertial err, mean after transient [%]", "ident_inertial_rel_err_mean", None, 100.0, "{:.2f}"),
+    ("inertial err, phi_lag [%]", "ident_inertial_rel_err_phi_lag", None, 100.0, "{:.2f}"),
+    ("inertial err, torque IDIM-LS [%]", "ident_inertial_rel_err_torque", None, 100.0, "{:.3f}"),
+    ("condition, row 1 / 2", "ident_condition", -1, 1.0, "{:.3g}"),
+    ("identified of 12", "ident_n_identifiable", None, 1.0, "{:.0f}"),
+)
+_EPISODE = (
+    ("ee RMS, whole episode [mm]", "ee_rms_mm_total", None, 1.0, "{:.2f}"),
+    ("ee max, whole episode [mm]", "ee_max_mm_total", None, 1.0, "{:.1f}"),
+    ("peak current, joint 1 / 2 [A]", "current_peak_a", -1, 1.0, "{:.2f}"),
+    ("RMS current, joint 1 / 2 [A]", "current_rms_a", -1, 1.0, "{:.3f}"),
+    ("saturated steps [%]", "saturation_fraction", None, 100.0, "{:.1f}"),
+)
+
+
 @dataclass
 class Results:
     """Everything one evaluation produced.
@@ -349,7 +401,14 @@ class Results:
                 )
                 for e in r.get("episodes", [])
             ]
-            pols.append(PolicyResult(r["policy"], eps, list(r.get("failed_seeds", []))))
+            stored = None
+            if all(isinstance(r.get(k), Mapping) for k in ("metrics", "interval95", "worst")):
+                stored = {
+                    "mean": {k: _nan_from_json(v) for k, v in r["metrics"].items()},
+                    "interval95": {k: None if v is None else _nan_from_json(v) for k, v in r["interval95"].items()},
+                    "worst": {k: _nan_from_json(v) for k, v in r["worst"].items()},
+                }
+            pols.append(PolicyResult(r["policy"], eps, list(r.get("failed_seeds", [])), stored))
         return cls(
             scenario=dict(data["scenario"]),
             policies=pols,
@@ -469,13 +528,7 @@ class Results:
             agg = p.aggregate
             row = [p.policy + _flags(p)]
             for header, key, j, scale, fmt in _COLUMNS:
-                m = _pick(agg["mean"][key], j) * scale
-                cell = _fmt(m, fmt)
-                ci = agg["interval95"][key]
-                if ci is not None and math.isfinite(m):
-                    lo, hi = ci if j is None else ci[j]
-                    cell += " ± " + _fmt((hi - lo) / 2 * scale, fmt)
-                row.append(cell)
+                row.append(_cell(agg, key, j, fmt, scale))
                 if multi and key == "ee_rms_mm" and header.startswith("ee RMS"):
                     row.append(_fmt(_pick(agg["worst"][key], j) * scale, fmt))
             body.append(row)
@@ -494,18 +547,58 @@ class Results:
     def to_markdown(self, path: str | os.PathLike[str] | None = None) -> str:
         """A Markdown table (same columns as :meth:`format_table`) with a one-line caption."""
         headers, body = self._cells()
-        n = len(self.seeds) or max((len(p.episodes) for p in self.policies), default=0)
-        seeds = f"{n} seeds; mean ± 95 % interval half-width" if n > 1 else "one seed"
-        cap = (
-            f"Scenario `{self.scenario.get('name', '?')}`, {seeds}; errors after the transient "
-            f"(t > {self.scenario.get('metrics', {}).get('transient_s', float('nan')):.3f} s)."
-        )
-        lines = ["| " + " | ".join(headers) + " |", "|" + "|".join(["---"] + ["---:"] * (len(headers) - 1)) + "|"]
-        lines += ["| " + " | ".join(r) + " |" for r in body]
-        text = cap + "\n\n" + "\n".join(lines) + "\n"
+        text = self._caption() + "\n\n" + markdown_table(headers, body)
         if path is not None:
             _atomic_write_text(Path(path), text)
         return text
+
+    def _caption(self, window: bool = True) -> str:
+        n = len(self.seeds) or max((len(p.episodes) for p in self.policies), default=0)
+        name = f"Scenario `{self.scenario.get('name', '?')}`"
+        if not window:
+            return f"{name}, {'one seed' if n == 1 else f'{n} seeds'}; the whole episode, transient included."
+        seeds = f"{n} seeds; mean ± 95 % interval half-width" if n > 1 else "one seed"
+        t = number(self.scenario.get("metrics", {}).get("transient_s"))
+        return f"{name}, {seeds}; errors after the transient (t > {t:.3f} s)."
+
+    def _report(self, columns: Sequence[tuple[str, str, int | None, float, str]], caption: str) -> str:
+        """A Markdown table of one row per policy: ``columns`` as :data:`_COLUMNS` (joint ``-1``: both joints,
+        ``"joint 1 / joint 2"``), under ``caption``."""
+        body = []
+        for p in self.policies:
+            agg = p.aggregate
+            row = [f"`{p.policy}`{_flags(p)}"]
+            for _, key, j, scale, fmt in columns:
+                if j == -1:
+                    a, b = (_cell(agg, key, jj, fmt, scale) for jj in (0, 1))
+                    row.append("n/a" if a == b == "n/a" else f"{a} / {b}")
+                else:
+                    row.append(_cell(agg, key, j, fmt, scale))
+            body.append(row)
+        return caption + "\n\n" + markdown_table(["policy", *(c[0] for c in columns)], body)
+
+    def headline(self) -> str:
+        """The headline table: tracking error, phi-tilde, saturation and the cost of ``predict``."""
+        return self._report(_HEADLINE, self._caption())
+
+    def mismatch(self) -> str:
+        """phi-tilde and each law's own model-term mismatch (Fig. 8), joint 1 / joint 2."""
+        return self._report(_MISMATCH, self._caption() + " Joint 1 / joint 2.")
+
+    def identification(self) -> str:
+        """Per law: worst relative error of the identifiable inertial / viscous coefficients at the end of the
+        episode (the law's own estimate, or eq. 25 on its phi_hat), the lag-modelled and torque (IDIM-LS)
+        regressions beside it, the row condition numbers and how many of the 12 coefficients the episode
+        identifies."""
+        note = (
+            " Worst relative error over the identifiable coefficients of each group; n/a: the law identifies nothing "
+            "(pd, ctc's fixed model, fat's time-domain weights)."
+        )
+        return self._report(_IDENTIFICATION, self._caption() + note)
+
+    def episode(self) -> str:
+        """Whole-episode errors and currents (transient included)."""
+        return self._report(_EPISODE, self._caption(window=False))
 
     def summary_line(self, policy: str) -> str:
         """One line for a finished policy (printed by the CLI as each policy completes)."""
@@ -575,3 +668,63 @@ def summary_line(p: PolicyResult) -> str:
         f"{_fmt(_pick(m['compute_us'], None), '{:.1f}')} us/step "
         f"[{len(p.episodes)} episode(s){fail}]"
     )
+
+
+# -- the tables of rfac-bench report ------------------------------------------------------------------
+def _of(run: Run) -> Results:
+    try:
+        return Results.from_dict(run.data)
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ReportError(f"{str(run.path)!r}: cannot read the results ({exc})") from exc
+
+
+def render_summary(run: Run) -> str:
+    """``summary``: the run's ``results.md`` table (every column, :meth:`Results.to_markdown`)."""
+    return _of(run).to_markdown()
+
+
+def render_headline(run: Run) -> str:
+    """``headline``: :meth:`Results.headline`."""
+    return _of(run).headline()
+
+
+def render_mismatch(run: Run) -> str:
+    """``mismatch``: :meth:`Results.mismatch`."""
+    return _of(run).mismatch()
+
+
+def render_identification(run: Run) -> str:
+    """``identification``: :meth:`Results.identification`."""
+    return _of(run).identification()
+
+
+def render_episode(run: Run) -> str:
+    """``episode``: :meth:`Results.episode`."""
+    return _of(run).episode()
+
+
+def render_ee_rms(runs: Sequence[Run]) -> str:
+    """``ee_rms``: the RMS error after the transient of every policy (rows) in every run (columns, by run name)."""
+    results = [_of(run) for run in runs]
+    order = list(dict.fromkeys(p.policy for res in results for p in res.policies))
+    n_seeds = [len(res.seeds) or max((len(p.episodes) for p in res.policies), default=1) for res in results]
+    head = ["policy"] + [f"`{run.name}`" + (f" ({n} seeds)" if n > 1 else "") for run, n in zip(runs, n_seeds)]
+    rows = []
+    for pol in order:
+        row = [f"`{pol}`"]
+        for res in results:
+            found = next((p for p in res.policies if p.policy == pol), None)
+            row.append("-" if found is None else _cell(found.aggregate, "ee_rms_mm", None, "{:.3f}") + _flags(found))
+        rows.append(row)
+    starts = [number(res.scenario.get("metrics", {}).get("transient_s")) for res in results]
+    window = (
+        f"t > {starts[0]:.3f} s"
+        if len(set(starts)) == 1
+        else ", ".join(f"`{run.name}` t > {t:.3f} s" for run, t in zip(runs, starts))
+    )
+    cap = (
+        f"RMS Cartesian error after the transient ({window}) [mm]"
+        + ("; mean ± 95 % interval half-width over the seeds" if any(n > 1 for n in n_seeds) else "")
+        + "."
+    )
+    return cap + "\n\n" + markdown_table(head, rows)

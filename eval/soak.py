@@ -71,6 +71,7 @@ from numpy.typing import NDArray
 from rfac_gym.io import atomic_write_text, to_jsonable
 
 from .runs import DEFAULT_RUNS_DIR
+from .tables import ReportError, Run
 
 __all__ = [
     "SCHEMA",
@@ -743,3 +744,14 @@ def run(args: argparse.Namespace) -> int:
         print(f"{len(result.failures)} case(s) FAILED", file=sys.stderr)
         return 1
     return 0
+
+
+# -- the tables of rfac-bench report (eval.report.TABLES) ----------------------------------------
+def render_soak(run: Run) -> str:
+    from .soak import SoakResult
+
+    try:
+        res = SoakResult.from_dict(run.data)
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ReportError(f"{str(run.path)!r}: cannot read the soak result ({exc})") from exc
+    return res.to_markdown()

@@ -61,6 +61,7 @@ import numpy as np
 from rfac_gym.io import atomic_write_text, to_jsonable
 
 from .policy_files import is_tuned_file, load_tuned, write_tuned
+from .tables import Run, cell, markdown_table, number
 
 __all__ = [
     "PENALTY_MM",
@@ -664,3 +665,50 @@ def tune_all(
     }
     atomic_write_text(folder / "tune.json", json.dumps(to_jsonable(info), indent=1) + "\n")
     return results
+
+
+# -- the tables of rfac-bench report (eval.report.TABLES) ----------------------------------------
+def render_tuned(run: Run) -> str:
+    d = run.data
+    with_defaults = any(isinstance(r, Mapping) and r.get("defaults") for r in d.get("laws", {}).values())
+    head = ["law", "tuned keywords", "mean RMS error [mm]", "feasible trials", "wall [s]"]
+    if with_defaults:
+        head.insert(3, "defaults (trial 0) [mm]")
+    body = []
+    for law, r in d.get("laws", {}).items():
+        best = r.get("best")
+        if best is None:
+            kw = "none feasible"
+        else:
+            kw = ", ".join(f"{k}={_kw(v)}" for k, v in best.items()) or "the defaults (trial 0)"
+        d0 = r.get("defaults") or {}
+        dcell = "" if not d0 else cell(d0.get("ee_rms_mm"), "{:.3g}") + ("" if d0.get("feasible") else " (infeasible)")
+        cells = [
+            f"`{law}`",
+            kw,
+            cell(r.get("ee_rms_mm"), "{:.3g}"),
+            f"{r.get('feasible_trials')} of {d.get('budget')}",
+            cell(r.get("wall_s"), "{:.0f}"),
+        ]
+        if with_defaults:
+            cells.insert(3, dcell)
+        body.append(cells)
+    c = d.get("constraints", {})
+    cap = (
+        f"Suite `{d.get('suite')}` ({d.get('members')} members), {d.get('budget')} trials per law in batches of "
+        f"{d.get('batch')}, sampler seed {d.get('seed')}; constraints: mean current chatter <= "
+        f"{c.get('chatter_max')} A, saturated steps <= {100 * number(c.get('saturation_max')):g} % on every member; "
+        f"{cell(d.get('wall_s'), '{:.0f}')} s in all."
+    )
+    if d.get("objective_description"):  # tune.json of a version that starts every study at the defaults
+        cap += f" Objective: the {d['objective_description']}; trial 0 of every law is the law at its defaults."
+    cap += "\n\n"
+    return cap + markdown_table(head, body, ["---", "---"] + ["---:"] * (len(head) - 2))
+
+
+def _kw(v: Any) -> str:
+    if isinstance(v, list):
+        return "[" + ", ".join(_kw(x) for x in v) + "]"
+    if isinstance(v, float):
+        return f"{v:.4g}"
+    return str(v)

@@ -71,6 +71,7 @@ from .stats import (
     paired,
     summarize,
 )
+from .tables import ReportError, Run
 from .tuning import (
     _failed,
     _quiet,
@@ -894,3 +895,55 @@ def pareto_fronts(trials_csv: str | os.PathLike[str], out: str | os.PathLike[str
             }
     atomic_write_text(folder / "pareto.md", "\n".join(text) + "\n")
     return summary
+
+
+# -- the tables of rfac-bench report (eval.report.TABLES) ----------------------------------------
+def _part(run: Run, method: str, what: str) -> str:
+    text = str(getattr(VerdictResult.from_json(run.data), method)())
+    if not text:
+        raise ReportError(f"verdict run {str(run.path)!r} has no {what} (made by an older rfac-bench verdict?)")
+    return text
+
+
+def render_three_way(run: Run) -> str:
+    """``three-way``: every law at paper, matched and tuned gains (:meth:`VerdictResult.three_way`)."""
+    return str(VerdictResult.from_json(run.data).three_way())
+
+
+def render_effort(run: Run) -> str:
+    """``effort``: :meth:`VerdictResult.effort_table`."""
+    return _part(run, "effort_table", "effort table")
+
+
+def render_paired(run: Run) -> str:
+    """``paired``: :meth:`VerdictResult.paired_table`."""
+    return _part(run, "paired_table", "paired comparisons")
+
+
+def render_families(run: Run) -> str:
+    """``families``: :meth:`VerdictResult.families_table`."""
+    return _part(run, "families_table", "per-family table")
+
+
+def render_matrix(run: Run) -> str:
+    """``matrix``: :meth:`VerdictResult.matrix`."""
+    return _part(run, "matrix", "pair matrix")
+
+
+def render_robustness(run: Run) -> str:
+    """``robustness``: the robustness margins embedded with ``verdict --robustness``."""
+    text = VerdictResult.from_json(run.data).robustness
+    if not text:
+        raise ReportError(f"verdict run {str(run.path)!r} embeds no robustness margins (run it with --robustness DIR)")
+    return str(text).strip() + "\n"
+
+
+def render_pareto(run: Run) -> str:
+    """``pareto``: the run's ``pareto.md`` (written with ``--tuned``), its headings in bold."""
+    path = run.path.parent / "pareto.md"
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ReportError(f"verdict folder {str(run.path.parent)!r} has no pareto.md (run it with --tuned)") from exc
+    lines = [f"**{ln[3:]}**" if ln.startswith("## ") else ln for ln in text.splitlines() if not ln.startswith("# ")]
+    return "\n".join(lines).strip() + "\n"

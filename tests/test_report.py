@@ -363,3 +363,21 @@ def test_identify_validation_table_of_a_log_run(tmp_path, capsys):
     text = render("validation", [load_run(out)])
     assert "Cross-validation on `b.csv` (" in text and "| `torque_base` | 0.00 / 0.00 | yes |" in text
     assert "| `torque_phys` |" in text and "0.00 / 0.00 |" in text.splitlines()[-1]
+
+
+def test_every_table_is_documented_and_rendered_by_its_producer():
+    """docs/cli.md lists exactly the tables of ``TABLES``, and every table's ``module:function`` resolves."""
+    import importlib
+    import re
+
+    from eval.report import TABLES
+
+    page = (Path(__file__).resolve().parents[1] / "docs" / "cli.md").read_text(encoding="utf-8")
+    section = page[page.index("| table | runs | content |") :]
+    section = section[: section.index("\n\n")]
+    documented = {n for line in section.splitlines()[2:] for n in re.findall(r"`([a-z0-9-_]+)`", line.split("|")[1])}
+    assert documented == set(TABLES)
+    for name, table in TABLES.items():
+        module, _, fn = table.renderer.partition(":")
+        assert callable(getattr(importlib.import_module(module), fn)), name
+        assert module != "eval.report" and table.takes in ("run", "runs", "data"), name

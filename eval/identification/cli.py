@@ -25,13 +25,14 @@ import math
 import re
 import sys
 import warnings
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any, TextIO
 
 from rfac_gym.io import atomic_write_text as _atomic_write_text
 from rfac_gym.model import ArmParams
 
+from ..tables import Run, cell, markdown_table, number
 from .excitation import ExcitationLimits, design_excitation
 from .experiment import _require_samples, load_arm_file, log_methods, prepare_log, run_identification
 from .logs import EXPORT_GROUPS, LogWarning, read_log, write_excitation
@@ -40,8 +41,11 @@ from .report import (
     METHODS,
     IdentificationResult,
     IdentificationWarning,
+    _methods,
     _report_markdown,
     _report_text,
+    _sig,
+    _slash,
     cross_validate,
     parse_method,
 )
@@ -623,3 +627,66 @@ def _exports(args: argparse.Namespace, result: IdentificationResult) -> list[str
         path = write_excitation(args.export, result.design, args.duration, rate, args.export_digits)
         lines.append(f"wrote the excitation: {path}")
     return lines
+
+
+# -- the tables of rfac-bench report (eval.report.TABLES) ----------------------------------------
+#: identify options that do not change the experiment (left out of the row labels of ``accuracy``).
+_NOT_SETTINGS = frozenset(
+    {"methods", "out", "json", "save_method", "command"}
+    | {"export", "export_log", "export_rate", "export_columns", "export_digits"}  # files written beside the run
+)
+
+
+def _identify_defaults() -> dict[str, Any] | None:
+    """The defaults of ``rfac-bench identify``'s options, from its own parser (None if it cannot be built)."""
+    try:
+        parser = argparse.ArgumentParser()
+        add_arguments(parser)
+        return dict(vars(parser.parse_args([])))
+    except (Exception, SystemExit):  # labels fall back to the first run's options
+        return None
+
+
+def _options_label(args: Mapping[str, Any], defaults: Mapping[str, Any]) -> str:
+    parts = []
+    for key, value in args.items():
+        if key in _NOT_SETTINGS or key.startswith("_") or key not in defaults or value == defaults[key]:
+            continue
+        opt = "--" + key.replace("_", "-")
+        if value is True:
+            parts.append(opt)
+        elif value is False or value is None:
+            continue
+        elif key == "arm":
+            parts.append(f"{opt} {Path(str(value)).name}")
+        elif isinstance(value, float):
+            parts.append(f"{opt} {value:g}")
+        else:
+            parts.append(f"{opt} {value}")
+    return f"`{' '.join(parts)}`" if parts else "(no options)"
+
+
+def render_accuracy(runs: Sequence[Run]) -> str:
+    methods = _methods(runs[0])
+    for run in runs[1:]:
+        methods = [m for m in methods if m in _methods(run)]
+    defaults = _identify_defaults() or dict(runs[0].data.get("settings", {}).get("cli_args", {}))
+    head = ["options", "cond", "torque RMS [N m]", "\\|X\\| RMS [N m]"] + [f"`{m}`" for m in methods]
+    rows = []
+    for run in runs:
+        args = run.data.get("settings", {}).get("cli_args", {})
+        worst = run.data.get("max_relative_error", {})
+        cond = (run.data.get("excitation") or {}).get("condition_number")
+        sel = run.data.get("selection") or {}
+        torque = (sel.get("torque") or {}).get("b_rms_nm")
+        x = next((v.get("x_rms_nm") for v in sel.values() if v.get("x_rms_nm") is not None), None)
+        row = [_options_label(args, defaults), cell(cond, "{:.0f}"), _slash(torque, "{:.2g}"), _slash(x, "{:.2g}")]
+        for m in methods:
+            w = worst.get(m, {})
+            row.append(f"{_sig(100 * number(w.get('inertial')))} / {_sig(100 * number(w.get('viscous')))}")
+        rows.append(row)
+    return (
+        "Largest \\|relative error\\| of the inertial / viscous coefficients [%] of each method; `cond` is the "
+        "excitation's condition number, torque and \\|X\\| the RMS applied torque and measured mismatch "
+        "`X = phi_hat - phi` after the transient (joint 1 / 2).\n\n" + markdown_table(head, rows)
+    )

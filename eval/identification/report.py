@@ -38,6 +38,7 @@ from rfac_gym.io import atomic_write_text as _atomic_write_text
 from rfac_gym.io import coefficients_dict, load_coefficients, save_coefficients, to_jsonable
 from rfac_gym.model import BASE_PARAMETERS, COEFFICIENT_FORMULAS, COEFFICIENTS, ArmModel, ArmParams
 
+from ..tables import Run, cell, markdown_table, number
 from .data import ExperimentData
 from .estimators import ESTIMATORS, INERTIAL, ROW_COLUMNS, VISCOUS, estimate, physical_consistency, relative_error
 from .excitation import ExcitationLimits
@@ -655,3 +656,152 @@ def _report_text(result: IdentificationResult) -> str:
 
 def _report_markdown(result: IdentificationResult) -> str:
     return "# Table I reproduced\n\n" + "\n".join(f"- {l}" for l in _report_header(result)) + "\n\n" + result.markdown()
+
+
+# -- the tables of rfac-bench report (eval.report.TABLES) ----------------------------------------
+#: The paper's Table I, columns "Cal." and "Sim." (coefficient names of ``rfac_gym.COEFFICIENTS``).
+PAPER_TABLE_I: dict[str, tuple[float, float]] = {
+    "m11": (0.442, 0.442),
+    "m11p": (0.028, 0.027),
+    "m12": (0.009, 0.008),
+    "m12p": (0.014, 0.015),
+    "n11": (0.014, 0.014),
+    "n12": (0.030, 0.028),
+    "f11": (0.001, 0.004),
+    "m21": (0.009, 0.009),
+    "m21p": (0.014, 0.015),
+    "m22": (0.222, 0.222),
+    "n21": (0.014, 0.013),
+    "f22": (0.001, 0.006),
+}
+
+
+def _methods(run: Run) -> list[str]:
+    methods = run.data.get("settings", {}).get("methods")
+    if not methods:
+        methods = list(run.data.get("relative_error", {}))
+    return [str(m) for m in methods]
+
+
+def _sig(x: Any) -> str:
+    """Two or three significant digits, as a percentage table wants them."""
+    v = number(x)
+    if not math.isfinite(v):
+        return "n/a"
+    a = abs(v)
+    return f"{v:.0f}" if a >= 10 else (f"{v:.1f}" if a >= 1 else f"{v:.2f}")
+
+
+def render_table1(run: Run) -> str:
+    coeffs = run.data["coefficients"]
+    rel = run.data.get("relative_error", {})
+    worst = run.data.get("max_relative_error", {})
+    methods = _methods(run)
+    head = ["Var.", "paper's formula", "this arm", "paper Cal. / Sim.", "true"] + [f"`{m}`" for m in methods]
+    rows = []
+    for name, c in coeffs.items():
+        paper = PAPER_TABLE_I.get(name)
+        row = [
+            f"`{name}`",
+            str(c.get("formula_paper", "")),
+            str(c.get("formula_arm", "")),
+            f"{paper[0]:.3f} / {paper[1]:.3f}" if paper else "",
+            cell(c.get("true"), "{:.5g}"),
+        ]
+        for m in methods:
+            e = number(rel.get(m, {}).get(name))
+            row.append(cell(c.get(m), "{:.5g}") + (f" ({100 * e:+.2f} %)" if math.isfinite(e) else ""))
+        rows.append(row)
+    for group, fmt in (("inertial", "{:.2f} %"), ("viscous", "{:.1f} %")):
+        rows.append(
+            [f"**max \\|err\\| {group}**", "", "", "", ""]
+            + [cell(worst.get(m, {}).get(group), fmt, 100.0) for m in methods]
+        )
+    return markdown_table(head, rows, ["---"] * len(head))
+
+
+def _pair_text(v: Any, fmt: str = "{:.3g}") -> str:
+    if isinstance(v, (list, tuple)):
+        return "(" + ", ".join(cell(x, fmt) for x in v) + ")"
+    return cell(v, fmt)
+
+
+def _slash(v: Any, fmt: str) -> str:
+    """``"a / b"`` for a pair, the number for a scalar, ``n/a`` for nothing."""
+    if isinstance(v, (list, tuple)):
+        return " / ".join(cell(x, fmt) for x in v) if v else "n/a"
+    return cell(v, fmt)
+
+
+def render_experiment(run: Run) -> str:
+    s = run.data.get("settings", {})
+    ex = run.data.get("excitation") or {}
+    dt = number(s.get("dt_s"))
+    rate = cell(1.0 / dt if dt > 0 else math.nan, "{:g}")
+    lines = [
+        (
+            f"- arm: `{s.get('scenario', 'default')}`; controller `{s.get('controller')}` "
+            f"{json.dumps(s.get('controller_kwargs', {}), sort_keys=True)}; {cell(s.get('duration_s'), '{:g}')} s "
+            f"at {rate} Hz, the first {cell(s.get('transient_s'), '{:g}')} s discarded; filter: {s.get('filter')}"
+        )
+    ]
+    if ex:
+        start = number(ex.get("initial_condition_number"))
+        lines.append(
+            f"- excitation `{ex.get('kind')}`: condition number {cell(ex.get('condition_number'), '{:.0f}')}"
+            + (f" (random start: {start:.3g})" if math.isfinite(start) else "")
+            + f"; peak feed-forward current {_pair_text((ex.get('usage_run') or ex.get('usage') or {}).get('current'), '{:.2f}')}"
+            f" of the limit {cell((ex.get('limits') or {}).get('current_fraction'), '{:g}')} i_max"
+            + (" over the whole run" if ex.get("usage_run") else "")
+        )
+    for src, sel in (run.data.get("selection") or {}).items():
+        thr = sel.get("x_threshold_nm")
+        regime = f"|X| <= {cell(thr, '{:g}')} N m" if thr is not None else "all samples after the transient"
+        lines.append(
+            f"- `{src}` methods: {sel.get('selected')} of the {sel.get('after_transient')} samples after "
+            f"the transient ({regime}); measured "
+            f"|X| RMS {_pair_text(sel.get('x_rms_nm'))} N m; right-hand side RMS "
+            f"{_pair_text(sel.get('b_rms_nm'))} N m"
+        )
+    sat = ((run.data.get("selection") or {}).get("torque") or {}).get("saturated_fraction")
+    if sat is not None:
+        lines.append(
+            f"- current saturated after the transient: {_slash([100 * number(v) for v in sat], '{:.2g}')} % of the steps"
+        )
+    lines.extend(f"- warning: {w}" for w in run.data.get("warnings") or [])
+    return "\n".join(lines) + "\n"
+
+
+def render_validation(run: Run) -> str:
+    """Per method: worst errors, physical consistency and the cross-validation error (``--validate LOG2``)."""
+    worst = run.data.get("max_relative_error", {})
+    cons = run.data.get("physical_consistency") or {}
+    val = run.data.get("validation") or {}
+    rows = []
+    for m in _methods(run):
+        w, c = worst.get(m, {}), cons.get(m) or {}
+        v = (val.get("methods") or {}).get(m) or {}
+        ok = c.get("consistent")
+        rows.append(
+            [
+                f"`{m}`",
+                f"{_sig(100 * number(w.get('inertial')))} / {_sig(100 * number(w.get('viscous')))}",
+                "n/a" if ok is None else ("yes" if ok else "no: " + "; ".join(c.get("problems") or [])),
+                cell(c.get("min_eigenvalue"), "{:.3g}"),
+                _slash(v.get("rms_error_nm"), "{:.3g}"),
+                _slash([100 * number(x) for x in v.get("relative_rms_error") or []], "{:.2f}"),
+            ]
+        )
+    head = ["method", "max \\|err\\| inertial / viscous [%]", "physically consistent", "min eig M [kg m^2]"]
+    head += ["validation RMS error [N m]", "[% of torque RMS]"]
+    caption = (
+        f"Cross-validation on `{Path(str(val.get('data'))).name}` ({val.get('samples')} samples): torque prediction "
+        "error per joint (1 / 2)."
+        if val
+        else "No validation log (`--validate LOG2`)."
+    )
+    return (
+        caption
+        + " Physically consistent: mass matrix positive definite over the elbow range, friction >= 0.\n\n"
+        + markdown_table(head, rows, ["---", "---:", "---", "---:", "---:", "---:"])
+    )

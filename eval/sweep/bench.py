@@ -30,15 +30,18 @@ import argparse
 import json
 import os
 import platform
+import re
 import sys
 import tempfile
 import time
 import warnings
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 from rfac_gym.io import atomic_write_text, to_jsonable
+
+from ..tables import ReportError, Run, cell, markdown_table, number
 
 __all__ = ["lockstep_speed", "compare_speed", "engine_speed", "large_sweep", "main"]
 
@@ -316,3 +319,76 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 if __name__ == "__main__":
     raise SystemExit(main())
+
+
+# -- the tables of rfac-bench report (eval.report.TABLES) ----------------------------------------
+def render_lockstep(run: Run) -> str:
+    rows = run.data.get("lockstep")
+    if not isinstance(rows, list) or not rows:
+        raise ReportError(f"{str(run.path)!r} has no lockstep part (python -m eval.sweep.bench --parts lockstep)")
+    r0 = rows[0]
+    batches = [int(b) for b in r0.get("batches") or [r0.get("batch")]]
+    one = len(batches) == 1 and "lockstep" in r0  # a file of the one-batch bench
+
+    def speed(r: Mapping[str, Any], b: int) -> float:
+        return number(r.get("lockstep" if one else f"lockstep_{b}"))
+
+    last = batches[-1]
+    head = ["law", "one at a time [steps/s]"]
+    for b in batches:
+        head += [f"lockstep {b} [arm steps/s]", f"ratio {b}"]
+    head += [f"per arm {last} [us]", "ArmSimulation.step floor [us]", "Space.step floor [us]", f"{last} / Space.step"]
+    body = []
+    for r in rows:
+        cells = [f"`{r.get('law')}`", cell(r.get("single"), "{:,.0f}")]
+        for b in batches:
+            cells += [cell(speed(r, b), "{:,.0f}"), cell(speed(r, b) / number(r.get("single")), "{:.1f}")]
+        cells += [
+            cell(1e6 / speed(r, last), "{:.2f}"),
+            cell(1e6 / number(r.get("sim_step_floor")), "{:.2f}"),
+            cell(1e6 / number(r.get("space_step_floor")), "{:.2f}"),
+            cell(number(r.get("space_step_floor")) / speed(r, last), "{:.1f}"),
+        ]
+        body.append(cells)
+    command = re.sub(r"\s--out\s+\S+", "", str(run.data.get("command")))
+    cap = (
+        f"`{command}`: episodes of {cell(r0.get('duration_s'), '{:g}')} s on the paper scenario, one "
+        f"process, best of the repeats; the last column is the per arm-step cost of the {last}-episode batch over "
+        "pymunk's `Space.step` of one arm in its own space.\n\n"
+    )
+    return cap + markdown_table(head, body, ["---"] + ["---:"] * (len(head) - 1))
+
+
+def render_engines(run: Run) -> str:
+    e, g = run.data.get("engines"), run.data.get("large")
+    if not isinstance(e, Mapping) and not isinstance(g, Mapping):
+        raise ReportError(f"{str(run.path)!r} has no engines or large part (python -m eval.sweep.bench)")
+    head = ["sweep", "engine", "wall [s]", "of which engine start-up [s]"]
+    body = []
+    if isinstance(e, Mapping):
+        j = e.get("jobs")
+        what = f"{e.get('episodes')} x {cell(e.get('duration_s'), '{:g}')} s"
+        for key, label in (
+            ("ray_1", "Ray, 1 CPU"),
+            (f"ray_{j}", f"Ray, {j} CPUs"),
+            (f"process_{j}", f"process pool, {j}"),
+        ):
+            body.append([what, label, cell(e.get(key), "{:.1f}"), cell(e.get(key + "_start"), "{:.1f}")])
+    if isinstance(g, Mapping):
+        body.append(
+            [
+                f"{g.get('episodes')} x {cell(g.get('duration_s'), '{:g}')} s",
+                f"Ray, {g.get('jobs')} CPUs",
+                cell(g.get("wall_s"), "{:.0f}"),
+                "",
+            ]
+        )
+    text = markdown_table(head, body, ["---", "---", "---:", "---:"])
+    if isinstance(e, Mapping):
+        text += (
+            f"\nRay {e.get('jobs')} CPUs against 1: x{cell(e.get('speedup_ray'), '{:.2f}')} end to end, "
+            f"x{cell(e.get('speedup_ray_after_start'), '{:.2f}')} after start-up; Ray against the process pool: "
+            f"{cell(100 * number(e.get('ray_overhead')), '{:+.0f}')} % end to end, "
+            f"{cell(100 * number(e.get('ray_overhead_after_start')), '{:+.0f}')} % after start-up.\n"
+        )
+    return text

@@ -28,6 +28,7 @@ from typing import Any
 
 from rfac_gym.io import atomic_write_bytes, atomic_write_text
 
+from ..tables import ReportError, Run, cell, markdown_table, number
 from .tasks import RESERVED_COLUMNS, metric_columns
 
 __all__ = [
@@ -525,3 +526,89 @@ def _arrow_table(table: Any, types: Mapping[str, str]) -> Any:
     import pyarrow as pa
 
     return pa.Table.from_pandas(table, preserve_index=False)
+
+
+# -- the tables of rfac-bench report (eval.report.TABLES) ----------------------------------------
+def _sweep_best(run: Run, metric: str, n: int = 10) -> str:
+    """The ``n`` configurations of a sweep with the lowest mean ``metric`` (its ``summary.csv``)."""
+    import csv
+
+    path = run.path.parent / "summary.csv"
+    try:
+        with path.open(encoding="utf-8", newline="") as fh:
+            rows = list(csv.DictReader(fh))
+    except OSError as exc:
+        raise ReportError(f"sweep folder {str(run.path.parent)!r} has no readable summary.csv ({exc})") from exc
+    config = (
+        [c for c in run.data.get("columns", {}) if c != "seed"] if isinstance(run.data.get("columns"), Mapping) else []
+    )
+    if not rows:
+        raise ReportError(f"{str(path)!r} has no rows")
+    config = [c for c in config if c in rows[0]] or [c for c in rows[0] if c not in ("n", "failed") and "[" not in c]
+    shown = ("ee_rms_mm", "ee_max_mm", "current_chatter_a", "saturation_fraction", "ident_inertial_rel_err")
+    if f"{metric}_mean" not in rows[0]:
+        raise ReportError(f"{str(path)!r} has no column {metric}_mean")
+    good = [r for r in rows if math.isfinite(number(r.get(f"{metric}_mean")))]
+    good.sort(key=lambda r: number(r[f"{metric}_mean"]))
+    units = {"ee_rms_mm": "mm", "ee_max_mm": "mm", "current_chatter_a": "A"}
+    cols = [m for m in shown if f"{m}_mean" in rows[0]]
+    head = [*config, "seeds", *(f"{m} [{units.get(m, '-')}]" for m in cols)]
+    body = [
+        [*(r.get(c, "") for c in config), r.get("n", ""), *(cell(r.get(f"{m}_mean"), "{:.3g}") for m in cols)]
+        for r in good[:n]
+    ]
+    title = f"Sweep `{run.data.get('name')}`: the {min(n, len(good))} of {len(rows)} configurations with the lowest mean {metric}.\n\n"
+    return title + markdown_table(head, body, ["---"] * len(config) + ["---:"] * (1 + len(cols)))
+
+
+def render_best(run: Run) -> str:
+    return _sweep_best(run, "ee_rms_mm")
+
+
+def render_best_ident(run: Run) -> str:
+    return _sweep_best(run, "ident_inertial_rel_err")
+
+
+def render_by_policy(run: Run) -> str:
+    """Per policy of a sweep: the spread of its mean RMS error over its configurations, and its median effort."""
+    import csv
+    import statistics
+
+    path = run.path.parent / "summary.csv"
+    try:
+        with path.open(encoding="utf-8", newline="") as fh:
+            rows = list(csv.DictReader(fh))
+    except OSError as exc:
+        raise ReportError(f"sweep folder {str(run.path.parent)!r} has no readable summary.csv ({exc})") from exc
+    groups: dict[str, list[Mapping[str, str]]] = {}
+    for r in rows:
+        groups.setdefault(str(r.get("policy")), []).append(r)
+
+    def col(rs: Sequence[Mapping[str, str]], key: str) -> list[float]:
+        return [v for v in (number(r.get(key)) for r in rs) if math.isfinite(v)]
+
+    head = [
+        "policy",
+        "configurations",
+        "ee_rms_mm min [mm]",
+        "median [mm]",
+        "max [mm]",
+        "current_chatter_a median [A]",
+        "saturation_fraction median [-]",
+    ]
+    body = []
+    for pol, rs in groups.items():
+        e, c, sat = col(rs, "ee_rms_mm_mean"), col(rs, "current_chatter_a_mean"), col(rs, "saturation_fraction_mean")
+        body.append(
+            [
+                f"`{pol}`",
+                str(len(rs)),
+                cell(min(e) if e else math.nan, "{:.3g}"),
+                cell(statistics.median(e) if e else math.nan, "{:.3g}"),
+                cell(max(e) if e else math.nan, "{:.3g}"),
+                cell(statistics.median(c) if c else math.nan, "{:.3g}"),
+                cell(statistics.median(sat) if sat else math.nan, "{:.3g}"),
+            ]
+        )
+    title = f"Sweep `{run.data.get('name')}`: each policy over its {len(rows) // max(1, len(groups))} configurations (means over seeds).\n\n"
+    return title + markdown_table(head, body, ["---"] + ["---:"] * 6)
