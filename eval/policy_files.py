@@ -88,10 +88,9 @@ def load_tuned(path: str | os.PathLike[str]) -> tuple[str, dict[str, Any]]:
     import policies
 
     p = Path(path)
-    data = read_table_file(p, "tuned policy file")
-    spec = validate(_TunedFile, data, f"tuned policy file {str(p)!r}")
+    spec = validate(_TunedFile, read_table_file(p, "tuned policy file"), f"tuned policy file {str(p)!r}")
     try:
         policies.get_class(spec.policy)
     except ValueError as exc:
         raise ValueError(f"tuned policy file {str(p)!r}: policy = {spec.policy!r}: {exc}") from None
-    return spec.policy, dict(data.get("keywords", {}))
+    return spec.policy, dict(spec.keywords)

@@ -41,7 +41,6 @@ from __future__ import annotations
 
 import copy
 import dataclasses
-import difflib
 import functools
 import hashlib
 import inspect
@@ -58,7 +57,7 @@ from pydantic import Field
 from rfac_gym.io import atomic_write_text, read_table_file, to_jsonable
 from rfac_gym.model import ArmParams
 
-from .schema import Number, Schema, Text, table, validate
+from .schema import Number, Schema, Text, did_you_mean, table, validate
 
 __all__ = [
     "Scenario",
@@ -73,7 +72,6 @@ __all__ = [
     "METRICS_KEYS",
 ]
 
-TOP_LEVEL_KEYS: tuple[str, ...] = ("name", "description", "base", "env", "nominal", "metrics")
 #: Keys written by :meth:`Scenario.resolved` for information only; ignored (recomputed) on load.
 _INFO_KEYS = ("origin", "period_s")
 #: Env keywords a scenario may not set (rendering is not part of an experiment).
@@ -135,6 +133,16 @@ class _Table(Schema):
     allowed: ClassVar[str | None] = "a table of ArmParams fields"
 
 
+class _Scenario(Schema):
+    name: Annotated[Text, Field(min_length=1, description="a non-empty string")] = "unnamed"
+    description: Text = ""
+    base: Any = None  # resolved before: load_scenario
+    env: Any = {}  # the env's keywords (scenario_model)
+    nominal: _Nominal = _Nominal()
+    metrics: _Metrics = _Metrics()
+
+
+TOP_LEVEL_KEYS: tuple[str, ...] = tuple(_Scenario.model_fields)
 NOMINAL_KEYS: tuple[str, ...] = tuple(_Nominal.model_fields)
 METRICS_KEYS: tuple[str, ...] = tuple(_Metrics.model_fields)
 
@@ -148,15 +156,7 @@ def scenario_model() -> type[Schema]:
     nominal = table("nominal", _Nominal, relative_error=(errors | None, None), arm=(arm | None, None))
     env_fields: dict[str, Any] = {k: (arm | None, None) if k == "arm" else (Any, None) for k in env_keywords()}
     env = table("env", **env_fields)  # values: checked by building the env
-    return table(
-        "scenario",
-        name=(Annotated[Text, Field(min_length=1, description="a non-empty string")], "unnamed"),
-        description=(Text, ""),
-        base=(Any, None),  # resolved before: load_scenario
-        env=(env, {}),
-        nominal=(nominal, {}),
-        metrics=(_Metrics, {}),
-    )
+    return table("scenario", _Scenario, env=(env, {}), nominal=(nominal, {}))
 
 
 _jsonable = to_jsonable
@@ -334,10 +334,8 @@ def _raw_from(spec: Any) -> tuple[dict[str, Any], str, Path | None]:
         if not looks_like_file:
             names = scenario_names()
             if text not in names:
-                close = difflib.get_close_matches(text, names, n=1)
-                hint = f" (did you mean {close[0]!r}?)" if close else ""
                 raise ValueError(
-                    f"unknown scenario {text!r}{hint}; valid names: {', '.join(names)} "
+                    f"unknown scenario {text!r}{did_you_mean(text, names)}; valid names: {', '.join(names)} "
                     f"(or a path to a .toml/.json file)"
                 )
             raw = tomllib.loads(_scenario_dir().joinpath(f"{text}.toml").read_text(encoding="utf-8"))
@@ -372,34 +370,28 @@ def load_scenario(
         base_spec = raw["base"]
         if not isinstance(base_spec, str):
             raise ValueError(f"scenario {label}: base must be a scenario name or a .toml/.json file, got {base_spec!r}")
-        if folder is not None and isinstance(base_spec, str) and base_spec.endswith((".toml", ".json")):
+        if folder is not None and base_spec.endswith((".toml", ".json")):
             base_spec = str(folder / base_spec)
         try:
             base = load_scenario(base_spec, _depth=_depth + 1)
         except ValueError as exc:
             raise ValueError(f"scenario {label}: base = {raw['base']!r}: {exc}") from exc
         base_raw, _, _ = _raw_from(base)
-        raw = _deep_merge(base_raw, {k: v for k, v in raw.items() if k != "base"})
-        if "description" not in {k for k in raw if k != "base"}:
-            raw["description"] = base.description
+        raw = _deep_merge(base_raw, raw)  # base_raw has the base's description
     raw.pop("base", None)
     for key in _INFO_KEYS:
         raw.pop(key, None)
     if isinstance(raw.get("metrics"), dict):
         raw["metrics"] = {k: v for k, v in raw["metrics"].items() if k != "transient_s"}
-    if overrides:
-        items = (
-            overrides.items()
-            if isinstance(overrides, Mapping)
-            else [(".".join(p), v) for p, v in map(parse_override, overrides)]
-        )
-        for key, value in items:
-            path = key.split(".") if isinstance(key, str) else list(key)
-            _set_path(raw, path, value)
+    if isinstance(overrides, Mapping):
+        items = [(k.split(".") if isinstance(k, str) else list(k), v) for k, v in overrides.items()]
+    else:
+        items = [parse_override(o) for o in overrides or ()]
+    for path, value in items:
+        _set_path(raw, path, value)
 
-    env_names = list(env_keywords())
     for key in raw:
-        if key not in TOP_LEVEL_KEYS and key in env_names:
+        if key not in TOP_LEVEL_KEYS and key in env_keywords():
             raise ValueError(
                 f"scenario {label}: {key!r} is an env keyword; put it under [env] "
                 f"(top-level keys: {', '.join(TOP_LEVEL_KEYS)})"
@@ -430,18 +422,11 @@ def load_scenario(
     )
     # Validate every value by building what the harness will build (cheap: ~20 ms). Any failure to build is a bad
     # value of that section (a wrong type can surface as TypeError, AttributeError, ...): a ValueError naming it.
-    try:
-        scen.true_arm()
-    except Exception as exc:
-        raise ValueError(f"scenario {label}: [env.arm]: {_why(exc)}") from exc
-    try:
-        scen.nominal_model()
-    except Exception as exc:
-        raise ValueError(f"scenario {label}: [nominal]: {_why(exc)}") from exc
-    try:
-        env_obj = scen.make_env()
-    except Exception as exc:
-        raise ValueError(f"scenario {label}: [env]: {_why(exc)}") from exc
+    for section, build in (("[env.arm]", scen.true_arm), ("[nominal]", scen.nominal_model), ("[env]", scen.make_env)):
+        try:
+            env_obj: Any = build()  # the env: built last
+        except Exception as exc:
+            raise ValueError(f"scenario {label}: {section}: {_why(exc)}") from exc
     try:
         period = env_obj.unwrapped.period
         duration = float(env_obj.unwrapped.duration)

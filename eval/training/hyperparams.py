@@ -18,7 +18,6 @@ learn (``learning_starts`` >= the budget).
 
 from __future__ import annotations
 
-import copy
 import functools
 import inspect
 import math
@@ -32,8 +31,8 @@ from pydantic import ConfigDict, Field, TypeAdapter, ValidationError
 
 from rfac_gym.io import read_table_file
 
-from ..scenarios import parse_override
-from ..schema import Flag, Int, Number, Schema, describe, table, validate
+from ..scenarios import _deep_merge, parse_override
+from ..schema import Flag, Int, Number, Schema, Text, describe, table, validate
 
 __all__ = [
     "ALGOS",
@@ -60,16 +59,6 @@ def hyperparams_path(algo: str) -> Path:
     if algo not in ALGOS:
         raise ValueError(f"unknown algorithm {algo!r}; valid: {', '.join(ALGOS)}")
     return _HYPERPARAMS_DIR / f"{algo}.toml"
-
-
-def _merge(base: Mapping[str, Any], over: Mapping[str, Any]) -> dict[str, Any]:
-    out = copy.deepcopy(dict(base))
-    for k, v in over.items():
-        if isinstance(v, Mapping) and isinstance(out.get(k), Mapping):
-            out[k] = _merge(out[k], v)
-        else:
-            out[k] = copy.deepcopy(v)
-    return out
 
 
 def _residual_keywords() -> list[str]:
@@ -143,6 +132,7 @@ def _set_model(algo: str) -> type[Schema]:
     residual = {k: (Any, None) for k in _residual_keywords()}  # values: ResidualEnv's checks
     fields: dict[str, Any] = {k: (Any, None) for k in _algo_keywords(algo)}  # values: check_model_hyperparams
     fields.update(
+        policy=(Annotated[Text, Field(description="a policy name, e.g. 'MlpPolicy'")], None),
         policy_kwargs=(_PolicyKwargs, {}),
         residual=(table("residual", _Residual, **residual), {}),
         scratch=(table("scratch", _Scratch, **residual), {}),
@@ -172,20 +162,16 @@ def load_hyperparams(
     Raises:
         ValueError: a malformed file, or an unknown key (the message lists the valid ones).
     """
-    path = Path(file) if file is not None else hyperparams_path(algo)
-    if algo not in ALGOS:
-        raise ValueError(f"unknown algorithm {algo!r}; valid: {', '.join(ALGOS)}")
+    shipped = hyperparams_path(algo)  # refuses an unknown algorithm
+    path = Path(file) if file is not None else shipped
     spec = validate(_File, read_table_file(path, "hyperparameter file"), f"hyperparameter file {str(path)!r}")
     hp = dict(spec.default)
     if scenario is not None and scenario in spec.scenario:
-        hp = _merge(hp, spec.scenario[scenario])
-    items: list[tuple[list[str], Any]]
-    if overrides is None:
-        items = []
-    elif isinstance(overrides, Mapping):
+        hp = _deep_merge(hp, spec.scenario[scenario])
+    if isinstance(overrides, Mapping):
         items = [(str(k).split("."), v) for k, v in overrides.items()]
     else:
-        items = [parse_override(o) for o in overrides]
+        items = [parse_override(o) for o in overrides or ()]
     for keys, value in items:
         node = hp
         for k in keys[:-1]:
@@ -296,34 +282,19 @@ def check_model_hyperparams(algo: str, model: Mapping[str, Any]) -> None:
 
     validate(_set_model(algo), dict(model), f"{algo} hyperparameters")
     params = inspect.signature(algo_class(algo)).parameters
+    builders = {"action_noise": action_noise, "policy_kwargs": policy_kwargs_from_json}
     for key, value in model.items():
-        if key == "action_noise":
+        if key in builders:
             try:
-                action_noise(value)
+                builders[key](value)  # the noise; policy_kwargs' activation_fn names, unsupported classes
             except ValueError as exc:
                 raise ValueError(f"hyperparameter {key}: {exc}") from None
             continue
-        if key == "policy_kwargs":
-            try:
-                policy_kwargs_from_json(value)  # activation_fn names, unsupported classes
-            except ValueError as exc:
-                raise ValueError(f"hyperparameter {exc}") from None
-            continue
-        param = params.get(key)
-        if param is None:
-            continue  # unknown keys are reported by load_hyperparams
-        if key == "policy":
-            ok: bool | None = isinstance(value, str)
-        else:
-            ok = _matches(value, param.annotation)
-        if ok is False:
+        param = params.get(key)  # None: a section (the model checked the keys)
+        if param is not None and _matches(value, param.annotation) is False:
             want = describe(param.annotation) or "another kind of value"
-            default = param.default
-            example = (
-                f" (SB3's default: {default!r})"
-                if isinstance(default, (bool, int, float, str)) and default is not inspect.Parameter.empty
-                else ""
-            )
+            default = param.default  # inspect.Parameter.empty if none
+            example = f" (SB3's default: {default!r})" if isinstance(default, (bool, int, float, str)) else ""
             raise ValueError(
                 f"hyperparameter {key} = {value!r} ({type(value).__name__}): {algo} expects {want}{example}"
             )
@@ -426,9 +397,9 @@ def action_noise(spec: Any) -> Any:
 
     ``None`` stays ``None``; anything else that is not such a table raises ``ValueError``.
     """
-    if spec is None or not isinstance(spec, Mapping):
-        if spec is None:
-            return None
+    if spec is None:
+        return None
+    if not isinstance(spec, Mapping):
         raise ValueError(f"action_noise must be a table like {{ type = 'normal', sigma = 0.1 }}, got {spec!r}")
     from stable_baselines3.common.noise import NormalActionNoise, OrnsteinUhlenbeckActionNoise
 
