@@ -201,6 +201,7 @@ def run(args: argparse.Namespace) -> int:
 
 # -- the tables of rfac-bench report (eval.report.TABLES) ----------------------------------------
 def render_env(run: Run) -> str:
+    """``env``: environment steps per second."""
     env = run.data.get("env", {})
     m = run.data.get("machine", {})
     rows = [["`RFAC-Arm2-v0`", cell(env.get("RFAC-Arm2-v0"), "{:,.0f}")]]
@@ -219,6 +220,7 @@ def render_env(run: Run) -> str:
 
 
 def render_controllers(run: Run) -> str:
+    """``controllers``: per-step cost of every controller."""
     ctrl = run.data.get("controllers") or {}
     if not ctrl:
         raise ReportError(f"{str(run.path)!r} has no controller timings (was it run with a failing import?)")
@@ -247,6 +249,7 @@ def render_controllers(run: Run) -> str:
 
 
 def render_compare(run: Run) -> str:
+    """``compare``: wall time of rfac-bench compare with its defaults."""
     c = run.data.get("compare")
     if not c:
         raise ReportError(f"{str(run.path)!r} has no compare timing (it was run with --no-compare)")

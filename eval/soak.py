@@ -748,6 +748,7 @@ def run(args: argparse.Namespace) -> int:
 
 # -- the tables of rfac-bench report (eval.report.TABLES) ----------------------------------------
 def render_soak(run: Run) -> str:
+    """``soak``: soak test: per-window error, peak command, saturation and verdict."""
     from .soak import SoakResult
 
     try:

@@ -669,6 +669,7 @@ def tune_all(
 
 # -- the tables of rfac-bench report (eval.report.TABLES) ----------------------------------------
 def render_tuned(run: Run) -> str:
+    """``tuned``: rfac-bench tune: each law's tuned keywords, error, feasible trials."""
     d = run.data
     with_defaults = any(isinstance(r, Mapping) and r.get("defaults") for r in d.get("laws", {}).values())
     head = ["law", "tuned keywords", "mean RMS error [mm]", "feasible trials", "wall [s]"]

@@ -667,6 +667,7 @@ def _options_label(args: Mapping[str, Any], defaults: Mapping[str, Any]) -> str:
 
 
 def render_accuracy(runs: Sequence[Run]) -> str:
+    """``accuracy``: worst inertial / viscous error of each method across runs."""
     methods = _methods(runs[0])
     for run in runs[1:]:
         methods = [m for m in methods if m in _methods(run)]

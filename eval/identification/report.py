@@ -693,6 +693,7 @@ def _sig(x: Any) -> str:
 
 
 def render_table1(run: Run) -> str:
+    """``table1``: the paper's Table I with every method's estimates."""
     coeffs = run.data["coefficients"]
     rel = run.data.get("relative_error", {})
     worst = run.data.get("max_relative_error", {})
@@ -734,6 +735,7 @@ def _slash(v: Any, fmt: str) -> str:
 
 
 def render_experiment(run: Run) -> str:
+    """``experiment``: excitation, samples and regime of the experiment."""
     s = run.data.get("settings", {})
     ex = run.data.get("excitation") or {}
     dt = number(s.get("dt_s"))

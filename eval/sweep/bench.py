@@ -323,6 +323,7 @@ if __name__ == "__main__":
 
 # -- the tables of rfac-bench report (eval.report.TABLES) ----------------------------------------
 def render_lockstep(run: Run) -> str:
+    """``lockstep``: lockstep batch against one episode at a time, per law."""
     rows = run.data.get("lockstep")
     if not isinstance(rows, list) or not rows:
         raise ReportError(f"{str(run.path)!r} has no lockstep part (python -m eval.sweep.bench --parts lockstep)")
@@ -360,6 +361,7 @@ def render_lockstep(run: Run) -> str:
 
 
 def render_engines(run: Run) -> str:
+    """``engines``: sweep wall time on Ray (1 and 2 CPUs) and a process pool."""
     e, g = run.data.get("engines"), run.data.get("large")
     if not isinstance(e, Mapping) and not isinstance(g, Mapping):
         raise ReportError(f"{str(run.path)!r} has no engines or large part (python -m eval.sweep.bench)")

@@ -529,16 +529,21 @@ def _arrow_table(table: Any, types: Mapping[str, str]) -> Any:
 
 
 # -- the tables of rfac-bench report (eval.report.TABLES) ----------------------------------------
-def _sweep_best(run: Run, metric: str, n: int = 10) -> str:
-    """The ``n`` configurations of a sweep with the lowest mean ``metric`` (its ``summary.csv``)."""
+def _summary_rows(run: Run) -> tuple[Path, list[dict[str, str]]]:
+    """The rows of a sweep folder's ``summary.csv``, as strings."""
     import csv
 
     path = run.path.parent / "summary.csv"
     try:
         with path.open(encoding="utf-8", newline="") as fh:
-            rows = list(csv.DictReader(fh))
+            return path, list(csv.DictReader(fh))
     except OSError as exc:
         raise ReportError(f"sweep folder {str(run.path.parent)!r} has no readable summary.csv ({exc})") from exc
+
+
+def _sweep_best(run: Run, metric: str, n: int = 10) -> str:
+    """The ``n`` configurations of a sweep with the lowest mean ``metric`` (its ``summary.csv``)."""
+    path, rows = _summary_rows(run)
     config = (
         [c for c in run.data.get("columns", {}) if c != "seed"] if isinstance(run.data.get("columns"), Mapping) else []
     )
@@ -562,24 +567,20 @@ def _sweep_best(run: Run, metric: str, n: int = 10) -> str:
 
 
 def render_best(run: Run) -> str:
+    """``best``: the 10 configurations with the lowest mean RMS error."""
     return _sweep_best(run, "ee_rms_mm")
 
 
 def render_best_ident(run: Run) -> str:
+    """``best-ident``: the 10 configurations with the lowest mean inertial identification error."""
     return _sweep_best(run, "ident_inertial_rel_err")
 
 
 def render_by_policy(run: Run) -> str:
     """Per policy of a sweep: the spread of its mean RMS error over its configurations, and its median effort."""
-    import csv
     import statistics
 
-    path = run.path.parent / "summary.csv"
-    try:
-        with path.open(encoding="utf-8", newline="") as fh:
-            rows = list(csv.DictReader(fh))
-    except OSError as exc:
-        raise ReportError(f"sweep folder {str(run.path.parent)!r} has no readable summary.csv ({exc})") from exc
+    _, rows = _summary_rows(run)
     groups: dict[str, list[Mapping[str, str]]] = {}
     for r in rows:
         groups.setdefault(str(r.get("policy")), []).append(r)
