@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import copy
 import math
+import os
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -47,6 +48,10 @@ class _Ctx:
         if self.folder is not None and not p.is_absolute():
             return str(self.folder / p)
         return text
+
+    def file(self, text: str) -> str:
+        """``text`` as :meth:`path` if it names a file (``.toml``/``.json``, or a path), else as it is (a name)."""
+        return self.path(text) if text.lower().endswith((".toml", ".json")) or "/" in text or os.sep in text else text
 
 
 def _same(a: Any, b: Any) -> bool:

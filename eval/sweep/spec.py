@@ -616,8 +616,7 @@ def _policy_name(raw: str, where: str, ctx: _Ctx) -> str:
         )
     raise ctx.error(
         f"{where}: unknown policy {name!r}{did_you_mean(name, policies.names())}; valid names: "
-        f"{', '.join(policies.names())} "
-        f"(or module:Class, or the path of a saved agent, *.zip)"
+        f"{', '.join(policies.names())} (or module:Class, or the path of a saved agent, *.zip)"
     )
 
 
@@ -894,9 +893,7 @@ def _suite(raw: Mapping[str, Any], spec: _Spec, ctx: _Ctx) -> tuple[Any, str | d
         )
     from eval.suites import load_suite
 
-    source = copy.deepcopy(spec.suite)
-    if isinstance(source, str) and (source.lower().endswith((".toml", ".json")) or "/" in source or os.sep in source):
-        source = ctx.path(source)
+    source = ctx.file(spec.suite) if isinstance(spec.suite, str) else copy.deepcopy(spec.suite)
     try:
         suite = load_suite(source)
     except ValueError as exc:
@@ -926,9 +923,7 @@ def load_sweep(source: str | os.PathLike[str] | Mapping[str, Any]) -> SweepSpec:
         seeds = tuple(m.seed for m in suite.members)
         base = suite.base_scenario()
     else:
-        scenario_name = spec.scenario
-        if scenario_name.lower().endswith((".toml", ".json")) or "/" in scenario_name or os.sep in scenario_name:
-            scenario_name = ctx.path(scenario_name)
+        scenario_name = ctx.file(spec.scenario)
         seeds = _seeds(spec.seeds, ctx)
         try:
             base = load_scenario(scenario_name)
