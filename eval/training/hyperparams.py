@@ -282,13 +282,16 @@ def check_model_hyperparams(algo: str, model: Mapping[str, Any]) -> None:
 
     validate(_set_model(algo), dict(model), f"{algo} hyperparameters")
     params = inspect.signature(algo_class(algo)).parameters
-    builders = {"action_noise": action_noise, "policy_kwargs": policy_kwargs_from_json}
+    # built to check them: the noise; policy_kwargs' activation_fn names, unsupported classes (its messages name
+    # the key, e.g. "policy_kwargs.activation_fn must be ...")
+    builders = {"action_noise": (action_noise, "action_noise: "), "policy_kwargs": (policy_kwargs_from_json, "")}
     for key, value in model.items():
         if key in builders:
+            build, prefix = builders[key]
             try:
-                builders[key](value)  # the noise; policy_kwargs' activation_fn names, unsupported classes
+                build(value)
             except ValueError as exc:
-                raise ValueError(f"hyperparameter {key}: {exc}") from None
+                raise ValueError(f"hyperparameter {prefix}{exc}") from None
             continue
         param = params.get(key)  # None: a section (the model checked the keys)
         if param is not None and _matches(value, param.annotation) is False:
