@@ -71,8 +71,8 @@ written, the last one varying fastest) and, for each grid point, every random dr
 for every grid point). The *scenario points* are built the same way from ``[scenarios]``: the product of the grid
 axes then the linked axes, times the random draws. The configurations are, in this order: for each block (file
 order), for each of its policy points, for each scenario point, for each seed. A configuration equal to an earlier
-one (the same :attr:`SweepConfig.key`) is kept once, at its first place. An expansion with no configuration or with
-more than :data:`MAX_CONFIGS` is refused.
+one (the same :attr:`SweepConfig.key`) is kept once, at its first place. An expansion with more than
+:data:`MAX_CONFIGS` is refused (none is empty: every block, axis, ``samples`` and seed list has at least one).
 
 **Random draws.** Each section has its own generator, ``np.random.default_rng([random_seed, i])`` with ``i = 0``
 for ``[scenarios]`` and ``i = 1 + n`` for the ``n``-th ``[[policies]]`` block (0-based), so editing one section
@@ -911,7 +911,7 @@ def load_sweep(source: str | os.PathLike[str] | Mapping[str, Any]) -> SweepSpec:
     Raises:
         ValueError: an unknown key (named, with a "did you mean" hint and the valid keys), a bad value (named,
             with what is allowed), a scenario value the scenario refuses, policy keywords ``policies.make``
-            refuses (all of them listed), an empty or too large expansion, a missing or malformed file; every
+            refuses (all of them listed), a too large expansion, a missing or malformed file; every
             message names the file.
         TypeError: ``source`` of the wrong type.
     """
@@ -942,8 +942,6 @@ def load_sweep(source: str | os.PathLike[str] | Mapping[str, Any]) -> SweepSpec:
             f"the sweep expands to {total:,} configurations, more than {MAX_CONFIGS:,}; shrink a grid, the samples "
             f"or the seeds"
         )
-    if total < 1:
-        raise ctx.error("the sweep expands to no configuration")
 
     # figures (columns known from the sections alone)
     columns = [
