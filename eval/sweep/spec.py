@@ -281,7 +281,7 @@ class _Spec(Schema):
         "paper"
     )
     seeds: Annotated[
-        Int | list[Annotated[Int, Field(ge=0, le=MAX_SEED_VALUE)]],
+        Int | list[Int],
         Field(description=f"a count (1 .. {MAX_SEEDS}) or a list of distinct integer seeds in 0 .. 2**63 - 1"),
     ] = 1
     chunk: Annotated[Int, Field(ge=1, le=MAX_CHUNK, description=f"an integer in 1 .. {MAX_CHUNK}")] = DEFAULT_CHUNK
@@ -869,12 +869,15 @@ def _figure(fig: _Heatmap | _Line, n: int, columns: Sequence[str], ctx: _Ctx) ->
 
 # -- the top level ---------------------------------------------------------------------------------
 def _seeds(raw: int | list[int], ctx: _Ctx) -> tuple[int, ...]:
-    """The seeds of ``seeds`` (a count or a list, its values checked by :class:`_Spec`): 1 .. MAX_SEEDS of them,
-    distinct."""
+    """The seeds of ``seeds`` (a count or a list of integers, as :class:`_Spec` checked): 1 .. MAX_SEEDS of them,
+    distinct, each in 0 .. MAX_SEED_VALUE (the bad one named)."""
     n = raw if isinstance(raw, int) else len(raw)
     if not 1 <= n <= MAX_SEEDS:
         given = f"seeds = {raw!r}" if isinstance(raw, int) or not raw else f"seeds (a list of {n})"
         raise ctx.error(f"{given}: give a count 1 .. {MAX_SEEDS} (seeds = 3) or a list of 1 .. {MAX_SEEDS} seeds")
+    bad = next((s for s in raw if not 0 <= s <= MAX_SEED_VALUE), None) if isinstance(raw, list) else None
+    if bad is not None:
+        raise ctx.error(f"seeds: {bad!r} is not an integer in 0 .. 2**63 - 1 ({MAX_SEED_VALUE})")
     if isinstance(raw, list) and len(set(raw)) < n:
         raise ctx.error(f"seeds: seed {next(s for s in raw if raw.count(s) > 1)} is given twice")
     return tuple(range(n)) if isinstance(raw, int) else tuple(raw)
