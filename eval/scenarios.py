@@ -162,11 +162,15 @@ def scenario_model() -> type[Schema]:
 _jsonable = to_jsonable
 
 
-def _deep_merge(base: Mapping[str, Any], over: Mapping[str, Any]) -> dict[str, Any]:
+def _deep_merge(
+    base: Mapping[str, Any], over: Mapping[str, Any], whole: tuple[str, ...] = ("disturbance", "trajectory")
+) -> dict[str, Any]:
+    """A copy of ``base`` with ``over`` merged in, table by table; a table under a key of ``whole`` (default: the
+    env's ``disturbance`` and ``trajectory`` specs) is replaced as a whole. Callables are kept, not copied."""
     out = copy.deepcopy(dict(base))
     for k, v in over.items():
-        if isinstance(v, Mapping) and isinstance(out.get(k), Mapping) and k not in ("disturbance", "trajectory"):
-            out[k] = _deep_merge(out[k], v)
+        if isinstance(v, Mapping) and isinstance(out.get(k), Mapping) and k not in whole:
+            out[k] = _deep_merge(out[k], v, whole)
         else:
             out[k] = copy.deepcopy(v) if not callable(v) else v
     return out

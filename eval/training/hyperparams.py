@@ -167,7 +167,7 @@ def load_hyperparams(
     spec = validate(_File, read_table_file(path, "hyperparameter file"), f"hyperparameter file {str(path)!r}")
     hp = dict(spec.default)
     if scenario is not None and scenario in spec.scenario:
-        hp = _deep_merge(hp, spec.scenario[scenario])
+        hp = _deep_merge(hp, spec.scenario[scenario], whole=())  # every table merged
     if isinstance(overrides, Mapping):
         items = [(str(k).split("."), v) for k, v in overrides.items()]
     else:
