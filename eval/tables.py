@@ -1,7 +1,7 @@
 """What the producers' Markdown tables share: the run a table is rendered from, its error, and cell formatting.
 
 Each command that writes results owns the tables of its results, beside its result type (``eval.results`` for
-``compare``, ``eval.identification.report`` for ``identify``, ``eval.perf``, ``eval.soak``, ``eval.sweep.table``,
+``compare``, ``eval.identification`` for ``identify``, ``eval.perf``, ``eval.soak``, ``eval.sweep.table``,
 ``eval.sweep.bench``, ``eval.tuning``, ``eval.verdict``, ``eval.robustness``, ``eval.training.baselines``);
 :mod:`eval.report` only finds the marked blocks of the pages and asks the producer for each table
 (:data:`eval.report.TABLES`). A renderer takes a :class:`Run` (or a list of them, for a table across runs, or the

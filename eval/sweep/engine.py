@@ -357,6 +357,21 @@ def local_ray_auth() -> None:
         lg.addFilter(_TokenNotice())
 
 
+def start_embedded_ray(jobs: int | None) -> None:
+    """Start Ray embedded in this process with ``jobs`` CPUs (default: every core): always a new local instance,
+    never another Ray that happens to run on this machine, without the dashboard and the workers' logs."""
+    import ray
+
+    local_ray_auth()
+    ray.init(
+        address="local",
+        num_cpus=jobs or os.cpu_count() or 1,
+        include_dashboard=False,
+        logging_level=logging.WARNING,
+        log_to_driver=False,
+    )
+
+
 @contextlib.contextmanager
 def ray_session(engine: str | None, jobs: int | None, address: str | None = None) -> Iterator[None]:
     """One embedded Ray for several sweeps in a row (``tune``, ``robustness``: one start-up for all of them), when
@@ -367,14 +382,7 @@ def ray_session(engine: str | None, jobs: int | None, address: str | None = None
         import ray
 
         if not ray.is_initialized():
-            local_ray_auth()
-            ray.init(
-                address="local",  # a new embedded instance, never another Ray that happens to run on this machine
-                num_cpus=jobs or os.cpu_count() or 1,
-                include_dashboard=False,
-                logging_level=logging.WARNING,
-                log_to_driver=False,
-            )
+            start_embedded_ray(jobs)
             started = True
     try:
         yield
@@ -428,26 +436,20 @@ class Runner:
         if self.engine == "process":
             self.workers = self.jobs or os.cpu_count() or 1
         elif self.engine == "ray":
-            import logging
-
             import ray
 
             self._ray = ray
             if not ray.is_initialized():
-                kw: dict[str, Any] = {"logging_level": logging.WARNING, "log_to_driver": False}
                 if self.address is not None:
                     try:
-                        ray.init(address=self.address, **kw)
+                        ray.init(address=self.address, logging_level=logging.WARNING, log_to_driver=False)
                     except Exception as exc:
                         raise ValueError(
                             f"--address {self.address!r}: cannot connect to a Ray cluster there: "
                             f"{type(exc).__name__}: {exc}"
                         ) from None
                 else:
-                    local_ray_auth()
-                    # address="local": a new embedded instance, even when another Ray runs on this machine
-                    ray.init(address="local", num_cpus=self.jobs or os.cpu_count() or 1, include_dashboard=False, **kw)
-                    # (several sweeps in a row share one start: ray_session)
+                    start_embedded_ray(self.jobs)  # (several sweeps in a row share one start: ray_session)
                 self._started_ray = True
             cpus = int(ray.cluster_resources().get("CPU", 1)) or 1
             self.workers = self.jobs if self.jobs is not None and self.address is not None else cpus
