@@ -139,6 +139,22 @@ def test_chunks_do_not_mix_episode_lengths():
     assert max(len(ch.keys) for ch in make_chunks(configs, spec.base_scenario(), 64, 4)) <= math.ceil(len(configs) / 4)
 
 
+def test_a_run_of_at_most_one_chunk_per_worker_is_dealt_out():
+    """8 episodes of one length on 2 workers: chunks 0, 2, 4, 6 and 1, 3, 5, 7 (each a mix of both laws, since the
+    chunks run at once), and with 1 worker or more chunks than workers, cuts in config order."""
+    spec = _spec()
+    configs, base = spec.configs(), spec.base_scenario()
+    keys = [c.key for c in configs]
+    assert [list(ch.keys) for ch in make_chunks(configs, base, 64, 2)] == [keys[0::2], keys[1::2]]
+    assert {configs[keys.index(k)].columns["policy"] for k in make_chunks(configs, base, 64, 2)[0].keys} == {
+        "rfac",
+        "pd",
+    }
+    assert [list(ch.keys) for ch in make_chunks(configs, base, 3, 1)] == [keys[0:3], keys[3:6], keys[6:8]]
+    assert [list(ch.keys) for ch in make_chunks(configs, base, 3, 2)] == [keys[0:3], keys[3:6], keys[6:8]]
+    assert [list(ch.keys) for ch in make_chunks(configs, base, 3, 3)] == [keys[0::3], keys[1::3], keys[2::3]]
+
+
 # -- resume ----------------------------------------------------------------------------------------------
 def test_resume_after_interrupt_runs_only_missing_keys(serial, tmp_path, monkeypatch):
     real = TASKS["episodes"]

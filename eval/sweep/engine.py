@@ -9,8 +9,10 @@ episodes and runs each chunk as one task (:data:`eval.sweep.tasks.TASKS` of ``sp
 an episode that failed is kept with its ``error``: episodes are deterministic, it would fail again).
 
 Chunking: the configurations are sorted stably by (control step ``env.dt``, ``env.duration``) so that a lockstep
-batch holds episodes of the same length, then cut in config order into chunks of at most ``spec.chunk``
-episodes and at most ``ceil(n / workers)``, so that every worker gets work even in a small sweep.
+batch holds episodes of the same length, then cut into chunks of at most ``spec.chunk``
+episodes and at most ``ceil(n / workers)``, so that every worker gets work even in a small sweep. The episodes of a
+length that fill at most one chunk per worker (a small sweep, the default ``compare --jobs N``) are dealt out in
+turn, so that each chunk holds a like mix of laws; longer runs are cut in config order.
 
 Engines:
 
@@ -238,20 +240,28 @@ def make_chunks(configs: Sequence[Any], base: Any, size: int, workers: int = 1) 
     scen = scenario_payload(base)
     digest = base.digest()
     chunks: list[Chunk] = []
-    run: list[int] = []
 
-    def flush() -> None:
-        cfgs = [_config_dict(configs[i]) for i in run]
-        keys = tuple(c["key"] for c in cfgs)
-        cid = hashlib.sha256("\n".join(keys).encode()).hexdigest()[:16]
-        chunks.append(Chunk(cid, keys, {"scenario": scen, "scenario_digest": digest, "configs": cfgs}))
-        run.clear()
-
+    same: list[list[int]] = []  # runs of one (dt, duration), in config order
     for i in order:
-        if run and (len(run) >= size or lengths[run[-1]] != lengths[i]):
-            flush()
-        run.append(i)
-    flush()
+        if same and lengths[same[-1][-1]] == lengths[i]:
+            same[-1].append(i)
+        else:
+            same.append([i])
+    for members in same:
+        k = math.ceil(len(members) / size)
+        # a run cut into at most `workers` chunks runs at once: its episodes are dealt out in turn (i, i + k, ...),
+        # so that the chunks get a like mix of laws (a chunk lasts as long as its slowest laws' predicts); a longer
+        # run is cut in config order (chunks of one law batch best, and the workers balance over many chunks)
+        dealt = 1 < k <= max(1, workers)
+        for part in (
+            [members[j::k] for j in range(k)]
+            if dealt
+            else [members[j : j + size] for j in range(0, len(members), size)]
+        ):
+            cfgs = [_config_dict(configs[i]) for i in part]
+            keys = tuple(c["key"] for c in cfgs)
+            cid = hashlib.sha256("\n".join(keys).encode()).hexdigest()[:16]
+            chunks.append(Chunk(cid, keys, {"scenario": scen, "scenario_digest": digest, "configs": cfgs}))
     return chunks
 
 
