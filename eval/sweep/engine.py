@@ -11,7 +11,7 @@ an episode that failed is kept with its ``error``: episodes are deterministic, i
 Chunking: the configurations are sorted stably by (control step ``env.dt``, ``env.duration``) so that a lockstep
 batch holds episodes of the same length, then cut into chunks of at most ``spec.chunk``
 episodes and at most ``ceil(n / workers)``, so that every worker gets work even in a small sweep. The episodes of a
-length that fill at most one chunk per worker (a small sweep, the default ``compare --jobs N``) are dealt out in
+length that fill at most one chunk per worker (a small sweep; ``compare --jobs N`` of the default policies) are dealt out in
 turn, so that each chunk holds a like mix of laws; longer runs are cut in config order.
 
 Engines:
