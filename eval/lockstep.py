@@ -342,6 +342,7 @@ def _run_lockstep(
         obs_q = np.zeros((B, n, 2))
         obs_qd = np.zeros((B, n, 2))
         true_p = np.array([a.model.coefficients() for a in arms])
+        true_fc = np.array([a.model.lumped.coulomb for a in arms])  # Coulomb friction [N m]: in the true model term
         dt = float(venv.dt)
         every = max(1, int(round(IDENT_RECORD_S / dt)))
         idents: list[EpisodeIdentification | None] = [None] * n
@@ -370,7 +371,7 @@ def _run_lockstep(
                 rec["tau_cmd"][j] = tau_cmd
                 rec["action"][j] = action
             if has_ref:
-                ref = pb.reference_model_term(true_p)
+                ref = pb.reference_model_term(true_p, true_fc)
                 rec["model_term_ref"][j] = ref
                 if k == 0:
                     has_ref = bool(np.isfinite(ref).any())

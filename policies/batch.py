@@ -316,18 +316,26 @@ class PolicyBatch:
         """Each env's torque command before saturation [N m], (num_envs, 2)."""
         return self._tau_cmd.copy()
 
-    def reference_model_term(self, true_coefficients: ArrayLike) -> NDArray[np.float64]:
-        """Each env's model term re-evaluated with its true coefficients ``(num_envs, 12)`` [N m]; NaN rows for
-        policies without one (see :meth:`policies.base.Controller.reference_model_term`)."""
+    def reference_model_term(
+        self, true_coefficients: ArrayLike, coulomb: ArrayLike | None = None
+    ) -> NDArray[np.float64]:
+        """Each env's model term re-evaluated with its true arm [N m]: the coefficients ``(num_envs, 12)`` and the
+        Coulomb friction levels ``coulomb`` ``(num_envs, 2)`` [N m] (default none; an arm's ``model.lumped.coulomb``,
+        as the single env's true model has them). NaN rows for policies without one (see
+        :meth:`policies.base.Controller.reference_model_term`)."""
         p = np.asarray(true_coefficients, dtype=np.float64)
+        fc = np.zeros((self.num_envs, 2)) if coulomb is None else np.asarray(coulomb, dtype=np.float64)
+        if fc.shape != (self.num_envs, 2):
+            raise ValueError(f"coulomb must have shape ({self.num_envs}, 2) (one pair per env), got {fc.shape}")
+        key = np.concatenate([p.reshape(self.num_envs, -1), fc], axis=1)
         if (
             self._ref_key is None
             or self._ref_key[0] is not true_coefficients
-            or not np.array_equal(self._ref_key[1], p)
+            or not np.array_equal(self._ref_key[1], key)
         ):
-            # one model per group, built once per coefficient table (the lockstep harness asks every step)
-            self._ref_models = [LumpedModel(p[g.envs]) for g in self.groups]
-            self._ref_key = (true_coefficients, p.copy())
+            # one model per group, built once per true-arm table (the lockstep harness asks every step)
+            self._ref_models = [LumpedModel(p[g.envs], fc[g.envs]) for g in self.groups]
+            self._ref_key = (true_coefficients, key)
         out = np.full((self.num_envs, 2), np.nan)
         for g, model in zip(self.groups, self._ref_models):
             fn = getattr(g.policy, "reference_model_term", None)

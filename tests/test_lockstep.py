@@ -212,3 +212,17 @@ def test_an_agent_of_several_items_predicts_once_per_step(agents, predict_calls)
                 s = run_episode(it.policy, it.scenario, it.seed, label=it.label, keep_trace=False)
                 plain = it.policy == agents["plain"]
                 _assert_equal(s, b, tol=1e-5 if plain else tol)
+
+
+def test_the_true_model_term_includes_the_arms_coulomb_friction():
+    """The reference of a law's model term is the env's true model, Coulomb friction included: the oracle's own
+    mismatch is zero on an arm with Coulomb friction (without it in the reference it was the friction, 0.3 / 0.2 N m),
+    in a batch of other arms too."""
+    scen = {"base": "paper", "env": {"duration": 0.6, "arm": {"coulomb1": 0.3, "coulomb2": 0.2}}}
+    scen["metrics"] = {"transient": 0.1}
+    plain = {"base": "paper", "env": {"duration": 0.6}, "metrics": {"transient": 0.1}}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        res = run_batch([BatchItem("ctc:model=true", scen, 0), BatchItem("ctc:model=true", plain, 0)])
+    for r in res:
+        assert max(r.metrics["model_tilde_rms"]) < 1e-9, r.metrics["model_tilde_rms"]
