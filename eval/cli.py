@@ -393,12 +393,8 @@ def _compare_suite(args: argparse.Namespace) -> int:
             sweep=sweep,
         )
     except KeyboardInterrupt:
-        print(
-            f"\ninterrupted: finished chunks are saved in {out}/chunks; rerun the same command with --out {out} "
-            "--resume to continue",
-            file=sys.stderr,
-        )
-        return 130
+        args.out = str(out)  # main() prints the command line that resumes it
+        raise
     print(file=human)
     print(table, file=human)
     print("wrote " + ", ".join(str(out / f) for f in [*result.info.get("files", []), "suite-table.md"]), file=human)
@@ -519,12 +515,8 @@ def _compare_in(args: argparse.Namespace, scenario: Any, specs: list[str], out: 
             chunk=args.chunk,
         )
     except KeyboardInterrupt:
-        print(
-            f"\ninterrupted: finished episodes are saved in {out}/chunks; rerun the same command with "
-            f"--resume{'' if args.out else ' (or --out ' + str(out) + ' --resume)'} to continue",
-            file=sys.stderr,
-        )
-        return 130
+        args.out = str(out)  # main() prints the command line that resumes it
+        raise
     except ValueError as exc:
         raise UsageError(str(exc)) from exc
     wall = time.perf_counter() - t0
@@ -801,23 +793,15 @@ def run_sweep_command(args: argparse.Namespace) -> int:
         raw.pop("seeds", None)
         raw["suite"] = args.suite
         spec = load_sweep(raw)
-    try:
-        result = run_sweep(
-            spec,
-            args.out,
-            jobs=args.jobs,
-            address=args.address,
-            resume=args.resume,
-            engine=args.engine,
-            progress=not args.no_progress,
-        )
-    except KeyboardInterrupt:
-        print(
-            f"\ninterrupted: finished chunks are saved in {args.out}/chunks; rerun the same command with --resume "
-            "to continue",
-            file=sys.stderr,
-        )
-        return 130
+    result = run_sweep(
+        spec,
+        args.out,
+        jobs=args.jobs,
+        address=args.address,
+        resume=args.resume,
+        engine=args.engine,
+        progress=not args.no_progress,
+    )
     c = result.info.get("counts", {})
     print(
         f"rfac-bench sweep: {result.info.get('name')}: {c.get('rows', 0)} of {c.get('configs', 0)} episodes in "
@@ -1294,6 +1278,8 @@ def _resume_hint(args: argparse.Namespace, argv: Sequence[str]) -> str:
     import shlex
 
     line = ["rfac-bench", *argv]
+    if not any(a == "--out" or a.startswith("--out=") for a in argv):  # a folder the command chose itself
+        line += ["--out", str(out)]
     repeats = args.command == "train" and getattr(args, "seeds", None) is not None  # train --seeds resumes by itself
     if hasattr(args, "resume") and not args.resume and not repeats:
         line.append("--resume")

@@ -1057,31 +1057,23 @@ def run(args: argparse.Namespace) -> int:
         crit = Criteria(args.chatter_max, args.error_factor)
     except ValueError as exc:
         raise ValueError(f"--{str(exc).replace('_', '-')}") from None
-    try:
-        res = robustness(
-            args.tuned,
-            args.out,
-            laws=laws,
-            scenario=args.scenario,
-            duration=args.duration or None,
-            axes=_split(args.axes),
-            gains=_split(args.gains) or [],
-            steps=args.steps,
-            seed=args.seed,
-            criteria=crit,
-            jobs=args.jobs,
-            engine=args.engine,
-            resume=args.resume,
-            progress=not args.no_progress,
-            plots=not args.no_plots,
-        )
-    except KeyboardInterrupt:
-        print(
-            f"\ninterrupted: the finished episodes are kept in {args.out}/steps; rerun the same command with "
-            "--resume to continue",
-            file=sys.stderr,
-        )
-        return 130
+    res = robustness(
+        args.tuned,
+        args.out,
+        laws=laws,
+        scenario=args.scenario,
+        duration=args.duration or None,
+        axes=_split(args.axes),
+        gains=_split(args.gains) or [],
+        steps=args.steps,
+        seed=args.seed,
+        criteria=crit,
+        jobs=args.jobs,
+        engine=args.engine,
+        resume=args.resume,
+        progress=not args.no_progress,
+        plots=not args.no_plots,
+    )
     print(res.markdown())
     d, folder = res.data, Path(args.out)
     print(

@@ -431,6 +431,38 @@ def test_an_interrupted_command_prints_how_to_resume(files, tmp_path, capsys, mo
     assert "interrupted" in err and "--resume" in err and str(out) in err
 
 
+@pytest.mark.parametrize("name", ["compare", "compare-suite", "sweep"])
+def test_an_interrupted_run_prints_the_command_line_that_resumes_it(name, files, tmp_path, capsys, monkeypatch):
+    import shlex
+
+    from eval.sweep import engine
+
+    def interrupt(*a, **k):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(engine, "_run_in", interrupt)
+    out = tmp_path / name
+    argv = [str(a) for a in commands(files, out)[name]]
+    assert main(argv) == 130
+    err = capsys.readouterr().err
+    assert f"continue it with: {shlex.join(['rfac-bench', *argv, '--resume'])}" in err
+
+
+def test_an_interrupted_compare_without_out_names_the_folder_it_chose(files, tmp_path, capsys, monkeypatch):
+    from eval.sweep import engine
+
+    def interrupt(*a, **k):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(engine, "_run_in", interrupt)
+    monkeypatch.chdir(tmp_path)
+    argv = [str(a) for a in commands(files, tmp_path)["compare"][:-2]]  # without --out
+    assert main(argv) == 130
+    err = capsys.readouterr().err
+    (folder,) = (tmp_path / "rfac-bench-runs").iterdir()
+    assert "--resume" in err and f"--out {folder.relative_to(tmp_path)}" in err
+
+
 def test_compare_suite_resume_names_an_added_policy(files, made, tmp_path, capsys):
     folder = tmp_path / "cs"
     shutil.copytree(made["compare-suite"], folder)
