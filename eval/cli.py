@@ -572,27 +572,32 @@ def _list_arguments(p: argparse.ArgumentParser) -> None:
     )
 
 
-def _policy_descriptions() -> dict[str, tuple[str, str, bool]]:
-    """name -> (the first line of its docstring or the plugin's load error, its origin, takes ``model=``)."""
+def _policy_descriptions() -> list[tuple[str, str, str, bool]]:
+    """(name, the first line of its docstring or the plugin's problem, its origin, takes ``model=``), one per law,
+    then one per entry point that was not loaded because its name is taken."""
     import inspect
 
-    from policies.registry import entries, get_class
+    from policies.registry import entries, get_class, plugin_errors
 
-    out = {}
+    out = []
     for e in entries(load=True):
         if e.cls is None:
-            out[e.name] = (f"BROKEN: {e.error}", f"{e.origin}, {e.target}", False)
+            out.append((e.name, f"BROKEN: {e.error}", f"{e.origin}, {e.target}", False))
             continue
         if e.origin != "built-in":
             try:
                 get_class(e.name)  # its declarations (cheap; what every command checks before work)
             except ValueError as exc:
-                out[e.name] = (f"INVALID: {' '.join(str(exc).split())}", f"{e.origin}, {e.target}", False)
+                out.append((e.name, f"INVALID: {' '.join(str(exc).split())}", f"{e.origin}, {e.target}", False))
                 continue
         doc = (e.cls.__doc__ or "").strip()
         origin = e.origin if e.origin == "built-in" else f"{e.origin}, {e.target}"
         model = "model" in inspect.signature(e.cls.__init__).parameters
-        out[e.name] = (doc.splitlines()[0] if doc else "", origin, model)
+        out.append((e.name, doc.splitlines()[0] if doc else "", origin, model))
+    for name, problems in plugin_errors().items():  # a taken name: the law of that name is listed above
+        out += [
+            (name, f"BROKEN: {p}", "entry point, not loaded", False) for p in problems.split("\n") if "is taken" in p
+        ]
     return out
 
 
@@ -607,7 +612,7 @@ def run_list(args: argparse.Namespace) -> int:
             "zips ALGO:PATH; [model] = gets the scenario's nominal model unless model= is given; plugins with their "
             "origin):"
         )
-        for name, (text, origin, model) in _policy_descriptions().items():
+        for name, text, origin, model in _policy_descriptions():
             where = "" if origin == "built-in" else f" ({origin})"
             print(f"  {name:<12} {'[model] ' if model else ''}{text}{where}")
     if args.what in ("all", "scenarios"):

@@ -151,11 +151,11 @@ def register(cls: type[Controller], *, replace: bool = False) -> type[Controller
 
     Args:
         cls: a subclass of :class:`policies.base.Controller` with a ``name``.
-        replace: replace a law registered earlier under the same name (never a built-in).
+        replace: replace a law registered earlier, or an installed plugin, of the same name (never a built-in).
 
     Raises:
         ValueError: not a Controller subclass, a bad or missing ``name``, a missing ``_allocate``/``_start``/``_act``,
-            or the name is taken (a built-in, or registered before without ``replace``).
+            or the name is taken (a built-in, or without ``replace`` a law registered before or an installed plugin).
     """
     cls = _check_class(cls, "register")
     name = cls.name
@@ -167,6 +167,13 @@ def register(cls: type[Controller], *, replace: bool = False) -> type[Controller
             raise ValueError(
                 f"register: {name!r} is already registered ({old.target}); pass replace=True to replace it"
             )
+    plugin = _plugins().get(name) if old is None else None
+    own = plugin is not None and plugin.target.partition(".")[0].partition(":")[0] == cls.__module__.partition(".")[0]
+    if plugin is not None and not replace and plugin.cls is not cls and not own:  # (own: the plugin registers itself)
+        raise ValueError(
+            f"register: {name!r} is the name of an installed plugin ({plugin.origin}, {plugin.target}); pass "
+            "replace=True to use your class under that name in this process"
+        )
     _REGISTRY[name] = Entry(name, "register()", class_path(cls), cls)
     return cls
 
@@ -197,11 +204,17 @@ def _plugins() -> dict[str, Entry]:
             dist = getattr(ep, "dist", None)
             where = f"entry point ({dist.name} {dist.version})" if dist is not None else "entry point"
             if ep.name in found or ep.name in _BUILTIN:
-                _ERRORS[ep.name] = f"{where}: the name {ep.name!r} is taken (a built-in or another plugin)"
+                _note(ep.name, f"{where}: the name {ep.name!r} is taken (a built-in or another plugin); not loaded")
                 continue
             found[ep.name] = Entry(ep.name, where, ep.value)
         _PLUGINS = found
     return _PLUGINS
+
+
+def _note(name: str, problem: str) -> None:
+    """Record a plugin's problem (a name can have two: an entry point whose name was taken, and the load error of
+    the one that has it)."""
+    _ERRORS[name] = "\n".join(dict.fromkeys([*filter(None, [_ERRORS.get(name)]), problem]))
 
 
 def _load_plugin(name: str) -> type[Controller]:
@@ -217,7 +230,7 @@ def _load_plugin(name: str) -> type[Controller]:
     except Exception as exc:
         text = f"{type(exc).__name__}: {exc}" if not isinstance(exc, ValueError) else str(exc)
         _plugins()[name] = Entry(name, entry.origin, entry.target, None, text)
-        _ERRORS[name] = text
+        _note(name, text)
         raise ValueError(f"plugin {name!r} ({entry.origin}, {entry.target}) does not load: {text}") from None
     _plugins()[name] = Entry(name, entry.origin, entry.target, cls)
     return cls
@@ -328,7 +341,8 @@ def entries(load: bool = True) -> list[Entry]:
 
 
 def plugin_errors() -> dict[str, str]:
-    """Plugins that failed to load so far: name -> the problem."""
+    """Plugins that failed to load so far, and entry points left out because their name is taken (by a built-in or
+    an earlier entry point): name -> the problems, one a line."""
     return dict(_ERRORS)
 
 

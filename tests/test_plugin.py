@@ -580,3 +580,30 @@ def test_cli_bad_plugins(tmp_path):
     assert "smc" in listed
     assert "broken" in text and "libsmc" in text
     assert "bad" in text
+
+
+def test_register_refuses_an_installed_plugins_name_without_replace(plugin_on_path):
+    class Other(SlidingMode):
+        """The example law under another module: a second class named 'smc'."""
+
+    with pytest.raises(ValueError, match=r"register: 'smc' is the name of an installed plugin .*replace=True"):
+        policies.register(Other)
+    assert policies.get_class("smc") is SlidingMode
+    try:
+        assert policies.register(Other, replace=True) is Other and policies.get_class("smc", validate=False) is Other
+    finally:
+        policies.unregister("smc")
+    assert policies.get_class("smc") is SlidingMode  # the plugin again
+
+
+def test_list_shows_entry_points_whose_name_is_taken(plugin_on_path, capsys):
+    from eval.cli import main
+
+    taken = "[rfac_gym.controllers]\nrfac = rfac_smc:SlidingMode\nsmc = rfac_smc:SlidingMode\n"
+    fake_distribution(plugin_on_path, taken, name="rfac-gym-bad")
+    importlib.invalidate_caches()
+    assert main(["list", "policies"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    broken = [ln.split()[0] for ln in lines if "BROKEN" in ln and "is taken" in ln]
+    assert sorted(broken) == ["rfac", "smc"]
+    assert any(ln.split()[0] == "smc" and "BROKEN" not in ln for ln in lines)  # the first smc still works
