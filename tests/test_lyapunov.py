@@ -304,7 +304,7 @@ def test_regressor_recovers_after_the_fast_circle():
 def test_sampled_loop_checks_of_slotine_li_fat_and_regressor():
     env = _env()
     with pytest.warns(StabilityWarning, match=r"M\^-1 K_D dt \+ Lambda dt = 2\.07.*needs < 2"):
-        c = make("slotine-li", env, model="true")  # the paper's K_D on the true inertia (docs/environment.md: 2.06)
+        c = make("slotine-li", env, model="true")  # the paper's K_D on the true inertia (docs/controllers.md: 2.07)
     assert len(c.stability_problems) == 1
     with pytest.warns(StabilityWarning, match=r"inertia_min I = 0\.08 kg m\^2 \(no nominal model\).*2\.510"):
         make("slotine-li", env)
