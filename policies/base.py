@@ -927,14 +927,17 @@ class Controller:
         raise NotImplementedError
 
 
-def check_cutoff(name: str, cutoff_hz: float, dt: float) -> None:
-    """Raise ``ValueError`` unless ``0 < cutoff_hz < 1 / (2 dt)`` (a low-pass cutoff at or above the Nyquist frequency
-    of the control step filters nothing: use None for no filter)."""
+def check_cutoff(
+    name: str, cutoff_hz: float, dt: float, why: str = "at or above it the filter does nothing; use None for no filter"
+) -> None:
+    """Raise ``ValueError`` unless ``cutoff_hz < 1 / (2 dt)`` [Hz], the Nyquist frequency of the control step ``dt``
+    [s]; ``why`` says in the message what a frequency at or above it means (default: a low-pass cutoff, which then
+    filters nothing)."""
     nyquist = 0.5 / dt
     if not cutoff_hz < nyquist:
         raise ValueError(
             f"{name} must be below the Nyquist frequency 1 / (2 dt) = {nyquist:g} Hz of the control step "
-            f"(at or above it the filter does nothing; use None for no filter), got {cutoff_hz!r}"
+            f"({why}), got {float(cutoff_hz)!r}"
         )
 
 

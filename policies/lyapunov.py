@@ -772,7 +772,12 @@ class FAT(Controller):
         self.basis_period = scalar_array("period", self._periods(env, period))
         if self.harmonics > 0:
             for p in np.ravel(self.basis_period):
-                check_cutoff("the highest basis frequency harmonics / period", self.harmonics / p, self.dt)
+                check_cutoff(
+                    "the highest basis frequency harmonics / period",
+                    self.harmonics / p,
+                    self.dt,
+                    "a basis term at or above it aliases at this control step; use fewer harmonics",
+                )
         if self._ct is None:
             raise ValueError("fat needs the time 't' in the observation_layout")
         omega = 2.0 * math.pi / self.basis_period

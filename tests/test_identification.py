@@ -780,7 +780,7 @@ def _main_quiet(argv):
         (["--order", "0"], "--order must be an integer >= 1"),
         (["--pole", "-80"], "--pole must be a finite number > 0"),
         (["--x-threshold", "-0.5"], "--x-threshold must be a finite number >= 0"),
-        (["--cutoff", "600"], "Nyquist"),
+        (["--cutoff", "600"], "--cutoff 600 Hz must be below the Nyquist frequency 500 Hz of the control step"),
         (["--qd-noise-std", "-0.1"], "--qd-noise-std must be a finite number >= 0"),
         (["--seed", "-3"], "--seed must be an integer >= 0"),
         (["--scenario", "nosuch"], "nosuch"),

@@ -351,7 +351,7 @@ def test_cli_simulation_cross_validated_on_a_log(tmp_path) -> None:
         (["--duration", "5", "--order", "2"], "--duration, --order describe the simulated experiment"),
         (["--methods", "phi_ls"], "method 'phi_ls' needs the phi_hat1, phi_hat2 columns"),
         (["--methods", "torque_iv"], "uses the reference as instruments: columns q_d1"),
-        (["--cutoff", "60"], "Nyquist"),
+        (["--cutoff", "60"], "--cutoff 60 Hz must be below the Nyquist frequency .* of the log"),
         (["--decimate", "20", "--cutoff", "5"], "decimate=20 leaves 5 Hz .* at most 5"),
         (["--hold", "0.5"], "hold_s = 0.5 must be between 0"),
         (["--transient", "4.5"], r"only \d+ usable samples"),

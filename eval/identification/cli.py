@@ -301,6 +301,15 @@ def _check_number(option: str, value: float | None, *, zero_ok: bool = False, up
         raise ValueError(f"{option} must be a finite number {rng}, got {value!r}")
 
 
+def _check_cutoff(cutoff: float, dt: float, of: str) -> None:
+    """``--cutoff`` [Hz] below the Nyquist frequency of the samples it filters (``dt`` [s]), or 0 (no filter)."""
+    if cutoff and not cutoff < 0.5 / dt:
+        raise ValueError(
+            f"--cutoff {cutoff:g} Hz must be below the Nyquist frequency {0.5 / dt:g} Hz of {of} (dt = {dt:g} s), "
+            "or 0 for no filter"
+        )
+
+
 def _check_args(args: argparse.Namespace) -> None:
     """Every numeric option, before anything runs (run_identification checks its own arguments again)."""
     for option, value, zero_ok, upper in (
@@ -494,6 +503,9 @@ def run(args: argparse.Namespace) -> int:
     prepared = None
     validation_data = None
     if log is not None:
+        _check_cutoff(args.cutoff, log.dt, f"the log {args.data!r}")
+        if validation is not None:
+            _check_cutoff(args.cutoff, validation.dt, f"the validation log {args.validate!r}")
         methods = _methods_from(args.methods, log_methods(log))
         arm = _arm_file(args.arm) if args.arm is not None else None
         scenario_name = Path(args.data).stem
@@ -515,6 +527,9 @@ def run(args: argparse.Namespace) -> int:
     else:
         methods = _methods_from(args.methods)
         arm, env_kwargs, scenario_name = _simulation_settings(args)
+        _check_cutoff(args.cutoff, float(env_kwargs.get("dt", 0.001)), "the control step")
+        if validation is not None:
+            _check_cutoff(args.cutoff, validation.dt, f"the validation log {args.validate!r}")
         if args.export_log is not None:
             dt = float(env_kwargs.get("dt", 0.001))
             if args.export_rate is not None:
