@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Regenerate every generated table of README.md and docs/ from fresh runs, then copy the README's figures.
-# Run from the repository root (about 15 minutes on two cores):
+# Run from the repository root (well over half an hour on two cores; the verdict alone about 20 minutes):
 #
 #     bash docs/regenerate.sh                 # runs into runs/ (git-ignored)
 #     RUNS=/tmp/docruns bash docs/regenerate.sh

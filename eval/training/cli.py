@@ -112,7 +112,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=None,
         metavar="S",
         help="train once per seed into --out/seed-<S> as tasks of Ray (or --engine), then aggregate the final and "
-        "best evaluations with 95 %% intervals into --out/seeds.md (instead of --seed; a seed folder that holds a run "
+        "best evaluations into --out/seeds.md (mean and range; a 95 %% interval from 8 seeds on) (instead of --seed; a seed folder that holds a run "
         "is resumed)",
     )
     m.add_argument("--jobs", type=int, default=None, metavar="N", help="with --seeds: CPUs / parallel seeds")
