@@ -286,6 +286,17 @@ def test_a_refused_command_changes_no_file(files, made, tmp_path_factory, first,
     assert snapshot(folder) == before
 
 
+@pytest.mark.parametrize("first, second", [("compare", "sweep"), ("sweep", "compare-suite")])
+def test_resume_into_another_commands_folder_names_both_commands(files, made, tmp_path, capsys, first, second):
+    folder = tmp_path / "o"
+    shutil.copytree(made[first], folder)
+    before = snapshot(folder)
+    assert main([*commands(files, folder)[second], "--resume"]) == 2
+    err = capsys.readouterr().err
+    assert f"holds a run of 'rfac-bench {KIND[first]}'; 'rfac-bench {KIND[second]}' does not write" in err, err
+    assert snapshot(folder) == before
+
+
 def test_resume_continues_only_the_same_configuration(files, made, tmp_path, capsys):
     folder = tmp_path / "t"
     shutil.copytree(made["tune"], folder)

@@ -762,7 +762,7 @@ def run_job(
         return _run_in(Path(out), job, configs, types, task, engine, jobs, address, progress, t_start, on_rows)
     existed = Path(out).is_dir()
     fresh = not existed or folder_kind(out) == (None, None)
-    if resume:
+    if resume and (not existed or folder_kind(out)[0] in (None, command)):  # (another command's: named below)
         _check_same_job(Path(out), job)  # before the folder is claimed: a refused resume changes nothing
     folder = _check_folder(out, resume, job.digest, command, write=False)
     try:
