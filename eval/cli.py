@@ -595,9 +595,7 @@ def _policy_descriptions() -> list[tuple[str, str, str, bool]]:
         model = "model" in inspect.signature(e.cls.__init__).parameters
         out.append((e.name, doc.splitlines()[0] if doc else "", origin, model))
     for name, problems in plugin_errors().items():  # a taken name: the law of that name is listed above
-        out += [
-            (name, f"BROKEN: {p}", "entry point, not loaded", False) for p in problems.split("\n") if "is taken" in p
-        ]
+        out += [(name, f"BROKEN: {p}", "", False) for p in problems.split("\n") if "is taken" in p]
     return out
 
 
@@ -613,7 +611,7 @@ def run_list(args: argparse.Namespace) -> int:
             "origin):"
         )
         for name, text, origin, model in _policy_descriptions():
-            where = "" if origin == "built-in" else f" ({origin})"
+            where = "" if origin in ("built-in", "") else f" ({origin})"
             print(f"  {name:<12} {'[model] ' if model else ''}{text}{where}")
     if args.what in ("all", "scenarios"):
         print("scenarios (--scenario NAME, or a .toml/.json file):")

@@ -204,7 +204,10 @@ def _plugins() -> dict[str, Entry]:
             dist = getattr(ep, "dist", None)
             where = f"entry point ({dist.name} {dist.version})" if dist is not None else "entry point"
             if ep.name in found or ep.name in _BUILTIN:
-                _note(ep.name, f"{where}: the name {ep.name!r} is taken (a built-in or another plugin); not loaded")
+                _note(
+                    ep.name,
+                    f"{where}, {ep.value}: the name {ep.name!r} is taken (a built-in or another plugin); not loaded",
+                )
                 continue
             found[ep.name] = Entry(ep.name, where, ep.value)
         _PLUGINS = found
