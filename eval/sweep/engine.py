@@ -762,7 +762,11 @@ def run_job(
         return _run_in(Path(out), job, configs, types, task, engine, jobs, address, progress, t_start, on_rows)
     existed = Path(out).is_dir()
     fresh = not existed or folder_kind(out) == (None, None)
-    if resume and (not existed or folder_kind(out)[0] in (None, command)):  # (another command's: named below)
+    try:
+        kind = folder_kind(out)[0] if existed else None
+    except (OSError, ValueError):  # an unreadable run.json: the claim below names it
+        kind = None
+    if resume and kind in (None, command):  # (another command's folder: the claim below names both commands)
         _check_same_job(Path(out), job)  # before the folder is claimed: a refused resume changes nothing
     folder = _check_folder(out, resume, job.digest, command, write=False)
     try:
