@@ -301,13 +301,16 @@ def _check_number(option: str, value: float | None, *, zero_ok: bool = False, up
         raise ValueError(f"{option} must be a finite number {rng}, got {value!r}")
 
 
-def _check_cutoff(cutoff: float, dt: float, of: str) -> None:
-    """``--cutoff`` [Hz] below the Nyquist frequency of the samples it filters (``dt`` [s]), or 0 (no filter)."""
-    if cutoff and not cutoff < 0.5 / dt:
+def _check_cutoff(lowpass: LowPass, dt: float, of: str) -> None:
+    """The filter of ``--cutoff`` designed for the samples it filters (``dt`` [s], ``of`` names them): a cut-off at
+    or above their Nyquist frequency is refused naming the option."""
+    try:
+        lowpass.sos(dt)
+    except ValueError:
         raise ValueError(
-            f"--cutoff {cutoff:g} Hz must be below the Nyquist frequency {0.5 / dt:g} Hz of {of} (dt = {dt:g} s), "
-            "or 0 for no filter"
-        )
+            f"--cutoff {lowpass.cutoff_hz:g} Hz must be below the Nyquist frequency {0.5 / dt:g} Hz of {of} "
+            f"(dt = {dt:g} s), or 0 for no filter"
+        ) from None
 
 
 def _check_args(args: argparse.Namespace) -> None:
@@ -503,9 +506,9 @@ def run(args: argparse.Namespace) -> int:
     prepared = None
     validation_data = None
     if log is not None:
-        _check_cutoff(args.cutoff, log.dt, f"the log {args.data!r}")
+        _check_cutoff(lowpass, log.dt, f"the log {args.data!r}")
         if validation is not None:
-            _check_cutoff(args.cutoff, validation.dt, f"the validation log {args.validate!r}")
+            _check_cutoff(lowpass, validation.dt, f"the validation log {args.validate!r}")
         methods = _methods_from(args.methods, log_methods(log))
         arm = _arm_file(args.arm) if args.arm is not None else None
         scenario_name = Path(args.data).stem
@@ -527,11 +530,11 @@ def run(args: argparse.Namespace) -> int:
     else:
         methods = _methods_from(args.methods)
         arm, env_kwargs, scenario_name = _simulation_settings(args)
-        _check_cutoff(args.cutoff, float(env_kwargs.get("dt", 0.001)), "the control step")
+        dt = float(env_kwargs.get("dt", 0.001))
+        _check_cutoff(lowpass, dt, "the control step")
         if validation is not None:
-            _check_cutoff(args.cutoff, validation.dt, f"the validation log {args.validate!r}")
+            _check_cutoff(lowpass, validation.dt, f"the validation log {args.validate!r}")
         if args.export_log is not None:
-            dt = float(env_kwargs.get("dt", 0.001))
             if args.export_rate is not None:
                 ratio = 1.0 / (args.export_rate * dt)
                 if abs(ratio - round(ratio)) > 1e-9 * ratio or round(ratio) < 1:
@@ -540,7 +543,6 @@ def run(args: argparse.Namespace) -> int:
                     )
         if validation is not None:
             validation_data = validation.to_experiment(arm if arm is not None else validation.arm)
-            lowpass.sos(validation.dt)
             _require_samples(validation, args.transient, lowpass)
     save_method = _save_method(args, methods)
     if args.json not in (None, "-"):
